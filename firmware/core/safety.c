@@ -1,0 +1,74 @@
+/* Safety rules. Elapsed times use wrapping u32 arithmetic; stale records are dropped before they could wrap. */
+#include "safety.h"
+#include "proto_gen.h"
+#include "settings.h"
+
+static uint32_t last_fire[PROTO_LAMP_COUNT];
+static uint8_t recent[PROTO_LAMP_COUNT / 8]; /* bit set: last_fire is within the re-fire interval */
+static uint8_t tokens;
+static uint32_t t_refill;
+
+static uint32_t refire_us(void) { return settings_get(SETTING_MIN_REFIRE_MS) * 1000UL; }
+static uint32_t refill_us(void) { return settings_get(SETTING_DUTY_REFILL_MS) * 1000UL; }
+
+void safety_init(uint32_t now_us)
+{
+    for (uint8_t i = 0; i < sizeof(recent); i++)
+        recent[i] = 0;
+    tokens = (uint8_t)settings_get(SETTING_DUTY_BURST);
+    t_refill = now_us;
+}
+
+void safety_poll(uint32_t now_us)
+{
+    uint32_t interval = refire_us();
+    for (uint8_t lamp = 0; lamp < PROTO_LAMP_COUNT; lamp++)
+        if ((recent[lamp >> 3] & (1 << (lamp & 7))) && now_us - last_fire[lamp] >= interval)
+            recent[lamp >> 3] &= (uint8_t)~(1 << (lamp & 7));
+    uint8_t burst = (uint8_t)settings_get(SETTING_DUTY_BURST);
+    if (tokens >= burst) {
+        tokens = burst; /* the budget is full: the refill clock starts at the next fire */
+        t_refill = now_us;
+        return;
+    }
+    uint32_t step = refill_us(), elapsed = now_us - t_refill;
+    if (elapsed >= step) {
+        uint32_t n = elapsed / step;
+        tokens = (uint8_t)((tokens + n >= burst) ? burst : tokens + n);
+        t_refill += n * step;
+    }
+}
+
+uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why)
+{
+    uint32_t wait_us = 0;
+    *why = ERROR_NONE;
+    if (lamp >= PROTO_LAMP_COUNT)
+        return 0xFFFF;
+    if (recent[lamp >> 3] & (1 << (lamp & 7))) {
+        uint32_t elapsed = now_us - last_fire[lamp], interval = refire_us();
+        if (elapsed < interval) {
+            wait_us = interval - elapsed;
+            *why = ERROR_SAFETY_REFIRE;
+        }
+    }
+    if (wait_us == 0 && tokens == 0) {
+        uint32_t elapsed = now_us - t_refill, step = refill_us();
+        wait_us = elapsed < step ? step - elapsed : 1;
+        *why = ERROR_SAFETY_DUTY;
+    }
+    if (wait_us == 0)
+        return 0;
+    uint32_t ms = (wait_us + 999) / 1000;
+    return (uint16_t)(ms > 0xFFFF ? 0xFFFF : ms);
+}
+
+void safety_note_fire(uint8_t lamp, uint32_t t_us)
+{
+    if (lamp >= PROTO_LAMP_COUNT)
+        return;
+    last_fire[lamp] = t_us;
+    recent[lamp >> 3] |= (uint8_t)(1 << (lamp & 7));
+    if (tokens > 0)
+        tokens--;
+}
