@@ -22,7 +22,7 @@ enum frame_result {
 
 /* Receiver state: bytes since the last delimiter. */
 struct frame_rx {
-    uint8_t buf[FRAME_WIRE_MAX];
+    uint8_t buf[FRAME_WIRE_MAX - 1]; /* an encoded frame without its delimiter */
     uint8_t len;
     uint8_t overflow;
     uint8_t frame[FRAME_MAX]; /* the decoded frame when FRAME_READY */

@@ -8,6 +8,14 @@ static uint8_t recent[PROTO_LAMP_COUNT / 8]; /* bit set: last_fire is within the
 static uint8_t tokens;
 static uint32_t t_refill;
 
+/* A lowered DUTY_BURST takes effect at once, not at the next refill. */
+static void clamp_tokens(void)
+{
+    uint8_t burst = (uint8_t)settings_get(SETTING_DUTY_BURST);
+    if (tokens > burst)
+        tokens = burst;
+}
+
 static uint32_t refire_us(void) { return settings_get(SETTING_MIN_REFIRE_MS) * 1000UL; }
 static uint32_t refill_us(void) { return settings_get(SETTING_DUTY_REFILL_MS) * 1000UL; }
 
@@ -52,6 +60,7 @@ uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why)
             *why = ERROR_SAFETY_REFIRE;
         }
     }
+    clamp_tokens();
     if (wait_us == 0 && tokens == 0) {
         uint32_t elapsed = now_us - t_refill, step = refill_us();
         wait_us = elapsed < step ? step - elapsed : 1;
@@ -69,6 +78,7 @@ void safety_note_fire(uint8_t lamp, uint32_t t_us)
         return;
     last_fire[lamp] = t_us;
     recent[lamp >> 3] |= (uint8_t)(1 << (lamp & 7));
+    clamp_tokens();
     if (tokens > 0)
         tokens--;
 }

@@ -64,7 +64,7 @@ void fake_photodiode(void)
 
 static void tick_hardware(void)
 {
-    if (fake.gate_on && (int32_t)(fake.now - fake.pulse_end) >= 0) {
+    if (fake.gate_on && !fake.stuck_gate && (int32_t)(fake.now - fake.pulse_end) >= 0) {
         gate(0);
         fake.cap.ended = 1;
         fake.cap.t_end = fake.now;

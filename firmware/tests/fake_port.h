@@ -40,7 +40,7 @@ struct fake {
     uint32_t t_shutter;         /* when the shutter line went high */
     uint8_t xsync_pending, pd_pending, second_pending;
     uint32_t t_xsync_due, t_pd_due, t_second_due;
-    uint8_t max_simultaneous;   /* most lamps seen on at once (safety check) */
+    uint8_t stuck_gate;         /* fault: the pulse timer never ends the pulse */
 };
 
 extern struct fake fake;

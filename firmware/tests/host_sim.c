@@ -53,6 +53,7 @@ static void absorb(const struct hmsg *m, int *acks_needed)
             host.next_event_seq++;
             *acks_needed = 1;
         } else {
+            host.repeats++;
             *acks_needed = 1; /* a retransmission: ack again */
         }
     } else {

@@ -20,6 +20,7 @@ struct host_sim {
     uint8_t next_event_seq;
     uint8_t auto_ack;
     uint32_t bad_frames;
+    uint32_t repeats;                 /* retransmitted events recognised as such */
 };
 
 extern struct host_sim host;
