@@ -1,0 +1,169 @@
+/* Timer 4: the microsecond clock, X-sync input capture (ICP4) that fires the armed lamp, and the pulse end
+ * (compare A). Timer 5 runs in step with it for the photodiode's input capture (ICP5). 0.5 us per tick. */
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <util/atomic.h>
+#include "board.h"
+#include "pins.h"
+#include "port.h"
+
+static volatile uint32_t overflows;
+static volatile uint16_t pulse_ticks;
+static volatile uint16_t t5_offset;      /* TCNT4 - TCNT5, constant once both run */
+static volatile struct sync_capture cap;
+
+/* Ticks to microseconds: 2^16 ticks per overflow = 2^15 us. Wraps at 2^32 us as port.h promises. */
+static inline uint32_t to_us(uint32_t ovf, uint16_t ticks) { return (ovf << 15) + (ticks >> 1); }
+
+/* The overflow count that belongs to a tick value read while interrupts are off. */
+static inline uint32_t ovf_for(uint16_t ticks)
+{
+    uint32_t ovf = overflows;
+    if ((TIFR4 & _BV(TOV4)) && ticks < 0x8000)
+        ovf++;
+    return ovf;
+}
+
+void clock_init(void)
+{
+    TCCR4A = 0;
+    TCCR5A = 0;
+    TCCR4B = 0; /* ICES4 = 0: X-sync on the falling edge; no noise canceller (it would add 4 cycles) */
+    TCCR5B = _BV(ICES5); /* photodiode on the rising edge */
+    XSYNC_PORT |= _BV(XSYNC_BIT);
+    GTCCR = _BV(TSM) | _BV(PSRSYNC); /* hold the shared prescaler so both timers start on the same tick */
+    TCNT4 = 0;
+    TCNT5 = 0;
+    TCCR4B |= _BV(CS41);
+    TCCR5B |= _BV(CS51);
+    GTCCR = 0;
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        t5_offset = (uint16_t)(TCNT4 - TCNT5);
+    }
+    TIFR4 = _BV(ICF4) | _BV(TOV4) | _BV(OCF4A);
+    TIFR5 = _BV(ICF5);
+    TIMSK4 = _BV(TOIE4) | _BV(ICIE4);
+    TIMSK5 = _BV(ICIE5);
+}
+
+ISR(TIMER4_OVF_vect) { overflows++; }
+
+uint32_t port_time_us(void)
+{
+    uint32_t t;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        uint16_t ticks = TCNT4;
+        t = to_us(ovf_for(ticks), ticks);
+    }
+    return t;
+}
+
+/* Open the gate and schedule its closing; interrupts are off. */
+static void pulse_started(uint16_t now_ticks)
+{
+    cap.fired = 1;
+    cap.t_fire = to_us(ovf_for(now_ticks), now_ticks);
+    OCR4A = (uint16_t)(now_ticks + pulse_ticks);
+    TIFR4 = _BV(OCF4A);
+    TIMSK4 |= _BV(OCIE4A);
+}
+
+/* X-sync: the vector itself opens the gate when armed, in its first instructions and without touching SREG
+ * (sbic/cbi), so the lamp lights about 11 cycles (0.7 us) after the edge; the bookkeeping follows. */
+/* A "signal" function (saves what it uses, ends in reti); GCC wants such names to start with __vector. */
+void __vector_xsync_body(void) __attribute__((signal, used));
+ISR(TIMER4_CAPT_vect, ISR_NAKED)
+{
+    __asm__ __volatile__(
+        "sbic %[gpior], %[armed]\n\t"
+        "cbi %[oe_port], %[oe_bit]\n\t"
+        "jmp __vector_xsync_body\n\t"
+        :: [gpior] "I"(_SFR_IO_ADDR(ARMED_GPIOR)), [armed] "I"(ARMED_BIT),
+           [oe_port] "I"(_SFR_IO_ADDR(OE_PORT)), [oe_bit] "I"(OE_BIT));
+}
+
+void __vector_xsync_body(void)
+{
+    uint16_t icr = ICR4;
+    if (cap.xsync_count++ == 0)
+        cap.t_xsync = to_us(ovf_for(icr), icr);
+    if (ARMED_GPIOR & _BV(ARMED_BIT)) {
+        ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
+        pulse_started(icr); /* the gate opened at the edge, give or take the 0.7 us */
+    }
+}
+
+/* The hardware timer ends every pulse, whatever the main loop is doing. */
+ISR(TIMER4_COMPA_vect)
+{
+    OE_PORT |= _BV(OE_BIT);
+    TIMSK4 &= (uint8_t)~_BV(OCIE4A);
+    uint16_t ticks = TCNT4;
+    cap.ended = 1;
+    cap.t_end = to_us(ovf_for(ticks), ticks);
+}
+
+ISR(TIMER5_CAPT_vect)
+{
+    uint16_t t4 = (uint16_t)(ICR5 + t5_offset);
+    if (!cap.fired)
+        return; /* light before the fire is not a confirmation */
+    if (cap.confirm_count++ == 0)
+        cap.t_confirm = to_us(ovf_for(t4), t4);
+}
+
+void port_fire_arm(uint16_t pulse_us)
+{
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        pulse_ticks = (uint16_t)(pulse_us * 2u);
+        ARMED_GPIOR |= _BV(ARMED_BIT);
+    }
+}
+
+void port_fire_now(uint16_t pulse_us)
+{
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        pulse_ticks = (uint16_t)(pulse_us * 2u);
+        OE_PORT &= (uint8_t)~_BV(OE_BIT);
+        pulse_started(TCNT4);
+    }
+}
+
+void port_lamps_off(void)
+{
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        OE_PORT |= _BV(OE_BIT);
+        ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
+        TIMSK4 &= (uint8_t)~_BV(OCIE4A);
+        if (cap.fired && !cap.ended) {
+            uint16_t ticks = TCNT4;
+            cap.ended = 1;
+            cap.t_end = to_us(ovf_for(ticks), ticks);
+        }
+    }
+    port_lamp_select(0xFF); /* no such lamp: shifts zeros */
+}
+
+uint8_t port_outputs_on(void) { return !(OE_PORT & _BV(OE_BIT)); }
+
+void port_sync_read(struct sync_capture *c)
+{
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        c->xsync_count = cap.xsync_count;
+        c->t_xsync = cap.t_xsync;
+        c->fired = cap.fired;
+        c->t_fire = cap.t_fire;
+        c->ended = cap.ended;
+        c->t_end = cap.t_end;
+        c->confirm_count = cap.confirm_count;
+        c->t_confirm = cap.t_confirm;
+    }
+}
+
+void port_sync_reset(void)
+{
+    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+        cap.xsync_count = cap.fired = cap.ended = cap.confirm_count = 0;
+        cap.t_xsync = cap.t_fire = cap.t_end = cap.t_confirm = 0;
+    }
+}

@@ -1,0 +1,63 @@
+/* UART0 host link: interrupt-driven receive and transmit rings. */
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <util/atomic.h>
+#include "board.h"
+#include "pins.h"
+#include "port.h"
+
+#define RX_SIZE 128 /* powers of two: the index arithmetic relies on it */
+#define TX_SIZE 256
+
+static volatile uint8_t rx_buf[RX_SIZE], rx_head, rx_tail;
+static volatile uint8_t tx_buf[TX_SIZE], tx_head, tx_tail;
+
+void uart_init(void)
+{
+    UBRR0 = (uint16_t)(F_CPU / (8UL * HOST_BAUD) - 1);
+    UCSR0A = _BV(U2X0);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00); /* 8N1 */
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+}
+
+ISR(USART0_RX_vect)
+{
+    uint8_t b = UDR0;
+    uint8_t next = (uint8_t)((rx_head + 1) & (RX_SIZE - 1));
+    if (next != rx_tail) { /* on overflow the byte is lost; the frame CRC will catch it */
+        rx_buf[rx_head] = b;
+        rx_head = next;
+    }
+}
+
+int16_t uart_getc(void)
+{
+    if (rx_tail == rx_head)
+        return -1;
+    uint8_t b = rx_buf[rx_tail];
+    rx_tail = (uint8_t)((rx_tail + 1) & (RX_SIZE - 1));
+    return b;
+}
+
+ISR(USART0_UDRE_vect)
+{
+    if (tx_tail == tx_head) {
+        UCSR0B &= (uint8_t)~_BV(UDRIE0);
+        return;
+    }
+    UDR0 = tx_buf[tx_tail];
+    tx_tail = (uint8_t)(tx_tail + 1); /* TX_SIZE 256: wraps by itself */
+}
+
+void port_serial_write(const uint8_t *buf, uint8_t len)
+{
+    for (uint8_t i = 0; i < len; i++) {
+        while ((uint8_t)(tx_head + 1) == tx_tail)
+            port_watchdog_kick(); /* the UART drains at 25 kB/s; waiting here is bounded */
+        tx_buf[tx_head] = buf[i];
+        ATOMIC_BLOCK(ATOMIC_FORCEON) {
+            tx_head = (uint8_t)(tx_head + 1);
+            UCSR0B |= _BV(UDRIE0);
+        }
+    }
+}
