@@ -114,6 +114,8 @@ def main():
                           reply=codec.encode(11, "SETTING", key=2, value=1500), key="MIN_REFIRE_MS", value=1500))
     v.append(frame_vector("set_setting_below_floor", 12, "SET_SETTING",
                           reply=error_reply(12, 0x0B, "RANGE", field=1), key="MIN_REFIRE_MS", value=50))
+    v.append(frame_vector("save_settings", 16, "SAVE_SETTINGS", reply=ok(16, "SAVE_SETTINGS")))
+    v.append(frame_vector("default_settings", 17, "DEFAULT_SETTINGS", reply=ok(17, "DEFAULT_SETTINGS")))
     v.append(frame_vector("event_ack", 13, "EVENT_ACK", reply=ok(13, "EVENT_ACK"), event_seq=0))
     v.append(frame_vector("clear_alarm_idle", 14, "CLEAR_ALARM", reply=ok(14, "CLEAR_ALARM")))
     v.append(frame_vector("get_frame_unloaded", 15, "GET_FRAME", reply=error_reply(15, 0x10, "NOT_LOADED"), index=0))

@@ -1,0 +1,3 @@
+"""Instrument control for photometric-stereo illumination domes."""
+
+__version__ = "0.1.0"

@@ -103,3 +103,20 @@ def unpack(message: MessageSpec, payload: bytes) -> dict[str, int]:
     if len(payload) != message.length:
         raise ValueError(f"{message.name}: payload of {len(payload)} bytes, layout needs {message.length}")
     return dict(zip(message.field_names, message.struct.unpack(payload)))
+
+
+def check_command(msg_id: int, payload: bytes) -> tuple[str, int] | None:
+    """What the firmware's dispatcher says of a well-framed command before executing it.
+
+    Returns None when it would be executed, else (error name, field index or 255) — the same decision,
+    in the same order (unknown id, then length, then each field's range), as firmware/core/controller.c.
+    """
+    message = BY_ID.get(msg_id)
+    if message is None or message.kind != "command":
+        return "UNKNOWN_MSG", 255
+    if len(payload) != message.length:
+        return "BAD_LENGTH", 255
+    for i, (fld, v) in enumerate(zip(message.fields, message.struct.unpack(payload))):
+        if not fld["min"] <= v <= fld["max"]:
+            return "RANGE", i
+    return None

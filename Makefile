@@ -1,0 +1,63 @@
+# Top-level entry points. `make demo` and `make test` each install what they need on a fresh Debian 12 machine
+# (apt packages, the Python environment, the firmware build) before doing their job.
+
+SHELL        := /bin/bash
+STAMPS       := build/stamps
+VENV         := .venv
+PY           := $(VENV)/bin/python
+# Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
+# libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
+# libclang-rt-14-dev), host (python3, python3-venv, python3-dev).
+APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev \
+                libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev
+SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: all setup firmware test test-firmware test-python fuzz demo clean help
+all: firmware
+
+help:
+	@echo "make demo      run the simulated dome end to end (installs what it needs)"
+	@echo "make test      every test: firmware unit tests, fuzzer (bounded), AVR build, Python tests"
+	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
+	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
+
+$(STAMPS)/apt:
+	@mkdir -p $(STAMPS)
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q "ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages: $$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	fi
+	@touch $@
+
+# The Python environment: Debian's python3 in a venv, exact versions from requirements.lock, the package editable.
+$(STAMPS)/venv: $(STAMPS)/apt requirements.lock pyproject.toml
+	@[ -x $(PY) ] || /usr/bin/python3 -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.lock
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@touch $@
+
+setup: $(STAMPS)/venv
+
+firmware: $(STAMPS)/apt
+	$(MAKE) -C firmware avr
+
+test-firmware: $(STAMPS)/apt
+	$(MAKE) -C firmware test
+	$(MAKE) -C firmware fuzz-smoke
+
+test-python: $(STAMPS)/venv firmware
+	$(PY) protocol/gen.py --check
+	$(PY) -m pytest -q
+
+test: firmware test-firmware test-python
+
+fuzz: $(STAMPS)/apt
+	$(MAKE) -C firmware fuzz
+
+demo: $(STAMPS)/venv firmware
+	$(VENV)/bin/dome demo
+
+clean:
+	$(MAKE) -C firmware clean
+	rm -rf build

@@ -1,0 +1,138 @@
+"""The operator's command line, `dome`. Controller commands talk to the controller directly over its serial port."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import __version__
+from .protocol import ControllerError, LinkError, RangeError, messages
+
+
+def _open_link(args):
+    import serial  # imported here so `dome --help` works without a serial stack
+
+    from .protocol import Link
+
+    try:
+        port = serial.Serial(args.port, args.baud, timeout=0.05)
+    except serial.SerialException as exc:
+        raise SystemExit(f"dome: cannot open {args.port}: {exc}\n"
+                         "Check the cable and that no other program (a daemon?) holds the port.") from None
+    link = Link(port)
+    ident = link.open()
+    return link, ident
+
+
+def _enum_name(enum: str, value: int) -> str:
+    return {v: k for k, v in messages.ENUMS[enum].items()}.get(value, str(value))
+
+
+def cmd_identify(args):
+    link, ident = _open_link(args)
+    try:
+        causes = [n for n, s in messages.TABLE["flags"]["reset_cause"].items() if ident["reset_cause"] & s["value"]]
+        ident = dict(ident, reset_cause_names=causes, firmware=f"{ident['fw_major']}.{ident['fw_minor']}."
+                     f"{ident['fw_patch']}", build_id=f"{ident['build_id']:08x}")
+        print(json.dumps(ident, indent=2) if args.json else
+              "\n".join(f"{k:>16}: {v}" for k, v in ident.items()))
+    finally:
+        link.close()
+
+
+def cmd_status(args):
+    link, _ = _open_link(args)
+    try:
+        st = link.call("STATUS")
+        st = dict(st, state=_enum_name("state", st["state"]), alarm=_enum_name("alarm", st["alarm"]),
+                  phase=_enum_name("phase", st["phase"]))
+        print(json.dumps(st, indent=2) if args.json else "\n".join(f"{k:>16}: {v}" for k, v in st.items()))
+    finally:
+        link.close()
+
+
+def cmd_test_fire(args):
+    link, _ = _open_link(args)
+    try:
+        link.call("TEST_FIRE", lamp=args.lamp, pulse_us=args.pulse_us, confirm_us=args.confirm_us)
+        while True:
+            ev = link.next_event(timeout=2.0)
+            if ev is None:
+                raise SystemExit("dome: no result from the controller within 2 s")
+            if ev.name == "FRAME" and ev.fields["frame"] == messages.PROTOCOL["test_fire_frame"]:
+                status = _enum_name("frame_status", ev.fields["status"])
+                print(f"lamp {args.lamp}: {status}")
+                if status != "OK":
+                    doc = messages.TABLE["enum"]["frame_status"][status].get("doc", "")
+                    print(f"  {doc}")
+                    return 1
+                return 0
+    finally:
+        link.close()
+
+
+def cmd_settings(args):
+    link, _ = _open_link(args)
+    try:
+        for name, spec in messages.SETTINGS.items():
+            if args.set and name in dict(args.set):
+                link.call("SET_SETTING", key=name, value=int(dict(args.set)[name]))
+        if args.set and args.save:
+            link.call("SAVE_SETTINGS")
+        for name, spec in messages.SETTINGS.items():
+            value = link.call("GET_SETTING", key=name)["value"]
+            print(f"{name:>16} = {value:<10} (default {spec['default']}, {spec['min']}..{spec['max']}): {spec['doc']}")
+    finally:
+        link.close()
+
+
+def _setting_pair(text: str):
+    name, _, value = text.partition("=")
+    if name not in messages.SETTINGS or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(messages.SETTINGS)}")
+    return name, value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dome", description="Control a photometric-stereo illumination dome.")
+    p.add_argument("--version", action="version", version=f"dome {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    ctl = sub.add_parser("controller", help="talk to the dome controller directly over its serial port")
+    ctl.add_argument("--port", default="/dev/dome", help="serial device (default /dev/dome, see docs/hardware.md)")
+    ctl.add_argument("--baud", type=int, default=250000)
+    ctl_sub = ctl.add_subparsers(dest="action", required=True)
+    c = ctl_sub.add_parser("identify", help="firmware and protocol version, board id, reset cause")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_identify)
+    c = ctl_sub.add_parser("status", help="state, alarm, current frame")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_status)
+    c = ctl_sub.add_parser("test-fire", help="fire one lamp and report whether the photodiode saw it")
+    c.add_argument("lamp", type=int)
+    c.add_argument("--pulse-us", type=int, default=500)
+    c.add_argument("--confirm-us", type=int, default=5000)
+    c.set_defaults(func=cmd_test_fire)
+    c = ctl_sub.add_parser("settings", help="show (and with --set, change) the persistent settings")
+    c.add_argument("--set", type=_setting_pair, action="append", metavar="NAME=VALUE")
+    c.add_argument("--save", action="store_true", help="write the changed settings to EEPROM")
+    c.set_defaults(func=cmd_settings)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except ControllerError as exc:
+        print(f"dome: {exc}", file=sys.stderr)
+        return 2
+    except (RangeError, LinkError) as exc:
+        print(f"dome: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
