@@ -12,7 +12,7 @@ APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr lib
                 libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: all setup firmware test test-firmware test-python fuzz demo clean help
+.PHONY: all setup firmware sim test test-firmware test-python fuzz demo clean help
 all: firmware
 
 help:
@@ -42,11 +42,15 @@ setup: $(STAMPS)/venv
 firmware: $(STAMPS)/apt
 	$(MAKE) -C firmware avr
 
+# domesim: the simulated dome that runs firmware/build/dome.elf (see hw-sim/README.md).
+sim: $(STAMPS)/apt
+	$(MAKE) -C hw-sim/harness
+
 test-firmware: $(STAMPS)/apt
 	$(MAKE) -C firmware test
 	$(MAKE) -C firmware fuzz-smoke
 
-test-python: $(STAMPS)/venv firmware
+test-python: $(STAMPS)/venv firmware sim
 	$(PY) protocol/gen.py --check
 	$(PY) -m pytest -q
 
@@ -55,7 +59,7 @@ test: firmware test-firmware test-python
 fuzz: $(STAMPS)/apt
 	$(MAKE) -C firmware fuzz
 
-demo: $(STAMPS)/venv firmware
+demo: $(STAMPS)/venv firmware sim
 	$(VENV)/bin/dome demo
 
 clean:

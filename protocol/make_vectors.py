@@ -112,8 +112,6 @@ def main():
                           reply=codec.encode(10, "SETTING", key=1, value=5000), key="HOST_TIMEOUT_MS"))
     v.append(frame_vector("set_setting", 11, "SET_SETTING",
                           reply=codec.encode(11, "SETTING", key=2, value=1500), key="MIN_REFIRE_MS", value=1500))
-    v.append(frame_vector("set_setting_below_floor", 12, "SET_SETTING",
-                          reply=error_reply(12, 0x0B, "RANGE", field=1), key="MIN_REFIRE_MS", value=50))
     v.append(frame_vector("save_settings", 16, "SAVE_SETTINGS", reply=ok(16, "SAVE_SETTINGS")))
     v.append(frame_vector("default_settings", 17, "DEFAULT_SETTINGS", reply=ok(17, "DEFAULT_SETTINGS")))
     v.append(frame_vector("event_ack", 13, "EVENT_ACK", reply=ok(13, "EVENT_ACK"), event_seq=0))
@@ -124,11 +122,11 @@ def main():
     v.append(frame_vector("ok", 200, "OK", cmd=3))
     v.append(frame_vector("identity", 1, "IDENTITY", proto=1, fw_major=0, fw_minor=1, fw_patch=0,
                           build_id=0x1234ABCD, board_id=42, lamp_count=64, max_frames=128, reset_cause=9,
-                          max_pulse_us=10000, event_seq=3))
+                          max_pulse_us=10000, event_seq=3, boot_id=4097))
     v.append(frame_vector("status_reply", 2, "STATUS_REPLY", state=1, alarm=0, seq_id=513, frame=40, frame_count=64,
                           phase=3, interlock_closed=1, time_us=4294967295, events_pending=2))
     v.append(frame_vector("error", 9, "ERROR", cmd=4, code=E["RANGE"], field=1, detail=0))
-    v.append(frame_vector("boot_event", 0, "BOOT", reset_cause=8, proto=1))
+    v.append(frame_vector("boot_event", 0, "BOOT", reset_cause=8, proto=1, boot_id=65535))
     v.append(frame_vector("frame_event", 17, "FRAME", seq_id=513, frame=40, lamp=37, status=0, attempt=1,
                           t_release=1_000_000, t_xsync=1_031_250, t_fire=1_031_251, t_confirm=1_031_290,
                           pulse_us=500, xsync_count=1))
@@ -143,6 +141,7 @@ def main():
     v.append(refused_vector("release_too_short", 24, 0x03, struct.pack("<HBBBHHH", 1, 4, 0, 0, 0, 5, 0),
                             "RANGE", 5))
     v.append(refused_vector("pulse_over_max", 25, 0x08, struct.pack("<BHH", 1, 10001, 1000), "RANGE", 1))
+    v.append(refused_vector("set_setting_below_floor", 12, 0x0B, struct.pack("<BI", 2, 50), "RANGE", 1))
     v.append(refused_vector("seq_id_zero", 26, 0x05, struct.pack("<H", 0), "RANGE", 0))
     # Frames the receiver drops (answered with an uncached ERROR, seq 0, cmd 0: the host takes it as a NAK).
     good = codec.encode(30, "STATUS")

@@ -1,52 +1,52 @@
-/* Every pin the controller uses, in one place (ATmega2560 / Arduino Mega 2560); see docs/hardware.md. */
+/* Register names for the pins of wiring.h (ATmega2560 / Arduino Mega 2560). */
 #ifndef PINS_H
 #define PINS_H
 
 #include <avr/io.h>
+#include "wiring.h"
 
-/* Host link: UART0 on PE0 (RXD0, D0) / PE1 (TXD0, D1), through the board's USB-serial bridge. */
-#define HOST_BAUD 250000UL          /* exact at 16 MHz with U2X (UBRR = 7) */
+#define PINS_CAT(a, b) a##b
+#define PORT_OF(id) PINS_CAT(PORT, id)
+#define DDR_OF(id) PINS_CAT(DDR, id)
+#define PIN_OF(id) PINS_CAT(PIN, id)
 
-/* Lamp chain: 8 x TPIC6B595 on SPI. Register 0 (nearest the MCU) drives lamps 0-7. */
 #define SPI_DDR DDRB
-#define SPI_SS_BIT PB0              /* D53: master-mode SS, used as the chain's RCK (latch) */
-#define SPI_SCK_BIT PB1             /* D52 */
-#define SPI_MOSI_BIT PB2            /* D51 */
-#define LATCH_PORT PORTB
-#define LATCH_BIT PB0
-/* Output enable (/G, active low), with a 10k pull-up on the board so lamps stay off through reset. */
-#define OE_PORT PORTB
-#define OE_DDR DDRB
-#define OE_BIT PB4                  /* D10; PORTB is in sbi/cbi range, which the X-sync interrupt relies on */
-/* Shift-register clear (/SRCLR, active low): clears the chain before SPI is even set up. */
-#define SRCLR_PORT PORTB
-#define SRCLR_DDR DDRB
-#define SRCLR_BIT PB5               /* D11 */
+#define SPI_SS_BIT PB0
+#define SPI_SCK_BIT PB1
+#define SPI_MOSI_BIT PB2
 
-/* Camera remote release, through optocouplers (high = LED on = contact closed). */
-#define RELEASE_PORT PORTA
-#define RELEASE_DDR DDRA
-#define FOCUS_BIT PA0               /* D22 */
-#define SHUTTER_BIT PA1             /* D23 */
+#define LATCH_PORT PORT_OF(LATCH_ID)
+#define LATCH_BIT LATCH_NUM
+#define OE_PORT PORT_OF(OE_ID)
+#define OE_DDR DDR_OF(OE_ID)
+#define OE_BIT OE_NUM
+#define SRCLR_PORT PORT_OF(SRCLR_ID)
+#define SRCLR_DDR DDR_OF(SRCLR_ID)
+#define SRCLR_BIT SRCLR_NUM
 
-/* Camera X-sync (hot shoe / PC-sync, contact to ground): ICP4 on PL0 (D49), falling edge, pull-up. */
-#define XSYNC_PORT PORTL
-#define XSYNC_BIT PL0
-/* Flash-confirm photodiode comparator (high on light): ICP5 on PL1 (D48), rising edge. */
-#define PHOTODIODE_BIT PL1
+#define RELEASE_PORT PORT_OF(RELEASE_ID)
+#define RELEASE_DDR DDR_OF(RELEASE_ID)
+#define FOCUS_BIT FOCUS_NUM
+#define SHUTTER_BIT SHUTTER_NUM
 
-/* Dome-closed interlock: switch to ground when closed, pull-up; an open or broken wire reads "open". */
-#define INTERLOCK_PIN PINA
-#define INTERLOCK_PORT PORTA
-#define INTERLOCK_BIT PA2           /* D24 */
+#define XSYNC_PORT PORT_OF(CAPTURE_ID)
+#define XSYNC_BIT XSYNC_NUM
+#define PHOTODIODE_BIT PHOTODIODE_NUM
 
-/* Status LED: the board's L LED. */
-#define LED_PORT PORTB
-#define LED_DDR DDRB
-#define LED_BIT PB7                 /* D13 */
+#define INTERLOCK_PIN PIN_OF(INTERLOCK_ID)
+#define INTERLOCK_PORT PORT_OF(INTERLOCK_ID)
+#define INTERLOCK_BIT INTERLOCK_NUM
+
+#define LED_PORT PORT_OF(LED_ID)
+#define LED_DDR DDR_OF(LED_ID)
+#define LED_BIT LED_NUM
 
 /* GPIOR0 bit 0 = "armed": tested by the X-sync interrupt without touching SREG. */
 #define ARMED_GPIOR GPIOR0
 #define ARMED_BIT 0
+
+#if BOARD_F_CPU != F_CPU
+#error "F_CPU must match the board clock in wiring.h"
+#endif
 
 #endif

@@ -14,6 +14,7 @@
 
 static struct frame_rx rx;
 static uint8_t reset_cause;
+static uint16_t boot_id;
 static uint8_t have_last;       /* a reply is cached for last_seq */
 static uint8_t last_seq;
 static uint8_t last_reply[FRAME_WIRE_MAX];
@@ -59,6 +60,7 @@ static void reply_identity(uint8_t seq)
     v[F_IDENTITY_RESET_CAUSE] = reset_cause;
     v[F_IDENTITY_MAX_PULSE_US] = PROTO_MAX_PULSE_US;
     v[F_IDENTITY_EVENT_SEQ] = events_oldest_seq();
+    v[F_IDENTITY_BOOT_ID] = boot_id;
     send_reply(seq, MSG_IDENTITY, v, 1);
 }
 
@@ -197,6 +199,7 @@ void controller_init(uint8_t cause)
     have_last = 0;
     frame_rx_init(&rx);
     settings_load();
+    boot_id = settings_count_boot();
     safety_init(now);
     events_init(now);
     seq_init(now);
@@ -204,6 +207,7 @@ void controller_init(uint8_t cause)
     uint32_t v[NF_BOOT];
     v[F_BOOT_RESET_CAUSE] = cause;
     v[F_BOOT_PROTO] = PROTO_VERSION;
+    v[F_BOOT_BOOT_ID] = boot_id;
     events_push(MSG_BOOT, v, now);
 }
 

@@ -19,15 +19,15 @@ const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM = {
     {MSG_CLEAR_ALARM, PK_COMMAND, 0, 22, 0},
     {MSG_GET_FRAME, PK_COMMAND, 1, 22, 1},
     {MSG_OK, PK_REPLY, 1, 23, 1},
-    {MSG_IDENTITY, PK_REPLY, 11, 24, 18},
-    {MSG_STATUS_REPLY, PK_REPLY, 9, 35, 13},
-    {MSG_SETTING, PK_REPLY, 2, 44, 5},
-    {MSG_FRAME_INFO, PK_REPLY, 5, 46, 8},
-    {MSG_ERROR, PK_REPLY, 4, 51, 5},
-    {MSG_BOOT, PK_EVENT, 2, 55, 2},
-    {MSG_FRAME, PK_EVENT, 11, 57, 25},
-    {MSG_ARMED, PK_EVENT, 5, 68, 9},
-    {MSG_STATE, PK_EVENT, 4, 73, 5},
+    {MSG_IDENTITY, PK_REPLY, 12, 24, 20},
+    {MSG_STATUS_REPLY, PK_REPLY, 9, 36, 13},
+    {MSG_SETTING, PK_REPLY, 2, 45, 5},
+    {MSG_FRAME_INFO, PK_REPLY, 5, 47, 8},
+    {MSG_ERROR, PK_REPLY, 4, 52, 5},
+    {MSG_BOOT, PK_EVENT, 3, 56, 4},
+    {MSG_FRAME, PK_EVENT, 11, 59, 25},
+    {MSG_ARMED, PK_EVENT, 5, 70, 9},
+    {MSG_STATE, PK_EVENT, 4, 75, 5},
 };
 
 const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
@@ -66,6 +66,7 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {1, 0UL, 255UL}, /* IDENTITY.reset_cause */
     {2, 0UL, 65535UL}, /* IDENTITY.max_pulse_us */
     {1, 0UL, 255UL}, /* IDENTITY.event_seq */
+    {2, 0UL, 65535UL}, /* IDENTITY.boot_id */
     {1, 0UL, 255UL}, /* STATUS_REPLY.state */
     {1, 0UL, 255UL}, /* STATUS_REPLY.alarm */
     {2, 0UL, 65535UL}, /* STATUS_REPLY.seq_id */
@@ -88,6 +89,7 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {2, 0UL, 65535UL}, /* ERROR.detail */
     {1, 0UL, 255UL}, /* BOOT.reset_cause */
     {1, 0UL, 255UL}, /* BOOT.proto */
+    {2, 0UL, 65535UL}, /* BOOT.boot_id */
     {2, 0UL, 65535UL}, /* FRAME.seq_id */
     {1, 0UL, 255UL}, /* FRAME.frame */
     {1, 0UL, 255UL}, /* FRAME.lamp */
@@ -184,6 +186,7 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "reset_cause",
     "max_pulse_us",
     "event_seq",
+    "boot_id",
     "state",
     "alarm",
     "seq_id",
@@ -206,6 +209,7 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "detail",
     "reset_cause",
     "proto",
+    "boot_id",
     "seq_id",
     "frame",
     "lamp",
@@ -242,5 +246,6 @@ const char *const proto_error_names[] = {
     "ALARM_ACTIVE",
     "EEPROM",
     "STALE",
+    "EVENTS_FULL",
 };
 #endif

@@ -95,7 +95,8 @@
 #define F_IDENTITY_RESET_CAUSE 8
 #define F_IDENTITY_MAX_PULSE_US 9
 #define F_IDENTITY_EVENT_SEQ 10
-#define NF_IDENTITY 11
+#define F_IDENTITY_BOOT_ID 11
+#define NF_IDENTITY 12
 #define F_STATUS_REPLY_STATE 0
 #define F_STATUS_REPLY_ALARM 1
 #define F_STATUS_REPLY_SEQ_ID 2
@@ -122,7 +123,8 @@
 #define NF_ERROR 4
 #define F_BOOT_RESET_CAUSE 0
 #define F_BOOT_PROTO 1
-#define NF_BOOT 2
+#define F_BOOT_BOOT_ID 2
+#define NF_BOOT 3
 #define F_FRAME_SEQ_ID 0
 #define F_FRAME_FRAME 1
 #define F_FRAME_LAMP 2
@@ -146,7 +148,7 @@
 #define F_STATE_SEQ_ID 2
 #define F_STATE_FRAME 3
 #define NF_STATE 4
-#define PROTO_MAX_FIELDS 11
+#define PROTO_MAX_FIELDS 12
 
 /* enum trigger */
 #define TRIGGER_CONTROLLER 0
@@ -206,6 +208,7 @@
 #define ERROR_ALARM_ACTIVE 11
 #define ERROR_EEPROM 12
 #define ERROR_STALE 13
+#define ERROR_EVENTS_FULL 14
 
 /* flags reset_cause */
 #define RESET_CAUSE_POWER_ON 1
@@ -229,7 +232,7 @@ struct proto_msg { uint8_t id, kind, nfields, first_field, length; };
 struct setting_desc { uint8_t key; uint32_t def, min, max; };
 
 #define PROTO_NMSGS 26
-#define PROTO_NFIELDS 77
+#define PROTO_NFIELDS 79
 extern const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM;
 extern const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM;
 extern const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM;

@@ -285,10 +285,8 @@ uint8_t seq_test_fire(uint8_t lamp, uint16_t pulse_us, uint16_t confirm_us, uint
         *detail = wait;
         return why;
     }
-    if (events_free() < 1) {
-        *detail = 0;
-        return ERROR_SAFETY_DUTY; /* the host is not acknowledging events; do not add more */
-    }
+    if (events_free() < 1)
+        return ERROR_EVENTS_FULL; /* the result could not be reported */
     s.test.lamp = lamp;
     s.test.pulse_us = pulse_us;
     s.test.confirm_us = confirm_us;

@@ -6,6 +6,7 @@
 #define SETTINGS_MAGIC 0xD0
 #define SETTINGS_ADDR 0
 #define IMAGE_LEN (2 + 4 * SETTING_COUNT + 2)
+#define BOOT_ADDR 64 /* boot counter: u16 and its complement */
 
 static uint32_t values[SETTING_COUNT];
 
@@ -89,4 +90,22 @@ uint8_t settings_save(void)
         if (img[i] != back[i])
             return ERROR_EEPROM;
     return ERROR_NONE;
+}
+
+uint16_t settings_count_boot(void)
+{
+    uint8_t b[4];
+    uint16_t count = 0;
+    if (port_eeprom_read(BOOT_ADDR, b, 4) == 0) {
+        uint16_t v = (uint16_t)(b[0] | (b[1] << 8)), inv = (uint16_t)(b[2] | (b[3] << 8));
+        if ((uint16_t)(v + inv) == 0xFFFFu) /* inv holds the complement of v */
+            count = v; /* a torn or blank counter starts again from 0 */
+    }
+    count++;
+    b[0] = (uint8_t)count;
+    b[1] = (uint8_t)(count >> 8);
+    b[2] = (uint8_t)~b[0];
+    b[3] = (uint8_t)~b[1];
+    port_eeprom_write(BOOT_ADDR, b, 4);
+    return count;
 }

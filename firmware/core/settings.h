@@ -13,5 +13,7 @@ uint8_t settings_set(uint8_t key, uint32_t value);
 uint32_t settings_get(uint8_t key);
 /* Returns ERROR_NONE or ERROR_EEPROM when the written image does not read back. */
 uint8_t settings_save(void);
+/* Count this boot in EEPROM (after the settings image) and return the new count. */
+uint16_t settings_count_boot(void);
 
 #endif

@@ -66,6 +66,7 @@ class Link:
         self._reply: codec.Frame | None = None
         self._nak = False
         self._expected_event: int | None = None
+        self._boot_id: int | None = None
         self._ack_due: int | None = None
         self._last_tx = time.monotonic()
         self._closed = threading.Event()
@@ -99,8 +100,11 @@ class Link:
             raise LinkError(f"controller speaks protocol {ident['proto']}, this host speaks "
                             f"{messages.PROTOCOL['version']}: update the firmware or the host software")
         with self._state:
-            # Events still pending in the controller come next, from this seq on.
-            self._expected_event = ident["event_seq"]
+            # A controller we have not synced with (or one that restarted): its pending events come next,
+            # from event_seq on. Events are ignored until then; they are retransmitted until acknowledged.
+            if ident["boot_id"] != self._boot_id:
+                self._boot_id = ident["boot_id"]
+                self._expected_event = ident["event_seq"]
         return ident
 
     def call(self, name: str, **fields) -> dict:
@@ -190,10 +194,11 @@ class Link:
 
     def _handle_event(self, ev: codec.Frame):
         with self._state:
-            if ev.name == "BOOT" and ev.seq == 0 and self._expected_event not in (None, 0):
+            if self._boot_id is None:
+                return  # not synced yet (identify() has not finished)
+            if ev.name == "BOOT" and ev.fields and ev.fields["boot_id"] != self._boot_id:
                 self.stats.resets_seen += 1  # the controller restarted: its numbering starts again
-                self._expected_event = 0
-            if self._expected_event is None:
+                self._boot_id = ev.fields["boot_id"]
                 self._expected_event = ev.seq
             behind = (self._expected_event - ev.seq) & 0xFF
             if ev.seq == self._expected_event:

@@ -91,7 +91,18 @@ def validate(message: MessageSpec, values: dict[str, int]) -> list[int]:
         if not fld["min"] <= v <= fld["max"]:
             raise RangeError(message.name, i, fld["name"], v)
         out.append(v)
+    _check_setting(message, out)
     return out
+
+
+def _check_setting(message: MessageSpec, values: list[int]):
+    """SET_SETTING's value range depends on the key (the firmware checks it the same way)."""
+    if message.name != "SET_SETTING":
+        return
+    key, value = values
+    setting = SETTINGS.get(SETTING_KEYS.get(key, ""))
+    if setting is None or not setting["min"] <= value <= setting["max"]:
+        raise RangeError(message.name, 1, "value", value)
 
 
 def pack(message: MessageSpec, values: dict[str, int]) -> bytes:
@@ -116,7 +127,12 @@ def check_command(msg_id: int, payload: bytes) -> tuple[str, int] | None:
         return "UNKNOWN_MSG", 255
     if len(payload) != message.length:
         return "BAD_LENGTH", 255
-    for i, (fld, v) in enumerate(zip(message.fields, message.struct.unpack(payload))):
+    values = message.struct.unpack(payload)
+    for i, (fld, v) in enumerate(zip(message.fields, values)):
         if not fld["min"] <= v <= fld["max"]:
             return "RANGE", i
+    try:
+        _check_setting(message, list(values))
+    except RangeError as err:
+        return "RANGE", err.field_index
     return None

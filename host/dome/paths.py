@@ -1,0 +1,13 @@
+"""Where the built artefacts are: the firmware image and the simulator (overridable by environment)."""
+import os
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def firmware_elf() -> Path:
+    return Path(os.environ.get("DOME_FIRMWARE_ELF", REPO / "firmware" / "build" / "dome.elf"))
+
+
+def domesim_bin() -> Path:
+    return Path(os.environ.get("DOME_SIM_BIN", REPO / "build" / "hw-sim" / "domesim"))

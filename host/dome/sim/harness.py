@@ -1,0 +1,104 @@
+"""Start and steer domesim, the simulated dome: the unmodified firmware .elf in simavr behind a real pty."""
+from __future__ import annotations
+
+import json
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from .. import paths
+
+
+class SimError(RuntimeError):
+    pass
+
+
+class DomeSim:
+    """One running simulated dome. Use as a context manager; `port` is the pty to open with pyserial.
+
+    Options map to domesim's flags: camera ("fast"/"dslr"), time_scale, noise (byte error rate), seed,
+    dead_lamps, interlock_open, min_refire_ms (the safety monitor's threshold).
+    """
+
+    def __init__(self, *, camera: str = "fast", time_scale: float = 1.0, noise: float = 0.0, seed: int = 1,
+                 dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100,
+                 workdir: str | Path | None = None, elf: str | Path | None = None):
+        self._tmp = None if workdir else tempfile.TemporaryDirectory(prefix="domesim-")
+        self.workdir = Path(workdir or self._tmp.name)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.trace_path = self.workdir / "trace.jsonl"
+        self.link_path = self.workdir / "controller.pty"
+        elf = Path(elf or paths.firmware_elf())
+        binary = paths.domesim_bin()
+        for p, how in ((elf, "make firmware"), (binary, "make sim")):
+            if not p.exists():
+                raise SimError(f"{p} is missing: build it with `{how}`")
+        self.argv = [str(binary), "--elf", str(elf), "--pty-link", str(self.link_path), "--trace",
+                     str(self.trace_path), "--time-scale", str(time_scale), "--camera", camera,
+                     "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms)]
+        self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
+        if interlock_open:
+            self.argv.append("--interlock-open")
+        self.proc: subprocess.Popen | None = None
+        self.port: str | None = None
+        self.returncode: int | None = None
+        self.stderr = ""
+
+    def start(self) -> "DomeSim":
+        self.proc = subprocess.Popen(self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=open(self.workdir / "domesim.log", "w"), text=True)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith("pty "):
+                self.port = str(self.link_path)
+            if line.strip() == "ready":
+                return self
+        self.stop()
+        raise SimError(f"domesim did not start: {self.stderr.strip()}")
+
+    def command(self, text: str):
+        """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE."""
+        self.proc.stdin.write(text + "\n")
+        self.proc.stdin.flush()
+
+    def stop(self) -> int:
+        if self.proc and self.returncode is None:
+            try:
+                self.proc.stdin.write("quit\n")
+                self.proc.stdin.close()
+            except (BrokenPipeError, ValueError):
+                pass
+            try:
+                self.returncode = self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.returncode = self.proc.wait()
+            self.stderr = (self.workdir / "domesim.log").read_text()
+        return self.returncode
+
+    def trace(self) -> list[dict]:
+        """Every trace line so far: lamp_on/off, flash_on/off, xsync, release, exposure, violation, end."""
+        if not self.trace_path.exists():
+            return []
+        out = []
+        for line in self.trace_path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass  # a line being written right now
+        return out
+
+    def violations(self) -> list[dict]:
+        return [e for e in self.trace() if e["ev"] == "violation"]
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+        if self._tmp:
+            self._tmp.cleanup()

@@ -1,0 +1,75 @@
+/* Camera model: release -> shutter lag -> shutter open (X-sync contact closed) -> exposure -> closed ->
+ * transfer (busy, releases ignored) -> ready. Records, for every exposure, the flash energy of each lamp that
+ * fell inside the shutter-open window. */
+#include <string.h>
+#include "sim.h"
+#include "sim_time.h"
+
+enum { CAM_READY, CAM_LAG, CAM_OPEN, CAM_TRANSFER };
+
+static avr_cycle_count_t ready_again(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    (void)avr; (void)when; (void)param;
+    sim.cam_state = CAM_READY;
+    trace_event("\"ev\":\"camera_ready\"");
+    return 0;
+}
+
+static avr_cycle_count_t shutter_close(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    (void)when; (void)param;
+    board_xsync(0);
+    double open_us = (double)avr_cycles_to_usec(avr, avr->cycle - sim.shutter_open_at);
+    char lamps[LAMPS * 24] = "";
+    size_t n = 0;
+    for (int k = 0; k < LAMPS; k++)
+        if (sim.exposure_energy[k] > 0)
+            n += (size_t)snprintf(lamps + n, sizeof(lamps) - n, "%s\"%d\":%.4f", n ? "," : "", k,
+                                  sim.exposure_energy[k] / sim.flash_us);
+    trace_event("\"ev\":\"exposure\",\"shot\":%u,\"t_open_us\":%.3f,\"open_us\":%.3f,\"lamps\":{%s}", sim.shot,
+                (double)avr_cycles_to_usec(avr, sim.shutter_open_at), open_us, lamps);
+    sim.shot++;
+    sim.cam_state = CAM_TRANSFER;
+    avr_cycle_timer_register_usec(avr, sim.cam.transfer_us, ready_again, NULL);
+    return 0;
+}
+
+static avr_cycle_count_t shutter_open(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    (void)when; (void)param;
+    memset(sim.exposure_energy, 0, sizeof(sim.exposure_energy));
+    sim.shutter_open_at = avr->cycle;
+    sim.cam_state = CAM_OPEN;
+    /* Flashes already burning when the shutter opens count for the part inside the window. */
+    for (int k = 0; k < LAMPS; k++)
+        if (sim.flash_end[k] > avr->cycle && sim.flash_start[k] < avr->cycle)
+            camera_on_flash(k, sim.flash_start[k], sim.flash_end[k]);
+    board_xsync(1);
+    avr_cycle_timer_register_usec(avr, sim.cam.exposure_us, shutter_close, NULL);
+    return 0;
+}
+
+void camera_trigger(void)
+{
+    if (!sim.cam_enabled || sim.cam_busy_forced || sim.cam_state != CAM_READY) {
+        trace_event("\"ev\":\"release_ignored\",\"camera_state\":%d", sim.cam_state);
+        return;
+    }
+    sim.cam_state = CAM_LAG;
+    avr_cycle_timer_register_usec(sim.avr, sim.cam.shutter_lag_us, shutter_open, NULL);
+}
+
+void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
+{
+    sim.flash_start[lamp] = start;
+    sim.flash_end[lamp] = end;
+    if (sim.cam_state != CAM_OPEN)
+        return;
+    avr_cycle_count_t open = sim.shutter_open_at;
+    avr_cycle_count_t close = open + avr_usec_to_cycles(sim.avr, sim.cam.exposure_us);
+    avr_cycle_count_t a = start > open ? start : open, b = end < close ? end : close;
+    if (b > a)
+        sim.exposure_energy[lamp] += (double)avr_cycles_to_usec(sim.avr, b - a);
+}
+
+void camera_init(void) { sim.cam_state = CAM_READY; }

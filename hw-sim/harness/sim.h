@@ -1,0 +1,67 @@
+/* The simulated dome: shared state of the harness that runs the real firmware .elf in simavr. */
+#ifndef SIM_H
+#define SIM_H
+
+#include <stdint.h>
+#include <stdio.h>
+#include "sim_avr.h"
+
+#define LAMPS 64
+
+struct camera_profile {
+    const char *name;
+    uint32_t shutter_lag_us;  /* release edge -> shutter fully open (X-sync closes) */
+    uint32_t exposure_us;     /* shutter fully open for this long (X-sync held closed) */
+    uint32_t transfer_us;     /* after closing: image write/transfer; releases are ignored meanwhile */
+};
+
+struct sim {
+    avr_t *avr;
+    double time_scale;        /* simulated seconds per wall second; 0 = as fast as possible */
+    FILE *trace;              /* JSON lines, one per line change or exposure */
+    /* lamp chain */
+    uint64_t shift, latched;
+    int oe_low, srclr_low;
+    uint64_t lit;             /* trigger outputs currently on */
+    avr_cycle_count_t lit_since[LAMPS], last_fire[LAMPS];
+    uint8_t ever_fired[LAMPS];
+    /* flashes */
+    uint32_t flash_delay_us, flash_us;
+    uint8_t dead[LAMPS];
+    avr_cycle_count_t flash_start[LAMPS], flash_end[LAMPS];
+    int emitting;             /* flashes giving light now */
+    /* camera */
+    struct camera_profile cam;
+    int cam_enabled, cam_busy_forced, cam_state; /* 0 ready, 1 lag, 2 open, 3 transfer */
+    avr_cycle_count_t shutter_open_at;
+    uint32_t shot;
+    double exposure_energy[LAMPS]; /* us of flash light inside the current exposure */
+    /* interlock */
+    int interlock_closed;
+    /* safety monitor */
+    uint32_t max_pulse_us, min_refire_ms;
+    uint32_t violations;
+    /* host link */
+    double noise_rate;
+    uint32_t noise_seed;
+    uint64_t bytes_in, bytes_out, corrupted, dropped;
+    int quit;
+};
+
+extern struct sim sim;
+
+double sim_us(void);                         /* simulated time, microseconds since reset */
+void trace_event(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
+void violation(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
+
+void board_init(void);
+void board_set_interlock(int closed);
+void board_drive(char port, int bit, int level);
+void board_xsync(int closed);
+void camera_init(void);
+void camera_trigger(void);                   /* the host fires the camera (as over PTP) */
+void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end);
+int hostlink_init(const char *link_path);    /* returns the pty master fd */
+void hostlink_poll(void);
+
+#endif

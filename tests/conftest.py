@@ -1,0 +1,37 @@
+"""Fixtures for end-to-end tests through the simulated dome (hw-sim/): the real firmware in simavr, a real pty,
+pyserial. Every run is checked by the simulator's safety monitor: a violation fails the test."""
+import contextlib
+
+import pytest
+import serial
+
+from dome.protocol import Link
+from dome.sim import DomeSim
+
+
+@contextlib.contextmanager
+def running_dome(**options):
+    with DomeSim(**options) as sim:
+        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        link = Link(port)
+        try:
+            link.open()
+            yield sim, link
+        finally:
+            link.close()
+            port.close()
+            rc = sim.stop()
+            violations = sim.violations()
+            assert not violations, f"safety monitor: {violations}"
+            assert rc == 0, f"domesim exited {rc}: {sim.stderr}"
+
+
+@pytest.fixture
+def dome():
+    with running_dome() as pair:
+        yield pair
+
+
+@pytest.fixture
+def dome_factory():
+    return running_dome
