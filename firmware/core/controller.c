@@ -1,6 +1,7 @@
 /* Link layer and dispatcher: frames in, duplicate detection by sequence number, commands to handlers,
  * replies out; plus the checks that run on every pass of the main loop whatever the host does. */
 #include "controller.h"
+#include "elapsed.h"
 #include "events.h"
 #include "frame.h"
 #include "port.h"
@@ -230,7 +231,7 @@ void controller_poll(void)
     port_watchdog_kick();
     /* Last line of defence behind the port's hardware pulse timer. */
     port_sync_read(&c);
-    if (port_outputs_on() && c.fired && now - c.t_fire > PROTO_MAX_PULSE_US + PULSE_OVERRUN_MARGIN_US)
+    if (port_outputs_on() && c.fired && elapsed_us(now, c.t_fire) > PROTO_MAX_PULSE_US + PULSE_OVERRUN_MARGIN_US)
         seq_alarm(ALARM_PULSE_OVERRUN, now);
     uint8_t closed = port_interlock_closed();
     if (!closed && seq_active())
@@ -238,7 +239,7 @@ void controller_poll(void)
     else if (!closed && port_outputs_on())
         port_lamps_off();
     seq_view(&sv);
-    if (sv.state == STATE_RUNNING && now - t_host > settings_get(SETTING_HOST_TIMEOUT_MS) * 1000UL)
+    if (sv.state == STATE_RUNNING && elapsed_us(now, t_host) > settings_get(SETTING_HOST_TIMEOUT_MS) * 1000UL)
         seq_alarm(ALARM_HOST_TIMEOUT, now);
     safety_poll(now);
     seq_poll(now);

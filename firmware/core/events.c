@@ -1,5 +1,6 @@
 /* Event queue. Events are stored encoded, so a retransmission is byte-identical to the first send. */
 #include "events.h"
+#include "elapsed.h"
 #include "frame.h"
 #include "port.h"
 #include "proto.h"
@@ -49,7 +50,7 @@ void events_ack(uint8_t seq)
 
 void events_poll(uint32_t now_us)
 {
-    if (count == 0 || now_us - t_sent < settings_get(SETTING_EVENT_RETRY_MS) * 1000UL)
+    if (count == 0 || elapsed_us(now_us, t_sent) < settings_get(SETTING_EVENT_RETRY_MS) * 1000UL)
         return;
     for (uint8_t i = 0; i < count; i++) {
         uint8_t slot = (uint8_t)((head + i) % EVENTS_QUEUE);

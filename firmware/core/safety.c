@@ -1,5 +1,6 @@
 /* Safety rules. Elapsed times use wrapping u32 arithmetic; stale records are dropped before they could wrap. */
 #include "safety.h"
+#include "elapsed.h"
 #include "proto_gen.h"
 #include "settings.h"
 
@@ -31,7 +32,7 @@ void safety_poll(uint32_t now_us)
 {
     uint32_t interval = refire_us();
     for (uint8_t lamp = 0; lamp < PROTO_LAMP_COUNT; lamp++)
-        if ((recent[lamp >> 3] & (1 << (lamp & 7))) && now_us - last_fire[lamp] >= interval)
+        if ((recent[lamp >> 3] & (1 << (lamp & 7))) && elapsed_us(now_us, last_fire[lamp]) >= interval)
             recent[lamp >> 3] &= (uint8_t)~(1 << (lamp & 7));
     uint8_t burst = (uint8_t)settings_get(SETTING_DUTY_BURST);
     if (tokens >= burst) {
@@ -39,7 +40,7 @@ void safety_poll(uint32_t now_us)
         t_refill = now_us;
         return;
     }
-    uint32_t step = refill_us(), elapsed = now_us - t_refill;
+    uint32_t step = refill_us(), elapsed = elapsed_us(now_us, t_refill);
     if (elapsed >= step) {
         uint32_t n = elapsed / step;
         tokens = (uint8_t)((tokens + n >= burst) ? burst : tokens + n);
@@ -54,7 +55,7 @@ uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why)
     if (lamp >= PROTO_LAMP_COUNT)
         return 0xFFFF;
     if (recent[lamp >> 3] & (1 << (lamp & 7))) {
-        uint32_t elapsed = now_us - last_fire[lamp], interval = refire_us();
+        uint32_t elapsed = elapsed_us(now_us, last_fire[lamp]), interval = refire_us();
         if (elapsed < interval) {
             wait_us = interval - elapsed;
             *why = ERROR_SAFETY_REFIRE;
@@ -62,7 +63,7 @@ uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why)
     }
     clamp_tokens();
     if (wait_us == 0 && tokens == 0) {
-        uint32_t elapsed = now_us - t_refill, step = refill_us();
+        uint32_t elapsed = elapsed_us(now_us, t_refill), step = refill_us();
         wait_us = elapsed < step ? step - elapsed : 1;
         *why = ERROR_SAFETY_DUTY;
     }

@@ -2,6 +2,7 @@
  * The X-sync edge itself fires the lamp inside the port's capture interrupt; this code runs in the main loop,
  * arms the lamp beforehand and reads the captured times afterwards, so it needs no cycle-exact timing. */
 #include "sequencer.h"
+#include "elapsed.h"
 #include "events.h"
 #include "port.h"
 #include "proto_gen.h"
@@ -179,7 +180,7 @@ static void report(const struct seq_frame *f, uint8_t frame, uint8_t status, uin
     if (status == FRAME_STATUS_OK) {
         if (!c.fired)
             status = FRAME_STATUS_NO_XSYNC;
-        else if (!(c.confirm_count && c.t_confirm - c.t_fire <= f->confirm_us))
+        else if (!(c.confirm_count && elapsed_us(c.t_confirm, c.t_fire) <= f->confirm_us))
             status = FRAME_STATUS_NO_FLASH;
         else if (c.xsync_count > 1)
             status = FRAME_STATUS_DOUBLE_XSYNC;
@@ -194,7 +195,7 @@ static void report(const struct seq_frame *f, uint8_t frame, uint8_t status, uin
     v[F_FRAME_T_XSYNC] = c.xsync_count ? c.t_xsync : 0;
     v[F_FRAME_T_FIRE] = c.fired ? c.t_fire : 0;
     v[F_FRAME_T_CONFIRM] = c.confirm_count ? c.t_confirm : 0;
-    v[F_FRAME_PULSE_US] = (c.fired && c.ended) ? c.t_end - c.t_fire : 0;
+    v[F_FRAME_PULSE_US] = (c.fired && c.ended) ? elapsed_us(c.t_end, c.t_fire) : 0;
     v[F_FRAME_XSYNC_COUNT] = c.xsync_count;
     events_push(MSG_FRAME, v, now);
 }
@@ -303,7 +304,7 @@ uint8_t seq_test_fire(uint8_t lamp, uint16_t pulse_us, uint16_t confirm_us, uint
 static uint8_t fire_settled(const struct seq_frame *f, const struct sync_capture *c, uint32_t now)
 {
     uint32_t wait = f->confirm_us > f->pulse_us ? f->confirm_us : f->pulse_us;
-    return c->ended && now - c->t_fire >= wait;
+    return c->ended && elapsed_us(now, c->t_fire) >= wait;
 }
 
 static void frame_done(uint32_t now)
@@ -337,7 +338,7 @@ static void poll_running(uint32_t now)
     struct sync_capture c;
     uint8_t why;
 
-    if (s.release_held && now - s.t_release >= s.release_ms * 1000UL) {
+    if (s.release_held && elapsed_us(now, s.t_release) >= s.release_ms * 1000UL) {
         port_release(0, 0);
         s.release_held = 0;
         s.t_release_end = now;
@@ -349,7 +350,7 @@ static void poll_running(uint32_t now)
             return;
         /* The camera needs a fresh edge: the previous release must be over, and low for a moment. */
         if (s.trigger == TRIGGER_CONTROLLER &&
-            (s.release_held || now - s.t_release_end < RELEASE_GAP_MS * 1000UL))
+            (s.release_held || elapsed_us(now, s.t_release_end) < RELEASE_GAP_MS * 1000UL))
             return;
         port_sync_reset();
         port_lamp_select(f->lamp); /* pre-load: the X-sync interrupt only has to open the gate */
@@ -373,7 +374,7 @@ static void poll_running(uint32_t now)
         }
         return;
     case PHASE_FOCUS:
-        if (now - s.t_phase >= s.focus_lead_ms * 1000UL)
+        if (elapsed_us(now, s.t_phase) >= s.focus_lead_ms * 1000UL)
             start_release(now);
         return;
     case PHASE_WAIT_XSYNC:
@@ -381,7 +382,7 @@ static void poll_running(uint32_t now)
         if (c.fired) {
             safety_note_fire(f->lamp, c.t_fire);
             s.phase = PHASE_CONFIRM;
-        } else if (now - s.t_release >= f->xsync_timeout_ms * 1000UL) {
+        } else if (elapsed_us(now, s.t_release) >= f->xsync_timeout_ms * 1000UL) {
             port_lamps_off();
             report(f, s.cur, FRAME_STATUS_NO_XSYNC, now);
             frame_done(now);
@@ -395,7 +396,7 @@ static void poll_running(uint32_t now)
         }
         return;
     case PHASE_GAP:
-        if (now - s.t_release >= s.interval_ms * 1000UL) {
+        if (elapsed_us(now, s.t_release) >= s.interval_ms * 1000UL) {
             s.cur++;
             s.attempt = 0;
             begin_frame(now);

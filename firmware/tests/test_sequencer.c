@@ -180,6 +180,26 @@ static void test_host_trigger_mode_arms_then_fires_on_xsync(void **state)
     assert_int_equal(fake.nfires, 2);
 }
 
+static void test_capture_newer_than_now_is_not_an_overrun(void **state)
+{
+    (void)state;
+    uint8_t lamps[1] = {44};
+    fake.cam.enabled = 0;
+    configure(16, 1, TRIGGER_HOST, PACING_HOST_ACK, lamps);
+    call1(MSG_SEQ_START, 16);
+    assert_true(host_wait_event(MSG_ARMED, 100000) >= 0);
+    fake.xsync_in_read = 1; /* the X-sync interrupt fires between `now` and the snapshot */
+    fake_run(100, 10);
+    fake_run(40, 10);
+    fake_photodiode();
+    int f = host_wait_event(MSG_FRAME, 100000);
+    assert_true(f >= 0);
+    assert_int_equal(host.events[f].v[F_FRAME_STATUS], FRAME_STATUS_OK);
+    assert_int_equal(host.events[f].v[F_FRAME_PULSE_US], 500);
+    struct hmsg st = host_call(MSG_STATUS, NULL);
+    assert_int_equal(st.v[F_STATUS_REPLY_ALARM], ALARM_NONE);
+}
+
 static void test_free_run_completes_without_next(void **state)
 {
     (void)state;
@@ -325,6 +345,7 @@ int main(void)
         cmocka_unit_test_setup(test_dead_lamp_reports_no_flash, setup),
         cmocka_unit_test_setup(test_double_xsync_fires_once, setup),
         cmocka_unit_test_setup(test_host_trigger_mode_arms_then_fires_on_xsync, setup),
+        cmocka_unit_test_setup(test_capture_newer_than_now_is_not_an_overrun, setup),
         cmocka_unit_test_setup(test_free_run_completes_without_next, setup),
         cmocka_unit_test_setup(test_abort_turns_everything_off, setup),
         cmocka_unit_test_setup(test_interlock_open_refuses_and_aborts, setup),

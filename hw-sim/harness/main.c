@@ -169,7 +169,7 @@ int main(int argc, char **argv)
         next_check = sim.avr->cycle + check_every;
         hostlink_poll();
         double sim_s = (double)sim.avr->cycle / sim.avr->frequency;
-        if ((sim.avr->cycle & 0xFFFF) < check_every)
+        if (sim.avr->cycle % 16000 < check_every) /* every simulated millisecond */
             poll_stdin();
         if (max_seconds > 0 && sim_s >= max_seconds)
             break;

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import tempfile
 import time
@@ -24,6 +25,11 @@ class DomeSim:
     def __init__(self, *, camera: str = "fast", time_scale: float = 1.0, noise: float = 0.0, seed: int = 1,
                  dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100,
                  workdir: str | Path | None = None, elf: str | Path | None = None):
+        # DOMESIM_KEEP=DIR keeps every run's trace and log under DIR (for looking into a failed test).
+        keep = os.environ.get("DOMESIM_KEEP")
+        if keep and not workdir:
+            Path(keep).mkdir(parents=True, exist_ok=True)
+            workdir = tempfile.mkdtemp(prefix="domesim-", dir=keep)
         self._tmp = None if workdir else tempfile.TemporaryDirectory(prefix="domesim-")
         self.workdir = Path(workdir or self._tmp.name)
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -60,10 +66,20 @@ class DomeSim:
         self.stop()
         raise SimError(f"domesim did not start: {self.stderr.strip()}")
 
-    def command(self, text: str):
-        """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE."""
+    def command(self, text: str, timeout: float = 5.0):
+        """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.
+
+        Returns once the simulator has applied it (its trace shows the command), so what the test does next
+        happens after it in simulated time too.
+        """
+        before = sum(e["ev"] == "command" for e in self.trace())
         self.proc.stdin.write(text + "\n")
         self.proc.stdin.flush()
+        deadline = time.monotonic() + timeout
+        while sum(e["ev"] == "command" for e in self.trace()) <= before:
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise SimError(f"domesim did not take the command {text!r}")
+            time.sleep(0.002)
 
     def stop(self) -> int:
         if self.proc and self.returncode is None:

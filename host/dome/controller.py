@@ -1,0 +1,126 @@
+"""Capture sequences on the dome controller: load, start, pace and collect per-frame results over a Link."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+from .protocol import ControllerError, Link, LinkError
+from .protocol.messages import ENUMS
+
+FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
+STATE = {v: k for k, v in ENUMS["state"].items()}
+ALARM = {v: k for k, v in ENUMS["alarm"].items()}
+
+
+@dataclass
+class FramePlan:
+    """One frame of a sequence: which lamp, and the limits for it."""
+
+    lamp: int
+    pulse_us: int = 500
+    xsync_timeout_ms: int = 2000
+    confirm_us: int = 5000
+
+
+@dataclass
+class FrameResult:
+    frame: int
+    lamp: int
+    status: str
+    attempt: int
+    t_release: int
+    t_xsync: int
+    t_fire: int
+    t_confirm: int
+    pulse_us: int
+    xsync_count: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "OK"
+
+
+@dataclass
+class SequenceOutcome:
+    state: str
+    alarm: str
+    frames: list[FrameResult] = field(default_factory=list)
+
+
+class SequenceError(LinkError):
+    pass
+
+
+class Controller:
+    """High-level use of one controller. `link` must be open (Link.open() done)."""
+
+    def __init__(self, link: Link):
+        self.link = link
+        self._next_id = int(time.time()) % 60000 + 1
+        self._pacing: dict[int, str] = {}
+
+    def new_sequence_id(self) -> int:
+        self._next_id = self._next_id % 65535 + 1
+        return self._next_id
+
+    def load(self, plan: list[FramePlan], *, trigger: str = "CONTROLLER", pacing: str = "HOST_ACK",
+             focus_lead_ms: int = 0, release_ms: int = 50, interval_ms: int = 0, verify: bool = True) -> int:
+        """Send a sequence; with verify, read every frame back. Returns its id for start()."""
+        if not plan:
+            raise ValueError("a sequence needs at least one frame")
+        seq_id = self.new_sequence_id()
+        self._pacing[seq_id] = pacing
+        self.link.call("SEQ_CONFIG", seq_id=seq_id, frame_count=len(plan), trigger=trigger, pacing=pacing,
+                       focus_lead_ms=focus_lead_ms, release_ms=release_ms, interval_ms=interval_ms)
+        for i, f in enumerate(plan):
+            self.link.call("SEQ_FRAME", index=i, lamp=f.lamp, pulse_us=f.pulse_us,
+                           xsync_timeout_ms=f.xsync_timeout_ms, confirm_us=f.confirm_us)
+        if verify:
+            for i, f in enumerate(plan):
+                back = self.link.call("GET_FRAME", index=i)
+                if (back["lamp"], back["pulse_us"]) != (f.lamp, f.pulse_us):
+                    raise SequenceError(f"controller holds lamp {back['lamp']} for frame {i}, not {f.lamp}")
+        return seq_id
+
+    def run(self, seq_id: int, *, on_frame: Callable[[FrameResult], str] | None = None,
+            on_armed: Callable[[dict], None] | None = None, timeout_s: float = 60.0) -> SequenceOutcome:
+        """Start seq_id and see it through.
+
+        on_frame(result) is called for every reported frame and returns "advance" or "repeat" (host-ack pacing;
+        it is where the caller stores and checks the image). on_armed(fields) is called in host-trigger mode
+        when the lamp is ready and the camera should be fired.
+        """
+        self.link.call("SEQ_START", seq_id=seq_id)
+        out = SequenceOutcome(state="RUNNING", alarm="NONE")
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            ev = self.link.next_event(timeout=0.2)
+            if ev is None:
+                continue
+            deadline = time.monotonic() + timeout_s  # progress: the timeout is for silence
+            f = ev.fields
+            if ev.name == "ARMED" and f["seq_id"] == seq_id and on_armed:
+                on_armed(f)
+            elif ev.name == "FRAME" and f["seq_id"] == seq_id:
+                r = FrameResult(f["frame"], f["lamp"], FRAME_STATUS.get(f["status"], str(f["status"])),
+                                f["attempt"], f["t_release"], f["t_xsync"], f["t_fire"], f["t_confirm"],
+                                f["pulse_us"], f["xsync_count"])
+                out.frames.append(r)
+                action = on_frame(r) if on_frame else "advance"
+                if r.status in ("ABORTED", "INTERLOCK", "HOST_TIMEOUT"):
+                    continue
+                if self._pacing.get(seq_id, "HOST_ACK") == "HOST_ACK":
+                    try:
+                        self.link.call("NEXT", frame=r.frame, action="REPEAT" if action == "repeat" else "ADVANCE")
+                    except ControllerError as exc:
+                        if exc.code not in ("ALARM_ACTIVE", "BAD_STATE"):
+                            raise
+                        # the sequence ended meanwhile (alarm, abort); its STATE event says how
+            elif ev.name == "STATE" and f["seq_id"] == seq_id and f["state"] != ENUMS["state"]["RUNNING"]:
+                out.state, out.alarm = STATE[f["state"]], ALARM.get(f["alarm"], str(f["alarm"]))
+                return out
+        raise SequenceError(f"no word from the controller for {timeout_s:.0f} s during sequence {seq_id}")
+
+    def plan(self, lamps: Iterable[int], **limits) -> list[FramePlan]:
+        return [FramePlan(lamp=k, **limits) for k in lamps]
