@@ -12,6 +12,10 @@ APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr lib
                 libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
+.PHONY: bench-sync
+bench-sync: $(STAMPS)/venv firmware sim
+	$(PY) bench/sync_latency.py
+
 .PHONY: all setup firmware sim test test-firmware test-python fuzz demo clean help
 all: firmware
 
@@ -20,6 +24,7 @@ help:
 	@echo "make test      every test: firmware unit tests, fuzzer (bounded), AVR build, Python tests"
 	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
+	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
 
 $(STAMPS)/apt:
 	@mkdir -p $(STAMPS)

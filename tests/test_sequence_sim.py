@@ -4,18 +4,13 @@ import time
 from dome.controller import Controller
 
 
-def wait_camera_ready(sim, shots, timeout=3.0):
+def wait_camera_ready(sim, shots):
     """Stand-in for the camera backend's 'image stored' until the simulated camera serves files."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if sum(e["ev"] == "camera_ready" for e in sim.trace()) >= shots:
-            return
-        time.sleep(0.005)
-    raise AssertionError("the simulated camera never became ready")
+    sim.wait_camera_ready(shots)
 
 
 def exposures(sim):
-    return [e for e in sim.trace() if e["ev"] == "exposure"]
+    return sim.exposures()
 
 
 def test_64_frame_sequence_each_exposure_holds_exactly_its_lamp(dome):

@@ -68,8 +68,12 @@ static void pulse_started(uint16_t now_ticks)
     TIMSK4 |= _BV(OCIE4A);
 }
 
+/* TCNT4 latched right after the gate opened (by the vector below): the true fire time, to one tick. */
+volatile uint16_t fire_ticks;
+
 /* X-sync: the vector itself opens the gate when armed, in its first instructions and without touching SREG
- * (sbic/cbi), so the lamp lights about 11 cycles (0.7 us) after the edge; the bookkeeping follows. */
+ * (sbic/cbi), so the lamp lights about 11 cycles (0.7 us) after the edge; then it latches TCNT4 (r24 saved
+ * around it, lds/sts leave SREG alone) and the bookkeeping follows in C. */
 /* A "signal" function (saves what it uses, ends in reti); GCC wants such names to start with __vector. */
 void __vector_xsync_body(void) __attribute__((signal, used));
 ISR(TIMER4_CAPT_vect, ISR_NAKED)
@@ -77,9 +81,16 @@ ISR(TIMER4_CAPT_vect, ISR_NAKED)
     __asm__ __volatile__(
         "sbic %[gpior], %[armed]\n\t"
         "cbi %[oe_port], %[oe_bit]\n\t"
+        "push r24\n\t"
+        "lds r24, %[tcnt_l]\n\t"
+        "sts fire_ticks, r24\n\t"
+        "lds r24, %[tcnt_h]\n\t"
+        "sts fire_ticks+1, r24\n\t"
+        "pop r24\n\t"
         "jmp __vector_xsync_body\n\t"
         :: [gpior] "I"(_SFR_IO_ADDR(ARMED_GPIOR)), [armed] "I"(ARMED_BIT),
-           [oe_port] "I"(_SFR_IO_ADDR(OE_PORT)), [oe_bit] "I"(OE_BIT));
+           [oe_port] "I"(_SFR_IO_ADDR(OE_PORT)), [oe_bit] "I"(OE_BIT),
+           [tcnt_l] "i"(_SFR_MEM_ADDR(TCNT4L)), [tcnt_h] "i"(_SFR_MEM_ADDR(TCNT4H)));
 }
 
 void __vector_xsync_body(void)
@@ -89,7 +100,7 @@ void __vector_xsync_body(void)
         cap.t_xsync = to_us(ovf_for(icr), icr);
     if (ARMED_GPIOR & _BV(ARMED_BIT)) {
         ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
-        pulse_started(icr); /* the gate opened at the edge, give or take the 0.7 us */
+        pulse_started(fire_ticks);
     }
 }
 

@@ -86,6 +86,31 @@ def cmd_settings(args):
         link.close()
 
 
+def cmd_sim(args):
+    import time
+
+    from .sim import DomeSim
+
+    sim = DomeSim(camera=args.camera, time_scale=args.time_scale, noise=args.noise, dead_lamps=args.dead_lamp,
+                  interlock_open=args.interlock_open)
+    with sim:
+        print(f"simulated dome running: controller on {sim.port} (250000 baud)")
+        print(f"trace: {sim.trace_path}")
+        print("Ctrl-C to stop.", flush=True)
+        try:
+            while sim.proc.poll() is None:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def cmd_demo(args):
+    from . import demo
+
+    return demo.run(camera=args.camera)
+
+
 def _setting_pair(text: str):
     name, _, value = text.partition("=")
     if name not in messages.SETTINGS or not value:
@@ -117,6 +142,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--set", type=_setting_pair, action="append", metavar="NAME=VALUE")
     c.add_argument("--save", action="store_true", help="write the changed settings to EEPROM")
     c.set_defaults(func=cmd_settings)
+    c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
+    c.add_argument("--camera", choices=["fast", "dslr"], default="fast")
+    c.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per second (0: flat out)")
+    c.add_argument("--noise", type=float, default=0.0, help="serial byte error rate")
+    c.add_argument("--dead-lamp", type=int, action="append", default=[])
+    c.add_argument("--interlock-open", action="store_true")
+    c.set_defaults(func=cmd_sim)
+    c = sub.add_parser("demo", help="run a capture sequence on the simulated dome and check it")
+    c.add_argument("--camera", choices=["fast", "dslr"], default="fast")
+    c.set_defaults(func=cmd_demo)
     return p
 
 

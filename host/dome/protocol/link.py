@@ -120,6 +120,8 @@ class Link:
                 self._waiting_seq, self._reply, self._nak = seq, None, False
             self.stats.commands += 1
             for attempt in range(self.retries + 1):
+                if self._closed.is_set():
+                    raise LinkError(f"{name}: the link to the controller is closed")
                 if attempt:
                     self.stats.retransmissions += 1
                 self._write(wire)

@@ -108,6 +108,18 @@ class DomeSim:
                 pass  # a line being written right now
         return out
 
+    def wait_camera_ready(self, shots: int, timeout: float = 5.0):
+        """Block until the simulated camera has finished `shots` exposures and is ready again."""
+        deadline = time.monotonic() + timeout
+        while sum(e["ev"] == "camera_ready" for e in self.trace()) < shots:
+            if time.monotonic() > deadline:
+                raise SimError(f"the simulated camera did not finish shot {shots} within {timeout} s")
+            time.sleep(0.005)
+
+    def exposures(self) -> list[dict]:
+        """One record per exposure: shot, t_open_us, open_us, lamps {lamp: fraction of its flash inside}."""
+        return [e for e in self.trace() if e["ev"] == "exposure"]
+
     def violations(self) -> list[dict]:
         return [e for e in self.trace() if e["ev"] == "violation"]
 
