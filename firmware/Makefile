@@ -61,8 +61,13 @@ $(BUILD)/fuzz/fuzz_link: fuzz/fuzz_link.c $(CORE_SRC) tests/fake_port.c $(wildca
 # Bounded run for `make test`: a crash, leak, hang (-timeout) or sanitizer report fails it.
 fuzz-smoke: $(BUILD)/fuzz/fuzz_link
 	@mkdir -p $(BUILD)/fuzz/corpus
-	$< -max_total_time=$(FUZZ_SECONDS) -timeout=5 -rss_limit_mb=1024 -print_final_stats=1 \
-	   $(BUILD)/fuzz/corpus fuzz/seeds
+	@echo "fuzzing the link layer, dispatcher and sequencer for $(FUZZ_SECONDS) s (log: $(BUILD)/fuzz/fuzz.log)"
+	@if $< -max_total_time=$(FUZZ_SECONDS) -timeout=5 -rss_limit_mb=1024 -print_final_stats=1 \
+	     -artifact_prefix=$(BUILD)/fuzz/ $(BUILD)/fuzz/corpus fuzz/seeds > $(BUILD)/fuzz/fuzz.log 2>&1; then \
+	  grep -E "^Done|stat::(number_of_executed_units|peak_rss_mb)|cov:" $(BUILD)/fuzz/fuzz.log | tail -4; \
+	else \
+	  tail -60 $(BUILD)/fuzz/fuzz.log; echo "FUZZER FOUND A PROBLEM: reproducer in $(BUILD)/fuzz/"; exit 1; \
+	fi
 
 fuzz: FUZZ_SECONDS := 1800
 fuzz: fuzz-smoke

@@ -48,7 +48,7 @@ def test_refusals_are_errors_with_reasons(dome):
     sim, link = dome
     with pytest.raises(RangeError):
         link.call("SET_SETTING", key="MIN_REFIRE_MS", value=50)  # refused before sending
-    link.call("TEST_FIRE", lamp=3, pulse_us=500, confirm_us=3000)
+    link.call("TEST_FIRE", lamp=3, pulse_us=500, confirm_us=50000)  # in flight for 50 ms of simulated time
     with pytest.raises(ControllerError) as err:  # still in flight
         link.call("TEST_FIRE", lamp=4, pulse_us=500, confirm_us=3000)
     assert err.value.code == "BAD_STATE"

@@ -44,7 +44,7 @@ void board_xsync(int closed)
 static avr_cycle_count_t flash_on(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr; (void)when;
-    int lamp = (int)(intptr_t)param;
+    int lamp = (int)(intptr_t)param % LAMPS;
     sim.emitting++;
     trace_event("\"ev\":\"flash_on\",\"lamp\":%d", lamp);
     set_photodiode();
@@ -54,7 +54,7 @@ static avr_cycle_count_t flash_on(avr_t *avr, avr_cycle_count_t when, void *para
 static avr_cycle_count_t flash_off(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr; (void)when;
-    int lamp = (int)(intptr_t)param - LAMPS;
+    int lamp = (int)(intptr_t)param % LAMPS;
     if (sim.emitting > 0)
         sim.emitting--;
     trace_event("\"ev\":\"flash_off\",\"lamp\":%d", lamp);
@@ -82,6 +82,15 @@ static void trigger_on(int lamp)
         avr_cycle_timer_register(sim.avr, start - now, flash_on, (void *)(intptr_t)lamp);
         avr_cycle_timer_register(sim.avr, end - now, flash_off, (void *)(intptr_t)(lamp + LAMPS));
         camera_on_flash(lamp, start, end);
+        int frame = (int)sim.triggers - 1;
+        if (lamp == sim.fault_double_lamp || (sim.fault_double_frame >= 0 && frame == sim.fault_double_frame)) {
+            /* Fault double-flash: the unit fires again 3 ms later (a bouncing trigger, a faulty unit). */
+            avr_cycle_count_t gap = avr_usec_to_cycles(sim.avr, 3000);
+            avr_cycle_timer_register(sim.avr, start - now + gap, flash_on, (void *)(intptr_t)(lamp + 2 * LAMPS));
+            avr_cycle_timer_register(sim.avr, end - now + gap, flash_off, (void *)(intptr_t)(lamp + 3 * LAMPS));
+            camera_on_flash_extra(lamp, start + gap, end + gap);
+            trace_event("\"ev\":\"fault\",\"what\":\"double-flash\",\"lamp\":%d", lamp);
+        }
     }
 }
 
@@ -155,6 +164,19 @@ void board_set_interlock(int closed)
     sim.interlock_closed = closed;
     board_drive(LETTER(INTERLOCK_ID), INTERLOCK_NUM, closed ? 0 : 1);
     trace_event("\"ev\":\"interlock\",\"closed\":%d", closed);
+}
+
+/* After a reset of the MCU: every pin is an input again, so the gate's pull-up turns the lamps off. */
+void board_reset(void)
+{
+    sim.oe_low = 0;
+    sim.shift = sim.latched = 0;
+    update_outputs();
+    for (int i = 0; i < 4; i++)
+        externals[i].port = 0, externals[i].mask = externals[i].value = 0;
+    board_drive(LETTER(CAPTURE_ID), XSYNC_NUM, sim.cam_state == 2 ? 0 : 1);
+    board_drive(LETTER(CAPTURE_ID), PHOTODIODE_NUM, sim.emitting > 0);
+    board_set_interlock(sim.interlock_closed);
 }
 
 void board_init(void)

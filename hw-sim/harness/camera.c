@@ -7,6 +7,8 @@
 
 enum { CAM_READY, CAM_LAG, CAM_OPEN, CAM_TRANSFER };
 
+static avr_cycle_count_t xsync_late(avr_t *avr, avr_cycle_count_t when, void *param);
+
 static avr_cycle_count_t ready_again(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr; (void)when; (void)param;
@@ -18,6 +20,7 @@ static avr_cycle_count_t ready_again(avr_t *avr, avr_cycle_count_t when, void *p
 static avr_cycle_count_t shutter_close(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)when; (void)param;
+    avr_cycle_timer_cancel(avr, xsync_late, NULL); /* an X-sync later than the exposure never comes */
     board_xsync(0);
     double open_us = (double)avr_cycles_to_usec(avr, avr->cycle - sim.shutter_open_at);
     char lamps[LAMPS * 24] = "";
@@ -34,9 +37,17 @@ static avr_cycle_count_t shutter_close(avr_t *avr, avr_cycle_count_t when, void 
     return 0;
 }
 
+static avr_cycle_count_t xsync_late(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    (void)avr; (void)when; (void)param;
+    board_xsync(1);
+    return 0;
+}
+
 static avr_cycle_count_t shutter_open(avr_t *avr, avr_cycle_count_t when, void *param)
 {
-    (void)when; (void)param;
+    (void)when;
+    int frame = (int)(intptr_t)param;
     memset(sim.exposure_energy, 0, sizeof(sim.exposure_energy));
     sim.shutter_open_at = avr->cycle;
     sim.cam_state = CAM_OPEN;
@@ -44,19 +55,28 @@ static avr_cycle_count_t shutter_open(avr_t *avr, avr_cycle_count_t when, void *
     for (int k = 0; k < LAMPS; k++)
         if (sim.flash_end[k] > avr->cycle && sim.flash_start[k] < avr->cycle)
             camera_on_flash(k, sim.flash_start[k], sim.flash_end[k]);
-    board_xsync(1);
+    if (frame == sim.fault_noxsync_frame) {
+        trace_event("\"ev\":\"fault\",\"what\":\"no-xsync\",\"frame\":%d", frame);
+    } else if (sim.fault_late_frame == -1 || frame == sim.fault_late_frame) {
+        trace_event("\"ev\":\"fault\",\"what\":\"late-xsync\",\"frame\":%d,\"us\":%u", frame, sim.fault_late_us);
+        avr_cycle_timer_register_usec(avr, sim.fault_late_us, xsync_late, NULL);
+    } else {
+        board_xsync(1);
+    }
     avr_cycle_timer_register_usec(avr, sim.cam.exposure_us, shutter_close, NULL);
     return 0;
 }
 
 void camera_trigger(void)
 {
-    if (!sim.cam_enabled || sim.cam_busy_forced || sim.cam_state != CAM_READY) {
+    int frame = (int)sim.triggers;
+    int busy = faults_on_trigger();
+    if (busy || !sim.cam_enabled || sim.cam_busy_forced || sim.cam_state != CAM_READY) {
         trace_event("\"ev\":\"release_ignored\",\"camera_state\":%d", sim.cam_state);
         return;
     }
     sim.cam_state = CAM_LAG;
-    avr_cycle_timer_register_usec(sim.avr, sim.cam.shutter_lag_us, shutter_open, NULL);
+    avr_cycle_timer_register_usec(sim.avr, sim.cam.shutter_lag_us, shutter_open, (void *)(intptr_t)frame);
 }
 
 void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
@@ -70,6 +90,17 @@ void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
     avr_cycle_count_t a = start > open ? start : open, b = end < close ? end : close;
     if (b > a)
         sim.exposure_energy[lamp] += (double)avr_cycles_to_usec(sim.avr, b - a);
+}
+
+/* A second flash of the same lamp in the same exposure adds its light (fault double-flash). */
+void camera_on_flash_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
+{
+    avr_cycle_count_t s0 = sim.flash_start[lamp], e0 = sim.flash_end[lamp];
+    camera_on_flash(lamp, start, end);
+    if (sim.cam_state != CAM_OPEN) {
+        sim.flash_start[lamp] = s0;
+        sim.flash_end[lamp] = e0;
+    }
 }
 
 void camera_init(void) { sim.cam_state = CAM_READY; }

@@ -31,7 +31,10 @@ static void usage(void)
     fprintf(stderr,
             "usage: domesim --elf FILE [--pty-link PATH] [--trace FILE] [--time-scale X] [--camera fast|dslr]\n"
             "               [--noise RATE] [--seed N] [--dead-lamp K]... [--interlock-open] [--flash-us US]\n"
-            "               [--min-refire-ms MS] [--max-seconds S]\n"
+            "               [--min-refire-ms MS] [--max-seconds S] [--fault NAME[:key=value,...]]...\n"
+            "faults (frame = camera trigger index from 0): misfire:lamp=K[,frame=F] double-flash:lamp=K|frame=F\n"
+            "  late-xsync:[frame=F,]us=N no-xsync:frame=F camera-busy:frame=F brownout:frame=F\n"
+            "  interlock:frame=F[,close_ms=T] serial-noise:rate=R[,seed=S]\n"
             "stdin commands: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE, quit\n");
 }
 
@@ -103,8 +106,9 @@ int main(int argc, char **argv)
         {"elf", 1, 0, 'e'}, {"pty-link", 1, 0, 'p'}, {"trace", 1, 0, 't'}, {"time-scale", 1, 0, 's'},
         {"camera", 1, 0, 'c'}, {"noise", 1, 0, 'n'}, {"seed", 1, 0, 'S'}, {"dead-lamp", 1, 0, 'd'},
         {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"min-refire-ms", 1, 0, 'r'},
-        {"max-seconds", 1, 0, 'm'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
+        {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
     int o;
+    faults_init();
     while ((o = getopt_long(argc, argv, "", opts, NULL)) != -1) {
         switch (o) {
         case 'e': elf = optarg; break;
@@ -123,6 +127,7 @@ int main(int argc, char **argv)
         case 'f': sim.flash_us = (uint32_t)atoi(optarg); break;
         case 'r': sim.min_refire_ms = (uint32_t)atoi(optarg); break;
         case 'm': max_seconds = atof(optarg); break;
+        case 'F': if (faults_parse(optarg)) return 2; break;
         default: usage(); return o == 'h' ? 0 : 2;
         }
     }
@@ -183,8 +188,8 @@ int main(int argc, char **argv)
     }
     if (state == cpu_Crashed)
         fprintf(stderr, "domesim: the firmware crashed at pc 0x%x\n", sim.avr->pc);
-    trace_event("\"ev\":\"end\",\"violations\":%u,\"bytes_in\":%llu,\"bytes_out\":%llu,\"corrupted\":%llu,"
-                "\"dropped\":%llu", sim.violations, (unsigned long long)sim.bytes_in,
+    trace_event("\"ev\":\"end\",\"resets\":%u,\"violations\":%u,\"bytes_in\":%llu,\"bytes_out\":%llu,\"corrupted\":%llu,"
+                "\"dropped\":%llu", sim.resets, sim.violations, (unsigned long long)sim.bytes_in,
                 (unsigned long long)sim.bytes_out, (unsigned long long)sim.corrupted,
                 (unsigned long long)sim.dropped);
     fprintf(stderr, "domesim: %.3f s simulated, %u safety violations\n",

@@ -46,6 +46,15 @@ struct sim {
     uint32_t noise_seed;
     uint64_t bytes_in, bytes_out, corrupted, dropped;
     int quit;
+    /* faults (see faults.c); frame = index of the camera trigger (release edge or host trigger), from 0 */
+    uint32_t triggers;
+    int fault_busy_frame, fault_noxsync_frame, fault_brownout_frame, fault_interlock_frame;
+    int fault_interlock_close_ms;
+    int fault_late_frame;            /* -2: no late X-sync, -1: every frame */
+    uint32_t fault_late_us;
+    int fault_double_lamp, fault_double_frame; /* -1: none */
+    int fault_misfire_frame, fault_misfire_lamp;
+    uint32_t resets;
 };
 
 extern struct sim sim;
@@ -61,6 +70,12 @@ void board_xsync(int closed);
 void camera_init(void);
 void camera_trigger(void);                   /* the host fires the camera (as over PTP) */
 void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end);
+void camera_on_flash_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t end);
+int faults_parse(const char *spec);        /* 0 ok, -1 with a message on stderr */
+void faults_init(void);
+int faults_on_trigger(void);                /* 1: this trigger is to be ignored (camera busy) */
+void faults_brownout(void);
+void board_reset(void);
 int hostlink_init(const char *link_path);    /* returns the pty master fd */
 void hostlink_poll(void);
 

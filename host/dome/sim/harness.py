@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from .. import paths
+from . import faults as fault_specs
 
 
 class SimError(RuntimeError):
@@ -23,7 +24,7 @@ class DomeSim:
     """
 
     def __init__(self, *, camera: str = "fast", time_scale: float = 1.0, noise: float = 0.0, seed: int = 1,
-                 dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100,
+                 dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100, faults=(),
                  workdir: str | Path | None = None, elf: str | Path | None = None):
         # DOMESIM_KEEP=DIR keeps every run's trace and log under DIR (for looking into a failed test).
         keep = os.environ.get("DOMESIM_KEEP")
@@ -44,6 +45,10 @@ class DomeSim:
                      str(self.trace_path), "--time-scale", str(time_scale), "--camera", camera,
                      "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms)]
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
+        self.camera = camera
+        # Harness faults go to domesim; the camera's (drift, unplug) are for SimulatedCamera (camera_faults).
+        harness_faults, self.drift, self.unplug = fault_specs.split(faults)
+        self.argv += [a for f in harness_faults for a in ("--fault", f)]
         if interlock_open:
             self.argv.append("--interlock-open")
         self.proc: subprocess.Popen | None = None
@@ -65,6 +70,12 @@ class DomeSim:
                 return self
         self.stop()
         raise SimError(f"domesim did not start: {self.stderr.strip()}")
+
+    def simulated_camera(self, stack, **options):
+        """A SimulatedCamera on this dome replaying `stack`, with this dome's drift and unplug faults."""
+        from ..camera.simulated import SimulatedCamera
+
+        return SimulatedCamera(self, stack, drift=self.drift, unplug=self.unplug, **options)
 
     def command(self, text: str, timeout: float = 5.0):
         """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.

@@ -1,0 +1,205 @@
+"""The simulated dome's camera: turns every exposure record of the simulator into an image file by replaying a
+recorded stack, and serves it through the Camera interface (file-added events, download).
+
+An exposure lit by lamp k gives the stack's image for lamp k; two lamps give the sum; no lamp gives a dark frame;
+a flash only partly inside the shutter window gives that fraction of its light. Sensor noise (shot and read),
+saturation and injected camera motion are applied, then the image is encoded as 16-bit linear TIFF (or 8-bit sRGB
+JPEG, like a camera's JPEG).
+"""
+from __future__ import annotations
+
+import json
+import queue
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..stack import Stack, linear_to_srgb, write_image
+from .base import Camera, CameraError, CameraEvent, CameraUnplugged
+
+
+@dataclass
+class Drift:
+    """Camera motion: from shot `frame` on, the image is displaced by (dx, dy) pixels (x right, y down)."""
+
+    frame: int
+    dx: float
+    dy: float
+
+
+@dataclass
+class Unplug:
+    """The camera is unplugged at shot `frame` and comes back `replug_s` seconds later (never, if None)."""
+
+    frame: int
+    replug_s: float | None = 2.0
+
+
+def shift_image(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """Displace (H, W, C) by (dx, dy) pixels with bilinear interpolation; edges repeat."""
+    if dx == 0 and dy == 0:
+        return img
+    h, w = img.shape[:2]
+    ys = np.clip(np.arange(h, dtype=np.float64) - dy, 0, h - 1)
+    xs = np.clip(np.arange(w, dtype=np.float64) - dx, 0, w - 1)
+    y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
+    y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
+    fy, fx = (ys - y0)[:, None, None], (xs - x0)[None, :, None]
+    top = img[y0][:, x0] * (1 - fx) + img[y0][:, x1] * fx
+    bottom = img[y1][:, x0] * (1 - fx) + img[y1][:, x1] * fx
+    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+
+
+class TraceTail:
+    """Reads the simulator's JSON-lines trace incrementally."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._pos = 0
+        self._partial = ""
+
+    def new_events(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        with open(self.path) as f:
+            f.seek(self._pos)
+            data = f.read()
+            self._pos = f.tell()
+        data = self._partial + data
+        lines = data.split("\n")
+        self._partial = lines.pop()  # an unfinished last line waits for the next read
+        return [json.loads(ln) for ln in lines if ln.strip()]
+
+
+class SimulatedCamera(Camera):
+    """The camera of a running DomeSim, replaying `stack`. Options: file_format "tiff" or "jpeg"; gain (linear
+    scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it off), seed; drift and
+    unplug faults."""
+
+    name = "simulated"
+
+    def __init__(self, sim, stack: Stack, *, file_format: str = "tiff", gain: float = 1.0, read_noise: float = 0.002,
+                 full_well_e: float = 20000.0, seed: int = 0, drift: Drift | None = None,
+                 unplug: Unplug | None = None):
+        self.sim, self.stack = sim, stack
+        self.file_format, self.gain = file_format, gain
+        self.read_noise, self.full_well_e = read_noise, full_well_e
+        self.seed, self.drift, self.unplug = seed, drift, unplug
+        self._events: queue.Queue[CameraEvent] = queue.Queue()
+        self._card: dict[str, bytes] = {}
+        self._cache: dict[int, np.ndarray] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._unplugged_until: float | None = None
+        self._shape = stack.shape()
+        self.records: list[dict] = []   # every exposure record seen, with the file it became (or None)
+
+    # -------------------------------------------------------------- Camera
+    def open(self):
+        if self._thread is None:
+            self._tail = TraceTail(self.sim.trace_path)
+            self._thread = threading.Thread(target=self._run, name="simcam", daemon=True)
+            self._thread.start()
+
+    def close(self):
+        self._stop.set()
+        if self._thread:
+            self._thread.join(timeout=5)
+
+    def _check_plugged(self):
+        if self._unplugged_until is not None:
+            if self._unplugged_until > time.monotonic():
+                raise CameraUnplugged("the camera is not connected (simulated unplug)")
+            self._unplugged_until = None
+
+    def trigger(self):
+        self._check_plugged()
+        self.sim.command("trigger")
+
+    def wait_for_event(self, timeout: float) -> CameraEvent:
+        self._check_plugged()
+        try:
+            return self._events.get(timeout=timeout)
+        except queue.Empty:
+            self._check_plugged()
+            return CameraEvent("timeout")
+
+    def download(self, folder: str, name: str) -> bytes:
+        self._check_plugged()
+        try:
+            return self._card[name]
+        except KeyError:
+            raise CameraError(f"no file {folder}/{name} on the camera") from None
+
+    def delete(self, folder: str, name: str):
+        self._card.pop(name, None)
+
+    def config(self) -> dict:
+        return {"model": "domesim simulated camera", "profile": self.sim.camera, "format": self.file_format,
+                "stack": str(self.stack.root), "gain": self.gain, "read_noise": self.read_noise}
+
+    # -------------------------------------------------------------- rendering
+    def _lamp_image(self, lamp: int) -> np.ndarray | None:
+        if lamp not in self._cache:
+            try:
+                i = self.stack.lamp_indices.index(lamp)
+            except ValueError:
+                return None
+            self._cache[lamp] = self.stack.read(i)
+        return self._cache[lamp]
+
+    def render(self, record: dict) -> np.ndarray:
+        """The linear image (H, W, 3) for one exposure record."""
+        h, w = self._shape
+        img = np.zeros((h, w, 3), np.float32)
+        for lamp, fraction in record["lamps"].items():
+            src = self._lamp_image(int(lamp))
+            if src is not None:
+                img += np.float32(fraction * self.gain) * src
+        shot = record["shot"]
+        if self.drift and shot >= self.drift.frame:
+            img = shift_image(img, self.drift.dx, -self.drift.dy)  # dy is toward image top (dome frame)
+        rng = np.random.default_rng(self.seed * 100003 + shot)
+        if self.full_well_e > 0:
+            electrons = rng.poisson(np.clip(img, 0, None) * self.full_well_e).astype(np.float32)
+            img = electrons / np.float32(self.full_well_e)
+        if self.read_noise > 0:
+            img = img + rng.normal(0, self.read_noise, img.shape).astype(np.float32)
+        return np.clip(img, 0.0, 1.0)  # saturation
+
+    def _encode(self, img: np.ndarray, shot: int) -> tuple[str, bytes]:
+        suffix = "tif" if self.file_format == "tiff" else "jpg"
+        name = f"IMG_{shot:04d}.{suffix}"
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            if self.file_format == "tiff":
+                write_image(path, img, "uint16")
+            else:
+                write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"})
+            return name, path.read_bytes()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                events = self._tail.new_events()
+            except (OSError, json.JSONDecodeError):
+                events = []
+            for e in events:
+                if e["ev"] != "exposure":
+                    continue
+                shot = e["shot"]
+                if self.unplug and shot == self.unplug.frame:
+                    self._unplugged_until = (time.monotonic() + self.unplug.replug_s
+                                             if self.unplug.replug_s is not None else float("inf"))
+                if self._unplugged_until is not None and self._unplugged_until > time.monotonic():
+                    self.records.append(dict(e, file=None))  # taken, but lost to the host
+                    continue
+                name, data = self._encode(self.render(e), shot)
+                self._card[name] = data
+                self.records.append(dict(e, file=name))
+                self._events.put(CameraEvent("file_added", "/sim", name))
+            time.sleep(0.002)

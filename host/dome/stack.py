@@ -1,0 +1,281 @@
+"""Image stacks: one image per lamp, with the lamps' geometry (docs/stack-format.md).
+
+Reads the project's stack folders (`stack.json` manifest) and RTIBuilder/relight `.lp` folders, through
+OpenImageIO; every image comes out as float32 **linear** RGB, shape (H, W, 3), 1.0 = full scale. Lamp positions
+and directions are in the dome frame: origin at the centre of the baseplate, z up toward the camera, x to image
+right, y to image top, millimetres.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+SCHEMA = "dome-stack/1"
+MANIFEST = "stack.json"
+LINEAR_SUFFIXES = {".tif", ".tiff", ".exr", ".png"}  # .lp: 16-bit PNG/TIFF are linear, JPEG is sRGB
+
+
+class StackError(ValueError):
+    """A stack that cannot be read as it claims to be: the message says which file and what is wrong."""
+
+
+@dataclass
+class Lamp:
+    """index: the controller's lamp channel. position_mm: (3,) or None (far light). direction: (3,) unit vector
+    from the dome centre toward the lamp (for near light, the direction from the origin of the dome frame)."""
+
+    index: int
+    direction: np.ndarray
+    position_mm: np.ndarray | None = None
+
+
+@dataclass
+class StackImage:
+    lamp: int
+    file: str                      # relative to the stack root
+    sha256: str | None = None
+    exposure: float = 1.0          # relative exposure (divided out on reading)
+
+
+@dataclass
+class Stack:
+    root: Path
+    name: str
+    lamps: list[Lamp]
+    images: list[StackImage]
+    encoding: str = "linear"       # "linear" or "srgb" (8-bit JPEG and the like)
+    camera: dict | None = None
+    truth: dict = field(default_factory=dict)
+    source: str = "stack"          # "stack" or "lp"
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def lamp_indices(self) -> list[int]:
+        return [im.lamp for im in self.images]
+
+    def lamp(self, index: int) -> Lamp:
+        for lamp in self.lamps:
+            if lamp.index == index:
+                return lamp
+        raise KeyError(f"stack {self.name} has no lamp {index}")
+
+    def image_for_lamp(self, index: int) -> StackImage:
+        for im in self.images:
+            if im.lamp == index:
+                return im
+        raise KeyError(f"stack {self.name} has no image for lamp {index}")
+
+    def directions(self) -> np.ndarray:
+        """(N, 3) unit light directions, in image order."""
+        return np.array([self.lamp(im.lamp).direction for im in self.images], dtype=np.float64)
+
+    def positions_mm(self) -> np.ndarray | None:
+        """(N, 3) lamp positions in mm in image order, or None if the stack only knows directions."""
+        pos = [self.lamp(im.lamp).position_mm for im in self.images]
+        return None if any(p is None for p in pos) else np.array(pos, dtype=np.float64)
+
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the images (read from the first image's header)."""
+        spec = image_spec(self.root / self.images[0].file)
+        return spec.height, spec.width
+
+    def read(self, i: int) -> np.ndarray:
+        """Image i (image order) as float32 linear RGB, shape (H, W, 3)."""
+        im = self.images[i]
+        arr = read_image(self.root / im.file, encoding=self.encoding)
+        return arr / np.float32(im.exposure) if im.exposure != 1.0 else arr
+
+    def verify_checksums(self) -> list[str]:
+        """Names of the images whose sha256 differs from the manifest's (empty when all match or none given)."""
+        return [im.file for im in self.images if im.sha256 and sha256_file(self.root / im.file) != im.sha256]
+
+
+# ---------------------------------------------------------------------------------------------- image I/O
+def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 sRGB decoding of values in [0, 1]."""
+    v = np.asarray(v, dtype=np.float32)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(v: np.ndarray) -> np.ndarray:
+    v = np.clip(np.asarray(v, dtype=np.float32), 0.0, 1.0)
+    return np.where(v <= 0.0031308, v * 12.92, 1.055 * v ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def image_spec(path: Path):
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise StackError(f"cannot read {path}: {oiio.geterror() or 'not an image OpenImageIO knows'}")
+    spec = inp.spec()
+    inp.close()
+    return spec
+
+
+def read_image(path: Path, encoding: str = "auto") -> np.ndarray:
+    """Read an image as float32 (H, W, 3) linear RGB. encoding: "linear", "srgb" or "auto" (by file type:
+    JPEG is sRGB, TIFF/PNG/EXR are linear). Grey images are repeated to 3 channels."""
+    path = Path(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise StackError(f"cannot read {path}: {oiio.geterror() or 'not an image OpenImageIO knows'}")
+    try:
+        spec = inp.spec()
+        arr = inp.read_image(0, 0, 0, min(spec.nchannels, 3), "float")
+    finally:
+        inp.close()
+    if arr is None:
+        raise StackError(f"cannot decode {path}: {oiio.geterror()}")
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.shape[2] == 1:
+        arr = np.repeat(arr, 3, axis=2)
+    if encoding == "auto":
+        encoding = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
+    return srgb_to_linear(arr) if encoding == "srgb" else arr
+
+
+def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: dict | None = None):
+    """Write float (H, W, C) data atomically (temp file, fsync, rename). dtype: "uint16" (TIFF/PNG, values in
+    [0, 1] scaled to 65535), "uint8" (JPEG: give sRGB-encoded values) or "float"/"half" (EXR)."""
+    path = Path(path)
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    h, w, c = arr.shape
+    fmt = {"uint16": oiio.UINT16, "uint8": oiio.UINT8, "float": oiio.FLOAT, "half": oiio.HALF}[dtype]
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    for k, v in (attributes or {}).items():
+        spec.attribute(k, v)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
+    out = oiio.ImageOutput.create(str(tmp))
+    if out is None or not out.open(str(tmp), spec):
+        raise StackError(f"cannot write {path}: {oiio.geterror()}")
+    data = np.clip(arr, 0, 1) if dtype in ("uint16", "uint8") else arr
+    ok = out.write_image(data)
+    out.close()
+    if not ok:
+        tmp.unlink(missing_ok=True)
+        raise StackError(f"cannot write {path}: {oiio.geterror()}")
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------- stacks
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    if not np.isfinite(n) or n == 0:
+        raise StackError(f"light vector {v.tolist()} has no direction")
+    return v / n
+
+
+def read_lp(folder: Path) -> Stack:
+    """An RTIBuilder/relight folder: one `.lp` file (count, then `filename x y z` per image, unit directions)."""
+    folder = Path(folder)
+    lps = sorted(folder.glob("*.lp"))
+    if not lps:
+        raise StackError(f"{folder}: no .lp file")
+    lines = [ln.split() for ln in lps[0].read_text().splitlines() if ln.strip()]
+    try:
+        count = int(lines[0][0])
+    except (IndexError, ValueError):
+        raise StackError(f"{lps[0]}: the first line must be the number of images") from None
+    rows = lines[1:]
+    warnings = []
+    if len(rows) < count:
+        raise StackError(f"{lps[0]}: says {count} images but lists {len(rows)}")
+    if len(rows) > count:
+        # RTIBuilder and relight read exactly `count` entries; so do we, and say so.
+        warnings.append(f"{lps[0].name}: says {count} images but lists {len(rows)}; the first {count} are used")
+        rows = rows[:count]
+    lamps, images = [], []
+    for i, row in enumerate(rows):
+        if len(row) < 4:
+            raise StackError(f"{lps[0]} line {i + 2}: expected `filename x y z`")
+        name = Path(row[0]).name
+        if not (folder / name).exists():
+            raise StackError(f"{lps[0]} line {i + 2}: {name} is missing")
+        lamps.append(Lamp(index=i, direction=_unit([float(x) for x in row[1:4]])))
+        images.append(StackImage(lamp=i, file=name))
+    suffix = Path(images[0].file).suffix.lower()
+    return Stack(root=folder, name=folder.name, lamps=lamps, images=images,
+                 encoding="linear" if suffix in LINEAR_SUFFIXES else "srgb", source="lp", warnings=warnings)
+
+
+def read_manifest(folder: Path) -> Stack:
+    folder = Path(folder)
+    try:
+        m = json.loads((folder / MANIFEST).read_text())
+    except json.JSONDecodeError as exc:
+        raise StackError(f"{folder / MANIFEST}: not valid JSON ({exc})") from None
+    if m.get("schema") != SCHEMA:
+        raise StackError(f"{folder / MANIFEST}: schema {m.get('schema')!r}, this software reads {SCHEMA!r}")
+    lamps = []
+    for entry in m["lamps"]:
+        pos = entry.get("position_mm")
+        direction = entry.get("direction") or pos
+        if direction is None:
+            raise StackError(f"{folder / MANIFEST}: lamp {entry.get('index')} has neither position_mm nor direction")
+        lamps.append(Lamp(index=int(entry["index"]), direction=_unit(direction),
+                          position_mm=None if pos is None else np.asarray(pos, dtype=np.float64)))
+    images = [StackImage(lamp=int(e["lamp"]), file=e["file"], sha256=e.get("sha256"),
+                         exposure=float(e.get("exposure", 1.0))) for e in m["images"]]
+    for im in images:
+        if not (folder / im.file).exists():
+            raise StackError(f"{folder / MANIFEST}: image {im.file} is missing")
+    return Stack(root=folder, name=m.get("name", folder.name), lamps=lamps, images=images,
+                 encoding=m.get("encoding", "linear"), camera=m.get("camera"), truth=m.get("truth", {}))
+
+
+def open_stack(path: str | Path) -> Stack:
+    """A stack folder (stack.json) or an .lp folder."""
+    path = Path(path)
+    if not path.is_dir():
+        raise StackError(f"{path} is not a folder")
+    if (path / MANIFEST).exists():
+        return read_manifest(path)
+    return read_lp(path)
+
+
+def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackImage], *, encoding="linear",
+                   camera: dict | None = None, truth: dict | None = None, extra: dict | None = None) -> Path:
+    """Write stack.json atomically, computing missing checksums."""
+    root = Path(root)
+    for im in images:
+        if im.sha256 is None:
+            im.sha256 = sha256_file(root / im.file)
+    m = {"schema": SCHEMA, "name": name,
+         "frame": "dome: origin at the baseplate centre, z up toward the camera, x image right, y image top; mm",
+         "encoding": encoding, "camera": camera,
+         "lamps": [{"index": lp.index, "direction": [round(float(x), 9) for x in lp.direction],
+                    **({"position_mm": [round(float(x), 6) for x in lp.position_mm]}
+                       if lp.position_mm is not None else {})} for lp in lamps],
+         "images": [{"lamp": im.lamp, "file": im.file, "sha256": im.sha256,
+                     **({"exposure": im.exposure} if im.exposure != 1.0 else {})} for im in images],
+         "truth": truth or {}}
+    if extra:
+        m.update(extra)
+    path = root / MANIFEST
+    tmp = path.with_name(MANIFEST + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(m, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path

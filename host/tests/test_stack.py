@@ -1,0 +1,100 @@
+"""Stack folders and .lp folders: reading the real captures, writing and checking stacks, bad input."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dome import stack as st
+
+REALRTI = Path(__file__).resolve().parents[3] / "shared" / "stacks" / "realrti"
+
+
+@pytest.fixture(scope="module")
+def realrti():
+    assert REALRTI.is_dir(), f"the real captures are expected at {REALRTI} (../shared beside the checkout)"
+    return REALRTI
+
+
+@pytest.mark.parametrize("item, count, shape", [("item9", 48, (289, 279)), ("item12", 47, (500, 500))])
+def test_real_lp_stacks_open(realrti, item, count, shape):
+    s = st.open_stack(realrti / item)
+    assert s.source == "lp" and s.encoding == "srgb"
+    if item == "item12":  # its dirs.lp says 47 and lists 48: the count wins, as in RTIBuilder and relight
+        assert s.warnings and "first 47" in s.warnings[0]
+    assert len(s.images) == count and s.shape() == shape
+    d = s.directions()
+    assert d.shape == (count, 3) and np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    assert (d[:, 2] > 0).all()  # every light above the object
+    img = s.read(0)
+    assert img.shape == shape + (3,) and img.dtype == np.float32
+    assert 0.0 <= img.min() and img.max() <= 1.0
+    raw = st.read_image(realrti / item / s.images[0].file, encoding="linear")  # the same file, not decoded
+    assert img.mean() < raw.mean()  # sRGB decoding darkens mid-tones
+    assert np.allclose(st.linear_to_srgb(img), raw, atol=1e-5)
+
+
+def test_srgb_round_trip():
+    v = np.linspace(0, 1, 1001, dtype=np.float32)
+    assert np.allclose(st.linear_to_srgb(st.srgb_to_linear(v)), v, atol=1e-6)
+    assert st.srgb_to_linear(np.float32(0.5)) == pytest.approx(0.21404, abs=1e-5)
+
+
+@pytest.mark.parametrize("name, dtype, tol", [("a.tif", "uint16", 1 / 65535), ("a.exr", "float", 0), ("a.png", "uint16", 1 / 65535)])
+def test_image_write_read_round_trip(tmp_path, name, dtype, tol):
+    rng = np.random.default_rng(1)
+    img = rng.random((17, 23, 3), dtype=np.float32)
+    st.write_image(tmp_path / name, img, dtype)
+    back = st.read_image(tmp_path / name)
+    assert back.shape == img.shape
+    assert np.abs(back - img).max() <= tol + 1e-7
+    assert [p.name for p in tmp_path.iterdir()] == [name]  # no temporary file left behind
+
+
+def test_manifest_round_trip_and_checksums(tmp_path):
+    (tmp_path / "images").mkdir()
+    lamps, images = [], []
+    for k in range(3):
+        pos = np.array([100.0 * k, 50.0, 400.0])
+        lamps.append(st.Lamp(index=k, direction=pos / np.linalg.norm(pos), position_mm=pos))
+        st.write_image(tmp_path / f"images/l{k}.tif", np.full((4, 5, 3), 0.1 * (k + 1), np.float32))
+        images.append(st.StackImage(lamp=k, file=f"images/l{k}.tif"))
+    st.write_manifest(tmp_path, "t", lamps, images, camera={"width": 5, "height": 4})
+    s = st.open_stack(tmp_path)
+    assert s.lamp_indices == [0, 1, 2] and s.camera["width"] == 5
+    assert np.allclose(s.positions_mm()[2], [200, 50, 400])
+    assert s.verify_checksums() == []
+    assert s.read(2).mean() == pytest.approx(0.3, abs=1e-4)
+    st.write_image(tmp_path / "images/l1.tif", np.zeros((4, 5, 3), np.float32))
+    assert s.verify_checksums() == ["images/l1.tif"]
+
+
+def test_bad_stacks_say_what_is_wrong(tmp_path, realrti):
+    lp = tmp_path / "lp"
+    lp.mkdir()
+    shutil.copy(realrti / "item9" / "image00.jpg", lp)
+    (lp / "dirs.lp").write_text("2\nimage00.jpg 0 0 1\nimage01.jpg 0 0.5 0.5\n")
+    with pytest.raises(st.StackError, match="image01.jpg is missing"):
+        st.open_stack(lp)
+    (lp / "dirs.lp").write_text("1\nimage00.jpg 0 0 1\nimage01.jpg 0 0.5 0.5\n")
+    assert st.open_stack(lp).warnings  # extra lines beyond the count: used as RTIBuilder would, with a warning
+    (lp / "dirs.lp").write_text("3\nimage00.jpg 0 0 1\n")
+    with pytest.raises(st.StackError, match="says 3 images but lists 1"):
+        st.open_stack(lp)
+    (lp / "dirs.lp").write_text("1\nimage00.jpg 0 0 0\n")
+    with pytest.raises(st.StackError, match="no direction"):
+        st.open_stack(lp)
+    m = tmp_path / "m"
+    m.mkdir()
+    (m / "stack.json").write_text(json.dumps({"schema": "dome-stack/9", "lamps": [], "images": []}))
+    with pytest.raises(st.StackError, match="dome-stack/9"):
+        st.open_stack(m)
+    (m / "stack.json").write_text("{not json")
+    with pytest.raises(st.StackError, match="not valid JSON"):
+        st.open_stack(m)
+    (tmp_path / "junk.tif").write_bytes(b"not an image")
+    with pytest.raises(st.StackError, match="junk.tif"):
+        st.read_image(tmp_path / "junk.tif")
+    with pytest.raises(st.StackError, match="not a folder"):
+        st.open_stack(tmp_path / "nowhere")
