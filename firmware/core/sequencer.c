@@ -182,6 +182,8 @@ static void report(const struct seq_frame *f, uint8_t frame, uint8_t status, uin
             status = FRAME_STATUS_NO_XSYNC;
         else if (!(c.confirm_count && elapsed_us(c.t_confirm, c.t_fire) <= f->confirm_us))
             status = FRAME_STATUS_NO_FLASH;
+        else if (c.confirm_count > 1)
+            status = FRAME_STATUS_DOUBLE_FLASH;
         else if (c.xsync_count > 1)
             status = FRAME_STATUS_DOUBLE_XSYNC;
     }

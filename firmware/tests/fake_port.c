@@ -40,7 +40,7 @@ static void start_pulse(void)
     fake.cap.fired = 1;
     fake.cap.t_fire = fake.now;
     fake.pulse_end = fake.now + fake.pulse_us;
-    if (fake.selected != 255 && fake.selected != fake.cam.dead_lamp) {
+    if (fake.cam.enabled && fake.selected != 255 && fake.selected != fake.cam.dead_lamp) {
         fake.pd_pending = 1;
         fake.t_pd_due = fake.now + fake.cam.flash_delay_us;
     }

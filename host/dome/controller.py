@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 from .protocol import ControllerError, Link, LinkError
-from .protocol.messages import ENUMS
+from .protocol.messages import ENUMS, TABLE
 
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
 STATE = {v: k for k, v in ENUMS["state"].items()}
@@ -52,6 +52,17 @@ class SequenceError(LinkError):
     pass
 
 
+class ControllerReset(SequenceError):
+    """The controller restarted during a sequence (its BOOT event arrived): the sequence is gone.
+
+    `frames` holds the frames reported before the reset; `reset_cause` the cause names (e.g. ["BROWN_OUT"])."""
+
+    def __init__(self, seq_id: int, reset_cause: list[str], frames: list):
+        self.seq_id, self.reset_cause, self.frames = seq_id, reset_cause, frames
+        super().__init__(f"the controller restarted ({', '.join(reset_cause) or 'unknown cause'}) during sequence "
+                         f"{seq_id} after {len(frames)} reported frames: check its power supply, then resume")
+
+
 class Controller:
     """High-level use of one controller. `link` must be open (Link.open() done)."""
 
@@ -91,6 +102,7 @@ class Controller:
         it is where the caller stores and checks the image). on_armed(fields) is called in host-trigger mode
         when the lamp is ready and the camera should be fired.
         """
+        boot_id = self.link.boot_id
         self.link.call("SEQ_START", seq_id=seq_id)
         out = SequenceOutcome(state="RUNNING", alarm="NONE")
         deadline = time.monotonic() + timeout_s
@@ -100,6 +112,9 @@ class Controller:
                 continue
             deadline = time.monotonic() + timeout_s  # progress: the timeout is for silence
             f = ev.fields
+            if ev.name == "BOOT" and f["boot_id"] != boot_id:
+                causes = [n for n, spec in TABLE["flags"]["reset_cause"].items() if f["reset_cause"] & spec["value"]]
+                raise ControllerReset(seq_id, causes, out.frames)
             if ev.name == "ARMED" and f["seq_id"] == seq_id and on_armed:
                 on_armed(f)
             elif ev.name == "FRAME" and f["seq_id"] == seq_id:

@@ -91,14 +91,6 @@ static avr_cycle_count_t close_interlock(avr_t *avr, avr_cycle_count_t when, voi
     return 0;
 }
 
-static avr_cycle_count_t do_brownout(avr_t *avr, avr_cycle_count_t when, void *param)
-{
-    (void)when; (void)param;
-    faults_brownout();
-    (void)avr;
-    return 0;
-}
-
 /* Called at every camera trigger, before the camera reacts. */
 int faults_on_trigger(void)
 {
@@ -110,8 +102,8 @@ int faults_on_trigger(void)
                                           NULL);
     }
     if (frame == sim.fault_brownout_frame) {
-        /* Not from inside the pin callback of the release line: let the current instruction finish. */
-        avr_cycle_timer_register(sim.avr, 1, do_brownout, NULL);
+        /* Not from inside a pin callback or a cycle timer: the main loop resets the MCU between instructions. */
+        sim.reset_pending = 1;
         return 1;
     }
     if (sim.fault_misfire_frame >= 0)
@@ -125,6 +117,7 @@ void faults_brownout(void)
     trace_event("\"ev\":\"brownout\"");
     avr_reset(sim.avr);
     sim.avr->data[0x54] = 0x04; /* MCUSR = BORF: what the reset-cause logic will read */
+    sim.avr->state = cpu_Running;
     board_reset();
     sim.resets++;
 }

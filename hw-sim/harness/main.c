@@ -169,6 +169,11 @@ int main(int argc, char **argv)
     int state = cpu_Running;
     while (!sim.quit && state != cpu_Done && state != cpu_Crashed) {
         state = avr_run(sim.avr);
+        if (sim.reset_pending) {
+            sim.reset_pending = 0;
+            faults_brownout();
+            state = sim.avr->state;
+        }
         if (sim.avr->cycle < next_check)
             continue;
         next_check = sim.avr->cycle + check_every;

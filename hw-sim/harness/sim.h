@@ -55,6 +55,7 @@ struct sim {
     int fault_double_lamp, fault_double_frame; /* -1: none */
     int fault_misfire_frame, fault_misfire_lamp;
     uint32_t resets;
+    int reset_pending;
 };
 
 extern struct sim sim;

@@ -15,7 +15,7 @@ class CameraUnplugged(CameraError):
 
 @dataclass
 class CameraEvent:
-    kind: str          # "file_added", "capture_complete" or "timeout"
+    kind: str          # "file_added", "capture_complete" or "timeout" (wait_for_event raises on unplug)
     folder: str = ""
     name: str = ""
 

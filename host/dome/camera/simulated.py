@@ -123,10 +123,13 @@ class SimulatedCamera(Camera):
     def wait_for_event(self, timeout: float) -> CameraEvent:
         self._check_plugged()
         try:
-            return self._events.get(timeout=timeout)
+            ev = self._events.get(timeout=timeout)
         except queue.Empty:
             self._check_plugged()
             return CameraEvent("timeout")
+        if ev.kind == "unplugged":  # the USB link dropped while we were waiting
+            raise CameraUnplugged("the camera was disconnected (simulated unplug)")
+        return ev
 
     def download(self, folder: str, name: str) -> bytes:
         self._check_plugged()
@@ -195,6 +198,7 @@ class SimulatedCamera(Camera):
                 if self.unplug and shot == self.unplug.frame:
                     self._unplugged_until = (time.monotonic() + self.unplug.replug_s
                                              if self.unplug.replug_s is not None else float("inf"))
+                    self._events.put(CameraEvent("unplugged"))
                 if self._unplugged_until is not None and self._unplugged_until > time.monotonic():
                     self.records.append(dict(e, file=None))  # taken, but lost to the host
                     continue

@@ -93,6 +93,11 @@ class Link:
     def __exit__(self, *exc):
         self.close()
 
+    @property
+    def boot_id(self) -> int | None:
+        """The controller's boot counter as last seen (IDENTITY or BOOT); it changes when the controller restarts."""
+        return self._boot_id
+
     # ------------------------------------------------------------------ commands
     def identify(self) -> dict:
         ident = self.call("IDENTIFY")

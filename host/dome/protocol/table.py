@@ -42,7 +42,10 @@ TABLE = {'protocol': {'version': 1,
                                             'doc': 'more than one X-sync edge in the frame; the lamp fired once'},
                            'ABORTED': {'value': 4, 'doc': 'ended by ABORT'},
                            'INTERLOCK': {'value': 5, 'doc': 'ended because the interlock opened'},
-                           'HOST_TIMEOUT': {'value': 6, 'doc': 'ended because the host link went silent'}},
+                           'HOST_TIMEOUT': {'value': 6, 'doc': 'ended because the host link went silent'},
+                           'DOUBLE_FLASH': {'value': 7,
+                                            'doc': 'the photodiode saw light more than once in the confirm window (a '
+                                                   'flash that fired twice)'}},
           'error': {'NONE': {'value': 0},
                     'BAD_FRAME': {'value': 1,
                                   'doc': 'COBS error or a frame shorter than header + CRC or longer than the '

@@ -127,6 +127,17 @@ class DomeSim:
                 raise SimError(f"the simulated camera did not finish shot {shots} within {timeout} s")
             time.sleep(0.005)
 
+    def wait_camera_idle(self, timeout: float = 5.0):
+        """Block until the simulated camera is neither exposing nor transferring (its last trigger is done)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            states = [e["ev"] for e in self.trace() if e["ev"] in ("trigger", "camera_ready", "release_ignored")]
+            if not states or states[-1] != "trigger":
+                return
+            if time.monotonic() > deadline:
+                raise SimError(f"the simulated camera was still busy after {timeout} s")
+            time.sleep(0.005)
+
     def exposures(self) -> list[dict]:
         """One record per exposure: shot, t_open_us, open_us, lamps {lamp: fraction of its flash inside}."""
         return [e for e in self.trace() if e["ev"] == "exposure"]

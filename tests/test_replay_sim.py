@@ -1,0 +1,96 @@
+"""The simulated camera replays recorded stacks: each exposure becomes the right image, served through the
+Camera interface (file-added events, download), for the real captures and for the faults that change images."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dome.controller import Controller
+from dome.stack import open_stack, read_image
+from dome.camera.simulated import shift_image
+
+REALRTI = Path(__file__).resolve().parents[2] / "shared" / "stacks" / "realrti"
+
+
+def capture(sim, link, cam, lamps, tmp_path, **load):
+    """Run a host-acked sequence; after each frame wait for the camera's file, download it, decode it."""
+    ctl = Controller(link)
+    seq = ctl.load(ctl.plan(lamps, xsync_timeout_ms=500), release_ms=20, **load)
+    got = []
+
+    def on_frame(r):
+        ev = cam.wait_for_event(timeout=5)
+        assert ev.kind == "file_added", f"frame {r.frame}: {ev}"
+        path = tmp_path / ev.name
+        path.write_bytes(cam.download(ev.folder, ev.name))
+        got.append((r, read_image(path)))
+        return "advance"
+
+    out = ctl.run(seq, on_frame=on_frame, timeout_s=15)
+    assert out.state == "DONE", out
+    return got
+
+
+@pytest.mark.parametrize("item", ["item9", "item12"])
+def test_real_stack_replays_frame_for_frame(dome_factory, tmp_path, item):
+    stack = open_stack(REALRTI / item)
+    with dome_factory() as (sim, link):
+        with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
+            got = capture(sim, link, cam, stack.lamp_indices, tmp_path)
+    assert len(got) == len(stack.images)
+    for r, img in got:
+        ref = stack.read(stack.lamp_indices.index(r.lamp))
+        assert np.abs(img - ref).max() <= 1 / 65535 + 1e-6, f"lamp {r.lamp}"  # 16-bit TIFF of the same light
+
+
+def test_noise_dark_frame_and_jpeg(dome_factory, tmp_path):
+    stack = open_stack(REALRTI / "item9")
+    with dome_factory(faults=["no-xsync:frame=1"]) as (sim, link):
+        with sim.simulated_camera(stack, file_format="jpeg", seed=3) as cam:
+            ctl = Controller(link)
+            seq = ctl.load(ctl.plan([0, 1], xsync_timeout_ms=200), release_ms=20)
+            statuses, images = [], []
+
+            def on_frame(r):
+                ev = cam.wait_for_event(timeout=5)
+                (tmp_path / ev.name).write_bytes(cam.download(ev.folder, ev.name))
+                images.append(read_image(tmp_path / ev.name))
+                statuses.append(r.status)
+                return "advance"
+
+            assert ctl.run(seq, on_frame=on_frame, timeout_s=10).state == "DONE"
+    assert statuses == ["OK", "NO_XSYNC"]  # the camera exposed but its X-sync contact failed: no lamp fired
+    lit, dark = images
+    ref = stack.read(0)
+    assert np.corrcoef(lit.ravel(), ref.ravel())[0, 1] > 0.99  # noise and JPEG, but the same picture
+    assert dark.mean() < 0.01 and dark.std() > 0  # a dark frame with sensor noise
+
+
+def test_double_flash_and_partial_exposure(dome_factory, tmp_path):
+    stack = open_stack(REALRTI / "item9")
+    # frame 0: the flash fires twice inside the exposure; frame 1: X-sync 19.5 ms into a 20 ms exposure, so about
+    # half of the 1 ms flash falls inside the window.
+    with dome_factory(faults=["double-flash:frame=0", "late-xsync:frame=1,us=19500"]) as (sim, link):
+        with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
+            got = capture(sim, link, cam, [5, 6], tmp_path)
+        fractions = [e["lamps"] for e in sim.exposures()]
+    assert fractions[0] == {"5": pytest.approx(2.0)}
+    assert 0.4 < fractions[1]["6"] < 0.5
+    (r0, twice), (r1, part) = got
+    ref5, ref6 = stack.read(5), stack.read(6)
+    unsat = ref5 < 0.45
+    assert np.allclose(twice[unsat], 2 * ref5[unsat], atol=2e-4)
+    assert np.allclose(part, fractions[1]["6"] * ref6, atol=2e-4)
+    assert r1.t_xsync - r1.t_release > 19000
+
+
+def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
+    stack = open_stack(REALRTI / "item9")
+    with dome_factory(faults=["drift:frame=2,dx=0.6,dy=0"]) as (sim, link):
+        with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
+            got = capture(sim, link, cam, [0, 1, 2, 3], tmp_path)
+    for (r, img) in got:
+        ref = stack.read(r.lamp)
+        want = shift_image(ref, 0.6, 0) if r.frame >= 2 else ref
+        assert np.abs(img - want).max() < 2e-4, r.frame
+    assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible
