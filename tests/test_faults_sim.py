@@ -7,7 +7,9 @@ from dome.camera import CameraUnplugged
 from dome.controller import Controller, ControllerReset
 from dome.stack import open_stack
 
-from .test_replay_sim import REALRTI
+from dome import paths
+
+REALRTI = paths.realrti_stacks()
 
 
 def run_frames(sim, link, lamps, **load):

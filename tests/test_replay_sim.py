@@ -1,15 +1,15 @@
 """The simulated camera replays recorded stacks: each exposure becomes the right image, served through the
 Camera interface (file-added events, download), for the real captures and for the faults that change images."""
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from dome import paths
 from dome.controller import Controller
 from dome.stack import open_stack, read_image
 from dome.camera.simulated import shift_image
 
-REALRTI = Path(__file__).resolve().parents[2] / "shared" / "stacks" / "realrti"
+REALRTI = paths.realrti_stacks()
 
 
 def capture(sim, link, cam, lamps, tmp_path, **load):

@@ -11,3 +11,8 @@ def firmware_elf() -> Path:
 
 def domesim_bin() -> Path:
     return Path(os.environ.get("DOME_SIM_BIN", REPO / "build" / "hw-sim" / "domesim"))
+
+
+def realrti_stacks() -> Path:
+    """The two real dome captures (test data, read from ../shared beside the checkout, never copied here)."""
+    return Path(os.environ.get("DOME_REALRTI", REPO.parent / "shared" / "stacks" / "realrti"))

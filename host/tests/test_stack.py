@@ -1,14 +1,14 @@
 """Stack folders and .lp folders: reading the real captures, writing and checking stacks, bad input."""
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from dome import paths
 from dome import stack as st
 
-REALRTI = Path(__file__).resolve().parents[3] / "shared" / "stacks" / "realrti"
+REALRTI = paths.realrti_stacks()
 
 
 @pytest.fixture(scope="module")
