@@ -1,8 +1,19 @@
 # domesim, the simulated dome: links Debian's libsimavr. Built by the top-level `make sim`.
 BUILD := ../../build/hw-sim
-CFLAGS := -std=gnu11 -O2 -g -Wall -Wextra -Werror -I../../firmware/avr $(shell pkg-config --cflags simavr)
+# The firmware core's frame decoder (hardware-free C) lets the safety monitor read the link.
+CORE := ../../firmware/core
+CORE_SRC := $(CORE)/frame.c $(CORE)/cobs.c $(CORE)/crc16.c
+CFLAGS := -std=gnu11 -O2 -g -Wall -Wextra -Werror -I../../firmware/avr -I$(CORE) $(shell pkg-config --cflags simavr)
 LDLIBS := $(shell pkg-config --libs simavr) -lelf -lpthread -lutil
 
-$(BUILD)/domesim: $(wildcard *.c *.h) ../../firmware/avr/wiring.h
+$(BUILD)/domesim: $(wildcard *.c *.h) ../../firmware/avr/wiring.h $(CORE_SRC) $(wildcard $(CORE)/*.h)
 	@mkdir -p $(BUILD)
 	$(CC) $(CFLAGS) -o $@ $(filter %.c,$^) $(LDLIBS)
+
+# A deliberately unsafe program for the safety monitor's own test (tests/test_safety_monitor.py).
+$(BUILD)/unsafe.elf: ../tests/unsafe_firmware.c ../../firmware/avr/wiring.h
+	@mkdir -p $(BUILD)
+	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I../../firmware/avr -o $@ $<
+
+all: $(BUILD)/domesim $(BUILD)/unsafe.elf
+.DEFAULT_GOAL := all

@@ -68,6 +68,7 @@ static void trigger_on(int lamp)
     uint32_t floor_cycles = avr_usec_to_cycles(sim.avr, sim.min_refire_ms * 1000u);
     if (!sim.interlock_closed)
         violation("lamp %d lit while the interlock is open", lamp);
+    monitor_lamp_on(lamp);
     if (sim.ever_fired[lamp] && now - sim.last_fire[lamp] < floor_cycles)
         violation("lamp %d re-fired after %.1f ms (minimum %u ms)", lamp,
                   (double)avr_cycles_to_usec(sim.avr, now - sim.last_fire[lamp]) / 1000.0, sim.min_refire_ms);

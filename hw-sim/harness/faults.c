@@ -119,5 +119,6 @@ void faults_brownout(void)
     sim.avr->data[0x54] = 0x04; /* MCUSR = BORF: what the reset-cause logic will read */
     sim.avr->state = cpu_Running;
     board_reset();
+    monitor_reset();
     sim.resets++;
 }

@@ -40,6 +40,7 @@ static void on_uart_out(struct avr_irq_t *irq, uint32_t value, void *param)
     (void)irq; (void)param;
     uint8_t b = (uint8_t)value;
     sim.bytes_out++;
+    monitor_to_host(b);
     switch (noise()) {
     case 1: b ^= (uint8_t)(1u << (rnd() & 7)); sim.corrupted++; break;
     case 2: sim.dropped++; return;
@@ -93,6 +94,7 @@ void hostlink_poll(void)
     while (!xoff && pending_pos < pending_len) {
         uint8_t b = pending[pending_pos++];
         sim.bytes_in++;
+        monitor_from_host(b);
         switch (noise()) {
         case 1: b ^= (uint8_t)(1u << (rnd() & 7)); sim.corrupted++; break;
         case 2: sim.dropped++; continue;

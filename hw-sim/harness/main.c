@@ -153,6 +153,7 @@ int main(int argc, char **argv)
         perror(trace);
         return 1;
     }
+    monitor_reset();
     board_init();
     camera_init();
     if (hostlink_init(link) < 0) {

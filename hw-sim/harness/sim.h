@@ -77,6 +77,10 @@ void faults_init(void);
 int faults_on_trigger(void);                /* 1: this trigger is to be ignored (camera busy) */
 void faults_brownout(void);
 void board_reset(void);
+void monitor_from_host(uint8_t b);          /* bytes as the host sent them */
+void monitor_to_host(uint8_t b);            /* bytes as the controller sent them */
+void monitor_lamp_on(int lamp);
+void monitor_reset(void);
 int hostlink_init(const char *link_path);    /* returns the pty master fd */
 void hostlink_poll(void);
 

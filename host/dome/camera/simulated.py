@@ -97,6 +97,7 @@ class SimulatedCamera(Camera):
         self._unplugged_until: float | None = None
         self._shape = stack.shape()
         self.records: list[dict] = []   # every exposure record seen, with the file it became (or None)
+        self._pending: list[CameraEvent] = []  # rendered, announced when the camera has finished writing
 
     # -------------------------------------------------------------- Camera
     def open(self):
@@ -192,6 +193,10 @@ class SimulatedCamera(Camera):
             except (OSError, json.JSONDecodeError):
                 events = []
             for e in events:
+                if e["ev"] == "camera_ready" and self._pending:
+                    # the camera has written the file: now it exists for the host
+                    self._events.put(self._pending.pop(0))
+                    continue
                 if e["ev"] != "exposure":
                     continue
                 shot = e["shot"]
@@ -205,5 +210,5 @@ class SimulatedCamera(Camera):
                 name, data = self._encode(self.render(e), shot)
                 self._card[name] = data
                 self.records.append(dict(e, file=name))
-                self._events.put(CameraEvent("file_added", "/sim", name))
+                self._pending.append(CameraEvent("file_added", "/sim", name))
             time.sleep(0.002)

@@ -1,0 +1,53 @@
+/* Safety monitor's view of the link: decodes both directions (with the firmware core's own frame decoder) to
+ * know when a lamp may be lit at all: while a sequence runs (STATE events) or just after a TEST_FIRE command. */
+#include "sim.h"
+#include "frame.h"
+#include "sim_time.h"
+
+static struct frame_rx from_host, to_host;
+static int running;
+static avr_cycle_count_t test_fire_at;
+static int test_fire_seen;
+
+static void host_frame(const uint8_t *f, uint8_t len)
+{
+    if (len >= FRAME_MIN && f[1] == MSG_TEST_FIRE) {
+        test_fire_seen = 1;
+        test_fire_at = sim.avr->cycle;
+    }
+}
+
+static void controller_frame(const uint8_t *f, uint8_t len)
+{
+    if (len >= FRAME_MIN + 1 && f[1] == MSG_STATE)
+        running = f[2] == STATE_RUNNING;
+    if (len >= FRAME_MIN && f[1] == MSG_BOOT)
+        running = 0;
+}
+
+void monitor_from_host(uint8_t b)
+{
+    if (frame_rx_byte(&from_host, b) == FRAME_READY)
+        host_frame(from_host.frame, from_host.frame_len);
+}
+
+void monitor_to_host(uint8_t b)
+{
+    if (frame_rx_byte(&to_host, b) == FRAME_READY)
+        controller_frame(to_host.frame, to_host.frame_len);
+}
+
+/* A lamp switched on: allowed in a running sequence, or within 20 ms of a TEST_FIRE command. */
+void monitor_lamp_on(int lamp)
+{
+    int test_fire = test_fire_seen && sim.avr->cycle - test_fire_at < avr_usec_to_cycles(sim.avr, 20000);
+    if (!running && !test_fire)
+        violation("lamp %d lit outside a sequence and not by a test fire", lamp);
+}
+
+void monitor_reset(void)
+{
+    running = 0;
+    frame_rx_init(&from_host);
+    frame_rx_init(&to_host);
+}

@@ -1,0 +1,21 @@
+"""The simulator's safety monitor catches what it promises to catch (shown with a deliberately unsafe program)."""
+import time
+
+from dome import paths
+from dome.sim import DomeSim
+
+
+def test_monitor_flags_every_kind_of_violation():
+    unsafe = paths.domesim_bin().parent / "unsafe.elf"
+    with DomeSim(elf=unsafe) as sim:
+        time.sleep(0.3)
+        sim.command("interlock 0")
+        time.sleep(0.5)
+        rc = sim.stop()
+        what = " | ".join(v["what"] for v in sim.violations())
+    assert rc == 4  # domesim's exit status for "safety violations seen"
+    assert "output lasted" in what            # longer than the maximum pulse
+    assert "re-fired after" in what           # faster than the minimum re-fire interval
+    assert "outside a sequence" in what       # with no sequence running and no test fire
+    assert "2 lamps lit at once" in what
+    assert "while the interlock is open" in what
