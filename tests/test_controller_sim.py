@@ -36,6 +36,13 @@ def test_test_fire_confirmed_by_photodiode(dome):
     assert [e["lamp"] for e in ons] == [17]
 
 
+def test_photodiode_delay_is_configurable(dome_factory):
+    with dome_factory(flash_delay_us=150) as (sim, link):
+        link.call("TEST_FIRE", lamp=2, pulse_us=300, confirm_us=5000)
+        f = wait_event(link, "FRAME", lamp=2).fields
+        assert 148 <= f["t_confirm"] - f["t_fire"] <= 152
+
+
 def test_dead_lamp_reported(dome_factory):
     with dome_factory(dead_lamps=[12]) as (sim, link):
         link.call("TEST_FIRE", lamp=12, pulse_us=500, confirm_us=3000)

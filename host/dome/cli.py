@@ -87,22 +87,60 @@ def cmd_settings(args):
 
 
 def cmd_sim(args):
+    import signal
     import time
 
     from .sim import DomeSim
+    from .sim.faults import FaultSpecError
+    from .stack import StackError, open_stack
 
-    sim = DomeSim(camera=args.camera, time_scale=args.time_scale, noise=args.noise, dead_lamps=args.dead_lamp,
-                  interlock_open=args.interlock_open)
+    if args.stack:
+        try:
+            stack = open_stack(args.stack)
+        except StackError as exc:
+            raise SystemExit(f"dome sim: {exc}") from None
+        print(f"replaying {stack.name}: {len(stack.images)} lamps, {stack.shape()[1]}x{stack.shape()[0]} px"
+              + "".join(f"\n  note: {w}" for w in stack.warnings))
+    try:
+        sim = DomeSim(camera=args.camera, time_scale=args.time_scale, faults=args.fault, stack=args.stack,
+                      workdir=args.workdir)
+    except FaultSpecError as exc:
+        raise SystemExit(f"dome sim: {exc}") from None
+    signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
     with sim:
-        print(f"simulated dome running: controller on {sim.port} (250000 baud)")
+        print(f"controller: {sim.port} (250000 baud; use it like /dev/ttyACM0)")
+        print(f"camera: sim:{sim.endpoint}" + ("" if args.stack else "  (no --stack: exposures only, no images)"))
         print(f"trace: {sim.trace_path}")
         print("Ctrl-C to stop.", flush=True)
         try:
             while sim.proc.poll() is None:
-                time.sleep(0.5)
+                time.sleep(0.2)
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def cmd_synth(args):
+    from .sim import synth
+
+    w, _, h = args.size.partition("x")
+    spheres = [((-30.0 + 60.0 * (i % 2)), -28.0 + 56.0 * (i // 2), args.sphere_radius) for i in range(args.spheres)]
+    scene = synth.Scene(camera=synth.CameraModel(width=int(w), height=int(h), field_mm=args.field_mm),
+                        lobe=synth.Lobe(kind=args.lobe), spheres=spheres,
+                        fiducial=(22.0, -35.0, 12.0, 6) if args.fiducial else None,
+                        lamp_jitter_mm=args.lamp_jitter_mm, seed=args.seed, noise=not args.no_noise)
+
+    def progress(done, total):
+        print(f"\r{_bar(done, total)} lamp {done - 1}", end="" if done < total else "\n", flush=True)
+
+    s = synth.generate(args.out, scene, name=args.name or f"synthetic-seed{args.seed}", progress=progress)
+    print(f"{len(s.images)} images and ground truth in {s.root}")
+    return 0
+
+
+def _bar(done: int, total: int, width: int = 32) -> str:
+    filled = int(width * done / total)
+    return "[" + "#" * filled + "-" * (width - filled) + f"] {done}/{total}"
 
 
 def cmd_demo(args):
@@ -143,12 +181,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--save", action="store_true", help="write the changed settings to EEPROM")
     c.set_defaults(func=cmd_settings)
     c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
-    c.add_argument("--camera", choices=["fast", "dslr"], default="fast")
+    c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
+    c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")
+    c.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="NAME[:key=value,...]: drift, misfire, double-flash, late-xsync, no-xsync, camera-busy, "
+                        "unplug, serial-noise, brownout, interlock (see hw-sim/README.md)")
     c.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per second (0: flat out)")
-    c.add_argument("--noise", type=float, default=0.0, help="serial byte error rate")
-    c.add_argument("--dead-lamp", type=int, action="append", default=[])
-    c.add_argument("--interlock-open", action="store_true")
+    c.add_argument("--workdir", help="folder for the pty link, trace and endpoint (default: a temporary one)")
     c.set_defaults(func=cmd_sim)
+    c = sub.add_parser("synth", help="render a synthetic stack with ground truth")
+    c.add_argument("out")
+    c.add_argument("--seed", type=int, default=1)
+    c.add_argument("--size", default="320x240", help="WxH pixels")
+    c.add_argument("--field-mm", type=float, default=80.0, help="width of the view at the baseplate")
+    c.add_argument("--lobe", choices=["lorentzian", "ggx", "none"], default="lorentzian")
+    c.add_argument("--spheres", type=int, default=0, help="chrome balls on the baseplate (for calibration)")
+    c.add_argument("--sphere-radius", type=float, default=12.7, help="mm")
+    c.add_argument("--fiducial", action="store_true", help="add a matte checkerboard (for registration)")
+    c.add_argument("--lamp-jitter-mm", type=float, default=0.0, help="true lamp positions off nominal by up to this")
+    c.add_argument("--no-noise", action="store_true")
+    c.add_argument("--name")
+    c.set_defaults(func=cmd_synth)
     c = sub.add_parser("demo", help="run a capture sequence on the simulated dome and check it")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast")
     c.set_defaults(func=cmd_demo)

@@ -151,12 +151,28 @@ static void on_srclr(struct avr_irq_t *irq, uint32_t value, void *param)
         sim.shift = 0;
 }
 
+static void on_focus(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)param;
+    if (!irq->value != !value)
+        trace_event("\"ev\":\"focus\",\"on\":%d", value ? 1 : 0);
+}
+
+static void on_led(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)param;
+    if (!irq->value != !value)
+        trace_event("\"ev\":\"led\",\"on\":%d", value ? 1 : 0);
+}
+
 static void on_shutter(struct avr_irq_t *irq, uint32_t value, void *param)
 {
     (void)param;
     if (!irq->value && value) {
         trace_event("\"ev\":\"release\"");
         camera_trigger();
+    } else if (irq->value && !value) {
+        trace_event("\"ev\":\"release_end\"");
     }
 }
 
@@ -189,6 +205,8 @@ void board_init(void)
     avr_irq_register_notify(pin_irq(LETTER(OE_ID), OE_NUM), on_oe, NULL);
     avr_irq_register_notify(pin_irq(LETTER(SRCLR_ID), SRCLR_NUM), on_srclr, NULL);
     avr_irq_register_notify(pin_irq(LETTER(RELEASE_ID), SHUTTER_NUM), on_shutter, NULL);
+    avr_irq_register_notify(pin_irq(LETTER(RELEASE_ID), FOCUS_NUM), on_focus, NULL);
+    avr_irq_register_notify(pin_irq(LETTER(LED_ID), LED_NUM), on_led, NULL);
     board_drive(LETTER(CAPTURE_ID), XSYNC_NUM, 1);
     board_drive(LETTER(CAPTURE_ID), PHOTODIODE_NUM, 0);
     board_set_interlock(sim.interlock_closed);

@@ -30,12 +30,13 @@ static void usage(void)
 {
     fprintf(stderr,
             "usage: domesim --elf FILE [--pty-link PATH] [--trace FILE] [--time-scale X] [--camera fast|dslr]\n"
-            "               [--noise RATE] [--seed N] [--dead-lamp K]... [--interlock-open] [--flash-us US]\n"
+            "               [--noise RATE] [--seed N] [--dead-lamp K]... [--interlock-open] [--flash-us US] [--flash-delay-us US]\n"
             "               [--min-refire-ms MS] [--max-seconds S] [--fault NAME[:key=value,...]]...\n"
+            "               [--control FIFO]\n"
             "faults (frame = camera trigger index from 0): misfire:lamp=K[,frame=F] double-flash:lamp=K|frame=F\n"
             "  late-xsync:[frame=F,]us=N no-xsync:frame=F camera-busy:frame=F brownout:frame=F\n"
             "  interlock:frame=F[,close_ms=T] serial-noise:rate=R[,seed=S]\n"
-            "stdin commands: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE, quit\n");
+            "commands (stdin or --control): interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE, quit\n");
 }
 
 static void command(char *line)
@@ -66,33 +67,39 @@ static void command(char *line)
     trace_event("\"ev\":\"command\",\"what\":\"%s\",\"arg\":%g", word, arg);
 }
 
-static void poll_stdin(void)
+struct line_input { int fd, is_fifo; char buf[256]; size_t len; };
+
+/* Commands arrive on stdin (from the parent) and on the optional --control FIFO (from any process). */
+static void poll_commands(struct line_input *in)
 {
-    static char buf[256];
-    static size_t len;
-    ssize_t n = read(0, buf + len, sizeof(buf) - 1 - len);
+    char *buf = in->buf;
+    ssize_t n = read(in->fd, buf + in->len, sizeof(in->buf) - 1 - in->len);
     if (n == 0) {
-        sim.quit = 1; /* the parent went away */
+        if (!in->is_fifo)
+            sim.quit = 1; /* the parent went away; a FIFO merely has no writer right now */
         return;
     }
     if (n < 0)
         return;
+    size_t len = in->len;
     len += (size_t)n;
     buf[len] = 0;
     char *nl;
     while ((nl = strchr(buf, '\n'))) {
         *nl = 0;
+        size_t used = (size_t)(nl + 1 - buf);
         command(buf);
-        memmove(buf, nl + 1, len - (size_t)(nl + 1 - buf) + 1);
-        len -= (size_t)(nl + 1 - buf);
+        memmove(buf, nl + 1, len - used + 1);
+        len -= used;
     }
-    if (len == sizeof(buf) - 1)
+    if (len == sizeof(in->buf) - 1)
         len = 0;
+    in->len = len;
 }
 
 int main(int argc, char **argv)
 {
-    const char *elf = NULL, *link = NULL, *trace = NULL;
+    const char *elf = NULL, *link = NULL, *trace = NULL, *control = NULL;
     double max_seconds = 0;
     sim.time_scale = 1.0;
     sim.cam = profiles[0];
@@ -105,8 +112,8 @@ int main(int argc, char **argv)
     static struct option opts[] = {
         {"elf", 1, 0, 'e'}, {"pty-link", 1, 0, 'p'}, {"trace", 1, 0, 't'}, {"time-scale", 1, 0, 's'},
         {"camera", 1, 0, 'c'}, {"noise", 1, 0, 'n'}, {"seed", 1, 0, 'S'}, {"dead-lamp", 1, 0, 'd'},
-        {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"min-refire-ms", 1, 0, 'r'},
-        {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
+        {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"flash-delay-us", 1, 0, 'D'}, {"min-refire-ms", 1, 0, 'r'},
+        {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"control", 1, 0, 'C'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
     int o;
     faults_init();
     while ((o = getopt_long(argc, argv, "", opts, NULL)) != -1) {
@@ -125,9 +132,11 @@ int main(int argc, char **argv)
         case 'd': if (atoi(optarg) >= 0 && atoi(optarg) < LAMPS) sim.dead[atoi(optarg)] = 1; break;
         case 'i': sim.interlock_closed = 0; break;
         case 'f': sim.flash_us = (uint32_t)atoi(optarg); break;
+        case 'D': sim.flash_delay_us = (uint32_t)atoi(optarg); break;
         case 'r': sim.min_refire_ms = (uint32_t)atoi(optarg); break;
         case 'm': max_seconds = atof(optarg); break;
         case 'F': if (faults_parse(optarg)) return 2; break;
+        case 'C': control = optarg; break;
         default: usage(); return o == 'h' ? 0 : 2;
         }
     }
@@ -160,7 +169,12 @@ int main(int argc, char **argv)
         perror("domesim: pty");
         return 1;
     }
+    static struct line_input in_stdin = {.fd = 0}, in_fifo = {.fd = -1, .is_fifo = 1};
     fcntl(0, F_SETFL, fcntl(0, F_GETFL) | O_NONBLOCK);
+    if (control && (in_fifo.fd = open(control, O_RDONLY | O_NONBLOCK)) < 0) {
+        perror(control);
+        return 1;
+    }
     printf("ready\n");
     fflush(stdout);
 
@@ -180,8 +194,11 @@ int main(int argc, char **argv)
         next_check = sim.avr->cycle + check_every;
         hostlink_poll();
         double sim_s = (double)sim.avr->cycle / sim.avr->frequency;
-        if (sim.avr->cycle % 16000 < check_every) /* every simulated millisecond */
-            poll_stdin();
+        if (sim.avr->cycle % 16000 < check_every) { /* every simulated millisecond */
+            poll_commands(&in_stdin);
+            if (in_fifo.fd >= 0)
+                poll_commands(&in_fifo);
+        }
         if (max_seconds > 0 && sim_s >= max_seconds)
             break;
         if (sim.time_scale > 0) {

@@ -76,16 +76,20 @@ class TraceTail:
 
 
 class SimulatedCamera(Camera):
-    """The camera of a running DomeSim, replaying `stack`. Options: file_format "tiff" or "jpeg"; gain (linear
-    scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it off), seed; drift and
-    unplug faults."""
+    """The camera of a running simulated dome, replaying `stack`.
+
+    trace_path: the simulator's trace (exposure records arrive there); trigger: a callable that releases the
+    shutter (host-triggered mode); profile: the camera profile name, for the record. Options: file_format "tiff"
+    or "jpeg"; gain (linear scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it
+    off), seed; drift and unplug faults. `attach(endpoint)` builds one from another process."""
 
     name = "simulated"
 
-    def __init__(self, sim, stack: Stack, *, file_format: str = "tiff", gain: float = 1.0, read_noise: float = 0.002,
-                 full_well_e: float = 20000.0, seed: int = 0, drift: Drift | None = None,
-                 unplug: Unplug | None = None):
-        self.sim, self.stack = sim, stack
+    def __init__(self, trace_path, trigger, stack: Stack, *, profile: str = "fast", file_format: str = "tiff",
+                 gain: float = 1.0, read_noise: float = 0.002, full_well_e: float = 20000.0, seed: int = 0,
+                 drift: Drift | None = None, unplug: Unplug | None = None):
+        self.trace_path, self._trigger, self.profile = Path(trace_path), trigger, profile
+        self.stack = stack
         self.file_format, self.gain = file_format, gain
         self.read_noise, self.full_well_e = read_noise, full_well_e
         self.seed, self.drift, self.unplug = seed, drift, unplug
@@ -102,7 +106,7 @@ class SimulatedCamera(Camera):
     # -------------------------------------------------------------- Camera
     def open(self):
         if self._thread is None:
-            self._tail = TraceTail(self.sim.trace_path)
+            self._tail = TraceTail(self.trace_path)
             self._thread = threading.Thread(target=self._run, name="simcam", daemon=True)
             self._thread.start()
 
@@ -119,7 +123,7 @@ class SimulatedCamera(Camera):
 
     def trigger(self):
         self._check_plugged()
-        self.sim.command("trigger")
+        self._trigger()
 
     def wait_for_event(self, timeout: float) -> CameraEvent:
         self._check_plugged()
@@ -143,7 +147,7 @@ class SimulatedCamera(Camera):
         self._card.pop(name, None)
 
     def config(self) -> dict:
-        return {"model": "domesim simulated camera", "profile": self.sim.camera, "format": self.file_format,
+        return {"model": "domesim simulated camera", "profile": self.profile, "format": self.file_format,
                 "stack": str(self.stack.root), "gain": self.gain, "read_noise": self.read_noise}
 
     # -------------------------------------------------------------- rendering
@@ -212,3 +216,24 @@ class SimulatedCamera(Camera):
                 self.records.append(dict(e, file=name))
                 self._pending.append(CameraEvent("file_added", "/sim", name))
             time.sleep(0.002)
+
+
+def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> SimulatedCamera:
+    """The camera of a simulated dome started elsewhere (`dome sim`): endpoint is its folder (holding sim.json)."""
+    from ..stack import open_stack
+
+    desc = json.loads((Path(endpoint) / "sim.json").read_text())
+    control = Path(desc["control"])
+
+    def trigger():
+        with open(control, "w") as fifo:
+            fifo.write("trigger\n")
+
+    if stack is None:
+        if not desc.get("stack"):
+            raise CameraError(f"the simulated dome at {endpoint} replays no stack: start it with --stack")
+        stack = open_stack(desc["stack"])
+    drift = Drift(**desc["drift"]) if desc.get("drift") else None
+    unplug = Unplug(**desc["unplug"]) if desc.get("unplug") else None
+    return SimulatedCamera(desc["trace"], trigger, stack, profile=desc["camera"], drift=drift, unplug=unplug,
+                           **options)

@@ -25,7 +25,8 @@ class DomeSim:
 
     def __init__(self, *, camera: str = "fast", time_scale: float = 1.0, noise: float = 0.0, seed: int = 1,
                  dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100, faults=(),
-                 workdir: str | Path | None = None, elf: str | Path | None = None):
+                 flash_delay_us: int = 20, flash_us: int = 1000,
+                 workdir: str | Path | None = None, elf: str | Path | None = None, stack: str | Path | None = None):
         # DOMESIM_KEEP=DIR keeps every run's trace and log under DIR (for looking into a failed test).
         keep = os.environ.get("DOMESIM_KEEP")
         if keep and not workdir:
@@ -36,6 +37,8 @@ class DomeSim:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.trace_path = self.workdir / "trace.jsonl"
         self.link_path = self.workdir / "controller.pty"
+        self.control_path = self.workdir / "control"
+        self.stack = str(Path(stack).resolve()) if stack else None
         elf = Path(elf or paths.firmware_elf())
         binary = paths.domesim_bin()
         for p, how in ((elf, "make firmware"), (binary, "make sim")):
@@ -43,7 +46,9 @@ class DomeSim:
                 raise SimError(f"{p} is missing: build it with `{how}`")
         self.argv = [str(binary), "--elf", str(elf), "--pty-link", str(self.link_path), "--trace",
                      str(self.trace_path), "--time-scale", str(time_scale), "--camera", camera,
-                     "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms)]
+                     "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms),
+                     "--control", str(self.control_path), "--flash-delay-us", str(flash_delay_us),
+                     "--flash-us", str(flash_us)]
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
         self.camera = camera
         # Harness faults go to domesim; the camera's (drift, unplug) are for SimulatedCamera (camera_faults).
@@ -57,6 +62,8 @@ class DomeSim:
         self.stderr = ""
 
     def start(self) -> "DomeSim":
+        if not self.control_path.exists():
+            os.mkfifo(self.control_path)
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=open(self.workdir / "domesim.log", "w"), text=True)
         deadline = time.monotonic() + 10
@@ -67,15 +74,31 @@ class DomeSim:
             if line.startswith("pty "):
                 self.port = str(self.link_path)
             if line.strip() == "ready":
+                self._write_endpoint()
                 return self
         self.stop()
         raise SimError(f"domesim did not start: {self.stderr.strip()}")
+
+    @property
+    def endpoint(self) -> Path:
+        """The folder another process attaches to (sim.json describes the controller pty and the camera)."""
+        return self.workdir
+
+    def _write_endpoint(self):
+        desc = {"pty": str(self.link_path), "trace": str(self.trace_path), "control": str(self.control_path),
+                "camera": self.camera, "stack": self.stack,
+                "drift": vars(self.drift) if self.drift else None,
+                "unplug": vars(self.unplug) if self.unplug else None, "pid": self.proc.pid}
+        tmp = self.workdir / "sim.json.tmp"
+        tmp.write_text(json.dumps(desc, indent=1))
+        os.replace(tmp, self.workdir / "sim.json")
 
     def simulated_camera(self, stack, **options):
         """A SimulatedCamera on this dome replaying `stack`, with this dome's drift and unplug faults."""
         from ..camera.simulated import SimulatedCamera
 
-        return SimulatedCamera(self, stack, drift=self.drift, unplug=self.unplug, **options)
+        return SimulatedCamera(self.trace_path, lambda: self.command("trigger"), stack, profile=self.camera,
+                               drift=self.drift, unplug=self.unplug, **options)
 
     def command(self, text: str, timeout: float = 5.0):
         """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.

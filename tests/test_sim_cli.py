@@ -1,0 +1,69 @@
+"""`dome sim` as a separate process: another process attaches to its controller pty and its camera endpoint."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import serial
+
+from dome import paths
+from dome.camera.simulated import attach
+from dome.controller import Controller
+from dome.protocol import Link
+from dome.stack import open_stack, read_image
+
+ITEM9 = paths.realrti_stacks() / "item9"
+
+
+def test_dome_sim_process_serves_controller_and_camera(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "dome.cli", "sim", "--stack", str(ITEM9), "--workdir",
+                             str(tmp_path / "sim")], stdout=subprocess.PIPE, text=True)
+    try:
+        lines = {}
+        while "trace" not in lines:
+            line = proc.stdout.readline()
+            assert line, "dome sim ended early"
+            key, _, value = line.partition(": ")
+            lines[key] = value.strip()
+        port = lines["controller"].split()[0]
+        endpoint = lines["camera"].split()[0].removeprefix("sim:")
+        stack = open_stack(ITEM9)
+        ser = serial.Serial(port, 250000, timeout=0.05)
+        with Link(ser) as link, attach(endpoint, read_noise=0, full_well_e=0) as cam:
+            ctl = Controller(link)
+            seq = ctl.load(ctl.plan([7, 8, 9]), trigger="HOST")
+            got = []
+
+            def on_frame(r):
+                ev = cam.wait_for_event(timeout=5)
+                (tmp_path / ev.name).write_bytes(cam.download(ev.folder, ev.name))
+                got.append((r.lamp, read_image(tmp_path / ev.name)))
+                return "advance"
+
+            out = ctl.run(seq, on_frame=on_frame, on_armed=lambda f: cam.trigger(), timeout_s=10)
+        ser.close()
+        assert out.state == "DONE"
+        for lamp, img in got:
+            assert np.abs(img - stack.read(lamp)).max() <= 1 / 65535 + 1e-6
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+
+
+def test_dome_sim_refuses_bad_fault_and_stack(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "sim", "--fault", "melt:frame=1"], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode != 0 and "unknown fault 'melt'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "sim", "--stack", str(tmp_path)], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode != 0 and "no .lp file" in r.stderr
+
+
+def test_dome_synth_writes_a_stack(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "synth", str(tmp_path / "s"), "--size", "48x36",
+                        "--no-noise"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = open_stack(tmp_path / "s")
+    assert len(s.images) == 64 and s.shape() == (36, 48) and "normals" in s.truth
