@@ -146,7 +146,7 @@ def _bar(done: int, total: int, width: int = 32) -> str:
 def cmd_demo(args):
     from . import demo
 
-    return demo.run(camera=args.camera)
+    return demo.run(camera=args.camera, stack_dir=args.stack, faults=args.fault, out_root=args.out)
 
 
 def _setting_pair(text: str):
@@ -204,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_synth)
     c = sub.add_parser("demo", help="run a capture sequence on the simulated dome and check it")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast")
+    c.add_argument("--stack", help="replay this stack instead of rendering a synthetic one")
+    c.add_argument("--fault", action="append", default=[], metavar="SPEC")
+    c.add_argument("--out", default="out/demo", help="where the capture folder goes")
     c.set_defaults(func=cmd_demo)
     return p
 
