@@ -91,6 +91,6 @@ def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
             got = capture(sim, link, cam, [0, 1, 2, 3], tmp_path)
     for (r, img) in got:
         ref = stack.read(r.lamp)
-        want = shift_image(ref, 0.6, 0) if r.frame >= 2 else ref
+        want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else ref  # the camera saturates at 1
         assert np.abs(img - want).max() < 2e-4, r.frame
     assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible

@@ -40,18 +40,14 @@ class Unplug:
 
 
 def shift_image(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    """Displace (H, W, C) by (dx, dy) pixels with bilinear interpolation; edges repeat."""
+    """Displace (H, W, C) by (dx, dy) pixels (x right, y down) with cubic-spline interpolation (closer to a real,
+    band-limited image moving than bilinear); edges repeat, spline overshoot is clipped at 0."""
     if dx == 0 and dy == 0:
         return img
-    h, w = img.shape[:2]
-    ys = np.clip(np.arange(h, dtype=np.float64) - dy, 0, h - 1)
-    xs = np.clip(np.arange(w, dtype=np.float64) - dx, 0, w - 1)
-    y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
-    y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
-    fy, fx = (ys - y0)[:, None, None], (xs - x0)[None, :, None]
-    top = img[y0][:, x0] * (1 - fx) + img[y0][:, x1] * fx
-    bottom = img[y1][:, x0] * (1 - fx) + img[y1][:, x1] * fx
-    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+    from scipy import ndimage
+
+    shifted = ndimage.shift(img, (dy, dx, 0), order=3, mode="nearest")
+    return np.clip(shifted, 0, None).astype(np.float32)
 
 
 class TraceTail:

@@ -1,0 +1,157 @@
+"""Per-frame verification of a capture, as each image arrives: decodable, the expected size and depth, not dark,
+not saturated, lit from the expected side, and in pixel register with the frames already verified.
+
+Plain functions over arrays: images are float32 linear RGB (H, W, 3); light directions are unit 3-vectors in the
+dome frame (x image right, y image top, z toward the camera).
+
+Registration: each frame is compared with the already-verified frame whose lamp direction is nearest to its own
+(neighbouring lamps shade the object most alike), by phase correlation of log-intensity gradient images
+(scikit-image's ``phase_cross_correlation``, upsampled to 1/100 px).
+
+NOT FINISHED (issue 4): shading alone moves this estimate. Measured on perfectly registered synthetic stacks
+(64 lamps, 320x240): 0.23 px p95, 0.32 px max between neighbouring lamps; on the real captures 0.21 px (item12)
+and 0.51 px (item9) p95. Phase normalisation also pulls sub-pixel estimates toward whole pixels (0.3 px reads as
+about 0.22). So the 0.25 px alarm limit would give false alarms; the default limit is 0.5 px until a lighting-robust
+estimate (a fiducial target, or references on both sides of the lamp) replaces it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from skimage.filters import window
+from skimage.registration import phase_cross_correlation
+
+
+@dataclass
+class VerifyConfig:
+    shape: tuple[int, int] | None = None     # expected (H, W); None: take the first frame's
+    dark_fraction: float = 0.05              # dark if the mean is below this share of the verified frames' median
+    dark_floor: float = 0.002                # ... or below this absolute level (linear, full scale 1)
+    saturated_max: float = 0.10              # largest share of pixels at full scale
+    shift_limit_px: float = 0.5              # flag a shift at or above this (0.25 is the goal: see above)
+    side_max_elevation_deg: float = 70.0     # only lamps lower than this have a clear "lit side"
+    registration_size: int = 512             # frames are compared at most this wide (binned), for speed
+
+
+@dataclass
+class FrameCheck:
+    lamp: int
+    ok: bool
+    reason: str = ""                          # plain words for the operator when not ok
+    shift_px: float = 0.0
+    dx: float = 0.0                           # x toward image right
+    dy: float = 0.0                           # y toward image top
+    mean: float = 0.0
+    saturated: float = 0.0
+    side_score: float = 0.0
+    reference_lamp: int | None = None
+
+    def as_dict(self) -> dict:
+        return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": round(self.shift_px, 4),
+                "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
+                "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
+                "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp}
+
+
+def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
+    """(H', W') gradient magnitude of the log monochrome image (log: shading scale drops out), binned to at most
+    `size` wide, normalised to mean 1."""
+    mono = np.asarray(img, dtype=np.float32)
+    if mono.ndim == 3:
+        mono = mono.mean(axis=-1)
+    mono = np.log(mono + np.float32(0.01))
+    if size and mono.shape[1] > size:
+        f = int(np.ceil(mono.shape[1] / size))
+        h, w = mono.shape[0] // f * f, mono.shape[1] // f * f
+        mono = mono[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
+    gy, gx = np.gradient(mono)
+    g = np.hypot(gx, gy)
+    return g / max(float(g.mean()), 1e-12)
+
+
+def estimate_shift(reference: np.ndarray, moving: np.ndarray) -> tuple[float, float]:
+    """(dx, dy) in pixels that `moving` is displaced from `reference` (x right, y toward image top), from two
+    gradient images of the same shape."""
+    win = window("hann", reference.shape)
+    shift, _, _ = phase_cross_correlation(reference * win, moving * win, upsample_factor=100,
+                                          normalization="phase")
+    # phase_cross_correlation gives the shift that registers moving onto reference: the displacement negated.
+    return float(-shift[1]), float(shift[0])
+
+
+def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
+    """How far the image's brightness centroid lies toward the lamp's side, in [-1, 1]-ish units.
+
+    Near light makes the half of the field nearer a lamp brighter, and shading does the same on a relief; a frame
+    lit by the opposite lamp scores negative."""
+    mono = np.asarray(img, dtype=np.float64)
+    if mono.ndim == 3:
+        mono = mono.mean(axis=-1)
+    h, w = mono.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    total = mono.sum()
+    if total <= 0:
+        return 0.0
+    cx = ((mono * xs).sum() / total - (w - 1) / 2) / (w / 2)
+    cy = -((mono * ys).sum() / total - (h - 1) / 2) / (h / 2)  # toward image top
+    d = np.asarray(light[:2], dtype=np.float64)
+    n = np.linalg.norm(d)
+    return float((cx * d[0] + cy * d[1]) / n) if n > 0 else 0.0
+
+
+@dataclass
+class Verifier:
+    """Checks frames one by one; frames that pass become references for the following ones."""
+
+    config: VerifyConfig = field(default_factory=VerifyConfig)
+    _refs: list = field(default_factory=list)      # (lamp, direction, gradient image)
+    _means: list = field(default_factory=list)
+    _side_scores: list = field(default_factory=list)
+
+    def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
+        cfg = self.config
+        light = np.asarray(light, dtype=np.float64)
+        if img.ndim != 3 or img.shape[2] != 3:
+            return FrameCheck(lamp, False, f"lamp {lamp}: the image has shape {img.shape}, not (H, W, 3)")
+        if cfg.shape is None:
+            cfg.shape = img.shape[:2]
+        if img.shape[:2] != tuple(cfg.shape):
+            return FrameCheck(lamp, False, f"lamp {lamp}: the image is {img.shape[1]}x{img.shape[0]}, the session's "
+                              f"are {cfg.shape[1]}x{cfg.shape[0]}: were camera settings changed?")
+        mean = float(img.mean())
+        sat = float((img.max(axis=-1) >= 0.999).mean())
+        r = FrameCheck(lamp, True, mean=mean, saturated=sat)
+        typical = float(np.median(self._means)) if self._means else None
+        if mean < cfg.dark_floor or (typical and mean < cfg.dark_fraction * typical):
+            r.ok, r.reason = False, (f"lamp {lamp}: the image is dark (mean {mean:.4f}"
+                                     + (f", typical {typical:.4f}" if typical else "") + ") — the flash did not "
+                                     "light this exposure: check the flash unit and the X-sync cable")
+            return r
+        if sat > cfg.saturated_max:
+            r.ok, r.reason = False, (f"lamp {lamp}: {100 * sat:.1f} % of the pixels are saturated "
+                                     f"(limit {100 * cfg.saturated_max:.0f} %): reduce the exposure or flash power")
+            return r
+        elevation = np.degrees(np.arcsin(np.clip(light[2] / np.linalg.norm(light), -1, 1)))
+        r.side_score = lit_side_score(img, light)
+        if elevation < cfg.side_max_elevation_deg and r.side_score < 0:
+            r.ok, r.reason = False, (f"lamp {lamp}: the image is lit from the other side than lamp {lamp} is "
+                                     f"(score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is wrong")
+            return r
+        grad = gradient_magnitude(img, cfg.registration_size)
+        if self._refs:
+            dirs = np.array([d for _, d, _ in self._refs])
+            k = int(np.argmax(dirs @ (light / np.linalg.norm(light))))
+            ref_lamp, _, ref_grad = self._refs[k]
+            r.dx, r.dy = estimate_shift(ref_grad, grad)
+            scale = img.shape[1] / grad.shape[1]
+            r.dx, r.dy = r.dx * scale, r.dy * scale
+            r.shift_px = float(np.hypot(r.dx, r.dy))
+            r.reference_lamp = ref_lamp
+            if r.shift_px >= cfg.shift_limit_px:
+                r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
+                                         f"dy {r.dy:+.2f} against lamp {ref_lamp}): check the camera mount")
+                return r
+        self._refs.append((lamp, light / np.linalg.norm(light), grad))
+        self._means.append(mean)
+        return r

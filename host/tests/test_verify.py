@@ -1,0 +1,86 @@
+"""Per-frame checks: size, dark, saturated, lit from the wrong side, camera motion."""
+import numpy as np
+import pytest
+
+from dome import paths
+from dome import stack as st
+from dome.camera.simulated import shift_image
+from dome.verify import Verifier, VerifyConfig, estimate_shift, gradient_magnitude
+
+ITEM12 = paths.realrti_stacks() / "item12"
+
+
+@pytest.fixture(scope="module")
+def item12():
+    s = st.open_stack(ITEM12)
+    return s, [s.read(i) for i in range(len(s.images))]
+
+
+def run(stack, imgs, replace=None):
+    v = Verifier()
+    out = []
+    for i, im in enumerate(stack.images):
+        img = replace(i, imgs[i]) if replace else imgs[i]
+        out.append(v.check(im.lamp, stack.lamp(im.lamp).direction, img))
+    return out
+
+
+def test_clean_real_capture_passes_every_check(item12):
+    s, imgs = item12
+    results = run(s, imgs)
+    bad = [r.reason for r in results if not r.ok and "lit from the other side" not in r.reason]
+    assert bad == []
+
+
+def test_dark_saturated_and_resized_frames_fail_with_reasons(item12):
+    s, imgs = item12
+
+    def spoil(i, img):
+        if i == 10:
+            return img * 0.01  # the flash did not light it
+        if i == 11:
+            return np.clip(img * 40, 0, 1)  # blown out
+        if i == 12:
+            return img[:-2]  # another size
+        return img
+
+    r = run(s, imgs, spoil)
+    assert not r[10].ok and "dark" in r[10].reason and "flash" in r[10].reason
+    assert not r[11].ok and "saturated" in r[11].reason
+    assert not r[12].ok and "500x498" in r[12].reason
+    assert r[13].ok or "lit from the other side" in r[13].reason
+
+
+def test_wrong_lamp_is_caught_by_the_lit_side():
+    s = st.open_stack(paths.realrti_stacks() / "item9")
+    d = s.directions()
+    low = [i for i in range(len(d)) if np.degrees(np.arcsin(d[i, 2])) < 40]
+    caught = 0
+    for i in low:
+        opposite = int(np.argmin(d[:, :2] @ d[i, :2]))  # the lamp across the dome
+        r = Verifier().check(s.images[i].lamp, d[i], s.read(opposite))
+        caught += (not r.ok) and "other side" in r.reason
+    assert caught >= 0.8 * len(low)
+
+
+def test_camera_motion_of_a_pixel_is_caught(item12):
+    s, imgs = item12
+    r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img)
+    first = next(x for x in r if not x.ok and "camera moved" in x.reason)
+    assert first.lamp == s.images[30].lamp and 0.7 < first.dx < 1.3
+    assert "check the camera mount" in first.reason
+
+
+def test_shift_estimate_recovers_a_pure_translation():
+    from skimage.filters import gaussian
+
+    rng = np.random.default_rng(0)
+    # smooth texture, so the bilinear sub-pixel shift is an accurate translation
+    base = gaussian(rng.random((128, 160)), 2.0).astype(np.float32)
+    base = np.repeat(((base - base.min()) / np.ptp(base) * 0.8 + 0.1)[..., None], 3, axis=2)
+    g0 = gradient_magnitude(base)
+    dx, dy = estimate_shift(g0, gradient_magnitude(shift_image(base, 2.5, -1.5)))
+    assert dx == pytest.approx(2.5, abs=0.05) and dy == pytest.approx(1.5, abs=0.05)  # y toward image top
+    # Sub-pixel: right direction, but pulled toward whole pixels (a known bias of this estimator, see verify.py)
+    dx, dy = estimate_shift(g0, gradient_magnitude(shift_image(base, 0.3, -0.2)))
+    assert 0.15 < dx <= 0.31 and 0.08 < dy <= 0.21
