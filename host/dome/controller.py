@@ -98,8 +98,8 @@ class Controller:
             on_armed: Callable[[dict], None] | None = None, timeout_s: float = 60.0) -> SequenceOutcome:
         """Start seq_id and see it through.
 
-        on_frame(result) is called for every reported frame and returns "advance" or "repeat" (host-ack pacing;
-        it is where the caller stores and checks the image). on_armed(fields) is called in host-trigger mode
+        on_frame(result) is called for every reported frame and returns "advance", "repeat" or "abort" (host-ack
+        pacing; it is where the caller stores and checks the image). on_armed(fields) is called in host-trigger mode
         when the lamp is ready and the camera should be fired.
         """
         boot_id = self.link.boot_id
@@ -124,6 +124,9 @@ class Controller:
                 out.frames.append(r)
                 action = on_frame(r) if on_frame else "advance"
                 if r.status in ("ABORTED", "INTERLOCK", "HOST_TIMEOUT"):
+                    continue
+                if action == "abort":
+                    self.link.call("ABORT")  # its STATE event ends the loop
                     continue
                 if self._pacing.get(seq_id, "HOST_ACK") == "HOST_ACK":
                     try:

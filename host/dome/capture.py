@@ -1,0 +1,201 @@
+"""Run one capture session: the controller fires each lamp, the camera delivers, every frame is stored and
+verified as it arrives, failed frames are re-shot (bounded), and the session ends done or with a plain reason.
+
+Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
+Session, so it runs the same against the simulated dome and a real one.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import stack as st
+from .camera import Camera, CameraUnplugged
+from .controller import Controller, ControllerReset, FrameResult
+from .session import Session
+from .verify import Verifier, VerifyConfig
+
+STATUS_ADVICE = {
+    "NO_FLASH": "did not fire — check the flash unit and its trigger cable",
+    "DOUBLE_FLASH": "fired twice — check the flash unit's trigger",
+    "NO_XSYNC": "got no X-sync from the camera — check the camera is awake and the X-sync cable",
+    "DOUBLE_XSYNC": "saw two X-sync edges — check the X-sync cable",
+}
+
+
+@dataclass
+class CapturePolicy:
+    trigger: str = "CONTROLLER"          # or "HOST": the camera is fired by the host (e.g. over PTP)
+    release_ms: int = 20
+    pulse_us: int = 500
+    xsync_timeout_ms: int = 2000
+    confirm_us: int = 5000
+    max_shots_per_lamp: int = 3          # the first shot and two re-shots
+    camera_timeout_s: float = 10.0       # from a confirmed flash to the camera's file
+    stray_file_s: float = 1.0            # after a failed frame, how long a stray file may still arrive
+    replug_wait_s: float = 30.0          # how long an unplugged camera may take to come back
+    max_controller_resets: int = 2
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+
+class CaptureEngine:
+    def __init__(self, link, camera: Camera, session: Session, policy: CapturePolicy | None = None,
+                 on_event: Callable[[dict], None] | None = None):
+        self.link, self.camera, self.session = link, camera, session
+        self.policy = policy or CapturePolicy()
+        self.on_event = on_event or (lambda e: None)
+        self.controller = Controller(link)
+        self.verifier = Verifier(config=self.policy.verify)
+        self._stop_reason: str | None = None
+        self._abort_requested = False
+        self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
+
+    def request_abort(self):
+        self._abort_requested = True
+
+    # ------------------------------------------------------------------ events
+    def _emit(self, ev: str, **fields):
+        self.on_event({"ev": ev, "session": self.session.id, **fields})
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> str:
+        s = self.session
+        self._seed_verifier()
+        s.set_state("capturing")
+        self._emit("state", state="capturing")
+        resets = 0
+        while s.remaining() and self._stop_reason is None and not self._abort_requested:
+            lamps = s.remaining()
+            try:
+                self._run_sequence(lamps)
+            except ControllerReset as exc:
+                resets += 1
+                s.journal("controller_reset", cause=exc.reset_cause, frames=len(exc.frames))
+                self._emit("fault", what="controller_reset", cause=exc.reset_cause)
+                if resets > self.policy.max_controller_resets:
+                    self._stop_reason = f"the controller restarted {resets} times ({', '.join(exc.reset_cause)}): " \
+                                        "check its power supply, then `dome resume`"
+                    break
+                self.link.identify()  # re-sync, then shoot what is left
+        if self._abort_requested:
+            s.set_state("aborted", "aborted by request")
+            self._emit("state", state="aborted")
+            return s.state
+        if self._stop_reason:
+            s.set_state("needs_attention", self._stop_reason)
+            self._emit("state", state="needs_attention", reason=self._stop_reason)
+            return s.state
+        s.set_state("verifying")
+        s.write_exports()
+        s.set_state("done")
+        self._emit("state", state="done")
+        return s.state
+
+    def _seed_verifier(self):
+        """On resume, the frames already verified are the registration references again."""
+        for k in self.session.manifest["lamps"]:
+            rec = self.session.frames.get(k)
+            if rec and rec.ok:
+                self.verifier.check(k, self.session.light_direction(k), st.read_image(self.session.root / rec.linear))
+
+    def _run_sequence(self, lamps: list[int]):
+        p = self.policy
+        plan = self.controller.plan(lamps, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
+                                    confirm_us=p.confirm_us)
+        seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
+        self.session.journal("sequence", seq_id=seq, lamps=lamps)
+        out = self.controller.run(seq, on_frame=self._on_frame,
+                                  on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
+                                  timeout_s=max(30.0, p.camera_timeout_s * 2))
+        if out.state == "ALARM" and self._stop_reason is None:
+            self._stop_reason = {"INTERLOCK": "the dome was opened during the capture: close it, then `dome resume`",
+                                 "HOST_TIMEOUT": "the controller lost contact with this computer: `dome resume`",
+                                 }.get(out.alarm, f"the controller raised alarm {out.alarm}")
+            self.link.call("CLEAR_ALARM") if out.alarm != "INTERLOCK" else None
+
+    def _on_frame(self, r: FrameResult) -> str:
+        s, p = self.session, self.policy
+        if self._abort_requested:
+            return "abort"
+        shots = s.attempts.get(r.lamp, 0) + 1
+        s.attempts[r.lamp] = shots
+        self._emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
+        if r.status != "OK":
+            self._drain_stray_file()
+            return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp} {STATUS_ADVICE.get(r.status, r.status)}")
+        try:
+            ev = self._wait_file()
+        except CameraUnplugged:
+            if not self._wait_replug():
+                self._stop_reason = (f"the camera was disconnected at lamp {r.lamp} and did not come back: "
+                                     "reconnect it, then `dome resume`")
+                return "abort"
+            return "repeat"  # the file was lost with the camera: shoot the frame again
+        if ev is None:
+            return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
+                                                      f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
+        data = self.camera.download(ev.folder, ev.name)
+        suffix = Path(ev.name).suffix or ".jpg"
+        tmp = self._incoming / f"lamp{r.lamp:02d}{suffix}"
+        tmp.write_bytes(data)
+        try:
+            img = st.read_image(tmp)
+        except st.StackError as exc:
+            return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
+        finally:
+            tmp.unlink(missing_ok=True)
+        check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
+        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        s.add_frame(lamp=r.lamp, data=data, suffix=suffix, linear=img, status=r.status, attempt=shots - 1,
+                    timestamps_us=ts, verification=check.as_dict())
+        self._emit("frame_verified", lamp=r.lamp, ok=check.ok, shift_px=round(check.shift_px, 3),
+                   reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
+                   total=len(s.manifest["lamps"]))
+        if check.ok:
+            return "advance"
+        return self._retry_or_stop(r.lamp, shots, check.reason)
+
+    def _retry_or_stop(self, lamp: int, shots: int, reason: str) -> str:
+        self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)
+        if shots < self.policy.max_shots_per_lamp:
+            self._emit("retry", lamp=lamp, reason=reason)
+            return "repeat"
+        times = {2: "twice", 3: "three times"}.get(shots, f"{shots} times")
+        self._stop_reason = f"{reason} ({times})"
+        return "abort"
+
+    def _wait_file(self):
+        deadline = time.monotonic() + self.policy.camera_timeout_s
+        while time.monotonic() < deadline:
+            ev = self.camera.wait_for_event(timeout=max(0.05, deadline - time.monotonic()))
+            if ev.kind == "file_added":
+                return ev
+        return None
+
+    def _drain_stray_file(self):
+        """A failed frame may still have exposed (without flash): take that file off the camera, unused."""
+        try:
+            ev = self.camera.wait_for_event(timeout=self.policy.stray_file_s)
+            if ev.kind == "file_added":
+                self.camera.delete(ev.folder, ev.name)
+        except CameraUnplugged:
+            self._wait_replug()
+
+    def _wait_replug(self) -> bool:
+        self.session.journal("camera_unplugged")
+        self._emit("fault", what="camera_unplugged")
+        deadline = time.monotonic() + self.policy.replug_wait_s
+        while time.monotonic() < deadline:
+            try:
+                self.camera.wait_for_event(timeout=0.2)
+                self.session.journal("camera_replugged")
+                self._emit("fault", what="camera_replugged")
+                return True
+            except CameraUnplugged:
+                time.sleep(0.2)
+        return False

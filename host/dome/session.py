@@ -1,0 +1,244 @@
+"""Capture sessions on disk: one folder per session, an append-only journal, atomic files, resumable.
+
+Layout of a session folder:
+
+    session.json        manifest (schema dome-session/1), rewritten atomically; derivable from the journal
+    journal.jsonl       append-only, one JSON object per line, fsync'd: the record of truth
+    original/           images exactly as the camera delivered them (lampNN.<ext>)
+    linear/             16-bit linear TIFF copies for processing (lampNN.tif)
+    stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
+    export/dirs.lp      RTIBuilder/relight light positions
+
+A frame counts as done when its journal line is written, and that happens only after both of its files are in place
+under their final names (temp file, fsync, rename, fsync of the folder). So `kill -9` at any moment leaves every
+completed frame intact and no half-written file under a final name; re-opening the folder replays the journal,
+checks each file's sha256, and knows where to resume.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import stack as st
+
+SCHEMA = "dome-session/1"
+STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "done", "failed", "aborted", "needs_attention")
+
+
+class SessionError(RuntimeError):
+    pass
+
+
+def _fsync_dir(path: Path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes):
+    """Write data to path so that path is either absent/old or complete, never partial."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.part{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: Path, obj):
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def slug(text: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9._-]+", "-", text.strip()).strip("-")
+    return s[:60] or "object"
+
+
+@dataclass
+class FrameRecord:
+    lamp: int
+    file: str                 # original/…
+    linear: str               # linear/…
+    sha256: str
+    linear_sha256: str
+    status: str               # the controller's frame status ("OK", …)
+    attempt: int
+    timestamps_us: dict       # t_release, t_xsync, t_fire, t_confirm, pulse_us
+    verification: dict        # dome.verify.FrameCheck.as_dict()
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "OK" and self.verification.get("status") == "ok"
+
+
+@dataclass
+class Session:
+    root: Path
+    manifest: dict
+    frames: dict[int, FrameRecord] = field(default_factory=dict)   # lamp -> latest record
+    attempts: dict[int, int] = field(default_factory=dict)          # lamp -> shots taken (all attempts)
+
+    # ------------------------------------------------------------------ creation and opening
+    @classmethod
+    def create(cls, sessions_dir: Path, *, object_name: str, lamps: list[int], light_dirs: dict[int, list],
+               operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
+               calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
+               settings: dict | None = None) -> "Session":
+        sessions_dir = Path(sessions_dir)
+        sessions_dir.mkdir(parents=True, exist_ok=True)
+        sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
+        root = sessions_dir / sid
+        n = 1
+        while root.exists():
+            n += 1
+            root = sessions_dir / f"{sid}-{n}"
+        for sub in ("original", "linear", "export"):
+            (root / sub).mkdir(parents=True)
+        manifest = {"schema": SCHEMA, "id": root.name, "object": object_name, "operator": operator, "notes": notes,
+                    "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "state": "preparing", "reason": "",
+                    "lamps": list(lamps), "light_directions": {str(k): list(map(float, v)) for k, v in light_dirs.items()},
+                    "lamp_positions_mm": ({str(k): list(map(float, v)) for k, v in positions_mm.items()}
+                                          if positions_mm else None),
+                    "calibration_id": calibration_id, "controller": controller or {}, "camera": camera or {},
+                    "settings": settings or {}}
+        s = cls(root=root, manifest=manifest)
+        atomic_write_json(root / "session.json", manifest)
+        s.journal("created", object=object_name, lamps=list(lamps))
+        return s
+
+    @classmethod
+    def open(cls, root: Path) -> "Session":
+        """Re-open a session folder: replay its journal and keep only frames whose files are intact."""
+        root = Path(root)
+        try:
+            manifest = json.loads((root / "session.json").read_text())
+        except FileNotFoundError:
+            raise SessionError(f"{root} is not a session folder (no session.json)") from None
+        if manifest.get("schema") != SCHEMA:
+            raise SessionError(f"{root}: schema {manifest.get('schema')!r}, this software reads {SCHEMA!r}")
+        s = cls(root=root, manifest=manifest)
+        for entry in s.read_journal():
+            if entry.get("ev") == "frame":
+                rec = FrameRecord(**{k: entry[k] for k in FrameRecord.__dataclass_fields__})
+                s.frames[rec.lamp] = rec
+                s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
+            elif entry.get("ev") == "state":
+                s.manifest["state"], s.manifest["reason"] = entry["state"], entry.get("reason", "")
+        for lamp, rec in list(s.frames.items()):
+            for name, digest in ((rec.file, rec.sha256), (rec.linear, rec.linear_sha256)):
+                p = root / name
+                if not p.exists() or st.sha256_file(p) != digest:
+                    del s.frames[lamp]  # damaged or missing since: it will be shot again
+                    break
+        return s
+
+    def read_journal(self) -> list[dict]:
+        path = self.root / "journal.jsonl"
+        if not path.exists():
+            return []
+        out = []
+        for line in path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a line cut off by a crash: everything before it stands
+        return out
+
+    # ------------------------------------------------------------------ writing
+    @property
+    def id(self) -> str:
+        return self.manifest["id"]
+
+    @property
+    def state(self) -> str:
+        return self.manifest["state"]
+
+    def journal(self, ev: str, **fields):
+        line = json.dumps({"t": round(time.time(), 6), "ev": ev, **fields}, default=_json_default) + "\n"
+        with open(self.root / "journal.jsonl", "a") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def set_state(self, state: str, reason: str = ""):
+        if state not in STATES:
+            raise ValueError(f"unknown session state {state!r}")
+        self.manifest["state"], self.manifest["reason"] = state, reason
+        self.journal("state", state=state, reason=reason)
+        self.save_manifest()
+
+    def save_manifest(self):
+        self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}
+        atomic_write_json(self.root / "session.json", self.manifest)
+
+    def add_frame(self, *, lamp: int, data: bytes, suffix: str, linear: np.ndarray, status: str, attempt: int,
+                  timestamps_us: dict, verification: dict) -> FrameRecord:
+        """Store one delivered image (as delivered, and linear 16-bit), then journal it: the frame is done."""
+        name = f"original/lamp{lamp:02d}{suffix.lower()}"
+        lin = f"linear/lamp{lamp:02d}.tif"
+        atomic_write_bytes(self.root / name, data)
+        st.write_image(self.root / lin, linear, "uint16")
+        _fsync_dir(self.root / "linear")
+        rec = FrameRecord(lamp=lamp, file=name, linear=lin, sha256=st.sha256_file(self.root / name),
+                          linear_sha256=st.sha256_file(self.root / lin), status=status, attempt=attempt,
+                          timestamps_us=timestamps_us, verification=verification)
+        self.journal("frame", **vars(rec))
+        self.frames[lamp] = rec
+        self.attempts[lamp] = max(self.attempts.get(lamp, 0), attempt + 1)
+        return rec
+
+    # ------------------------------------------------------------------ reading
+    def remaining(self) -> list[int]:
+        """Lamps still to shoot, in plan order: never shot, or shot but failed."""
+        return [k for k in self.manifest["lamps"] if k not in self.frames or not self.frames[k].ok]
+
+    def light_direction(self, lamp: int) -> np.ndarray:
+        return np.array(self.manifest["light_directions"][str(lamp)])
+
+    def verification_report(self) -> list[dict]:
+        out = []
+        for k in self.manifest["lamps"]:
+            rec = self.frames.get(k)
+            if rec is None:
+                out.append({"lamp": k, "status": "missing", "shift_px": None, "reason": "not captured"})
+            else:
+                v = dict(rec.verification)
+                if rec.status != "OK":
+                    v["status"], v["reason"] = "failed", f"controller reported {rec.status}"
+                out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),
+                            "reason": v.get("reason", ""), "attempt": rec.attempt})
+        return out
+
+    def write_exports(self):
+        """stack.json over linear/ and export/dirs.lp, from the frames that passed."""
+        good = [self.frames[k] for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok]
+        positions = self.manifest.get("lamp_positions_mm") or {}
+        lamps = [st.Lamp(index=r.lamp, direction=self.light_direction(r.lamp),
+                         position_mm=np.array(positions[str(r.lamp)]) if str(r.lamp) in positions else None)
+                 for r in good]
+        images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) for r in good]
+        st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,
+                          encoding="linear", camera=self.manifest.get("camera_model"))
+        lines = [str(len(good))] + [f"../{r.linear} " + " ".join(f"{x:.6f}" for x in self.light_direction(r.lamp))
+                                    for r in good]
+        atomic_write_bytes(self.root / "export" / "dirs.lp", ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,138 @@
+"""Capture sessions end to end on the simulated dome: store, verify, re-shoot, stop with a reason, resume."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from dome import stack as st
+from dome.capture import CaptureEngine, CapturePolicy
+from dome.protocol import Link
+from dome.session import Session
+from dome.sim import DomeSim, synth
+
+
+@pytest.fixture(scope="module")
+def relief(tmp_path_factory):
+    """A 64-lamp synthetic relief (240x180), rendered once for the module."""
+    return synth.generate(tmp_path_factory.mktemp("relief"), synth.Scene(camera=synth.CameraModel(240, 180)))
+
+
+def new_session(tmp_path, stack, name="coin"):
+    dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
+    pos = {im.lamp: stack.lamp(im.lamp).position_mm for im in stack.images}
+    return Session.create(tmp_path / "sessions", object_name=name, lamps=stack.lamp_indices, light_dirs=dirs,
+                          positions_mm=pos)
+
+
+def capture(tmp_path, stack, faults=(), session=None, **policy):
+    session = session or new_session(tmp_path, stack)
+    events = []
+    with DomeSim(faults=faults) as sim:
+        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        with Link(port) as link, sim.simulated_camera(stack, seed=7) as cam:
+            state = CaptureEngine(link, cam, session, CapturePolicy(**policy), on_event=events.append).run()
+        port.close()
+        assert sim.stop() == 0 and not sim.violations()
+    return session, state, events
+
+
+def test_full_session_verified_end_to_end(tmp_path, relief):
+    s, state, events = capture(tmp_path, relief)
+    assert state == "done" and s.remaining() == []
+    report = s.verification_report()
+    assert [r["status"] for r in report] == ["ok"] * 64
+    again = Session.open(s.root)  # everything is on disk and intact
+    assert sorted(again.frames) == relief.lamp_indices and again.state == "done"
+    exported = st.open_stack(s.root)
+    assert len(exported.images) == 64 and exported.verify_checksums() == []
+    assert (s.root / "export" / "dirs.lp").read_text().splitlines()[0] == "64"
+    # each stored frame is its own lamp's picture, not a neighbour's
+    for k in (0, 21, 63):
+        got = exported.read(exported.lamp_indices.index(k))
+        err = [np.abs(got - relief.read(j)).mean() for j in range(64)]
+        assert int(np.argmin(err)) == k
+    assert sum(e["ev"] == "frame_verified" for e in events) == 64
+
+
+def test_misfire_once_is_reshot(tmp_path, relief):
+    s, state, events = capture(tmp_path, relief, faults=["misfire:lamp=12,frame=12"])
+    assert state == "done"
+    assert s.frames[12].attempt == 1 and s.frames[12].ok
+    assert any(e["ev"] == "retry" and e["lamp"] == 12 for e in events)
+
+
+def test_dead_lamp_stops_with_a_plain_reason(tmp_path, relief):
+    s, state, _ = capture(tmp_path, relief, faults=["misfire:lamp=12"])
+    assert state == "needs_attention"
+    assert s.manifest["reason"].startswith("lamp 12 did not fire — check the flash unit")
+    assert "three times" in s.manifest["reason"]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:12])  # what came before is kept
+
+
+def test_camera_drift_at_frame_40_detected(tmp_path, relief):
+    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.6,dy=0"])
+    assert state == "needs_attention"
+    assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:40])
+    assert max(s.frames[k].verification["shift_px"] for k in relief.lamp_indices[:40]) < 0.5  # no false alarm
+
+
+def test_serial_corruption_loses_duplicates_and_mixes_nothing(tmp_path, relief):
+    s, state, _ = capture(tmp_path, relief, faults=["serial-noise:rate=0.001,seed=3"])
+    assert state == "done" and len(s.frames) == 64
+    journal = [e for e in s.read_journal() if e["ev"] == "frame"]
+    assert sorted(e["lamp"] for e in journal) == relief.lamp_indices  # once each
+
+
+def test_unplugged_camera_mid_session_resumes(tmp_path, relief):
+    s, state, events = capture(tmp_path, relief, faults=["unplug:frame=10,replug_s=0.5"])
+    assert state == "done"
+    assert any(e["ev"] == "fault" and e["what"] == "camera_unplugged" for e in events)
+    assert s.frames[relief.lamp_indices[10]].attempt == 1
+
+
+def test_controller_brownout_is_recovered(tmp_path, relief):
+    s, state, events = capture(tmp_path, relief, faults=["brownout:frame=20"])
+    assert state == "done" and len(s.frames) == 64
+    assert any(e["ev"] == "controller_reset" for e in s.read_journal())
+
+
+WORKER = """
+import sys, serial
+from dome import stack as st
+from dome.capture import CaptureEngine
+from dome.protocol import Link
+from dome.session import Session
+from dome.sim import DomeSim
+stack = st.open_stack(sys.argv[1]); session = Session.open(sys.argv[2])
+with DomeSim() as sim:
+    with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+        CaptureEngine(link, cam, session).run()
+"""
+
+
+def test_daemon_killed_mid_session_resumes_with_every_frame_intact(tmp_path, relief):
+    s = new_session(tmp_path, relief)
+    proc = subprocess.Popen([sys.executable, "-c", WORKER, str(relief.root), str(s.root)])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        frames = [e for e in s.read_journal() if e["ev"] == "frame"]
+        if len(frames) >= 25:
+            break
+        time.sleep(0.02)
+    os.killpg(os.getpgid(proc.pid), 0)
+    proc.send_signal(signal.SIGKILL)  # no clean-up of any kind
+    proc.wait()
+    before = Session.open(s.root)
+    done_before = {k: r.sha256 for k, r in before.frames.items()}
+    assert len(done_before) >= 25
+    assert not [p for p in (s.root / "original").iterdir() if not p.name.startswith("lamp")]  # no partial files
+    resumed, state, _ = capture(tmp_path, relief, session=before)
+    assert state == "done" and len(resumed.frames) == 64
+    assert {k: resumed.frames[k].sha256 for k in done_before} == done_before  # nothing earlier was touched
