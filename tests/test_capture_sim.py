@@ -80,7 +80,8 @@ def test_camera_drift_at_frame_40_detected(tmp_path, relief):
     assert state == "needs_attention"
     assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
     assert all(s.frames[k].ok for k in relief.lamp_indices[:40])
-    assert max(s.frames[k].verification["shift_px"] for k in relief.lamp_indices[:40]) < 0.5  # no false alarm
+    shifts = [s.frames[k].verification["shift_px"] for k in relief.lamp_indices[:40]]
+    assert max(x for x in shifts if x is not None) < 0.5  # no false alarm before the drift
 
 
 def test_serial_corruption_loses_duplicates_and_mixes_nothing(tmp_path, relief):

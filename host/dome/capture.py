@@ -153,7 +153,8 @@ class CaptureEngine:
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
         s.add_frame(lamp=r.lamp, data=data, suffix=suffix, linear=img, status=r.status, attempt=shots - 1,
                     timestamps_us=ts, verification=check.as_dict())
-        self._emit("frame_verified", lamp=r.lamp, ok=check.ok, shift_px=round(check.shift_px, 3),
+        self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
+                   shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
         if check.ok:

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 from . import __version__
 from .protocol import ControllerError, LinkError, RangeError, messages
@@ -149,6 +151,123 @@ def cmd_demo(args):
     return demo.run(camera=args.camera, stack_dir=args.stack, faults=args.fault, out_root=args.out)
 
 
+DEFAULT_SOCKET = os.environ.get("DOME_SOCKET", "/run/dome/domed.sock")
+
+
+def _client(args):
+    from .client import DomeClient
+
+    return DomeClient(args.socket)
+
+
+def _follow(client, job: int, out=sys.stdout) -> dict:
+    """Print one job's progress from the event stream until it finishes; returns the finishing event."""
+    session, total, tty = None, 0, out.isatty()
+    for ev in client.events():
+        if ev.get("ev") == "session_started" and ev.get("job") == job:
+            session, total = ev["session"], ev["lamps"]
+            print(f"session {session}: {ev['object']}, {ev['remaining']} of {total} lamps to capture", file=out)
+        elif session is None or ev.get("session") != session:
+            continue
+        elif ev["ev"] == "frame_verified":
+            mark = "ok" if ev["ok"] else "FAILED: " + ev["reason"]
+            shift = f"{ev['shift_px']:.2f} px" if ev["shift_px"] is not None else "  — px"
+            line = f"{_bar(ev['done'], total)} lamp {ev['lamp']:2d} shift {shift}  {mark}"
+            print(("\r" + line) if tty and ev["ok"] else line, end="" if tty and ev["ok"] else "\n",
+                  file=out, flush=True)
+        elif ev["ev"] == "retry":
+            print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
+        elif ev["ev"] == "fault":
+            print(f"\n  {ev['what'].replace('_', ' ')}" + (f": {ev.get('cause')}" if ev.get("cause") else ""), file=out)
+        elif ev["ev"] == "session_finished" and ev.get("job") == job:
+            print(("\n" if tty else "") + f"session {session}: {ev['state']}"
+                  + (f" — {ev['reason']}" if ev.get("reason") else ""), file=out)
+            return ev
+    return {}
+
+
+def cmd_capture(args):
+    lamps = [int(x) for x in args.lamps.split(",")] if args.lamps else None
+    with _client(args) as c:
+        c.subscribe()
+        params = {"object": args.object, "operator": args.operator or "", "notes": args.notes or ""}
+        if lamps:
+            params["lamps"] = lamps
+        job = c.call("session.start", **params)
+        if job["position"] > 1:
+            print(f"queued behind {job['position'] - 1} job(s)")
+        ev = _follow(c, job["job"])
+    print(ev.get("folder", ""))
+    return 0 if ev.get("state") == "done" else 1
+
+
+def cmd_resume(args):
+    with _client(args) as c:
+        c.subscribe()
+        job = c.call("session.resume", session_id=args.session)
+        print(f"resuming {args.session}: {len(job['remaining'])} lamps left")
+        ev = _follow(c, job["job"])
+    print(ev.get("folder", ""))
+    return 0 if ev.get("state") == "done" else 1
+
+
+def cmd_status(args):
+    with _client(args) as c:
+        st = c.call("status")
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    ctl = st["controller"]
+    print(f"daemon: {st['state']}" + (f", session {st['session']['id']} ({st['session']['object']})"
+                                      if st["session"] else ""))
+    print(f"queue: {len(st['queue'])} job(s)" + "".join(f"\n  {j['kind']} {j['object']}" for j in st["queue"]))
+    print(f"controller: firmware {ctl.get('fw_major')}.{ctl.get('fw_minor')}.{ctl.get('fw_patch')}, "
+          f"board {ctl.get('board_id')}, boot {ctl.get('boot_id')}")
+    print(f"camera: {(st['camera'] or {}).get('model', 'none')}")
+    print(f"calibration: {st['calibration_id'] or 'none loaded'}")
+    print(f"sessions: {st['sessions_dir']}")
+    return 0
+
+
+def cmd_sessions(args):
+    with _client(args) as c:
+        rows = c.call("sessions.list")
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for r in rows:
+        print(f"{r['id']:<48} {r['state']:<16} {r['frames']:>2}/{r['lamps']}  {r['reason']}")
+    return 0
+
+
+def cmd_abort(args):
+    with _client(args) as c:
+        r = c.call("session.abort")
+    print(f"aborting {r['aborting']}" if r["aborting"] else "nothing was running",
+          f"(dropped {r['dropped_jobs']} queued job(s))" if r["dropped_jobs"] else "")
+    return 0
+
+
+def cmd_verify(args):
+    from .session import Session, SessionError
+
+    path = Path(args.session)
+    if not (path / "session.json").exists():
+        with _client(args) as c:
+            path = Path(c.call("session.get", session_id=args.session)["folder"])
+    try:
+        report = Session.open(path).verification_report()
+    except SessionError as exc:
+        raise SystemExit(f"dome verify: {exc}") from None
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        for r in report:
+            print(f"lamp {r['lamp']:2d} {r['status']:<8} shift {r['shift_px'] if r['shift_px'] is not None else '-':>6}"
+                  f"  {r['reason']}")
+    return 0 if all(r["status"] == "ok" for r in report) else 1
+
+
 def _setting_pair(text: str):
     name, _, value = text.partition("=")
     if name not in messages.SETTINGS or not value:
@@ -180,6 +299,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--set", type=_setting_pair, action="append", metavar="NAME=VALUE")
     c.add_argument("--save", action="store_true", help="write the changed settings to EEPROM")
     c.set_defaults(func=cmd_settings)
+    def daemon_cmd(name, help_text, func):
+        c = sub.add_parser(name, help=help_text)
+        c.add_argument("--socket", default=DEFAULT_SOCKET, help=f"domed's socket (default {DEFAULT_SOCKET})")
+        c.set_defaults(func=func)
+        return c
+
+    c = daemon_cmd("capture", "capture a session through the daemon, with live per-frame progress", cmd_capture)
+    c.add_argument("--object", required=True, help="what is on the baseplate (names the session folder)")
+    c.add_argument("--operator")
+    c.add_argument("--notes")
+    c.add_argument("--lamps", help="comma-separated lamp numbers (default: all)")
+    c = daemon_cmd("resume", "continue a session from its first missing or failed lamp", cmd_resume)
+    c.add_argument("session", help="session id (folder name)")
+    c = daemon_cmd("status", "what the daemon is doing, its devices and calibration", cmd_status)
+    c.add_argument("--json", action="store_true")
+    c = daemon_cmd("sessions", "list sessions", cmd_sessions)
+    c.add_argument("--json", action="store_true")
+    daemon_cmd("abort", "stop the running session now (lamps off) and drop the queue", cmd_abort)
+    c = daemon_cmd("verify", "the per-frame verification report of a session", cmd_verify)
+    c.add_argument("session", help="session id, or the session folder")
+    c.add_argument("--json", action="store_true")
     c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
     c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")
@@ -221,6 +361,13 @@ def main(argv: list[str] | None = None) -> int:
     except (RangeError, LinkError) as exc:
         print(f"dome: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:
+        from .client import DaemonError
+
+        if isinstance(exc, DaemonError):
+            print(f"dome: {exc}", file=sys.stderr)
+            return 2
+        raise
     except KeyboardInterrupt:
         return 130
 

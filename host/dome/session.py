@@ -223,6 +223,8 @@ class Session:
                 out.append({"lamp": k, "status": "missing", "shift_px": None, "reason": "not captured"})
             else:
                 v = dict(rec.verification)
+                if v.get("shift_px") is None and v.get("status") == "ok":
+                    v["reason"] = "registration not measured: no verified lamp within reach yet"
                 if rec.status != "OK":
                     v["status"], v["reason"] = "failed", f"controller reported {rec.status}"
                 out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),

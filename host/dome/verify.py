@@ -32,6 +32,7 @@ class VerifyConfig:
     shift_limit_px: float = 0.5              # flag a shift at or above this (0.25 is the goal: see above)
     side_max_elevation_deg: float = 70.0     # only lamps lower than this have a clear "lit side"
     registration_size: int = 512             # frames are compared at most this wide (binned), for speed
+    reference_max_deg: float = 35.0          # register only against a verified lamp at most this far away
 
 
 @dataclass
@@ -45,10 +46,11 @@ class FrameCheck:
     mean: float = 0.0
     saturated: float = 0.0
     side_score: float = 0.0
-    reference_lamp: int | None = None
+    reference_lamp: int | None = None        # None: not registered (no verified lamp near enough yet)
 
     def as_dict(self) -> dict:
-        return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": round(self.shift_px, 4),
+        shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
+        return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": shift,
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
                 "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp}
@@ -139,9 +141,15 @@ class Verifier:
                                      f"(score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is wrong")
             return r
         grad = gradient_magnitude(img, cfg.registration_size)
+        near = None
         if self._refs:
             dirs = np.array([d for _, d, _ in self._refs])
-            k = int(np.argmax(dirs @ (light / np.linalg.norm(light))))
+            cosines = dirs @ (light / np.linalg.norm(light))
+            k = int(np.argmax(cosines))
+            if np.degrees(np.arccos(np.clip(cosines[k], -1, 1))) <= cfg.reference_max_deg:
+                near = k
+        if near is not None:
+            k = near
             ref_lamp, _, ref_grad = self._refs[k]
             r.dx, r.dy = estimate_shift(ref_grad, grad)
             scale = img.shape[1] / grad.shape[1]

@@ -1,0 +1,153 @@
+"""domed as a real process on the simulated dome: sessions through the socket API, and bad requests."""
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from dome.client import DaemonError, DomeClient
+from dome.session import Session
+from dome.sim import synth
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    return synth.generate(tmp_path_factory.mktemp("stack"), synth.Scene(camera=synth.CameraModel(160, 120)))
+
+
+@pytest.fixture
+def domed(tmp_path, stack):
+    sock = tmp_path / "domed.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket", str(sock),
+                             "--sessions", str(tmp_path / "sessions")], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20
+    while not sock.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "domed did not start"
+        time.sleep(0.05)
+    yield sock, tmp_path / "sessions", proc
+    proc.terminate()
+    assert proc.wait(timeout=20) == 0  # and it never crashed on the way
+
+
+def raw(sock, data: bytes, read=True) -> list[dict]:
+    s = socket.socket(socket.AF_UNIX)
+    s.connect(str(sock))
+    try:
+        s.sendall(data)
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # the daemon hung up on an oversized message, as it should; its reply may still be readable
+    s.settimeout(5)
+    out = b""
+    if read:
+        try:
+            while not out.endswith(b"\n") or out.count(b"\n") < data.count(b"\n"):
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                out += chunk
+        except socket.timeout:
+            pass
+    s.close()
+    return [json.loads(x) for x in out.splitlines() if x.strip()]
+
+
+def test_queue_of_objects_captured_unattended(domed):
+    sock, sessions, _ = domed
+    with DomeClient(str(sock)) as c:
+        c.subscribe()
+        r = c.call("queue.add", jobs=[{"object": "coin A"}, {"object": "coin B", "lamps": [0, 10, 20, 30]}])
+        assert r["queued"] == 2
+        finished = []
+        for ev in c.events():
+            if ev["ev"] == "session_finished":
+                finished.append(ev)
+                if len(finished) == 2:
+                    break
+        assert [e["state"] for e in finished] == ["done", "done"]
+        listed = c.call("sessions.list")
+        assert sorted((x["object"], x["frames"]) for x in listed) == [("coin A", 64), ("coin B", 4)]
+        got = c.call("session.get", session_id=finished[1]["session"])
+        assert [v["status"] for v in got["verification"]] == ["ok"] * 4
+        assert c.call("status")["state"] == "idle"
+
+
+def test_abort_and_resume_through_the_api(domed):
+    sock, sessions, _ = domed
+    with DomeClient(str(sock)) as c:
+        c.subscribe()
+        c.call("session.start", object="interrupted")
+        for ev in c.events():
+            if ev["ev"] == "frame_verified" and ev["done"] >= 5:
+                assert c.call("session.abort")["aborting"] == ev["session"]
+            if ev["ev"] == "session_finished":
+                break
+        assert ev["state"] == "aborted"
+        sid = ev["session"]
+        s = Session.open(sessions / sid)
+        assert 5 <= len(s.frames) < 64
+        r = c.call("session.resume", session_id=sid)
+        assert len(r["remaining"]) == 64 - len(s.frames)
+        for ev in c.events():
+            if ev["ev"] == "session_finished":
+                break
+        assert ev["state"] == "done" and len(Session.open(sessions / sid).frames) == 64
+
+
+def test_bad_requests_get_errors_and_the_daemon_stays_up(domed):
+    sock, _, proc = domed
+    assert raw(sock, b"{nope\n")[0]["error"]["code"] == -32700
+    assert raw(sock, b'{"id": 1, "method": "status"}\n')[0]["error"]["code"] == -32600  # no jsonrpc 2.0
+    assert raw(sock, b'{"jsonrpc": "2.0", "id": 2, "method": "melt"}\n')[0]["error"]["code"] == -32601
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 3, "method": "session.start", "params": {"object": 5}}\n')[0]
+    assert r["error"]["code"] == -32602 and "object" in r["error"]["message"]
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 4, "method": "session.start", "params": {"object": "x", "lamps": [99]}}\n')
+    assert r[0]["error"]["code"] == -32602
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 5, "method": "status", "params": [1, 2]}\n')[0]
+    assert r["error"]["code"] == -32602
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 6, "method": "session.get", "params": {"session_id": "../etc"}}\n')[0]
+    assert r["error"]["code"] == -32602
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 7, "method": "session.resume", "params": {"session_id": "nope"}}\n')[0]
+    assert r["error"]["code"] == -32001
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 8, "method": "calibration.run"}\n')[0]
+    assert r["error"]["code"] == -32004 and "not built" in r["error"]["message"]
+    assert raw(sock, b'{"jsonrpc": "2.0", "method": "status"}\n', read=False) == []  # a notification: no reply
+    big = b'{"jsonrpc": "2.0", "id": 9, "method": "status", "params": {"x": "' + b"a" * (2 << 20) + b'"}}\n'
+    r = raw(sock, big)
+    assert r and r[0]["error"]["code"] == -32600 and "longer than" in r[0]["error"]["message"]
+    # a subscriber that vanishes mid-stream, while a session runs
+    s = socket.socket(socket.AF_UNIX)
+    s.connect(str(sock))
+    s.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "subscribe"}\n{"jsonrpc": "2.0", "id": 2, "method": '
+              b'"session.start", "params": {"object": "vanishing", "lamps": [1, 2, 3]}}\n')
+    time.sleep(0.3)
+    s.close()
+    with DomeClient(str(sock)) as c:
+        deadline = time.monotonic() + 30
+        while c.call("status")["state"] != "idle" or c.call("status")["queue"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        done = [x for x in c.call("sessions.list") if x["object"] == "vanishing"]
+        assert done and done[0]["state"] == "done"
+    assert proc.poll() is None
+
+
+def test_cli_capture_and_verify_json(domed):
+    sock, sessions, _ = domed
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "capture", "--socket", str(sock), "--object", "cli coin",
+                        "--lamps", "3,4,5"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    folder = r.stdout.strip().splitlines()[-1]
+    assert folder.endswith("cli-coin")
+    v = subprocess.run([sys.executable, "-m", "dome.cli", "verify", folder, "--json"], capture_output=True,
+                       text=True, timeout=60)
+    report = json.loads(v.stdout)
+    assert v.returncode == 0 and [x["lamp"] for x in report] == [3, 4, 5]
+    assert set(report[0]) >= {"lamp", "status", "shift_px", "reason"}
+
+
+def test_cli_says_what_to_do_without_a_daemon(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "status", "--socket", str(tmp_path / "none.sock")],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "domed is not running" in r.stderr
