@@ -4,6 +4,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -151,3 +152,21 @@ def test_cli_says_what_to_do_without_a_daemon(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "status", "--socket", str(tmp_path / "none.sock")],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "domed is not running" in r.stderr
+
+
+def test_example_unattended_script(domed, tmp_path):
+    sock, _, _ = domed
+    objects = tmp_path / "objects.txt"
+    objects.write_text("# tonight\nfirst\nsecond\n")
+    r = subprocess.run([sys.executable, "examples/unattended.py", str(objects), "--socket", str(sock)],
+                       capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().endswith("2/2 sessions done")
+
+
+def test_config_file_documented_defaults_load():
+    from dome.daemon import DaemonConfig
+
+    cfg = DaemonConfig.load(Path(__file__).resolve().parents[1] / "docs" / "domed.toml")
+    assert cfg.controller_port == "/dev/dome" and cfg.policy.max_shots_per_lamp == 3
+    assert cfg.policy.trigger == "CONTROLLER"
