@@ -12,6 +12,10 @@ APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr lib
                 libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
+.PHONY: bench-session
+bench-session: $(STAMPS)/venv firmware sim
+	$(PY) bench/session.py
+
 .PHONY: bench-sync
 bench-sync: $(STAMPS)/venv firmware sim
 	$(PY) bench/sync_latency.py
@@ -25,6 +29,7 @@ help:
 	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
+	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 
 $(STAMPS)/apt:
 	@mkdir -p $(STAMPS)

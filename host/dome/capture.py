@@ -1,12 +1,18 @@
 """Run one capture session: the controller fires each lamp, the camera delivers, every frame is stored and
 verified as it arrives, failed frames are re-shot (bounded), and the session ends done or with a plain reason.
 
+The hot path per frame is short: the camera's file is stored (temp, fsync, rename) and journalled, and the
+controller is told NEXT at once. Decoding, verification and the linear 16-bit copy run meanwhile in a worker
+thread; a frame that fails verification is shot again in the next pass over the remaining lamps.
+
 Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
 Session, so it runs the same against the simulated dome and a real one.
 """
 from __future__ import annotations
 
+import queue
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +60,11 @@ class CaptureEngine:
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
+        self._work: queue.Queue = queue.Queue()
+        self._worker = threading.Thread(target=self._verify_worker, name="verify", daemon=True)
+        self._worker.start()
+        # Per frame, monotonic seconds: frame event in, camera file announced, frame stored, decision made.
+        self.timings: list[dict] = []
 
     def request_abort(self):
         self._abort_requested = True
@@ -82,6 +93,8 @@ class CaptureEngine:
                                         "check its power supply, then `dome resume`"
                     break
                 self.link.identify()  # re-sync, then shoot what is left
+        self._work.put(None)
+        self._worker.join()
         if self._abort_requested:
             s.set_state("aborted", "aborted by request")
             self._emit("state", state="aborted")
@@ -112,6 +125,7 @@ class CaptureEngine:
         out = self.controller.run(seq, on_frame=self._on_frame,
                                   on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
                                   timeout_s=max(30.0, p.camera_timeout_s * 2))
+        self._work.join()  # every stored frame verified before deciding what is left
         if out.state == "ALARM" and self._stop_reason is None:
             self._stop_reason = {"INTERLOCK": "the dome was opened during the capture: close it, then `dome resume`",
                                  "HOST_TIMEOUT": "the controller lost contact with this computer: `dome resume`",
@@ -120,7 +134,8 @@ class CaptureEngine:
 
     def _on_frame(self, r: FrameResult) -> str:
         s, p = self.session, self.policy
-        if self._abort_requested:
+        t_event = time.monotonic()
+        if self._abort_requested or self._stop_reason:
             return "abort"
         shots = s.attempts.get(r.lamp, 0) + 1
         s.attempts[r.lamp] = shots
@@ -136,30 +151,55 @@ class CaptureEngine:
                                      "reconnect it, then `dome resume`")
                 return "abort"
             return "repeat"  # the file was lost with the camera: shoot the frame again
+        t_file = time.monotonic()
         if ev is None:
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
         data = self.camera.download(ev.folder, ev.name)
         suffix = Path(ev.name).suffix or ".jpg"
-        tmp = self._incoming / f"lamp{r.lamp:02d}{suffix}"
-        tmp.write_bytes(data)
-        try:
-            img = st.read_image(tmp)
-        except st.StackError as exc:
-            return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
-        finally:
-            tmp.unlink(missing_ok=True)
-        check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
+        stored = s.store_original(r.lamp, data, suffix)  # safely on disk: the controller may go on
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        s.add_frame(lamp=r.lamp, data=data, suffix=suffix, linear=img, status=r.status, attempt=shots - 1,
+        self._work.put((r, shots, stored, ts))
+        self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
+        return "advance"
+
+    def _verify_worker(self):
+        while True:
+            item = self._work.get()
+            try:
+                if item is None:
+                    return
+                self._verify_one(*item)
+            except Exception as exc:  # a bug here must not hang the session
+                self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
+            finally:
+                self._work.task_done()
+
+    def _verify_one(self, r: FrameResult, shots: int, stored: str, ts: dict):
+        s = self.session
+        try:
+            img = st.read_image(s.root / stored)
+        except st.StackError as exc:
+            self._failed(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
+            return
+        check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
+        s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
                     timestamps_us=ts, verification=check.as_dict())
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
-        if check.ok:
-            return "advance"
-        return self._retry_or_stop(r.lamp, shots, check.reason)
+        if not check.ok:
+            self._failed(r.lamp, shots, check.reason)
+
+    def _failed(self, lamp: int, shots: int, reason: str):
+        """A stored frame that did not verify: shot again in the next pass, or the session stops."""
+        self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)
+        if shots < self.policy.max_shots_per_lamp:
+            self._emit("retry", lamp=lamp, reason=reason)
+        else:
+            times = {2: "twice", 3: "three times"}.get(shots, f"{shots} times")
+            self._stop_reason = self._stop_reason or f"{reason} ({times})"
 
     def _retry_or_stop(self, lamp: int, shots: int, reason: str) -> str:
         self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)

@@ -191,12 +191,18 @@ class Session:
         self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}
         atomic_write_json(self.root / "session.json", self.manifest)
 
-    def add_frame(self, *, lamp: int, data: bytes, suffix: str, linear: np.ndarray, status: str, attempt: int,
-                  timestamps_us: dict, verification: dict) -> FrameRecord:
-        """Store one delivered image (as delivered, and linear 16-bit), then journal it: the frame is done."""
+    def store_original(self, lamp: int, data: bytes, suffix: str) -> str:
+        """Store the image as the camera delivered it (atomically) and journal that; returns its name."""
         name = f"original/lamp{lamp:02d}{suffix.lower()}"
-        lin = f"linear/lamp{lamp:02d}.tif"
         atomic_write_bytes(self.root / name, data)
+        self.journal("stored", lamp=lamp, file=name)
+        return name
+
+    def add_frame(self, *, lamp: int, stored: str, linear: np.ndarray, status: str, attempt: int,
+                  timestamps_us: dict, verification: dict) -> FrameRecord:
+        """Add the linear 16-bit copy of a stored original and journal the frame: from then on it is done."""
+        name = stored
+        lin = f"linear/lamp{lamp:02d}.tif"
         st.write_image(self.root / lin, linear, "uint16")
         _fsync_dir(self.root / "linear")
         rec = FrameRecord(lamp=lamp, file=name, linear=lin, sha256=st.sha256_file(self.root / name),

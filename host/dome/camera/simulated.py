@@ -181,7 +181,7 @@ class SimulatedCamera(Camera):
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             if self.file_format == "tiff":
-                write_image(path, img, "uint16")
+                write_image(path, img, "uint16", {"compression": "none"})  # as cameras write TIFF: fast
             else:
                 write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"})
             return name, path.read_bytes()

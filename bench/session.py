@@ -1,0 +1,59 @@
+"""Capture-session speed on the simulated dome: per-frame host overhead and wall time against the camera-bound
+minimum, for the fast and the realistic (DSLR) camera profiles.
+
+Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
+decision sent back (NEXT): download, decode, atomic store with checksums, verification, journal.
+The camera-bound minimum = frames x (shutter lag + exposure + transfer) of the profile.
+Last line: session frames=64 wall_s=W min_s=M ratio=R overhead_ms_median=O (the DSLR profile).
+"""
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import serial
+
+from dome.capture import CaptureEngine, CapturePolicy
+from dome.protocol import Link
+from dome.session import Session
+from dome.sim import DomeSim, synth
+
+PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000) / 1e6}  # s per frame
+
+
+def run(profile: str, stack, workdir: Path):
+    dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
+    session = Session.create(workdir / profile, object_name=f"bench-{profile}", lamps=stack.lamp_indices,
+                             light_dirs=dirs)
+    with DomeSim(camera=profile) as sim:
+        with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+            engine = CaptureEngine(link, cam, session, CapturePolicy())
+            t0 = time.monotonic()
+            state = engine.run()
+            wall = time.monotonic() - t0
+    if state != "done":
+        sys.exit(f"{profile}: the session ended {state}: {session.manifest['reason']}")
+    overhead = [1000 * (t["decided"] - max(t["event"], t["file"])) for t in engine.timings]
+    n = len(engine.timings)
+    minimum = n * PROFILES[profile]
+    return n, wall, minimum, statistics.median(overhead), max(overhead)
+
+
+def main():
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        stack = synth.generate(tmp / "stack", synth.Scene(camera=synth.CameraModel(320, 240)))
+        lines = []
+        for profile in ("fast", "dslr"):
+            n, wall, minimum, med, worst = run(profile, stack, tmp)
+            print(f"{profile:>4}: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
+                  f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.1f} ms, max {worst:.1f} ms "
+                  f"(320x240 frames)", flush=True)
+            lines.append(f"session frames={n} wall_s={wall:.2f} min_s={minimum:.2f} ratio={wall / minimum:.3f} "
+                         f"overhead_ms_median={med:.1f}")
+        print(lines[-1])
+
+
+if __name__ == "__main__":
+    main()
