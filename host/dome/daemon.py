@@ -96,8 +96,12 @@ class Devices:
             from .camera.simulated import attach
 
             self.camera = attach(cam[4:], self.stack)
+        elif cam == "gphoto2":
+            from .camera.gphoto import GPhotoCamera
+
+            self.camera = GPhotoCamera()
         else:
-            raise RpcError(NOT_AVAILABLE, f"camera backend {cam!r} is not available in this build")
+            raise RpcError(NOT_AVAILABLE, f"unknown camera backend {cam!r} (gphoto2, or sim:ENDPOINT)")
         self.camera.open()
 
     def light_geometry(self) -> tuple[list[int], dict, dict | None]:

@@ -1,0 +1,134 @@
+"""Real cameras through python-gphoto2 (libgphoto2): event-driven, bounded retries on "busy", re-init after an
+unplug, capture target set and checked, full configuration dumped for the session record.
+
+Tested against libgphoto2's own virtual PTP camera (the `vusb` port driver shipped in the python-gphoto2 wheel:
+`IOLIBS=<wheel>/libgphoto2/vusb`, `VCAMERADIR=<folder with DCIM/>`), which behaves like a PTP camera on USB.
+"""
+from __future__ import annotations
+
+import time
+
+from .base import Camera, CameraError, CameraEvent, CameraUnplugged
+
+# libgphoto2 error codes that mean "the camera is not there any more"
+_GONE = {-52, -7, -53, -105, -1}   # USB find failed, I/O, USB claim, unknown model (re-enumerated), generic
+_BUSY = -110                       # GP_ERROR_CAMERA_BUSY ("PTP Device Busy")
+
+
+class GPhotoCamera(Camera):
+    name = "gphoto2"
+
+    def __init__(self, *, capture_target: str | None = "Memory card", busy_retries: int = 10,
+                 busy_wait_s: float = 0.1):
+        import gphoto2 as gp
+
+        self.gp = gp
+        self.capture_target = capture_target
+        self.busy_retries, self.busy_wait_s = busy_retries, busy_wait_s
+        self.camera = None
+
+    # ------------------------------------------------------------------ helpers
+    def _retry(self, what: str, fn, *args):
+        """Run a gphoto2 call, retrying while the camera says it is busy; map "gone" to CameraUnplugged."""
+        for attempt in range(self.busy_retries + 1):
+            try:
+                return fn(*args)
+            except self.gp.GPhoto2Error as exc:
+                if exc.code == _BUSY and attempt < self.busy_retries:
+                    time.sleep(self.busy_wait_s * (attempt + 1))
+                    continue
+                if exc.code in _GONE:
+                    self.camera = None
+                    raise CameraUnplugged(f"the camera went away during {what} ({exc}): check its USB cable "
+                                          "and power; it will be re-opened when it is back") from None
+                raise CameraError(f"camera {what} failed: {exc}") from None
+        raise CameraError(f"camera {what}: still busy after {self.busy_retries} retries")
+
+    def _ensure(self):
+        if self.camera is None:
+            self.open()
+
+    # ------------------------------------------------------------------ Camera
+    def open(self):
+        gp = self.gp
+        cam = gp.Camera()
+        try:
+            cam.init()
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE or exc.code == -105:
+                raise CameraUnplugged(f"no camera found ({exc}): connect it by USB and switch it on") from None
+            raise CameraError(f"the camera could not be opened: {exc}") from None
+        self.camera = cam
+        if self.capture_target:
+            self._set_config("capturetarget", self.capture_target)
+
+    def _set_config(self, name: str, value: str):
+        cfg = self._retry("reading its configuration", self.camera.get_config)
+        try:
+            widget = cfg.get_child_by_name(name)
+        except self.gp.GPhoto2Error:
+            return  # this camera has no such setting
+        choices = [widget.get_choice(i) for i in range(widget.count_choices())]
+        if value not in choices:
+            raise CameraError(f"the camera's {name} cannot be {value!r}; it offers {choices}")
+        widget.set_value(value)
+        self._retry(f"setting {name}", self.camera.set_config, cfg)
+        back = self._retry("reading its configuration", self.camera.get_config).get_child_by_name(name).get_value()
+        if back != value:
+            raise CameraError(f"the camera did not take {name} = {value!r} (it reports {back!r})")
+
+    def close(self):
+        if self.camera is not None:
+            try:
+                self.camera.exit()
+            except self.gp.GPhoto2Error:
+                pass
+            self.camera = None
+
+    def trigger(self):
+        self._ensure()
+        self._retry("release", self.camera.trigger_capture)
+
+    def wait_for_event(self, timeout: float) -> CameraEvent:
+        self._ensure()
+        gp = self.gp
+        deadline = time.monotonic() + timeout
+        while True:
+            left = max(0, int(1000 * (deadline - time.monotonic())))
+            kind, data = self._retry("waiting for an event", self.camera.wait_for_event, left)
+            if kind == gp.GP_EVENT_FILE_ADDED:
+                return CameraEvent("file_added", data.folder, data.name)
+            if kind == gp.GP_EVENT_CAPTURE_COMPLETE:
+                return CameraEvent("capture_complete")
+            if kind == gp.GP_EVENT_TIMEOUT or time.monotonic() >= deadline:
+                return CameraEvent("timeout")
+
+    def download(self, folder: str, name: str) -> bytes:
+        self._ensure()
+        f = self._retry(f"download of {name}", self.camera.file_get, folder, name, self.gp.GP_FILE_TYPE_NORMAL)
+        return bytes(f.get_data_and_size())
+
+    def delete(self, folder: str, name: str):
+        self._ensure()
+        self._retry(f"deletion of {name}", self.camera.file_delete, folder, name)
+
+    def config(self) -> dict:
+        """Every setting the camera reports, as {"section/name": value}, plus its summary."""
+        self._ensure()
+        out = {}
+
+        def walk(widget, prefix=""):
+            for i in range(widget.count_children()):
+                child = widget.get_child(i)
+                path = f"{prefix}{child.get_name()}"
+                if child.count_children():
+                    walk(child, path + "/")
+                else:
+                    try:
+                        out[path] = child.get_value()
+                    except self.gp.GPhoto2Error:
+                        pass
+
+        walk(self._retry("reading its configuration", self.camera.get_config))
+        out["summary"] = str(self._retry("reading its summary", self.camera.get_summary).text)
+        return out
