@@ -186,29 +186,28 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
     return {}
 
 
-def cmd_capture(args):
-    lamps = [int(x) for x in args.lamps.split(",")] if args.lamps else None
+def _run_job(args, method: str, describe, **params) -> int:
+    """Start a job, follow it to the end; the last line printed is the session folder."""
     with _client(args) as c:
         c.subscribe()
-        params = {"object": args.object, "operator": args.operator or "", "notes": args.notes or ""}
-        if lamps:
-            params["lamps"] = lamps
-        job = c.call("session.start", **params)
-        if job["position"] > 1:
-            print(f"queued behind {job['position'] - 1} job(s)")
+        job = c.call(method, **params)
+        print(describe(job))
         ev = _follow(c, job["job"])
     print(ev.get("folder", ""))
     return 0 if ev.get("state") == "done" else 1
+
+
+def cmd_capture(args):
+    params = {"object": args.object, "operator": args.operator or "", "notes": args.notes or ""}
+    if args.lamps:
+        params["lamps"] = [int(x) for x in args.lamps.split(",")]
+    return _run_job(args, "session.start", lambda j: f"queued as job {j['job']}"
+                    + (f", behind {j['position'] - 1} job(s)" if j["position"] > 1 else ""), **params)
 
 
 def cmd_resume(args):
-    with _client(args) as c:
-        c.subscribe()
-        job = c.call("session.resume", session_id=args.session)
-        print(f"resuming {args.session}: {len(job['remaining'])} lamps left")
-        ev = _follow(c, job["job"])
-    print(ev.get("folder", ""))
-    return 0 if ev.get("state") == "done" else 1
+    return _run_job(args, "session.resume", lambda j: f"resuming {args.session}: {len(j['remaining'])} lamps left",
+                    session_id=args.session)
 
 
 def cmd_status(args):
