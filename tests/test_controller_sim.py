@@ -110,3 +110,23 @@ def test_silent_controller_times_out_with_advice(dome):
     time.sleep(0.05)
     link.reply_timeout, link.retries = 0.25, 12
     assert link.call("STATUS")["state"] == 0
+
+
+def test_busy_caller_cannot_starve_event_acknowledgements():
+    """Even with no acknowledging thread at all, every command first acknowledges delivered events, so the
+    controller's 8-deep event queue never fills however fast the caller works."""
+    import serial
+
+    from dome.protocol import Link
+    from dome.sim import DomeSim
+
+    with DomeSim() as sim:
+        link = Link(serial.Serial(sim.port, 250000, timeout=0.05), keepalive=0)
+        link._threads = link._threads[:1]  # the reader only: no housekeeping thread
+        link.open()
+        for lamp in range(20):
+            link.call("TEST_FIRE", lamp=lamp, pulse_us=100, confirm_us=500)
+            while (ev := link.next_event(timeout=1)) is None or ev.name != "FRAME":
+                pass
+        assert link.call("STATUS")["events_pending"] <= 1
+        link.close()

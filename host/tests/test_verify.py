@@ -84,3 +84,25 @@ def test_shift_estimate_recovers_a_pure_translation():
     # Sub-pixel: right direction, but pulled toward whole pixels (a known bias of this estimator, see verify.py)
     dx, dy = estimate_shift(g0, gradient_magnitude(shift_image(base, 0.3, -0.2)))
     assert 0.15 < dx <= 0.31 and 0.08 < dy <= 0.21
+
+
+def test_fiducial_registration_flags_a_quarter_pixel_and_nothing_on_a_clean_stack(tmp_path):
+    from dome.sim import synth
+
+    scene = synth.Scene(fiducial=(22.0, -35.0, 12.0, 6), seed=4, exposure=0.7)
+    s = synth.generate(tmp_path / "s", scene)
+    c0 = scene.camera.project(np.array([22.0, -23.0, 0.0]))
+    c1 = scene.camera.project(np.array([34.0, -35.0, 0.0]))
+    box = (int(c0[0]) - 3, int(c0[1]) - 3, int(c1[0]) + 4, int(c1[1]) + 4)
+    imgs = [s.read(i) for i in range(64)]
+    clean = run_with(s, imgs, box)
+    assert all(r.ok for r in clean) and max(r.shift_px for r in clean) < 0.05
+    moved = run_with(s, imgs, box, lambda i, img: shift_image(img, 0.2, 0.15) if i >= 30 else img)  # 0.25 px
+    first = next(r for r in moved if not r.ok)
+    assert first.lamp == 30 and "camera moved" in first.reason and "fiducial" in first.reason
+
+
+def run_with(s, imgs, box, replace=None):
+    v = Verifier(config=VerifyConfig(fiducial_box=box))
+    return [v.check(im.lamp, s.lamp(im.lamp).direction, replace(i, imgs[i]) if replace else imgs[i])
+            for i, im in enumerate(s.images)]

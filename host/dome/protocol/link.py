@@ -117,36 +117,49 @@ class Link:
         spec = messages.spec(name)
         if spec.kind != "command":
             raise ValueError(f"{name} is not a command")
+        codec.encode(0, name, **fields)  # range-checked here, before anything is sent
         with self._cmd_lock:
-            self._seq = (self._seq + 1) & 0xFF
-            seq = self._seq
-            wire = codec.encode(seq, name, **fields)  # range-checked here, before anything is sent
+            if name != "EVENT_ACK":
+                # Acknowledge delivered events first: a busy caller must never starve the acknowledgements,
+                # or the controller's event queue fills and it stops taking work (EVENTS_FULL).
+                with self._state:
+                    ack, self._ack_due = self._ack_due, None
+                if ack is not None:
+                    self._exchange(messages.spec("EVENT_ACK"), {"event_seq": ack})
+            return self._exchange(spec, fields)
+
+    def _exchange(self, spec, fields: dict) -> dict:
+        """One command, retransmitted until answered; the command lock is held by the caller."""
+        name = spec.name
+        self._seq = (self._seq + 1) & 0xFF
+        seq = self._seq
+        wire = codec.encode(seq, name, **fields)
+        with self._state:
+            self._waiting_seq, self._reply, self._nak = seq, None, False
+        self.stats.commands += 1
+        for attempt in range(self.retries + 1):
+            if self._closed.is_set():
+                raise LinkError(f"{name}: the link to the controller is closed")
+            if attempt:
+                self.stats.retransmissions += 1
+            self._write(wire)
+            deadline = time.monotonic() + self.reply_timeout
             with self._state:
-                self._waiting_seq, self._reply, self._nak = seq, None, False
-            self.stats.commands += 1
-            for attempt in range(self.retries + 1):
-                if self._closed.is_set():
-                    raise LinkError(f"{name}: the link to the controller is closed")
-                if attempt:
-                    self.stats.retransmissions += 1
-                self._write(wire)
-                deadline = time.monotonic() + self.reply_timeout
-                with self._state:
-                    while self._reply is None and not self._nak:
-                        left = deadline - time.monotonic()
-                        if left <= 0 or self._closed.is_set():
-                            break
-                        self._state.wait(left)
-                    reply, self._nak = self._reply, False
-                    if reply is not None:
-                        self._waiting_seq = None
+                while self._reply is None and not self._nak:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or self._closed.is_set():
                         break
-            else:
-                with self._state:
+                    self._state.wait(left)
+                reply, self._nak = self._reply, False
+                if reply is not None:
                     self._waiting_seq = None
-                raise LinkTimeout(f"the controller did not answer {name} after {self.retries + 1} tries on "
-                                  f"{getattr(self.port, 'port', self.port)}: check the cable, its power, and "
-                                  f"that no other program has the port open")
+                    break
+        else:
+            with self._state:
+                self._waiting_seq = None
+            raise LinkTimeout(f"the controller did not answer {name} after {self.retries + 1} tries on "
+                              f"{getattr(self.port, 'port', self.port)}: check the cable, its power, and "
+                              f"that no other program has the port open")
         if reply.name == "ERROR":
             f = reply.fields
             field = spec.field_names[f["field"]] if f["field"] < len(spec.fields) else None
@@ -228,7 +241,8 @@ class Link:
                 ack, self._ack_due = self._ack_due, None
             try:
                 if ack is not None:
-                    self.call("EVENT_ACK", event_seq=ack)
+                    with self._cmd_lock:  # (a command in progress may have flushed it meanwhile: harmless)
+                        self._exchange(messages.spec("EVENT_ACK"), {"event_seq": ack})
                 elif self.keepalive and time.monotonic() - self._last_tx > self.keepalive:
                     self.call("STATUS")
             except LinkError as exc:
