@@ -104,6 +104,12 @@ def test_controller_brownout_is_recovered(tmp_path, relief):
     assert any(e["ev"] == "controller_reset" for e in s.read_journal())
 
 
+def test_host_triggered_session(tmp_path, relief):
+    """The host fires the camera (as over PTP) when the controller reports the lamp armed."""
+    s, state, _ = capture(tmp_path, relief, trigger="HOST")
+    assert state == "done" and len(s.frames) == 64
+
+
 WORKER = """
 import sys, serial
 from dome import stack as st

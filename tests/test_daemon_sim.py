@@ -170,3 +170,4 @@ def test_config_file_documented_defaults_load():
     cfg = DaemonConfig.load(Path(__file__).resolve().parents[1] / "docs" / "domed.toml")
     assert cfg.controller_port == "/dev/dome" and cfg.policy.max_shots_per_lamp == 3
     assert cfg.policy.trigger == "CONTROLLER"
+    assert cfg.policy.verify.shift_limit_px == 0.5 and cfg.policy.verify.fiducial_box is None

@@ -57,9 +57,13 @@ class DaemonConfig:
         cfg.sim_faults = t.get("sim", {}).get("faults", cfg.sim_faults)
         cfg.calibration_id = t.get("calibration", {}).get("id", cfg.calibration_id)
         for k, v in t.get("capture", {}).items():
-            if not hasattr(cfg.policy, k):
+            if not hasattr(cfg.policy, k) or k == "verify":
                 raise ValueError(f"{path}: unknown [capture] key {k!r}")
             setattr(cfg.policy, k, v)
+        for k, v in t.get("verify", {}).items():
+            if not hasattr(cfg.policy.verify, k):
+                raise ValueError(f"{path}: unknown [verify] key {k!r}")
+            setattr(cfg.policy.verify, k, tuple(v) if k == "fiducial_box" else v)
         return cfg
 
 
