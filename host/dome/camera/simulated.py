@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..stack import Stack, linear_to_srgb, write_image
+from ..simtrace import TraceTail
 from .base import Camera, CameraError, CameraEvent, CameraUnplugged
 
 
@@ -48,27 +49,6 @@ def shift_image(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
 
     shifted = ndimage.shift(img, (dy, dx, 0), order=3, mode="nearest")
     return np.clip(shifted, 0, None).astype(np.float32)
-
-
-class TraceTail:
-    """Reads the simulator's JSON-lines trace incrementally."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self._pos = 0
-        self._partial = ""
-
-    def new_events(self) -> list[dict]:
-        if not self.path.exists():
-            return []
-        with open(self.path) as f:
-            f.seek(self._pos)
-            data = f.read()
-            self._pos = f.tell()
-        data = self._partial + data
-        lines = data.split("\n")
-        self._partial = lines.pop()  # an unfinished last line waits for the next read
-        return [json.loads(ln) for ln in lines if ln.strip()]
 
 
 class SimulatedCamera(Camera):

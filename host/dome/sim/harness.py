@@ -10,6 +10,7 @@ from pathlib import Path
 
 from .. import paths
 from . import faults as fault_specs
+from ..simtrace import TraceTail
 
 
 class SimError(RuntimeError):
@@ -57,6 +58,7 @@ class DomeSim:
         if interlock_open:
             self.argv.append("--interlock-open")
         self.proc: subprocess.Popen | None = None
+        self._tail = None
         self.port: str | None = None
         self.returncode: int | None = None
         self.stderr = ""
@@ -131,16 +133,12 @@ class DomeSim:
         return self.returncode
 
     def trace(self) -> list[dict]:
-        """Every trace line so far: lamp_on/off, flash_on/off, xsync, release, exposure, violation, end."""
-        if not self.trace_path.exists():
-            return []
-        out = []
-        for line in self.trace_path.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass  # a line being written right now
-        return out
+        """Every trace line so far: lamp_on/off, flash_on/off, xsync, release, exposure, violation, end.
+        Read incrementally: each call parses only what was written since the last."""
+        if self._tail is None:
+            self._tail, self._events = TraceTail(self.trace_path), []
+        self._events.extend(self._tail.new_events())
+        return self._events
 
     def wait_camera_ready(self, shots: int, timeout: float = 5.0):
         """Block until the simulated camera has finished `shots` exposures and is ready again."""

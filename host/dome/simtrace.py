@@ -1,0 +1,26 @@
+"""Incremental reading of the simulator's JSON-lines trace."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+class TraceTail:
+    """Reads the simulator's JSON-lines trace incrementally."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._pos = 0
+        self._partial = ""
+
+    def new_events(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        with open(self.path) as f:
+            f.seek(self._pos)
+            data = f.read()
+            self._pos = f.tell()
+        data = self._partial + data
+        lines = data.split("\n")
+        self._partial = lines.pop()  # an unfinished last line waits for the next read
+        return [json.loads(ln) for ln in lines if ln.strip()]
