@@ -143,3 +143,39 @@ def test_daemon_killed_mid_session_resumes_with_every_frame_intact(tmp_path, rel
     resumed, state, _ = capture(tmp_path, relief, session=before)
     assert state == "done" and len(resumed.frames) == 64
     assert {k: resumed.frames[k].sha256 for k in done_before} == done_before  # nothing earlier was touched
+
+
+DISK_WORKER = """
+import json, shutil, sys, serial
+from dome import stack as st
+from dome.capture import CaptureEngine
+from dome.protocol import Link
+from dome.session import Session
+from dome.sim import DomeSim
+stack = st.open_stack(sys.argv[1])
+dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
+session = Session.create(sys.argv[2], object_name="full disk", lamps=stack.lamp_indices, light_dirs=dirs)
+with DomeSim() as sim:
+    with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+        state = CaptureEngine(link, cam, session).run()
+print(json.dumps({"state": state, "reason": session.manifest["reason"]}))
+shutil.copytree(session.root, sys.argv[3])  # out of the tmpfs before it vanishes with the namespace
+"""
+
+
+def test_full_disk_stops_with_a_clear_message_and_keeps_completed_frames(tmp_path, relief):
+    """A real full disk: the sessions folder on a 2 MiB tmpfs in a private mount namespace."""
+    disk, kept = tmp_path / "disk", tmp_path / "kept"
+    disk.mkdir()
+    script = tmp_path / "worker.py"
+    script.write_text(DISK_WORKER)
+    r = subprocess.run(["unshare", "-rm", "sh", "-c", f"mount -t tmpfs -o size=2m tmpfs {disk} && "
+                        f"{sys.executable} {script} {relief.root} {disk} {kept}"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["state"] == "needs_attention"
+    assert "No space left on device" in out["reason"] and "free space" in out["reason"]
+    s = Session.open(kept)
+    assert 3 <= len(s.frames) < 64  # what fitted is there, and intact (open() checked every checksum)
+    assert not [p for p in (kept / "original").iterdir() if p.name.startswith(".")]  # no partial file

@@ -157,7 +157,11 @@ class CaptureEngine:
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
         data = self.camera.download(ev.folder, ev.name)
         suffix = Path(ev.name).suffix or ".jpg"
-        stored = s.store_original(r.lamp, data, suffix)  # safely on disk: the controller may go on
+        try:
+            stored = s.store_original(r.lamp, data, suffix)  # safely on disk: the controller may go on
+        except OSError as exc:
+            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            return "abort"
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
         self._work.put((r, shots, stored, ts))
         self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
@@ -183,14 +187,23 @@ class CaptureEngine:
             self._failed(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
             return
         check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
-        s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
-                    timestamps_us=ts, verification=check.as_dict())
+        try:
+            s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
+                        timestamps_us=ts, verification=check.as_dict())
+        except (OSError, st.StackError) as exc:
+            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            return
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
         if not check.ok:
             self._failed(r.lamp, shots, check.reason)
+
+    def _disk_reason(self, lamp: int, exc: Exception) -> str:
+        why = getattr(exc, "strerror", None) or str(exc)
+        return (f"cannot store lamp {lamp} in {self.session.root}: {why} — free space on that disk (or check it), "
+                "then `dome resume`; every frame stored before is intact")
 
     def _failed(self, lamp: int, shots: int, reason: str):
         """A stored frame that did not verify: shot again in the next pass, or the session stops."""

@@ -47,11 +47,15 @@ def atomic_write_bytes(path: Path, data: bytes):
     """Write data to path so that path is either absent/old or complete, never partial."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.part{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     _fsync_dir(path.parent)
 
 
@@ -137,6 +141,9 @@ class Session:
         if manifest.get("schema") != SCHEMA:
             raise SessionError(f"{root}: schema {manifest.get('schema')!r}, this software reads {SCHEMA!r}")
         s = cls(root=root, manifest=manifest)
+        for sub in ("original", "linear"):  # temp files a crash left behind were never a frame: sweep them
+            for stray in (root / sub).glob(".*.part*"):
+                stray.unlink(missing_ok=True)
         for entry in s.read_journal():
             if entry.get("ev") == "frame":
                 rec = FrameRecord(**{k: entry[k] for k in FrameRecord.__dataclass_fields__})
@@ -181,11 +188,16 @@ class Session:
             os.fsync(f.fileno())
 
     def set_state(self, state: str, reason: str = ""):
+        """Record a change of state. On a full or failing disk the state is still kept in memory (and reported
+        by the caller); the journal then simply ends earlier, which `open` handles."""
         if state not in STATES:
             raise ValueError(f"unknown session state {state!r}")
         self.manifest["state"], self.manifest["reason"] = state, reason
-        self.journal("state", state=state, reason=reason)
-        self.save_manifest()
+        try:
+            self.journal("state", state=state, reason=reason)
+            self.save_manifest()
+        except OSError:
+            pass
 
     def save_manifest(self):
         self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}

@@ -158,14 +158,17 @@ def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: 
     if out is None or not out.open(str(tmp), spec):
         raise StackError(f"cannot write {path}: {oiio.geterror()}")
     data = np.clip(arr, 0, 1) if dtype in ("uint16", "uint8") else arr
-    ok = out.write_image(data)
-    out.close()
-    if not ok:
+    try:
+        ok = out.write_image(data)
+        ok = out.close() and ok
+        if not ok:
+            raise StackError(f"cannot write {path}: {oiio.geterror() or 'the write failed (disk full?)'}")
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
         tmp.unlink(missing_ok=True)
-        raise StackError(f"cannot write {path}: {oiio.geterror()}")
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+        raise
 
 
 def sha256_file(path: Path) -> str:
