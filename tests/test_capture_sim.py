@@ -164,12 +164,15 @@ shutil.copytree(session.root, sys.argv[3])  # out of the tmpfs before it vanishe
 
 
 def test_full_disk_stops_with_a_clear_message_and_keeps_completed_frames(tmp_path, relief):
-    """A real full disk: the sessions folder on a 2 MiB tmpfs in a private mount namespace."""
+    """A real full disk: the sessions folder on a 2 MiB tmpfs in a private mount namespace (util-linux unshare)."""
     disk, kept = tmp_path / "disk", tmp_path / "kept"
     disk.mkdir()
     script = tmp_path / "worker.py"
     script.write_text(DISK_WORKER)
-    r = subprocess.run(["unshare", "-rm", "sh", "-c", f"mount -t tmpfs -o size=2m tmpfs {disk} && "
+    # root (CI) needs only a private mount namespace; anyone else also maps themselves to root in a user
+    # namespace (-r), which the kernel refuses inside a chroot but allows on an ordinary machine.
+    flags = "-m" if os.geteuid() == 0 else "-rm"
+    r = subprocess.run(["unshare", flags, "sh", "-c", f"mount -t tmpfs -o size=2m tmpfs {disk} && "
                         f"{sys.executable} {script} {relief.root} {disk} {kept}"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
