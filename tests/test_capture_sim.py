@@ -169,11 +169,12 @@ def test_full_disk_stops_with_a_clear_message_and_keeps_completed_frames(tmp_pat
     disk.mkdir()
     script = tmp_path / "worker.py"
     script.write_text(DISK_WORKER)
-    # root (CI) needs only a private mount namespace; anyone else also maps themselves to root in a user
-    # namespace (-r), which the kernel refuses inside a chroot but allows on an ordinary machine.
-    flags = "-m" if os.geteuid() == 0 else "-rm"
-    r = subprocess.run(["unshare", flags, "sh", "-c", f"mount -t tmpfs -o size=2m tmpfs {disk} && "
-                        f"{sys.executable} {script} {relief.root} {disk} {kept}"],
+    # Root (CI) needs only a mount namespace, with "/" left as it is (making it private fails where "/" is not a
+    # mount point, as in a chroot); anyone else maps themselves to root in a user namespace (-r), which the kernel
+    # refuses inside a chroot but allows on an ordinary machine. The tmpfs is unmounted whatever happens.
+    flags = ["-m", "--propagation", "unchanged"] if os.geteuid() == 0 else ["-rm"]
+    r = subprocess.run(["unshare", *flags, "sh", "-c", f"mount -t tmpfs -o size=2m tmpfs {disk} && "
+                        f"trap 'umount {disk}' EXIT && {sys.executable} {script} {relief.root} {disk} {kept}"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
