@@ -94,11 +94,11 @@ void hostlink_poll(void)
     while (!xoff && pending_pos < pending_len) {
         uint8_t b = pending[pending_pos++];
         sim.bytes_in++;
-        monitor_from_host(b);
         switch (noise()) {
         case 1: b ^= (uint8_t)(1u << (rnd() & 7)); sim.corrupted++; break;
         case 2: sim.dropped++; continue;
         }
+        monitor_from_host(b); /* what the controller really receives */
         avr_raise_irq(uart_in, b);
     }
 }

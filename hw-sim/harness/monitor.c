@@ -1,28 +1,39 @@
 /* Safety monitor's view of the link: decodes both directions (with the firmware core's own frame decoder) to
- * know when a lamp may be lit at all: while a sequence runs (STATE events) or just after a TEST_FIRE command. */
+ * know when a lamp may be lit at all: while a sequence runs, or just after a TEST_FIRE command.
+ * Host bytes are decoded as the controller received them (after any injected noise). A received SEQ_START means
+ * a sequence may be starting, until the controller's STATE event or its refusal says otherwise: the STATE event
+ * can wait behind retransmitted events in the UART for longer than the camera takes to fire the first lamp. */
 #include "sim.h"
 #include "frame.h"
 #include "sim_time.h"
 
 static struct frame_rx from_host, to_host;
-static int running;
+static int running, start_pending;
 static avr_cycle_count_t test_fire_at;
 static int test_fire_seen;
 
 static void host_frame(const uint8_t *f, uint8_t len)
 {
-    if (len >= FRAME_MIN && f[1] == MSG_TEST_FIRE) {
+    if (len < FRAME_MIN)
+        return;
+    if (f[1] == MSG_TEST_FIRE) {
         test_fire_seen = 1;
         test_fire_at = sim.avr->cycle;
+    } else if (f[1] == MSG_SEQ_START) {
+        start_pending = 1;
     }
 }
 
 static void controller_frame(const uint8_t *f, uint8_t len)
 {
-    if (len >= FRAME_MIN + 1 && f[1] == MSG_STATE)
+    if (len >= FRAME_MIN + 1 && f[1] == MSG_STATE) {
         running = f[2] == STATE_RUNNING;
+        start_pending = 0;
+    }
+    if (len >= FRAME_MIN + 1 && f[1] == MSG_ERROR && f[2] == MSG_SEQ_START)
+        start_pending = 0; /* refused: it never started */
     if (len >= FRAME_MIN && f[1] == MSG_BOOT)
-        running = 0;
+        running = start_pending = 0;
 }
 
 void monitor_from_host(uint8_t b)
@@ -41,13 +52,13 @@ void monitor_to_host(uint8_t b)
 void monitor_lamp_on(int lamp)
 {
     int test_fire = test_fire_seen && sim.avr->cycle - test_fire_at < avr_usec_to_cycles(sim.avr, 20000);
-    if (!running && !test_fire)
+    if (!running && !start_pending && !test_fire)
         violation("lamp %d lit outside a sequence and not by a test fire", lamp);
 }
 
 void monitor_reset(void)
 {
-    running = 0;
+    running = start_pending = 0;
     frame_rx_init(&from_host);
     frame_rx_init(&to_host);
 }
