@@ -327,6 +327,8 @@ static void frame_done(uint32_t now)
 
 static void start_release(uint32_t now)
 {
+    /* (Re)load the lamp: an ALL_OFF during the focus lead has cleared the chain since WAIT_SAFE. */
+    port_lamp_select(frames[s.cur].lamp);
     port_fire_arm(frames[s.cur].pulse_us);
     port_release(1, 1);
     s.release_held = 1;
