@@ -24,7 +24,10 @@ NATIVE_CFLAGS := -std=gnu11 -g -O1 -Wall -Wextra -Werror -Icore -Itests -DPROTO_
                  -fsanitize=address,undefined -fno-sanitize-recover=all
 FUZZ_CC    := clang
 FUZZ_FLAGS := -std=gnu11 -g -O1 -Icore -Itests -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all
-FUZZ_SECONDS ?= 45
+FUZZ_SECONDS ?= 60
+# make test: a fixed seed and run count, so the run is reproducible (and CI cannot fail on luck); make fuzz: random.
+FUZZ_RUNS ?= 20000
+FUZZ_SEED ?= 1
 
 .PHONY: avr test fuzz-smoke fuzz clean
 avr: $(BUILD)/dome.hex size-check
@@ -61,8 +64,8 @@ $(BUILD)/fuzz/fuzz_link: fuzz/fuzz_link.c $(CORE_SRC) tests/fake_port.c $(wildca
 # Bounded run for `make test`: a crash, leak, hang (-timeout) or sanitizer report fails it.
 fuzz-smoke: $(BUILD)/fuzz/fuzz_link
 	@mkdir -p $(BUILD)/fuzz/corpus
-	@echo "fuzzing the link layer, dispatcher and sequencer for $(FUZZ_SECONDS) s (log: $(BUILD)/fuzz/fuzz.log)"
-	@if $< -max_total_time=$(FUZZ_SECONDS) -timeout=5 -rss_limit_mb=1024 -print_final_stats=1 \
+	@echo "fuzzing the link layer, dispatcher and sequencer: $(FUZZ_RUNS) runs, seed $(FUZZ_SEED), at most $(FUZZ_SECONDS) s (log: $(BUILD)/fuzz/fuzz.log)"
+	@if $< -seed=$(FUZZ_SEED) -runs=$(FUZZ_RUNS) -max_total_time=$(FUZZ_SECONDS) -timeout=5 -rss_limit_mb=1024 -print_final_stats=1 \
 	     -artifact_prefix=$(BUILD)/fuzz/ $(BUILD)/fuzz/corpus fuzz/seeds > $(BUILD)/fuzz/fuzz.log 2>&1; then \
 	  grep -E "^Done|stat::(number_of_executed_units|peak_rss_mb)|cov:" $(BUILD)/fuzz/fuzz.log | tail -4; \
 	else \
@@ -70,6 +73,8 @@ fuzz-smoke: $(BUILD)/fuzz/fuzz_link
 	fi
 
 fuzz: FUZZ_SECONDS := 1800
+fuzz: FUZZ_RUNS := -1
+fuzz: FUZZ_SEED := 0
 fuzz: fuzz-smoke
 
 clean:
