@@ -210,11 +210,19 @@ def cmd_resume(args):
                     session_id=args.session)
 
 
-def cmd_status(args):
+def _query(args, method: str):
+    """Call one method; with --json print the raw answer and return None, else return it for formatting."""
     with _client(args) as c:
-        st = c.call("status")
+        result = c.call(method)
     if args.json:
-        print(json.dumps(st, indent=2))
+        print(json.dumps(result, indent=2))
+        return None
+    return result
+
+
+def cmd_status(args):
+    st = _query(args, "status")
+    if st is None:
         return 0
     ctl = st["controller"]
     print(f"daemon: {st['state']}" + (f", session {st['session']['id']} ({st['session']['object']})"
@@ -229,12 +237,8 @@ def cmd_status(args):
 
 
 def cmd_sessions(args):
-    with _client(args) as c:
-        rows = c.call("sessions.list")
-    if args.json:
-        print(json.dumps(rows, indent=2))
-        return 0
-    for r in rows:
+    rows = _query(args, "sessions.list")
+    for r in rows or []:
         print(f"{r['id']:<48} {r['state']:<16} {r['frames']:>2}/{r['lamps']}  {r['reason']}")
     return 0
 

@@ -278,7 +278,7 @@ class Daemon:
         for p in sorted(Path(self.cfg.sessions_dir).iterdir()):
             if (p / "session.json").exists():
                 try:
-                    s = Session.open(p)
+                    s = Session.open(p, check_files=False)  # a listing: the journal is enough
                 except SessionError:
                     continue
                 out.append({"id": s.id, "object": s.manifest["object"], "state": s.state, "reason": s.manifest["reason"],

@@ -131,8 +131,10 @@ class Session:
         return s
 
     @classmethod
-    def open(cls, root: Path) -> "Session":
-        """Re-open a session folder: replay its journal and keep only frames whose files are intact."""
+    def open(cls, root: Path, check_files: bool = True) -> "Session":
+        """Re-open a session folder: replay its journal and keep only frames whose files are intact.
+
+        check_files=False skips re-hashing the images (for listings); resume and reports keep the check."""
         root = Path(root)
         try:
             manifest = json.loads((root / "session.json").read_text())
@@ -151,7 +153,7 @@ class Session:
                 s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
             elif entry.get("ev") == "state":
                 s.manifest["state"], s.manifest["reason"] = entry["state"], entry.get("reason", "")
-        for lamp, rec in list(s.frames.items()):
+        for lamp, rec in list(s.frames.items()) if check_files else ():
             for name, digest in ((rec.file, rec.sha256), (rec.linear, rec.linear_sha256)):
                 p = root / name
                 if not p.exists() or st.sha256_file(p) != digest:
