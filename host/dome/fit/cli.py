@@ -1,0 +1,143 @@
+"""The `dome fit`, `dome relight` and `dome flyover` commands (added to the `dome` CLI's parser)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..stack import StackError
+
+
+def _bar(done: int, total: int, width: int = 32) -> str:
+    filled = int(width * done / max(total, 1))
+    return "[" + "#" * filled + "-" * (width - filled) + f"] {done}/{total}"
+
+
+def _progress(label: str, quiet: bool):
+    shown = [-1]
+
+    def progress(done, total):
+        pct = 100 * done // max(total, 1)
+        if not quiet and (pct != shown[0] or done == total):
+            shown[0] = pct
+            print(f"\r{label} {_bar(done, total)}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+    return progress
+
+
+def default_out(src: Path) -> Path:
+    """A session's fit goes inside it (SESSION/fit); any other stack's into ./fit-NAME."""
+    return src / "fit" if (src / "journal.jsonl").exists() else Path(f"fit-{src.resolve().name}")
+
+
+def _param(text: str):
+    k, _, v = text.partition("=")
+    if not v:
+        raise SystemExit(f"dome fit: --param {text!r}: expected NAME=VALUE")
+    try:
+        return k, json.loads(v)
+    except json.JSONDecodeError:
+        return k, v
+
+
+def cmd_fit(args) -> int:
+    from .params import FitParams
+    from .pipeline import fit_stack
+    from .report import write_report
+    from .strips import FitError
+
+    src = Path(args.source)
+    out = Path(args.out) if args.out else default_out(src)
+    try:
+        d = dict(_param(p) for p in args.param)
+        d.update({k: v for k, v in (("selection", args.selection), ("pool", args.pool)) if v is not None})
+        params = FitParams.from_dict(d)
+        exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
+        res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
+                        progress=_progress("fitting", args.quiet))
+        if not args.no_report:
+            write_report(out)
+    except (FitError, StackError, ValueError, TypeError) as exc:
+        print(f"dome fit: {exc}", file=sys.stderr)
+        return 2
+    s = res.stats
+    print(f"fitted {res.width}x{res.height} x {res.lamps} lamps in {res.seconds:.1f} s "
+          f"({s['megapixels_per_second']:.2f} MP/s); {100 * s['valid_fraction']:.1f} % of pixels fitted")
+    print(out)
+    return 0
+
+
+def cmd_relight(args) -> int:
+    from .. import stack as st
+    from .relight import load_maps, parse_lights, relight
+    from .strips import FitError
+
+    try:
+        maps = load_maps(args.fit)
+        lights, near = parse_lights(args.light)
+        img = relight(maps, lights, near) * args.exposure
+        out = Path(args.out)
+        if out.suffix.lower() == ".exr":
+            st.write_image(out, img, "float")
+        elif out.suffix.lower() in (".png", ".tif", ".tiff"):
+            st.write_image(out, st.linear_to_srgb(img), "uint16")
+        elif out.suffix.lower() in (".jpg", ".jpeg"):
+            st.write_image(out, st.linear_to_srgb(img), "uint8")
+        else:
+            raise FitError(f"{out}: write .exr (linear), .png/.tif (16-bit sRGB) or .jpg")
+    except (FitError, StackError) as exc:
+        print(f"dome relight: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+def cmd_flyover(args) -> int:
+    from .flyover import parse_keys, write_flyover
+    from .relight import load_maps
+    from .strips import FitError
+
+    try:
+        w, _, h = args.size.partition("x")
+        maps = load_maps(args.fit)
+        info = write_flyover(maps, parse_keys(args.keys), Path(args.out), width=int(w), height=int(h), fps=args.fps,
+                             step_deg=args.step, progress=_progress("rendering", args.quiet))
+    except (FitError, StackError, ValueError) as exc:
+        print(f"dome flyover: {exc}", file=sys.stderr)
+        return 2
+    print(f"{info['frames']} frames in {info['seconds']} s ({info['fps']} frames/s)")
+    print(info["file"])
+    return 0
+
+
+def add_commands(sub) -> None:
+    c = sub.add_parser("fit", help="photometric fit of a session, stack or .lp folder: normals, albedo, gloss maps")
+    c.add_argument("source", help="session folder, stack folder (stack.json) or RTIBuilder/relight .lp folder")
+    c.add_argument("--out", help="output folder (default: SESSION/fit, or ./fit-NAME)")
+    c.add_argument("--selection", choices=["adaptive", "cumulative", "all"],
+                   help="sample selection: adaptive (default), cumulative (the paper's fixed 0.1-0.2 band), all (LS)")
+    c.add_argument("--pool", type=int, choices=[1, 3], help="3: pool each 3x3 neighbourhood (noisy data)")
+    c.add_argument("--mask", help="mask image (white = fit)")
+    c.add_argument("--exclude", help="lamp indices to leave out, e.g. 12,13")
+    c.add_argument("--far", action="store_true", help="far light (directions only) even if positions are known")
+    c.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="any fit parameter (see docs/fitting.md), e.g. band_lo=0.05")
+    c.add_argument("--no-report", action="store_true", help="maps only: no previews, plots or index.html")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_fit)
+    c = sub.add_parser("relight", help="render the fitted object under new lights")
+    c.add_argument("fit", help="a fit folder (from dome fit)")
+    c.add_argument("--light", action="append", required=True,
+                   help="AZ,EL in degrees (a far light), or @X,Y,Z in mm (a lamp position); repeat for several")
+    c.add_argument("--exposure", type=float, default=1.0)
+    c.add_argument("--out", default="relit.png", help=".exr (linear float), .png/.tif (16-bit sRGB) or .jpg")
+    c.set_defaults(func=cmd_relight)
+    c = sub.add_parser("flyover", help="an MP4 of the object under a moving light, with pan and zoom")
+    c.add_argument("fit", help="a fit folder (from dome fit)")
+    c.add_argument("--keys", required=True,
+                   help="keyframes 'AZ,EL[,X,Y,W,H];…' (degrees; optional crop window in pixels)")
+    c.add_argument("--step", type=float, default=0.1, help="degrees of light travel per frame (default 0.1)")
+    c.add_argument("--size", default="1920x1080")
+    c.add_argument("--fps", type=int, default=30)
+    c.add_argument("--out", default="flyover.mp4")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_flyover)

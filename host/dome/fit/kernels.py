@@ -1,0 +1,804 @@
+"""Compiled per-pixel kernels of the photometric fit (numba, parallel over rows): light geometry, sample
+selection, normals and albedo, specular quotient, specular vector and colour, the lobe fit.
+
+Everything here works on one strip of the stack at a time:
+
+    pix   (R, W, K, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling)
+    out   (Rout, W, NCH) float32 the maps for the strip's output rows, channels as in CH below
+    hist  (Rout, B) int64        per-row counts of the quotient histogram (log-spaced bins from 0.1 to 1000)
+
+Geometry vector G (see geometry.py): near flag, fx, fy, cx, cy, camera position (3), plane z, reference distance.
+Lamps (K, 3): positions in mm (near light) or unit directions (far light). gain (K, 3): per-lamp, per-channel
+intensity factors divided out of every sample.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .params import P
+
+# Output channels of `out`.
+CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), "albedo_ls": (10, 11),
+      "residual": (11, 12), "quotient_max": (12, 13), "specular_normal": (13, 16), "specular_angle": (16, 17),
+      "specular_colour": (17, 20), "pa": (20, 21), "ps": (21, 22), "fa": (22, 23), "fs": (23, 24),
+      "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32)}
+NCH = 32
+HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
+
+_DEG = 180.0 / math.pi
+# Indices into the parameter vector (compile-time constants for numba).
+I_BAND_HI = P["band_hi"]
+I_BAND_LO = P["band_lo"]
+I_CONE_DEG = P["cone_deg"]
+I_DARK_LEVEL = P["dark_level"]
+I_EXCLUDE_CONE_DEG = P["exclude_cone_deg"]
+I_HISTOGRAM_BINS = P["histogram_bins"]
+I_INIT_RANK_HI = P["init_rank_hi"]
+I_INIT_RANK_LO = P["init_rank_lo"]
+I_ITERATIONS = P["iterations"]
+I_LOBE_AXIS = P["lobe_axis"]
+I_LOBE_MIN_Q = P["lobe_min_q"]
+I_LOBE_REFINE = P["lobe_refine"]
+I_SATURATION = P["saturation"]
+I_JOINT_GAIN = P["joint_gain"]
+I_MIN_COS = P["min_cos"]
+I_MIN_SAMPLES = P["min_samples"]
+I_POOL = P["pool"]
+I_PS_MAX = P["ps_max"]
+I_PS_MIN = P["ps_min"]
+I_Q_HI = P["q_hi"]
+I_Q_LO = P["q_lo"]
+I_SELECTION = P["selection"]
+
+
+@njit(cache=True, inline="always")
+def _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
+    """Solve the symmetric 3x3 system; returns False when it is (nearly) singular."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    # det <= a00*a11*a22 for a positive definite matrix (Hadamard); far below it means (nearly) dependent columns.
+    hd = a00 * a11 * a22
+    if not hd > 0.0 or det <= 1e-8 * hd:
+        return False
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    out[0] = (c00 * y0 + c01 * y1 + c02 * y2) / det
+    out[1] = (c01 * y0 + c11 * y1 + c12 * y2) / det
+    out[2] = (c02 * y0 + c12 * y1 + c22 * y2) / det
+    return True
+
+
+@njit(cache=True)
+def _ls(L, m, sel, n, b):
+    """Least squares m = L.b over the selected samples; False when fewer than 3 or degenerate."""
+    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = 0.0
+    cnt = 0
+    for i in range(n):
+        if sel[i]:
+            lx, ly, lz, v = L[i, 0], L[i, 1], L[i, 2], m[i]
+            a00 += lx * lx
+            a01 += lx * ly
+            a02 += lx * lz
+            a11 += ly * ly
+            a12 += ly * lz
+            a22 += lz * lz
+            y0 += v * lx
+            y1 += v * ly
+            y2 += v * lz
+            cnt += 1
+    if cnt < 3:
+        return False
+    return _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, b)
+
+
+@njit(cache=True)
+def _select_cumulative(m, valid, n, lo, hi, sel, minsamp):
+    """The paper's band: sort, normalised cumulative sum, keep the samples whose cumulative value is in [lo, hi]."""
+    key = np.empty(n)
+    total = 0.0
+    for i in range(n):
+        key[i] = m[i] if valid[i] else np.inf
+        sel[i] = False
+        if valid[i]:
+            total += max(m[i], 0.0)
+    order = np.argsort(key)
+    if total <= 0.0:
+        return 0
+    c = 0.0
+    cnt = 0
+    first = -1
+    nvalid = 0
+    for r in range(n):
+        i = order[r]
+        if not valid[i]:
+            break
+        nvalid += 1
+        c += max(m[i], 0.0) / total
+        if c >= lo and first < 0:
+            first = r
+        if lo <= c <= hi:
+            sel[i] = True
+            cnt += 1
+    if cnt < minsamp and nvalid >= 3:
+        # Too few in the band (a few bright samples hold most of the sum): take the ranks from where it starts.
+        start = min(max(first, 0), nvalid - min(minsamp, nvalid))
+        for r in range(start, start + min(minsamp, nvalid)):
+            if not sel[order[r]]:
+                sel[order[r]] = True
+                cnt += 1
+    return cnt
+
+
+@njit(cache=True)
+def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, init):
+    """Adaptive bounded regression. With `init`, start from a rank band of the lit samples; otherwise from the
+    normal in b. Returns the number of samples used (0: no fit)."""
+    dark = prm[I_DARK_LEVEL]
+    key = np.empty(n)
+    nl = 0
+    for i in range(n):
+        lit = valid[i] and m[i] > dark
+        key[i] = m[i] if lit else np.inf
+        if lit:
+            nl += 1
+        if init:
+            sel[i] = False
+    if nl < 3:
+        return 0
+    minsamp = int(prm[I_MIN_SAMPLES])
+    if init:
+        order = np.argsort(key)
+        lo = int(math.floor(prm[I_INIT_RANK_LO] * nl))
+        hi = int(math.ceil(prm[I_INIT_RANK_HI] * nl))
+        if hi - lo < minsamp:
+            hi = min(nl, lo + minsamp)
+            lo = max(0, hi - minsamp)
+        for r in range(lo, hi):
+            sel[order[r]] = True
+        if not _ls(L, m, sel, n, b):
+            for r in range(nl):
+                sel[order[r]] = True
+            if not _ls(L, m, sel, n, b):
+                return 0
+    min_cos = prm[I_MIN_COS]
+    cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
+    q_lo, q_hi = prm[I_Q_LO], prm[I_Q_HI]
+    dev = np.empty(n)
+    cnt = 0
+    bt = np.empty(3)
+    for _ in range(int(prm[I_ITERATIONS])):
+        rho = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        if rho <= 0.0:
+            return 0
+        nx, ny, nz = b[0] / rho, b[1] / rho, b[2] / rho
+        nv = nx * v[0] + ny * v[1] + nz * v[2]
+        mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+        cnt = 0
+        for i in range(n):
+            newsel[i] = False
+            dev[i] = np.inf
+            if key[i] == np.inf:
+                continue
+            c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
+            if c < min_cos:
+                continue
+            q = m[i] / (rho * c)
+            dev[i] = abs(math.log(max(q, 1e-6)))
+            if L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_cone:
+                dev[i] = np.inf      # inside the specular cone: never a diffuse sample
+                continue
+            if q_lo <= q <= q_hi:
+                newsel[i] = True
+                cnt += 1
+        if cnt < minsamp:
+            # Too few consistent samples: the ones the current fit explains best, outside the cone.
+            od = np.argsort(dev)
+            cnt = 0
+            for i in range(n):
+                newsel[i] = False
+            for r in range(n):
+                i = od[r]
+                if dev[i] == np.inf or cnt >= minsamp:
+                    break
+                newsel[i] = True
+                cnt += 1
+            if cnt < 3:
+                break
+        same = True
+        for i in range(n):
+            if newsel[i] != sel[i]:
+                same = False
+            sel[i] = newsel[i]
+        if same:
+            break
+        if not _ls(L, m, sel, n, bt):
+            break
+        b[0], b[1], b[2] = bt[0], bt[1], bt[2]
+    cnt = 0
+    for i in range(n):
+        cnt += 1 if sel[i] else 0
+    return cnt
+
+
+@njit(cache=True)
+def _pixel_geometry(r, c, G, lamps, K, L, fall, v):
+    """Unit light vectors (K, 3), falloff factors (d/d_ref)^2 and the unit view vector for pixel (r, c)."""
+    if G[0] > 0.5:
+        fx, fy, cx, cy = G[1], G[2], G[3], G[4]
+        ox, oy, oz, pz, dref = G[5], G[6], G[7], G[8], G[9]
+        t = oz - pz
+        px = ox + (c - cx) / fx * t
+        py = oy - (r - cy) / fy * t
+        vx, vy, vz = ox - px, oy - py, oz - pz
+        vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+        v[0], v[1], v[2] = vx / vn, vy / vn, vz / vn
+        for k in range(K):
+            dx, dy, dz = lamps[k, 0] - px, lamps[k, 1] - py, lamps[k, 2] - pz
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            L[k, 0], L[k, 1], L[k, 2] = dx / d, dy / d, dz / d
+            fall[k] = (d / dref) ** 2
+    else:
+        v[0], v[1], v[2] = 0.0, 0.0, 1.0
+        for k in range(K):
+            L[k, 0], L[k, 1], L[k, 2] = lamps[k, 0], lamps[k, 1], lamps[k, 2]
+            fall[k] = 1.0
+
+
+@njit(cache=True)
+def _fit_lobe(w, q, n, ps_min, ps_max, res):
+    """Fit q = pa / (1 + (w/ps)^2) + fa*w + fs: for a fixed ps the model is linear in (pa, fa, fs), so search ps
+    (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms). False if < 4 samples."""
+    if n < 4:
+        return False
+    beta = np.empty(3)
+    best_sse, best_ps = np.inf, ps_min
+    ngrid = 14
+    lr = math.log(ps_max / ps_min)
+    for g in range(ngrid):
+        ps = ps_min * math.exp(lr * g / (ngrid - 1))
+        sse = _lobe_sse(w, q, n, ps, beta)
+        if sse < best_sse:
+            best_sse, best_ps = sse, ps
+    step = math.exp(lr / (ngrid - 1))
+    a, bb = max(ps_min, best_ps / step), min(ps_max, best_ps * step)
+    gr = 0.6180339887498949
+    x1 = bb - gr * (bb - a)
+    x2 = a + gr * (bb - a)
+    f1 = _lobe_sse(w, q, n, x1, beta)
+    f2 = _lobe_sse(w, q, n, x2, beta)
+    for _ in range(12):
+        if f1 < f2:
+            bb, x2, f2 = x2, x1, f1
+            x1 = bb - gr * (bb - a)
+            f1 = _lobe_sse(w, q, n, x1, beta)
+        else:
+            a, x1, f1 = x1, x2, f2
+            x2 = a + gr * (bb - a)
+            f2 = _lobe_sse(w, q, n, x2, beta)
+    ps = x1 if f1 < f2 else x2
+    if min(f1, f2) > best_sse:
+        ps = best_ps
+    sse = _lobe_sse(w, q, n, ps, beta)
+    res[0], res[1], res[2], res[3] = beta[0], ps, beta[1], beta[2]
+    res[4] = math.sqrt(max(sse, 0.0) / n)
+    return True
+
+
+@njit(cache=True)
+def _lobe_sse(w, q, n, ps, beta):
+    """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals."""
+    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = qq = 0.0
+    for i in range(n):
+        g = 1.0 / (1.0 + (w[i] / ps) ** 2)
+        x = w[i]
+        a00 += g * g
+        a01 += g * x
+        a02 += g
+        a11 += x * x
+        a12 += x
+        a22 += 1.0
+        y0 += g * q[i]
+        y1 += x * q[i]
+        y2 += q[i]
+        qq += q[i] * q[i]
+    ok = _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, beta)
+    if not ok or beta[0] < 0.0:
+        # No peak (or an inverted one): the flank line alone.
+        beta[0] = 0.0
+        det = a11 * a22 - a12 * a12
+        if det <= 1e-12:
+            beta[1] = 0.0
+            beta[2] = y2 / a22
+        else:
+            beta[1] = (a22 * y1 - a12 * y2) / det
+            beta[2] = (a11 * y2 - a12 * y1) / det
+    sse = 0.0
+    for i in range(n):
+        e = q[i] - (beta[0] / (1.0 + (w[i] / ps) ** 2) + beta[1] * w[i] + beta[2])
+        sse += e * e
+    return sse
+
+
+@njit(cache=True)
+def _joint_eval(L, m, S, n, nvec, v, ps, X, r, coef):
+    """Residuals r of m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2) over samples S, the coefficients c solved by least
+    squares (c0 >= 0); returns the sum of squared residuals."""
+    nx, ny, nz = nvec[0], nvec[1], nvec[2]
+    nv = nx * v[0] + ny * v[1] + nz * v[2]
+    mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = 0.0
+    for i in range(n):
+        if not S[i]:
+            continue
+        c = max(L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz, 0.0)
+        d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
+        w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+        x0 = c / (1.0 + (w / ps) ** 2)
+        x1 = c * w / 90.0
+        X[i, 0], X[i, 1], X[i, 2] = x0, x1, c
+        a00 += x0 * x0
+        a01 += x0 * x1
+        a02 += x0 * c
+        a11 += x1 * x1
+        a12 += x1 * c
+        a22 += c * c
+        y0 += x0 * m[i]
+        y1 += x1 * m[i]
+        y2 += c * m[i]
+    if not _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef) or coef[0] < 0.0:
+        coef[0] = 0.0
+        det = a11 * a22 - a12 * a12
+        if not det > 1e-12 * a11 * a22:
+            return np.inf
+        coef[1] = (a22 * y1 - a12 * y2) / det
+        coef[2] = (a11 * y2 - a12 * y1) / det
+    sse = 0.0
+    for i in range(n):
+        if S[i]:
+            e = m[i] - (coef[0] * X[i, 0] + coef[1] * X[i, 1] + coef[2] * X[i, 2])
+            r[i] = e
+            sse += e * e
+        else:
+            r[i] = 0.0
+    return sse
+
+
+@njit(cache=True)
+def _tangent_normal(n0, a, b, out):
+    """n0 moved by (a, b) radians along two tangent directions, normalised."""
+    if abs(n0[2]) < 0.9:
+        tx, ty, tz = -n0[1], n0[0], 0.0
+    else:
+        tx, ty, tz = 0.0, -n0[2], n0[1]
+    tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+    tx, ty, tz = tx / tn, ty / tn, tz / tn
+    ux, uy, uz = n0[1] * tz - n0[2] * ty, n0[2] * tx - n0[0] * tz, n0[0] * ty - n0[1] * tx
+    x, y, z = n0[0] + a * tx + b * ux, n0[1] + a * ty + b * uy, n0[2] + a * tz + b * uz
+    nn = math.sqrt(x * x + y * y + z * z)
+    out[0], out[1], out[2] = x / nn, y / nn, z / nn
+
+
+@njit(cache=True)
+def _lambert_sse(L, m, S, n):
+    """Sum of squared residuals of the best Lambertian fit m = l.b over samples S."""
+    b = np.empty(3)
+    if not _ls(L, m, S, n, b):
+        return np.inf
+    sse = 0.0
+    for i in range(n):
+        if S[i]:
+            e = m[i] - (L[i, 0] * b[0] + L[i, 1] * b[1] + L[i, 2] * b[2])
+            sse += e * e
+    return sse
+
+
+@njit(cache=True)
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
+    """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients eliminated.
+    nvec: the start on entry, the fitted normal on success. Samples: valid, l.n >= min_cos, and not in cast shadow
+    (measured above q_lo times the model), re-chosen on each pass."""
+    min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
+    ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
+    coef = np.empty(3)
+    trial = np.empty(3)
+    cur = np.empty(3)
+    cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
+    # Start ps from the lobe fitted to the start normal's quotients.
+    rho = 0.0
+    for i in range(n):
+        S[i] = valid[i] and (L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]) >= min_cos
+    ps = 10.0
+    best = np.inf
+    for g in range(8):
+        p = ps_min * math.exp(math.log(ps_max / ps_min) * g / 7)
+        sse = _joint_eval(L, m, S, n, cur, v, p, X, r, coef)
+        if sse < best:
+            best, ps = sse, p
+    if best == np.inf:
+        return False
+    h = 1e-4
+    for _ in range(passes):
+        # Samples: drop the cast-shadowed ones (far below the current model).
+        _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+        cnt = 0
+        for i in range(n):
+            if not valid[i]:
+                S[i] = False
+                continue
+            c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
+            if c < min_cos:
+                S[i] = False
+                continue
+            S[i] = True
+            pred = m[i] - r[i] if r[i] != 0.0 else 0.0
+            if pred > 0 and m[i] < q_lo * pred:
+                S[i] = False
+            if S[i]:
+                cnt += 1
+        if cnt < 8:
+            return False
+        lam = 1e-3
+        sse = _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+        for it in range(12):
+            # Jacobian by forward differences: d r / d(a, b, log ps).
+            for j in range(3):
+                if j < 2:
+                    _tangent_normal(cur, h if j == 0 else 0.0, h if j == 1 else 0.0, trial)
+                    _joint_eval(L, m, S, n, trial, v, ps, X, r2, coef)
+                else:
+                    _joint_eval(L, m, S, n, cur, v, ps * math.exp(h), X, r2, coef)
+                for i in range(n):
+                    J[i, j] = (r2[i] - r[i]) / h
+            a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = 0.0
+            for i in range(n):
+                if S[i]:
+                    j0, j1, j2 = J[i, 0], J[i, 1], J[i, 2]
+                    a00 += j0 * j0
+                    a01 += j0 * j1
+                    a02 += j0 * j2
+                    a11 += j1 * j1
+                    a12 += j1 * j2
+                    a22 += j2 * j2
+                    g0 -= j0 * r[i]
+                    g1 -= j1 * r[i]
+                    g2 -= j2 * r[i]
+            improved = False
+            da = db = du = 0.0
+            for _t in range(6):
+                d = res  # reuse as scratch for the step
+                if not _solve3(a00 * (1 + lam), a01, a02, a11 * (1 + lam), a12, a22 * (1 + lam) + 1e-12,
+                               g0, g1, g2, d):
+                    lam *= 10.0
+                    continue
+                da, db, du = max(-0.2, min(0.2, d[0])), max(-0.2, min(0.2, d[1])), max(-1.0, min(1.0, d[2]))
+                _tangent_normal(cur, da, db, trial)
+                pt = min(ps_max, max(ps_min, ps * math.exp(du)))
+                st = _joint_eval(L, m, S, n, trial, v, pt, X, r2, coef)
+                if st < sse:
+                    cur[0], cur[1], cur[2] = trial[0], trial[1], trial[2]
+                    ps = pt
+                    sse = st
+                    for i in range(n):
+                        r[i] = r2[i]
+                    lam = max(lam / 3.0, 1e-7)
+                    improved = True
+                    break
+                lam *= 4.0
+            if not improved or (abs(da) + abs(db) < 1e-6 and abs(du) < 1e-4):
+                break
+    if cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2] <= 0.0:
+        return False
+    # Keep the joint fit only where the lobe explains much of what a Lambertian surface cannot (on a matte
+    # surface its extra freedom would only fit the noise).
+    slam = _lambert_sse(L, m, S, n)
+    if not sse < prm[I_JOINT_GAIN] * slam:
+        return False
+    _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+    nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
+    jc[0], jc[1], jc[2], jc[3] = coef[0], coef[1], coef[2], ps
+    return True
+
+
+@njit(cache=True)
+def _reselect(L, m, valid, n, v, prm, sel, b):
+    """With the normal of b fixed: the diffuse-consistent samples (outside the specular cone, quotient within
+    [q_lo, q_hi]) and the albedo over them; b is rescaled. Returns their count."""
+    rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+    nx, ny, nz = b[0] / rho, b[1] / rho, b[2] / rho
+    nv = nx * v[0] + ny * v[1] + nz * v[2]
+    mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+    cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
+    min_cos, q_lo, q_hi = prm[I_MIN_COS], prm[I_Q_LO], prm[I_Q_HI]
+    for _ in range(3):
+        cnt = 0
+        sm = sc = 0.0
+        for i in range(n):
+            sel[i] = False
+            if not valid[i]:
+                continue
+            c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
+            if c < min_cos or L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_cone:
+                continue
+            q = m[i] / (rho * c)
+            if q_lo <= q <= q_hi:
+                sel[i] = True
+                cnt += 1
+                sm += m[i] * c
+                sc += c * c
+        if cnt < 3 or sc <= 0:
+            return 0
+        rho = sm / sc
+    b[0], b[1], b[2] = nx * rho, ny * rho, nz * rho
+    return cnt
+
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, hist):
+    """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...), pixels where mask (nout, W)
+    is nonzero. See the module docstring."""
+    R, W, K = pix.shape[0], pix.shape[1], pix.shape[2]
+    pool = int(prm[I_POOL])
+    half = 1 if pool == 3 else 0
+    mode = int(prm[I_SELECTION])
+    nb = int(prm[I_HISTOGRAM_BINS])
+    cos_spec = math.cos(prm[I_CONE_DEG] / _DEG)
+    min_cos = prm[I_MIN_COS]
+    lobe_min_q = prm[I_LOBE_MIN_Q]
+    axis_mirror = prm[I_LOBE_AXIS] > 0.5
+    minsamp = int(prm[I_MIN_SAMPLES])
+    refine = int(prm[I_LOBE_REFINE])
+    sat_level = prm[I_SATURATION]
+    for ro in prange(nout):
+        r = first + ro
+        rimg = row0 + r
+        NS = K * pool * pool
+        L = np.empty((K, 3))
+        fall = np.empty(K)
+        v = np.empty(3)
+        Ls = np.empty((NS, 3))
+        ms = np.empty(NS)
+        Is = np.empty((NS, 3))
+        vs = np.empty(NS, dtype=np.bool_)
+        fin = np.empty(NS, dtype=np.bool_)
+        sel = np.empty(NS, dtype=np.bool_)
+        newsel = np.empty(NS, dtype=np.bool_)
+        jc = np.zeros(4)
+        b = np.empty(3)
+        n0 = np.empty(3)
+        jx = np.empty((NS, 3))
+        jr = np.empty(NS)
+        jr2 = np.empty(NS)
+        jj = np.empty((NS, 3))
+        js = np.empty(NS, dtype=np.bool_)
+        q = np.empty(K)
+        wq = np.empty(K)
+        lw = np.empty(K)
+        lq = np.empty(K)
+        res = np.empty(5)
+        for c in range(W):
+            o = out[ro, c]
+            for j in range(NCH):
+                o[j] = 0.0
+            if mask[ro, c] == 0:
+                continue
+            _pixel_geometry(rimg, c, G, lamps, K, L, fall, v)
+            # Gather the samples (the centre pixel first, then its neighbours when pooling).
+            ns = 0
+            for nb_i in range(pool * pool):
+                # The centre first (its K samples are the first K), then the neighbours.
+                dr, dc = 0, 0
+                if nb_i > 0:
+                    j = nb_i - 1 if nb_i - 1 < 4 else nb_i
+                    dr, dc = j // 3 - 1, j % 3 - 1
+                rr = min(max(r + dr, 0), R - 1)
+                if True:
+                    cc = min(max(c + dc, 0), W - 1)
+                    for k in range(K):
+                        ok = True
+                        unsat = True
+                        mono = 0.0
+                        for ch in range(3):
+                            raw = pix[rr, cc, k, ch]
+                            val = raw * fall[k] / gain[k, ch]
+                            if not math.isfinite(val):
+                                ok = False
+                            if raw >= sat_level:
+                                unsat = False
+                            Is[ns, ch] = val
+                            mono += wmono[ch] * val
+                        Ls[ns, 0], Ls[ns, 1], Ls[ns, 2] = L[k, 0], L[k, 1], L[k, 2]
+                        ms[ns] = mono if ok else 0.0
+                        fin[ns] = ok
+                        vs[ns] = ok and unsat
+                        ns += 1
+            # Baseline: plain least squares over every sample (shadows and highlights included).
+            for i in range(K):
+                sel[i] = fin[i]
+            if _ls(Ls, ms, sel, K, b):
+                rl = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                if rl > 0:
+                    o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
+            # Step 1: the selected regression.
+            if mode == 0:
+                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b, True)
+                ok = cnt >= 3
+            elif mode == 1:
+                cnt = _select_cumulative(ms, vs, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
+                ok = cnt >= 3 and _ls(Ls, ms, sel, ns, b)
+            else:
+                cnt = 0
+                for i in range(ns):
+                    sel[i] = vs[i]
+                    cnt += 1 if vs[i] else 0
+                ok = _ls(Ls, ms, sel, ns, b)
+            if not ok:
+                continue
+            joint = False
+            if mode == 0 and refine > 0:
+                # Adaptive, second stage: a glossy lobe reaches far (a Lorentzian's tail falls only as 1/w^2), so
+                # no sample is purely diffuse and the bounded regression leans toward the mirror direction. Fit
+                # normal and lobe together, I = (l.b) * f(w(n)), from that start (variable projection: the lobe's
+                # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples.
+                rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                if rho > 0:
+                    n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
+                    # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, jx, jr, jr2, jj, js, res, jc) and jc[2] > 0:
+                        # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
+                        joint = True
+                        b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
+                        cnt = 0
+                        for i in range(ns):
+                            sel[i] = js[i] if i < K else False
+                            cnt += 1 if sel[i] else 0
+            rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+            if not rho > 0.0:
+                continue
+            nx, ny, nz = b[0] / rho, b[1] / rho, b[2] / rho
+            o[0], o[1], o[2] = nx, ny, nz
+            o[6] = cnt
+            o[25] = 1.0
+            # RGB albedo from the same subset, and the fit's residual (in units of l.n).
+            # With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the
+            # specular part may have its own colour (gold); otherwise I_c = A_c * (l.n).
+            if joint:
+                nv = nx * v[0] + ny * v[1] + nz * v[2]
+                mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+            saa = sab = sbb = se = 0.0
+            s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+            for i in range(ns):
+                if sel[i]:
+                    cs = Ls[i, 0] * nx + Ls[i, 1] * ny + Ls[i, 2] * nz
+                    xa, xb = cs, 0.0
+                    if joint:
+                        d = Ls[i, 0] * mx + Ls[i, 1] * my + Ls[i, 2] * mz
+                        w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                        xa = cs * (1.0 + jc[1] / jc[2] * w / 90.0)
+                        xb = cs / (1.0 + (w / jc[3]) ** 2)
+                    saa += xa * xa
+                    sab += xa * xb
+                    sbb += xb * xb
+                    s0 += Is[i, 0] * xa
+                    s1 += Is[i, 1] * xa
+                    s2 += Is[i, 2] * xa
+                    t0 += Is[i, 0] * xb
+                    t1 += Is[i, 1] * xb
+                    t2 += Is[i, 2] * xb
+                    e = ms[i] / rho - xa - jc[0] / jc[2] * xb if joint else ms[i] / rho - cs
+                    se += e * e
+            det2 = saa * sbb - sab * sab
+            if joint and det2 > 1e-9 * saa * sbb:
+                o[3], o[4], o[5] = (sbb * s0 - sab * t0) / det2, (sbb * s1 - sab * t1) / det2, (sbb * s2 - sab * t2) / det2
+            elif saa > 0:
+                o[3], o[4], o[5] = s0 / saa, s1 / saa, s2 / saa
+            o[11] = math.sqrt(se / max(cnt, 1))
+            # Step 2: the specular quotient of every lamp (centre pixel samples are the first K).
+            qmax = 0.0
+            for k in range(K):
+                ck = L[k, 0] * nx + L[k, 1] * ny + L[k, 2] * nz
+                if fin[k] and ck >= min_cos:
+                    q[k] = ms[k] / (rho * ck)
+                    qmax = max(qmax, q[k])
+                    if q[k] > 0:
+                        bi = int((math.log10(q[k]) - HIST_LO) / (HIST_HI - HIST_LO) * nb)
+                        hist[ro, min(max(bi, 0), nb - 1)] += 1
+                else:
+                    q[k] = np.nan
+            o[12] = qmax
+            # Step 3: the specular vector from the quotient-weighted lamps within the cone around the mirror.
+            nv = nx * v[0] + ny * v[1] + nz * v[2]
+            mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+            sx = sy = sz = sw = 0.0
+            for k in range(K):
+                wq[k] = 0.0
+                if math.isfinite(q[k]) and L[k, 0] * mx + L[k, 1] * my + L[k, 2] * mz >= cos_spec:
+                    wq[k] = q[k]
+                    sx += q[k] * L[k, 0]
+                    sy += q[k] * L[k, 1]
+                    sz += q[k] * L[k, 2]
+                    sw += q[k]
+            sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+            if sw > 0 and sn > 0:
+                sx, sy, sz = sx / sn, sy / sn, sz / sn
+            else:
+                sx, sy, sz = mx, my, mz
+            o[26], o[27], o[28] = sx, sy, sz
+            hx, hy, hz = sx + v[0], sy + v[1], sz + v[2]
+            hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+            hx, hy, hz = hx / hn, hy / hn, hz / hn
+            o[13], o[14], o[15] = hx, hy, hz
+            o[16] = math.acos(min(1.0, max(-1.0, hx * nx + hy * ny + hz * nz))) * _DEG
+            # Step 4: the specular colour: the same weights on what the R, G, B values exceed the diffuse part by.
+            if sw > 0:
+                c0 = c1 = c2 = 0.0
+                for k in range(K):
+                    if wq[k] > 0:
+                        ck = L[k, 0] * nx + L[k, 1] * ny + L[k, 2] * nz
+                        c0 += wq[k] * max(Is[k, 0] - o[3] * ck, 0.0)
+                        c1 += wq[k] * max(Is[k, 1] - o[4] * ck, 0.0)
+                        c2 += wq[k] * max(Is[k, 2] - o[5] * ck, 0.0)
+                o[17], o[18], o[19] = c0 / sw, c1 / sw, c2 / sw
+            # Step 5: the lobe, fitted to the quotients against the angle from the axis.
+            if axis_mirror:
+                ax, ay, az = mx, my, mz
+            else:
+                ax, ay, az = sx, sy, sz
+            o[29], o[30], o[31] = ax, ay, az
+            nl = 0
+            for k in range(K):
+                if vs[k] and math.isfinite(q[k]) and q[k] >= lobe_min_q:
+                    d = L[k, 0] * ax + L[k, 1] * ay + L[k, 2] * az
+                    lw[nl] = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                    lq[nl] = q[k]
+                    nl += 1
+            if _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res):
+                o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
+            else:
+                o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
+
+
+@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains, wmono, out):
+    """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights.
+
+    normal, albedo, spec_vec, spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights (J, 3) positions
+    (near, G[0] = 1) or unit directions; gains (J, 3) colour and intensity of each light; out (H, W, 3)."""
+    H, W = normal.shape[0], normal.shape[1]
+    J = lights.shape[0]
+    for r in prange(H):
+        L = np.empty((J, 3))
+        fall = np.empty(J)
+        v = np.empty(3)
+        for c in range(W):
+            _pixel_geometry(r, c, G, lights, J, L, fall, v)
+            nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
+            a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]
+            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
+            s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]
+            sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
+            k = am / sm if sm > 1e-9 else 0.0
+            pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
+            o0 = o1 = o2 = 0.0
+            for j in range(J):
+                ln = L[j, 0] * nx + L[j, 1] * ny + L[j, 2] * nz
+                if ln <= 0.0:
+                    continue
+                e = ln / fall[j]
+                f1 = 0.0
+                if math.isfinite(pa) and math.isfinite(ps) and ps > 0:
+                    d = L[j, 0] * spec_vec[r, c, 0] + L[j, 1] * spec_vec[r, c, 1] + L[j, 2] * spec_vec[r, c, 2]
+                    w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                    f1 = pa / (1.0 + (w / ps) ** 2) + fa * w + fs - 1.0
+                o0 += e * gains[j, 0] * (a0 + f1 * s0 * k)
+                o1 += e * gains[j, 1] * (a1 + f1 * s1 * k)
+                o2 += e * gains[j, 2] * (a2 + f1 * s2 * k)
+            out[r, c, 0] = max(o0, 0.0)
+            out[r, c, 1] = max(o1, 0.0)
+            out[r, c, 2] = max(o2, 0.0)

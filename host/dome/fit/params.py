@@ -1,0 +1,92 @@
+"""The fitting's parameters: every threshold of the method, with the paper's values (or ours, where the paper's
+fixed band is replaced by the adaptive selection) as defaults."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+SELECTIONS = ("adaptive", "cumulative", "all")
+
+
+@dataclass
+class FitParams:
+    # --- step 1: normals and albedo
+    selection: str = "adaptive"     # "adaptive" (default), "cumulative" (the paper's fixed band), "all" (plain LS)
+    band_lo: float = 0.1            # cumulative band: keep samples whose normalised cumulative sum lies in [lo, hi]
+    band_hi: float = 0.2
+    pool: int = 1                   # 1: per pixel; 3: pool the 3x3 neighbourhood's samples into one regression
+    mono_weights: tuple = (0.2126, 0.7152, 0.0722)   # monochrome = weighted sum of linear R, G, B (Rec. 709)
+    # adaptive selection: start from a rank band of the lit samples, then iterate on the current normal's
+    # predictions: drop lamps in attached shadow (l.n < min_cos), inside the specular cone around the mirror
+    # direction, and samples whose quotient (measured / predicted) says cast shadow (< q_lo) or highlight (> q_hi).
+    init_rank_lo: float = 0.25
+    init_rank_hi: float = 0.60
+    min_cos: float = 0.10           # l.n below this is attached shadow or too grazing to trust (84 deg)
+    exclude_cone_deg: float = 30.0  # lamps this close to the mirror direction are not used for the diffuse fit
+    q_lo: float = 0.70
+    q_hi: float = 1.20
+    iterations: int = 6
+    joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
+    lobe_refine: int = 2            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
+    min_samples: int = 6
+    saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
+    dark_level: float = 1e-3        # monochrome values below this are "no light" (after falloff correction)
+    # --- steps 2-4: quotient, specular normal, specular colour
+    cone_deg: float = 20.0          # the cone around the mirror direction whose lamps make the specular vector
+    # --- step 5: the lobe f(w) = pa / (1 + (w/ps)^2) + fa*w + fs
+    lobe_axis: str = "mirror"       # w from the mirror direction of the normal, or from the "specular" vector (the
+                                    # paper; with lamps 15-20 deg apart its estimate is coarse: lobes come out wide)
+    lobe_min_q: float = 0.5         # samples with a lower quotient (cast shadow) are left out of the lobe fit
+    ps_min: float = 0.5             # degrees: the search range of the lobe's half width
+    ps_max: float = 60.0
+    # --- geometry
+    surface_height_mm: float = 0.0  # near light: the plane the pixels' surface points are taken on
+    # --- tiling
+    strip_pixels: int = 1 << 18     # pixels per strip read into memory (x lamps x 3 x 4 bytes)
+    histogram_bins: int = 64        # quotient histogram: log-spaced bins from 0.1 to 1000
+
+    def validate(self) -> "FitParams":
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection {self.selection!r}: choose one of {', '.join(SELECTIONS)}")
+        if not 0.0 <= self.band_lo < self.band_hi <= 1.0:
+            raise ValueError(f"band {self.band_lo}-{self.band_hi}: need 0 <= lo < hi <= 1")
+        if not 0.0 <= self.init_rank_lo < self.init_rank_hi <= 1.0:
+            raise ValueError("init_rank_lo/hi: need 0 <= lo < hi <= 1")
+        if self.pool not in (1, 3):
+            raise ValueError(f"pool {self.pool}: 1 (per pixel) or 3 (3x3 neighbourhood)")
+        if self.lobe_axis not in ("specular", "mirror"):
+            raise ValueError(f"lobe_axis {self.lobe_axis!r}: 'specular' or 'mirror'")
+        if not 0 < self.ps_min < self.ps_max:
+            raise ValueError("ps_min/ps_max: need 0 < min < max")
+        if not (0 < self.cone_deg < 90 and 0 <= self.exclude_cone_deg < 90):
+            raise ValueError("cone angles must lie in (0, 90) degrees")
+        if self.min_samples < 3:
+            raise ValueError("min_samples: at least 3 (three unknowns)")
+        if self.strip_pixels < 1024:
+            raise ValueError("strip_pixels: at least 1024")
+        return self
+
+    def vector(self) -> np.ndarray:
+        """The numeric parameters packed for the compiled kernels (order: KERNEL_PARAMS)."""
+        d = asdict(self)
+        d["selection"] = SELECTIONS.index(self.selection)
+        d["lobe_axis"] = 0 if self.lobe_axis == "specular" else 1
+        return np.array([float(d[k]) for k in KERNEL_PARAMS], dtype=np.float64)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FitParams":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown fit parameter(s): {', '.join(sorted(unknown))}")
+        return cls(**d).validate()
+
+
+KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
+                 "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
+                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain")
+P = {name: i for i, name in enumerate(KERNEL_PARAMS)}

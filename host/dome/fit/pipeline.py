@@ -1,0 +1,237 @@
+"""The photometric fit of a whole stack, tiled and streaming: strips of rows are read from every image (the next
+strip read while the current one is fitted), fitted on every core, and written to the output maps, so peak memory
+depends on the strip size, not the image size.
+
+Outputs (float EXR, dome-frame axes: x image right, y image top, z toward the camera):
+    normals.exr (3), albedo.exr (3, linear RGB), normals_ls.exr (3, the plain least-squares baseline),
+    quotient_max.exr, specular_normal.exr (3), specular_vector.exr (3), specular_angle.exr (degrees),
+    specular_colour.exr (3), pa.exr, ps.exr (degrees), fa.exr (per degree), fs.exr, lobe_rms.exr, lobe_axis.exr (3: the
+    direction w is measured from), residual.exr,
+    samples.exr (samples used by step 1), valid.png (1 = fitted), fit.json (parameters, geometry, statistics).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .. import stack as st
+from .geometry import LightGeometry, light_geometry
+from .kernels import CH, HIST_HI, HIST_LO, NCH, fit_strip
+from .params import FitParams
+from .strips import FitError, MapWriter, StripReader, read_mask
+
+SCHEMA = "dome-fit/1"
+# (file, kernel channel group, channel names)
+MAPS = [("normals.exr", "normal", "XYZ"), ("albedo.exr", "albedo", "RGB"), ("normals_ls.exr", "normal_ls", "XYZ"),
+        ("albedo_ls.exr", "albedo_ls", "Y"), ("samples.exr", "used", "Y"), ("residual.exr", "residual", "Y"),
+        ("quotient_max.exr", "quotient_max", "Y"), ("specular_normal.exr", "specular_normal", "XYZ"),
+        ("specular_vector.exr", "specular_vector", "XYZ"), ("specular_angle.exr", "specular_angle", "Y"),
+        ("specular_colour.exr", "specular_colour", "RGB"), ("pa.exr", "pa", "Y"), ("ps.exr", "ps", "Y"),
+        ("fa.exr", "fa", "Y"), ("fs.exr", "fs", "Y"), ("lobe_rms.exr", "lobe_rms", "Y"),
+        ("lobe_axis.exr", "lobe_axis", "XYZ")]
+
+
+@dataclass
+class FitResult:
+    out: Path
+    width: int
+    height: int
+    lamps: int
+    seconds: float
+    stats: dict = field(default_factory=dict)
+    histogram: np.ndarray | None = None
+    scatter: np.ndarray | None = None      # (n, 3): normal zenith, specular-normal zenith, their angle (degrees)
+
+    @property
+    def megapixels(self) -> float:
+        return self.width * self.height / 1e6
+
+
+def subset(stack: st.Stack, exclude: list[int] | None = None) -> st.Stack:
+    """The stack without the images of lamps in `exclude` (for leave-one-out)."""
+    if not exclude:
+        return stack
+    images = [im for im in stack.images if im.lamp not in set(exclude)]
+    return replace(stack, images=images)
+
+
+def lamp_gains(stack: st.Stack) -> np.ndarray:
+    """(K, 3) per-lamp, per-channel intensity factors, image order (1 where the stack has none)."""
+    return np.array([stack.lamp(im.lamp).gain or (1.0, 1.0, 1.0) for im in stack.images], dtype=np.float64)
+
+
+def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclude: list[int] | None = None,
+              far: bool = False, progress=None, workers_note: str | None = None) -> FitResult:
+    """Fit the stack (a stack folder, session folder, .lp folder or an open Stack) into maps in folder `out`.
+
+    mask: an image path or (H, W) array (nonzero = fit). exclude: lamp indices to leave out.
+    progress(done_rows, total_rows) is called after every strip. Raises FitError / StackError on unusable input."""
+    params = (params or FitParams()).validate()
+    stack = source if isinstance(source, st.Stack) else st.open_stack(Path(source))
+    stack = subset(stack, exclude)
+    K = len(stack.images)
+    if K < params.min_samples:
+        raise FitError(f"{stack.name}: {K} images; the fit needs at least {params.min_samples} lamps")
+    try:
+        geom = light_geometry(stack, params.surface_height_mm, far=far)
+    except (KeyError, ValueError) as exc:
+        raise FitError(f"{stack.name}: lamp geometry unusable: {exc}") from None
+    if len(geom.lamps) != K:
+        raise FitError(f"{stack.name}: {len(geom.lamps)} lamp positions for {K} images")
+    if not np.all(np.isfinite(geom.lamps)):
+        raise FitError(f"{stack.name}: a lamp position or direction is not a number")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reader = StripReader(stack)
+    H, W = reader.height, reader.width
+    if mask is not None:
+        mask = read_mask(mask, (H, W)) if not isinstance(mask, np.ndarray) else (mask != 0).astype(np.uint8)
+        if mask.shape != (H, W):
+            reader.close()
+            raise FitError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the stack is {W}x{H}")
+        if not mask.any():
+            reader.close()
+            raise FitError("the mask excludes every pixel: nothing to fit")
+    gains = lamp_gains(stack)
+    attrs = {"dome:frame": "x image right, y image top, z toward the camera", "dome:stack": str(stack.root)}
+    writers = []
+    try:
+        writers = [MapWriter(out / f, W, H, list(ch), "float", attrs) for f, _, ch in MAPS]
+        valid_w = MapWriter(out / "valid.png", W, H, ["Y"], "uint8")
+        writers.append(valid_w)
+        result = _run(reader, stack, geom, gains, params, mask, writers, progress)
+        for w in writers:
+            w.commit()
+    except BaseException:
+        for w in writers:
+            w.discard()
+        raise
+    finally:
+        reader.close()
+    result.out = out
+    manifest = {"schema": SCHEMA, "stack": str(stack.root), "name": stack.name, "width": W, "height": H,
+                "lamps": [im.lamp for im in stack.images], "excluded": sorted(exclude or []),
+                "geometry": {"near": geom.near, "description": geom.describe(),
+                             "lamps": np.round(geom.lamps, 6).tolist(), "camera": geom.camera,
+                             "surface_height_mm": geom.surface_height_mm, "reference_mm": geom.reference_mm},
+                "gains": np.round(gains, 6).tolist(), "encoding": stack.encoding,
+                "params": params.as_dict(), "seconds": round(result.seconds, 3), "stats": result.stats,
+                "histogram": {"log10_range": [HIST_LO, HIST_HI], "counts": result.histogram.tolist()},
+                "maps": [f for f, _, _ in MAPS] + ["valid.png"], "truth": _truth_paths(stack)}
+    if workers_note:
+        manifest["worker"] = workers_note
+    _write_json(out / "fit.json", manifest)
+    np.save(out / ".scatter.npy", result.scatter) if result.scatter is not None else None
+    return result
+
+
+def _truth_paths(stack: st.Stack) -> dict:
+    t = stack.truth or {}
+    return {k: str(stack.root / t[k]) for k in ("normals", "albedo", "specular", "mask") if k in t}
+
+
+def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress):
+    H, W, K = reader.height, reader.width, len(stack.images)
+    halo = 1 if params.pool == 3 else 0
+    rows = max(1, params.strip_pixels // W)
+    prm = params.vector()
+    G = geom.vector()
+    lamps = np.ascontiguousarray(geom.lamps, dtype=np.float64)
+    gains = np.ascontiguousarray(gains, dtype=np.float64)
+    wmono = np.asarray(params.mono_weights, dtype=np.float64)
+    hist_total = np.zeros(params.histogram_bins, dtype=np.int64)
+    stride = max(1, int(np.sqrt(H * W / 20000)))
+    scatter = []
+    n_valid = 0
+    sums = {"residual": 0.0, "used": 0.0, "specular_angle": 0.0}
+    med_samples = {k: [] for k in ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms",
+                                   "quotient_max")}
+    strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
+    t0 = time.perf_counter()
+
+    def load(i):
+        y0, y1 = strips[i]
+        a, b = max(0, y0 - halo), min(H, y1 + halo)
+        return a, reader.read(a, b)
+
+    with ThreadPoolExecutor(1) as pool:
+        nxt = pool.submit(load, 0)
+        for i, (y0, y1) in enumerate(strips):
+            a, pix = nxt.result()
+            if i + 1 < len(strips):
+                nxt = pool.submit(load, i + 1)
+            nout = y1 - y0
+            out = np.zeros((nout, W, NCH), dtype=np.float32)
+            hist = np.zeros((nout, params.histogram_bins), dtype=np.int64)
+            m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
+            fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist)
+            del pix
+            for w, (_, group, _) in zip(writers, MAPS):
+                lo, hi = CH[group]
+                w.write(out[:, :, lo:hi])
+            valid = out[:, :, CH["valid"][0]]
+            writers[-1].write(valid[..., None])
+            hist_total += hist.sum(axis=0)
+            ok = valid > 0
+            n_valid += int(ok.sum())
+            sub = out[::stride, ::stride]
+            oks = sub[:, :, CH["valid"][0]] > 0
+            if oks.any():
+                s = sub[oks]
+                nz = np.degrees(np.arccos(np.clip(s[:, CH["normal"][0] + 2], -1, 1)))
+                sz = np.degrees(np.arccos(np.clip(s[:, CH["specular_normal"][0] + 2], -1, 1)))
+                scatter.append(np.stack([nz, sz, s[:, CH["specular_angle"][0]]], axis=1))
+                for k in med_samples:
+                    med_samples[k].append(s[:, CH[k][0]])
+            if progress:
+                progress(y1, H)
+    seconds = time.perf_counter() - t0
+    if n_valid == 0:
+        raise FitError(f"{stack.name}: no pixel could be fitted (all dark, all invalid, or masked out) — check the "
+                       "exposure and that the images are of a lit object")
+    stats = {"valid_pixels": n_valid, "valid_fraction": round(n_valid / (H * W if mask is None else int(mask.sum())), 6),
+             "seconds": round(seconds, 3), "megapixels_per_second": round(H * W / 1e6 / seconds, 3)}
+    for k, parts in med_samples.items():
+        v = np.concatenate(parts) if parts else np.array([np.nan])
+        v = v[np.isfinite(v)]
+        if v.size:
+            stats[f"{k}_median"] = round(float(np.median(v)), 6)
+            stats[f"{k}_p95"] = round(float(np.percentile(v, 95)), 6)
+    return FitResult(out=Path("."), width=W, height=H, lamps=K, seconds=seconds, stats=stats,
+                     histogram=hist_total, scatter=np.concatenate(scatter) if scatter else np.zeros((0, 3)))
+
+
+def _write_json(path: Path, obj):
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, default=float)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_map(out: Path, name: str) -> np.ndarray:
+    """One output map as float32 (H, W, C)."""
+    path = Path(out) / name
+    if not path.exists():
+        raise FitError(f"{path} is missing: run `dome fit` on the stack first (or it was an older fit)")
+    return st.read_image(path, encoding="linear") if name.endswith(".png") else _read_exr(path)
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenImageIO as oiio
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise FitError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        arr = inp.read_image(0, 0, 0, inp.spec().nchannels, "float")
+    finally:
+        inp.close()
+    arr = np.asarray(arr, dtype=np.float32)
+    return arr[..., None] if arr.ndim == 2 else arr

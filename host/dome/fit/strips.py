@@ -1,0 +1,152 @@
+"""Streaming I/O for the fit: every image of a stack read strip by strip (all open at once, rows in order, so a
+JPEG is decoded once), and output maps written strip by strip to temporary files renamed only when complete."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from ..stack import LINEAR_SUFFIXES, Stack, StackError, srgb_to_linear
+
+
+class FitError(ValueError):
+    """Input the fit cannot use; the message says which file or parameter and what to do."""
+
+
+class StripReader:
+    """Rows [y0, y1) of every image of `stack` (image order), as float32 linear RGB into a (rows, W, K, 3) array.
+
+    Requests must move forward; a request may start up to `keep` rows before the end of the previous one (the
+    halo of a 3x3 neighbourhood), those rows are served from memory."""
+
+    def __init__(self, stack: Stack, keep: int = 2):
+        self.stack = stack
+        self.inputs, self.encodings, self.scale = [], [], []
+        shape = None
+        try:
+            for im in stack.images:
+                path = stack.root / im.file
+                inp = oiio.ImageInput.open(str(path))
+                if inp is None:
+                    raise FitError(f"cannot read {path}: {oiio.geterror() or 'not an image OpenImageIO knows'}")
+                self.inputs.append(inp)
+                spec = inp.spec()
+                if shape is None:
+                    shape, first = (spec.height, spec.width), path
+                elif (spec.height, spec.width) != shape:
+                    raise FitError(f"{path} is {spec.width}x{spec.height} but {first.name} is {shape[1]}x{shape[0]}: "
+                                   "every image of a stack must have the same size (was the camera's image size "
+                                   "changed mid-session?)")
+                if stack.source == "lp":
+                    enc = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
+                else:
+                    enc = stack.encoding
+                self.encodings.append(enc)
+                self.scale.append(1.0 / im.exposure)
+        except BaseException:
+            self.close()
+            raise
+        self.height, self.width = shape
+        self.nchannels = [inp.spec().nchannels for inp in self.inputs]
+        self.keep = keep
+        self._tail = None          # (rows, W, K, 3) last rows read
+        self._tail_start = 0
+        self._next = 0             # next row each input will decode
+
+    def read(self, y0: int, y1: int) -> np.ndarray:
+        if not 0 <= y0 < y1 <= self.height:
+            raise ValueError(f"rows {y0}-{y1} outside the image (height {self.height})")
+        K = len(self.inputs)
+        out = np.empty((y1 - y0, self.width, K, 3), dtype=np.float32)
+        start = y0
+        if y0 < self._next:
+            if self._tail is None or y0 < self._tail_start:
+                raise ValueError("strip reads must move forward")
+            n = min(self._next, y1) - y0
+            out[:n] = self._tail[y0 - self._tail_start:y0 - self._tail_start + n]
+            start = y0 + n
+        if start < y1:
+            for k, inp in enumerate(self.inputs):
+                nch = self.nchannels[k]
+                arr = inp.read_scanlines(0, 0, start, y1, 0, 0, min(nch, 3), "float")
+                if arr is None:
+                    raise FitError(f"cannot decode rows {start}-{y1} of {self.stack.images[k].file}: "
+                                   f"{inp.geterror() or oiio.geterror()}")
+                arr = np.asarray(arr, dtype=np.float32).reshape(y1 - start, self.width, -1)
+                if arr.shape[2] == 1:
+                    arr = np.repeat(arr, 3, axis=2)
+                if self.encodings[k] == "srgb":
+                    arr = srgb_to_linear(arr)
+                if self.scale[k] != 1.0:
+                    arr = arr * np.float32(self.scale[k])
+                out[start - y0:, :, k, :] = arr
+            self._next = y1
+        t0 = max(y0, y1 - self.keep)
+        self._tail = out[t0 - y0:].copy()
+        self._tail_start = t0
+        return out
+
+    def close(self):
+        for inp in self.inputs:
+            inp.close()
+        self.inputs = []
+
+
+class MapWriter:
+    """One output image written strip by strip into a temporary file; `commit()` renames it into place."""
+
+    def __init__(self, path: Path, width: int, height: int, channels: list[str], dtype: str = "float",
+                 attributes: dict | None = None):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}{self.path.suffix}")
+        fmt = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16, "uint8": oiio.UINT8}[dtype]
+        spec = oiio.ImageSpec(width, height, len(channels), fmt)
+        spec.channelnames = tuple(channels)
+        for k, v in (attributes or {}).items():
+            spec.attribute(k, v)
+        if dtype == "float" and self.path.suffix == ".exr":
+            spec.attribute("compression", "zip")
+        self.out = oiio.ImageOutput.create(str(self.tmp))
+        if self.out is None or not self.out.open(str(self.tmp), spec):
+            raise FitError(f"cannot write {self.path}: {oiio.geterror()}")
+        self.dtype = dtype
+        self.row = 0
+
+    def write(self, rows: np.ndarray):
+        rows = np.ascontiguousarray(rows, dtype=np.float32)
+        if self.dtype in ("uint16", "uint8"):
+            rows = np.clip(rows, 0, 1)
+        if not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
+            raise FitError(f"cannot write {self.path}: {self.out.geterror() or 'the write failed (disk full?)'}")
+        self.row += rows.shape[0]
+
+    def commit(self):
+        if not self.out.close():
+            raise FitError(f"cannot write {self.path}: {oiio.geterror() or 'the write failed (disk full?)'}")
+        self.out = None
+        with open(self.tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(self.tmp, self.path)
+
+    def discard(self):
+        if self.out is not None:
+            self.out.close()
+            self.out = None
+        self.tmp.unlink(missing_ok=True)
+
+
+def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A mask image (nonzero = fit this pixel) as a (H, W) uint8 array of the stack's size."""
+    from ..stack import read_image
+    try:
+        m = read_image(Path(path), encoding="linear")
+    except StackError as exc:
+        raise FitError(str(exc)) from None
+    if m.shape[:2] != tuple(shape):
+        raise FitError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, the stack is {shape[1]}x{shape[0]}")
+    mask = (m.max(axis=2) > 0).astype(np.uint8)
+    if not mask.any():
+        raise FitError(f"mask {path} excludes every pixel: nothing to fit (white = fit, black = leave out)")
+    return mask
