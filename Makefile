@@ -16,6 +16,10 @@ SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 bench-session: $(STAMPS)/venv firmware sim
 	$(PY) bench/session.py
 
+.PHONY: bench-fit
+bench-fit: $(STAMPS)/venv
+	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10)
+
 .PHONY: bench-sync
 bench-sync: $(STAMPS)/venv firmware sim
 	$(PY) bench/sync_latency.py
@@ -29,6 +33,7 @@ help:
 	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
+	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n to change) against a numpy reference"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 
 $(STAMPS)/apt:

@@ -44,6 +44,9 @@ I_LOBE_MIN_Q = P["lobe_min_q"]
 I_LOBE_REFINE = P["lobe_refine"]
 I_SATURATION = P["saturation"]
 I_JOINT_GAIN = P["joint_gain"]
+I_LM_ITERATIONS = P["lm_iterations"]
+I_GLOSS_GATE = P["gloss_gate"]
+I_JOINT_EXCLUDE_DEG = P["joint_exclude_deg"]
 I_MIN_COS = P["min_cos"]
 I_MIN_SAMPLES = P["min_samples"]
 I_POOL = P["pool"]
@@ -405,6 +408,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
     (measured above q_lo times the model), re-chosen on each pass."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
+    cos_jx = math.cos(prm[I_JOINT_EXCLUDE_DEG] / _DEG)
     coef = np.empty(3)
     trial = np.empty(3)
     cur = np.empty(3)
@@ -426,6 +430,8 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
     for _ in range(passes):
         # Samples: drop the cast-shadowed ones (far below the current model).
         _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+        nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
+        mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
         for i in range(n):
             if not valid[i]:
@@ -436,6 +442,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
                 S[i] = False
                 continue
             S[i] = True
+            if L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_jx:
+                S[i] = False
+                continue
             pred = m[i] - r[i] if r[i] != 0.0 else 0.0
             if pred > 0 and m[i] < q_lo * pred:
                 S[i] = False
@@ -445,7 +454,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
             return False
         lam = 1e-3
         sse = _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
-        for it in range(12):
+        for it in range(int(prm[I_LM_ITERATIONS])):
             # Jacobian by forward differences: d r / d(a, b, log ps).
             for j in range(3):
                 if j < 2:
@@ -630,7 +639,8 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b, True)
                 ok = cnt >= 3
             elif mode == 1:
-                cnt = _select_cumulative(ms, vs, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
+                # (the paper's band: over every sample, clipped ones included — they sit above the band)
+                cnt = _select_cumulative(ms, fin, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
                 ok = cnt >= 3 and _ls(Ls, ms, sel, ns, b)
             else:
                 cnt = 0
@@ -647,7 +657,14 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 # normal and lobe together, I = (l.b) * f(w(n)), from that start (variable projection: the lobe's
                 # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples.
                 rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                glossy = False
                 if rho > 0:
+                    for k in range(K):
+                        ck = (L[k, 0] * b[0] + L[k, 1] * b[1] + L[k, 2] * b[2]) / rho
+                        if vs[k] and ck >= min_cos and ms[k] > prm[I_GLOSS_GATE] * rho * ck:
+                            glossy = True
+                            break
+                if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
                     if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, jx, jr, jr2, jj, js, res, jc) and jc[2] > 0:
@@ -719,7 +736,8 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
             for k in range(K):
                 wq[k] = 0.0
                 if math.isfinite(q[k]) and L[k, 0] * mx + L[k, 1] * my + L[k, 2] * mz >= cos_spec:
-                    wq[k] = q[k]
+                    # clipped samples point the right way but would wash the colour out toward white
+                    wq[k] = q[k] if vs[k] else 0.0
                     sx += q[k] * L[k, 0]
                     sy += q[k] * L[k, 1]
                     sz += q[k] * L[k, 2]
@@ -736,7 +754,10 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
             o[13], o[14], o[15] = hx, hy, hz
             o[16] = math.acos(min(1.0, max(-1.0, hx * nx + hy * ny + hz * nz))) * _DEG
             # Step 4: the specular colour: the same weights on what the R, G, B values exceed the diffuse part by.
-            if sw > 0:
+            swc = 0.0
+            for k in range(K):
+                swc += wq[k]
+            if swc > 0:
                 c0 = c1 = c2 = 0.0
                 for k in range(K):
                     if wq[k] > 0:
@@ -744,7 +765,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                         c0 += wq[k] * max(Is[k, 0] - o[3] * ck, 0.0)
                         c1 += wq[k] * max(Is[k, 1] - o[4] * ck, 0.0)
                         c2 += wq[k] * max(Is[k, 2] - o[5] * ck, 0.0)
-                o[17], o[18], o[19] = c0 / sw, c1 / sw, c2 / sw
+                o[17], o[18], o[19] = c0 / swc, c1 / swc, c2 / swc
             # Step 5: the lobe, fitted to the quotients against the angle from the axis.
             if axis_mirror:
                 ax, ay, az = mx, my, mz

@@ -24,10 +24,13 @@ class FitParams:
     init_rank_hi: float = 0.60
     min_cos: float = 0.10           # l.n below this is attached shadow or too grazing to trust (84 deg)
     exclude_cone_deg: float = 30.0  # lamps this close to the mirror direction are not used for the diffuse fit
-    q_lo: float = 0.70
-    q_hi: float = 1.20
+    q_lo: float = 0.85
+    q_hi: float = 1.05
     iterations: int = 6
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
+    joint_exclude_deg: float = 0.0  # leave lamps this close to the mirror direction out of the joint fit
+    lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
+    gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
     lobe_refine: int = 2            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
     saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
@@ -88,5 +91,5 @@ class FitParams:
 
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
-                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain")
+                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain", "lm_iterations", "gloss_gate", "joint_exclude_deg")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}

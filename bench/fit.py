@@ -1,0 +1,120 @@
+"""Fitting speed and memory: the full fit (steps 1-5, adaptive, tiled and streaming) of a large synthetic stack,
+against a straightforward vectorised numpy version of step 1 (the paper's cumulative band) run on the same
+strips in the same run.
+
+The stack: a 640x480 synthetic metal relief (Lorentzian lobe, near light, shadows, noise) tiled up to the asked
+size, 64 16-bit TIFFs, cached in build/bench/. The fit runs in a child process so its peak RSS is its own.
+Last line: fit megapixels=P lamps=K seconds=S peak_rss_mib=R reference_seconds=T ratio=T/S
+Usage: python bench/fit.py [--megapixels 10] [--pool 3]
+"""
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def make_stack(mp: float) -> Path:
+    from dome import stack as st
+    from dome.sim import synth
+
+    w = int(round(np.sqrt(mp * 1e6 * 4 / 3)))
+    h = int(round(w * 3 / 4))
+    out = ROOT / f"build/bench/fit-{w}x{h}"
+    if (out / "stack.json").exists():
+        return out
+    base = ROOT / "build/bench/fit-base"
+    if not (base / "stack.json").exists():
+        print("rendering the 640x480 base stack ...", file=sys.stderr)
+        synth.generate(base, synth.Scene(camera=synth.CameraModel(width=640, height=480, field_mm=64.0)))
+    s = st.open_stack(base)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    ry, rx = -(-h // 480), -(-w // 640)
+    for i, im in enumerate(s.images):
+        img = s.read(i)
+        big = np.tile(img, (ry, rx, 1))[:h, :w]
+        st.write_image(out / im.file, big, "uint16")
+        print(f"\rtiling {i + 1}/{len(s.images)}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    m = json.loads((base / "stack.json").read_text())
+    cam = dict(m["camera"], width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
+    st.write_manifest(out, "bench", s.lamps, [st.StackImage(lamp=im.lamp, file=im.file) for im in s.images],
+                      camera=cam)
+    return out
+
+
+def child_fit(path: str, out: str, pool: int):
+    from dome.fit import FitParams, fit_stack
+    from dome.fit.kernels import fit_strip
+
+    # Compile outside the timing (numba caches it on disk after the first run anyway).
+    small = ROOT / "build/bench/fit-base"
+    fit_stack(small, out + "-warm", FitParams(pool=pool, strip_pixels=1 << 14), exclude=None)
+    t = time.perf_counter()
+    res = fit_stack(path, out, FitParams(pool=pool))
+    sec = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"seconds": sec, "peak_rss_mib": rss, "megapixels": res.megapixels, "lamps": res.lamps}))
+
+
+def reference(path: Path, pool: int) -> float:
+    from dome import stack as st
+    from dome.fit.geometry import light_geometry
+    from dome.fit.reference import bounded_regression, light_vectors
+    from dome.fit.strips import StripReader
+
+    s = st.open_stack(path)
+    geom = light_geometry(s)
+    reader = StripReader(s)
+    H, W = reader.height, reader.width
+    rows = max(1, (1 << 16) // W)
+    t = time.perf_counter()
+    for y0 in range(0, H, rows):
+        y1 = min(H, y0 + rows)
+        pix = reader.read(y0, y1)
+        L, fall = _strip_vectors(geom, y0, y1, W)
+        bounded_regression(pix, L, fall, pool=pool)
+    reader.close()
+    return time.perf_counter() - t
+
+
+def _strip_vectors(geom, y0, y1, W):
+    from dome.fit.reference import light_vectors
+    if not geom.near:
+        return light_vectors((y1 - y0, W), geom)
+    import copy
+    g = copy.deepcopy(geom)
+    g.camera = dict(g.camera, cy=g.camera["cy"] - y0)
+    return light_vectors((y1 - y0, W), g)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--megapixels", type=float, default=10.0)
+    ap.add_argument("--pool", type=int, default=1, choices=[1, 3])
+    ap.add_argument("--child", nargs=2)
+    a = ap.parse_args()
+    if a.child:
+        child_fit(a.child[0], a.child[1], a.pool)
+        return
+    path = make_stack(a.megapixels)
+    out = ROOT / "build/bench/fit-out"
+    r = subprocess.run([sys.executable, __file__, "--child", str(path), str(out), "--pool", str(a.pool)],
+                       capture_output=True, text=True, check=True)
+    child = json.loads(r.stdout.strip().splitlines()[-1])
+    ref = reference(path, a.pool)
+    m = json.loads((out / "fit.json").read_text())
+    print(f"fit mode: adaptive, pool {a.pool}; valid {m['stats']['valid_fraction']:.3f}; "
+          f"{child['megapixels'] / child['seconds']:.3f} MP/s; reference: numpy cumulative band, step 1 only")
+    print(f"fit megapixels={child['megapixels']:.2f} lamps={child['lamps']} seconds={child['seconds']:.2f} "
+          f"peak_rss_mib={child['peak_rss_mib']:.0f} reference_seconds={ref:.2f} ratio={ref / child['seconds']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

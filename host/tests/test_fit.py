@@ -1,0 +1,278 @@
+"""The photometric fit on synthetic stacks with ground truth (metallic relief, gold and silver, near light, cast
+and attached shadows, noise, two lobe shapes) and on the real captures; bad input; relighting, flyover, batch."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dome import stack as st
+from dome.fit import FitError, FitParams, fit_stack, read_map
+from dome.fit.report import angular_error_deg, truth_errors, write_report
+from dome.paths import realrti_stacks
+from dome.sim import synth
+
+REAL = realrti_stacks()
+
+
+def _scene(lobe: str, seed: int) -> synth.Scene:
+    return synth.Scene(camera=synth.CameraModel(width=160, height=120, field_mm=64.0), lobe=synth.Lobe(kind=lobe),
+                       seed=seed)
+
+
+@pytest.fixture(scope="module")
+def stacks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fitstacks")
+    return {k: synth.generate(root / k, _scene(k, seed), name=k) for k, seed in (("lorentzian", 3), ("ggx", 4))}
+
+
+@pytest.fixture(scope="module")
+def fits(stacks, tmp_path_factory):
+    root = tmp_path_factory.mktemp("fits")
+    out = {}
+    for k, s in stacks.items():
+        fit_stack(s, root / k)
+        out[k] = root / k
+    return out
+
+
+def _errors(stack: st.Stack, fit_dir: Path, region: str):
+    tn = st.read_image(stack.root / stack.truth["normals"])
+    mask = st.read_image(stack.root / stack.truth["mask"])[..., 0] > 0.5
+    pts = st.read_image(stack.root / stack.truth["points_mm"])
+    r = np.hypot(pts[..., 0], pts[..., 1])
+    inner = stack.truth["scene"]["relief"]["inner_radius_mm"]
+    sel = mask & ((r < inner) if region == "silver" else (r >= inner))
+    e = angular_error_deg(read_map(fit_dir, "normals.exr"), tn)[sel]
+    e_ls = angular_error_deg(read_map(fit_dir, "normals_ls.exr"), tn)[sel]
+    return e.mean(), e_ls.mean()
+
+
+@pytest.mark.parametrize("lobe", ["lorentzian", "ggx"])
+@pytest.mark.parametrize("region", ["silver", "gold"])
+def test_normals_within_1_5_degrees_and_3x_better_than_least_squares(stacks, fits, lobe, region):
+    err, err_ls = _errors(stacks[lobe], fits[lobe], region)
+    assert err <= 1.5, f"{lobe}/{region}: mean angular error {err:.2f} deg"
+    assert err_ls >= 3 * err, f"{lobe}/{region}: least squares {err_ls:.2f} deg vs fit {err:.2f} deg"
+
+
+def test_the_papers_fixed_band_is_kept_as_an_option_and_is_worse_on_dark_glossy_metal(stacks, tmp_path):
+    fit_stack(stacks["lorentzian"], tmp_path / "cum", FitParams(selection="cumulative"))
+    err_cum, _ = _errors(stacks["lorentzian"], tmp_path / "cum", "silver")
+    m = json.loads((tmp_path / "cum" / "fit.json").read_text())
+    assert m["params"]["selection"] == "cumulative"
+    assert err_cum > 1.5          # the issue's observation: the fixed band lands in the specular tail
+
+
+def test_lorentzian_lobe_parameters_are_recovered(stacks, fits):
+    lobe = stacks["lorentzian"].truth["lobe"]
+    mask = st.read_image(stacks["lorentzian"].root / "truth/mask.png")[..., 0] > 0.5
+    med = {k: float(np.nanmedian(read_map(fits["lorentzian"], f"{k}.exr")[..., 0][mask])) for k in ("pa", "ps", "fa", "fs")}
+    assert abs(med["ps"] - lobe["ps"]) / lobe["ps"] < 0.2, med
+    assert abs(med["pa"] - lobe["pa"]) / lobe["pa"] < 0.3, med
+    assert abs(med["fs"] - lobe["fs"]) < 0.15, med
+    assert abs(med["fa"] - lobe["fa"]) < 0.002, med
+
+
+def test_albedo_and_specular_colour_tell_gold_from_silver(stacks, fits):
+    s = stacks["lorentzian"]
+    pts = st.read_image(s.root / "truth/points.exr")
+    mask = st.read_image(s.root / "truth/mask.png")[..., 0] > 0.5
+    r = np.hypot(pts[..., 0], pts[..., 1])
+    gold, silver = mask & (r > 18) & (r < 24), mask & (r < 12)
+    alb = read_map(fits["lorentzian"], "albedo.exr")
+    truth = st.read_image(s.root / "truth/albedo.exr")
+    rel = np.median(np.abs(alb[gold | silver] - truth[gold | silver]) / truth[gold | silver])
+    assert rel < 0.15, f"albedo off by {rel:.0%}"
+    sc = read_map(fits["lorentzian"], "specular_colour.exr")
+    chroma = lambda x: np.median(x[..., 2] / np.maximum(x[..., 0], 1e-9))
+    assert chroma(sc[gold]) < 0.6 < 0.9 < chroma(sc[silver])      # gold's specular is yellow, silver's neutral
+
+
+def test_kernel_cumulative_band_matches_the_numpy_reference(stacks, tmp_path):
+    from dome.fit.geometry import light_geometry
+    from dome.fit.reference import bounded_regression, light_vectors
+
+    s = stacks["ggx"]
+    fit_stack(s, tmp_path / "c", FitParams(selection="cumulative", min_samples=3, lobe_refine=0))
+    pix = np.stack([s.read(i) for i in range(len(s.images))], axis=2)
+    geom = light_geometry(s)
+    L, fall = light_vectors(pix.shape[:2], geom)
+    n_ref, _ = bounded_regression(pix, L, fall)
+    e = angular_error_deg(read_map(tmp_path / "c", "normals.exr"), n_ref)
+    # (the two differ only where a sample's cumulative value sits on a band edge within float rounding)
+    assert np.median(e) < 0.01 and np.mean(e < 0.1) > 0.97, f"only {np.mean(e < 0.1):.1%} of pixels agree"
+
+
+def test_pooled_3x3_mode_runs_and_stays_close(stacks, tmp_path):
+    fit_stack(stacks["lorentzian"], tmp_path / "p", FitParams(pool=3))
+    err, _ = _errors(stacks["lorentzian"], tmp_path / "p", "silver")
+    assert err < 1.5
+
+
+def test_peak_memory_is_bounded_by_the_strip_not_the_image(stacks, tmp_path):
+    # Tiny strips give the same maps: the fit does not depend on holding the stack in memory.
+    fit_stack(stacks["ggx"], tmp_path / "small", FitParams(strip_pixels=2048))
+    a = read_map(tmp_path / "small", "normals.exr")
+    fit_stack(stacks["ggx"], tmp_path / "big", FitParams(strip_pixels=1 << 20))
+    b = read_map(tmp_path / "big", "normals.exr")
+    assert np.allclose(a, b, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+def _copy(stack: st.Stack, dst: Path) -> Path:
+    shutil.copytree(stack.root, dst)
+    return dst
+
+
+def test_images_of_different_sizes_are_refused_by_name(stacks, tmp_path):
+    root = _copy(stacks["ggx"], tmp_path / "s")
+    img = st.read_image(root / "images/lamp07.tif")
+    st.write_image(root / "images/lamp07.tif", img[:-2], "uint16")
+    with pytest.raises(FitError, match="lamp07.tif is 160x118"):
+        fit_stack(st.open_stack(root), tmp_path / "out")
+    assert not (tmp_path / "out" / "normals.exr").exists()   # nothing half-written
+
+
+def test_a_mask_that_excludes_everything_is_an_error(stacks, tmp_path):
+    st.write_image(tmp_path / "m.png", np.zeros((120, 160, 1)), "uint8")
+    with pytest.raises(FitError, match="excludes every pixel"):
+        fit_stack(stacks["ggx"], tmp_path / "out", mask=tmp_path / "m.png")
+
+
+def test_mask_nan_and_dark_pixels_are_masked_not_garbage(stacks, tmp_path):
+    root = _copy(stacks["ggx"], tmp_path / "s")
+    for k in range(64):       # a black corner in every image (an all-dark pixel block)
+        p = root / f"images/lamp{k:02d}.tif"
+        img = st.read_image(p)
+        img[:10, :10] = 0
+        st.write_image(p, img, "uint16")
+    exr = tmp_path / "nan.exr"
+    img = st.read_image(root / "images/lamp00.tif")
+    img[50:60, 50:60] = np.nan
+    st.write_image(exr, img, "float")
+    s = st.open_stack(root)
+    s.images[0].file = str(exr)                         # one image with NaNs
+    mask = np.ones((120, 160), np.uint8)
+    mask[:, 150:] = 0
+    fit_stack(s, tmp_path / "out", mask=mask)
+    valid = read_map(tmp_path / "out", "valid.png")[..., 0]
+    n = read_map(tmp_path / "out", "normals.exr")
+    assert valid[:10, :10].max() == 0 and valid[:, 150:].max() == 0
+    assert np.all(np.isfinite(n))
+    assert valid[50:60, 50:60].min() == 1                # NaN samples dropped; the other 63 lamps fit it
+    e = angular_error_deg(n, st.read_image(root / "truth/normals.exr"))[50:60, 50:60]
+    assert e.mean() < 5
+
+
+def test_too_few_lamps_and_count_mismatch(stacks, tmp_path):
+    with pytest.raises(FitError, match="at least 6 lamps"):
+        fit_stack(stacks["ggx"], tmp_path / "o", exclude=list(range(60)))
+    root = _copy(stacks["ggx"], tmp_path / "s")
+    m = json.loads((root / "stack.json").read_text())
+    m["images"] = m["images"][:-1] + [dict(m["images"][-1], lamp=99)]
+    (root / "stack.json").write_text(json.dumps(m))
+    with pytest.raises(Exception, match="99"):
+        fit_stack(st.open_stack(root), tmp_path / "o2")
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(ValueError, match="selection"):
+        FitParams(selection="magic").validate()
+    with pytest.raises(ValueError, match="unknown fit parameter"):
+        FitParams.from_dict({"band_low": 0.1})
+    with pytest.raises(ValueError, match="band"):
+        FitParams(band_lo=0.3, band_hi=0.2).validate()
+
+
+# ---------------------------------------------------------------------------------------------- real data, CLI
+@pytest.mark.skipif(not (REAL / "item9").exists(), reason="real captures not present")
+def test_dome_fit_on_a_real_lp_folder_writes_the_maps(tmp_path):
+    out = tmp_path / "fit9"
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "fit", str(REAL / "item9"), "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    n = read_map(out, "normals.exr")
+    valid = read_map(out, "valid.png")[..., 0] > 0.5
+    assert n.shape == (289, 279, 3) and valid.mean() > 0.95
+    assert np.allclose(np.linalg.norm(n[valid], axis=1), 1, atol=1e-4)
+    assert np.median(n[valid][:, 2]) > 0.8          # a coin lying flat faces the camera
+    for f in ("albedo.exr", "pa.exr", "ps.exr", "fa.exr", "fs.exr", "specular_normal.exr", "index.html",
+              "normals.png", "plot_quotient.png"):
+        assert (out / f).exists(), f
+    m = json.loads((out / "fit.json").read_text())
+    assert m["geometry"]["near"] is False and m["encoding"] == "srgb"
+
+
+def test_dome_fit_error_is_plain(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "fit", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "is not a folder" in r.stderr
+
+
+# ---------------------------------------------------------------------------------------------- relight etc.
+def test_leave_one_out_relighting_beats_ptm_and_hsh_on_synthetic_metal(stacks):
+    from dome.fit.loo import leave_one_out
+    rows = leave_one_out(stacks["lorentzian"], [20, 45])
+    for r in rows:
+        assert r["model_psnr"] > 24, r
+        assert r["model_psnr"] > r["ptm_psnr"] + 3 and r["model_psnr"] > r["hsh_psnr"] + 3, r
+        assert r["model_ssim"] > r["ptm_ssim"], r
+
+
+def test_relight_several_lights_add_up(fits):
+    from dome.fit.relight import load_maps, parse_lights, relight
+    maps = load_maps(fits["lorentzian"])
+    l1, _ = parse_lights(["30,40"])
+    l2, _ = parse_lights(["200,65"])
+    both, _ = parse_lights(["30,40", "200,65"])
+    a, b, ab = relight(maps, l1), relight(maps, l2), relight(maps, both)
+    assert np.abs(a + b - ab).max() < 1e-3 * ab.max()
+    assert a.mean() > 0 and not np.allclose(a, b)
+    with pytest.raises(FitError):
+        parse_lights(["30"])
+
+
+def test_relight_cli_and_report(fits, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "relight", str(fits["ggx"]), "--light", "45,30",
+                        "--out", str(tmp_path / "r.png")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert st.read_image(tmp_path / "r.png").shape == (120, 160, 3)
+    html = write_report(fits["ggx"]).read_text()
+    assert "Against ground truth" in html and "plot_specular_vs_normal.png" in html
+    t = truth_errors(fits["ggx"])
+    assert t["ratio_ls_over_fit"] > 3
+
+
+def test_flyover_writes_an_h264_mp4_with_one_frame_per_step(fits, tmp_path):
+    import av
+    from dome.fit.flyover import parse_keys, trajectory, write_flyover
+    from dome.fit.relight import load_maps
+    maps = load_maps(fits["ggx"])
+    keys = parse_keys("0,30;3,30,40,30,60,40")
+    frames = trajectory(keys, maps.shape, 0.1)
+    assert len(frames) == int(round(3 * np.cos(np.radians(30)) / 0.1)) + 1
+    info = write_flyover(maps, keys, tmp_path / "f.mp4", width=320, height=180)
+    with av.open(str(tmp_path / "f.mp4")) as c:
+        s = c.streams.video[0]
+        assert s.codec_context.name == "h264" and (s.width, s.height) == (320, 180)
+        n = sum(1 for _ in c.decode(s))
+    assert n == info["frames"] == len(frames)
+    with pytest.raises(FitError):
+        parse_keys("0,30")
+
+
+def test_batch_fit_on_a_dask_local_cluster(stacks, tmp_path):
+    from dask.distributed import Client, LocalCluster
+    from dome.fit.batch import fit_many
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        res = fit_many(client, [str(stacks["ggx"].root), str(tmp_path / "missing")], str(tmp_path / "fits"),
+                       params={"lobe_refine": 0}, report=False)
+    assert res[0]["ok"] and (tmp_path / "fits" / "ggx" / "normals.exr").exists()
+    assert not res[1]["ok"] and "missing" in res[1]["error"]
