@@ -18,18 +18,46 @@ def stack(tmp_path_factory):
     return synth.generate(tmp_path_factory.mktemp("stack"), synth.Scene(camera=synth.CameraModel(160, 120)))
 
 
-@pytest.fixture
-def domed(tmp_path, stack):
+def _start_domed(tmp_path, stack, *extra):
     sock = tmp_path / "domed.sock"
     proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket", str(sock),
-                             "--sessions", str(tmp_path / "sessions")], stderr=subprocess.PIPE, text=True)
+                             "--sessions", str(tmp_path / "sessions"), *extra], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 20
     while not sock.exists():
         assert proc.poll() is None and time.monotonic() < deadline, "domed did not start"
         time.sleep(0.05)
-    yield sock, tmp_path / "sessions", proc
+    return sock, tmp_path / "sessions", proc
+
+
+@pytest.fixture
+def domed(tmp_path, stack):
+    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit")
+    yield sock, sessions, proc
     proc.terminate()
     assert proc.wait(timeout=20) == 0  # and it never crashed on the way
+
+
+def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
+    sock, sessions, proc = _start_domed(tmp_path, stack)
+    try:
+        with DomeClient(str(sock)) as c:
+            c.subscribe()
+            c.call("session.start", object="coin", lamps=list(range(0, 64, 2)))
+            seen = []
+            for ev in c.events():
+                seen.append(ev["ev"])
+                if ev["ev"] == "session_finished":
+                    break
+        assert ev["state"] == "done" and "fit_finished" in seen and "fit_progress" in seen
+        fit = Path(ev["folder"]) / "fit"
+        for f in ("normals.exr", "albedo.exr", "pa.exr", "index.html", "normals.png"):
+            assert (fit / f).exists(), f
+        m = json.loads((fit / "fit.json").read_text())
+        assert len(m["lamps"]) == 32 and m["stats"]["valid_fraction"] > 0.9
+        assert Session.open(Path(ev["folder"])).state == "done"
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=60) == 0
 
 
 def raw(sock, data: bytes, read=True) -> list[dict]:

@@ -179,6 +179,14 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
             print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
         elif ev["ev"] == "fault":
             print(f"\n  {ev['what'].replace('_', ' ')}" + (f": {ev.get('cause')}" if ev.get("cause") else ""), file=out)
+        elif ev["ev"] == "state" and ev.get("state") == "fitting":
+            print(("\n" if tty else "") + "fitting: normals, albedo, gloss and lobe maps ...", file=out, flush=True)
+        elif ev["ev"] == "fit_progress":
+            print(f"\r  fit {ev['percent']:3d} %", end="" if tty else "\n", file=out, flush=True)
+        elif ev["ev"] == "fit_finished":
+            print(("\n" if tty else "") + f"  fitted in {ev['seconds']} s: {ev['folder']}", file=out)
+        elif ev["ev"] == "fit_failed":
+            print(f"\n  the fit failed: {ev['reason']}", file=out)
         elif ev["ev"] == "session_finished" and ev.get("job") == job:
             print(("\n" if tty else "") + f"session {session}: {ev['state']}"
                   + (f" — {ev['reason']}" if ev.get("reason") else ""), file=out)

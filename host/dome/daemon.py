@@ -42,6 +42,8 @@ class DaemonConfig:
     sim_faults: list = field(default_factory=list)
     calibration_id: str | None = None
     policy: CapturePolicy = field(default_factory=CapturePolicy)
+    fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
+    fit_params: dict = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: str | Path) -> "DaemonConfig":
@@ -60,6 +62,14 @@ class DaemonConfig:
             if not hasattr(cfg.policy, k) or k == "verify":
                 raise ValueError(f"{path}: unknown [capture] key {k!r}")
             setattr(cfg.policy, k, v)
+        fit = dict(t.get("fit", {}))
+        cfg.fit_after_capture = bool(fit.pop("after_capture", cfg.fit_after_capture))
+        from .fit.params import FitParams
+        try:
+            FitParams.from_dict(fit)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: [fit]: {exc}") from None
+        cfg.fit_params = fit
         for k, v in t.get("verify", {}).items():
             if not hasattr(cfg.policy.verify, k):
                 raise ValueError(f"{path}: unknown [verify] key {k!r}")
@@ -118,6 +128,11 @@ class Devices:
         pos = s.positions_mm()
         return s.lamp_indices, dirs, ({im.lamp: p.tolist() for im, p in zip(s.images, pos)} if pos is not None
                                       else None)
+
+    def camera_model(self) -> dict | None:
+        """Pinhole intrinsics and pose of the camera (for near-light fitting): the simulated stack's camera; for a
+        real camera, from the camera calibration once that exists (until then the fit uses far light)."""
+        return self.stack.camera if self.stack is not None else None
 
     def close(self):
         for closer in (getattr(self.camera, "close", None), getattr(self.link, "close", None)):
@@ -180,7 +195,8 @@ class Daemon:
             session = Session.create(self.cfg.sessions_dir, object_name=job["object"], lamps=lamps,
                                      light_dirs=dirs, positions_mm=pos, operator=job.get("operator", ""),
                                      notes=job.get("notes", ""), calibration_id=self.cfg.calibration_id,
-                                     controller=self.devices.identity, camera=self.devices.camera.config())
+                                     controller=self.devices.identity, camera=self.devices.camera.config(),
+                                     camera_model=self.devices.camera_model())
         job["session"] = session.id
         self.publish({"ev": "session_started", "job": job["job"], "session": session.id,
                       "object": session.manifest["object"],
@@ -189,8 +205,38 @@ class Daemon:
                                on_event=self.publish)
         self.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
         state = engine.run()
+        if state == "done" and self.cfg.fit_after_capture:
+            self._fit(session, job)
         self.publish({"ev": "session_finished", "job": job["job"], "session": session.id, "state": state,
                       "reason": session.manifest.get("reason", ""), "folder": str(session.root)})
+
+    def _fit(self, session, job):
+        """The photometric fit of a completed session into SESSION/fit. A failed fit leaves the capture done
+        (every frame is safe) with the reason and the command to retry."""
+        from .fit import fit_stack
+        from .fit.params import FitParams
+        from .fit.report import write_report
+
+        session.set_state("fitting")
+        self.publish({"ev": "state", "session": session.id, "state": "fitting"})
+        last = [-1]
+
+        def progress(done, total):
+            pct = 100 * done // total
+            if pct // 10 != last[0] // 10:
+                last[0] = pct
+                self.publish({"ev": "fit_progress", "job": job["job"], "session": session.id, "percent": pct})
+        try:
+            res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(self.cfg.fit_params),
+                            progress=progress)
+            write_report(session.root / "fit")
+            session.set_state("done")
+            self.publish({"ev": "fit_finished", "job": job["job"], "session": session.id,
+                          "folder": str(session.root / "fit"), "seconds": round(res.seconds, 2)})
+        except Exception as exc:                    # the capture stands; say what failed and how to retry
+            log.exception("fit of %s failed", session.id)
+            session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
+            self.publish({"ev": "fit_failed", "job": job["job"], "session": session.id, "reason": str(exc)})
 
     # ------------------------------------------------------------------ methods
     def _session_dir(self, sid) -> Path:
@@ -419,6 +465,7 @@ def main(argv=None):
     ap.add_argument("--sessions", help="override the sessions folder")
     ap.add_argument("--sim", metavar="STACK", help="run on a simulated dome replaying STACK (for trials and tests)")
     ap.add_argument("--fault", action="append", default=[], help="with --sim: a fault spec (see hw-sim/README.md)")
+    ap.add_argument("--no-fit", action="store_true", help="do not fit sessions after capture ([fit] after_capture)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="domed: %(message)s")
     cfg = DaemonConfig.load(args.config) if args.config else DaemonConfig()
@@ -428,6 +475,8 @@ def main(argv=None):
         cfg.sessions_dir = args.sessions
     if args.sim:
         cfg.controller_port, cfg.sim_stack, cfg.sim_faults = "sim", args.sim, args.fault
+    if args.no_fit:
+        cfg.fit_after_capture = False
     d = Daemon(cfg)
     import signal
 

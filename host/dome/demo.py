@@ -4,7 +4,9 @@ It renders a synthetic metallic relief with ground truth (or takes a recorded st
 a simulated dome that replays it (the real firmware in simavr behind a pty, the simulated camera), captures a
 session through the socket API exactly as `dome capture` does — every frame stored atomically, checksummed and
 verified as it arrives — and exits 0 only if the session completed with every frame verified. Its last line is
-the session folder. Fitting is not built yet; the demo says so.
+the session folder. The daemon fits the session as soon as it is captured (normals, albedo, gloss and lobe maps,
+previews, report in SESSION/fit); the demo then checks the normals against the synthetic ground truth and renders
+the object under two new lights (SESSION/fit/relit.png) and a short flyover (SESSION/fit/flyover.mp4).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 from .client import DomeClient
 from .session import Session
 
-NOT_YET = "photometric fitting (normals, reflectance maps, relit images), lamp calibration"
+NOT_YET = "lamp calibration (the lamp positions are the nominal ones)"
 
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),
@@ -65,7 +67,47 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
         shifts = [r["shift_px"] for r in report if r["shift_px"] is not None]
         print(f"verified: {sum(r['status'] == 'ok' for r in report)}/64 frames; largest measured shift "
               f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
+        ok = ok and _fit_checks(folder, stack_dir, out)
     print(f"wall time {time.monotonic() - t0:.1f} s; not built yet: {NOT_YET}.", file=out)
     print("demo " + ("PASSED" if ok else "FAILED"), file=out)
     print(folder, file=out)
     return 0 if ok else 1
+
+
+def _fit_checks(folder: Path, stack_dir, out) -> bool:
+    """The daemon's fit of the session: normals against the ground truth (synthetic stacks), a relit image and a
+    short flyover rendered from the maps."""
+    import json
+
+    import numpy as np
+
+    from . import stack as st
+    from .fit.flyover import parse_keys, write_flyover
+    from .fit.relight import load_maps, parse_lights, relight
+    from .fit.report import angular_error_deg
+
+    fit = folder / "fit"
+    if not (fit / "normals.exr").exists():
+        print("demo: the session has no fit (SESSION/fit/normals.exr missing)", file=out)
+        return False
+    ok = True
+    src = st.open_stack(stack_dir)
+    if "normals" in src.truth:
+        tn = st.read_image(src.root / src.truth["normals"])
+        mask = st.read_image(src.root / src.truth["mask"])[..., 0] > 0.5
+        e = angular_error_deg(st.read_image(fit / "normals.exr"), tn)[mask]
+        e_ls = angular_error_deg(st.read_image(fit / "normals_ls.exr"), tn)[mask]
+        print(f"fit: normals {e.mean():.2f} deg mean error on the relief (plain least squares {e_ls.mean():.2f} deg); "
+              f"maps, previews and index.html in {fit}", file=out)
+        ok = e.mean() < 1.5
+    maps = load_maps(fit)
+    lights, _ = parse_lights(["30,35", "210,60"])
+    img = relight(maps, lights) * 0.5 / max(float(np.percentile(maps.albedo, 99)), 1e-4)
+    st.write_image(fit / "relit.png", st.linear_to_srgb(img), "uint16")
+    info = write_flyover(maps, parse_keys("0,30;90,45,80,60,160,120;180,30"), fit / "flyover.mp4",
+                         width=640, height=360, step_deg=1.0)
+    print(f"rendered: relit.png (two lights), flyover.mp4 ({info['frames']} frames at {info['fps']} frames/s)",
+          file=out)
+    summary = json.loads((fit / "fit.json").read_text())["stats"]
+    print(f"fit took {summary['seconds']} s ({summary['megapixels_per_second']} MP/s)", file=out)
+    return ok

@@ -107,7 +107,7 @@ class Session:
     def create(cls, sessions_dir: Path, *, object_name: str, lamps: list[int], light_dirs: dict[int, list],
                operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
                calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
-               settings: dict | None = None) -> "Session":
+               settings: dict | None = None, camera_model: dict | None = None) -> "Session":
         sessions_dir = Path(sessions_dir)
         sessions_dir.mkdir(parents=True, exist_ok=True)
         sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
@@ -124,7 +124,7 @@ class Session:
                     "lamp_positions_mm": ({str(k): list(map(float, v)) for k, v in positions_mm.items()}
                                           if positions_mm else None),
                     "calibration_id": calibration_id, "controller": controller or {}, "camera": camera or {},
-                    "settings": settings or {}}
+                    "settings": settings or {}, "camera_model": camera_model}
         s = cls(root=root, manifest=manifest)
         atomic_write_json(root / "session.json", manifest)
         s.journal("created", object=object_name, lamps=list(lamps))
