@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
-from ..stack import linear_to_srgb
 from .geometry import light_from_azel
 from .kernels import relight_kernel
 from .relight import FittedMaps
@@ -98,6 +97,18 @@ def _resample(src, x0, y0, sx, sy, out):
                                 + (src[iy + 1, ix, c] * (1 - fx) + src[iy + 1, ix + 1, c] * fx) * fy)
 
 
+@njit(parallel=True, cache=True, fastmath=True)
+def _to_srgb8(img, exposure, out):
+    """Linear RGB (h, w, 3) times exposure -> 8-bit sRGB (IEC 61966-2-1)."""
+    h, w = img.shape[0], img.shape[1]
+    for i in prange(h):
+        for j in range(w):
+            for c in range(3):
+                v = min(max(img[i, j, c] * exposure, 0.0), 1.0)
+                e = v * 12.92 if v <= 0.0031308 else 1.055 * v ** (1 / 2.4) - 0.055
+                out[i, j, c] = np.uint8(e * 255.0 + 0.5)
+
+
 class FrameRenderer:
     """Frames of (height, width) from the maps: resample the maps to the crop, relight, tone map to 8-bit sRGB."""
 
@@ -109,6 +120,7 @@ class FrameRenderer:
             [maps.normal, maps.albedo, maps.axis, maps.specular_colour, np.nan_to_num(maps.lobe)], axis=2))
         self.buf = np.zeros((height, width, 16), dtype=np.float32)
         self.img = np.zeros((height, width, 3), dtype=np.float32)
+        self.rgb8 = np.zeros((height, width, 3), dtype=np.uint8)
         self._crop = None
         if exposure is None:
             a = maps.albedo[np.isfinite(maps.albedo).all(axis=2)]
@@ -127,7 +139,8 @@ class FrameRenderer:
         n, a, ax, sc, lobe = self.parts
         lights = np.ascontiguousarray(light[None, :], dtype=np.float64)
         relight_kernel(n, a, ax, sc, lobe, np.zeros(10), lights, np.ones((1, 3)), self.wmono, self.img)
-        return (linear_to_srgb(self.img * self.exposure) * 255 + 0.5).astype(np.uint8)
+        _to_srgb8(self.img, np.float32(self.exposure), self.rgb8)
+        return self.rgb8
 
 
 def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, height=1080, fps=30, step_deg=0.1,
