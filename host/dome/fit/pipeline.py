@@ -127,7 +127,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
     if workers_note:
         manifest["worker"] = workers_note
     _write_json(out / "fit.json", manifest)
-    np.save(out / ".scatter.npy", result.scatter) if result.scatter is not None else None
+    if result.scatter is not None:
+        np.save(out / ".scatter.npy", result.scatter)     # the report's specular-vs-normal plot
     return result
 
 
