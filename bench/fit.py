@@ -51,11 +51,10 @@ def make_stack(mp: float) -> Path:
 
 def child_fit(path: str, out: str, pool: int):
     from dome.fit import FitParams, fit_stack
-    from dome.fit.kernels import fit_strip
 
     # Compile outside the timing (numba caches it on disk after the first run anyway).
     small = ROOT / "build/bench/fit-base"
-    fit_stack(small, out + "-warm", FitParams(pool=pool, strip_pixels=1 << 14), exclude=None)
+    fit_stack(small, out + "-warm", FitParams(pool=pool, strip_pixels=1 << 14))
     t = time.perf_counter()
     res = fit_stack(path, out, FitParams(pool=pool))
     sec = time.perf_counter() - t
@@ -78,20 +77,10 @@ def reference(path: Path, pool: int) -> float:
     for y0 in range(0, H, rows):
         y1 = min(H, y0 + rows)
         pix = reader.read(y0, y1)
-        L, fall = _strip_vectors(geom, y0, y1, W)
+        L, fall = light_vectors((y1 - y0, W), geom, y0)
         bounded_regression(pix, L, fall, pool=pool)
     reader.close()
     return time.perf_counter() - t
-
-
-def _strip_vectors(geom, y0, y1, W):
-    from dome.fit.reference import light_vectors
-    if not geom.near:
-        return light_vectors((y1 - y0, W), geom)
-    import copy
-    g = copy.deepcopy(geom)
-    g.camera = dict(g.camera, cy=g.camera["cy"] - y0)
-    return light_vectors((y1 - y0, W), g)
 
 
 def main():

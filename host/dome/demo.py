@@ -84,22 +84,18 @@ def _fit_checks(folder: Path, stack_dir, out) -> bool:
     from . import stack as st
     from .fit.flyover import parse_keys, write_flyover
     from .fit.relight import load_maps, parse_lights, relight
-    from .fit.report import angular_error_deg
+    from .fit.report import truth_errors
 
     fit = folder / "fit"
     if not (fit / "normals.exr").exists():
         print("demo: the session has no fit (SESSION/fit/normals.exr missing)", file=out)
         return False
     ok = True
-    src = st.open_stack(stack_dir)
-    if "normals" in src.truth:
-        tn = st.read_image(src.root / src.truth["normals"])
-        mask = st.read_image(src.root / src.truth["mask"])[..., 0] > 0.5
-        e = angular_error_deg(st.read_image(fit / "normals.exr"), tn)[mask]
-        e_ls = angular_error_deg(st.read_image(fit / "normals_ls.exr"), tn)[mask]
-        print(f"fit: normals {e.mean():.2f} deg mean error on the relief (plain least squares {e_ls.mean():.2f} deg); "
-              f"maps, previews and index.html in {fit}", file=out)
-        ok = e.mean() < 1.5
+    t = truth_errors(fit, st.open_stack(stack_dir))
+    if t:
+        print(f"fit: normals {t['normals']['mean']:.2f} deg mean error on the relief (plain least squares "
+              f"{t['normals_ls']['mean']:.2f} deg); maps, previews and index.html in {fit}", file=out)
+        ok = t["normals"]["mean"] < 1.5
     maps = load_maps(fit)
     lights, _ = parse_lights(["30,35", "210,60"])
     img = relight(maps, lights) * 0.5 / max(float(np.percentile(maps.albedo, 99)), 1e-4)

@@ -191,8 +191,8 @@ def test_bad_parameters_are_refused():
 
 
 # ---------------------------------------------------------------------------------------------- real data, CLI
-@pytest.mark.skipif(not (REAL / "item9").exists(), reason="real captures not present")
 def test_dome_fit_on_a_real_lp_folder_writes_the_maps(tmp_path):
+    assert (REAL / "item9" / "dirs.lp").exists(), f"the real captures are expected in {REAL}"
     out = tmp_path / "fit9"
     r = subprocess.run([sys.executable, "-m", "dome.cli", "fit", str(REAL / "item9"), "--out", str(out), "--quiet"],
                        capture_output=True, text=True, timeout=300)

@@ -5,12 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..cli import _bar
 from ..stack import StackError
-
-
-def _bar(done: int, total: int, width: int = 32) -> str:
-    filled = int(width * done / max(total, 1))
-    return "[" + "#" * filled + "-" * (width - filled) + f"] {done}/{total}"
 
 
 def _progress(label: str, quiet: bool):

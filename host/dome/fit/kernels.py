@@ -46,7 +46,6 @@ I_SATURATION = P["saturation"]
 I_JOINT_GAIN = P["joint_gain"]
 I_LM_ITERATIONS = P["lm_iterations"]
 I_GLOSS_GATE = P["gloss_gate"]
-I_JOINT_EXCLUDE_DEG = P["joint_exclude_deg"]
 I_MIN_COS = P["min_cos"]
 I_MIN_SAMPLES = P["min_samples"]
 I_POOL = P["pool"]
@@ -139,9 +138,9 @@ def _select_cumulative(m, valid, n, lo, hi, sel, minsamp):
 
 
 @njit(cache=True)
-def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, init):
-    """Adaptive bounded regression. With `init`, start from a rank band of the lit samples; otherwise from the
-    normal in b. Returns the number of samples used (0: no fit)."""
+def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
+    """Adaptive bounded regression, stage 1: start from a rank band of the lit samples, then iterate on the current
+    normal's predictions. Returns the number of samples used (0: no fit)."""
     dark = prm[I_DARK_LEVEL]
     key = np.empty(n)
     nl = 0
@@ -150,25 +149,23 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, init):
         key[i] = m[i] if lit else np.inf
         if lit:
             nl += 1
-        if init:
-            sel[i] = False
+        sel[i] = False
     if nl < 3:
         return 0
     minsamp = int(prm[I_MIN_SAMPLES])
-    if init:
-        order = np.argsort(key)
-        lo = int(math.floor(prm[I_INIT_RANK_LO] * nl))
-        hi = int(math.ceil(prm[I_INIT_RANK_HI] * nl))
-        if hi - lo < minsamp:
-            hi = min(nl, lo + minsamp)
-            lo = max(0, hi - minsamp)
-        for r in range(lo, hi):
+    order = np.argsort(key)
+    lo = int(math.floor(prm[I_INIT_RANK_LO] * nl))
+    hi = int(math.ceil(prm[I_INIT_RANK_HI] * nl))
+    if hi - lo < minsamp:
+        hi = min(nl, lo + minsamp)
+        lo = max(0, hi - minsamp)
+    for r in range(lo, hi):
+        sel[order[r]] = True
+    if not _ls(L, m, sel, n, b):
+        for r in range(nl):
             sel[order[r]] = True
         if not _ls(L, m, sel, n, b):
-            for r in range(nl):
-                sel[order[r]] = True
-            if not _ls(L, m, sel, n, b):
-                return 0
+            return 0
     min_cos = prm[I_MIN_COS]
     cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
     q_lo, q_hi = prm[I_Q_LO], prm[I_Q_HI]
@@ -294,6 +291,21 @@ def _fit_lobe(w, q, n, ps_min, ps_max, res):
 
 
 @njit(cache=True)
+def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
+    """Least squares for (peak, flank slope, flank offset) from the normal equations, the peak kept >= 0 (with
+    no peak, or an inverted one, the flank line alone). False when even the line is undetermined."""
+    if _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef) and coef[0] >= 0.0:
+        return True
+    coef[0] = 0.0
+    det = a11 * a22 - a12 * a12
+    if not det > 1e-12 * a11 * a22:
+        return False
+    coef[1] = (a22 * y1 - a12 * y2) / det
+    coef[2] = (a11 * y2 - a12 * y1) / det
+    return True
+
+
+@njit(cache=True)
 def _lobe_sse(w, q, n, ps, beta):
     """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals."""
     a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = qq = 0.0
@@ -310,17 +322,8 @@ def _lobe_sse(w, q, n, ps, beta):
         y1 += x * q[i]
         y2 += q[i]
         qq += q[i] * q[i]
-    ok = _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, beta)
-    if not ok or beta[0] < 0.0:
-        # No peak (or an inverted one): the flank line alone.
-        beta[0] = 0.0
-        det = a11 * a22 - a12 * a12
-        if det <= 1e-12:
-            beta[1] = 0.0
-            beta[2] = y2 / a22
-        else:
-            beta[1] = (a22 * y1 - a12 * y2) / det
-            beta[2] = (a11 * y2 - a12 * y1) / det
+    if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, beta):
+        beta[0], beta[1], beta[2] = 0.0, 0.0, y2 / a22
     sse = 0.0
     for i in range(n):
         e = q[i] - (beta[0] / (1.0 + (w[i] / ps) ** 2) + beta[1] * w[i] + beta[2])
@@ -354,13 +357,8 @@ def _joint_eval(L, m, S, n, nvec, v, ps, X, r, coef):
         y0 += x0 * m[i]
         y1 += x1 * m[i]
         y2 += c * m[i]
-    if not _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef) or coef[0] < 0.0:
-        coef[0] = 0.0
-        det = a11 * a22 - a12 * a12
-        if not det > 1e-12 * a11 * a22:
-            return np.inf
-        coef[1] = (a22 * y1 - a12 * y2) / det
-        coef[2] = (a11 * y2 - a12 * y1) / det
+    if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
+        return np.inf
     sse = 0.0
     for i in range(n):
         if S[i]:
@@ -402,19 +400,18 @@ def _lambert_sse(L, m, S, n):
 
 
 @njit(cache=True)
-def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, jc):
     """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients eliminated.
     nvec: the start on entry, the fitted normal on success. Samples: valid, l.n >= min_cos, and not in cast shadow
     (measured above q_lo times the model), re-chosen on each pass."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
-    cos_jx = math.cos(prm[I_JOINT_EXCLUDE_DEG] / _DEG)
     coef = np.empty(3)
+    step = np.empty(3)
     trial = np.empty(3)
     cur = np.empty(3)
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
-    # Start ps from the lobe fitted to the start normal's quotients.
-    rho = 0.0
+    # Start ps from a coarse search at the start normal.
     for i in range(n):
         S[i] = valid[i] and (L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]) >= min_cos
     ps = 10.0
@@ -428,28 +425,21 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
         return False
     h = 1e-4
     for _ in range(passes):
-        # Samples: drop the cast-shadowed ones (far below the current model).
+        # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
         _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
         for i in range(n):
-            if not valid[i]:
-                S[i] = False
-                continue
             c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
-            if c < min_cos:
-                S[i] = False
-                continue
-            S[i] = True
-            if L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_jx:
-                S[i] = False
-                continue
-            pred = m[i] - r[i] if r[i] != 0.0 else 0.0
-            if pred > 0 and m[i] < q_lo * pred:
-                S[i] = False
+            S[i] = valid[i] and c >= min_cos
             if S[i]:
-                cnt += 1
+                d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
+                w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
+                if pred > 0 and m[i] < q_lo * pred:
+                    S[i] = False
+            cnt += 1 if S[i] else 0
         if cnt < 8:
             return False
         lam = 1e-3
@@ -480,7 +470,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
             improved = False
             da = db = du = 0.0
             for _t in range(6):
-                d = res  # reuse as scratch for the step
+                d = step
                 if not _solve3(a00 * (1 + lam), a01, a02, a11 * (1 + lam), a12, a22 * (1 + lam) + 1e-12,
                                g0, g1, g2, d):
                     lam *= 10.0
@@ -512,40 +502,6 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, res, jc):
     nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
     jc[0], jc[1], jc[2], jc[3] = coef[0], coef[1], coef[2], ps
     return True
-
-
-@njit(cache=True)
-def _reselect(L, m, valid, n, v, prm, sel, b):
-    """With the normal of b fixed: the diffuse-consistent samples (outside the specular cone, quotient within
-    [q_lo, q_hi]) and the albedo over them; b is rescaled. Returns their count."""
-    rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
-    nx, ny, nz = b[0] / rho, b[1] / rho, b[2] / rho
-    nv = nx * v[0] + ny * v[1] + nz * v[2]
-    mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
-    cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
-    min_cos, q_lo, q_hi = prm[I_MIN_COS], prm[I_Q_LO], prm[I_Q_HI]
-    for _ in range(3):
-        cnt = 0
-        sm = sc = 0.0
-        for i in range(n):
-            sel[i] = False
-            if not valid[i]:
-                continue
-            c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
-            if c < min_cos or L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_cone:
-                continue
-            q = m[i] / (rho * c)
-            if q_lo <= q <= q_hi:
-                sel[i] = True
-                cnt += 1
-                sm += m[i] * c
-                sc += c * c
-        if cnt < 3 or sc <= 0:
-            return 0
-        rho = sm / sc
-    b[0], b[1], b[2] = nx * rho, ny * rho, nz * rho
-    return cnt
-
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -607,26 +563,25 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     j = nb_i - 1 if nb_i - 1 < 4 else nb_i
                     dr, dc = j // 3 - 1, j % 3 - 1
                 rr = min(max(r + dr, 0), R - 1)
-                if True:
-                    cc = min(max(c + dc, 0), W - 1)
-                    for k in range(K):
-                        ok = True
-                        unsat = True
-                        mono = 0.0
-                        for ch in range(3):
-                            raw = pix[rr, cc, k, ch]
-                            val = raw * fall[k] / gain[k, ch]
-                            if not math.isfinite(val):
-                                ok = False
-                            if raw >= sat_level:
-                                unsat = False
-                            Is[ns, ch] = val
-                            mono += wmono[ch] * val
-                        Ls[ns, 0], Ls[ns, 1], Ls[ns, 2] = L[k, 0], L[k, 1], L[k, 2]
-                        ms[ns] = mono if ok else 0.0
-                        fin[ns] = ok
-                        vs[ns] = ok and unsat
-                        ns += 1
+                cc = min(max(c + dc, 0), W - 1)
+                for k in range(K):
+                    ok = True
+                    unsat = True
+                    mono = 0.0
+                    for ch in range(3):
+                        raw = pix[rr, cc, k, ch]
+                        val = raw * fall[k] / gain[k, ch]
+                        if not math.isfinite(val):
+                            ok = False
+                        if raw >= sat_level:
+                            unsat = False
+                        Is[ns, ch] = val
+                        mono += wmono[ch] * val
+                    Ls[ns, 0], Ls[ns, 1], Ls[ns, 2] = L[k, 0], L[k, 1], L[k, 2]
+                    ms[ns] = mono if ok else 0.0
+                    fin[ns] = ok
+                    vs[ns] = ok and unsat
+                    ns += 1
             # Baseline: plain least squares over every sample (shadows and highlights included).
             for i in range(K):
                 sel[i] = fin[i]
@@ -636,7 +591,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
             # Step 1: the selected regression.
             if mode == 0:
-                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b, True)
+                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b)
                 ok = cnt >= 3
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
@@ -667,7 +622,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, jx, jr, jr2, jj, js, res, jc) and jc[2] > 0:
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, jx, jr, jr2, jj, js, jc) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]

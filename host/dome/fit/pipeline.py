@@ -105,7 +105,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
         writers = [MapWriter(out / f, W, H, list(ch), "float", attrs) for f, _, ch in MAPS]
         valid_w = MapWriter(out / "valid.png", W, H, ["Y"], "uint8")
         writers.append(valid_w)
-        result = _run(reader, stack, geom, gains, params, mask, writers, progress)
+        result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
     except BaseException:
@@ -114,7 +114,6 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
         raise
     finally:
         reader.close()
-    result.out = out
     manifest = {"schema": SCHEMA, "stack": str(stack.root), "name": stack.name, "width": W, "height": H,
                 "lamps": [im.lamp for im in stack.images], "excluded": sorted(exclude or []),
                 "geometry": {"near": geom.near, "description": geom.describe(),
@@ -137,7 +136,8 @@ def _truth_paths(stack: st.Stack) -> dict:
     return {k: str(stack.root / t[k]) for k in ("normals", "albedo", "specular", "mask") if k in t}
 
 
-def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress):
+def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress,
+         out: Path):
     H, W, K = reader.height, reader.width, len(stack.images)
     halo = 1 if params.pool == 3 else 0
     rows = max(1, params.strip_pixels // W)
@@ -150,7 +150,6 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     stride = max(1, int(np.sqrt(H * W / 20000)))
     scatter = []
     n_valid = 0
-    sums = {"residual": 0.0, "used": 0.0, "specular_angle": 0.0}
     med_samples = {k: [] for k in ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms",
                                    "quotient_max")}
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
@@ -204,7 +203,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
         if v.size:
             stats[f"{k}_median"] = round(float(np.median(v)), 6)
             stats[f"{k}_p95"] = round(float(np.percentile(v, 95)), 6)
-    return FitResult(out=Path("."), width=W, height=H, lamps=K, seconds=seconds, stats=stats,
+    return FitResult(out=out, width=W, height=H, lamps=K, seconds=seconds, stats=stats,
                      histogram=hist_total, scatter=np.concatenate(scatter) if scatter else np.zeros((0, 3)))
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def light_vectors(shape, geom) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel unit light vectors (H, W, K, 3) and falloff factors (H, W, K) for a LightGeometry."""
+def light_vectors(shape, geom, row0: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel unit light vectors (H, W, K, 3) and falloff factors (H, W, K) for a LightGeometry, for the rows
+    row0 ... row0 + H of the image."""
     H, W = shape
     K = len(geom.lamps)
     if not geom.near:
@@ -14,7 +15,7 @@ def light_vectors(shape, geom) -> tuple[np.ndarray, np.ndarray]:
         return L, np.ones((H, W, K))
     G = geom.vector()
     fx, fy, cx, cy, ox, oy, oz, pz, dref = G[1:10]
-    r, c = np.mgrid[0:H, 0:W].astype(np.float64)
+    r, c = np.mgrid[row0:row0 + H, 0:W].astype(np.float64)
     t = oz - pz
     p = np.stack([ox + (c - cx) / fx * t, oy - (r - cy) / fy * t, np.full_like(r, pz)], axis=-1)
     d = geom.lamps[None, None, :, :] - p[:, :, None, :]

@@ -19,11 +19,14 @@ def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((nn * tt).sum(-1), -1, 1)))
 
 
-def truth_errors(fit_dir: Path) -> dict | None:
-    """Mean / median / p95 angular error of normals.exr and normals_ls.exr over the object mask, if the fitted
-    stack carries ground truth."""
-    m = json.loads((Path(fit_dir) / "fit.json").read_text())
-    t = m.get("truth") or {}
+def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None) -> dict | None:
+    """Mean / median / p95 angular error of normals.exr and normals_ls.exr over the object mask, against the
+    fitted stack's ground truth (or that of `truth_stack`, e.g. the synthetic stack a session replayed); None
+    without ground truth."""
+    if truth_stack is not None:
+        t = {k: str(truth_stack.root / v) for k, v in truth_stack.truth.items() if k in ("normals", "mask")}
+    else:
+        t = json.loads((Path(fit_dir) / "fit.json").read_text()).get("truth") or {}
     if "normals" not in t:
         return None
     tn = st.read_image(Path(t["normals"]), encoding="linear")
