@@ -76,6 +76,17 @@ def _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
     return True
 
 
+@njit(cache=True, inline="always")
+def _acos_deg(x):
+    """arccos in degrees, |error| < 2e-6 deg (Abramowitz & Stegun 4.4.46; several times cheaper than libm's)."""
+    x = min(1.0, max(-1.0, x))
+    a = abs(x)
+    p = (((((((-0.0012624911 * a + 0.0066700901) * a - 0.0170881256) * a + 0.0308918810) * a - 0.0501743046) * a
+           + 0.0889789874) * a - 0.2145988016) * a + 1.5707963050)
+    r = math.sqrt(1.0 - a) * p
+    return (r if x >= 0.0 else math.pi - r) * _DEG
+
+
 @njit(cache=True)
 def _ls(L, m, sel, n, b):
     """Least squares m = L.b over the selected samples; False when fewer than 3 or degenerate."""
@@ -307,10 +318,12 @@ def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
 
 @njit(cache=True)
 def _lobe_sse(w, q, n, ps, beta):
-    """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals."""
+    """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals
+    (from the normal equations: one pass)."""
     a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = qq = 0.0
     for i in range(n):
-        g = 1.0 / (1.0 + (w[i] / ps) ** 2)
+        t = w[i] / ps
+        g = 1.0 / (1.0 + t * t)
         x = w[i]
         a00 += g * g
         a01 += g * x
@@ -324,30 +337,29 @@ def _lobe_sse(w, q, n, ps, beta):
         qq += q[i] * q[i]
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, beta):
         beta[0], beta[1], beta[2] = 0.0, 0.0, y2 / a22
-    sse = 0.0
-    for i in range(n):
-        e = q[i] - (beta[0] / (1.0 + (w[i] / ps) ** 2) + beta[1] * w[i] + beta[2])
-        sse += e * e
-    return sse
+    b0, b1, b2 = beta[0], beta[1], beta[2]
+    quad = b0 * b0 * a00 + b1 * b1 * a11 + b2 * b2 * a22 + 2 * (b0 * b1 * a01 + b0 * b2 * a02 + b1 * b2 * a12)
+    return max(qq - 2 * (b0 * y0 + b1 * y1 + b2 * y2) + quad, 0.0)
 
 
 @njit(cache=True)
-def _joint_eval(L, m, S, n, nvec, v, ps, X, r, coef):
-    """Residuals r of m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2) over samples S, the coefficients c solved by least
-    squares (c0 >= 0); returns the sum of squared residuals."""
+def _joint_eval(L, m, S, n, nvec, v, ps, coef):
+    """The model m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2), g = 1 / (1 + (w/ps)^2), w the angle (degrees) from
+    the mirror direction of nvec: solve c by least squares over samples S (c0 >= 0) and return the sum of
+    squared residuals (from the normal equations: one pass)."""
     nx, ny, nz = nvec[0], nvec[1], nvec[2]
     nv = nx * v[0] + ny * v[1] + nz * v[2]
     mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
-    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = 0.0
+    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = mm = 0.0
     for i in range(n):
         if not S[i]:
             continue
         c = max(L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz, 0.0)
         d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
-        w = math.acos(min(1.0, max(-1.0, d))) * _DEG
-        x0 = c / (1.0 + (w / ps) ** 2)
+        w = _acos_deg(d)
+        t = w / ps
+        x0 = c / (1.0 + t * t)
         x1 = c * w / 90.0
-        X[i, 0], X[i, 1], X[i, 2] = x0, x1, c
         a00 += x0 * x0
         a01 += x0 * x1
         a02 += x0 * c
@@ -357,17 +369,88 @@ def _joint_eval(L, m, S, n, nvec, v, ps, X, r, coef):
         y0 += x0 * m[i]
         y1 += x1 * m[i]
         y2 += c * m[i]
+        mm += m[i] * m[i]
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
         return np.inf
-    sse = 0.0
+    c0, c1, c2 = coef[0], coef[1], coef[2]
+    quad = (c0 * c0 * a00 + c1 * c1 * a11 + c2 * c2 * a22
+            + 2 * (c0 * c1 * a01 + c0 * c2 * a02 + c1 * c2 * a12))
+    return max(mm - 2 * (c0 * y0 + c1 * y1 + c2 * y2) + quad, 0.0)
+
+
+@njit(cache=True)
+def _joint_normal_equations(L, m, S, n, nvec, v, ps, coef, A, g):
+    """Gauss-Newton normal equations for (tangent angles a, b of the normal; log ps) at fixed coefficients:
+    A = D^T D, g = D^T r with D = d model / d theta (analytic), r the residuals."""
+    nx, ny, nz = nvec[0], nvec[1], nvec[2]
+    if abs(nz) < 0.9:
+        tx, ty, tz = -ny, nx, 0.0
+    else:
+        tx, ty, tz = 0.0, -nz, ny
+    tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+    tx, ty, tz = tx / tn, ty / tn, tz / tn
+    ux, uy, uz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+    nv = nx * v[0] + ny * v[1] + nz * v[2]
+    mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+    tv, uv = tx * v[0] + ty * v[1] + tz * v[2], ux * v[0] + uy * v[1] + uz * v[2]
+    # d mirror / d a = 2 (t.v) n + 2 (n.v) t, likewise for u
+    dmax, dmay, dmaz = 2 * tv * nx + 2 * nv * tx, 2 * tv * ny + 2 * nv * ty, 2 * tv * nz + 2 * nv * tz
+    dmbx, dmby, dmbz = 2 * uv * nx + 2 * nv * ux, 2 * uv * ny + 2 * nv * uy, 2 * uv * nz + 2 * nv * uz
+    c0, c1, c2 = coef[0], coef[1], coef[2]
+    M = np.zeros((3, 3))
+    B = np.zeros((3, 3))
+    for j in range(3):
+        g[j] = 0.0
+        for k in range(3):
+            A[j, k] = 0.0
     for i in range(n):
-        if S[i]:
-            e = m[i] - (coef[0] * X[i, 0] + coef[1] * X[i, 1] + coef[2] * X[i, 2])
-            r[i] = e
-            sse += e * e
-        else:
-            r[i] = 0.0
-    return sse
+        if not S[i]:
+            continue
+        lx, ly, lz = L[i, 0], L[i, 1], L[i, 2]
+        c = max(lx * nx + ly * ny + lz * nz, 0.0)
+        d = min(1.0, max(-1.0, lx * mx + ly * my + lz * mz))
+        w = _acos_deg(d)
+        t = w / ps
+        gg = 1.0 / (1.0 + t * t)
+        shape = c0 * gg + c1 * w / 90.0 + c2
+        r = m[i] - c * shape
+        dw_dd = -_DEG / max(math.sqrt(1.0 - d * d), 1e-3)
+        dmodel_dw = c * (c0 * (-2.0 * t / ps) * gg * gg + c1 / 90.0)
+        da = (lx * tx + ly * ty + lz * tz) * shape + dmodel_dw * dw_dd * (lx * dmax + ly * dmay + lz * dmaz)
+        db = (lx * ux + ly * uy + lz * uz) * shape + dmodel_dw * dw_dd * (lx * dmbx + ly * dmby + lz * dmbz)
+        du = c * c0 * 2.0 * t * t * gg * gg
+        x0, x1 = c * gg, c * w / 90.0
+        M[0, 0] += x0 * x0
+        M[0, 1] += x0 * x1
+        M[0, 2] += x0 * c
+        M[1, 1] += x1 * x1
+        M[1, 2] += x1 * c
+        M[2, 2] += c * c
+        B[0, 0] += x0 * da
+        B[0, 1] += x0 * db
+        B[0, 2] += x0 * du
+        B[1, 0] += x1 * da
+        B[1, 1] += x1 * db
+        B[1, 2] += x1 * du
+        B[2, 0] += c * da
+        B[2, 1] += c * db
+        B[2, 2] += c * du
+        A[0, 0] += da * da
+        A[0, 1] += da * db
+        A[0, 2] += da * du
+        A[1, 1] += db * db
+        A[1, 2] += db * du
+        A[2, 2] += du * du
+        g[0] += da * r
+        g[1] += db * r
+        g[2] += du * r
+    # Variable projection (Kaufman): the coefficients follow theta, so only the part of D that the model's own
+    # columns X cannot absorb counts: A <- D^T D - (X^T D)^T (X^T X)^-1 (X^T D).
+    z = np.empty(3)
+    for j in range(3):
+        if _solve3(M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2], B[0, j], B[1, j], B[2, j], z):
+            for k in range(j, 3):
+                A[j, k] -= B[0, k] * z[0] + B[1, k] * z[1] + B[2, k] * z[2]
 
 
 @njit(cache=True)
@@ -400,33 +483,47 @@ def _lambert_sse(L, m, S, n):
 
 
 @njit(cache=True)
-def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, jc):
-    """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients eliminated.
-    nvec: the start on entry, the fitted normal on success. Samples: valid, l.n >= min_cos, and not in cast shadow
-    (measured above q_lo times the model), re-chosen on each pass."""
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
+    """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients solved
+    at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
+    nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
+    and not in cast shadow (measured below q_lo times the model), re-chosen on each pass."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
     coef = np.empty(3)
+    ctrial = np.empty(3)
     step = np.empty(3)
+    A = np.empty((3, 3))
+    g = np.empty(3)
     trial = np.empty(3)
     cur = np.empty(3)
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
-    # Start ps from a coarse search at the start normal.
+    # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
+    nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
+    mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
+    ws = np.empty(n)
+    qs = np.empty(n)
+    nq = 0
     for i in range(n):
-        S[i] = valid[i] and (L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]) >= min_cos
+        c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
+        S[i] = valid[i] and c >= min_cos
+        if S[i]:
+            ws[nq] = _acos_deg(L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz)
+            qs[nq] = m[i] / c
+            nq += 1
+    if nq < 8:
+        return False
     ps = 10.0
     best = np.inf
-    for g in range(8):
-        p = ps_min * math.exp(math.log(ps_max / ps_min) * g / 7)
-        sse = _joint_eval(L, m, S, n, cur, v, p, X, r, coef)
+    for k in range(8):
+        p = ps_min * math.exp(math.log(ps_max / ps_min) * k / 7)
+        sse = _lobe_sse(ws, qs, nq, p, coef)
         if sse < best:
             best, ps = sse, p
-    if best == np.inf:
-        return False
-    h = 1e-4
+    sse = np.inf
     for _ in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
-        _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+        _joint_eval(L, m, S, n, cur, v, ps, coef)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
@@ -435,7 +532,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, jc):
             S[i] = valid[i] and c >= min_cos
             if S[i]:
                 d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
-                w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                w = _acos_deg(d)
                 pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
                 if pred > 0 and m[i] < q_lo * pred:
                     S[i] = False
@@ -443,53 +540,32 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, jc):
         if cnt < 8:
             return False
         lam = 1e-3
-        sse = _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
+        sse = _joint_eval(L, m, S, n, cur, v, ps, coef)
         for it in range(int(prm[I_LM_ITERATIONS])):
-            # Jacobian by forward differences: d r / d(a, b, log ps).
-            for j in range(3):
-                if j < 2:
-                    _tangent_normal(cur, h if j == 0 else 0.0, h if j == 1 else 0.0, trial)
-                    _joint_eval(L, m, S, n, trial, v, ps, X, r2, coef)
-                else:
-                    _joint_eval(L, m, S, n, cur, v, ps * math.exp(h), X, r2, coef)
-                for i in range(n):
-                    J[i, j] = (r2[i] - r[i]) / h
-            a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = 0.0
-            for i in range(n):
-                if S[i]:
-                    j0, j1, j2 = J[i, 0], J[i, 1], J[i, 2]
-                    a00 += j0 * j0
-                    a01 += j0 * j1
-                    a02 += j0 * j2
-                    a11 += j1 * j1
-                    a12 += j1 * j2
-                    a22 += j2 * j2
-                    g0 -= j0 * r[i]
-                    g1 -= j1 * r[i]
-                    g2 -= j2 * r[i]
+            _joint_normal_equations(L, m, S, n, cur, v, ps, coef, A, g)
             improved = False
-            da = db = du = 0.0
+            da = db = du = gain = 0.0
             for _t in range(6):
-                d = step
-                if not _solve3(a00 * (1 + lam), a01, a02, a11 * (1 + lam), a12, a22 * (1 + lam) + 1e-12,
-                               g0, g1, g2, d):
+                if not _solve3(A[0, 0] * (1 + lam), A[0, 1], A[0, 2], A[1, 1] * (1 + lam), A[1, 2],
+                               A[2, 2] * (1 + lam) + 1e-12, g[0], g[1], g[2], step):
                     lam *= 10.0
                     continue
-                da, db, du = max(-0.2, min(0.2, d[0])), max(-0.2, min(0.2, d[1])), max(-1.0, min(1.0, d[2]))
+                da, db = max(-0.2, min(0.2, step[0])), max(-0.2, min(0.2, step[1]))
+                du = max(-1.0, min(1.0, step[2]))
                 _tangent_normal(cur, da, db, trial)
                 pt = min(ps_max, max(ps_min, ps * math.exp(du)))
-                st = _joint_eval(L, m, S, n, trial, v, pt, X, r2, coef)
+                st = _joint_eval(L, m, S, n, trial, v, pt, ctrial)
                 if st < sse:
                     cur[0], cur[1], cur[2] = trial[0], trial[1], trial[2]
+                    coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
                     ps = pt
+                    gain = sse - st
                     sse = st
-                    for i in range(n):
-                        r[i] = r2[i]
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
                 lam *= 4.0
-            if not improved or (abs(da) + abs(db) < 1e-6 and abs(du) < 1e-4):
+            if not improved or gain < 1e-6 * sse or (abs(da) + abs(db) < 1e-6 and abs(du) < 1e-4):
                 break
     if cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2] <= 0.0:
         return False
@@ -498,7 +574,6 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, X, r, r2, J, S, jc):
     slam = _lambert_sse(L, m, S, n)
     if not sse < prm[I_JOINT_GAIN] * slam:
         return False
-    _joint_eval(L, m, S, n, cur, v, ps, X, r, coef)
     nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
     jc[0], jc[1], jc[2], jc[3] = coef[0], coef[1], coef[2], ps
     return True
@@ -537,10 +612,6 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
         jc = np.zeros(4)
         b = np.empty(3)
         n0 = np.empty(3)
-        jx = np.empty((NS, 3))
-        jr = np.empty(NS)
-        jr2 = np.empty(NS)
-        jj = np.empty((NS, 3))
         js = np.empty(NS, dtype=np.bool_)
         q = np.empty(K)
         wq = np.empty(K)
@@ -622,7 +693,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, jx, jr, jr2, jj, js, jc) and jc[2] > 0:
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
@@ -651,7 +722,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     xa, xb = cs, 0.0
                     if joint:
                         d = Ls[i, 0] * mx + Ls[i, 1] * my + Ls[i, 2] * mz
-                        w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                        w = _acos_deg(d)
                         xa = cs * (1.0 + jc[1] / jc[2] * w / 90.0)
                         xb = cs / (1.0 + (w / jc[3]) ** 2)
                     saa += xa * xa
@@ -731,7 +802,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
             for k in range(K):
                 if vs[k] and math.isfinite(q[k]) and q[k] >= lobe_min_q:
                     d = L[k, 0] * ax + L[k, 1] * ay + L[k, 2] * az
-                    lw[nl] = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                    lw[nl] = _acos_deg(d)
                     lq[nl] = q[k]
                     nl += 1
             if _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res):
@@ -770,11 +841,12 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
                 f1 = 0.0
                 if math.isfinite(pa) and math.isfinite(ps) and ps > 0:
                     d = L[j, 0] * spec_vec[r, c, 0] + L[j, 1] * spec_vec[r, c, 1] + L[j, 2] * spec_vec[r, c, 2]
-                    w = math.acos(min(1.0, max(-1.0, d))) * _DEG
+                    w = _acos_deg(d)
                     f1 = pa / (1.0 + (w / ps) ** 2) + fa * w + fs - 1.0
-                o0 += e * gains[j, 0] * (a0 + f1 * s0 * k)
-                o1 += e * gains[j, 1] * (a1 + f1 * s1 * k)
-                o2 += e * gains[j, 2] * (a2 + f1 * s2 * k)
-            out[r, c, 0] = max(o0, 0.0)
-            out[r, c, 1] = max(o1, 0.0)
-            out[r, c, 2] = max(o2, 0.0)
+                # (a light adds light: where a fitted flank dips below zero, that light contributes nothing)
+                o0 += e * gains[j, 0] * max(a0 + f1 * s0 * k, 0.0)
+                o1 += e * gains[j, 1] * max(a1 + f1 * s1 * k, 0.0)
+                o2 += e * gains[j, 2] * max(a2 + f1 * s2 * k, 0.0)
+            out[r, c, 0] = o0
+            out[r, c, 1] = o1
+            out[r, c, 2] = o2

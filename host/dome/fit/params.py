@@ -30,7 +30,7 @@ class FitParams:
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
-    lobe_refine: int = 2            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
+    lobe_refine: int = 1            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
     saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
     dark_level: float = 1e-3        # monochrome values below this are "no light" (after falloff correction)
