@@ -276,3 +276,14 @@ def test_batch_fit_on_a_dask_local_cluster(stacks, tmp_path):
                        params={"lobe_refine": 0}, report=False)
     assert res[0]["ok"] and (tmp_path / "fits" / "ggx" / "normals.exr").exists()
     assert not res[1]["ok"] and "missing" in res[1]["error"]
+
+
+def test_per_lamp_quotients_on_request(stacks, tmp_path):
+    fit_stack(stacks["ggx"], tmp_path / "q", FitParams(write_quotients=True, strip_pixels=4096))
+    q = read_map(tmp_path / "q", "quotients.exr")
+    qmax = read_map(tmp_path / "q", "quotient_max.exr")[..., 0]
+    valid = read_map(tmp_path / "q", "valid.png")[..., 0] > 0.5
+    assert q.shape == (120, 160, 64)
+    assert np.allclose(np.nanmax(q[valid], axis=1), qmax[valid], rtol=1e-6)
+    # A lamp that faces a pixel's mirror direction shows the gloss: the quotient spans far beyond 1.
+    assert np.nanpercentile(q[valid], 99) > 3 and 0.7 < np.nanmedian(q[valid]) < 1.5

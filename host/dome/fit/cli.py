@@ -46,6 +46,8 @@ def cmd_fit(args) -> int:
     try:
         d = dict(_param(p) for p in args.param)
         d.update({k: v for k, v in (("selection", args.selection), ("pool", args.pool)) if v is not None})
+        if args.quotients:
+            d["write_quotients"] = True
         params = FitParams.from_dict(d)
         exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
         res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
@@ -117,6 +119,8 @@ def add_commands(sub) -> None:
     c.add_argument("--far", action="store_true", help="far light (directions only) even if positions are known")
     c.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="any fit parameter (see docs/fitting.md), e.g. band_lo=0.05")
+    c.add_argument("--quotients", action="store_true",
+                   help="also write quotients.exr: every lamp's specular quotient per pixel (one channel per lamp)")
     c.add_argument("--no-report", action="store_true", help="maps only: no previews, plots or index.html")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_fit)

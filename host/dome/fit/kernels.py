@@ -580,9 +580,11 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
 
 
 @njit(parallel=True, cache=True, nogil=True)
-def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, hist):
+def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, hist, qout):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...), pixels where mask (nout, W)
-    is nonzero. See the module docstring."""
+    is nonzero. See the module docstring. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or an
+    empty array when they are not wanted."""
+    want_q = qout.shape[0] > 0
     R, W, K = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
     half = 1 if pool == 3 else 0
@@ -755,6 +757,9 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 else:
                     q[k] = np.nan
             o[12] = qmax
+            if want_q:
+                for k in range(K):
+                    qout[ro, c, k] = q[k]
             # Step 3: the specular vector from the quotient-weighted lamps within the cone around the mirror.
             nv = nx * v[0] + ny * v[1] + nz * v[2]
             mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]

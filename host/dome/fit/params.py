@@ -44,6 +44,8 @@ class FitParams:
     ps_max: float = 60.0
     # --- geometry
     surface_height_mm: float = 0.0  # near light: the plane the pixels' surface points are taken on
+    # --- outputs
+    write_quotients: bool = False   # also quotients.exr: every lamp's quotient per pixel (K channels, NaN = undefined)
     # --- tiling
     strip_pixels: int = 1 << 18     # pixels per strip read into memory (x lamps x 3 x 4 bytes)
     histogram_bins: int = 64        # quotient histogram: log-spaced bins from 0.1 to 1000

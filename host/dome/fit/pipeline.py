@@ -103,8 +103,10 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
     writers = []
     try:
         writers = [MapWriter(out / f, W, H, list(ch), "float", attrs) for f, _, ch in MAPS]
-        valid_w = MapWriter(out / "valid.png", W, H, ["Y"], "uint8")
-        writers.append(valid_w)
+        writers.append(MapWriter(out / "valid.png", W, H, ["Y"], "uint8"))
+        if params.write_quotients:
+            writers.append(MapWriter(out / "quotients.exr", W, H, [f"q{im.lamp:02d}" for im in stack.images],
+                                     "float", attrs))
         result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
@@ -122,7 +124,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                 "gains": np.round(gains, 6).tolist(), "encoding": stack.encoding,
                 "params": params.as_dict(), "seconds": round(result.seconds, 3), "stats": result.stats,
                 "histogram": {"log10_range": [HIST_LO, HIST_HI], "counts": result.histogram.tolist()},
-                "maps": [f for f, _, _ in MAPS] + ["valid.png"], "truth": _truth_paths(stack)}
+                "maps": [f for f, _, _ in MAPS] + ["valid.png"] + (["quotients.exr"] if params.write_quotients else []),
+                "truth": _truth_paths(stack)}
     if workers_note:
         manifest["worker"] = workers_note
     _write_json(out / "fit.json", manifest)
@@ -170,13 +173,16 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             out = np.zeros((nout, W, NCH), dtype=np.float32)
             hist = np.zeros((nout, params.histogram_bins), dtype=np.int64)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
-            fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist)
+            qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
+            fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist, qout)
             del pix
             for w, (_, group, _) in zip(writers, MAPS):
                 lo, hi = CH[group]
                 w.write(out[:, :, lo:hi])
             valid = out[:, :, CH["valid"][0]]
-            writers[-1].write(valid[..., None])
+            writers[len(MAPS)].write(valid[..., None])
+            if params.write_quotients:
+                writers[len(MAPS) + 1].write(qout)
             hist_total += hist.sum(axis=0)
             ok = valid > 0
             n_valid += int(ok.sum())
