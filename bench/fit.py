@@ -4,6 +4,7 @@ strips in the same run.
 
 The stack: a 640x480 synthetic metal relief (Lorentzian lobe, near light, shadows, noise) tiled up to the asked
 size, 64 16-bit TIFFs, cached in build/bench/. The fit runs in a child process so its peak RSS is its own.
+Also prints the relight time of one full-size frame and the flyover's frames per second at 1080p.
 Last line: fit megapixels=P lamps=K seconds=S peak_rss_mib=R reference_seconds=T ratio=T/S
 Usage: python bench/fit.py [--megapixels 10] [--pool 3]
 """
@@ -83,6 +84,25 @@ def reference(path: Path, pool: int) -> float:
     return time.perf_counter() - t
 
 
+def render_figures(fit_out: Path) -> str:
+    """Relight time of one full-size frame and flyover frames per second at 1080p (pan and zoom on)."""
+    from dome.fit.flyover import parse_keys, write_flyover
+    from dome.fit.relight import load_maps, parse_lights, relight
+
+    maps = load_maps(fit_out)
+    lights, _ = parse_lights(["30,40"])
+    relight(maps, lights)
+    t = time.perf_counter()
+    for _ in range(5):
+        relight(maps, lights)
+    rel = (time.perf_counter() - t) / 5
+    H, W = maps.shape
+    info = write_flyover(maps, parse_keys(f"0,30;15,45,{W // 4},{H // 4},{W // 2},{H // 2}"),
+                         ROOT / "build/bench/flyover.mp4")
+    return (f"relight {H * W / 1e6:.1f} MP frame: {rel:.3f} s; flyover 1920x1080 with pan/zoom: "
+            f"{info['frames']} frames at {info['fps']} frames/s")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--megapixels", type=float, default=10.0)
@@ -99,6 +119,7 @@ def main():
     child = json.loads(r.stdout.strip().splitlines()[-1])
     ref = reference(path, a.pool)
     m = json.loads((out / "fit.json").read_text())
+    print(render_figures(out))
     print(f"fit mode: adaptive, pool {a.pool}; valid {m['stats']['valid_fraction']:.3f}; "
           f"{child['megapixels'] / child['seconds']:.3f} MP/s; reference: numpy cumulative band, step 1 only")
     print(f"fit megapixels={child['megapixels']:.2f} lamps={child['lamps']} seconds={child['seconds']:.2f} "

@@ -98,7 +98,8 @@ def cmd_flyover(args) -> int:
         w, _, h = args.size.partition("x")
         maps = load_maps(args.fit)
         info = write_flyover(maps, parse_keys(args.keys), Path(args.out), width=int(w), height=int(h), fps=args.fps,
-                             step_deg=args.step, progress=_progress("rendering", args.quiet))
+                             step_deg=args.step, crf=args.crf, preset=args.preset,
+                             progress=_progress("rendering", args.quiet))
     except (FitError, StackError, ValueError) as exc:
         print(f"dome flyover: {exc}", file=sys.stderr)
         return 2
@@ -138,6 +139,9 @@ def add_commands(sub) -> None:
     c.add_argument("--step", type=float, default=0.1, help="degrees of light travel per frame (default 0.1)")
     c.add_argument("--size", default="1920x1080")
     c.add_argument("--fps", type=int, default=30)
+    c.add_argument("--crf", type=int, default=20, help="x264 quality (lower = better, larger)")
+    c.add_argument("--preset", default="ultrafast",
+                   help="x264 speed preset: ultrafast (default, keeps up with rendering) ... veryslow (smaller files)")
     c.add_argument("--out", default="flyover.mp4")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_flyover)

@@ -4,6 +4,7 @@ the output size and encoded straight to H.264 MP4 (PyAV)."""
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from .geometry import light_from_azel
-from .kernels import relight_kernel
+from .kernels import _acos_deg
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -77,51 +78,76 @@ def _fit_aspect(crop, aspect, W, H):
     return (x + w / 2 - w2 / 2, y + h / 2 - h2 / 2, w2, h2)
 
 
-@njit(parallel=True, cache=True)
-def _resample(src, x0, y0, sx, sy, out):
-    """Bilinear samples of src (H, W, C) at x0 + sx*j, y0 + sy*i for the out grid (h, w, C); zero outside."""
-    H, W, C = src.shape
+@njit(cache=True, inline="always")
+def _tap(src, iy, ix, fy, fx, ch):
+    return ((src[iy, ix, ch] * (1 - fx) + src[iy, ix + 1, ch] * fx) * (1 - fy)
+            + (src[iy + 1, ix, ch] * (1 - fx) + src[iy + 1, ix + 1, ch] * fx) * fy)
+
+
+@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+def _render_crop(normal, albedo, axis, spec_colour, lobe, x0, y0, sx, sy, light, wmono, exposure, table, out):
+    """One frame in one pass: for every output pixel, the maps sampled bilinearly at x0 + sx*j, y0 + sy*i
+    (black outside the image), relit by the far light (Eq. 3, as relight_kernel) and tone mapped to 8-bit sRGB
+    through `table`."""
+    H, W = normal.shape[0], normal.shape[1]
     h, w = out.shape[0], out.shape[1]
+    lx, ly, lz = light[0], light[1], light[2]
+    top = table.shape[0] - 1
     for i in prange(h):
         y = y0 + sy * (i + 0.5) - 0.5
         for j in range(w):
             x = x0 + sx * (j + 0.5) - 0.5
+            out[i, j, 0] = out[i, j, 1] = out[i, j, 2] = 0
             if x < 0 or y < 0 or x > W - 1 or y > H - 1:
-                for c in range(C):
-                    out[i, j, c] = 0.0
                 continue
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
             fx, fy = x - ix, y - iy
-            for c in range(C):
-                out[i, j, c] = ((src[iy, ix, c] * (1 - fx) + src[iy, ix + 1, c] * fx) * (1 - fy)
-                                + (src[iy + 1, ix, c] * (1 - fx) + src[iy + 1, ix + 1, c] * fx) * fy)
+            nx, ny, nz = _tap(normal, iy, ix, fy, fx, 0), _tap(normal, iy, ix, fy, fx, 1), _tap(normal, iy, ix, fy, fx, 2)
+            ln = lx * nx + ly * ny + lz * nz
+            if ln <= 0.0:
+                continue
+            a0, a1, a2 = _tap(albedo, iy, ix, fy, fx, 0), _tap(albedo, iy, ix, fy, fx, 1), _tap(albedo, iy, ix, fy, fx, 2)
+            s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
+            s1 = _tap(spec_colour, iy, ix, fy, fx, 1)
+            s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
+            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
+            sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
+            k = am / sm if sm > 1e-9 else 0.0
+            pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
+            f1 = 0.0
+            if ps > 0.0:
+                fa, fs = _tap(lobe, iy, ix, fy, fx, 2), _tap(lobe, iy, ix, fy, fx, 3)
+                d = lx * _tap(axis, iy, ix, fy, fx, 0) + ly * _tap(axis, iy, ix, fy, fx, 1) + lz * _tap(axis, iy, ix, fy, fx, 2)
+                wd = _acos_deg(d)
+                t = wd / ps
+                f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
+            e = ln * exposure
+            v0 = min(max(e * (a0 + f1 * s0 * k), 0.0), 1.0)
+            v1 = min(max(e * (a1 + f1 * s1 * k), 0.0), 1.0)
+            v2 = min(max(e * (a2 + f1 * s2 * k), 0.0), 1.0)
+            out[i, j, 0] = table[int(v0 * top + 0.5)]
+            out[i, j, 1] = table[int(v1 * top + 0.5)]
+            out[i, j, 2] = table[int(v2 * top + 0.5)]
 
 
-@njit(parallel=True, cache=True, fastmath=True)
-def _to_srgb8(img, exposure, out):
-    """Linear RGB (h, w, 3) times exposure -> 8-bit sRGB (IEC 61966-2-1)."""
-    h, w = img.shape[0], img.shape[1]
-    for i in prange(h):
-        for j in range(w):
-            for c in range(3):
-                v = min(max(img[i, j, c] * exposure, 0.0), 1.0)
-                e = v * 12.92 if v <= 0.0031308 else 1.055 * v ** (1 / 2.4) - 0.055
-                out[i, j, c] = np.uint8(e * 255.0 + 0.5)
+def _srgb8_table(n: int = 1 << 16) -> np.ndarray:
+    """8-bit sRGB codes (IEC 61966-2-1) of n linear levels in [0, 1]: tone mapping by table, not by pow()."""
+    v = np.linspace(0.0, 1.0, n)
+    e = np.where(v <= 0.0031308, v * 12.92, 1.055 * v ** (1 / 2.4) - 0.055)
+    return (e * 255.0 + 0.5).astype(np.uint8)
+
+
+SRGB8 = _srgb8_table()
 
 
 class FrameRenderer:
-    """Frames of (height, width) from the maps: resample the maps to the crop, relight, tone map to 8-bit sRGB."""
+    """Frames of (height, width) from the maps: each one sampled from the crop, relit and tone mapped to 8-bit
+    sRGB in a single compiled pass."""
 
     def __init__(self, maps: FittedMaps, width: int = 1920, height: int = 1080, exposure: float | None = None):
-        self.maps = maps
         self.w, self.h = width, height
-        # normal 3, albedo 3, axis 3, specular colour 3, lobe 4: one array so a crop is resampled in one pass.
-        self.stack = np.ascontiguousarray(np.concatenate(
-            [maps.normal, maps.albedo, maps.axis, maps.specular_colour, np.nan_to_num(maps.lobe)], axis=2))
-        self.buf = np.zeros((height, width, 16), dtype=np.float32)
-        self.img = np.zeros((height, width, 3), dtype=np.float32)
-        self.rgb8 = np.zeros((height, width, 3), dtype=np.uint8)
-        self._crop = None
+        self.lobe = np.ascontiguousarray(np.nan_to_num(maps.lobe))
+        self.maps = maps
         if exposure is None:
             a = maps.albedo[np.isfinite(maps.albedo).all(axis=2)]
             exposure = 0.5 / max(float(np.percentile(a.mean(axis=1), 99)) if a.size else 1.0, 1e-4)
@@ -129,22 +155,27 @@ class FrameRenderer:
         self.wmono = np.array([0.2126, 0.7152, 0.0722])
 
     def render(self, light: np.ndarray, crop) -> np.ndarray:
-        if crop != self._crop:
-            x, y, cw, ch = crop
-            _resample(self.stack, x, y, cw / self.w, ch / self.h, self.buf)
-            self._crop = crop
-            b = self.buf
-            self.parts = [np.ascontiguousarray(b[..., i:i + 3]) for i in (0, 3, 6, 9)] + [
-                np.ascontiguousarray(b[..., 12:16])]
-        n, a, ax, sc, lobe = self.parts
-        lights = np.ascontiguousarray(light[None, :], dtype=np.float64)
-        relight_kernel(n, a, ax, sc, lobe, np.zeros(10), lights, np.ones((1, 3)), self.wmono, self.img)
-        _to_srgb8(self.img, np.float32(self.exposure), self.rgb8)
-        return self.rgb8
+        """A new (h, w, 3) uint8 frame."""
+        x, y, cw, ch = crop
+        out = np.empty((self.h, self.w, 3), dtype=np.uint8)
+        m = self.maps
+        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, x, y, cw / self.w, ch / self.h,
+                     np.asarray(light, dtype=np.float64), self.wmono, self.exposure, SRGB8, out)
+        return out
+
+
+def _encode(container, stream, img: np.ndarray):
+    for packet in stream.encode(av_frame(img)):
+        container.mux(packet)
+
+
+def av_frame(img: np.ndarray):
+    import av
+    return av.VideoFrame.from_ndarray(img, format="rgb24")
 
 
 def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, height=1080, fps=30, step_deg=0.1,
-                  crf=20, progress=None) -> dict:
+                  crf=20, preset="ultrafast", progress=None) -> dict:
     """Encode the flyover to `out` (.mp4, H.264). Returns frames, seconds and frames per second."""
     import time
 
@@ -160,13 +191,19 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
             stream = container.add_stream("libx264", rate=fps)
             stream.width, stream.height = width, height
             stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": str(crf), "preset": "veryfast"}
-            for i, (light, crop) in enumerate(frames):
-                frame = av.VideoFrame.from_ndarray(renderer.render(light, crop), format="rgb24")
-                for packet in stream.encode(frame):
-                    container.mux(packet)
-                if progress:
-                    progress(i + 1, len(frames))
+            stream.options = {"crf": str(crf), "preset": preset}
+            # Render the next frame while the encoder (in its own thread) compresses this one.
+            with ThreadPoolExecutor(1) as encoder:
+                pending = None
+                for i, (light, crop) in enumerate(frames):
+                    img = renderer.render(light, crop)
+                    if pending is not None:
+                        pending.result()
+                    pending = encoder.submit(_encode, container, stream, img)
+                    if progress:
+                        progress(i + 1, len(frames))
+                if pending is not None:
+                    pending.result()
             for packet in stream.encode():
                 container.mux(packet)
         tmp.replace(out)

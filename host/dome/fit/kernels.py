@@ -818,25 +818,34 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
 def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains, wmono, out):
-    """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights.
+    """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights
+    (each light's contribution clamped at 0: a light adds light).
 
-    normal, albedo, spec_vec, spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights (J, 3) positions
-    (near, G[0] = 1) or unit directions; gains (J, 3) colour and intensity of each light; out (H, W, 3)."""
+    normal, albedo, spec_vec (the lobe's axis), spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights
+    (J, 3) positions (near, G[0] = 1) or unit directions; gains (J, 3) colour and intensity of each light;
+    out (H, W, 3)."""
     H, W = normal.shape[0], normal.shape[1]
     J = lights.shape[0]
+    near = G[0] > 0.5
     for r in prange(H):
         L = np.empty((J, 3))
-        fall = np.empty(J)
+        fall = np.ones(J)
         v = np.empty(3)
+        if not near:
+            for j in range(J):
+                L[j, 0], L[j, 1], L[j, 2] = lights[j, 0], lights[j, 1], lights[j, 2]
         for c in range(W):
-            _pixel_geometry(r, c, G, lights, J, L, fall, v)
+            if near:
+                _pixel_geometry(r, c, G, lights, J, L, fall, v)
             nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
             a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]
-            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
             s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]
+            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
             sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
             k = am / sm if sm > 1e-9 else 0.0
             pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
+            has_lobe = ps > 0.0 and math.isfinite(pa) and math.isfinite(ps)
+            ax, ay, az = spec_vec[r, c, 0], spec_vec[r, c, 1], spec_vec[r, c, 2]
             o0 = o1 = o2 = 0.0
             for j in range(J):
                 ln = L[j, 0] * nx + L[j, 1] * ny + L[j, 2] * nz
@@ -844,11 +853,10 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
                     continue
                 e = ln / fall[j]
                 f1 = 0.0
-                if math.isfinite(pa) and math.isfinite(ps) and ps > 0:
-                    d = L[j, 0] * spec_vec[r, c, 0] + L[j, 1] * spec_vec[r, c, 1] + L[j, 2] * spec_vec[r, c, 2]
-                    w = _acos_deg(d)
-                    f1 = pa / (1.0 + (w / ps) ** 2) + fa * w + fs - 1.0
-                # (a light adds light: where a fitted flank dips below zero, that light contributes nothing)
+                if has_lobe:
+                    w = _acos_deg(L[j, 0] * ax + L[j, 1] * ay + L[j, 2] * az)
+                    t = w / ps
+                    f1 = pa / (1.0 + t * t) + fa * w + fs - 1.0
                 o0 += e * gains[j, 0] * max(a0 + f1 * s0 * k, 0.0)
                 o1 += e * gains[j, 1] * max(a1 + f1 * s1 * k, 0.0)
                 o2 += e * gains[j, 2] * max(a2 + f1 * s2 * k, 0.0)
