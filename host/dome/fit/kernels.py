@@ -164,17 +164,20 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
     if nl < 3:
         return 0
     minsamp = int(prm[I_MIN_SAMPLES])
-    order = np.argsort(key)
     lo = int(math.floor(prm[I_INIT_RANK_LO] * nl))
     hi = int(math.ceil(prm[I_INIT_RANK_HI] * nl))
     if hi - lo < minsamp:
         hi = min(nl, lo + minsamp)
         lo = max(0, hi - minsamp)
-    for r in range(lo, hi):
-        sel[order[r]] = True
+    # The rank band by selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
+    part = np.partition(key, hi - 1)
+    thi = part[hi - 1]
+    tlo = np.partition(part[:hi], lo)[lo] if lo > 0 else -np.inf
+    for i in range(n):
+        sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
     if not _ls(L, m, sel, n, b):
-        for r in range(nl):
-            sel[order[r]] = True
+        for i in range(n):
+            sel[i] = key[i] != np.inf
         if not _ls(L, m, sel, n, b):
             return 0
     min_cos = prm[I_MIN_COS]
@@ -199,16 +202,18 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
             c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
             if c < min_cos:
                 continue
-            q = m[i] / (rho * c)
-            dev[i] = abs(math.log(max(q, 1e-6)))
             if L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_cone:
-                dev[i] = np.inf      # inside the specular cone: never a diffuse sample
-                continue
+                continue             # inside the specular cone: never a diffuse sample
+            q = m[i] / (rho * c)
+            dev[i] = q
             if q_lo <= q <= q_hi:
                 newsel[i] = True
                 cnt += 1
         if cnt < minsamp:
             # Too few consistent samples: the ones the current fit explains best, outside the cone.
+            for i in range(n):
+                if dev[i] != np.inf:
+                    dev[i] = abs(math.log(max(dev[i], 1e-6)))
             od = np.argsort(dev)
             cnt = 0
             for i in range(n):
@@ -283,7 +288,7 @@ def _fit_lobe(w, q, n, ps_min, ps_max, res):
     x2 = a + gr * (bb - a)
     f1 = _lobe_sse(w, q, n, x1, beta)
     f2 = _lobe_sse(w, q, n, x2, beta)
-    for _ in range(12):
+    for _ in range(8):
         if f1 < f2:
             bb, x2, f2 = x2, x1, f1
             x1 = bb - gr * (bb - a)
@@ -565,7 +570,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
                     improved = True
                     break
                 lam *= 4.0
-            if not improved or gain < 1e-6 * sse or (abs(da) + abs(db) < 1e-6 and abs(du) < 1e-4):
+            if not improved or gain < 1e-4 * sse or (abs(da) + abs(db) < 1e-5 and abs(du) < 1e-3):
                 break
     if cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2] <= 0.0:
         return False
@@ -603,6 +608,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
         NS = K * pool * pool
         L = np.empty((K, 3))
         fall = np.empty(K)
+        scale = np.empty((K, 3))
         v = np.empty(3)
         Ls = np.empty((NS, 3))
         ms = np.empty(NS)
@@ -627,6 +633,9 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
             if mask[ro, c] == 0:
                 continue
             _pixel_geometry(rimg, c, G, lamps, K, L, fall, v)
+            for k in range(K):
+                for ch in range(3):
+                    scale[k, ch] = fall[k] / gain[k, ch]
             # Gather the samples (the centre pixel first, then its neighbours when pooling).
             ns = 0
             for nb_i in range(pool * pool):
@@ -643,7 +652,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     mono = 0.0
                     for ch in range(3):
                         raw = pix[rr, cc, k, ch]
-                        val = raw * fall[k] / gain[k, ch]
+                        val = raw * scale[k, ch]
                         if not math.isfinite(val):
                             ok = False
                         if raw >= sat_level:
@@ -810,7 +819,17 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     lw[nl] = _acos_deg(d)
                     lq[nl] = q[k]
                     nl += 1
-            if _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res):
+            if joint and axis_mirror and nl >= 4:
+                # The joint fit already fitted this lobe about this axis, to the same samples (in intensity, i.e.
+                # quotients weighted by (rho l.n)^2): report it rather than fit it again; fs = 1 by its albedo.
+                pa, fa, ps = jc[0] / jc[2], jc[1] / (90.0 * jc[2]), jc[3]
+                se = 0.0
+                for i in range(nl):
+                    t = lw[i] / ps
+                    e = lq[i] - (pa / (1.0 + t * t) + fa * lw[i] + 1.0)
+                    se += e * e
+                o[20], o[21], o[22], o[23], o[24] = pa, ps, fa, 1.0, math.sqrt(se / nl)
+            elif _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res):
                 o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
             else:
                 o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
