@@ -20,6 +20,10 @@ bench-session: $(STAMPS)/venv firmware sim
 bench-fit: $(STAMPS)/venv
 	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10)
 
+.PHONY: bench-calibration
+bench-calibration: $(STAMPS)/venv
+	$(PY) bench/calibration.py
+
 .PHONY: bench-sync
 bench-sync: $(STAMPS)/venv firmware sim
 	$(PY) bench/sync_latency.py
@@ -34,6 +38,7 @@ help:
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
 	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n to change) against a numpy reference"
+	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 
 $(STAMPS)/apt:

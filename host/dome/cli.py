@@ -359,8 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--fault", action="append", default=[], metavar="SPEC")
     c.add_argument("--out", default="out/demo", help="where the capture folder goes")
     c.set_defaults(func=cmd_demo)
+    from .calibration.cli import add_commands as add_calibration_commands
     from .fit.cli import add_commands as add_fit_commands
     add_fit_commands(sub)
+    add_calibration_commands(sub)
     return p
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from .client import DomeClient
 from .session import Session
 
-NOT_YET = "lamp calibration (the lamp positions are the nominal ones)"
+NOT_YET = "calibration through the daemon (the demo uses the nominal lamp positions)"
 
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),

@@ -1,0 +1,55 @@
+"""Lamp-calibration accuracy on a rendered capture with ground truth: four 2-inch chrome balls spread over
++-170 x +-120 mm on the baseplate, placed with up to 5 mm error; 64 lamps moved along the dome shell by up to
++-10 mm and off it by +-2 mm; 1600x1200 camera, supersampled glints, lens blur, shot and read noise, saturation.
+Everything goes through the real detection (spheres, highlights) and the solver. Prints the error per lamp tier
+and with fewer spheres. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
+Usage: python bench/calibration.py
+"""
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dome import stack as st
+from dome.calibration import calibrate
+from dome.sim.calibscene import CalibrationScene, generate
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def errors(cal, truth):
+    return {r.lamp: float(np.linalg.norm(np.array(r.position_mm) - truth[r.lamp])) for r in cal.lamps if r.ok}
+
+
+def main():
+    cap = ROOT / "build/bench/calibration-capture"
+    if not (cap / "stack.json").exists():
+        print("rendering the calibration capture (64 lamps) ...", file=sys.stderr)
+        generate(cap, CalibrationScene())
+    s = st.open_stack(cap)
+    truth = np.array(s.truth["lamp_positions_mm"])
+    tiers = s.truth["scene"]["dome"]["per_tier"]
+    els = s.truth["scene"]["dome"]["tiers_deg"]
+    t = time.perf_counter()
+    cal = calibrate(s, 25.4)
+    sec = time.perf_counter() - t
+    e = errors(cal, truth)
+    start = 0
+    for n, el in zip(tiers, els):
+        v = np.array([e[k] for k in range(start, start + n) if k in e])
+        b = np.array([r.bound95_mm for r in cal.lamps if r.ok and start <= r.lamp < start + n])
+        print(f"tier {el:4.0f} deg ({n} lamps): rms {np.sqrt(np.mean(v ** 2)):.2f} mm, max {v.max():.2f} mm, "
+              f"95 % bound median {np.median(b):.2f} mm")
+        start += n
+    for k in (2, 3):
+        ek = np.array(list(errors(calibrate(s, 25.4, spheres=k), truth).values()))
+        print(f"with {k} spheres: rms {np.sqrt(np.mean(ek ** 2)):.2f} mm, max {ek.max():.2f} mm")
+    ev = np.array(list(e.values()))
+    print(f"solve time {sec:.1f} s for {len(s.images)} images")
+    print(f"calibration lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "
+          f"rms_mm={np.sqrt(np.mean(ev ** 2)):.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""A lamp's centroid from its reflected rays: the point nearest all rays in least squares (near light: the rays
+meet at the lamp, not at infinity), with the dome shell as a soft prior (every lamp sits on a sphere of known
+radius), outlier rejection, a residual and a covariance -> 95 % bound in mm."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CHI2_3D_95 = 7.815      # 95 % quantile of chi-square with 3 degrees of freedom
+
+
+@dataclass
+class LampSolution:
+    position_mm: np.ndarray
+    residual_mm: float          # rms distance of the used rays from the position
+    bound95_mm: float           # radius of the 95 % confidence ellipsoid's longest axis
+    rays_used: int
+    rays_rejected: int
+
+
+class LampError(ValueError):
+    pass
+
+
+def solve_lamp(points: np.ndarray, dirs: np.ndarray, shell_radius_mm: float | None = None,
+               shell_sigma_mm: float = 2.0, ray_sigma_mm: float | None = None, reject: float = 3.0,
+               start: np.ndarray | None = None) -> LampSolution:
+    """points, dirs: (N, 3) ray origins on the spheres and unit directions. shell: |X| = radius +- sigma about the
+    dome frame's origin. ray_sigma_mm: the expected distance of a ray from the lamp (default: from the residuals).
+    Needs two rays at least (three if the shell prior is off and the rays are nearly parallel)."""
+    P, D = np.asarray(points, float), np.asarray(dirs, float)
+    D = D / np.linalg.norm(D, axis=1, keepdims=True)
+    use = np.ones(len(P), bool)
+    if len(P) < 2:
+        raise LampError(f"{len(P)} usable ray(s): at least two spheres must show this lamp's highlight")
+    X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, 1.0, start)
+    for _ in range(3):
+        dist = _ray_distances(P, D, X)
+        med = np.median(dist[use])
+        keep = dist <= max(reject * 1.4826 * med, 0.05)
+        if keep.sum() < 2 or np.array_equal(keep, use):
+            break
+        use = keep
+        X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, 1.0, X)
+    dist = _ray_distances(P, D, X)[use]
+    resid = float(np.sqrt(np.mean(dist ** 2)))
+    sigma = ray_sigma_mm if ray_sigma_mm is not None else max(resid * np.sqrt(use.sum() / max(use.sum() - 1, 1)),
+                                                              0.05)
+    X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, sigma, X)
+    A = _information(D[use], X, shell_radius_mm, shell_sigma_mm, sigma)
+    cov = np.linalg.inv(A)
+    bound = float(np.sqrt(CHI2_3D_95 * np.linalg.eigvalsh(cov).max()))
+    return LampSolution(position_mm=X, residual_mm=resid, bound95_mm=bound, rays_used=int(use.sum()),
+                        rays_rejected=int((~use).sum()))
+
+
+def _ray_distances(P, D, X):
+    v = X - P
+    return np.linalg.norm(v - (v * D).sum(1)[:, None] * D, axis=1)
+
+
+def _information(D, X, shell_r, shell_s, sigma):
+    """Fisher information of X: each ray constrains the two directions across it; the shell the radial one."""
+    A = sum(np.eye(3) - np.outer(d, d) for d in D) / sigma ** 2
+    if shell_r is not None:
+        u = X / np.linalg.norm(X)
+        A = A + np.outer(u, u) / shell_s ** 2
+    return A
+
+
+def _intersect(P, D, use, shell_r, shell_s, sigma, start):
+    """Gauss-Newton on sum |(I - d d^T)(X - p)|^2 / sigma^2 + ((|X| - R) / s)^2."""
+    Pu, Du = P[use], D[use]
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for p, d in zip(Pu, Du):
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ p
+    if shell_r is None:
+        if np.linalg.cond(A) > 1e8:
+            raise LampError("the rays are (nearly) parallel: the lamp's position is undetermined")
+        return np.linalg.solve(A, b)
+    X = np.linalg.lstsq(A, b, rcond=None)[0] if start is None else np.asarray(start, float)
+    if np.linalg.norm(X) < 1e-6:
+        X = np.array([0.0, 0.0, shell_r])
+    for _ in range(10):
+        nX = np.linalg.norm(X)
+        u = X / nX
+        H = A / sigma ** 2 + np.outer(u, u) / shell_s ** 2
+        g = (A @ X - b) / sigma ** 2 + u * (nX - shell_r) / shell_s ** 2
+        step = np.linalg.solve(H, g)
+        X = X - step
+        if np.linalg.norm(step) < 1e-6:
+            break
+    return X

@@ -1,0 +1,152 @@
+"""Synthetic calibration captures with ground truth: chrome spheres of known diameter on a matte baseplate, under
+every lamp, the lamps' true positions perturbed from nominal; glints and limbs supersampled (a lamp's reflection
+on a 2-inch ball is one or two pixels across, which point sampling would get wrong), then lens blur, shot and
+read noise and saturation. Units and axes: the dome frame (mm; z up toward the camera, x image right, y image top).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from .. import stack as st
+from .synth import FIXED_TIME, CameraModel, DomeGeometry
+
+
+@dataclass
+class CalibrationScene:
+    dome: DomeGeometry = field(default_factory=DomeGeometry)
+    camera: CameraModel = field(default_factory=lambda: CameraModel(width=1600, height=1200, field_mm=440.0))
+    # four 2-inch balls as far apart as the view allows (rays from a wide spread meet at steeper angles)
+    spheres: list = field(default_factory=lambda: [(-170.0, -120.0, 25.4), (170.0, -120.0, 25.4),
+                                                   (-170.0, 120.0, 25.4), (170.0, 120.0, 25.4)])
+    placement_error_mm: float = 5.0     # true sphere positions off the listed ones by up to this (x, y)
+    lamp_jitter_mm: float = 10.0        # true lamps: moved along the dome shell by up to this (each tangent axis) ...
+    lamp_radial_mm: float = 2.0         # ... and off it by up to this (the mounts sit on the shell)
+    lamp_radius_mm: float = 12.0        # the flash's diffuser: a glowing disc of this radius
+    lamp_radiance: float = 8.0          # its reflection's brightness (saturates, as a real glint does)
+    baseplate_albedo: float = 0.18
+    sphere_diffuse: float = 0.03        # a polished ball still scatters a little
+    supersample: int = 4                # per axis, on the spheres
+    blur_px: float = 0.6                # lens blur (Gaussian sigma, pixels)
+    noise: bool = True
+    full_well_e: float = 15000.0
+    read_noise: float = 0.0015
+    dead_lamps: tuple = ()              # lamps that do not fire (their images stay dark)
+    lamps: tuple | None = None          # render only these lamps (None: all)
+    lamp_offsets_mm: dict = field(default_factory=dict)   # {lamp: (dx, dy, dz)} on top (a serviced lamp)
+    seed: int = 1
+
+
+def _sphere_hits(o, d, centre, r):
+    """Ray (o + t d, unit d) / sphere: hit mask, points, normals."""
+    oc = o - centre
+    b = d @ oc
+    disc = b * b - (oc @ oc - r * r)
+    hit = disc > 0
+    t = -b - np.sqrt(np.where(hit, disc, 0.0))
+    p = o + t[..., None] * d
+    return hit, p, (p - centre) / r
+
+
+def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
+    """(H, W, 3) linear image under one lamp at lamp_pos (mm)."""
+    cam = scene.camera
+    o = np.array([0.0, 0.0, cam.height_mm])
+    rays = cam.rays()
+    # Baseplate (z = 0): matte, near light.
+    t = cam.height_mm / -rays[..., 2]
+    p = o + t[..., None] * rays
+    to = lamp_pos - p
+    dist = np.linalg.norm(to, axis=-1)
+    img = scene.baseplate_albedo * np.clip(to[..., 2] / dist, 0, None) * (scene.dome.radius_mm / dist) ** 2
+    img = np.repeat(img[..., None], 3, axis=2)
+    s = scene.supersample
+    for cx, cy, r in spheres_true:
+        c = np.array([cx, cy, r])
+        # Pixel box around the sphere's image (generously), supersampled s x s.
+        uv = cam.project(np.array([[cx - r * 1.3, cy + r * 1.3, r], [cx + r * 1.3, cy - r * 1.3, r]]))
+        c0, r0 = np.floor(uv.min(axis=0)).astype(int)
+        c1, r1 = np.ceil(uv.max(axis=0)).astype(int)
+        c0, r0 = max(c0, 0), max(r0, 0)
+        c1, r1 = min(c1, cam.width - 1), min(r1, cam.height - 1)
+        rr, cc = np.mgrid[r0:r1 + 1:1.0 / s, c0:c1 + 1:1.0 / s]
+        rr, cc = rr + (0.5 / s - 0.5), cc + (0.5 / s - 0.5)
+        d = np.stack([(cc - cam.cx) / cam.fx, -(rr - cam.cy) / cam.fx, -np.ones_like(rr)], axis=-1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        hit, sp, n = _sphere_hits(o, d, c, r)
+        refl = d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
+        tl = lamp_pos - sp
+        dl = np.linalg.norm(tl, axis=-1)
+        along = np.einsum("...k,...k->...", tl, refl)
+        miss = np.linalg.norm(tl - along[..., None] * refl, axis=-1)
+        # The reflected ray sees the lamp's disc (soft edge a tenth of a millimetre wide).
+        edge = np.clip((miss - scene.lamp_radius_mm) / 0.1, -50, 50)
+        glint = np.where(along > 0, 1.0 / (1.0 + np.exp(edge)), 0.0)
+        diffuse = scene.sphere_diffuse * np.clip(np.einsum("...k,...k->...", n, tl) / dl, 0, None) * (
+            scene.dome.radius_mm / dl) ** 2
+        val = np.where(hit, diffuse + scene.lamp_radiance * glint, np.nan)
+        # Where a subsample misses the sphere it sees the baseplate: take the plate's pixel value there.
+        plate = img[np.clip(np.round(rr).astype(int), 0, cam.height - 1), np.clip(np.round(cc).astype(int), 0,
+                                                                                    cam.width - 1), 0]
+        val = np.where(hit, val, plate)
+        h, w = (r1 - r0 + 1), (c1 - c0 + 1)
+        block = val.reshape(h, s, w, s).mean(axis=(1, 3))
+        img[r0:r1 + 1, c0:c1 + 1] = block[..., None]
+    if scene.blur_px > 0:
+        img = gaussian_filter(img, sigma=(scene.blur_px, scene.blur_px, 0))
+    if scene.noise:
+        img = rng.poisson(np.clip(img, 0, 4) * scene.full_well_e) / scene.full_well_e + rng.normal(
+            0, scene.read_noise, img.shape)
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def perturb_on_shell(nominal: np.ndarray, tangential_mm: float, radial_mm: float, rng) -> np.ndarray:
+    """(K, 3) positions moved by uniform(-t, t) along two tangents of the shell and uniform(-r, r) along the
+    radius."""
+    out = []
+    for p in nominal:
+        u = p / np.linalg.norm(p)
+        t1 = np.cross(u, [0.0, 0.0, 1.0])
+        t1 = t1 / np.linalg.norm(t1) if np.linalg.norm(t1) > 1e-6 else np.array([1.0, 0.0, 0.0])
+        t2 = np.cross(u, t1)
+        a, b, c = rng.uniform(-tangential_mm, tangential_mm, 2).tolist() + [rng.uniform(-radial_mm, radial_mm)]
+        out.append(p + a * t1 + b * t2 + c * u)
+    return np.array(out)
+
+
+def generate(out, scene: CalibrationScene | None = None, *, name="calibration-target", progress=None) -> st.Stack:
+    """Render the calibration capture into stack folder `out` (16-bit linear TIFF), truth in stack.json."""
+    scene = scene or CalibrationScene()
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(scene.seed)
+    nominal = scene.dome.nominal_positions()
+    true_pos = perturb_on_shell(nominal, scene.lamp_jitter_mm, scene.lamp_radial_mm, rng)
+    for k, off in scene.lamp_offsets_mm.items():
+        true_pos[int(k)] += np.asarray(off, dtype=float)
+    spheres = [(x + rng.uniform(-1, 1) * scene.placement_error_mm, y + rng.uniform(-1, 1) * scene.placement_error_mm,
+                r) for x, y, r in scene.spheres]
+    lamps, images = [], []
+    for k, pos in enumerate(true_pos):
+        if scene.lamps is not None and k not in scene.lamps:
+            continue
+        if k in scene.dead_lamps:
+            img = np.clip(np.random.default_rng(k).normal(0, scene.read_noise, (scene.camera.height,
+                                                                               scene.camera.width, 3)), 0, 1)
+        else:
+            img = render(scene, pos, spheres, np.random.default_rng(scene.seed * 1000 + k))
+        f = f"images/lamp{k:02d}.tif"
+        st.write_image(out / f, img, "uint16", FIXED_TIME)
+        lamps.append(st.Lamp(index=k, direction=nominal[k] / np.linalg.norm(nominal[k]), position_mm=nominal[k]))
+        images.append(st.StackImage(lamp=k, file=f))
+        if progress:
+            progress(k + 1, len(true_pos))
+    truth = {"lamp_positions_mm": true_pos.round(6).tolist(),
+             "spheres": [{"centre_mm": [x, y, r], "radius_mm": r} for x, y, r in spheres],
+             "scene": json.loads(json.dumps(asdict(scene), default=float))}
+    st.write_manifest(out, name, lamps, images, camera=scene.camera.as_manifest(), truth=truth)
+    return st.open_stack(out)
