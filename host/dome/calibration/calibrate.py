@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import stack as st
 from .highlights import highlight, reflected_ray
-from .solve import LampError, solve_lamp
+from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
 
 SCHEMA = "dome-calibration/1"
@@ -48,12 +48,13 @@ class Calibration:
 
 
 def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, lamps: list[int] | None = None,
-              reference: dict | None = None, shell_radius_mm: float | None = None, shell_sigma_mm: float = 2.0,
-              tolerance_mm: float = 3.0, progress=None) -> Calibration:
+              reference: dict | None = None, shell_radius_mm: float | None = None,
+              shell_sigma_mm: float = SHELL_SIGMA_MM, tolerance_mm: float = 3.0, progress=None) -> Calibration:
     """Calibrate the lamps of `lamps` (default all) from the capture `source` (a stack folder or Stack).
 
     reference: {lamp: position} to compare with (nominal, or the previous calibration). shell_radius_mm: the dome
-    radius for the shell prior (default: the median distance of the reference positions from the origin)."""
+    radius for the shell prior (default: the median distance of the reference positions from the origin), known to
+    +-2 mm (a uniform +-2 mm has a standard deviation of 2/sqrt(3) = 1.15 mm: the prior's sigma)."""
     stack = source if isinstance(source, st.Stack) else st.open_stack(source)
     cam = stack.camera
     if not cam or "fx" not in cam:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 CHI2_3D_95 = 7.815      # 95 % quantile of chi-square with 3 degrees of freedom
+SHELL_SIGMA_MM = 2 / 3 ** 0.5   # lamp mounts on the shell to +-2 mm: uniform, so sigma = 2 / sqrt(3)
 
 
 @dataclass
@@ -24,7 +25,7 @@ class LampError(ValueError):
 
 
 def solve_lamp(points: np.ndarray, dirs: np.ndarray, shell_radius_mm: float | None = None,
-               shell_sigma_mm: float = 2.0, ray_sigma_mm: float | None = None, reject: float = 3.0,
+               shell_sigma_mm: float = SHELL_SIGMA_MM, ray_sigma_mm: float | None = None, reject: float = 3.0,
                start: np.ndarray | None = None) -> LampSolution:
     """points, dirs: (N, 3) ray origins on the spheres and unit directions. shell: |X| = radius +- sigma about the
     dome frame's origin. ray_sigma_mm: the expected distance of a ray from the lamp (default: from the residuals).
