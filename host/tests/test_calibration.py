@@ -47,8 +47,9 @@ def test_dome_calibrate_full_and_after_servicing(capture, tmp_path):
     assert r.returncode == 0, r.stderr
     first = load_calibration(cal1)
     assert (tmp_path / "cal1.lp").read_text().splitlines()[0] == "5"
-    # Lamp 22's flash unit is replaced and sits 6 mm off; re-measure 22 and 40 only.
-    serviced = generate(tmp_path / "serviced", CalibrationScene(lamps=(22, 40), lamp_offsets_mm={22: (0, 6, 0)}))
+    # Lamp 22's flash unit is replaced and sits 6 mm off; the target is shot again (the whole sequence, as a
+    # capture session does) and only 22 and 40 are re-measured.
+    serviced = generate(tmp_path / "serviced", CalibrationScene(lamps=LAMPS, lamp_offsets_mm={22: (0, 6, 0)}))
     cal2 = tmp_path / "cal2.json"
     r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", str(serviced.root), "--lamps", "22,40",
                         "--previous", str(cal1), "--out", str(cal2)], capture_output=True, text=True, timeout=300)
@@ -58,7 +59,7 @@ def test_dome_calibrate_full_and_after_servicing(capture, tmp_path):
     by = {x["lamp"]: x for x in second["lamps"]}
     old = {x["lamp"]: x for x in first["lamps"]}
     assert by[0] == old[0] and by[62] == old[62]                # the others are kept as they were
-    assert 4.5 < by[22]["change_mm"] < 7.5
+    assert 3.0 < by[22]["change_mm"] < 9.0            # 6 mm, measured twice to about 1.5 mm each
     assert second["method"]["previous"] == first["id"] and second["method"]["partial"] == [22, 40]
 
 
