@@ -13,7 +13,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from .. import stack as st
-from .synth import FIXED_TIME, CameraModel, DomeGeometry
+from .synth import CameraModel, DomeGeometry, store_lamp_image
 
 
 @dataclass
@@ -139,10 +139,7 @@ def generate(out, scene: CalibrationScene | None = None, *, name="calibration-ta
                                                                                scene.camera.width, 3)), 0, 1)
         else:
             img = render(scene, pos, spheres, np.random.default_rng(scene.seed * 1000 + k))
-        f = f"images/lamp{k:02d}.tif"
-        st.write_image(out / f, img, "uint16", FIXED_TIME)
-        lamps.append(st.Lamp(index=k, direction=nominal[k] / np.linalg.norm(nominal[k]), position_mm=nominal[k]))
-        images.append(st.StackImage(lamp=k, file=f))
+        store_lamp_image(out, k, img, nominal[k], lamps, images)
         if progress:
             progress(k + 1, len(true_pos))
     truth = {"lamp_positions_mm": true_pos.round(6).tolist(),

@@ -305,6 +305,15 @@ def render_lamp(scene: Scene, surf, lamp_pos: np.ndarray, energy: float, rng, gr
 FIXED_TIME = {"DateTime": "2000:01:01 00:00:00"}
 
 
+def store_lamp_image(out: Path, k: int, img: np.ndarray, nominal_mm: np.ndarray, lamps: list, images: list):
+    """Write lamp k's image (16-bit linear TIFF, fixed timestamp) and append its stack entries; the stack's lamps
+    get the nominal positions (the true ones are in the ground truth)."""
+    fname = f"images/lamp{k:02d}.tif"
+    st.write_image(out / fname, img, "uint16", FIXED_TIME)
+    lamps.append(st.Lamp(index=k, direction=nominal_mm / np.linalg.norm(nominal_mm), position_mm=nominal_mm))
+    images.append(st.StackImage(lamp=k, file=fname))
+
+
 def generate(out: str | Path, scene: Scene | None = None, *, name: str = "synthetic", progress=None) -> st.Stack:
     """Render `scene` under every lamp into stack folder `out` (16-bit linear TIFF, stack.json, truth/)."""
     scene = scene or Scene()
@@ -320,10 +329,7 @@ def generate(out: str | Path, scene: Scene | None = None, *, name: str = "synthe
     lamps, images = [], []
     for k, pos in enumerate(true_pos):
         img = render_lamp(scene, surf, pos, energies[k], np.random.default_rng(scene.seed * 1000 + k), grid)
-        fname = f"images/lamp{k:02d}.tif"
-        st.write_image(out / fname, img, "uint16", FIXED_TIME)
-        lamps.append(st.Lamp(index=k, direction=nominal[k] / np.linalg.norm(nominal[k]), position_mm=nominal[k]))
-        images.append(st.StackImage(lamp=k, file=fname))
+        store_lamp_image(out, k, img, nominal[k], lamps, images)
         if progress:
             progress(k + 1, len(true_pos))
     pts, normals, albedo, spec, mask, sphere_id = surf
