@@ -10,6 +10,8 @@ Session, so it runs the same against the simulated dome and a real one.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import queue
 import tempfile
 import threading
@@ -56,7 +58,9 @@ class CaptureEngine:
         self.policy = policy or CapturePolicy()
         self.on_event = on_event or (lambda e: None)
         self.controller = Controller(link)
-        self.verifier = Verifier(config=self.policy.verify)
+        # A copy: the verifier learns the frame size from the session's first frame; the next session (another
+        # camera mode, another object) starts afresh.
+        self.verifier = Verifier(config=dataclasses.replace(self.policy.verify))
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))

@@ -163,6 +163,7 @@ def _client(args):
 def _follow(client, job: int, out=sys.stdout) -> dict:
     """Print one job's progress from the event stream until it finishes; returns the finishing event."""
     session, total, tty = None, 0, out.isatty()
+    calibration = None
     for ev in client.events():
         if ev.get("ev") == "session_started" and ev.get("job") == job:
             session, total = ev["session"], ev["lamps"]
@@ -187,10 +188,21 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
             print(("\n" if tty else "") + f"  fitted in {ev['seconds']} s: {ev['folder']}", file=out)
         elif ev["ev"] == "fit_failed":
             print(f"\n  the fit failed: {ev['reason']}", file=out)
+        elif ev["ev"] == "state" and ev.get("state") == "calibrating":
+            print(("\n" if tty else "") + "calibrating ...", file=out, flush=True)
+        elif ev["ev"] in ("calibration_finished", "calibration_failed"):
+            calibration = ev
+            for line in ev.get("problems") or []:
+                print(f"  {line}", file=out)
+            if ev["ev"] == "calibration_finished":
+                print(f"calibration {ev['id']}: {ev['lamps']} lamps" + (", now in force" if ev["active"] else
+                      " (not activated)") + f"\n  report: {ev['report']}", file=out)
+            else:
+                print(f"the calibration failed: {ev['reason']}", file=out)
         elif ev["ev"] == "session_finished" and ev.get("job") == job:
             print(("\n" if tty else "") + f"session {session}: {ev['state']}"
                   + (f" — {ev['reason']}" if ev.get("reason") else ""), file=out)
-            return ev
+            return dict(ev, calibration=calibration) if calibration else ev
     return {}
 
 
@@ -239,7 +251,12 @@ def cmd_status(args):
     print(f"controller: firmware {ctl.get('fw_major')}.{ctl.get('fw_minor')}.{ctl.get('fw_patch')}, "
           f"board {ctl.get('board_id')}, boot {ctl.get('boot_id')}")
     print(f"camera: {(st['camera'] or {}).get('model', 'none')}")
-    print(f"calibration: {st['calibration_id'] or 'none loaded'}")
+    cal = st.get("calibration")
+    if cal:
+        print(f"calibration: {cal['id']} ({cal['date']}): {cal['lamps']} lamps, {cal['spheres']} spheres, output "
+              + (f"measured for {cal['outputs']}" if cal["outputs"] else "not measured") + f"\n  {cal['file']}")
+    else:
+        print("calibration: none in force (`dome calibrate` with the sphere target in the dome)")
     print(f"sessions: {st['sessions_dir']}")
     return 0
 

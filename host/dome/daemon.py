@@ -40,7 +40,9 @@ class DaemonConfig:
     camera: str = "gphoto2"               # or "sim:ENDPOINT" (a simulated dome's camera)
     sim_stack: str | None = None          # with controller_port = "sim": start a simulated dome replaying this
     sim_faults: list = field(default_factory=list)
-    calibration_id: str | None = None
+    calibration_file: str | None = None    # the lamp calibration in force (default: the calibrations folder's)
+    calibrations_dir: str = "/var/lib/dome/calibrations"
+    camera_model_file: str | None = None   # camera intrinsics and pose (dome camera-calibrate)
     policy: CapturePolicy = field(default_factory=CapturePolicy)
     fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
     fit_params: dict = field(default_factory=dict)
@@ -57,7 +59,9 @@ class DaemonConfig:
         cfg.camera = t.get("camera", {}).get("backend", cfg.camera)
         cfg.sim_stack = t.get("sim", {}).get("stack", cfg.sim_stack)
         cfg.sim_faults = t.get("sim", {}).get("faults", cfg.sim_faults)
-        cfg.calibration_id = t.get("calibration", {}).get("id", cfg.calibration_id)
+        cfg.calibration_file = t.get("calibration", {}).get("file") or cfg.calibration_file
+        cfg.calibrations_dir = t.get("calibration", {}).get("dir", cfg.calibrations_dir)
+        cfg.camera_model_file = t.get("camera", {}).get("model") or cfg.camera_model_file
         for k, v in t.get("capture", {}).items():
             if not hasattr(cfg.policy, k) or k == "verify":
                 raise ValueError(f"{path}: unknown [capture] key {k!r}")
@@ -118,21 +122,49 @@ class Devices:
             raise RpcError(NOT_AVAILABLE, f"unknown camera backend {cam!r} (gphoto2, or sim:ENDPOINT)")
         self.camera.open()
 
-    def light_geometry(self) -> tuple[list[int], dict, dict | None]:
-        """Lamps of the sequence with their directions (and positions): from the calibration when there is one,
-        else from the simulated stack's geometry."""
+    def light_geometry(self, calibration: dict | None) -> tuple[list[int], dict, dict | None, dict | None]:
+        """Lamps of the sequence with their directions, positions (mm) and (R, G, B) gains: from the calibration in
+        force; without one, the simulated stack's geometry (the simulator's nominal dome)."""
+        if calibration is not None:
+            good = [r for r in calibration["lamps"] if r["ok"]]
+            return ([r["lamp"] for r in good], {r["lamp"]: r["direction"] for r in good},
+                    {r["lamp"]: r["position_mm"] for r in good},
+                    {r["lamp"]: r["gain"] for r in good if r.get("gain")} or None)
         if self.stack is None:
-            raise RpcError(NOT_AVAILABLE, "no lamp calibration is loaded (lamp calibration is not built yet)")
+            raise RpcError(NOT_AVAILABLE, "no lamp calibration is in force: calibrate the lamps first (`dome "
+                                          "calibrate` with the sphere target in the dome; see calibration/README.md)")
         s = self.stack
         dirs = {im.lamp: s.lamp(im.lamp).direction.tolist() for im in s.images}
         pos = s.positions_mm()
         return s.lamp_indices, dirs, ({im.lamp: p.tolist() for im, p in zip(s.images, pos)} if pos is not None
-                                      else None)
+                                      else None), None
 
-    def camera_model(self) -> dict | None:
-        """Pinhole intrinsics and pose of the camera (for near-light fitting): the simulated stack's camera; for a
-        real camera, from the camera calibration once that exists (until then the fit uses far light)."""
-        return self.stack.camera if self.stack is not None else None
+    def nominal_geometry(self) -> tuple[list[int], dict, dict]:
+        """Every lamp at its design position (the starting point of a first calibration)."""
+        from .nominal import DomeGeometry
+
+        pos = DomeGeometry().nominal_positions()
+        return (list(range(len(pos))), {k: (p / (p @ p) ** 0.5).tolist() for k, p in enumerate(pos)},
+                {k: p.tolist() for k, p in enumerate(pos)})
+
+    def camera_model(self, calibration: dict | None = None) -> dict | None:
+        """Pinhole intrinsics, distortion and pose of the camera (for near-light fitting and calibration): the
+        camera file if configured, else the simulated stack's camera, else the lamp calibration's."""
+        if self.cfg.camera_model_file:
+            from .calibration.camera import load_camera_file
+
+            return load_camera_file(self.cfg.camera_model_file)
+        if self.stack is not None and self.stack.camera:
+            return self.stack.camera
+        return (calibration or {}).get("camera") or None
+
+    def place(self, stack_path: str):
+        """Simulated dome only: put another object in it (its camera replays that stack from now on)."""
+        from .stack import open_stack
+
+        stack = open_stack(stack_path)
+        self.camera.place(stack)
+        self.stack = stack
 
     def close(self):
         for closer in (getattr(self.camera, "close", None), getattr(self.link, "close", None)):
@@ -157,6 +189,27 @@ class Daemon:
         self._stop = threading.Event()
         self._job_ids = iter(range(1, 1 << 62))
         Path(cfg.sessions_dir).mkdir(parents=True, exist_ok=True)
+        from .calibration.store import CalibrationStore
+
+        self.store = CalibrationStore(cfg.calibrations_dir)
+        self.calibration, self.calibration_file = self._load_calibration()
+
+    def _load_calibration(self) -> tuple[dict | None, str | None]:
+        """The calibration in force: the configured file, else the calibrations folder's active one."""
+        from .calibration.calibrate import load_calibration
+
+        path = self.cfg.calibration_file or self.store.active_path()
+        if not path:
+            return None, None
+        try:
+            return load_calibration(path), str(path)
+        except ValueError as exc:
+            raise SystemExit(f"domed: {exc} — fix or remove it ([calibration] file in the config, or the "
+                             f"'active' pointer in {self.store.folder})") from None
+
+    @property
+    def calibration_id(self) -> str | None:
+        return self.calibration["id"] if self.calibration else None
 
     # ------------------------------------------------------------------ events
     def publish(self, event: dict):
@@ -189,23 +242,43 @@ class Daemon:
         if job["kind"] == "resume":
             session = Session.open(Path(self.cfg.sessions_dir) / job["session"])
         else:
-            lamps, dirs, pos = self.devices.light_geometry()
-            if job.get("lamps"):
+            gains = None
+            if job["kind"] == "calibration" and self.calibration is None:
+                if self.devices.stack is not None:   # the simulator's dome: its stack knows the nominal lamps
+                    lamps, dirs, pos, _ = self.devices.light_geometry(None)
+                else:
+                    lamps, dirs, pos = self.devices.nominal_geometry()
+            else:
+                lamps, dirs, pos, gains = self.devices.light_geometry(self.calibration)
+            if job.get("lamps") and job["kind"] != "calibration":   # (a calibration always shoots every lamp)
                 lamps = [k for k in job["lamps"] if k in dirs]
             session = Session.create(self.cfg.sessions_dir, object_name=job["object"], lamps=lamps,
-                                     light_dirs=dirs, positions_mm=pos, operator=job.get("operator", ""),
-                                     notes=job.get("notes", ""), calibration_id=self.cfg.calibration_id,
+                                     light_dirs=dirs, positions_mm=pos, gains=gains, operator=job.get("operator", ""),
+                                     notes=job.get("notes", ""), calibration_id=self.calibration_id,
                                      controller=self.devices.identity, camera=self.devices.camera.config(),
-                                     camera_model=self.devices.camera_model())
+                                     camera_model=self.devices.camera_model(self.calibration),
+                                     settings={"calibration_run": job["calibration"]} if job["kind"] ==
+                                     "calibration" else None)
         job["session"] = session.id
         self.publish({"ev": "session_started", "job": job["job"], "session": session.id,
                       "object": session.manifest["object"],
                       "lamps": len(session.manifest["lamps"]), "remaining": len(session.remaining())})
-        engine = CaptureEngine(self.devices.link, self.devices.camera, session, self.cfg.policy,
-                               on_event=self.publish)
+        policy = self.cfg.policy
+        if session.manifest.get("settings", {}).get("calibration_run"):
+            import dataclasses
+
+            policy = dataclasses.replace(policy, verify=dataclasses.replace(policy.verify, registration=False))
+        engine = CaptureEngine(self.devices.link, self.devices.camera, session, policy, on_event=self.publish)
         self.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
         state = engine.run()
-        if state == "done" and self.cfg.fit_after_capture:
+        if job["kind"] == "calibration" or session.manifest.get("settings", {}).get("calibration_run"):
+            if state == "done":
+                self._calibrate(session, job, session.manifest["settings"]["calibration_run"])
+            else:
+                self.publish({"ev": "calibration_failed", "job": job["job"], "session": session.id,
+                              "reason": f"the capture did not complete ({state}: {session.manifest.get('reason')}); "
+                                        "the calibration in force stays", "lamps": []})
+        elif state == "done" and self.cfg.fit_after_capture:
             self._fit(session, job)
         self.publish({"ev": "session_finished", "job": job["job"], "session": session.id, "state": state,
                       "reason": session.manifest.get("reason", ""), "folder": str(session.root)})
@@ -238,6 +311,59 @@ class Daemon:
             session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
             self.publish({"ev": "fit_failed", "job": job["job"], "session": session.id, "reason": str(exc)})
 
+    def _calibrate(self, session, job, run: dict):
+        """Solve the calibration from the captured target; store it (and activate it) only if every measured lamp
+        succeeded (or allow_missing). Never touches the calibration in force otherwise."""
+        import numpy as np
+
+        from .calibration.calibrate import Calibration, add_outputs, calibrate, merge
+
+        session.set_state("calibrating")
+        self.publish({"ev": "state", "session": session.id, "state": "calibrating"})
+        base = {"job": job["job"], "session": session.id}
+        try:
+            camera = self.devices.camera_model(self.calibration)
+            if run["target"] == "spheres":
+                reference = ({r["lamp"]: np.array(r["position_mm"]) for r in self.calibration["lamps"] if r["ok"]}
+                             if self.calibration else None)
+                cal = calibrate(session.root, run["sphere_diameter_mm"] / 2, spheres=run.get("spheres"),
+                                lamps=run.get("lamps"), reference=reference, tolerance_mm=run["tolerance_mm"],
+                                camera=camera, reference_label="previous" if self.calibration else "nominal")
+                if run.get("lamps"):
+                    cal = merge(self.calibration, cal)
+                measured = [r for r in cal.lamps if not run.get("lamps") or r.lamp in run["lamps"]]
+                problems = [r.message if r.message.startswith("lamp") else f"lamp {r.lamp}: {r.message}"
+                            for r in measured if r.message]
+                failed = [r.lamp for r in measured if not r.ok]
+            else:
+                cal = Calibration.from_dict(self.calibration)
+                cal.method = dict(cal.method, previous=self.calibration["id"],
+                                  history=cal.method.get("history", []) + [self.calibration["id"]])
+                bad = add_outputs(cal, session.root, target_height_mm=run["target_height_mm"],
+                                  grid=tuple(run["grid"]) if run.get("grid") else None, camera=camera)
+                problems = [o.message for o in bad]
+                failed = [o.lamp for o in bad]
+        except Exception as exc:      # a target not found, unreadable images...: say so, keep the one in force
+            log.exception("calibration from %s failed", session.id)
+            session.set_state("done", f"captured; the calibration failed ({exc})")
+            self.publish(dict(base, ev="calibration_failed", reason=str(exc), lamps=[]))
+            return
+        if failed and not run["allow_missing"]:
+            reason = (f"{len(failed)} lamp(s) could not be calibrated; the calibration in force stays "
+                      "(re-shoot, or allow_missing)")
+            session.set_state("done", f"captured; {reason}")
+            self.publish(dict(base, ev="calibration_failed", reason=reason, lamps=failed, problems=problems))
+            return
+        path = self.store.save(cal)
+        session.journal("calibration", id=cal.id, file=str(path))
+        if run["activate"]:
+            self.store.activate(cal.id)
+            self.calibration, self.calibration_file = cal.as_dict(), str(path)
+        session.set_state("done")
+        self.publish(dict(base, ev="calibration_finished", id=cal.id, file=str(path),
+                          report=str(path.with_suffix(".html")), active=run["activate"], problems=problems,
+                          lamps=len([r for r in cal.lamps if r.ok])))
+
     # ------------------------------------------------------------------ methods
     def _session_dir(self, sid) -> Path:
         if not isinstance(sid, str) or "/" in sid or sid.startswith("."):
@@ -253,7 +379,8 @@ class Daemon:
                 "session": cur and {"id": cur["session"], "object": cur["object"]},
                 "queue": [{"kind": j["kind"], "object": j.get("object"), "session": j.get("session")}
                           for j in self.pending],
-                "controller": self.devices.identity, "calibration_id": self.cfg.calibration_id,
+                "controller": self.devices.identity, "calibration_id": self.calibration_id,
+                "calibration": self._calibration_summary(),
                 "camera": self.devices.camera.config() if self.devices.camera else None,
                 "sessions_dir": str(Path(self.cfg.sessions_dir).resolve())}
 
@@ -337,12 +464,100 @@ class Daemon:
         return {"manifest": {k: v for k, v in s.manifest.items() if k != "frames"}, "folder": str(s.root.resolve()),
                 "verification": s.verification_report(), "remaining": s.remaining()}
 
+    def _calibration_summary(self) -> dict | None:
+        from .calibration.store import summary
+
+        return summary(self.calibration, self.calibration_file) if self.calibration else None
+
     def m_calibration_run(self, **params):
-        raise RpcError(NOT_AVAILABLE, "lamp calibration is not built yet (open issue)")
+        known = {"target", "sphere_diameter_mm", "spheres", "lamps", "tolerance_mm", "target_height_mm", "grid",
+                 "activate", "allow_missing", "object"}
+        unknown = set(params) - known
+        if unknown:
+            raise RpcError(INVALID_PARAMS, f"unknown parameters: {sorted(unknown)}")
+        run = {"target": params.get("target", "spheres"), "sphere_diameter_mm": params.get("sphere_diameter_mm", 50.8),
+               "spheres": params.get("spheres"), "lamps": params.get("lamps"),
+               "tolerance_mm": params.get("tolerance_mm", 3.0), "target_height_mm": params.get("target_height_mm", 0.0),
+               "grid": params.get("grid"), "activate": params.get("activate", True),
+               "allow_missing": params.get("allow_missing", False)}
+        if run["target"] not in ("spheres", "white"):
+            raise RpcError(INVALID_PARAMS, "target must be \"spheres\" (lamp positions) or \"white\" (lamp output)")
+        for key, lo, hi in (("sphere_diameter_mm", 5, 200), ("tolerance_mm", 0.1, 50), ("target_height_mm", 0, 100)):
+            v = run[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise RpcError(INVALID_PARAMS, f"{key} must be a number in {lo}..{hi}")
+        if run["spheres"] is not None and (not isinstance(run["spheres"], int) or not 1 <= run["spheres"] <= 20):
+            raise RpcError(INVALID_PARAMS, "spheres must be a count 1..20")
+        lamps = run["lamps"]
+        if lamps is not None:
+            if not isinstance(lamps, list) or not lamps or not all(isinstance(k, int) and 0 <= k < 64 for k in lamps):
+                raise RpcError(INVALID_PARAMS, "lamps must be a non-empty list of lamp numbers 0..63")
+            if self.calibration is None:
+                raise RpcError(INVALID_PARAMS, "re-measuring some lamps needs a calibration in force for the others")
+        grid = run["grid"]
+        if grid is not None and (not isinstance(grid, list) or len(grid) != 2 or
+                                 not all(isinstance(v, int) and 1 <= v <= 64 for v in grid)):
+            raise RpcError(INVALID_PARAMS, "grid must be [rows, cols], 1..64 each")
+        for key in ("activate", "allow_missing"):
+            if not isinstance(run[key], bool):
+                raise RpcError(INVALID_PARAMS, f"{key} must be true or false")
+        if run["target"] == "white" and self.calibration is None:
+            raise RpcError(INVALID_PARAMS, "the lamps' output is measured at their calibrated positions: calibrate "
+                                           "the positions first (target \"spheres\")")
+        obj = params.get("object") or ("sphere target" if run["target"] == "spheres" else "white target")
+        job = self._enqueue({"kind": "calibration", "object": f"calibration: {obj}", "calibration": run})
+        return {"queued": True, "job": job["job"], "position": len(self.pending), "target": run["target"]}
+
+    def m_calibration_get(self, id=None):
+        if id is None:
+            if self.calibration is None:
+                raise RpcError(NOT_FOUND, "no calibration is in force")
+            return dict(self.calibration, file=self.calibration_file, active=True)
+        try:
+            from .calibration.calibrate import load_calibration
+
+            path = self.store.path(id)
+            d = load_calibration(path)
+        except ValueError as exc:
+            raise RpcError(NOT_FOUND, f"no calibration {id!r} ({exc})") from None
+        return dict(d, file=str(path), active=d["id"] == self.calibration_id)
+
+    def m_calibration_list(self):
+        return [dict(v, active=v["id"] == self.calibration_id) for v in self.store.versions()]
+
+    def m_calibration_activate(self, id=None):
+        if self.current:
+            raise RpcError(BUSY, "a session is running: activate the calibration when it has finished")
+        try:
+            path = self.store.activate(id)
+        except ValueError as exc:
+            raise RpcError(NOT_FOUND, f"no calibration {id!r} ({exc})") from None
+        from .calibration.calibrate import load_calibration
+
+        self.calibration, self.calibration_file = load_calibration(path), str(path)
+        return self._calibration_summary()
+
+    def m_sim_place(self, stack=None):
+        if self.devices.sim is None:
+            raise RpcError(NOT_AVAILABLE, "sim.place works on the simulated dome only: on a real dome, open it and "
+                                          "place the object by hand")
+        if self.current or self.pending:
+            raise RpcError(BUSY, "a session is running or queued: place the object when the dome is idle")
+        if not isinstance(stack, str):
+            raise RpcError(INVALID_PARAMS, "stack must be the path of a stack folder")
+        from .stack import StackError
+
+        try:
+            self.devices.place(stack)
+        except StackError as exc:
+            raise RpcError(INVALID_PARAMS, str(exc)) from None
+        return {"placed": self.devices.stack.name, "lamps": len(self.devices.stack.images)}
 
     METHODS = {"status": m_status, "session.start": m_session_start, "queue.add": m_queue_add,
                "session.abort": m_session_abort, "session.resume": m_session_resume, "sessions.list": m_sessions_list,
-               "session.get": m_session_get, "calibration.run": m_calibration_run}
+               "session.get": m_session_get, "calibration.run": m_calibration_run,
+               "calibration.get": m_calibration_get, "calibration.list": m_calibration_list,
+               "calibration.activate": m_calibration_activate, "sim.place": m_sim_place}
 
     # ------------------------------------------------------------------ JSON-RPC over the socket
     def dispatch(self, msg) -> dict | None:
@@ -463,6 +678,9 @@ def main(argv=None):
     ap.add_argument("--config", help="TOML configuration (see docs/domed.toml)")
     ap.add_argument("--socket", help="override the socket path")
     ap.add_argument("--sessions", help="override the sessions folder")
+    ap.add_argument("--calibrations", help="override the calibrations folder (versions and the active pointer)")
+    ap.add_argument("--calibration", help="use this lamp calibration file (instead of the folder's active one)")
+    ap.add_argument("--camera-model", help="camera file (dome camera-calibrate)")
     ap.add_argument("--sim", metavar="STACK", help="run on a simulated dome replaying STACK (for trials and tests)")
     ap.add_argument("--fault", action="append", default=[], help="with --sim: a fault spec (see hw-sim/README.md)")
     ap.add_argument("--no-fit", action="store_true", help="do not fit sessions after capture ([fit] after_capture)")
@@ -473,6 +691,12 @@ def main(argv=None):
         cfg.socket = args.socket
     if args.sessions:
         cfg.sessions_dir = args.sessions
+    if args.calibrations:
+        cfg.calibrations_dir = args.calibrations
+    if args.calibration:
+        cfg.calibration_file = args.calibration
+    if args.camera_model:
+        cfg.camera_model_file = args.camera_model
     if args.sim:
         cfg.controller_port, cfg.sim_stack, cfg.sim_faults = "sim", args.sim, args.fault
     if args.no_fit:

@@ -7,7 +7,8 @@ Layout of a session folder:
     original/           images exactly as the camera delivered them (lampNN.<ext>)
     linear/             16-bit linear TIFF copies for processing (lampNN.tif)
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
-    export/dirs.lp      RTIBuilder/relight light positions
+    export/dirs.lp      RTIBuilder/relight light directions
+    export/lights.dome  relight's dome file: lamp positions (cm) and, when calibrated, their output
 
 A frame counts as done when its journal line is written, and that happens only after both of its files are in place
 under their final names (temp file, fsync, rename, fsync of the folder). So `kill -9` at any moment leaves every
@@ -28,7 +29,7 @@ import numpy as np
 from . import stack as st
 
 SCHEMA = "dome-session/1"
-STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "done", "failed", "aborted", "needs_attention")
+STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating", "done", "failed", "aborted", "needs_attention")
 
 
 class SessionError(RuntimeError):
@@ -107,7 +108,8 @@ class Session:
     def create(cls, sessions_dir: Path, *, object_name: str, lamps: list[int], light_dirs: dict[int, list],
                operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
                calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
-               settings: dict | None = None, camera_model: dict | None = None) -> "Session":
+               settings: dict | None = None, camera_model: dict | None = None,
+               gains: dict[int, list] | None = None) -> "Session":
         sessions_dir = Path(sessions_dir)
         sessions_dir.mkdir(parents=True, exist_ok=True)
         sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
@@ -123,6 +125,7 @@ class Session:
                     "lamps": list(lamps), "light_directions": {str(k): list(map(float, v)) for k, v in light_dirs.items()},
                     "lamp_positions_mm": ({str(k): list(map(float, v)) for k, v in positions_mm.items()}
                                           if positions_mm else None),
+                    "lamp_gains": ({str(k): list(map(float, v)) for k, v in gains.items()} if gains else None),
                     "calibration_id": calibration_id, "controller": controller or {}, "camera": camera or {},
                     "settings": settings or {}, "camera_model": camera_model}
         s = cls(root=root, manifest=manifest)
@@ -252,11 +255,13 @@ class Session:
         return out
 
     def write_exports(self):
-        """stack.json over linear/ and export/dirs.lp, from the frames that passed."""
+        """stack.json over linear/, export/dirs.lp and export/lights.dome, from the frames that passed."""
         good = [self.frames[k] for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok]
         positions = self.manifest.get("lamp_positions_mm") or {}
+        gains = self.manifest.get("lamp_gains") or {}
         lamps = [st.Lamp(index=r.lamp, direction=self.light_direction(r.lamp),
-                         position_mm=np.array(positions[str(r.lamp)]) if str(r.lamp) in positions else None)
+                         position_mm=np.array(positions[str(r.lamp)]) if str(r.lamp) in positions else None,
+                         gain=tuple(gains[str(r.lamp)]) if str(r.lamp) in gains else None)
                  for r in good]
         images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) for r in good]
         st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,
@@ -264,3 +269,12 @@ class Session:
         lines = [str(len(good))] + [f"../{r.linear} " + " ".join(f"{x:.6f}" for x in self.light_direction(r.lamp))
                                     for r in good]
         atomic_write_bytes(self.root / "export" / "dirs.lp", ("\n".join(lines) + "\n").encode())
+        if good and all(str(r.lamp) in positions for r in good):
+            from .calibration.exports import dome_json, image_width_mm
+
+            pos = [positions[str(r.lamp)] for r in good]
+            text = dome_json(pos, diameter_mm=2 * float(np.median(np.linalg.norm(pos, axis=1))),
+                             image_width_mm=image_width_mm(self.manifest.get("camera_model")),
+                             gains=[gains.get(str(r.lamp)) for r in good] if gains else None,
+                             label=f"{self.id} (calibration {self.manifest.get('calibration_id') or 'none'})")
+            atomic_write_bytes(self.root / "export" / "lights.dome", text.encode())

@@ -38,6 +38,10 @@ class VerifyConfig:
     # stacks: clean frames read <= 0.01 px, true shifts are read to within 0.11 px; hence the lower limit.
     fiducial_box: tuple[int, int, int, int] | None = None
     fiducial_shift_limit_px: float = 0.15
+    # Off for calibration targets: chrome balls on a bare plate show nothing but glints and cast shadows that move
+    # with the lamp, which the gradient registration would read as camera motion. (A moved camera shows there as
+    # a sphere limb that no longer fits a circle in the capture's mean image: the calibration's limb_rms_px.)
+    registration: bool = True
 
 
 @dataclass
@@ -144,6 +148,9 @@ class Verifier:
         if elevation < cfg.side_max_elevation_deg and r.side_score < 0:
             r.ok, r.reason = False, (f"lamp {lamp}: the image is lit from the other side than lamp {lamp} is "
                                      f"(score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is wrong")
+            return r
+        if not cfg.registration:
+            self._means.append(mean)
             return r
         if cfg.fiducial_box is not None:
             return self._check_fiducial(r, lamp, light, img)

@@ -79,3 +79,110 @@ def test_capture_without_camera_model_or_spheres_is_refused(capture, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", str(blank), "--out", str(tmp_path / "c.json")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no sphere found" in r.stderr and not (tmp_path / "c.json").exists()
+
+
+def test_one_sphere_moved_between_positions(tmp_path):
+    """Three captures of a single ball in three places: their rays add up as three spheres would."""
+    places = [(-170.0, -120.0, 25.4), (170.0, -120.0, 25.4), (0.0, 130.0, 25.4)]
+    caps = [generate(tmp_path / f"pos{i}", CalibrationScene(lamps=(0, 22, 55), spheres=[p])) for i, p in
+            enumerate(places)]
+    cal = calibrate([c.root for c in caps], 25.4, spheres=1)
+    truth = np.array(caps[0].truth["lamp_positions_mm"])
+    assert len(cal.spheres) == 3 and [s["index"] for s in cal.spheres] == [0, 1, 2]
+    assert len(cal.method["capture"]) == 3
+    for r in cal.lamps:
+        assert r.ok and r.rays_used == 3, r
+        assert np.linalg.norm(np.array(r.position_mm) - truth[r.lamp]) < 3.0, r
+
+
+def test_white_target_gives_each_lamps_output_colour_and_falloff(tmp_path):
+    from dome.calibration.calibrate import Calibration, LampResult, add_outputs
+    from dome.sim.calibscene import WhiteTargetScene, generate_white
+    from dome.sim.synth import CameraModel
+
+    scene = WhiteTargetScene(camera=CameraModel(width=240, height=180, field_mm=440.0), dead_lamps=(9,))
+    white = generate_white(tmp_path / "white", scene)
+    true = np.array(white.truth["lamp_gains"])
+    pos = white.truth["lamp_positions_mm"]
+    cal = Calibration("cal-x", "", white.camera, {"spheres": 4, "tolerance_mm": 3.0},
+                      [], [LampResult(k, True, p, (np.array(p) / np.linalg.norm(p)).tolist(), 0.5, 0.2, 4)
+                           for k, p in enumerate(pos)])
+    failed = add_outputs(cal, white.root, target_height_mm=scene.target_height_mm, grid=(3, 4))
+    assert [o.lamp for o in failed] == [9] and "did the lamp fire" in failed[0].message
+    lit = [r for r in cal.lamps if r.gain]
+    assert len(lit) == 63 and cal.id != "cal-x"                 # a new version
+    got = np.array([r.gain for r in lit])
+    want = true[[r.lamp for r in lit]]
+    want = want / np.median(want, axis=0)                         # the same normalisation: the median lamp is 1
+    assert np.abs(got / want - 1).max() < 0.01
+    for r in lit:
+        assert abs(r.intensity - np.dot(r.gain, [0.2126, 0.7152, 0.0722])) < 1e-5
+        assert np.allclose(np.array(r.colour) * r.intensity, r.gain, atol=1e-5)
+        g = np.array(r.grid)
+        assert g.shape == (3, 4) and g[1, 1:3].min() > 0.97     # flat in the middle ...
+        assert g[[0, 0, 2, 2], [0, 3, 0, 3]].min() < 0.99       # ... falling off toward the corners (the beam)
+
+
+def test_camera_intrinsics_and_pose_from_rendered_checkerboards(tmp_path):
+    from dome.calibration.camera import load_camera_file, pixel_rays, project
+    from dome.sim.boards import board_pose, render_board
+
+    cam = {"width": 640, "height": 480, "fx": 820.0, "fy": 820.0, "cx": 322.0, "cy": 236.0,
+           "distortion": [-0.09, 0.02, 0, 0, 0]}
+    views = []
+    for k, (tx, ty, x, y, z) in enumerate([(0, 0, 0, 0, 560), (25, 0, -40, 20, 540), (-25, 0, 40, -20, 560),
+                                           (0, 25, 30, 30, 580), (0, -25, -30, -30, 520), (20, 20, -60, 40, 600),
+                                           (-20, -20, 60, -40, 540), (15, -20, 0, 50, 500)]):
+        path = tmp_path / f"view{k}.png"
+        st.write_image(path, np.repeat(render_board(cam, *board_pose(tx, ty, (x, y, z)), seed=k)[..., None] ** 2.2,
+                                       3, axis=2), "uint16")
+        views.append(str(path))
+    st.write_image(tmp_path / "blank.png", np.full((480, 640, 3), 0.3, np.float32), "uint16")
+    # The board lying on the baseplate, first inner corner at (-100, 62.5, 0) mm; the camera 560 mm up, 3 mm off.
+    centre, origin = np.array([3.0, -2.0, 560.0]), np.array([-100.0, 62.5, 0.0])
+    down = np.diag([1.0, -1.0, -1.0])
+    plate = render_board(cam, down.T @ down, down.T @ (origin - centre), seed=99)
+    st.write_image(tmp_path / "plate.png", np.repeat(plate[..., None] ** 2.2, 3, axis=2), "uint16")
+    out = tmp_path / "camera.json"
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "camera-calibrate", *views, str(tmp_path / "blank.png"),
+                        "--board", "9x6", "--square-mm", "25", "--plate-image", str(tmp_path / "plate.png"),
+                        "--board-origin-mm=-100,62.5,0", "--out", str(out)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "blank.png: board not found" in r.stdout and "8 views" in r.stdout
+    got = load_camera_file(out)
+    assert abs(got["fx"] / 820 - 1) < 0.005 and abs(got["fy"] / 820 - 1) < 0.005
+    assert abs(got["cx"] - 322) < 3 and abs(got["cy"] - 236) < 3
+    assert abs(got["distortion"][0] + 0.09) < 0.01
+    assert np.linalg.norm(np.array(got["position_mm"]) - centre) < 5.0
+    # Rays and projection through the distorted model are each other's inverse.
+    rays = pixel_rays(got, [5.0, 320.0, 630.0], [4.0, 240.0, 470.0])
+    back = project(got, np.array(got["position_mm"]) + 500 * rays)
+    assert np.abs(back - [[5, 4], [320, 240], [630, 470]]).max() < 1e-3
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "camera-calibrate", str(tmp_path / "blank.png"),
+                        "--square-mm", "25", "--out", str(tmp_path / "c2.json")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "three or more" in r.stderr and not (tmp_path / "c2.json").exists()
+
+
+def test_calibration_file_exports_and_report(capture, tmp_path):
+    import re
+
+    from dome.calibration.calibrate import write_calibration
+
+    cal = calibrate(capture, 25.4, lamps=[0, 22, 55], reference_label="previous")
+    for r, change in zip(cal.lamps, (0.4, 9.0, 1.2)):              # lamp 22 moved since the previous calibration
+        r.change_mm = change
+    cal.lamps[2].gain, cal.lamps[2].intensity = [1.1, 1.1, 1.1], 1.1
+    path = write_calibration(cal, tmp_path / "c.json")
+    dome = json.loads(path.with_suffix(".dome").read_text())
+    assert dome["lightConfiguration"] == "lights3d" and len(dome["positions"]) == 3
+    assert np.allclose(np.array(dome["positions"]) * 10, [r.position_mm for r in cal.lamps], atol=1e-3)
+    assert abs(dome["diameter"] * 10 - 2 * cal.method["shell_radius_mm"]) < 0.01
+    assert dome["lightsCalibration"][0]["intensity"] == 1.0          # not measured: no correction
+    assert abs(dome["lightsCalibration"][2]["intensity"] - 1 / 1.1) < 1e-5   # relight multiplies by it
+    html = path.with_suffix(".html").read_text()
+    assert html.count("data:image/png;base64,") >= 3
+    bad = re.findall(r'<tr class="bad"><td>(\d+)</td>', html)
+    assert bad == ["22"] and "Out of tolerance or failed: lamps 22" in html
+    assert path.with_suffix(".lp").read_text().splitlines()[0] == "3"

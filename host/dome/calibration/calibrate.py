@@ -31,6 +31,10 @@ class LampResult:
     rays_used: int = 0
     change_mm: float | None = None        # against the nominal or previous position
     message: str = ""
+    gain: list | None = None              # relative (R, G, B) output (white target); None: not measured
+    intensity: float | None = None        # luminance of gain
+    colour: list | None = None            # white-balance factors (gain / intensity)
+    grid: list | None = None              # beam falloff over the target (rows x cols), 1 in the middle
 
 
 @dataclass
@@ -46,46 +50,75 @@ class Calibration:
         return {"schema": SCHEMA, "id": self.id, "date": self.date, "camera": self.camera, "method": self.method,
                 "spheres": self.spheres, "lamps": [vars(x) for x in self.lamps]}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        known = LampResult.__dataclass_fields__
+        return cls(id=d["id"], date=d["date"], camera=d.get("camera") or {}, method=dict(d.get("method") or {}),
+                   spheres=list(d.get("spheres") or []),
+                   lamps=[LampResult(**{k: v for k, v in x.items() if k in known}) for x in d["lamps"]])
+
+    def renew(self):
+        """A new id and date (a new version of the calibration)."""
+        digest = hashlib.sha256(json.dumps(self.as_dict()["lamps"], sort_keys=True).encode()).hexdigest()[:8]
+        self.id = f"cal-{time.strftime('%Y%m%d-%H%M%S')}-{digest}"
+        self.date = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
 
 def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, lamps: list[int] | None = None,
               reference: dict | None = None, shell_radius_mm: float | None = None,
-              shell_sigma_mm: float = SHELL_SIGMA_MM, tolerance_mm: float = 3.0, progress=None) -> Calibration:
-    """Calibrate the lamps of `lamps` (default all) from the capture `source` (a stack folder or Stack).
+              shell_sigma_mm: float = SHELL_SIGMA_MM, tolerance_mm: float = 3.0, camera: dict | None = None,
+              reference_label: str = "nominal", progress=None) -> Calibration:
+    """Calibrate the lamps of `lamps` (default all) from the capture `source`: a stack folder or Stack, or a list
+    of them (one sphere moved between positions, or several targets: every capture's spheres add rays).
 
-    reference: {lamp: position} to compare with (nominal, or the previous calibration). shell_radius_mm: the dome
+    reference: {lamp: position} to compare with (nominal, or the previous calibration; reference_label says
+    which, for the messages). shell_radius_mm: the dome
     radius for the shell prior (default: the median distance of the reference positions from the origin), known to
-    +-2 mm (a uniform +-2 mm has a standard deviation of 2/sqrt(3) = 1.15 mm: the prior's sigma)."""
-    stack = source if isinstance(source, st.Stack) else st.open_stack(source)
-    cam = stack.camera
-    if not cam or "fx" not in cam:
-        raise ValueError(f"{stack.root}: no camera model in the stack: calibration needs the camera's intrinsics "
-                         "and position (stack.json 'camera', see docs/stack-format.md)")
-    imgs = []
-    for i in range(len(stack.images)):
-        imgs.append((stack.read(i) * MONO).sum(axis=2))
-    imgs = np.stack(imgs)
-    found = find_spheres(imgs.mean(axis=0), cam, sphere_radius_mm, expected=spheres)
-    if reference is None:
-        reference = {im.lamp: stack.lamp(im.lamp).position_mm for im in stack.images
-                     if stack.lamp(im.lamp).position_mm is not None}
+    +-2 mm (a uniform +-2 mm has a standard deviation of 2/sqrt(3) = 1.15 mm: the prior's sigma). camera: the
+    camera model (default: each capture's own, stack.json 'camera')."""
+    sources = source if isinstance(source, (list, tuple)) else [source]
+    stacks = [s if isinstance(s, st.Stack) else st.open_stack(s) for s in sources]
+    rays: dict[int, list] = {}          # lamp -> [(sphere index, point, direction)]
+    lamp_seen: set[int] = set()
+    found_all: list[tuple[Sphere, dict]] = []
+    for stack in stacks:
+        cam = camera or stack.camera
+        if not cam or "fx" not in cam:
+            raise ValueError(f"{stack.root}: no camera model in the stack: calibration needs the camera's "
+                             "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
+                             "file: dome camera-calibrate)")
+        imgs = np.stack([(stack.read(i) * MONO).sum(axis=2) for i in range(len(stack.images))])
+        found = find_spheres(imgs.mean(axis=0), cam, sphere_radius_mm, expected=spheres)
+        base = len(found_all)
+        for s in found:
+            s.index += base
+            found_all.append((s, cam))
+        if reference is None:
+            reference = {}
+        for im in stack.images:
+            p = stack.lamp(im.lamp).position_mm
+            if p is not None:
+                reference.setdefault(im.lamp, p)
+        for i, lamp in enumerate(stack.lamp_indices):
+            if lamps is not None and lamp not in lamps:
+                continue
+            lamp_seen.add(lamp)
+            for s in found:
+                h = highlight(imgs[i], s)
+                ray = reflected_ray(cam, s, *h) if h else None
+                rays.setdefault(lamp, []).append((s.index, ray))
+        del imgs
     if shell_radius_mm is None and reference:
         shell_radius_mm = float(np.median([np.linalg.norm(p) for p in reference.values()]))
-    wanted = lamps if lamps is not None else stack.lamp_indices
+    wanted = lamps if lamps is not None else sorted(lamp_seen)
     results = []
     for j, lamp in enumerate(wanted):
-        if lamp not in stack.lamp_indices:
+        if lamp not in lamp_seen:
             results.append(LampResult(lamp, False, message=f"lamp {lamp}: no image in the capture"))
             continue
-        img = imgs[stack.lamp_indices.index(lamp)]
-        P, D, missing = [], [], []
-        for s in found:
-            h = highlight(img, s)
-            ray = reflected_ray(cam, s, *h) if h else None
-            if ray is None:
-                missing.append(s.index)
-                continue
-            P.append(ray[0])
-            D.append(ray[1])
+        P = [r[0] for _, r in rays[lamp] if r is not None]
+        D = [r[1] for _, r in rays[lamp] if r is not None]
+        missing = [i for i, r in rays[lamp] if r is None]
         try:
             sol = solve_lamp(np.array(P).reshape(-1, 3), np.array(D).reshape(-1, 3), shell_radius_mm, shell_sigma_mm,
                              start=reference.get(lamp))
@@ -100,19 +133,47 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
         if missing:
             msg = f"no highlight on sphere(s) {', '.join(map(str, missing))}"
         if change is not None and change > tolerance_mm:
-            msg = (msg + "; " if msg else "") + f"moved {change:.1f} mm from the reference"
+            msg = (msg + "; " if msg else "") + f"moved {change:.1f} mm from the {reference_label} position"
         results.append(LampResult(lamp, True, pos.round(4).tolist(), (pos / np.linalg.norm(pos)).round(6).tolist(),
                                   round(sol.bound95_mm, 4), round(sol.residual_mm, 4), sol.rays_used,
                                   None if change is None else round(change, 4), msg))
         if progress:
             progress(j + 1, len(wanted))
-    date = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    method = {"spheres": len(found), "sphere_radius_mm": sphere_radius_mm, "shell_radius_mm": shell_radius_mm,
-              "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm, "capture": str(stack.root),
+    method = {"reference": reference_label, "spheres": len(found_all), "sphere_radius_mm": sphere_radius_mm, "shell_radius_mm": shell_radius_mm,
+              "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
+              "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
               "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check"}
-    digest = hashlib.sha256(json.dumps([vars(r) for r in results], sort_keys=True).encode()).hexdigest()[:8]
-    return Calibration(id=f"cal-{time.strftime('%Y%m%d-%H%M%S')}-{digest}", date=date, camera=cam, method=method,
-                       spheres=[_sphere_dict(s, cam) for s in found], lamps=results)
+    cal = Calibration(id="", date="", camera=found_all[0][1], method=method,
+                      spheres=[_sphere_dict(s, c) for s, c in found_all], lamps=results)
+    cal.renew()
+    return cal
+
+
+def add_outputs(cal: Calibration, white, *, target_height_mm: float = 0.0, grid: tuple | None = None,
+                camera: dict | None = None) -> list:
+    """Measure every calibrated lamp's output from the white-target capture `white` (folder or Stack) at the
+    calibration's positions, and store gain, intensity, colour (and grid) in `cal` (a new version). Returns the
+    lamps that failed (LampOutput with its message); they keep no output."""
+    from .intensity import LampOutput, measure_outputs
+
+    stack = white if isinstance(white, st.Stack) else st.open_stack(white)
+    cam = camera or stack.camera or cal.camera
+    if not cam or "fx" not in cam:
+        raise ValueError(f"{stack.root}: no camera model for the white-target capture")
+    positions = {r.lamp: np.asarray(r.position_mm) for r in cal.lamps if r.ok}
+    images = {lamp: stack.read(i) for i, lamp in enumerate(stack.lamp_indices) if lamp in positions}
+    outs = measure_outputs(images, positions, cam, target_height_mm=target_height_mm, grid=grid)
+    by_lamp = {o.lamp: o for o in outs}
+    for r in cal.lamps:
+        o = by_lamp.get(r.lamp)
+        if o is not None and o.ok:
+            r.gain, r.intensity, r.colour, r.grid = o.gain, o.intensity, o.colour, o.grid
+    cal.method = dict(cal.method, intensity={"capture": str(stack.root), "target_height_mm": target_height_mm,
+                                             "grid": list(grid) if grid else None,
+                                             "normalised": "every channel to the median lamp"})
+    cal.renew()
+    return [o for o in outs if not o.ok] + [LampOutput(lamp, False, message=f"lamp {lamp}: no white-target image")
+                                            for lamp in positions if lamp not in images]
 
 
 def _sphere_dict(s: Sphere, cam: dict) -> dict:
@@ -127,33 +188,56 @@ def _sphere_dict(s: Sphere, cam: dict) -> dict:
 def merge(previous: dict, new: Calibration) -> Calibration:
     """After servicing: the re-measured lamps from `new`, every other lamp kept from `previous`; history kept."""
     measured = {r.lamp: r for r in new.lamps}
-    kept = [LampResult(**{k: v for k, v in x.items()}) for x in previous["lamps"] if x["lamp"] not in measured]
+    known = LampResult.__dataclass_fields__
+    kept = [LampResult(**{k: v for k, v in x.items() if k in known}) for x in previous["lamps"]
+            if x["lamp"] not in measured]
+    had_output = {x["lamp"] for x in previous["lamps"] if x.get("gain")}
+    for r in measured.values():
+        if r.ok and r.lamp in had_output and r.gain is None:   # a new flash unit: its old output no longer holds
+            r.message = (r.message + "; " if r.message else "") + ("output not re-measured: capture the white "
+                                                                   "target (dome calibrate --white)")
     new.lamps = sorted(kept + list(measured.values()), key=lambda r: r.lamp)
     new.method = dict(new.method, partial=sorted(measured), previous=previous["id"],
                       history=previous.get("method", {}).get("history", []) + [previous["id"]])
     return new
 
 
-def write_calibration(cal: Calibration, path: Path) -> Path:
-    """The calibration file (atomically) and its .lp export beside it."""
-    path = Path(path)
+def _atomic_text(path: Path, text: str):
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "w") as f:
-        json.dump(cal.as_dict(), f, indent=1)
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    lp = path.with_suffix(".lp")
+
+
+def write_calibration(cal: Calibration, path: Path, report: bool = True) -> Path:
+    """The calibration file and beside it its exports — `.lp` (directions), `.dome` (relight: positions, output)
+    — and the HTML report (`.html`); each written atomically, the calibration file last, so a file under the
+    calibration's name is always complete and its exports are already there."""
+    from .exports import dome_json, image_width_mm, lp_text
+
+    path = Path(path)
     good = [r for r in cal.lamps if r.ok]
-    text = f"{len(good)}\n" + "".join(f"lamp{r.lamp:02d} {r.direction[0]:.6f} {r.direction[1]:.6f} "
-                                      f"{r.direction[2]:.6f}\n" for r in good)
-    lp.with_name(lp.name + ".tmp").write_text(text)
-    os.replace(lp.with_name(lp.name + ".tmp"), lp)
+    _atomic_text(path.with_suffix(".lp"), lp_text([(f"lamp{r.lamp:02d}", r.direction) for r in good]))
+    _atomic_text(path.with_suffix(".dome"), dome_json(
+        [r.position_mm for r in good], diameter_mm=2 * (cal.method.get("shell_radius_mm") or 520.0),
+        image_width_mm=image_width_mm(cal.camera),
+        gains=[r.gain for r in good] if any(r.gain for r in good) else None, label=cal.id))
+    if report:
+        from .report import write_report
+
+        write_report(cal.as_dict(), path.with_suffix(".html"))
+    _atomic_text(path, json.dumps(cal.as_dict(), indent=1))
     return path
 
 
 def load_calibration(path: Path) -> dict:
-    d = json.loads(Path(path).read_text())
+    """A calibration file as a dict (schema checked)."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read the calibration file {path}: {exc}") from None
     if d.get("schema") != SCHEMA:
         raise ValueError(f"{path}: schema {d.get('schema')!r}, this software reads {SCHEMA!r}")
     return d

@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from .spheres import Sphere, pixel_rays
+from .camera import pixel_rays
+from .spheres import Sphere
 
 
 def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: int = 2) -> tuple[float, float] | None:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from skimage import measure
 
+from .camera import pixel_rays, project
+
 
 @dataclass
 class Sphere:
@@ -27,13 +29,6 @@ class Sphere:
 
 class SphereError(ValueError):
     pass
-
-
-def pixel_rays(camera: dict, cols: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(N, 3) unit rays through pixel positions for a camera looking down -z (stack camera model, no distortion)."""
-    d = np.stack([(cols - camera["cx"]) / camera["fx"], -(rows - camera["cy"]) / camera.get("fy", camera["fx"]),
-                  -np.ones_like(cols, dtype=float)], axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
 def find_spheres(mean_image: np.ndarray, camera: dict, radius_mm: float, expected: int | None = None,
@@ -77,7 +72,7 @@ def find_spheres(mean_image: np.ndarray, camera: dict, radius_mm: float, expecte
             centre = cam_o + depth * d
         # Limb quality in pixels: the angle residual times the focal length.
         ang = np.arccos(np.clip(rays @ d, -1, 1)) - np.arccos(cos_a)
-        cc, rc = camera["cx"] + camera["fx"] * d[0] / -d[2], camera["cy"] - camera["fx"] * d[1] / -d[2]
+        cc, rc = project(camera, np.asarray(camera["position_mm"], float) + d)[0]
         out.append(Sphere(index=len(out), centre_px=(float(cc), float(rc)),
                           radius_px=float(np.mean(np.hypot(cols - cc, rows - rc))), centre_mm=centre,
                           radius_mm=radius_mm, limb_rms_px=float(np.sqrt(np.mean(ang ** 2)) * camera["fx"]),

@@ -126,6 +126,12 @@ class SimulatedCamera(Camera):
         return {"model": "domesim simulated camera", "profile": self.profile, "format": self.file_format,
                 "stack": str(self.stack.root), "gain": self.gain, "read_noise": self.read_noise}
 
+    def place(self, stack: Stack):
+        """Another object in the dome: replay `stack` from the next exposure on."""
+        shape = stack.shape()
+        self._cache = {}
+        self.stack, self._shape = stack, shape
+
     # -------------------------------------------------------------- rendering
     def _lamp_image(self, lamp: int) -> np.ndarray | None:
         if lamp not in self._cache:

@@ -147,3 +147,75 @@ def generate(out, scene: CalibrationScene | None = None, *, name="calibration-ta
              "scene": json.loads(json.dumps(asdict(scene), default=float))}
     st.write_manifest(out, name, lamps, images, camera=scene.camera.as_manifest(), truth=truth)
     return st.open_stack(out)
+
+
+# ---------------------------------------------------------------------------------------------- white target
+@dataclass
+class WhiteTargetScene:
+    """A flat matte white card on the baseplate under every lamp. Each lamp has a true relative output
+    (R, G, B) — intensity uniform within +-intensity_spread, each channel within +-colour_spread more — and a beam
+    that falls off as cos(angle off its axis)^beam_exponent (the axis points at the dome's centre)."""
+
+    dome: DomeGeometry = field(default_factory=DomeGeometry)
+    camera: CameraModel = field(default_factory=lambda: CameraModel(width=480, height=360, field_mm=440.0))
+    albedo: tuple = (0.80, 0.78, 0.74)       # a slightly warm white card
+    target_height_mm: float = 2.0             # the card's thickness: its surface is this far above the baseplate
+    intensity_spread: float = 0.15
+    colour_spread: float = 0.04
+    beam_exponent: float = 2.0
+    exposure: float = 0.5                      # image level of the card's middle under a typical lamp
+    noise: bool = True
+    full_well_e: float = 15000.0
+    read_noise: float = 0.0015
+    dead_lamps: tuple = ()
+    lamp_positions_mm: list | None = None     # where the lamps are (default: nominal); the calibration's positions
+    lamps: tuple | None = None                # render only these lamps (None: all)
+    seed: int = 2
+
+
+def render_white(scene: WhiteTargetScene, lamp_pos, gain, rng) -> np.ndarray:
+    cam = scene.camera
+    o = np.array([0.0, 0.0, cam.height_mm])
+    rays = cam.rays()
+    t = (scene.target_height_mm - cam.height_mm) / rays[..., 2]
+    p = o + t[..., None] * rays
+    to = lamp_pos - p
+    d = np.linalg.norm(to, axis=-1)
+    cos_in = np.clip(to[..., 2] / d, 0, None)
+    axis = -lamp_pos / np.linalg.norm(lamp_pos)
+    beam = np.clip(np.einsum("...k,k->...", -to / d[..., None], axis), 0, None) ** scene.beam_exponent
+    r = scene.dome.radius_mm
+    img = scene.exposure * cos_in[..., None] * beam[..., None] * (r / d[..., None]) ** 2 * np.asarray(
+        scene.albedo) / np.mean(scene.albedo) * np.asarray(gain)
+    if scene.noise:
+        img = rng.poisson(np.clip(img, 0, 4) * scene.full_well_e) / scene.full_well_e + rng.normal(
+            0, scene.read_noise, img.shape)
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def generate_white(out, scene: WhiteTargetScene | None = None, *, name="white-target", progress=None) -> st.Stack:
+    """Render the white-target capture into stack folder `out`; the true per-lamp (R, G, B) outputs in truth."""
+    scene = scene or WhiteTargetScene()
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(scene.seed)
+    nominal = scene.dome.nominal_positions()
+    pos = np.asarray(scene.lamp_positions_mm, float) if scene.lamp_positions_mm is not None else nominal
+    inten = 1 + rng.uniform(-scene.intensity_spread, scene.intensity_spread, len(pos))
+    gains = inten[:, None] * (1 + rng.uniform(-scene.colour_spread, scene.colour_spread, (len(pos), 3)))
+    lamps, images = [], []
+    for k, p in enumerate(pos):
+        if scene.lamps is not None and k not in scene.lamps:
+            continue
+        if k in scene.dead_lamps:
+            img = np.clip(np.random.default_rng(k).normal(0, scene.read_noise, (scene.camera.height,
+                                                                               scene.camera.width, 3)), 0, 1)
+        else:
+            img = render_white(scene, p, gains[k], np.random.default_rng(scene.seed * 1000 + k))
+        store_lamp_image(out, k, img, p, lamps, images)
+        if progress:
+            progress(k + 1, len(pos))
+    truth = {"lamp_gains": gains.round(6).tolist(), "lamp_positions_mm": pos.round(6).tolist(),
+             "scene": json.loads(json.dumps(asdict(scene), default=float))}
+    st.write_manifest(out, name, lamps, images, camera=scene.camera.as_manifest(), truth=truth)
+    return st.open_stack(out)

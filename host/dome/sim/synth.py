@@ -23,27 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
+from ..nominal import DomeGeometry  # noqa: F401  (re-exported: scenes are built with it)
 
 
 # ---------------------------------------------------------------------------------------------- geometry
-@dataclass
-class DomeGeometry:
-    radius_mm: float = 520.0
-    tiers_deg: tuple = (8.0, 25.0, 45.0, 65.0, 82.0)   # lamp elevations: lowest below 10 deg, one at 45 deg
-    per_tier: tuple = (20, 16, 14, 10, 4)              # 64 lamps
-
-    def nominal_positions(self) -> np.ndarray:
-        """(64, 3) lamp centroids in mm, tier by tier, azimuths staggered between tiers."""
-        out = []
-        for t, (el, n) in enumerate(zip(self.tiers_deg, self.per_tier)):
-            el = np.radians(el)
-            for i in range(n):
-                az = 2 * np.pi * (i + 0.5 * (t % 2)) / n
-                out.append([self.radius_mm * np.cos(el) * np.cos(az), self.radius_mm * np.cos(el) * np.sin(az),
-                            self.radius_mm * np.sin(el)])
-        return np.array(out)
-
-
 @dataclass
 class CameraModel:
     width: int = 320
