@@ -2,7 +2,7 @@
 +-170 x +-120 mm on the baseplate, placed with up to 5 mm error; 64 lamps moved along the dome shell by up to
 +-10 mm and off it by +-2 mm; 1600x1200 camera, supersampled glints, lens blur, shot and read noise, saturation.
 Everything goes through the real detection (spheres, highlights) and the solver. Prints the error per lamp tier
-and with fewer spheres. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
+and with fewer spheres, and the lamps' output measured on a rendered white card. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
 Usage: python bench/calibration.py
 """
 import sys
@@ -13,7 +13,8 @@ import numpy as np
 
 from dome import stack as st
 from dome.calibration import calibrate
-from dome.sim.calibscene import CalibrationScene, generate
+from dome.calibration.calibrate import add_outputs
+from dome.sim.calibscene import CalibrationScene, WhiteTargetScene, generate, generate_white
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,6 +46,20 @@ def main():
     for k in (2, 3):
         ek = np.array(list(errors(calibrate(s, 25.4, spheres=k), truth).values()))
         print(f"with {k} spheres: rms {np.sqrt(np.mean(ek ** 2)):.2f} mm, max {ek.max():.2f} mm")
+    # Lamp output from a white card rendered at the true lamp positions, measured at the calibrated ones.
+    white = ROOT / "build/bench/calibration-white"
+    if not (white / "stack.json").exists():
+        print("rendering the white-target capture (64 lamps) ...", file=sys.stderr)
+        generate_white(white, WhiteTargetScene(lamp_positions_mm=truth.tolist()))
+    w = st.open_stack(white)
+    t = time.perf_counter()
+    add_outputs(cal, w, target_height_mm=w.truth["scene"]["target_height_mm"], grid=(6, 8))
+    wsec = time.perf_counter() - t
+    true = np.array(w.truth["lamp_gains"])
+    lit = [r for r in cal.lamps if r.gain]
+    rel = np.array([r.gain for r in lit]) / (true[[r.lamp for r in lit]] / np.median(true, axis=0)) - 1
+    print(f"output (white card, {len(lit)} lamps, {wsec:.1f} s): max error {100 * np.abs(rel).max():.2f} %, "
+          f"rms {100 * np.sqrt(np.mean(rel ** 2)):.2f} %")
     ev = np.array(list(e.values()))
     print(f"solve time {sec:.1f} s for {len(s.images)} images")
     print(f"calibration lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "

@@ -135,3 +135,35 @@ def test_calibration_through_the_daemon(tmp_path, targets):
     finally:
         proc.terminate()
         assert proc.wait(timeout=30) == 0
+
+
+def test_one_sphere_moved_between_captures_through_the_daemon(tmp_path):
+    """Capture the single ball in one place, move it, capture again; then solve from both sessions."""
+    lamps = (0, 22, 55)
+    a = generate(tmp_path / "a", CalibrationScene(lamps=lamps, spheres=[(-170.0, -120.0, 25.4)]))
+    b = generate(tmp_path / "b", CalibrationScene(lamps=lamps, spheres=[(170.0, 110.0, 25.4)]))
+    sock, proc = _start(tmp_path, a)
+    try:
+        r = _dome(sock, "calibrate", "--capture-only")
+        assert r.returncode == 0 and "move the target" in r.stdout, r.stdout + r.stderr
+        first = Path(r.stdout.strip().splitlines()[-1]).name
+        with DomeClient(str(sock)) as c:
+            assert c.call("status")["calibration"] is None              # nothing solved yet
+            c.call("sim.place", stack=str(b.root))
+            with pytest.raises(DaemonError, match="no session"):
+                c.call("calibration.run", sessions=["nonexistent"])
+        r = _dome(sock, "calibrate", "--capture-only")
+        second = Path(r.stdout.strip().splitlines()[-1]).name
+        r = _dome(sock, "calibrate", "--sessions", f"{first},{second}", "--spheres", "1")
+        assert r.returncode == 0, r.stdout + r.stderr
+        with DomeClient(str(sock)) as c:
+            cal = c.call("calibration.get")
+        truth = np.array(a.truth["lamp_positions_mm"])
+        assert cal["method"]["spheres"] == 2 and len(cal["method"]["capture"]) == 2
+        assert cal["controller"].get("board_id") is not None              # the controller it was shot on
+        for x in cal["lamps"]:
+            assert x["ok"] and x["rays_used"] == 2
+            assert np.linalg.norm(np.array(x["position_mm"]) - truth[x["lamp"]]) < 3.0, x
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0

@@ -21,7 +21,8 @@ def stack(tmp_path_factory):
 def _start_domed(tmp_path, stack, *extra):
     sock = tmp_path / "domed.sock"
     proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket", str(sock),
-                             "--sessions", str(tmp_path / "sessions"), *extra], stderr=subprocess.PIPE, text=True)
+                             "--sessions", str(tmp_path / "sessions"), "--calibrations", str(tmp_path / "cal"),
+                             *extra], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 20
     while not sock.exists():
         assert proc.poll() is None and time.monotonic() < deadline, "domed did not start"
@@ -139,8 +140,10 @@ def test_bad_requests_get_errors_and_the_daemon_stays_up(domed):
     assert r["error"]["code"] == -32602
     r = raw(sock, b'{"jsonrpc": "2.0", "id": 7, "method": "session.resume", "params": {"session_id": "nope"}}\n')[0]
     assert r["error"]["code"] == -32001
-    r = raw(sock, b'{"jsonrpc": "2.0", "id": 8, "method": "calibration.run"}\n')[0]
-    assert r["error"]["code"] == -32004 and "not built" in r["error"]["message"]
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 8, "method": "calibration.run", "params": {"target": 3}}\n')[0]
+    assert r["error"]["code"] == -32602 and "target must be" in r["error"]["message"]
+    r = raw(sock, b'{"jsonrpc": "2.0", "id": 8, "method": "calibration.get"}\n')[0]
+    assert r["error"]["code"] == -32001 and "no calibration" in r["error"]["message"]
     assert raw(sock, b'{"jsonrpc": "2.0", "method": "status"}\n', read=False) == []  # a notification: no reply
     big = b'{"jsonrpc": "2.0", "id": 9, "method": "status", "params": {"x": "' + b"a" * (2 << 20) + b'"}}\n'
     r = raw(sock, big)

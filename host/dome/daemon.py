@@ -239,6 +239,11 @@ class Daemon:
                 self.current = None
 
     def _run_job(self, job: dict):
+        if job["kind"] == "calibration_solve":          # from sessions already captured: nothing to shoot
+            self.current = {"session": None, "object": job["object"], "engine": None}
+            roots = [Path(self.cfg.sessions_dir) / sid for sid in job["sessions"]]
+            self._calibrate(roots, job, job["calibration"])
+            return
         if job["kind"] == "resume":
             session = Session.open(Path(self.cfg.sessions_dir) / job["session"])
         else:
@@ -271,9 +276,12 @@ class Daemon:
         engine = CaptureEngine(self.devices.link, self.devices.camera, session, policy, on_event=self.publish)
         self.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
         state = engine.run()
-        if job["kind"] == "calibration" or session.manifest.get("settings", {}).get("calibration_run"):
+        run = session.manifest.get("settings", {}).get("calibration_run")
+        if run and run.get("capture_only"):
+            pass                                        # solved later, with other captures (calibration.run sessions)
+        elif run:
             if state == "done":
-                self._calibrate(session, job, session.manifest["settings"]["calibration_run"])
+                self._calibrate([session.root], job, run, session)
             else:
                 self.publish({"ev": "calibration_failed", "job": job["job"], "session": session.id,
                               "reason": f"the capture did not complete ({state}: {session.manifest.get('reason')}); "
@@ -311,22 +319,29 @@ class Daemon:
             session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
             self.publish({"ev": "fit_failed", "job": job["job"], "session": session.id, "reason": str(exc)})
 
-    def _calibrate(self, session, job, run: dict):
-        """Solve the calibration from the captured target; store it (and activate it) only if every measured lamp
-        succeeded (or allow_missing). Never touches the calibration in force otherwise."""
+    def _calibrate(self, roots: list, job, run: dict, session=None):
+        """Solve the calibration from the captured target(s) (session folders); store it (and activate it) only if
+        every measured lamp succeeded (or allow_missing). Never touches the calibration in force otherwise."""
         import numpy as np
 
         from .calibration.calibrate import Calibration, add_outputs, calibrate, merge
+        from .calibration.camera import load_camera_file
 
-        session.set_state("calibrating")
-        self.publish({"ev": "state", "session": session.id, "state": "calibrating"})
-        base = {"job": job["job"], "session": session.id}
+        if session is not None:
+            session.set_state("calibrating")
+            self.publish({"ev": "state", "session": session.id, "state": "calibrating"})
+        base = {"job": job["job"], "session": session.id if session else None}
+
+        def finish(reason=""):
+            if session is not None:
+                session.set_state("done", reason)
         try:
-            camera = self.devices.camera_model(self.calibration)
+            # each capture's own camera model (recorded when it was shot) unless a camera file is configured
+            camera = load_camera_file(self.cfg.camera_model_file) if self.cfg.camera_model_file else None
             if run["target"] == "spheres":
                 reference = ({r["lamp"]: np.array(r["position_mm"]) for r in self.calibration["lamps"] if r["ok"]}
                              if self.calibration else None)
-                cal = calibrate(session.root, run["sphere_diameter_mm"] / 2, spheres=run.get("spheres"),
+                cal = calibrate(roots, run["sphere_diameter_mm"] / 2, spheres=run.get("spheres"),
                                 lamps=run.get("lamps"), reference=reference, tolerance_mm=run["tolerance_mm"],
                                 camera=camera, reference_label="previous" if self.calibration else "nominal")
                 if run.get("lamps"):
@@ -339,27 +354,30 @@ class Daemon:
                 cal = Calibration.from_dict(self.calibration)
                 cal.method = dict(cal.method, previous=self.calibration["id"],
                                   history=cal.method.get("history", []) + [self.calibration["id"]])
-                bad = add_outputs(cal, session.root, target_height_mm=run["target_height_mm"],
+                bad = add_outputs(cal, roots[0], target_height_mm=run["target_height_mm"],
                                   grid=tuple(run["grid"]) if run.get("grid") else None, camera=camera)
                 problems = [o.message for o in bad]
                 failed = [o.lamp for o in bad]
         except Exception as exc:      # a target not found, unreadable images...: say so, keep the one in force
-            log.exception("calibration from %s failed", session.id)
-            session.set_state("done", f"captured; the calibration failed ({exc})")
+            log.exception("calibration from %s failed", [str(r) for r in roots])
+            finish(f"captured; the calibration failed ({exc})")
             self.publish(dict(base, ev="calibration_failed", reason=str(exc), lamps=[]))
             return
         if failed and not run["allow_missing"]:
             reason = (f"{len(failed)} lamp(s) could not be calibrated; the calibration in force stays "
                       "(re-shoot, or allow_missing)")
-            session.set_state("done", f"captured; {reason}")
+            finish(f"captured; {reason}")
             self.publish(dict(base, ev="calibration_failed", reason=reason, lamps=failed, problems=problems))
             return
+        if self.devices.identity:
+            cal.controller = dict(self.devices.identity)
         path = self.store.save(cal)
-        session.journal("calibration", id=cal.id, file=str(path))
+        if session is not None:
+            session.journal("calibration", id=cal.id, file=str(path))
         if run["activate"]:
             self.store.activate(cal.id)
             self.calibration, self.calibration_file = cal.as_dict(), str(path)
-        session.set_state("done")
+        finish()
         self.publish(dict(base, ev="calibration_finished", id=cal.id, file=str(path),
                           report=str(path.with_suffix(".html")), active=run["activate"], problems=problems,
                           lamps=len([r for r in cal.lamps if r.ok])))
@@ -434,7 +452,7 @@ class Daemon:
             except queue.Empty:
                 break
         self.pending.clear()
-        if cur:
+        if cur and cur["engine"]:
             cur["engine"].request_abort()
         return {"aborting": cur["session"] if cur else None, "dropped_jobs": cleared}
 
@@ -471,7 +489,7 @@ class Daemon:
 
     def m_calibration_run(self, **params):
         known = {"target", "sphere_diameter_mm", "spheres", "lamps", "tolerance_mm", "target_height_mm", "grid",
-                 "activate", "allow_missing", "object"}
+                 "activate", "allow_missing", "object", "capture_only", "sessions"}
         unknown = set(params) - known
         if unknown:
             raise RpcError(INVALID_PARAMS, f"unknown parameters: {sorted(unknown)}")
@@ -479,7 +497,8 @@ class Daemon:
                "spheres": params.get("spheres"), "lamps": params.get("lamps"),
                "tolerance_mm": params.get("tolerance_mm", 3.0), "target_height_mm": params.get("target_height_mm", 0.0),
                "grid": params.get("grid"), "activate": params.get("activate", True),
-               "allow_missing": params.get("allow_missing", False)}
+               "allow_missing": params.get("allow_missing", False),
+               "capture_only": params.get("capture_only", False)}
         if run["target"] not in ("spheres", "white"):
             raise RpcError(INVALID_PARAMS, "target must be \"spheres\" (lamp positions) or \"white\" (lamp output)")
         for key, lo, hi in (("sphere_diameter_mm", 5, 200), ("tolerance_mm", 0.1, 50), ("target_height_mm", 0, 100)):
@@ -498,15 +517,31 @@ class Daemon:
         if grid is not None and (not isinstance(grid, list) or len(grid) != 2 or
                                  not all(isinstance(v, int) and 1 <= v <= 64 for v in grid)):
             raise RpcError(INVALID_PARAMS, "grid must be [rows, cols], 1..64 each")
-        for key in ("activate", "allow_missing"):
+        for key in ("activate", "allow_missing", "capture_only"):
             if not isinstance(run[key], bool):
                 raise RpcError(INVALID_PARAMS, f"{key} must be true or false")
         if run["target"] == "white" and self.calibration is None:
             raise RpcError(INVALID_PARAMS, "the lamps' output is measured at their calibrated positions: calibrate "
                                            "the positions first (target \"spheres\")")
         obj = params.get("object") or ("sphere target" if run["target"] == "spheres" else "white target")
-        job = self._enqueue({"kind": "calibration", "object": f"calibration: {obj}", "calibration": run})
-        return {"queued": True, "job": job["job"], "position": len(self.pending), "target": run["target"]}
+        if not isinstance(obj, str) or len(obj) > 200:
+            raise RpcError(INVALID_PARAMS, "object must be text (at most 200 characters)")
+        sessions = params.get("sessions")
+        if sessions is not None:
+            if run["capture_only"] or not isinstance(sessions, list) or not sessions or len(sessions) > 20:
+                raise RpcError(INVALID_PARAMS, "sessions must be a list of 1..20 captured session ids (and no "
+                                               "capture_only)")
+            for sid in sessions:
+                s = Session.open(self._session_dir(sid), check_files=False)
+                if s.state != "done" or not (s.root / "stack.json").exists():
+                    raise RpcError(INVALID_PARAMS, f"session {sid} is {s.state}: only completed captures can be "
+                                                   "calibrated from")
+            job = self._enqueue({"kind": "calibration_solve", "object": f"calibration: {obj}", "calibration": run,
+                                 "sessions": list(sessions)})
+        else:
+            job = self._enqueue({"kind": "calibration", "object": f"calibration: {obj}", "calibration": run})
+        return {"queued": True, "job": job["job"], "position": len(self.pending), "target": run["target"],
+                "capture": sessions is None}
 
     def m_calibration_get(self, id=None):
         if id is None:

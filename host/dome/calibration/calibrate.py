@@ -45,16 +45,18 @@ class Calibration:
     method: dict
     spheres: list
     lamps: list = field(default_factory=list)
+    controller: dict = field(default_factory=dict)     # the controller's identity (board id, firmware) it was shot on
 
     def as_dict(self) -> dict:
-        return {"schema": SCHEMA, "id": self.id, "date": self.date, "camera": self.camera, "method": self.method,
-                "spheres": self.spheres, "lamps": [vars(x) for x in self.lamps]}
+        return {"schema": SCHEMA, "id": self.id, "date": self.date, "controller": self.controller,
+                "camera": self.camera, "method": self.method, "spheres": self.spheres,
+                "lamps": [vars(x) for x in self.lamps]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
         known = LampResult.__dataclass_fields__
         return cls(id=d["id"], date=d["date"], camera=d.get("camera") or {}, method=dict(d.get("method") or {}),
-                   spheres=list(d.get("spheres") or []),
+                   spheres=list(d.get("spheres") or []), controller=dict(d.get("controller") or {}),
                    lamps=[LampResult(**{k: v for k, v in x.items() if k in known}) for x in d["lamps"]])
 
     def renew(self):
@@ -88,7 +90,7 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
                              "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
                              "file: dome camera-calibrate)")
         imgs = np.stack([(stack.read(i) * MONO).sum(axis=2) for i in range(len(stack.images))])
-        found = find_spheres(imgs.mean(axis=0), cam, sphere_radius_mm, expected=spheres)
+        found = find_spheres(target_image(imgs), cam, sphere_radius_mm, expected=spheres)
         base = len(found_all)
         for s in found:
             s.index += base
@@ -144,7 +146,8 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
               "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
               "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check"}
     cal = Calibration(id="", date="", camera=found_all[0][1], method=method,
-                      spheres=[_sphere_dict(s, c) for s, c in found_all], lamps=results)
+                      spheres=[_sphere_dict(s, c) for s, c in found_all], lamps=results,
+                      controller=_controller_of(stacks[0]))
     cal.renew()
     return cal
 
@@ -174,6 +177,26 @@ def add_outputs(cal: Calibration, white, *, target_height_mm: float = 0.0, grid:
     cal.renew()
     return [o for o in outs if not o.ok] + [LampOutput(lamp, False, message=f"lamp {lamp}: no white-target image")
                                             for lamp in positions if lamp not in images]
+
+
+def target_image(imgs: np.ndarray, min_for_median: int = 9) -> np.ndarray:
+    """The (H, W) image the spheres are found in, from the (N, H, W) capture: the per-pixel median over the lit
+    frames (dark ones, a dead lamp's, left out). Every lamp's glint and cast shadow is gone from the median (each
+    is in a few frames only), so the limb is traced against plain baseplate; with the mean, the balls' shadows
+    darken the plate beside the limb unevenly and pull the traced centre by hundredths of a millimetre, which a
+    2-inch ball's mirror turns into tenths at the lamp (the bench: 0.93 -> 0.68 mm rms, 1.73 -> 1.34 mm max).
+    With fewer than min_for_median lit frames a shadow can survive in the median, so the mean is used."""
+    level = imgs.reshape(len(imgs), -1).mean(axis=1)
+    lit = imgs[level >= 0.1 * np.median(level)]
+    return np.median(lit, axis=0) if len(lit) >= min_for_median else lit.mean(axis=0)
+
+
+def _controller_of(stack: st.Stack) -> dict:
+    """The controller identity a capture session recorded (session.json), or {} for other stacks."""
+    try:
+        return dict(json.loads((stack.root / "session.json").read_text()).get("controller") or {})
+    except (OSError, json.JSONDecodeError):
+        return {}
 
 
 def _sphere_dict(s: Sphere, cam: dict) -> dict:

@@ -176,6 +176,10 @@ def add_commands(sub) -> None:
     c.add_argument("--grid", help="also measure each lamp's beam falloff on a ROWSxCOLS grid (e.g. 6x8)")
     c.add_argument("--allow-missing", action="store_true", help="write the file even if some lamps failed")
     c.add_argument("--no-activate", action="store_true", help="through the daemon: keep the calibration in force")
+    c.add_argument("--capture-only", action="store_true", help="through the daemon: capture the target, solve "
+                                                              "later (one sphere moved between positions)")
+    c.add_argument("--sessions", help="through the daemon: solve from these captured sessions (ID,ID,...) "
+                                      "instead of capturing")
     c.add_argument("--out", help="the new calibration file (.json; .lp, .dome and .html go beside it); through "
                                  "the daemon it is kept in the daemon's calibrations folder")
     from ..cli import DEFAULT_SOCKET

@@ -15,6 +15,10 @@ def calibrate_through_daemon(args) -> int:
         params["spheres"] = args.spheres
     if args.lamps:
         params["lamps"] = [int(x) for x in args.lamps.split(",")]
+    if args.capture_only:
+        params["capture_only"] = True
+    if args.sessions:
+        params["sessions"] = [x.strip() for x in args.sessions.split(",") if x.strip()]
     if args.grid:
         from .cli import _grid
 
@@ -27,8 +31,32 @@ def calibrate_through_daemon(args) -> int:
     with _client(args) as c:
         c.subscribe()
         job = c.call("calibration.run", **params)
-        print(f"calibration ({job['target']} target) queued as job {job['job']}")
-        ev = _follow(c, job["job"])
-    cal = ev.get("calibration") or {}
+        print(f"calibration ({job['target']} target) queued as job {job['job']}"
+              + ("" if job["capture"] else f", from sessions {', '.join(params['sessions'])}"))
+        if job["capture"]:
+            ev = _follow(c, job["job"])
+            if args.capture_only:
+                print("captured; move the target and capture again, then solve all of them with "
+                      "`dome calibrate --sessions ID,ID,…`")
+                print(ev.get("folder", ""))
+                return 0 if ev.get("state") == "done" else 1
+            cal = ev.get("calibration") or {}
+        else:
+            cal = _wait_calibration(c, job["job"])
     print(cal.get("file", ""))
     return 0 if cal.get("ev") == "calibration_finished" else 1
+
+
+def _wait_calibration(c, job: int) -> dict:
+    for ev in c.events():
+        if ev.get("job") != job or ev["ev"] not in ("calibration_finished", "calibration_failed"):
+            continue
+        for line in ev.get("problems") or []:
+            print(f"  {line}")
+        if ev["ev"] == "calibration_finished":
+            print(f"calibration {ev['id']}: {ev['lamps']} lamps" + (", now in force" if ev["active"] else
+                  " (not activated)") + f"\n  report: {ev['report']}")
+        else:
+            print(f"the calibration failed: {ev['reason']}")
+        return ev
+    return {}

@@ -1,6 +1,6 @@
-"""Chrome spheres in a calibration capture: found automatically in the capture's mean image (dark discs on the
-brighter matte baseplate), their limbs traced to sub-pixel accuracy, and each sphere's 3-D centre recovered from
-its limb rays and its known radius.
+"""Chrome spheres in a calibration capture: found automatically in the per-pixel median of the capture (dark discs
+on the brighter matte baseplate), their limbs traced to sub-pixel accuracy, and each sphere's 3-D centre recovered
+from its limb rays and its known radius.
 
 Limb rays r_i (unit, from the projection centre) all make the same angle a with the direction d to the sphere's
 centre: d . r_i = cos a. With u = d / cos a that is the linear system u . r_i = 1 (least squares in u), so the
@@ -33,7 +33,7 @@ class SphereError(ValueError):
 
 def find_spheres(mean_image: np.ndarray, camera: dict, radius_mm: float, expected: int | None = None,
                  plane_prior: bool = True) -> list[Sphere]:
-    """Spheres in the (H, W) monochrome mean of the capture, largest first (at most `expected`).
+    """Spheres in the (H, W) monochrome median of the capture over its lamps, largest first (at most `expected`).
 
     plane_prior: the balls rest on the baseplate (z = 0), so a centre lies on the plane z = radius; its depth
     then comes from that plane, and the limb's own depth estimate is kept as a check."""
@@ -78,6 +78,6 @@ def find_spheres(mean_image: np.ndarray, camera: dict, radius_mm: float, expecte
                           radius_mm=radius_mm, limb_rms_px=float(np.sqrt(np.mean(ang ** 2)) * camera["fx"]),
                           depth_from_limb_mm=float(depth)))
     if not out:
-        raise SphereError("no sphere found: the mean image shows no dark disc on the baseplate — check the target "
+        raise SphereError("no sphere found: the capture shows no dark disc on the baseplate — check the target "
                           "is in view and the exposure")
     return out
