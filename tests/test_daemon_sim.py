@@ -108,9 +108,11 @@ def test_abort_and_resume_through_the_api(domed):
     with DomeClient(str(sock)) as c:
         c.subscribe()
         c.call("session.start", object="interrupted")
+        aborted = False
         for ev in c.events():
-            if ev["ev"] == "frame_verified" and ev["done"] >= 5:
+            if ev["ev"] == "frame_verified" and ev["done"] >= 5 and not aborted:   # (later events may be queued)
                 assert c.call("session.abort")["aborting"] == ev["session"]
+                aborted = True
             if ev["ev"] == "session_finished":
                 break
         assert ev["state"] == "aborted"

@@ -148,7 +148,8 @@ def _bar(done: int, total: int, width: int = 32) -> str:
 def cmd_demo(args):
     from . import demo
 
-    return demo.run(camera=args.camera, stack_dir=args.stack, faults=args.fault, out_root=args.out)
+    return demo.run(camera=args.camera, stack_dir=args.stack, faults=args.fault, out_root=args.out,
+                    calibrate=not args.no_calibrate)
 
 
 DEFAULT_SOCKET = os.environ.get("DOME_SOCKET", "/run/dome/domed.sock")
@@ -375,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--stack", help="replay this stack instead of rendering a synthetic one")
     c.add_argument("--fault", action="append", default=[], metavar="SPEC")
     c.add_argument("--out", default="out/demo", help="where the capture folder goes")
+    c.add_argument("--no-calibrate", action="store_true", help="skip the lamp calibration (nominal positions); "
+                                                               "also skipped with --stack or --fault")
     c.set_defaults(func=cmd_demo)
     from .calibration.cli import add_commands as add_calibration_commands
     from .fit.cli import add_commands as add_fit_commands

@@ -1,8 +1,10 @@
-"""`dome demo`: the whole system on the simulated dome, as far as it is built.
+"""`dome demo`: the whole system on the simulated dome.
 
-It renders a synthetic metallic relief with ground truth (or takes a recorded stack), starts the daemon `domed` on
-a simulated dome that replays it (the real firmware in simavr behind a pty, the simulated camera), captures a
-session through the socket API exactly as `dome capture` does — every frame stored atomically, checksummed and
+It renders a chrome-sphere calibration target and a synthetic metallic relief with ground truth, both lit by the
+same lamps, which sit up to 10 mm off their nominal places (or takes a recorded stack instead of the relief), and
+starts the daemon `domed` on a simulated dome (the real firmware in simavr behind a pty, the simulated camera).
+With the target in the dome it calibrates the lamps through the socket API (as `dome calibrate` does) and checks
+the positions against the truth; then it places the relief and captures a session exactly as `dome capture` does — every frame stored atomically, checksummed and
 verified as it arrives — and exits 0 only if the session completed with every frame verified. Its last line is
 the session folder. The daemon fits the session as soon as it is captured (normals, albedo, gloss and lobe maps,
 previews, report in SESSION/fit); the demo then checks the normals against the synthetic ground truth and renders
@@ -19,24 +21,41 @@ from pathlib import Path
 from .client import DomeClient
 from .session import Session
 
-NOT_YET = "calibration through the daemon (the demo uses the nominal lamp positions)"
-
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),
-        out=sys.stdout) -> int:
+        out=sys.stdout, calibrate: bool = True) -> int:
     from .cli import _follow
     from .sim import synth
+    from .sim.calibscene import CalibrationScene, generate
 
     t0 = time.monotonic()
     root = Path(out_root).resolve()
     root.mkdir(parents=True, exist_ok=True)
+    # A recorded stack has its own lamps, and faults count the simulator's shots from its start: both run on the
+    # stack's geometry without the calibration step.
+    calibrate = calibrate and stack_dir is None and not faults
+    target = root / "sphere-target"
+    true_lamps = None
+    if calibrate:
+        if not (target / "stack.json").exists():
+            print("rendering the calibration target (four 2-inch chrome balls) under 64 lamps ...", file=out,
+                  flush=True)
+            generate(target, CalibrationScene(camera=synth.CameraModel(width=1000, height=750, field_mm=440.0)),
+                     name="demo-sphere-target")
+        from .stack import open_stack
+
+        true_lamps = open_stack(target).truth["lamp_positions_mm"]
     if stack_dir is None:
-        print("rendering a synthetic metallic relief under 64 lamps, ground truth kept ...", file=out, flush=True)
+        print("rendering a synthetic metallic relief under the same lamps, ground truth kept ...", file=out,
+              flush=True)
         stack_dir = root / "synthetic-relief"
-        synth.generate(stack_dir, synth.Scene(camera=synth.CameraModel(width=320, height=240)), name="demo-relief")
+        synth.generate(stack_dir, synth.Scene(camera=synth.CameraModel(width=320, height=240),
+                                              lamp_positions_mm=true_lamps), name="demo-relief")
     sock = Path(tempfile.mkdtemp(prefix="domed-")) / "domed.sock"
-    cmd = [sys.executable, "-m", "dome.daemon", "--sim", str(stack_dir), "--socket", str(sock),
-           "--sessions", str(root / "sessions")] + [a for f in faults for a in ("--fault", f)]
+    first = target if calibrate else Path(stack_dir)
+    cmd = [sys.executable, "-m", "dome.daemon", "--sim", str(first), "--socket", str(sock),
+           "--sessions", str(root / "sessions"), "--calibrations", str(root / "calibrations")] + [
+        a for f in faults for a in ("--fault", f)]
     print("starting domed on a simulated dome (the real firmware in simavr) ...", file=out, flush=True)
     daemon = subprocess.Popen(cmd)
     try:
@@ -52,6 +71,12 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
             print(f"controller: firmware {ctl['fw_major']}.{ctl['fw_minor']}.{ctl['fw_patch']} "
                   f"(build {ctl['build_id']:08x}), protocol {ctl['proto']}, {ctl['lamp_count']} lamps", file=out)
             c.subscribe()
+            if calibrate:
+                if not _calibrate(c, true_lamps, out):
+                    print("demo FAILED: the lamp calibration", file=out)
+                    return 1
+                c.call("sim.place", stack=str(Path(stack_dir).resolve()))
+                print("the relief is in the dome", file=out)
             job = c.call("session.start", object="demo relief", operator="dome demo",
                          notes="synthetic metallic relief, simulated dome")
             ev = _follow(c, job["job"], out=out)
@@ -68,10 +93,32 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
         print(f"verified: {sum(r['status'] == 'ok' for r in report)}/64 frames; largest measured shift "
               f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
         ok = ok and _fit_checks(folder, stack_dir, out)
-    print(f"wall time {time.monotonic() - t0:.1f} s; not built yet: {NOT_YET}.", file=out)
+    print(f"wall time {time.monotonic() - t0:.1f} s", file=out)
     print("demo " + ("PASSED" if ok else "FAILED"), file=out)
     print(folder, file=out)
     return 0 if ok else 1
+
+
+def _calibrate(c, true_lamps, out) -> bool:
+    """Calibrate the lamps from the sphere target now in the dome; check them against the truth."""
+    import numpy as np
+
+    from .cli import _follow
+
+    job = c.call("calibration.run", target="spheres", sphere_diameter_mm=50.8)
+    print(f"calibrating the lamps from the sphere target (job {job['job']}) ...", file=out, flush=True)
+    ev = _follow(c, job["job"], out=out)
+    cal_ev = ev.get("calibration") or {}
+    if cal_ev.get("ev") != "calibration_finished":
+        return False
+    cal = c.call("calibration.get")
+    err = np.array([np.linalg.norm(np.array(r["position_mm"]) - true_lamps[r["lamp"]]) for r in cal["lamps"]
+                    if r["ok"]])
+    moved = np.array([r["change_mm"] for r in cal["lamps"] if r["ok"] and r.get("change_mm") is not None])
+    print(f"calibration {cal['id']}: {len(err)} lamps, off nominal by up to {moved.max():.1f} mm; against the "
+          f"truth {np.sqrt(np.mean(err ** 2)):.2f} mm rms, {err.max():.2f} mm max; report {cal_ev['report']}",
+          file=out)
+    return len(err) == 64 and err.max() < 3.0
 
 
 def _fit_checks(folder: Path, stack_dir, out) -> bool:

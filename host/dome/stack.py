@@ -163,13 +163,28 @@ def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: 
         ok = out.write_image(data)
         ok = out.close() and ok
         if not ok:
-            raise StackError(f"cannot write {path}: {oiio.geterror() or 'the write failed (disk full?)'}")
+            _raise_if_disk_full(path, arr.nbytes)
+            raise StackError(f"cannot write {path}: {oiio.geterror() or 'the write failed'}")
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _raise_if_disk_full(path: Path, needed: int):
+    """OpenImageIO reports a failed write without the reason; a full disk is the usual one, and the caller (and
+    the operator) should see it as such: OSError ENOSPC, "No space left on device"."""
+    import errno
+    import shutil
+
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return
+    if free < max(needed, 1 << 20):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
 
 def sha256_file(path: Path) -> str:

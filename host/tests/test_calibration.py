@@ -95,19 +95,29 @@ def test_one_sphere_moved_between_positions(tmp_path):
         assert np.linalg.norm(np.array(r.position_mm) - truth[r.lamp]) < 3.0, r
 
 
-def test_white_target_gives_each_lamps_output_colour_and_falloff(tmp_path):
-    from dome.calibration.calibrate import Calibration, LampResult, add_outputs
+@pytest.fixture(scope="module")
+def white(tmp_path_factory):
     from dome.sim.calibscene import WhiteTargetScene, generate_white
     from dome.sim.synth import CameraModel
 
     scene = WhiteTargetScene(camera=CameraModel(width=240, height=180, field_mm=440.0), dead_lamps=(9,))
-    white = generate_white(tmp_path / "white", scene)
+    return generate_white(tmp_path_factory.mktemp("white") / "white", scene)
+
+
+def _positions_only(white):
+    from dome.calibration.calibrate import Calibration, LampResult
+
+    return Calibration("cal-x", "", white.camera, {"spheres": 4, "tolerance_mm": 3.0},
+                       [], [LampResult(k, True, p, (np.array(p) / np.linalg.norm(p)).tolist(), 0.5, 0.2, 4)
+                            for k, p in enumerate(white.truth["lamp_positions_mm"])])
+
+
+def test_white_target_gives_each_lamps_output_colour_and_falloff(white):
+    from dome.calibration.calibrate import add_outputs
+
     true = np.array(white.truth["lamp_gains"])
-    pos = white.truth["lamp_positions_mm"]
-    cal = Calibration("cal-x", "", white.camera, {"spheres": 4, "tolerance_mm": 3.0},
-                      [], [LampResult(k, True, p, (np.array(p) / np.linalg.norm(p)).tolist(), 0.5, 0.2, 4)
-                           for k, p in enumerate(pos)])
-    failed = add_outputs(cal, white.root, target_height_mm=scene.target_height_mm, grid=(3, 4))
+    cal = _positions_only(white)
+    failed = add_outputs(cal, white.root, target_height_mm=2.0, grid=(3, 4))
     assert [o.lamp for o in failed] == [9] and "did the lamp fire" in failed[0].message
     lit = [r for r in cal.lamps if r.gain]
     assert len(lit) == 63 and cal.id != "cal-x"                 # a new version
@@ -121,6 +131,27 @@ def test_white_target_gives_each_lamps_output_colour_and_falloff(tmp_path):
         g = np.array(r.grid)
         assert g.shape == (3, 4) and g[1, 1:3].min() > 0.97     # flat in the middle ...
         assert g[[0, 0, 2, 2], [0, 3, 0, 3]].min() < 0.99       # ... falling off toward the corners (the beam)
+
+
+def test_dome_calibrate_white_offline_keeps_the_positions_and_refuses_a_dead_lamp(white, tmp_path):
+    from dome.calibration.calibrate import write_calibration
+
+    prev = write_calibration(_positions_only(white), tmp_path / "prev.json")
+    out = tmp_path / "new.json"
+    cmd = [sys.executable, "-m", "dome.cli", "calibrate", "--white", str(white.root), "--previous", str(prev),
+           "--target-height-mm", "2", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "lamp 9: the white target is dark" in r.stdout and not out.exists()
+    r = subprocess.run(cmd + ["--allow-missing"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "63 lamps' output measured" in r.stdout
+    new, old = load_calibration(out), load_calibration(prev)
+    assert new["method"]["previous"] == old["id"] and new["method"]["intensity"]["target_height_mm"] == 2.0
+    assert [x["position_mm"] for x in new["lamps"]] == [x["position_mm"] for x in old["lamps"]]
+    assert new["lamps"][9]["gain"] is None and new["lamps"][10]["gain"] is not None
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", "--white", str(white.root), "--out",
+                        str(tmp_path / "x.json")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--previous" in r.stderr
 
 
 def test_camera_intrinsics_and_pose_from_rendered_checkerboards(tmp_path):

@@ -131,6 +131,7 @@ class Scene:
     spheres: list = field(default_factory=list)   # [(x, y, radius_mm)] chrome balls resting on the baseplate
     fiducial: tuple | None = None                  # (x, y, size_mm, squares): a matte checkerboard
     lamp_jitter_mm: float = 0.0                    # true lamp positions = nominal + uniform(-j, j) per axis
+    lamp_positions_mm: list | None = None          # or exactly these (e.g. a calibration scene's true lamps)
     intensity_spread: float = 0.0                  # lamp energies = 1 + uniform(-s, s)
     cast_shadows: bool = True
     noise: bool = True
@@ -306,6 +307,8 @@ def generate(out: str | Path, scene: Scene | None = None, *, name: str = "synthe
     rng = np.random.default_rng(scene.seed)
     nominal = scene.dome.nominal_positions()
     true_pos = nominal + rng.uniform(-scene.lamp_jitter_mm, scene.lamp_jitter_mm, nominal.shape)
+    if scene.lamp_positions_mm is not None:
+        true_pos = np.asarray(scene.lamp_positions_mm, dtype=float)
     energies = 1.0 + rng.uniform(-scene.intensity_spread, scene.intensity_spread, len(nominal))
     surf = _surface(scene)
     grid = HeightGrid(scene.relief) if scene.cast_shadows else None
