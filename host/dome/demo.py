@@ -37,6 +37,9 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
     target = root / "sphere-target"
     true_lamps = None
     if calibrate:
+        import shutil
+
+        shutil.rmtree(root / "calibrations", ignore_errors=True)     # a first calibration, against nominal
         if not (target / "stack.json").exists():
             print("rendering the calibration target (four 2-inch chrome balls) under 64 lamps ...", file=out,
                   flush=True)
