@@ -288,6 +288,7 @@ class Daemon:
                                         "the calibration in force stays", "lamps": []})
         elif state == "done" and self.cfg.fit_after_capture:
             self._fit(session, job)
+        self.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle
         self.publish({"ev": "session_finished", "job": job["job"], "session": session.id, "state": state,
                       "reason": session.manifest.get("reason", ""), "folder": str(session.root)})
 
@@ -335,6 +336,8 @@ class Daemon:
         def finish(reason=""):
             if session is not None:
                 session.set_state("done", reason)
+            else:       # a solve-only job ends with its calibration event: the dome is idle for whoever acts on it
+                self.current = None
         try:
             # each capture's own camera model (recorded when it was shot) unless a camera file is configured
             camera = load_camera_file(self.cfg.camera_model_file) if self.cfg.camera_model_file else None

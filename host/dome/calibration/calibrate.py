@@ -179,16 +179,20 @@ def add_outputs(cal: Calibration, white, *, target_height_mm: float = 0.0, grid:
                                             for lamp in positions if lamp not in images]
 
 
-def target_image(imgs: np.ndarray, min_for_median: int = 9) -> np.ndarray:
-    """The (H, W) image the spheres are found in, from the (N, H, W) capture: the per-pixel median over the lit
-    frames (dark ones, a dead lamp's, left out). Every lamp's glint and cast shadow is gone from the median (each
-    is in a few frames only), so the limb is traced against plain baseplate; with the mean, the balls' shadows
-    darken the plate beside the limb unevenly and pull the traced centre by hundredths of a millimetre, which a
-    2-inch ball's mirror turns into tenths at the lamp (the bench: 0.93 -> 0.68 mm rms, 1.73 -> 1.34 mm max).
-    With fewer than min_for_median lit frames a shadow can survive in the median, so the mean is used."""
+def target_image(imgs: np.ndarray) -> np.ndarray:
+    """The (H, W) image the spheres are found in, from the (N, H, W) capture: the per-pixel maximum over the lit
+    frames (dark ones, a dead lamp's, left out).
+
+    Why the maximum: a ball casts a shadow beside itself under every lamp, so in the mean or the median of a
+    capture the plate right around a ball is darker than the ball's own rim (which mirrors the lit plate), and
+    the limb's step changes sign from one side to the other; in the maximum every plate point is lit by some lamp,
+    and the limb is everywhere the step from the rim (the plate mirrored at the ball's reflectance) up to the
+    plate. The lamps' glints in the maximum are small points that the limb fit's outlier rejection drops. With
+    only a few lamps some shadows survive even in the maximum: capture the whole sequence for a calibration.
+    (The bench: 0.93 mm rms with the mean and a half-level contour, 0.50 mm with this and limb_fit.)"""
     level = imgs.reshape(len(imgs), -1).mean(axis=1)
     lit = imgs[level >= 0.1 * np.median(level)]
-    return np.median(lit, axis=0) if len(lit) >= min_for_median else lit.mean(axis=0)
+    return lit.max(axis=0)
 
 
 def _controller_of(stack: st.Stack) -> dict:

@@ -1,7 +1,7 @@
-"""The lamp's specular highlight on each sphere: the brightest compact blob inside the sphere's disc (above half
-its peak), located by the background-subtracted, intensity-weighted centroid of the blob and a small halo (a
-clipped highlight is a plateau: its centroid is still its centre), and turned into the reflected ray that points
-at the lamp."""
+"""The lamp's specular highlight on each sphere: the compact blob inside the sphere's disc (above half its peak)
+that carries the most light, located by the background-subtracted, intensity-weighted centroid of the blob and a
+small halo (a clipped highlight is a plateau: its centroid is still its centre), and turned into the reflected ray
+that points at the lamp."""
 from __future__ import annotations
 
 import numpy as np
@@ -27,15 +27,30 @@ def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: 
     if not np.isfinite(peak) or peak < min_contrast * max(base, 1e-4) or peak < 0.05:
         return None
     thr = base + 0.5 * (peak - base)
-    lab, _ = ndimage.label(vals >= thr)
-    i, j = np.unravel_index(np.argmax(vals), vals.shape)
-    blob = lab == lab[i, j]
-    if blob.sum() > 0.02 * disc.sum():   # not compact: a reflection of something broad, not a lamp
+    lab, n = ndimage.label(vals >= thr)
+    idx = np.arange(1, n + 1)
+    size = ndimage.sum(np.ones_like(sub), lab, index=idx)
+    top = ndimage.maximum(sub, lab, index=idx)
+    excess = ndimage.sum(np.clip(sub - base, 0, None), lab, index=idx)
+    # The lamp's glint: compact (a broad bright patch is the lit plate mirrored near the rim, not a lamp), as
+    # bright as anything on the ball, and of those the one carrying the most light (another ball's glint mirrored
+    # in this one can be saturated too, but is far smaller).
+    ok = (size <= 0.02 * disc.sum()) & (top >= 0.95 * peak)
+    if not ok.any():
         return None
-    # Centroid over the blob grown by `halo` pixels, background subtracted: the highlight's tails carry its
+    blob = lab == idx[ok][int(np.argmax(excess[ok]))]
+    # Centroid over the blob grown by `halo` pixels, less the local background (the median of a band just
+    # outside that, so the bright rim beside a low lamp's glint does not pull it): the highlight's tails carry its
     # sub-pixel position (a half-peak cut would round a two-pixel glint to the pixel grid).
     grown = ndimage.binary_dilation(blob, iterations=halo) & disc
-    w = np.where(grown, np.clip(sub - base, 0, None), 0.0)
+    band = ndimage.binary_dilation(grown, iterations=3) & ~grown & disc
+    local = float(np.median(sub[band])) if band.any() else base
+    # Weights from a floor at 15 % of the glint over that background: the glint's own tails count, while a
+    # faint neighbour (the bright rim, bloom pooled against the limb) does not.
+    floor = local + 0.15 * (peak - local)
+    w = np.where(grown, np.clip(sub - floor, 0, None), 0.0)
+    if w.sum() <= 0:
+        return None
     return float((w * cc).sum() / w.sum()), float((w * rr).sum() / w.sum())
 
 

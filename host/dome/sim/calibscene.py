@@ -30,6 +30,18 @@ class CalibrationScene:
     lamp_radiance: float = 8.0          # its reflection's brightness (saturates, as a real glint does)
     baseplate_albedo: float = 0.18
     sphere_diffuse: float = 0.03        # a polished ball still scatters a little
+    sphere_reflectance: float = 0.6     # chrome: what the mirror passes on of what it sees
+    # What makes real sphere captures harder; off by default, because the detection does not cope with them yet
+    # (see calibration/README.md, "Known limits"): the balls' cast shadows on the plate, the plate mirrored in the
+    # balls (a bright rim out to the limb, and beside a low lamp's glint the strongly lit plate near that lamp as a
+    # saturated arc), each ball seen (with its glint) in the others, and bloom (a halo around a saturated glint,
+    # its peak `bloom` times the glint's excess over full scale, Gaussian of bloom_px).
+    shadows: bool = False
+    reflections: bool = False
+    bloom: float = 0.0
+    bloom_px: float = 3.0
+    # A matte grey board of these half-sizes under the balls, the rest of the baseplate black; None: grey all over.
+    board_half_mm: tuple | None = None
     supersample: int = 4                # per axis, on the spheres
     blur_px: float = 0.6                # lens blur (Gaussian sigma, pixels)
     noise: bool = True
@@ -52,20 +64,83 @@ def _sphere_hits(o, d, centre, r):
     return hit, p, (p - centre) / r
 
 
+def _plate_radiance(scene: CalibrationScene, p: np.ndarray, lamp_pos, spheres_true) -> np.ndarray:
+    """Radiance of the matte baseplate at points p (..., 3) on z = 0 under the lamp, the balls' shadows included."""
+    to = lamp_pos - p
+    dist = np.linalg.norm(to, axis=-1)
+    val = scene.baseplate_albedo * np.clip(to[..., 2] / dist, 0, None) * (scene.dome.radius_mm / dist) ** 2
+    if scene.board_half_mm is not None:
+        bx, by = scene.board_half_mm
+        val = np.where((np.abs(p[..., 0]) <= bx) & (np.abs(p[..., 1]) <= by), val, 0.0)
+    if scene.shadows:
+        u = to / dist[..., None]
+        for cx, cy, r in spheres_true:
+            oc = p - np.array([cx, cy, r])
+            b = np.einsum("...k,...k->...", u, oc)
+            disc = b * b - (np.einsum("...k,...k->...", oc, oc) - r * r)
+            val = np.where((disc > 0) & (-b - np.sqrt(np.where(disc > 0, disc, 0)) > 0), 0.0, val)
+    return val
+
+
+def _lamp_disc(scene, p, d, lamp_pos):
+    """How much of the lamp's disc the rays p + t d (unit d) see (soft edge a tenth of a millimetre wide)."""
+    tl = lamp_pos - p
+    along = np.einsum("...k,...k->...", tl, d)
+    miss = np.linalg.norm(tl - along[..., None] * d, axis=-1)
+    edge = np.clip((miss - scene.lamp_radius_mm) / 0.1, -50, 50)
+    return np.where(along > 0, 1.0 / (1.0 + np.exp(edge)), 0.0)
+
+
+def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 0):
+    """Radiance along reflected rays p + t d ((N, 3) each, unit d) leaving ball `own`: the lamp, another ball (what
+    its mirror shows, one bounce on), the baseplate, or the dark dome. The caller weights all but the direct lamp
+    by the ball's reflectance."""
+    out = scene.lamp_radiance * _lamp_disc(scene, p, d, lamp_pos)
+    if not scene.reflections:
+        return out
+    nearest = np.full(len(p), np.inf)
+    which = np.full(len(p), -1)
+    for j, (cx, cy, r) in enumerate(spheres_true):
+        if j == own:
+            continue
+        oc = p - np.array([cx, cy, r])
+        b = np.einsum("ik,ik->i", d, oc)
+        disc = b * b - (np.einsum("ik,ik->i", oc, oc) - r * r)
+        t = -b - np.sqrt(np.where(disc > 0, disc, 0.0))
+        hit = (disc > 0) & (t > 1e-6) & (t < nearest)
+        nearest = np.where(hit, t, nearest)
+        which = np.where(hit, j, which)
+    seen = np.zeros(len(p))
+    for j in np.unique(which[which >= 0]):
+        m = which == j
+        c = np.array(spheres_true[j][:2] + (spheres_true[j][2],), dtype=float)
+        q = p[m] + nearest[m, None] * d[m]
+        n = (q - c) / spheres_true[j][2]
+        d2 = d[m] - 2 * np.einsum("ik,ik->i", d[m], n)[:, None] * n
+        seen[m] = (_seen_in_mirror(scene, q, d2, lamp_pos, spheres_true, int(j), depth + 1) if depth < 1 else
+                   scene.lamp_radiance * _lamp_disc(scene, q, d2, lamp_pos))
+    down = d[:, 2] < -1e-9
+    t = np.full(len(p), np.inf)
+    t[down] = -p[down, 2] / d[down, 2]
+    plate_first = down & (t < nearest)
+    if plate_first.any():
+        q = p[plate_first] + t[plate_first, None] * d[plate_first]
+        seen[plate_first] = _plate_radiance(scene, q, lamp_pos, spheres_true)
+    return out + seen
+
+
 def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
     """(H, W, 3) linear image under one lamp at lamp_pos (mm)."""
     cam = scene.camera
     o = np.array([0.0, 0.0, cam.height_mm])
     rays = cam.rays()
-    # Baseplate (z = 0): matte, near light.
+    # Baseplate (z = 0): matte, near light, the balls' shadows.
     t = cam.height_mm / -rays[..., 2]
     p = o + t[..., None] * rays
-    to = lamp_pos - p
-    dist = np.linalg.norm(to, axis=-1)
-    img = scene.baseplate_albedo * np.clip(to[..., 2] / dist, 0, None) * (scene.dome.radius_mm / dist) ** 2
+    img = _plate_radiance(scene, p, lamp_pos, spheres_true)
     img = np.repeat(img[..., None], 3, axis=2)
     s = scene.supersample
-    for cx, cy, r in spheres_true:
+    for i, (cx, cy, r) in enumerate(spheres_true):
         c = np.array([cx, cy, r])
         # Pixel box around the sphere's image (generously), supersampled s x s.
         uv = cam.project(np.array([[cx - r * 1.3, cy + r * 1.3, r], [cx + r * 1.3, cy - r * 1.3, r]]))
@@ -81,14 +156,14 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
         refl = d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
         tl = lamp_pos - sp
         dl = np.linalg.norm(tl, axis=-1)
-        along = np.einsum("...k,...k->...", tl, refl)
-        miss = np.linalg.norm(tl - along[..., None] * refl, axis=-1)
-        # The reflected ray sees the lamp's disc (soft edge a tenth of a millimetre wide).
-        edge = np.clip((miss - scene.lamp_radius_mm) / 0.1, -50, 50)
-        glint = np.where(along > 0, 1.0 / (1.0 + np.exp(edge)), 0.0)
         diffuse = scene.sphere_diffuse * np.clip(np.einsum("...k,...k->...", n, tl) / dl, 0, None) * (
             scene.dome.radius_mm / dl) ** 2
-        val = np.where(hit, diffuse + scene.lamp_radiance * glint, np.nan)
+        # The direct glint at full strength (the lamp radiance is what the camera sees in the ball); what else the
+        # mirror shows (plate, other balls) weighted by the reflectance.
+        glint = scene.lamp_radiance * _lamp_disc(scene, sp, refl, lamp_pos)
+        other = np.zeros(hit.shape)
+        other[hit] = _seen_in_mirror(scene, sp[hit], refl[hit], lamp_pos, spheres_true, i) - glint[hit]
+        val = np.where(hit, diffuse + glint + scene.sphere_reflectance * other, np.nan)
         # Where a subsample misses the sphere it sees the baseplate: take the plate's pixel value there.
         plate = img[np.clip(np.round(rr).astype(int), 0, cam.height - 1), np.clip(np.round(cc).astype(int), 0,
                                                                                     cam.width - 1), 0]
@@ -98,6 +173,10 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
         img[r0:r1 + 1, c0:c1 + 1] = block[..., None]
     if scene.blur_px > 0:
         img = gaussian_filter(img, sigma=(scene.blur_px, scene.blur_px, 0))
+    if scene.bloom > 0:
+        over = np.clip(img - 1.0, 0, None)
+        img = img + scene.bloom * gaussian_filter(over, sigma=(scene.bloom_px, scene.bloom_px, 0)) * (
+            2 * np.pi * scene.bloom_px ** 2)
     if scene.noise:
         img = rng.poisson(np.clip(img, 0, 4) * scene.full_well_e) / scene.full_well_e + rng.normal(
             0, scene.read_noise, img.shape)
