@@ -2,7 +2,8 @@
 +-170 x +-120 mm on the baseplate, placed with up to 5 mm error; 64 lamps moved along the dome shell by up to
 +-10 mm and off it by +-2 mm; 1600x1200 camera, supersampled glints, lens blur, shot and read noise, saturation.
 Everything goes through the real detection (spheres, highlights) and the solver. Prints the error per lamp tier
-and with fewer spheres, and the lamps' output measured on a rendered white card. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
+and with fewer spheres, on balls rendered as real ones look (shadows, mirrored plate and neighbours, bloom), and
+the lamps' output measured on a rendered white card. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
 Usage: python bench/calibration.py
 """
 import sys
@@ -60,6 +61,18 @@ def main():
     rel = np.array([r.gain for r in lit]) / (true[[r.lamp for r in lit]] / np.median(true, axis=0)) - 1
     print(f"output (white card, {len(lit)} lamps, {wsec:.1f} s): max error {100 * np.abs(rel).max():.2f} %, "
           f"rms {100 * np.sqrt(np.mean(rel ** 2)):.2f} %")
+    # The same dome and balls as real balls look: cast shadows, the lit plate mirrored in the balls (and, beside
+    # a low lamp's glint, the plate near that lamp as a saturated arc), the balls in each other, bloom.
+    real = ROOT / "build/bench/calibration-capture-realistic"
+    if not (real / "stack.json").exists():
+        print("rendering the realistic calibration capture (64 lamps, ~5 min) ...", file=sys.stderr)
+        generate(real, CalibrationScene(shadows=True, reflections=True, bloom=0.01))
+    r = st.open_stack(real)
+    er = np.array(list(errors(calibrate(r, 25.4), np.array(r.truth["lamp_positions_mm"])).values()))
+    low = er[:tiers[0]]
+    print(f"realistic balls (shadows, mirrored plate and neighbours, bloom): {len(er)} lamps, rms "
+          f"{np.sqrt(np.mean(er ** 2)):.2f} mm, max {er.max():.2f} mm (lowest tier rms "
+          f"{np.sqrt(np.mean(low ** 2)):.2f} mm)")
     ev = np.array(list(e.values()))
     print(f"solve time {sec:.1f} s for {len(s.images)} images")
     print(f"calibration lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "

@@ -217,3 +217,20 @@ def test_calibration_file_exports_and_report(capture, tmp_path):
     bad = re.findall(r'<tr class="bad"><td>(\d+)</td>', html)
     assert bad == ["22"] and "Out of tolerance or failed: lamps 22" in html
     assert path.with_suffix(".lp").read_text().splitlines()[0] == "3"
+
+
+def test_unreadable_image_and_too_few_spheres_are_reported_per_lamp(capture, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(capture.root, broken)
+    victim = broken / "images" / "lamp22.tif"
+    victim.write_bytes(victim.read_bytes()[:2000])                    # cut off: a copy that never finished
+    out = tmp_path / "c.json"
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", str(broken), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "lamp22.tif" in r.stderr and "no calibration file was written" in r.stderr
+    assert not out.exists() and not out.with_suffix(".lp").exists()
+    cal = calibrate(capture, 25.4, spheres=1, lamps=[0, 22])       # one ball: one ray per lamp
+    assert [r.ok for r in cal.lamps] == [False, False]
+    assert all("at least two spheres" in r.message for r in cal.lamps)

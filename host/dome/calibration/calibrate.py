@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
-from .highlights import highlight, reflected_ray
+from .highlights import highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
 
@@ -105,8 +105,9 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
             if lamps is not None and lamp not in lamps:
                 continue
             lamp_seen.add(lamp)
+            ref = reference.get(lamp)
             for s in found:
-                h = highlight(imgs[i], s)
+                h = highlight(imgs[i], s, expected=None if ref is None else predicted_glint(cam, s, ref))
                 ray = reflected_ray(cam, s, *h) if h else None
                 rays.setdefault(lamp, []).append((s.index, ray))
         del imgs

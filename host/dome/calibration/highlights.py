@@ -7,13 +7,36 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from .camera import pixel_rays
+from .camera import pixel_rays, project
 from .spheres import Sphere
 
+MERGED_OFF_PX = 1.5   # a blob whose centre is this far from the predicted glint, and elongated, is a merger
+FLOOR = 0.15          # tails above this fraction of the glint over the local background count in its centroid
 
-def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: int = 2) -> tuple[float, float] | None:
+
+def predicted_glint(camera: dict, sphere: Sphere, lamp_mm) -> np.ndarray:
+    """(col, row) where the glint of a lamp at lamp_mm should be on `sphere`: the point whose normal bisects the
+    directions to the camera and to the lamp (fixed-point iteration)."""
+    o = np.asarray(camera["position_mm"], dtype=float)
+    lamp = np.asarray(lamp_mm, dtype=float)
+    n = (o - sphere.centre_mm) / np.linalg.norm(o - sphere.centre_mm)
+    for _ in range(40):
+        p = sphere.centre_mm + sphere.radius_mm * n
+        a, b = lamp - p, o - p
+        m = a / np.linalg.norm(a) + b / np.linalg.norm(b)
+        n = m / np.linalg.norm(m)
+    return project(camera, (sphere.centre_mm + sphere.radius_mm * n)[None])[0]
+
+
+def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: int = 2, expected=None,
+              near_px: float = 8.0) -> tuple[float, float] | None:
     """(col, row) of the highlight on `sphere` in the (H, W) monochrome image, or None when there is none (a dead
-    lamp, or the reflection falls outside the ball's visible part)."""
+    lamp, or the reflection falls outside the ball's visible part).
+
+    expected: (col, row) where the reference (nominal or previous) lamp position puts the glint. Of the candidate
+    blobs, the one nearest it within near_px wins: beside a low lamp's glint the ball can mirror other saturated
+    things (the plate lit strongly near that lamp, another ball's glint). Without a candidate that near, or without
+    `expected`, the rule below decides."""
     cx, cy = sphere.centre_px
     r = sphere.radius_px * 0.97          # stay off the limb (bloom from the baseplate)
     r0, r1 = int(max(cy - r, 0)), int(min(cy + r + 1, img.shape[0]))
@@ -35,23 +58,56 @@ def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: 
     # The lamp's glint: compact (a broad bright patch is the lit plate mirrored near the rim, not a lamp), as
     # bright as anything on the ball, and of those the one carrying the most light (another ball's glint mirrored
     # in this one can be saturated too, but is far smaller).
-    ok = (size <= 0.02 * disc.sum()) & (top >= 0.95 * peak)
-    if not ok.any():
-        return None
-    blob = lab == idx[ok][int(np.argmax(excess[ok]))]
-    # Centroid over the blob grown by `halo` pixels, less the local background (the median of a band just
-    # outside that, so the bright rim beside a low lamp's glint does not pull it): the highlight's tails carry its
-    # sub-pixel position (a half-peak cut would round a two-pixel glint to the pixel grid).
+    compact = size <= 0.02 * disc.sum()
+    ok = compact & (top >= 0.95 * peak)
+    chosen, from_expected = None, False
+    if expected is not None and compact.any():
+        com = np.array(ndimage.center_of_mass(np.clip(sub - base, 0, None), lab, index=idx))   # (row, col) local
+        dist = np.hypot(com[:, 1] + c0 - expected[0], com[:, 0] + r0 - expected[1])
+        near = compact & (dist <= near_px)
+        if near.any():
+            chosen = idx[near][int(np.argmin(np.where(near, dist, np.inf)[near]))]
+            # A glint is round-ish and where predicted (to the reference's error, about a pixel); elongated and
+            # off, it has merged with an arc beside it.
+            from_expected = _elongation(lab == chosen) > 1.8 and dist[chosen - 1] > MERGED_OFF_PX
+    if chosen is None:
+        if not ok.any():
+            return None
+        chosen = idx[ok][int(np.argmax(excess[ok]))]
+    blob = lab == chosen
+    # Centroid over the glint and its tails, above a floor at 15 % of the glint over the local background (the
+    # median of a band just outside it): the tails carry the sub-pixel position (a half-peak cut would round a
+    # two-pixel glint to the pixel grid). The window is a disc about the current centroid, the blob's radius plus
+    # `halo` pixels, iterated: something bright beside the glint (the rim, a mirrored patch of lit plate) pulls a
+    # window grown along the blob's own outline but barely enters a disc about the glint's middle.
     grown = ndimage.binary_dilation(blob, iterations=halo) & disc
     band = ndimage.binary_dilation(grown, iterations=3) & ~grown & disc
     local = float(np.median(sub[band])) if band.any() else base
-    # Weights from a floor at 15 % of the glint over that background: the glint's own tails count, while a
-    # faint neighbour (the bright rim, bloom pooled against the limb) does not.
-    floor = local + 0.15 * (peak - local)
-    w = np.where(grown, np.clip(sub - floor, 0, None), 0.0)
+    floor = local + FLOOR * (peak - local)
+    weight = np.where(disc, np.clip(sub - floor, 0, None), 0.0)
+    w = np.where(blob, weight, 0.0)
     if w.sum() <= 0:
         return None
-    return float((w * cc).sum() / w.sum()), float((w * rr).sum() / w.sum())
+    x, y = (w * cc).sum() / w.sum(), (w * rr).sum() / w.sum()
+    rho = np.sqrt(blob.sum() / np.pi) + 1.0
+    if from_expected:      # a blob merged with something beside it: start where the glint should be, small disc
+        x, y = float(expected[0]), float(expected[1])
+        rho = min(rho, 3.0)
+    for _ in range(4):
+        w = np.where(np.hypot(cc - x, rr - y) <= rho, weight, 0.0)
+        if w.sum() <= 0:
+            return None
+        x, y = (w * cc).sum() / w.sum(), (w * rr).sum() / w.sum()
+    return float(x), float(y)
+
+
+def _elongation(mask: np.ndarray) -> float:
+    """sqrt of the ratio of the principal second moments of a pixel mask (1 for a disc)."""
+    rr, cc = np.nonzero(mask)
+    if len(rr) < 3:
+        return 1.0
+    ev = np.linalg.eigvalsh(np.cov(np.stack([rr, cc]).astype(float)) + 1e-3 * np.eye(2))
+    return float(np.sqrt(ev[1] / ev[0]))
 
 
 def reflected_ray(camera: dict, sphere: Sphere, col: float, row: float):
