@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import stack as st
+from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, json_default
 
 SCHEMA = "dome-session/1"
 STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating", "done", "failed", "aborted", "needs_attention")
@@ -34,44 +35,6 @@ STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating
 
 class SessionError(RuntimeError):
     pass
-
-
-def _fsync_dir(path: Path):
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes):
-    """Write data to path so that path is either absent/old or complete, never partial."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.part{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_json(path: Path, obj):
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def slug(text: str) -> str:
@@ -186,7 +149,7 @@ class Session:
         return self.manifest["state"]
 
     def journal(self, ev: str, **fields):
-        line = json.dumps({"t": round(time.time(), 6), "ev": ev, **fields}, default=_json_default) + "\n"
+        line = json.dumps({"t": round(time.time(), 6), "ev": ev, **fields}, default=json_default) + "\n"
         with open(self.root / "journal.jsonl", "a") as f:
             f.write(line)
             f.flush()
@@ -221,7 +184,7 @@ class Session:
         name = stored
         lin = f"linear/lamp{lamp:02d}.tif"
         st.write_image(self.root / lin, linear, "uint16")
-        _fsync_dir(self.root / "linear")
+        fsync_dir(self.root / "linear")
         rec = FrameRecord(lamp=lamp, file=name, linear=lin, sha256=st.sha256_file(self.root / name),
                           linear_sha256=st.sha256_file(self.root / lin), status=status, attempt=attempt,
                           timestamps_us=timestamps_us, verification=verification)

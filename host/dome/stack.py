@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from .atomic import atomic_write_json
+
 SCHEMA = "dome-stack/1"
 MANIFEST = "stack.json"
 LINEAR_SUFFIXES = {".tif", ".tiff", ".exr", ".png"}  # .lp: 16-bit PNG/TIFF are linear, JPEG is sRGB
@@ -297,10 +299,5 @@ def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackI
     if extra:
         m.update(extra)
     path = root / MANIFEST
-    tmp = path.with_name(MANIFEST + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(m, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(path, m)
     return path

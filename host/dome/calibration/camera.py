@@ -10,11 +10,12 @@ down: diag(1, -1, -1).
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ..atomic import atomic_write_json
 
 CAMERA_SCHEMA = "dome-camera/1"
 LOOKING_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -76,12 +77,7 @@ def write_camera_file(model: dict, path: Path, meta: dict | None = None) -> Path
     path = Path(path)
     doc = {"schema": CAMERA_SCHEMA, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "camera": model,
            "method": meta or {}}
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(path, doc)
     return path
 
 

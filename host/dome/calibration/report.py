@@ -6,10 +6,11 @@ from __future__ import annotations
 import base64
 import html
 import io
-import os
 from pathlib import Path
 
 import numpy as np
+
+from ..atomic import atomic_write_bytes
 
 RED, OK_COLOUR = "#d62728", "#1f77b4"
 
@@ -136,9 +137,5 @@ td,th{{border:1px solid #ccc;padding:2px 6px}} tr.bad td{{color:{RED};font-weigh
 <th>note</th></tr>
 {''.join(rows)}</table></body></html>
 """
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(doc)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, doc.encode())
     return path

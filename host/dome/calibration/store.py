@@ -3,9 +3,9 @@
 calibrations is one rename and the history is never overwritten."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
+from ..atomic import atomic_write_bytes
 from .calibrate import Calibration, load_calibration, write_calibration
 
 
@@ -25,12 +25,7 @@ class CalibrationStore:
     def activate(self, cal_id: str) -> Path:
         path = self.path(cal_id)
         load_calibration(path)                       # refuse to point at something unreadable
-        tmp = self.folder / ".active.tmp"
-        with open(tmp, "w") as f:
-            f.write(path.name + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.folder / "active")
+        atomic_write_bytes(self.folder / "active", (path.name + "\n").encode())
         return path
 
     def active_path(self) -> Path | None:

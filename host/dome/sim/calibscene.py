@@ -183,6 +183,12 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
+def _dead_frame(scene, k: int) -> np.ndarray:
+    """A lamp that did not fire: read noise only."""
+    shape = (scene.camera.height, scene.camera.width, 3)
+    return np.clip(np.random.default_rng(k).normal(0, scene.read_noise, shape), 0, 1)
+
+
 def perturb_on_shell(nominal: np.ndarray, tangential_mm: float, radial_mm: float, rng) -> np.ndarray:
     """(K, 3) positions moved by uniform(-t, t) along two tangents of the shell and uniform(-r, r) along the
     radius."""
@@ -213,11 +219,8 @@ def generate(out, scene: CalibrationScene | None = None, *, name="calibration-ta
     for k, pos in enumerate(true_pos):
         if scene.lamps is not None and k not in scene.lamps:
             continue
-        if k in scene.dead_lamps:
-            img = np.clip(np.random.default_rng(k).normal(0, scene.read_noise, (scene.camera.height,
-                                                                               scene.camera.width, 3)), 0, 1)
-        else:
-            img = render(scene, pos, spheres, np.random.default_rng(scene.seed * 1000 + k))
+        img = (_dead_frame(scene, k) if k in scene.dead_lamps else
+               render(scene, pos, spheres, np.random.default_rng(scene.seed * 1000 + k)))
         store_lamp_image(out, k, img, nominal[k], lamps, images)
         if progress:
             progress(k + 1, len(true_pos))
@@ -286,11 +289,8 @@ def generate_white(out, scene: WhiteTargetScene | None = None, *, name="white-ta
     for k, p in enumerate(pos):
         if scene.lamps is not None and k not in scene.lamps:
             continue
-        if k in scene.dead_lamps:
-            img = np.clip(np.random.default_rng(k).normal(0, scene.read_noise, (scene.camera.height,
-                                                                               scene.camera.width, 3)), 0, 1)
-        else:
-            img = render_white(scene, p, gains[k], np.random.default_rng(scene.seed * 1000 + k))
+        img = (_dead_frame(scene, k) if k in scene.dead_lamps else
+               render_white(scene, p, gains[k], np.random.default_rng(scene.seed * 1000 + k)))
         store_lamp_image(out, k, img, p, lamps, images)
         if progress:
             progress(k + 1, len(pos))
