@@ -166,6 +166,9 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
     session, total, tty = None, 0, out.isatty()
     calibration = None
     for ev in client.events():
+        if ev.get("ev") == "fault" and ev.get("what") == "job_failed" and ev.get("job") == job:
+            print(f"job {job} failed: {ev.get('reason')}", file=out)      # (before or during its session)
+            return {"state": "failed", "reason": ev.get("reason", "")}
         if ev.get("ev") == "session_started" and ev.get("job") == job:
             session, total = ev["session"], ev["lamps"]
             print(f"session {session}: {ev['object']}, {ev['remaining']} of {total} lamps to capture", file=out)

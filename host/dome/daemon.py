@@ -234,7 +234,7 @@ class Daemon:
                 self._run_job(job)
             except Exception as exc:  # a device fault: report it, keep the daemon up
                 log.exception("job failed")
-                self.publish({"ev": "fault", "what": "job_failed", "reason": str(exc)})
+                self.publish({"ev": "fault", "what": "job_failed", "job": job.get("job"), "reason": str(exc)})
             finally:
                 self.current = None
 
