@@ -17,7 +17,7 @@ class DomeClient:
     """One connection to domed. call() for methods; events() after subscribe() for the event stream."""
 
     def __init__(self, path: str = "/run/dome/domed.sock", timeout: float | None = 30.0):
-        self.path = path
+        self.path, self.timeout = path, timeout
         try:
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             self.sock.settimeout(timeout)
@@ -52,6 +52,7 @@ class DomeClient:
 
     def call(self, method: str, **params):
         rid = next(self._ids)
+        self.sock.settimeout(self.timeout)
         self._send({"jsonrpc": "2.0", "id": rid, "method": method, "params": params})
         while True:
             msg = self._read()
@@ -65,10 +66,14 @@ class DomeClient:
     def subscribe(self):
         return self.call("subscribe")
 
-    def events(self) -> Iterator[dict]:
+    def events(self, timeout: float | None = None) -> Iterator[dict]:
+        """The event stream (after subscribe()). Events can be minutes apart (a fit compiling its kernels, a
+        camera taking a long exposure), so by default it waits as long as the daemon is there; a daemon that goes
+        away ends it with DaemonError. timeout: give up (socket.timeout) after that many seconds of silence."""
         while True:
             while self._backlog:
                 yield self._backlog.pop(0)
+            self.sock.settimeout(timeout)      # (a call() made between events sets its own)
             msg = self._read()
             if msg.get("method") == "event":
                 yield msg["params"]
