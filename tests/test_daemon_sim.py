@@ -1,5 +1,6 @@
 """domed as a real process on the simulated dome: sessions through the socket API, and bad requests."""
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -204,3 +205,44 @@ def test_config_file_documented_defaults_load():
     assert cfg.controller_port == "/dev/dome" and cfg.policy.max_shots_per_lamp == 3
     assert cfg.policy.trigger == "CONTROLLER"
     assert cfg.policy.verify.shift_limit_px == 0.5 and cfg.policy.verify.fiducial_box is None
+
+
+def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    token = tmp_path / "token"
+    token.write_text("a-token-of-twenty-chars\n")
+    sock, _, proc = _start_domed(tmp_path, stack, "--no-fit", "--tcp", f"127.0.0.1:{port}", "--token-file",
+                                 str(token))
+    try:
+        url = f"tcp://127.0.0.1:{port}"
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                c = DomeClient(url, token="a-token-of-twenty-chars")
+                break
+            except (DaemonError, OSError):
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+        with c:
+            assert c.call("status")["state"] == "idle"
+        with pytest.raises(DaemonError, match="wrong token"):
+            DomeClient(url, token="not-the-token-at-all")
+        raw_tcp = socket.create_connection(("127.0.0.1", port), timeout=5)
+        raw_tcp.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "status"}\n')
+        reply = json.loads(raw_tcp.makefile("rb").readline())
+        assert reply["error"]["code"] == -32003 and "authenticate first" in reply["error"]["message"]
+        raw_tcp.close()
+        env = dict(os.environ, DOME_TOKEN="a-token-of-twenty-chars")
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "status", "--socket", url], capture_output=True,
+                           text=True, timeout=60, env=env)
+        assert r.returncode == 0 and "daemon: idle" in r.stdout, r.stderr
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+    bad = subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket",
+                          str(tmp_path / "x.sock"), "--tcp", "0.0.0.0:7623", "--token-file", str(token)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "localhost only" in bad.stderr

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import socket
 from typing import Iterator
 
@@ -16,20 +17,29 @@ class DaemonError(RuntimeError):
 class DomeClient:
     """One connection to domed. call() for methods; events() after subscribe() for the event stream."""
 
-    def __init__(self, path: str = "/run/dome/domed.sock", timeout: float | None = 30.0):
+    def __init__(self, path: str = "/run/dome/domed.sock", timeout: float | None = 30.0, token: str | None = None):
+        """path: the Unix socket, or tcp://127.0.0.1:PORT (then token, default $DOME_TOKEN, is sent first)."""
         self.path, self.timeout = path, timeout
+        tcp = path.startswith("tcp://")
         try:
-            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            self.sock.settimeout(timeout)
-            self.sock.connect(path)
+            if tcp:
+                host, _, port = path[6:].rpartition(":")
+                self.sock = socket.create_connection((host.strip("[]"), int(port)), timeout=timeout)
+            else:
+                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                self.sock.settimeout(timeout)
+                self.sock.connect(path)
         except (FileNotFoundError, ConnectionRefusedError):
-            raise DaemonError(-1, f"domed is not running (no socket at {path}): start it with `domed` or "
+            raise DaemonError(-1, f"domed is not running (nothing at {path}): start it with `domed` or "
                                   "`systemctl start domed`") from None
         except PermissionError:
             raise DaemonError(-1, f"no permission for {path}: add yourself to the dome group") from None
         self._file = self.sock.makefile("rb")
         self._ids = itertools.count(1)
         self._backlog: list[dict] = []
+        if tcp:
+            token = token if token is not None else os.environ.get("DOME_TOKEN", "")
+            self.call("auth", token=token)
 
     def close(self):
         self._file.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import hmac
 import json
 import logging
 import os
@@ -23,7 +24,8 @@ log = logging.getLogger("domed")
 
 MAX_MESSAGE = 1 << 20          # bytes; a longer line is refused and the client disconnected
 PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL = -32700, -32600, -32601, -32602, -32603
-BUSY, NOT_FOUND, DEVICE, NOT_AVAILABLE = -32000, -32001, -32002, -32004
+BUSY, NOT_FOUND, DEVICE, UNAUTHORIZED, NOT_AVAILABLE = -32000, -32001, -32002, -32003, -32004
+LOCAL_HOSTS = ("127.0.0.1", "::1", "localhost")
 
 
 class RpcError(Exception):
@@ -35,6 +37,8 @@ class RpcError(Exception):
 @dataclass
 class DaemonConfig:
     socket: str = "/run/dome/domed.sock"
+    tcp: str | None = None                # "127.0.0.1:PORT": also serve TCP on localhost, token required
+    token_file: str | None = None         # the token for TCP clients (one line)
     sessions_dir: str = "/var/lib/dome/sessions"
     controller_port: str = "/dev/dome"
     camera: str = "gphoto2"               # or "sim:ENDPOINT" (a simulated dome's camera)
@@ -54,6 +58,8 @@ class DaemonConfig:
             t = tomllib.load(f)
         cfg = cls()
         cfg.socket = t.get("daemon", {}).get("socket", cfg.socket)
+        cfg.tcp = t.get("daemon", {}).get("tcp") or cfg.tcp
+        cfg.token_file = t.get("daemon", {}).get("token_file") or cfg.token_file
         cfg.sessions_dir = t.get("sessions", {}).get("dir", cfg.sessions_dir)
         cfg.controller_port = t.get("controller", {}).get("port", cfg.controller_port)
         cfg.camera = t.get("camera", {}).get("backend", cfg.camera)
@@ -624,9 +630,12 @@ class Daemon:
             return None if "id" not in msg else _error(rid, INTERNAL, f"{method} failed: {exc}")
         return None if "id" not in msg else {"jsonrpc": "2.0", "id": rid, "result": result}
 
-    async def client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
+    async def client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, token: str | None = None):
+        """One connection. token: TCP connections must first send {"method": "auth", "params": {"token": …}};
+        until then every request is refused (-32003), and a wrong token closes the connection."""
         events: asyncio.Queue | None = None
         pump = None
+        authed = token is None
         try:
             while True:
                 try:
@@ -641,6 +650,22 @@ class Daemon:
                     msg = json.loads(line)
                 except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                     writer.write(_line(_error(None, PARSE_ERROR, f"not JSON: {exc}")))
+                    await writer.drain()
+                    continue
+                if not authed:
+                    rid = msg.get("id") if isinstance(msg, dict) else None
+                    if isinstance(msg, dict) and msg.get("method") == "auth":
+                        given = (msg.get("params") or {}).get("token") if isinstance(msg.get("params"), dict) else None
+                        if isinstance(given, str) and hmac.compare_digest(given.encode(), token.encode()):
+                            authed = True
+                            writer.write(_line({"jsonrpc": "2.0", "id": rid, "result": {"authenticated": True}}))
+                            await writer.drain()
+                            continue
+                        writer.write(_line(_error(rid, UNAUTHORIZED, "wrong token")))
+                        await writer.drain()
+                        return                                     # a clean disconnect
+                    writer.write(_line(_error(rid, UNAUTHORIZED, 'authenticate first: {"jsonrpc": "2.0", "method": '
+                                                               '"auth", "params": {"token": "…"}, "id": 1}')))
                     await writer.drain()
                     continue
                 if isinstance(msg, dict) and msg.get("method") == "subscribe":
@@ -673,11 +698,32 @@ class Daemon:
         server = await asyncio.start_unix_server(self.client, path=str(sock), limit=MAX_MESSAGE)
         os.chmod(sock, 0o660)  # access by file permission: the owner and the group (e.g. "dome")
         log.info("listening on %s", sock)
+        if self.cfg.tcp:
+            host, port, token = self._tcp_settings()
+            await asyncio.start_server(lambda r, w: self.client(r, w, token=token), host, port, limit=MAX_MESSAGE)
+            log.info("listening on tcp %s:%d (token required)", host, port)
         async with server:
             while not self._stop.is_set():
                 await asyncio.sleep(0.2)
 
+    def _tcp_settings(self) -> tuple[str, int, str]:
+        host, _, port = self.cfg.tcp.rpartition(":")
+        host = host.strip("[]")
+        if host not in LOCAL_HOSTS or not port.isdigit():
+            raise SystemExit(f"domed: [daemon] tcp = {self.cfg.tcp!r}: give 127.0.0.1:PORT (localhost only; reach "
+                             "it from elsewhere through an SSH tunnel)")
+        try:
+            token = Path(self.cfg.token_file or "").read_text().strip() if self.cfg.token_file else ""
+        except OSError as exc:
+            raise SystemExit(f"domed: cannot read the token file {self.cfg.token_file}: {exc}") from None
+        if len(token) < 16:
+            raise SystemExit("domed: TCP needs a token of 16 characters or more in [daemon] token_file: e.g. "
+                             "`head -c 24 /dev/urandom | base64 > /etc/dome/token; chmod 600 /etc/dome/token`")
+        return host, int(port), token
+
     def run(self):
+        if self.cfg.tcp:
+            self._tcp_settings()              # refuse a bad TCP setup before opening any device
         self.devices.open()
         threading.Thread(target=self.worker, name="domed-worker", daemon=True).start()
         try:
@@ -715,6 +761,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="domed", description="The dome daemon (JSON-RPC 2.0 over a Unix socket).")
     ap.add_argument("--config", help="TOML configuration (see docs/domed.toml)")
     ap.add_argument("--socket", help="override the socket path")
+    ap.add_argument("--tcp", metavar="127.0.0.1:PORT", help="also serve TCP on localhost (needs --token-file)")
+    ap.add_argument("--token-file", help="the TCP clients' token (one line, 16+ characters)")
     ap.add_argument("--sessions", help="override the sessions folder")
     ap.add_argument("--calibrations", help="override the calibrations folder (versions and the active pointer)")
     ap.add_argument("--calibration", help="use this lamp calibration file (instead of the folder's active one)")
@@ -727,6 +775,10 @@ def main(argv=None):
     cfg = DaemonConfig.load(args.config) if args.config else DaemonConfig()
     if args.socket:
         cfg.socket = args.socket
+    if args.tcp:
+        cfg.tcp = args.tcp
+    if args.token_file:
+        cfg.token_file = args.token_file
     if args.sessions:
         cfg.sessions_dir = args.sessions
     if args.calibrations:
