@@ -1,5 +1,6 @@
-"""Atomic file writes: a file under its final name is either the old one or complete, never partial (temp file
-in the same folder, fsync, rename, fsync of the folder)."""
+"""The project's JSON/file plumbing: atomic writes (a file under its final name is either the old one or complete,
+never partial: temp file in the same folder, fsync, rename, fsync of the folder) and reading a schema-versioned
+JSON file with a plain error."""
 from __future__ import annotations
 
 import json
@@ -45,3 +46,16 @@ def json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def read_versioned_json(path: Path, schema: str, what: str, error: type = ValueError) -> dict:
+    """The JSON object in `path`, whose "schema" must be `schema`; anything else raises `error` naming `what`
+    (e.g. "calibration file") and the path."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise error(f"cannot read the {what} {path}: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("schema") != schema:
+        found = doc.get("schema") if isinstance(doc, dict) else None
+        raise error(f"{path}: schema {found!r}, this software reads {schema!r}")
+    return doc

@@ -97,11 +97,20 @@ class Devices:
         self.camera = None
         self.identity: dict = {}
         self.stack = None
+        self.camera_file = None            # the configured camera file's model, read once at start
 
     def open(self):
         import serial
 
         from .protocol import Link
+
+        if self.cfg.camera_model_file:
+            from .calibration.camera import CameraCalibrationError, load_camera_file
+
+            try:
+                self.camera_file = load_camera_file(self.cfg.camera_model_file)
+            except CameraCalibrationError as exc:
+                raise SystemExit(f"domed: {exc} ([camera] model in the config)") from None
 
         port = self.cfg.controller_port
         if port == "sim":
@@ -156,10 +165,8 @@ class Devices:
     def camera_model(self, calibration: dict | None = None) -> dict | None:
         """Pinhole intrinsics, distortion and pose of the camera (for near-light fitting and calibration): the
         camera file if configured, else the simulated stack's camera, else the lamp calibration's."""
-        if self.cfg.camera_model_file:
-            from .calibration.camera import load_camera_file
-
-            return load_camera_file(self.cfg.camera_model_file)
+        if self.camera_file:
+            return self.camera_file
         if self.stack is not None and self.stack.camera:
             return self.stack.camera
         return (calibration or {}).get("camera") or None
@@ -275,14 +282,14 @@ class Daemon:
                       "object": session.manifest["object"],
                       "lamps": len(session.manifest["lamps"]), "remaining": len(session.remaining())})
         policy = self.cfg.policy
-        if session.manifest.get("settings", {}).get("calibration_run"):
+        run = (session.manifest.get("settings") or {}).get("calibration_run")
+        if run:
             import dataclasses
 
             policy = dataclasses.replace(policy, verify=dataclasses.replace(policy.verify, registration=False))
         engine = CaptureEngine(self.devices.link, self.devices.camera, session, policy, on_event=self.publish)
         self.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
         state = engine.run()
-        run = session.manifest.get("settings", {}).get("calibration_run")
         if run and run.get("capture_only"):
             pass                                        # solved later, with other captures (calibration.run sessions)
         elif run:
@@ -332,7 +339,6 @@ class Daemon:
         import numpy as np
 
         from .calibration.calibrate import Calibration, add_outputs, calibrate, merge
-        from .calibration.camera import load_camera_file
 
         if session is not None:
             session.set_state("calibrating")
@@ -346,7 +352,7 @@ class Daemon:
                 self.current = None
         try:
             # each capture's own camera model (recorded when it was shot) unless a camera file is configured
-            camera = load_camera_file(self.cfg.camera_model_file) if self.cfg.camera_model_file else None
+            camera = self.devices.camera_file
             if run["target"] == "spheres":
                 reference = ({r["lamp"]: np.array(r["position_mm"]) for r in self.calibration["lamps"] if r["ok"]}
                              if self.calibration else None)
@@ -773,20 +779,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="domed: %(message)s")
     cfg = DaemonConfig.load(args.config) if args.config else DaemonConfig()
-    if args.socket:
-        cfg.socket = args.socket
-    if args.tcp:
-        cfg.tcp = args.tcp
-    if args.token_file:
-        cfg.token_file = args.token_file
-    if args.sessions:
-        cfg.sessions_dir = args.sessions
-    if args.calibrations:
-        cfg.calibrations_dir = args.calibrations
-    if args.calibration:
-        cfg.calibration_file = args.calibration
-    if args.camera_model:
-        cfg.camera_model_file = args.camera_model
+    for attr, value in (("socket", args.socket), ("tcp", args.tcp), ("token_file", args.token_file),
+                        ("sessions_dir", args.sessions), ("calibrations_dir", args.calibrations),
+                        ("calibration_file", args.calibration), ("camera_model_file", args.camera_model)):
+        if value:                                   # a command-line option overrides the config file's key
+            setattr(cfg, attr, value)
     if args.sim:
         cfg.controller_port, cfg.sim_stack, cfg.sim_faults = "sim", args.sim, args.fault
     if args.no_fit:

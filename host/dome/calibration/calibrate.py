@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
-from ..atomic import atomic_write_bytes
+from ..atomic import atomic_write_bytes, atomic_write_json, read_versioned_json
 from .highlights import highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
@@ -230,10 +230,6 @@ def merge(previous: dict, new: Calibration) -> Calibration:
     return new
 
 
-def _atomic_text(path: Path, text: str):
-    atomic_write_bytes(path, text.encode())
-
-
 def write_calibration(cal: Calibration, path: Path, report: bool = True) -> Path:
     """The calibration file and beside it its exports — `.lp` (directions), `.dome` (relight: positions, output)
     — and the HTML report (`.html`); each written atomically, the calibration file last, so a file under the
@@ -242,25 +238,19 @@ def write_calibration(cal: Calibration, path: Path, report: bool = True) -> Path
 
     path = Path(path)
     good = [r for r in cal.lamps if r.ok]
-    _atomic_text(path.with_suffix(".lp"), lp_text([(f"lamp{r.lamp:02d}", r.direction) for r in good]))
-    _atomic_text(path.with_suffix(".dome"), dome_json(
+    atomic_write_bytes(path.with_suffix(".lp"), lp_text([(f"lamp{r.lamp:02d}", r.direction) for r in good]).encode())
+    atomic_write_bytes(path.with_suffix(".dome"), dome_json(
         [r.position_mm for r in good], diameter_mm=2 * (cal.method.get("shell_radius_mm") or 520.0),
         image_width_mm=image_width_mm(cal.camera),
-        gains=[r.gain for r in good] if any(r.gain for r in good) else None, label=cal.id))
+        gains=[r.gain for r in good] if any(r.gain for r in good) else None, label=cal.id).encode())
     if report:
         from .report import write_report
 
         write_report(cal.as_dict(), path.with_suffix(".html"))
-    _atomic_text(path, json.dumps(cal.as_dict(), indent=1))
+    atomic_write_json(path, cal.as_dict())
     return path
 
 
 def load_calibration(path: Path) -> dict:
     """A calibration file as a dict (schema checked)."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read the calibration file {path}: {exc}") from None
-    if d.get("schema") != SCHEMA:
-        raise ValueError(f"{path}: schema {d.get('schema')!r}, this software reads {SCHEMA!r}")
-    return d
+    return read_versioned_json(path, SCHEMA, "calibration file")

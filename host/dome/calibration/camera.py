@@ -9,13 +9,12 @@ down: diag(1, -1, -1).
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_write_json
+from ..atomic import atomic_write_json, read_versioned_json
 
 CAMERA_SCHEMA = "dome-camera/1"
 LOOKING_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -82,12 +81,7 @@ def write_camera_file(model: dict, path: Path, meta: dict | None = None) -> Path
 
 
 def load_camera_file(path: Path) -> dict:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CameraCalibrationError(f"cannot read the camera file {path}: {exc}") from None
-    if doc.get("schema") != CAMERA_SCHEMA:
-        raise CameraCalibrationError(f"{path}: schema {doc.get('schema')!r}, this software reads {CAMERA_SCHEMA!r}")
+    doc = read_versioned_json(path, CAMERA_SCHEMA, "camera file", CameraCalibrationError)
     cam = doc["camera"]
     for key in ("fx", "fy", "cx", "cy", "width", "height", "position_mm"):
         if key not in cam:

@@ -183,6 +183,13 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
+def _start(out, scene):
+    """A generator's start: the output folder (with images/), the scene's random generator, the nominal lamps."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    return out, np.random.default_rng(scene.seed), scene.dome.nominal_positions()
+
+
 def _dead_frame(scene, k: int) -> np.ndarray:
     """A lamp that did not fire: read noise only."""
     shape = (scene.camera.height, scene.camera.width, 3)
@@ -206,10 +213,7 @@ def perturb_on_shell(nominal: np.ndarray, tangential_mm: float, radial_mm: float
 def generate(out, scene: CalibrationScene | None = None, *, name="calibration-target", progress=None) -> st.Stack:
     """Render the calibration capture into stack folder `out` (16-bit linear TIFF), truth in stack.json."""
     scene = scene or CalibrationScene()
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(scene.seed)
-    nominal = scene.dome.nominal_positions()
+    out, rng, nominal = _start(out, scene)
     true_pos = perturb_on_shell(nominal, scene.lamp_jitter_mm, scene.lamp_radial_mm, rng)
     for k, off in scene.lamp_offsets_mm.items():
         true_pos[int(k)] += np.asarray(off, dtype=float)
@@ -278,10 +282,7 @@ def render_white(scene: WhiteTargetScene, lamp_pos, gain, rng) -> np.ndarray:
 def generate_white(out, scene: WhiteTargetScene | None = None, *, name="white-target", progress=None) -> st.Stack:
     """Render the white-target capture into stack folder `out`; the true per-lamp (R, G, B) outputs in truth."""
     scene = scene or WhiteTargetScene()
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(scene.seed)
-    nominal = scene.dome.nominal_positions()
+    out, rng, nominal = _start(out, scene)
     pos = np.asarray(scene.lamp_positions_mm, float) if scene.lamp_positions_mm is not None else nominal
     inten = 1 + rng.uniform(-scene.intensity_spread, scene.intensity_spread, len(pos))
     gains = inten[:, None] * (1 + rng.uniform(-scene.colour_spread, scene.colour_spread, (len(pos), 3)))
