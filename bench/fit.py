@@ -3,7 +3,8 @@ against a straightforward vectorised numpy version of step 1 (the paper's cumula
 strips in the same run.
 
 The stack: a 640x480 synthetic metal relief (Lorentzian lobe, near light, shadows, noise) tiled up to the asked
-size, 64 16-bit TIFFs, cached in build/bench/. The fit runs in a child process so its peak RSS is its own.
+size, 64 uncompressed 16-bit TIFFs (as a camera writes them; zip-compressed ones take 8x longer to decode, about
+2.4 s of CPU per megapixel of 64 images, JPEGs 0.5 s), cached in build/bench/. The fit runs in a child process so its peak RSS is its own.
 Also prints the relight time of one full-size frame and the flyover's frames per second at 1080p.
 Last line: fit megapixels=P lamps=K seconds=S peak_rss_mib=R reference_seconds=T ratio=T/S
 Usage: python bench/fit.py [--megapixels 10] [--pool 3]
@@ -27,7 +28,7 @@ def make_stack(mp: float) -> Path:
 
     w = int(round(np.sqrt(mp * 1e6 * 4 / 3)))
     h = int(round(w * 3 / 4))
-    out = ROOT / f"build/bench/fit-{w}x{h}"
+    out = ROOT / f"build/bench/fit-{w}x{h}-tiff"
     if (out / "stack.json").exists():
         return out
     base = ROOT / "build/bench/fit-base"
@@ -40,7 +41,7 @@ def make_stack(mp: float) -> Path:
     for i, im in enumerate(s.images):
         img = s.read(i)
         big = np.tile(img, (ry, rx, 1))[:h, :w]
-        st.write_image(out / im.file, big, "uint16")
+        st.write_image(out / im.file, big, "uint16", {"compression": "none"})
         print(f"\rtiling {i + 1}/{len(s.images)}", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
     m = json.loads((base / "stack.json").read_text())
@@ -60,7 +61,8 @@ def child_fit(path: str, out: str, pool: int):
     res = fit_stack(path, out, FitParams(pool=pool))
     sec = time.perf_counter() - t
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"seconds": sec, "peak_rss_mib": rss, "megapixels": res.megapixels, "lamps": res.lamps}))
+    print(json.dumps({"seconds": sec, "peak_rss_mib": rss, "megapixels": res.megapixels, "lamps": res.lamps,
+                      "stats": res.stats}))
 
 
 def reference(path: Path, pool: int) -> float:
@@ -77,7 +79,7 @@ def reference(path: Path, pool: int) -> float:
     t = time.perf_counter()
     for y0 in range(0, H, rows):
         y1 = min(H, y0 + rows)
-        pix = reader.read(y0, y1)
+        pix = np.stack(reader.read(y0, y1), axis=2)        # (rows, W, K, 3): the layout the reference takes
         L, fall = light_vectors((y1 - y0, W), geom, y0)
         bounded_regression(pix, L, fall, pool=pool)
     reader.close()
@@ -120,8 +122,11 @@ def main():
     ref = reference(path, a.pool)
     m = json.loads((out / "fit.json").read_text())
     print(render_figures(out))
+    st = child["stats"]
     print(f"fit mode: adaptive, pool {a.pool}; valid {m['stats']['valid_fraction']:.3f}; "
           f"{child['megapixels'] / child['seconds']:.3f} MP/s; reference: numpy cumulative band, step 1 only")
+    print(f"fit wall split: kernels {st['kernel_seconds']:.2f} s, waiting for strips {st['read_wait_seconds']:.2f} s, "
+          f"writing maps {st['write_seconds']:.2f} s")
     print(f"fit megapixels={child['megapixels']:.2f} lamps={child['lamps']} seconds={child['seconds']:.2f} "
           f"peak_rss_mib={child['peak_rss_mib']:.0f} reference_seconds={ref:.2f} ratio={ref / child['seconds']:.3f}")
 

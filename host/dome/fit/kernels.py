@@ -3,9 +3,10 @@ selection, normals and albedo, specular quotient, specular vector and colour, th
 
 Everything here works on one strip of the stack at a time:
 
-    pix   (R, W, K, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling)
+    pix   (K, R, W, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling)
     out   (Rout, W, NCH) float32 the maps for the strip's output rows, channels as in CH below
-    hist  (Rout, B) int64        per-row counts of the quotient histogram (log-spaced bins from 0.1 to 1000)
+    hist  (Rout, B) int64        per-row counts of the quotient histogram (log-spaced bins from 0.1 to 1000; pixels
+                                 in every HIST_STRIDE-th row and column)
 
 Geometry vector G (see geometry.py): near flag, fx, fy, cx, cy, camera position (3), plane z, reference distance.
 Lamps (K, 3): positions in mm (near light) or unit directions (far light). gain (K, 3): per-lamp, per-channel
@@ -27,8 +28,13 @@ CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), 
       "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32)}
 NCH = 32
 HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
+HIST_STRIDE = 4                       # the histogram counts the pixels in every 4th row and column
 
 _DEG = 180.0 / math.pi
+# Fast-math without the no-NaN / no-infinity assumptions: the kernels test for both (masked, unlit, clipped).
+# With error_model="numpy" a division by zero gives inf / NaN instead of a checked exception: the checks kept
+# the compiler from vectorising the sample loops, and every division here is guarded or its result tested.
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 # Indices into the parameter vector (compile-time constants for numba).
 I_BAND_HI = P["band_hi"]
 I_BAND_LO = P["band_lo"]
@@ -56,7 +62,7 @@ I_Q_LO = P["q_lo"]
 I_SELECTION = P["selection"]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
     """Solve the symmetric 3x3 system; returns False when it is (nearly) singular."""
     c00 = a11 * a22 - a12 * a12
@@ -76,7 +82,7 @@ def _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
     return True
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _acos_deg(x):
     """arccos in degrees, |error| < 2e-6 deg (Abramowitz & Stegun 4.4.46; several times cheaper than libm's)."""
     x = min(1.0, max(-1.0, x))
@@ -87,30 +93,32 @@ def _acos_deg(x):
     return (r if x >= 0.0 else math.pi - r) * _DEG
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _ls(L, m, sel, n, b):
     """Least squares m = L.b over the selected samples; False when fewer than 3 or degenerate."""
     a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = 0.0
     cnt = 0
     for i in range(n):
-        if sel[i]:
-            lx, ly, lz, v = L[i, 0], L[i, 1], L[i, 2], m[i]
-            a00 += lx * lx
-            a01 += lx * ly
-            a02 += lx * lz
-            a11 += ly * ly
-            a12 += ly * lz
-            a22 += lz * lz
-            y0 += v * lx
-            y1 += v * ly
-            y2 += v * lz
-            cnt += 1
+        # (weights 0 / 1 rather than a branch: the loop vectorises; unselected m may be anything finite)
+        s = 1.0 if sel[i] else 0.0
+        lx, ly, lz = L[i, 0] * s, L[i, 1] * s, L[i, 2] * s
+        v = m[i] if sel[i] else 0.0
+        a00 += lx * lx
+        a01 += lx * ly
+        a02 += lx * lz
+        a11 += ly * ly
+        a12 += ly * lz
+        a22 += lz * lz
+        y0 += v * lx
+        y1 += v * ly
+        y2 += v * lz
+        cnt += 1 if sel[i] else 0
     if cnt < 3:
         return False
     return _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, b)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _select_cumulative(m, valid, n, lo, hi, sel, minsamp):
     """The paper's band: sort, normalised cumulative sum, keep the samples whose cumulative value is in [lo, hi]."""
     key = np.empty(n)
@@ -148,12 +156,43 @@ def _select_cumulative(m, valid, n, lo, hi, sel, minsamp):
     return cnt
 
 
-@njit(cache=True)
-def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _kth_smallest(a, n, k, tmp):
+    """The k-th smallest (0-based) of a[:n], by quickselect in the scratch tmp (a is left as it is): O(n), and no
+    allocation (np.partition copies its input, which cost more than the selection on 64 samples)."""
+    for i in range(n):
+        tmp[i] = a[i]
+    lo, hi = 0, n - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        # median of three as the pivot
+        x, y, z = tmp[lo], tmp[mid], tmp[hi]
+        pivot = max(min(x, y), min(max(x, y), z))
+        i, j = lo, hi
+        while i <= j:
+            while tmp[i] < pivot:
+                i += 1
+            while tmp[j] > pivot:
+                j -= 1
+            if i <= j:
+                tmp[i], tmp[j] = tmp[j], tmp[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return tmp[k]
+
+
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
     """Adaptive bounded regression, stage 1: start from a rank band of the lit samples, then iterate on the current
-    normal's predictions. Returns the number of samples used (0: no fit)."""
+    normal's predictions. Returns the number of samples used (0: no fit). aw: scratch (3, >= n); bt: (3,)."""
     dark = prm[I_DARK_LEVEL]
-    key = np.empty(n)
+    key, dev, tmp = aw[0], aw[1], aw[2]
     nl = 0
     for i in range(n):
         lit = valid[i] and m[i] > dark
@@ -170,9 +209,8 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
         hi = min(nl, lo + minsamp)
         lo = max(0, hi - minsamp)
     # The rank band by selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
-    part = np.partition(key, hi - 1)
-    thi = part[hi - 1]
-    tlo = np.partition(part[:hi], lo)[lo] if lo > 0 else -np.inf
+    thi = _kth_smallest(key, n, hi - 1, tmp)
+    tlo = _kth_smallest(key, n, lo, tmp) if lo > 0 else -np.inf
     for i in range(n):
         sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
     if not _ls(L, m, sel, n, b):
@@ -183,9 +221,7 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
     min_cos = prm[I_MIN_COS]
     cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
     q_lo, q_hi = prm[I_Q_LO], prm[I_Q_HI]
-    dev = np.empty(n)
     cnt = 0
-    bt = np.empty(3)
     for _ in range(int(prm[I_ITERATIONS])):
         rho = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
         if rho <= 0.0:
@@ -194,36 +230,35 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
         nv = nx * v[0] + ny * v[1] + nz * v[2]
         mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
         cnt = 0
+        irho = 1.0 / rho
         for i in range(n):
-            newsel[i] = False
-            dev[i] = np.inf
-            if key[i] == np.inf:
-                continue
+            # eligible: lit, not in attached shadow, outside the specular cone (never a diffuse sample there);
+            # written without branches so the loop vectorises
             c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
-            if c < min_cos:
-                continue
-            if L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz > cos_cone:
-                continue             # inside the specular cone: never a diffuse sample
-            q = m[i] / (rho * c)
-            dev[i] = q
-            if q_lo <= q <= q_hi:
-                newsel[i] = True
-                cnt += 1
+            d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
+            ok = key[i] != np.inf and c >= min_cos and d <= cos_cone
+            q = m[i] * irho / max(c, 1e-12)
+            dev[i] = q if ok else np.inf
+            inb = ok and q_lo <= q <= q_hi
+            newsel[i] = inb
+            cnt += 1 if inb else 0
         if cnt < minsamp:
-            # Too few consistent samples: the ones the current fit explains best, outside the cone.
+            # Too few consistent samples: the ones the current fit explains best, outside the cone (ranked by
+            # max(q, 1/q), which orders as |log q| does).
+            nfin = 0
             for i in range(n):
                 if dev[i] != np.inf:
-                    dev[i] = abs(math.log(max(dev[i], 1e-6)))
-            od = np.argsort(dev)
+                    dev[i] = max(dev[i], 1.0 / max(dev[i], 1e-6))
+                    nfin += 1
             cnt = 0
             for i in range(n):
                 newsel[i] = False
-            for r in range(n):
-                i = od[r]
-                if dev[i] == np.inf or cnt >= minsamp:
-                    break
-                newsel[i] = True
-                cnt += 1
+            if nfin > 0:
+                t = _kth_smallest(dev, n, min(minsamp, nfin) - 1, tmp)
+                for i in range(n):
+                    if dev[i] <= t and cnt < minsamp:
+                        newsel[i] = True
+                        cnt += 1
             if cnt < 3:
                 break
         same = True
@@ -242,7 +277,7 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b):
     return cnt
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _pixel_geometry(r, c, G, lamps, K, L, fall, v):
     """Unit light vectors (K, 3), falloff factors (d/d_ref)^2 and the unit view vector for pixel (r, c)."""
     if G[0] > 0.5:
@@ -266,7 +301,7 @@ def _pixel_geometry(r, c, G, lamps, K, L, fall, v):
             fall[k] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _fit_lobe(w, q, n, ps_min, ps_max, res):
     """Fit q = pa / (1 + (w/ps)^2) + fa*w + fs: for a fixed ps the model is linear in (pa, fa, fs), so search ps
     (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms). False if < 4 samples."""
@@ -306,7 +341,7 @@ def _fit_lobe(w, q, n, ps_min, ps_max, res):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
     """Least squares for (peak, flank slope, flank offset) from the normal equations, the peak kept >= 0 (with
     no peak, or an inverted one, the flank line alone). False when even the line is undetermined."""
@@ -321,7 +356,7 @@ def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _lobe_sse(w, q, n, ps, beta):
     """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals
     (from the normal equations: one pass)."""
@@ -347,34 +382,45 @@ def _lobe_sse(w, q, n, ps, beta):
     return max(qq - 2 * (b0 * y0 + b1 * y1 + b2 * y2) + quad, 0.0)
 
 
-@njit(cache=True)
-def _joint_eval(L, m, S, n, nvec, v, ps, coef):
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _compact(L, m, S, n, C):
+    """The samples S of (L, m) packed into the rows of C (4, >= n): lx, ly, lz, m, so the joint fit's loops run
+    over contiguous arrays without branches (the compiler vectorises them). Returns their number."""
+    j = 0
+    for i in range(n):
+        if S[i]:
+            C[0, j], C[1, j], C[2, j], C[3, j] = L[i, 0], L[i, 1], L[i, 2], m[i]
+            j += 1
+    return j
+
+
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _joint_eval(C, nc, nvec, v, ps, coef):
     """The model m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2), g = 1 / (1 + (w/ps)^2), w the angle (degrees) from
-    the mirror direction of nvec: solve c by least squares over samples S (c0 >= 0) and return the sum of
-    squared residuals (from the normal equations: one pass)."""
+    the mirror direction of nvec: solve c by least squares over the nc packed samples C (c0 >= 0) and return the
+    sum of squared residuals (from the normal equations: one pass)."""
     nx, ny, nz = nvec[0], nvec[1], nvec[2]
     nv = nx * v[0] + ny * v[1] + nz * v[2]
     mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
     a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = mm = 0.0
-    for i in range(n):
-        if not S[i]:
-            continue
-        c = max(L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz, 0.0)
-        d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
-        w = _acos_deg(d)
-        t = w / ps
+    ips = 1.0 / ps
+    for i in range(nc):
+        lx, ly, lz, mi = C[0, i], C[1, i], C[2, i], C[3, i]
+        c = max(lx * nx + ly * ny + lz * nz, 0.0)
+        w = _acos_deg(lx * mx + ly * my + lz * mz)
+        t = w * ips
         x0 = c / (1.0 + t * t)
-        x1 = c * w / 90.0
+        x1 = c * w * (1.0 / 90.0)
         a00 += x0 * x0
         a01 += x0 * x1
         a02 += x0 * c
         a11 += x1 * x1
         a12 += x1 * c
         a22 += c * c
-        y0 += x0 * m[i]
-        y1 += x1 * m[i]
-        y2 += c * m[i]
-        mm += m[i] * m[i]
+        y0 += x0 * mi
+        y1 += x1 * mi
+        y2 += c * mi
+        mm += mi * mi
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
         return np.inf
     c0, c1, c2 = coef[0], coef[1], coef[2]
@@ -383,10 +429,11 @@ def _joint_eval(L, m, S, n, nvec, v, ps, coef):
     return max(mm - 2 * (c0 * y0 + c1 * y1 + c2 * y2) + quad, 0.0)
 
 
-@njit(cache=True)
-def _joint_normal_equations(L, m, S, n, nvec, v, ps, coef, A, g):
-    """Gauss-Newton normal equations for (tangent angles a, b of the normal; log ps) at fixed coefficients:
-    A = D^T D, g = D^T r with D = d model / d theta (analytic), r the residuals."""
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z):
+    """Gauss-Newton normal equations for (tangent angles a, b of the normal; log ps) at fixed coefficients, over
+    the nc packed samples C: A = D^T D, g = D^T r with D = d model / d theta (analytic), r the residuals.
+    z: scratch (3,)."""
     nx, ny, nz = nvec[0], nvec[1], nvec[2]
     if abs(nz) < 0.9:
         tx, ty, tz = -ny, nx, 0.0
@@ -402,63 +449,65 @@ def _joint_normal_equations(L, m, S, n, nvec, v, ps, coef, A, g):
     dmax, dmay, dmaz = 2 * tv * nx + 2 * nv * tx, 2 * tv * ny + 2 * nv * ty, 2 * tv * nz + 2 * nv * tz
     dmbx, dmby, dmbz = 2 * uv * nx + 2 * nv * ux, 2 * uv * ny + 2 * nv * uy, 2 * uv * nz + 2 * nv * uz
     c0, c1, c2 = coef[0], coef[1], coef[2]
-    M = np.zeros((3, 3))
-    B = np.zeros((3, 3))
-    for j in range(3):
-        g[j] = 0.0
-        for k in range(3):
-            A[j, k] = 0.0
-    for i in range(n):
-        if not S[i]:
-            continue
-        lx, ly, lz = L[i, 0], L[i, 1], L[i, 2]
+    ips = 1.0 / ps
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+    b00 = b01 = b02 = b10 = b11 = b12 = b20 = b21 = b22 = 0.0
+    a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = 0.0
+    for i in range(nc):
+        lx, ly, lz, mi = C[0, i], C[1, i], C[2, i], C[3, i]
         c = max(lx * nx + ly * ny + lz * nz, 0.0)
         d = min(1.0, max(-1.0, lx * mx + ly * my + lz * mz))
         w = _acos_deg(d)
-        t = w / ps
+        t = w * ips
         gg = 1.0 / (1.0 + t * t)
-        shape = c0 * gg + c1 * w / 90.0 + c2
-        r = m[i] - c * shape
+        shape = c0 * gg + c1 * w * (1.0 / 90.0) + c2
+        r = mi - c * shape
         dw_dd = -_DEG / max(math.sqrt(1.0 - d * d), 1e-3)
-        dmodel_dw = c * (c0 * (-2.0 * t / ps) * gg * gg + c1 / 90.0)
+        dmodel_dw = c * (c0 * (-2.0 * t * ips) * gg * gg + c1 * (1.0 / 90.0))
         da = (lx * tx + ly * ty + lz * tz) * shape + dmodel_dw * dw_dd * (lx * dmax + ly * dmay + lz * dmaz)
         db = (lx * ux + ly * uy + lz * uz) * shape + dmodel_dw * dw_dd * (lx * dmbx + ly * dmby + lz * dmbz)
         du = c * c0 * 2.0 * t * t * gg * gg
-        x0, x1 = c * gg, c * w / 90.0
-        M[0, 0] += x0 * x0
-        M[0, 1] += x0 * x1
-        M[0, 2] += x0 * c
-        M[1, 1] += x1 * x1
-        M[1, 2] += x1 * c
-        M[2, 2] += c * c
-        B[0, 0] += x0 * da
-        B[0, 1] += x0 * db
-        B[0, 2] += x0 * du
-        B[1, 0] += x1 * da
-        B[1, 1] += x1 * db
-        B[1, 2] += x1 * du
-        B[2, 0] += c * da
-        B[2, 1] += c * db
-        B[2, 2] += c * du
-        A[0, 0] += da * da
-        A[0, 1] += da * db
-        A[0, 2] += da * du
-        A[1, 1] += db * db
-        A[1, 2] += db * du
-        A[2, 2] += du * du
-        g[0] += da * r
-        g[1] += db * r
-        g[2] += du * r
+        x0, x1 = c * gg, c * w * (1.0 / 90.0)
+        m00 += x0 * x0
+        m01 += x0 * x1
+        m02 += x0 * c
+        m11 += x1 * x1
+        m12 += x1 * c
+        m22 += c * c
+        b00 += x0 * da
+        b01 += x0 * db
+        b02 += x0 * du
+        b10 += x1 * da
+        b11 += x1 * db
+        b12 += x1 * du
+        b20 += c * da
+        b21 += c * db
+        b22 += c * du
+        a00 += da * da
+        a01 += da * db
+        a02 += da * du
+        a11 += db * db
+        a12 += db * du
+        a22 += du * du
+        g0 += da * r
+        g1 += db * r
+        g2 += du * r
+    A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2] = a00, a01, a02, a11, a12, a22
+    g[0], g[1], g[2] = g0, g1, g2
     # Variable projection (Kaufman): the coefficients follow theta, so only the part of D that the model's own
     # columns X cannot absorb counts: A <- D^T D - (X^T D)^T (X^T X)^-1 (X^T D).
-    z = np.empty(3)
-    for j in range(3):
-        if _solve3(M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2], B[0, j], B[1, j], B[2, j], z):
-            for k in range(j, 3):
-                A[j, k] -= B[0, k] * z[0] + B[1, k] * z[1] + B[2, k] * z[2]
+    if _solve3(m00, m01, m02, m11, m12, m22, b00, b10, b20, z):
+        A[0, 0] -= b00 * z[0] + b10 * z[1] + b20 * z[2]
+        A[0, 1] -= b01 * z[0] + b11 * z[1] + b21 * z[2]
+        A[0, 2] -= b02 * z[0] + b12 * z[1] + b22 * z[2]
+    if _solve3(m00, m01, m02, m11, m12, m22, b01, b11, b21, z):
+        A[1, 1] -= b01 * z[0] + b11 * z[1] + b21 * z[2]
+        A[1, 2] -= b02 * z[0] + b12 * z[1] + b22 * z[2]
+    if _solve3(m00, m01, m02, m11, m12, m22, b02, b12, b22, z):
+        A[2, 2] -= b02 * z[0] + b12 * z[1] + b22 * z[2]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _tangent_normal(n0, a, b, out):
     """n0 moved by (a, b) radians along two tangent directions, normalised."""
     if abs(n0[2]) < 0.9:
@@ -473,7 +522,7 @@ def _tangent_normal(n0, a, b, out):
     out[0], out[1], out[2] = x / nn, y / nn, z / nn
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _lambert_sse(L, m, S, n):
     """Sum of squared residuals of the best Lambertian fit m = l.b over samples S."""
     b = np.empty(3)
@@ -487,27 +536,24 @@ def _lambert_sse(L, m, S, n):
     return sse
 
 
-@njit(cache=True)
-def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients solved
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
     nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
-    and not in cast shadow (measured below q_lo times the model), re-chosen on each pass."""
+    and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
+    wk: scratch (16, >= n) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
-    coef = np.empty(3)
-    ctrial = np.empty(3)
-    step = np.empty(3)
-    A = np.empty((3, 3))
-    g = np.empty(3)
-    trial = np.empty(3)
-    cur = np.empty(3)
+    C = wk[0:4]
+    ws = wk[4]
+    qs = wk[5]
+    coef, ctrial, step, g, trial, cur, z = wk[6], wk[7], wk[8], wk[9], wk[10], wk[11], wk[12]
+    A = wk[13:16, 0:3]
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
     # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
     nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
     mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
-    ws = np.empty(n)
-    qs = np.empty(n)
     nq = 0
     for i in range(n):
         c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
@@ -528,7 +574,8 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
     sse = np.inf
     for _ in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
-        _joint_eval(L, m, S, n, cur, v, ps, coef)
+        nc = _compact(L, m, S, n, C)
+        _joint_eval(C, nc, cur, v, ps, coef)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
@@ -545,9 +592,10 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
         if cnt < 8:
             return False
         lam = 1e-3
-        sse = _joint_eval(L, m, S, n, cur, v, ps, coef)
+        nc = _compact(L, m, S, n, C)
+        sse = _joint_eval(C, nc, cur, v, ps, coef)
         for it in range(int(prm[I_LM_ITERATIONS])):
-            _joint_normal_equations(L, m, S, n, cur, v, ps, coef, A, g)
+            _joint_normal_equations(C, nc, cur, v, ps, coef, A, g, z)
             improved = False
             da = db = du = gain = 0.0
             for _t in range(6):
@@ -559,7 +607,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
                 du = max(-1.0, min(1.0, step[2]))
                 _tangent_normal(cur, da, db, trial)
                 pt = min(ps_max, max(ps_min, ps * math.exp(du)))
-                st = _joint_eval(L, m, S, n, trial, v, pt, ctrial)
+                st = _joint_eval(C, nc, trial, v, pt, ctrial)
                 if st < sse:
                     cur[0], cur[1], cur[2] = trial[0], trial[1], trial[2]
                     coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
@@ -584,13 +632,13 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc):
     return True
 
 
-@njit(parallel=True, cache=True, nogil=True)
+@njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, hist, qout):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...), pixels where mask (nout, W)
     is nonzero. See the module docstring. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or an
     empty array when they are not wanted."""
     want_q = qout.shape[0] > 0
-    R, W, K = pix.shape[0], pix.shape[1], pix.shape[2]
+    K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
     half = 1 if pool == 3 else 0
     mode = int(prm[I_SELECTION])
@@ -626,6 +674,11 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
         lw = np.empty(K)
         lq = np.empty(K)
         res = np.empty(5)
+        wk = np.empty((16, max(K, 3)))
+        aw = np.empty((3, NS))
+        bt = np.empty(3)
+        hrow = np.zeros(nb, dtype=np.int64)
+        hist_row = rimg % HIST_STRIDE == 0
         for c in range(W):
             o = out[ro, c]
             for j in range(NCH):
@@ -651,7 +704,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     unsat = True
                     mono = 0.0
                     for ch in range(3):
-                        raw = pix[rr, cc, k, ch]
+                        raw = pix[k, rr, cc, ch]
                         val = raw * scale[k, ch]
                         if not math.isfinite(val):
                             ok = False
@@ -673,7 +726,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
             # Step 1: the selected regression.
             if mode == 0:
-                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b)
+                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b, aw, bt)
                 ok = cnt >= 3
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
@@ -704,7 +757,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc) and jc[2] > 0:
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
@@ -760,9 +813,6 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 if fin[k] and ck >= min_cos:
                     q[k] = ms[k] / (rho * ck)
                     qmax = max(qmax, q[k])
-                    if q[k] > 0:
-                        bi = int((math.log10(q[k]) - HIST_LO) / (HIST_HI - HIST_LO) * nb)
-                        hist[ro, min(max(bi, 0), nb - 1)] += 1
                 else:
                     q[k] = np.nan
             o[12] = qmax
@@ -833,6 +883,15 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
             else:
                 o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
+            # The quotient histogram, on one pixel in HIST_STRIDE^2 (a logarithm per lamp and pixel cost as much
+            # as the rest of steps 2-4; the distribution of a subsample is the same), counted per row.
+            if hist_row and c % HIST_STRIDE == 0:
+                for k in range(K):
+                    if q[k] > 0:
+                        bi = int((math.log10(q[k]) - HIST_LO) / (HIST_HI - HIST_LO) * nb)
+                        hrow[min(max(bi, 0), nb - 1)] += 1
+        for j in range(nb):
+            hist[ro, j] = hrow[j]
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)

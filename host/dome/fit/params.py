@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 SELECTIONS = ("adaptive", "cumulative", "all")
+MAP_COMPRESSIONS = ("none", "zip", "zips", "piz", "pxr24")
 
 
 @dataclass
@@ -46,6 +47,8 @@ class FitParams:
     surface_height_mm: float = 0.0  # near light: the plane the pixels' surface points are taken on
     # --- outputs
     write_quotients: bool = False   # also quotients.exr: every lamp's quotient per pixel (K channels, NaN = undefined)
+    map_compression: str = "none"   # EXR compression of the float maps: "none" (noisy floats barely compress: zip
+                                    # saved ~4 % and tripled the write time), "zip", "zips", "piz", "pxr24" (lossy)
     # --- tiling
     strip_pixels: int = 1 << 18     # pixels per strip read into memory (x lamps x 3 x 4 bytes)
     histogram_bins: int = 64        # quotient histogram: log-spaced bins from 0.1 to 1000
@@ -67,6 +70,8 @@ class FitParams:
             raise ValueError("cone angles must lie in (0, 90) degrees")
         if self.min_samples < 3:
             raise ValueError("min_samples: at least 3 (three unknowns)")
+        if self.map_compression not in MAP_COMPRESSIONS:
+            raise ValueError(f"map_compression {self.map_compression!r}: one of {', '.join(MAP_COMPRESSIONS)}")
         if self.strip_pixels < 1024:
             raise ValueError("strip_pixels: at least 1024")
         return self

@@ -102,11 +102,11 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
     attrs = {"dome:frame": "x image right, y image top, z toward the camera", "dome:stack": str(stack.root)}
     writers = []
     try:
-        writers = [MapWriter(out / f, W, H, list(ch), "float", attrs) for f, _, ch in MAPS]
+        writers = [MapWriter(out / f, W, H, list(ch), "float", attrs, params.map_compression) for f, _, ch in MAPS]
         writers.append(MapWriter(out / "valid.png", W, H, ["Y"], "uint8"))
         if params.write_quotients:
             writers.append(MapWriter(out / "quotients.exr", W, H, [f"q{im.lamp:02d}" for im in stack.images],
-                                     "float", attrs))
+                                     "float", attrs, params.map_compression))
         result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
@@ -157,6 +157,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
                                    "quotient_max")}
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
     t0 = time.perf_counter()
+    t_wait = t_kernel = t_write = 0.0      # where the wall time goes (fit.json "stats")
 
     def load(i):
         y0, y1 = strips[i]
@@ -166,7 +167,9 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     with ThreadPoolExecutor(1) as pool:
         nxt = pool.submit(load, 0)
         for i, (y0, y1) in enumerate(strips):
+            ta = time.perf_counter()
             a, pix = nxt.result()
+            tb = time.perf_counter()
             if i + 1 < len(strips):
                 nxt = pool.submit(load, i + 1)
             nout = y1 - y0
@@ -176,6 +179,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
             fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist, qout)
             del pix
+            tc = time.perf_counter()
             for w, (_, group, _) in zip(writers, MAPS):
                 lo, hi = CH[group]
                 w.write(out[:, :, lo:hi])
@@ -183,6 +187,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             writers[len(MAPS)].write(valid[..., None])
             if params.write_quotients:
                 writers[len(MAPS) + 1].write(qout)
+            td = time.perf_counter()
+            t_wait, t_kernel, t_write = t_wait + tb - ta, t_kernel + tc - tb, t_write + td - tc
             hist_total += hist.sum(axis=0)
             ok = valid > 0
             n_valid += int(ok.sum())
@@ -202,7 +208,10 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
         raise FitError(f"{stack.name}: no pixel could be fitted (all dark, all invalid, or masked out) — check the "
                        "exposure and that the images are of a lit object")
     stats = {"valid_pixels": n_valid, "valid_fraction": round(n_valid / (H * W if mask is None else int(mask.sum())), 6),
-             "seconds": round(seconds, 3), "megapixels_per_second": round(H * W / 1e6 / seconds, 3)}
+             "seconds": round(seconds, 3), "megapixels_per_second": round(H * W / 1e6 / seconds, 3),
+             # wall seconds spent waiting for strips to be read, in the kernels, and writing maps
+             "read_wait_seconds": round(t_wait, 3), "kernel_seconds": round(t_kernel, 3),
+             "write_seconds": round(t_write, 3)}
     for k, parts in med_samples.items():
         v = np.concatenate(parts) if parts else np.array([np.nan])
         v = v[np.isfinite(v)]

@@ -3,6 +3,7 @@ JPEG is decoded once), and output maps written strip by strip to temporary files
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -16,14 +17,16 @@ class FitError(ValueError):
 
 
 class StripReader:
-    """Rows [y0, y1) of every image of `stack` (image order), as float32 linear RGB into a (rows, W, K, 3) array.
+    """Rows [y0, y1) of every image of `stack` (image order), as float32 linear RGB in a (K, rows, W, 3) array:
+    one contiguous plane per image, so each decoded strip is copied in whole (no per-pixel interleaving), and the
+    images are decoded on `threads` threads (OpenImageIO releases the GIL while it decodes).
 
     Requests must move forward; a request may start up to `keep` rows before the end of the previous one (the
     halo of a 3x3 neighbourhood), those rows are served from memory."""
 
-    def __init__(self, stack: Stack, keep: int = 2):
+    def __init__(self, stack: Stack, keep: int = 2, threads: int | None = None):
         self.stack = stack
-        self.inputs, self.encodings, self.scale = [], [], []
+        self.inputs, self.encodings, self.scale, self.formats = [], [], [], []
         shape = None
         try:
             for im in stack.images:
@@ -44,6 +47,8 @@ class StripReader:
                 else:
                     enc = stack.encoding
                 self.encodings.append(enc)
+                # 8-bit sRGB is decoded as bytes and linearised through a table (cheaper than the power law).
+                self.formats.append("uint8" if enc == "srgb" and spec.format.size == 1 else "float")
                 self.scale.append(1.0 / im.exposure)
         except BaseException:
             self.close()
@@ -51,7 +56,8 @@ class StripReader:
         self.height, self.width = shape
         self.nchannels = [inp.spec().nchannels for inp in self.inputs]
         self.keep = keep
-        self._tail = None          # (rows, W, K, 3) last rows read
+        self._pool = ThreadPoolExecutor(max(1, threads or os.cpu_count() or 1))
+        self._tail = None          # (K, rows, W, 3) last rows read
         self._tail_start = 0
         self._next = 0             # next row each input will decode
 
@@ -59,46 +65,58 @@ class StripReader:
         if not 0 <= y0 < y1 <= self.height:
             raise ValueError(f"rows {y0}-{y1} outside the image (height {self.height})")
         K = len(self.inputs)
-        out = np.empty((y1 - y0, self.width, K, 3), dtype=np.float32)
+        out = np.empty((K, y1 - y0, self.width, 3), dtype=np.float32)
         start = y0
         if y0 < self._next:
             if self._tail is None or y0 < self._tail_start:
                 raise ValueError("strip reads must move forward")
             n = min(self._next, y1) - y0
-            out[:n] = self._tail[y0 - self._tail_start:y0 - self._tail_start + n]
+            out[:, :n] = self._tail[:, y0 - self._tail_start:y0 - self._tail_start + n]
             start = y0 + n
         if start < y1:
-            for k, inp in enumerate(self.inputs):
-                nch = self.nchannels[k]
-                arr = inp.read_scanlines(0, 0, start, y1, 0, 0, min(nch, 3), "float")
-                if arr is None:
-                    raise FitError(f"cannot decode rows {start}-{y1} of {self.stack.images[k].file}: "
-                                   f"{inp.geterror() or oiio.geterror()}")
-                arr = np.asarray(arr, dtype=np.float32).reshape(y1 - start, self.width, -1)
-                if arr.shape[2] == 1:
-                    arr = np.repeat(arr, 3, axis=2)
-                if self.encodings[k] == "srgb":
-                    arr = srgb_to_linear(arr)
-                if self.scale[k] != 1.0:
-                    arr = arr * np.float32(self.scale[k])
-                out[start - y0:, :, k, :] = arr
+            for _ in self._pool.map(lambda k: self._decode(k, start, y1, out[k, start - y0:]), range(K)):
+                pass
             self._next = y1
         t0 = max(y0, y1 - self.keep)
-        self._tail = out[t0 - y0:].copy()
+        self._tail = out[:, t0 - y0:].copy()
         self._tail_start = t0
         return out
+
+    def _decode(self, k: int, start: int, stop: int, dest: np.ndarray):
+        """Rows [start, stop) of image k, linear and exposure-scaled, into dest (rows, W, 3)."""
+        inp = self.inputs[k]
+        nch = self.nchannels[k]
+        arr = inp.read_scanlines(0, 0, start, stop, 0, 0, min(nch, 3), self.formats[k])
+        if arr is None:
+            raise FitError(f"cannot decode rows {start}-{stop} of {self.stack.images[k].file}: "
+                           f"{inp.geterror() or oiio.geterror()}")
+        arr = np.asarray(arr).reshape(stop - start, self.width, -1)
+        if self.formats[k] == "uint8":
+            arr = _SRGB8[arr]
+        elif self.encodings[k] == "srgb":
+            arr = srgb_to_linear(arr)
+        dest[...] = arr            # (a grey image's one channel is broadcast to R, G, B)
+        if self.scale[k] != 1.0:
+            dest *= np.float32(self.scale[k])
 
     def close(self):
         for inp in self.inputs:
             inp.close()
         self.inputs = []
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+# sRGB decoding of every 8-bit code value (IEC 61966-2-1).
+_SRGB8 = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
 
 
 class MapWriter:
     """One output image written strip by strip into a temporary file; `commit()` renames it into place."""
 
     def __init__(self, path: Path, width: int, height: int, channels: list[str], dtype: str = "float",
-                 attributes: dict | None = None):
+                 attributes: dict | None = None, compression: str = "zip"):
         self.path = Path(path)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}{self.path.suffix}")
         fmt = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16, "uint8": oiio.UINT8}[dtype]
@@ -106,8 +124,8 @@ class MapWriter:
         spec.channelnames = tuple(channels)
         for k, v in (attributes or {}).items():
             spec.attribute(k, v)
-        if dtype == "float" and self.path.suffix == ".exr":
-            spec.attribute("compression", "zip")
+        if self.path.suffix == ".exr":
+            spec.attribute("compression", compression)
         self.out = oiio.ImageOutput.create(str(self.tmp))
         if self.out is None or not self.out.open(str(self.tmp), spec):
             raise FitError(f"cannot write {self.path}: {oiio.geterror()}")
