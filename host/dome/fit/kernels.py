@@ -28,6 +28,7 @@ CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), 
       "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32)}
 NCH = 32
 HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
+RANK_BY_COUNTING = 160                # up to this many samples, ranks are counted (O(n^2) but vectorised)
 HIST_STRIDE = 4                       # the histogram counts the pixels in every 4th row and column
 
 _DEG = 180.0 / math.pi
@@ -188,9 +189,10 @@ def _kth_smallest(a, n, k, tmp):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
+def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
     """Adaptive bounded regression, stage 1: start from a rank band of the lit samples, then iterate on the current
-    normal's predictions. Returns the number of samples used (0: no fit). aw: scratch (3, >= n); bt: (3,)."""
+    normal's predictions. Returns the number of samples used (0: no fit). Scratch: prev (n,) bool, aw (3, >= n),
+    bt (3,)."""
     dark = prm[I_DARK_LEVEL]
     key, dev, tmp = aw[0], aw[1], aw[2]
     nl = 0
@@ -208,11 +210,24 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
     if hi - lo < minsamp:
         hi = min(nl, lo + minsamp)
         lo = max(0, hi - minsamp)
-    # The rank band by selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
-    thi = _kth_smallest(key, n, hi - 1, tmp)
-    tlo = _kth_smallest(key, n, lo, tmp) if lo > 0 else -np.inf
-    for i in range(n):
-        sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
+    # The rank band: samples whose value lies between the lo-th and the (hi-1)-th smallest, ties included.
+    if n <= RANK_BY_COUNTING:
+        # By counting, without branches (vectorised; cheaper than any selection for 64 samples):
+        # key_i >= lo-th smallest  <=>  #(key_j <= key_i) > lo;  key_i <= (hi-1)-th  <=>  #(key_j < key_i) < hi.
+        for i in range(n):
+            ki = key[i]
+            n_le = 0
+            n_lt = 0
+            for j in range(n):
+                n_le += 1 if key[j] <= ki else 0
+                n_lt += 1 if key[j] < ki else 0
+            sel[i] = ki != np.inf and n_le > lo and n_lt < hi
+    else:
+        # By selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
+        thi = _kth_smallest(key, n, hi - 1, tmp)
+        tlo = _kth_smallest(key, n, lo, tmp) if lo > 0 else -np.inf
+        for i in range(n):
+            sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
     if not _ls(L, m, sel, n, b):
         for i in range(n):
             sel[i] = key[i] != np.inf
@@ -222,7 +237,7 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
     cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
     q_lo, q_hi = prm[I_Q_LO], prm[I_Q_HI]
     cnt = 0
-    for _ in range(int(prm[I_ITERATIONS])):
+    for it in range(int(prm[I_ITERATIONS])):
         rho = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
         if rho <= 0.0:
             return 0
@@ -254,7 +269,21 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
             for i in range(n):
                 newsel[i] = False
             if nfin > 0:
-                t = _kth_smallest(dev, n, min(minsamp, nfin) - 1, tmp)
+                kk = min(minsamp, nfin) - 1
+                if n <= RANK_BY_COUNTING:
+                    # the kk-th smallest is the value with kk smaller ones, or ties reaching past it
+                    t = np.inf
+                    for i in range(n):
+                        di = dev[i]
+                        n_le = 0
+                        n_lt = 0
+                        for j in range(n):
+                            n_le += 1 if dev[j] <= di else 0
+                            n_lt += 1 if dev[j] < di else 0
+                        if n_lt <= kk < n_le:
+                            t = di
+                else:
+                    t = _kth_smallest(dev, n, kk, tmp)
                 for i in range(n):
                     if dev[i] <= t and cnt < minsamp:
                         newsel[i] = True
@@ -262,12 +291,15 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, b, aw, bt):
             if cnt < 3:
                 break
         same = True
+        cycle = it > 0
         for i in range(n):
-            if newsel[i] != sel[i]:
-                same = False
+            same = same and newsel[i] == sel[i]
+            cycle = cycle and newsel[i] == prev[i]
+        if same or cycle:
+            break        # converged, or back to the selection before this one (a two-cycle: keep this one)
+        for i in range(n):
+            prev[i] = sel[i]
             sel[i] = newsel[i]
-        if same:
-            break
         if not _ls(L, m, sel, n, bt):
             break
         b[0], b[1], b[2] = bt[0], bt[1], bt[2]
@@ -665,6 +697,11 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
         fin = np.empty(NS, dtype=np.bool_)
         sel = np.empty(NS, dtype=np.bool_)
         newsel = np.empty(NS, dtype=np.bool_)
+        prev = np.empty(NS, dtype=np.bool_)
+        igain = np.empty((K, 3))
+        for k in range(K):
+            for ch in range(3):
+                igain[k, ch] = 1.0 / gain[k, ch]
         jc = np.zeros(4)
         b = np.empty(3)
         n0 = np.empty(3)
@@ -688,7 +725,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
             _pixel_geometry(rimg, c, G, lamps, K, L, fall, v)
             for k in range(K):
                 for ch in range(3):
-                    scale[k, ch] = fall[k] / gain[k, ch]
+                    scale[k, ch] = fall[k] * igain[k, ch]
             # Gather the samples (the centre pixel first, then its neighbours when pooling).
             ns = 0
             for nb_i in range(pool * pool):
@@ -726,7 +763,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
             # Step 1: the selected regression.
             if mode == 0:
-                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, b, aw, bt)
+                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, prev, b, aw, bt)
                 ok = cnt >= 3
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
