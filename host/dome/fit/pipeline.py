@@ -156,6 +156,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     med_samples = {k: [] for k in ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms",
                                    "quotient_max")}
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
+    out_buf = np.empty(rows * W * NCH, dtype=np.float32)
+    hist_buf = np.empty(rows * params.histogram_bins, dtype=np.int64)
     t0 = time.perf_counter()
     t_wait = t_kernel = t_write = 0.0      # where the wall time goes (fit.json "stats")
 
@@ -173,8 +175,9 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             if i + 1 < len(strips):
                 nxt = pool.submit(load, i + 1)
             nout = y1 - y0
-            out = np.zeros((nout, W, NCH), dtype=np.float32)
-            hist = np.zeros((nout, params.histogram_bins), dtype=np.int64)
+            # (the kernel writes every channel of every output pixel and every histogram row: no zeroing)
+            out = out_buf[:nout * W * NCH].reshape(nout, W, NCH)
+            hist = hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
             fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist, qout)

@@ -19,7 +19,8 @@ class FitError(ValueError):
 class StripReader:
     """Rows [y0, y1) of every image of `stack` (image order), as float32 linear RGB in a (K, rows, W, 3) array:
     one contiguous plane per image, so each decoded strip is copied in whole (no per-pixel interleaving), and the
-    images are decoded on `threads` threads (OpenImageIO releases the GIL while it decodes).
+    images are decoded on `threads` threads (OpenImageIO releases the GIL while it decodes). A returned strip stays
+    valid until the read after the next one (two buffers in turn).
 
     Requests must move forward; a request may start up to `keep` rows before the end of the previous one (the
     halo of a 3x3 neighbourhood), those rows are served from memory."""
@@ -57,6 +58,10 @@ class StripReader:
         self.nchannels = [inp.spec().nchannels for inp in self.inputs]
         self.keep = keep
         self._pool = ThreadPoolExecutor(max(1, threads or os.cpu_count() or 1))
+        # Two strip buffers used in turn (the caller fits one while the next is read): fresh ones for every
+        # strip cost a page fault per 4 KiB, a tenth of the fit's time at 10 MP.
+        self._buffers: list[np.ndarray | None] = [None, None]
+        self._turn = 0
         self._tail = None          # (K, rows, W, 3) last rows read
         self._tail_start = 0
         self._next = 0             # next row each input will decode
@@ -65,7 +70,7 @@ class StripReader:
         if not 0 <= y0 < y1 <= self.height:
             raise ValueError(f"rows {y0}-{y1} outside the image (height {self.height})")
         K = len(self.inputs)
-        out = np.empty((K, y1 - y0, self.width, 3), dtype=np.float32)
+        out = self._buffer((K, y1 - y0, self.width, 3))
         start = y0
         if y0 < self._next:
             if self._tail is None or y0 < self._tail_start:
@@ -81,6 +86,15 @@ class StripReader:
         self._tail = out[:, t0 - y0:].copy()
         self._tail_start = t0
         return out
+
+    def _buffer(self, shape) -> np.ndarray:
+        """A C-contiguous float32 array of `shape` in the buffer whose turn it is (valid until the read after next)."""
+        n = int(np.prod(shape))
+        buf = self._buffers[self._turn]
+        if buf is None or buf.size < n:
+            buf = self._buffers[self._turn] = np.empty(n, dtype=np.float32)
+        self._turn ^= 1
+        return buf[:n].reshape(shape)
 
     def _decode(self, k: int, start: int, stop: int, dest: np.ndarray):
         """Rows [start, stop) of image k, linear and exposure-scaled, into dest (rows, W, 3)."""
