@@ -246,3 +246,34 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
                           str(tmp_path / "x.sock"), "--tcp", "0.0.0.0:7623", "--token-file", str(token)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "localhost only" in bad.stderr
+
+
+def test_controller_unplugged_mid_session_is_found_again_and_the_session_completes(domed):
+    # The simulator stops (its pty vanishes, as /dev/ttyACM0 does when the USB cable is pulled) and comes back a
+    # second later behind the same link (as udev's /dev/dome does); the firmware boots afresh.
+    sock, sessions, _ = domed
+    with DomeClient(str(sock)) as c:
+        c.subscribe()
+        c.call("session.start", object="replugged")
+        pulled, faults = False, []
+        for ev in c.events():
+            if ev["ev"] == "frame_verified" and ev["done"] >= 10 and not pulled:
+                assert c.call("sim.replug", seconds=1.0)["unplugged_s"] == 1.0
+                pulled = True
+            if ev["ev"] == "fault":
+                faults.append(ev["what"])
+            if ev["ev"] == "session_finished":
+                break
+        assert ev["state"] == "done", ev
+        assert "controller_lost" in faults
+        s = Session.open(sessions / ev["session"])
+        assert sorted(s.frames) == list(range(64)) and all(r.ok for r in s.frames.values())
+        kinds = [j["ev"] for j in s.read_journal()]
+        assert kinds.index("controller_lost") < kinds.index("controller_reconnected")
+        # every stored frame is intact and holds its own lamp's image
+        report = subprocess.run([sys.executable, "-m", "dome.cli", "verify", str(s.root), "--json"],
+                                capture_output=True, text=True)
+        assert report.returncode == 0, report.stderr
+        assert {r["lamp"] for r in json.loads(report.stdout) if r["status"] == "ok"} == set(range(64))
+        with pytest.raises(DaemonError):
+            c.call("sim.replug", seconds="soon")

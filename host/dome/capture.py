@@ -25,6 +25,7 @@ import numpy as np
 from . import stack as st
 from .camera import Camera, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
+from .protocol import LinkError, PortLost
 from .session import Session
 from .verify import Verifier, VerifyConfig
 
@@ -53,8 +54,11 @@ class CapturePolicy:
 
 class CaptureEngine:
     def __init__(self, link, camera: Camera, session: Session, policy: CapturePolicy | None = None,
-                 on_event: Callable[[dict], None] | None = None):
+                 on_event: Callable[[dict], None] | None = None, reconnect: Callable[[], object] | None = None):
+        """reconnect(): opens the controller again after its port went away and returns the new Link (raises
+        LinkError when it does not come back); without it a lost port stops the session."""
         self.link, self.camera, self.session = link, camera, session
+        self.reconnect = reconnect
         self.policy = policy or CapturePolicy()
         self.on_event = on_event or (lambda e: None)
         self.controller = Controller(link)
@@ -88,6 +92,22 @@ class CaptureEngine:
             lamps = s.remaining()
             try:
                 self._run_sequence(lamps)
+            except PortLost as exc:
+                resets += 1
+                s.journal("controller_lost", reason=str(exc))
+                self._emit("fault", what="controller_lost", reason=str(exc))
+                if self.reconnect is None or resets > self.policy.max_controller_resets:
+                    self._stop_reason = f"{exc}; then `dome resume {s.id}`"
+                    break
+                try:
+                    self.link = self.reconnect()
+                except LinkError as again:
+                    self._stop_reason = f"{again}: plug the controller in, then `dome resume {s.id}`"
+                    break
+                self.controller = Controller(self.link)
+                s.journal("controller_reconnected", port=str(getattr(self.link.port, "port", "")),
+                          boot_id=self.link.boot_id)
+                self._emit("controller_reconnected", boot_id=self.link.boot_id)
             except ControllerReset as exc:
                 resets += 1
                 s.journal("controller_reset", cause=exc.reset_cause, frames=len(exc.frames))

@@ -12,17 +12,13 @@ from .protocol import ControllerError, LinkError, RangeError, messages
 
 
 def _open_link(args):
-    import serial  # imported here so `dome --help` works without a serial stack
-
-    from .protocol import Link
+    from .ports import PortError, PortSpec, open_controller  # (here so `dome --help` works without a serial stack)
 
     try:
-        port = serial.Serial(args.port, args.baud, timeout=0.05)
-    except serial.SerialException as exc:
-        raise SystemExit(f"dome: cannot open {args.port}: {exc}\n"
-                         "Check the cable and that no other program (a daemon?) holds the port.") from None
-    link = Link(port)
-    ident = link.open()
+        link, ident, _ = open_controller(PortSpec.parse(args.port), baud=args.baud)
+    except PortError as exc:
+        raise SystemExit(f"dome: {exc}\nCheck the cable and that no other program (a daemon?) holds the port."
+                         ) from None
     return link, ident
 
 
@@ -313,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     ctl = sub.add_parser("controller", help="talk to the dome controller directly over its serial port")
-    ctl.add_argument("--port", default="/dev/dome", help="serial device (default /dev/dome, see docs/hardware.md)")
+    ctl.add_argument("--port", default="/dev/dome", help="serial device (default /dev/dome), or usb, usb:VID:PID[:SERIAL] to find it (docs/hardware.md)")
     ctl.add_argument("--baud", type=int, default=250000)
     ctl_sub = ctl.add_subparsers(dest="action", required=True)
     c = ctl_sub.add_parser("identify", help="firmware and protocol version, board id, reset cause")

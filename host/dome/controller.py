@@ -5,7 +5,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
-from .protocol import ControllerError, Link, LinkError
+from .protocol import ControllerError, Link, LinkError, PortLost
 from .protocol.messages import ENUMS, TABLE
 
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
@@ -109,6 +109,9 @@ class Controller:
         while time.monotonic() < deadline:
             ev = self.link.next_event(timeout=0.2)
             if ev is None:
+                if self.link.closed and self.link.lost:
+                    raise PortLost(f"the controller's port went away during sequence {seq_id} ({self.link.lost}): "
+                                   "check its USB cable and power")
                 continue
             deadline = time.monotonic() + timeout_s  # progress: the timeout is for silence
             f = ev.fields

@@ -40,7 +40,9 @@ class DaemonConfig:
     tcp: str | None = None                # "127.0.0.1:PORT": also serve TCP on localhost, token required
     token_file: str | None = None         # the token for TCP clients (one line)
     sessions_dir: str = "/var/lib/dome/sessions"
-    controller_port: str = "/dev/dome"
+    controller_port: str = "/dev/dome"    # a path, "usb" (a known board's USB id), "usb:VID:PID[:SERIAL]", "sim"
+    controller_board_id: int | None = None  # with several domes on one computer: the controller's BOARD_ID
+    reconnect_s: float = 30.0             # how long to wait for a controller whose port went away to come back
     camera: str = "gphoto2"               # or "sim:ENDPOINT" (a simulated dome's camera)
     sim_stack: str | None = None          # with controller_port = "sim": start a simulated dome replaying this
     sim_faults: list = field(default_factory=list)
@@ -62,6 +64,8 @@ class DaemonConfig:
         cfg.token_file = t.get("daemon", {}).get("token_file") or cfg.token_file
         cfg.sessions_dir = t.get("sessions", {}).get("dir", cfg.sessions_dir)
         cfg.controller_port = t.get("controller", {}).get("port", cfg.controller_port)
+        cfg.controller_board_id = t.get("controller", {}).get("board_id", cfg.controller_board_id)
+        cfg.reconnect_s = float(t.get("controller", {}).get("reconnect_s", cfg.reconnect_s))
         cfg.camera = t.get("camera", {}).get("backend", cfg.camera)
         cfg.sim_stack = t.get("sim", {}).get("stack", cfg.sim_stack)
         cfg.sim_faults = t.get("sim", {}).get("faults", cfg.sim_faults)
@@ -96,13 +100,13 @@ class Devices:
         self.link = None
         self.camera = None
         self.identity: dict = {}
+        self.port_spec = None
+        self.port_path: str | None = None
         self.stack = None
         self.camera_file = None            # the configured camera file's model, read once at start
 
     def open(self):
-        import serial
-
-        from .protocol import Link
+        from .ports import PortError, PortSpec, open_controller
 
         if self.cfg.camera_model_file:
             from .calibration.camera import CameraCalibrationError, load_camera_file
@@ -119,9 +123,13 @@ class Devices:
 
             self.stack = open_stack(self.cfg.sim_stack) if self.cfg.sim_stack else None
             self.sim = DomeSim(faults=self.cfg.sim_faults, stack=self.cfg.sim_stack).start()
-            port = self.sim.port
-        self.link = Link(serial.Serial(port, 250000, timeout=0.05))
-        self.identity = self.link.open()
+            port = self.sim.port          # (its stable link, like /dev/dome: a restarted simulator keeps it)
+        try:
+            self.port_spec = PortSpec.parse(port, self.cfg.controller_board_id)
+            self.link, self.identity, self.port_path = open_controller(self.port_spec)
+        except PortError as exc:
+            raise SystemExit(f"domed: {exc}") from None
+        log.info("controller on %s: %s", self.port_path, self.identity)
         cam = self.cfg.camera
         if self.sim is not None and cam == "gphoto2":
             cam = f"sim:{self.sim.endpoint}"
@@ -178,6 +186,23 @@ class Devices:
         stack = open_stack(stack_path)
         self.camera.place(stack)
         self.stack = stack
+
+    def reconnect(self, timeout: float):
+        """Open the controller again after its port went away (unplugged, powered off, a USB reset): the port is
+        found again from the configuration (a USB id may come back under another name) and re-identified."""
+        from .ports import reopen
+
+        old = self.link
+        if old is not None:
+            old.close()
+            try:
+                old.port.close()
+            except Exception:  # the port is gone already
+                pass
+        self.link, self.identity, self.port_path = reopen(self.port_spec, timeout=timeout)
+        log.warning("controller back on %s (boot %s, reset cause %s)", self.port_path, self.identity["boot_id"],
+                    self.identity.get("reset_cause"))
+        return self.link
 
     def close(self):
         for closer in (getattr(self.camera, "close", None), getattr(self.link, "close", None)):
@@ -287,7 +312,10 @@ class Daemon:
             import dataclasses
 
             policy = dataclasses.replace(policy, verify=dataclasses.replace(policy.verify, registration=False))
-        engine = CaptureEngine(self.devices.link, self.devices.camera, session, policy, on_event=self.publish)
+        if self.devices.link.closed:           # lost since the last session: open it again before shooting
+            self.devices.reconnect(self.cfg.reconnect_s)
+        engine = CaptureEngine(self.devices.link, self.devices.camera, session, policy, on_event=self.publish,
+                               reconnect=lambda: self.devices.reconnect(self.cfg.reconnect_s))
         self.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
         state = engine.run()
         if run and run.get("capture_only"):
@@ -603,11 +631,23 @@ class Daemon:
             raise RpcError(INVALID_PARAMS, str(exc)) from None
         return {"placed": self.devices.stack.name, "lamps": len(self.devices.stack.images)}
 
+    def m_sim_replug(self, seconds=1.0):
+        """Simulated dome only: pull the controller's USB cable for `seconds`, then plug it back in (the firmware
+        restarts; a running session carries on after the daemon has found it again)."""
+        if self.devices.sim is None:
+            raise RpcError(NOT_AVAILABLE, "sim.replug works on the simulated dome only")
+        if not isinstance(seconds, (int, float)) or isinstance(seconds, bool) or not 0 <= seconds <= 60:
+            raise RpcError(INVALID_PARAMS, "seconds: a number from 0 to 60")
+        threading.Thread(target=self.devices.sim.replug, args=(float(seconds),), name="sim-replug",
+                         daemon=True).start()
+        return {"unplugged_s": seconds}
+
     METHODS = {"status": m_status, "session.start": m_session_start, "queue.add": m_queue_add,
                "session.abort": m_session_abort, "session.resume": m_session_resume, "sessions.list": m_sessions_list,
                "session.get": m_session_get, "calibration.run": m_calibration_run,
                "calibration.get": m_calibration_get, "calibration.list": m_calibration_list,
-               "calibration.activate": m_calibration_activate, "sim.place": m_sim_place}
+               "calibration.activate": m_calibration_activate, "sim.place": m_sim_place,
+               "sim.replug": m_sim_replug}
 
     # ------------------------------------------------------------------ JSON-RPC over the socket
     def dispatch(self, msg) -> dict | None:

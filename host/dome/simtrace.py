@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 
@@ -17,6 +18,9 @@ class TraceTail:
         if not self.path.exists():
             return []
         with open(self.path) as f:
+            if os.fstat(f.fileno()).st_size < self._pos:
+                # a shorter file: the simulator restarted (a replugged controller) and began a new trace
+                self._pos, self._partial = 0, ""
             f.seek(self._pos)
             data = f.read()
             self._pos = f.tell()

@@ -26,6 +26,10 @@ class LinkTimeout(LinkError):
     pass
 
 
+class PortLost(LinkError):
+    """The serial port stopped working under us (unplugged, powered off): reopen it (dome.ports.reopen)."""
+
+
 class ControllerError(LinkError):
     """The controller refused a command (an ERROR reply). `code` is the error name, e.g. "INTERLOCK_OPEN"."""
 
@@ -70,6 +74,7 @@ class Link:
         self._ack_due: int | None = None
         self._last_tx = time.monotonic()
         self._closed = threading.Event()
+        self._lost: str | None = None
         self._threads = [threading.Thread(target=self._reader, name="link-reader", daemon=True),
                          threading.Thread(target=self._housekeeping, name="link-acks", daemon=True)]
 
@@ -92,6 +97,15 @@ class Link:
 
     def __exit__(self, *exc):
         self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()
+
+    @property
+    def lost(self) -> str | None:
+        """Why the port stopped working (e.g. the controller was unplugged), or None while it works."""
+        return self._lost
 
     @property
     def boot_id(self) -> int | None:
@@ -139,6 +153,9 @@ class Link:
         self.stats.commands += 1
         for attempt in range(self.retries + 1):
             if self._closed.is_set():
+                if self._lost:
+                    raise PortLost(f"{name}: the controller's port {getattr(self.port, 'port', self.port)} went "
+                                   f"away ({self._lost}): check its USB cable and power")
                 raise LinkError(f"{name}: the link to the controller is closed")
             if attempt:
                 self.stats.retransmissions += 1
@@ -150,6 +167,10 @@ class Link:
                     if left <= 0 or self._closed.is_set():
                         break
                     self._state.wait(left)
+                if self._closed.is_set() and self._lost and self._reply is None:
+                    self._waiting_seq = None
+                    raise PortLost(f"{name}: the controller's port {getattr(self.port, 'port', self.port)} went "
+                                   f"away ({self._lost}): check its USB cable and power")
                 reply, self._nak = self._reply, False
                 if reply is not None:
                     self._waiting_seq = None
@@ -183,8 +204,9 @@ class Link:
         while not self._closed.is_set():
             try:
                 data = self.port.read(max(1, getattr(self.port, "in_waiting", 0) or 1))
-            except Exception as exc:  # the port went away: wake the caller, who will time out cleanly
+            except Exception as exc:  # the port went away: wake the caller, who raises PortLost
                 log.error("serial read failed: %s", exc)
+                self._lost = str(exc) or type(exc).__name__
                 self._closed.set()
                 with self._state:
                     self._state.notify_all()

@@ -63,6 +63,16 @@ class DomeSim:
         self.returncode: int | None = None
         self.stderr = ""
 
+    def replug(self, seconds: float = 1.0) -> "DomeSim":
+        """The controller's USB cable pulled for `seconds` and plugged back in: the simulator stops (the pty
+        vanishes, as /dev/ttyACM0 does), then starts afresh behind the same link (as udev's /dev/dome comes back);
+        the firmware boots again with a power-on reset."""
+        self.stop()
+        time.sleep(seconds)
+        self.returncode = None
+        self._tail = None
+        return self.start()
+
     def start(self) -> "DomeSim":
         if not self.control_path.exists():
             os.mkfifo(self.control_path)
