@@ -30,12 +30,12 @@ def new_session(tmp_path, stack, name="coin"):
                           positions_mm=pos)
 
 
-def capture(tmp_path, stack, faults=(), session=None, **policy):
+def capture(tmp_path, stack, faults=(), session=None, file_format="tiff", **policy):
     session = session or new_session(tmp_path, stack)
     events = []
     with DomeSim(faults=faults) as sim:
         port = serial.Serial(sim.port, 250000, timeout=0.05)
-        with Link(port) as link, sim.simulated_camera(stack, seed=7) as cam:
+        with Link(port) as link, sim.simulated_camera(stack, seed=7, file_format=file_format) as cam:
             state = CaptureEngine(link, cam, session, CapturePolicy(**policy), on_event=events.append).run()
         port.close()
         assert sim.stop() == 0 and not sim.violations()
@@ -58,6 +58,16 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
         err = [np.abs(got - relief.read(j)).mean() for j in range(64)]
         assert int(np.argmin(err)) == k
     assert sum(e["ev"] == "frame_verified" for e in events) == 64
+
+
+def test_raw_session_keeps_the_raw_originals_and_verifies_their_linear_copies(tmp_path, relief):
+    s, state, _ = capture(tmp_path, relief, file_format="dng")
+    assert state == "done" and [r["status"] for r in s.verification_report()] == ["ok"] * 64
+    assert sorted(p.name for p in (s.root / "original").iterdir())[:2] == ["lamp00.dng", "lamp01.dng"]
+    exported = st.open_stack(s.root)                       # the fit's input: linear 16-bit TIFF copies
+    assert exported.verify_checksums() == []
+    got = exported.read(exported.lamp_indices.index(21))
+    assert abs(got.mean() / relief.read(21).mean() - 1) < 0.02     # LibRaw's decode keeps the photometric scale
 
 
 def test_misfire_once_is_reshot(tmp_path, relief):

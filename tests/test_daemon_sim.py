@@ -277,3 +277,61 @@ def test_controller_unplugged_mid_session_is_found_again_and_the_session_complet
         assert {r["lamp"] for r in json.loads(report.stdout) if r["status"] == "ok"} == set(range(64))
         with pytest.raises(DaemonError):
             c.call("sim.replug", seconds="soon")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
+    from pymodbus.client import ModbusTcpClient
+
+    from dome import modbus as mb
+
+    port = _free_port()
+    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit", "--modbus", f"127.0.0.1:{port}")
+    c = ModbusTcpClient("127.0.0.1", port=port)
+    try:
+        deadline = time.monotonic() + 10
+        while not c.connect():
+            assert time.monotonic() < deadline, "the Modbus server did not come up"
+            time.sleep(0.1)
+        ir = c.read_input_registers(0, count=mb.N_INPUT).registers
+        assert ir[mb.IR_STATE] == 0 and ir[mb.IR_CONTROLLER] == 1 and ir[mb.IR_QUEUE] == 0
+        # start with no name: refused with a Modbus exception, nothing queued
+        assert c.write_coil(mb.COIL_START, True).isError()
+        # name the object, start, watch the frames count up to done
+        assert not c.write_registers(mb.HR_NAME, mb.encode_name("plc coin")).isError()
+        assert c.read_holding_registers(mb.HR_NAME, count=4).registers[:4] == mb.encode_name("plc coin")[:4]
+        assert not c.write_coil(mb.COIL_START, True).isError()
+        assert c.read_coils(mb.COIL_START, count=1).bits[0] is False        # coils read back 0
+        seen_capturing, deadline = False, time.monotonic() + 120
+        while True:
+            ir = c.read_input_registers(0, count=mb.N_INPUT).registers
+            seen_capturing |= ir[mb.IR_STATE] == mb.STATE_CODES["capturing"] and 0 < ir[mb.IR_FRAMES_DONE] < 64
+            if ir[mb.IR_FINISHED] == 1:
+                break
+            assert time.monotonic() < deadline, ir
+            time.sleep(0.05)
+        assert seen_capturing and ir[mb.IR_LAST_STATE] == mb.STATE_CODES["done"] and ir[mb.IR_STATE] == 0
+        with DomeClient(str(sock)) as api:
+            listed = [s for s in api.call("sessions.list") if s["object"] == "plc coin"]
+        assert len(listed) == 1 and listed[0]["frames"] == 64
+        # the abort coil stops a running session
+        assert not c.write_coil(mb.COIL_START, True).isError()
+        while c.read_input_registers(0, count=mb.N_INPUT).registers[mb.IR_FRAMES_DONE] < 3:
+            time.sleep(0.02)
+        assert not c.write_coil(mb.COIL_ABORT, True).isError()
+        while c.read_input_registers(0, count=mb.N_INPUT).registers[mb.IR_FINISHED] < 2:
+            time.sleep(0.05)
+        assert c.read_input_registers(0, count=mb.N_INPUT).registers[mb.IR_LAST_STATE] == mb.STATE_CODES["aborted"]
+        hb = c.read_input_registers(mb.IR_HEARTBEAT, count=1).registers[0]
+        time.sleep(1.1)
+        assert c.read_input_registers(mb.IR_HEARTBEAT, count=1).registers[0] != hb
+        assert c.read_input_registers(100, count=1).isError()                # outside the map: an exception
+    finally:
+        c.close()
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0

@@ -6,7 +6,7 @@ import pytest
 
 from dome import paths
 from dome.controller import Controller
-from dome.stack import open_stack, read_image
+from dome.stack import StackError, open_stack, read_image
 from dome.camera.simulated import shift_image
 
 REALRTI = paths.realrti_stacks()
@@ -94,3 +94,26 @@ def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
         want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else ref  # the camera saturates at 1
         assert np.abs(img - want).max() < 2e-4, r.frame
     assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible
+
+
+def test_raw_dng_frames_decode_to_the_stack_through_libraw(dome_factory, tmp_path):
+    # The simulated camera shoots raw (a 12-bit Bayer mosaic in a DNG); LibRaw demosaics it back to linear RGB
+    # on the same scale in every frame.
+    stack = open_stack(REALRTI / "item9")
+    with dome_factory() as (sim, link):
+        with sim.simulated_camera(stack, file_format="dng", read_noise=0, full_well_e=0) as cam:
+            got = capture(sim, link, cam, [3, 30], tmp_path)
+    assert sorted(p.suffix for p in tmp_path.iterdir() if p.suffix == ".dng") == [".dng", ".dng"]
+    for r, img in got:
+        ref = stack.read(stack.lamp_indices.index(r.lamp))
+        assert img.shape == ref.shape and img.dtype == np.float32
+        # demosaicing blurs edges a little; the level is the same (no auto-brightening, white level = 1)
+        assert abs(img.mean() / ref.mean() - 1) < 0.01, f"lamp {r.lamp}"
+        assert np.median(np.abs(img - ref)) < 0.01 and np.corrcoef(img.ravel(), ref.ravel())[0, 1] > 0.98
+
+
+def test_an_unreadable_raw_file_is_a_plain_error(tmp_path):
+    bad = tmp_path / "lamp00.nef"
+    bad.write_bytes(b"not a raw file at all")
+    with pytest.raises(StackError, match="cannot decode the raw file"):
+        read_image(bad)

@@ -51,6 +51,7 @@ class DaemonConfig:
     camera_model_file: str | None = None   # camera intrinsics and pose (dome camera-calibrate)
     policy: CapturePolicy = field(default_factory=CapturePolicy)
     fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
+    modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
     fit_params: dict = field(default_factory=dict)
 
     @classmethod
@@ -61,6 +62,7 @@ class DaemonConfig:
         cfg = cls()
         cfg.socket = t.get("daemon", {}).get("socket", cfg.socket)
         cfg.tcp = t.get("daemon", {}).get("tcp") or cfg.tcp
+        cfg.modbus = t.get("modbus", {}).get("listen") or cfg.modbus
         cfg.token_file = t.get("daemon", {}).get("token_file") or cfg.token_file
         cfg.sessions_dir = t.get("sessions", {}).get("dir", cfg.sessions_dir)
         cfg.controller_port = t.get("controller", {}).get("port", cfg.controller_port)
@@ -225,6 +227,7 @@ class Daemon:
         self.subscribers: set[asyncio.Queue] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
         self._stop = threading.Event()
+        self.modbus = None                     # the Modbus TCP view ([modbus] listen), when configured
         self._job_ids = iter(range(1, 1 << 62))
         Path(cfg.sessions_dir).mkdir(parents=True, exist_ok=True)
         from .calibration.store import CalibrationStore
@@ -748,9 +751,22 @@ class Daemon:
             host, port, token = self._tcp_settings()
             await asyncio.start_server(lambda r, w: self.client(r, w, token=token), host, port, limit=MAX_MESSAGE)
             log.info("listening on tcp %s:%d (token required)", host, port)
+        if self.cfg.modbus:
+            from .modbus import ModbusView
+
+            host, port = self._modbus_address()
+            self.modbus = ModbusView(self, refused=RpcError)
+            self._modbus_task = asyncio.create_task(self.modbus.serve(host, port))
         async with server:
             while not self._stop.is_set():
                 await asyncio.sleep(0.2)
+
+    def _modbus_address(self) -> tuple[str, int]:
+        host, _, port = self.cfg.modbus.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise SystemExit(f"domed: [modbus] listen = {self.cfg.modbus!r}: give HOST:PORT, e.g. 127.0.0.1:5020 "
+                             "(Modbus has no authentication: listen only on a network you trust)")
+        return host.strip("[]"), int(port)
 
     def _tcp_settings(self) -> tuple[str, int, str]:
         host, _, port = self.cfg.tcp.rpartition(":")
@@ -770,6 +786,8 @@ class Daemon:
     def run(self):
         if self.cfg.tcp:
             self._tcp_settings()              # refuse a bad TCP setup before opening any device
+        if self.cfg.modbus:
+            self._modbus_address()
         self.devices.open()
         threading.Thread(target=self.worker, name="domed-worker", daemon=True).start()
         try:
@@ -808,6 +826,7 @@ def main(argv=None):
     ap.add_argument("--config", help="TOML configuration (see docs/domed.toml)")
     ap.add_argument("--socket", help="override the socket path")
     ap.add_argument("--tcp", metavar="127.0.0.1:PORT", help="also serve TCP on localhost (needs --token-file)")
+    ap.add_argument("--modbus", metavar="HOST:PORT", help="also serve the Modbus TCP register map (docs/modbus.md)")
     ap.add_argument("--token-file", help="the TCP clients' token (one line, 16+ characters)")
     ap.add_argument("--sessions", help="override the sessions folder")
     ap.add_argument("--calibrations", help="override the calibrations folder (versions and the active pointer)")
@@ -819,7 +838,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="domed: %(message)s")
     cfg = DaemonConfig.load(args.config) if args.config else DaemonConfig()
-    for attr, value in (("socket", args.socket), ("tcp", args.tcp), ("token_file", args.token_file),
+    for attr, value in (("socket", args.socket), ("tcp", args.tcp), ("modbus", args.modbus), ("token_file", args.token_file),
                         ("sessions_dir", args.sessions), ("calibrations_dir", args.calibrations),
                         ("calibration_file", args.calibration), ("camera_model_file", args.camera_model)):
         if value:                                   # a command-line option overrides the config file's key

@@ -21,6 +21,9 @@ from .atomic import atomic_write_json
 SCHEMA = "dome-stack/1"
 MANIFEST = "stack.json"
 LINEAR_SUFFIXES = {".tif", ".tiff", ".exr", ".png"}  # .lp: 16-bit PNG/TIFF are linear, JPEG is sRGB
+# Camera raw files, decoded by LibRaw (rawpy) to linear RGB.
+RAW_SUFFIXES = {".nef", ".nrw", ".cr2", ".cr3", ".crw", ".arw", ".srf", ".sr2", ".dng", ".raf", ".orf", ".rw2",
+                ".pef", ".srw", ".3fr", ".iiq", ".erf", ".kdc", ".mrw", ".x3f"}
 
 
 class StackError(ValueError):
@@ -122,8 +125,11 @@ def image_spec(path: Path):
 
 def read_image(path: Path, encoding: str = "auto") -> np.ndarray:
     """Read an image as float32 (H, W, 3) linear RGB. encoding: "linear", "srgb" or "auto" (by file type:
-    JPEG is sRGB, TIFF/PNG/EXR are linear). Grey images are repeated to 3 channels."""
+    JPEG is sRGB, TIFF/PNG/EXR are linear). Grey images are repeated to 3 channels. Camera raw files (NEF, CR2,
+    DNG, ...: RAW_SUFFIXES) are always linear: see read_raw."""
     path = Path(path)
+    if path.suffix.lower() in RAW_SUFFIXES:
+        return read_raw(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise StackError(f"cannot read {path}: {oiio.geterror() or 'not an image OpenImageIO knows'}")
@@ -142,6 +148,22 @@ def read_image(path: Path, encoding: str = "auto") -> np.ndarray:
     if encoding == "auto":
         encoding = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
     return srgb_to_linear(arr) if encoding == "srgb" else arr
+
+
+def read_raw(path: Path) -> np.ndarray:
+    """A camera raw file as float32 (H, W, 3) linear RGB (sRGB primaries), by LibRaw through rawpy: demosaiced,
+    the camera's white balance, no brightening, no tone curve, scaled so that the sensor's white level is 1 (the
+    same scale in every frame: photometry compares frames), in the sensor's orientation (no EXIF rotation: every
+    frame of a dome stays in pixel register however the camera was tagged)."""
+    import rawpy
+
+    try:
+        with rawpy.imread(str(path)) as raw:
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
+                                  output_color=rawpy.ColorSpace.sRGB, user_flip=0, user_sat=int(raw.white_level))
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        raise StackError(f"cannot decode the raw file {path}: {exc}") from None
+    return rgb.astype(np.float32) / np.float32(65535)
 
 
 def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: dict | None = None):

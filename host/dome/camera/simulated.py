@@ -55,8 +55,8 @@ class SimulatedCamera(Camera):
     """The camera of a running simulated dome, replaying `stack`.
 
     trace_path: the simulator's trace (exposure records arrive there); trigger: a callable that releases the
-    shutter (host-triggered mode); profile: the camera profile name, for the record. Options: file_format "tiff"
-    or "jpeg"; gain (linear scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it
+    shutter (host-triggered mode); profile: the camera profile name, for the record. Options: file_format "tiff",
+    "jpeg" or "dng" (raw: a Bayer mosaic, decoded by LibRaw like a real camera's raw files); gain (linear scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it
     off), seed; drift and unplug faults. `attach(endpoint)` builds one from another process."""
 
     name = "simulated"
@@ -162,12 +162,16 @@ class SimulatedCamera(Camera):
         return np.clip(img, 0.0, 1.0)  # saturation
 
     def _encode(self, img: np.ndarray, shot: int) -> tuple[str, bytes]:
-        suffix = "tif" if self.file_format == "tiff" else "jpg"
+        suffix = {"tiff": "tif", "dng": "dng"}.get(self.file_format, "jpg")
         name = f"IMG_{shot:04d}.{suffix}"
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             if self.file_format == "tiff":
                 write_image(path, img, "uint16", {"compression": "none"})  # as cameras write TIFF: fast
+            elif self.file_format == "dng":
+                from .dng import write_dng
+
+                write_dng(path, img)                                         # raw: a 12-bit Bayer mosaic
             else:
                 write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"})
             return name, path.read_bytes()
