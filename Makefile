@@ -7,9 +7,9 @@ VENV         := .venv
 PY           := $(VENV)/bin/python
 # Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
 # libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
-# libclang-rt-14-dev), host (python3, python3-venv, python3-dev).
+# libclang-rt-14-dev), host (python3, python3-venv, python3-dev; libusb-1.0-0 for pyusb's camera reset).
 APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev \
-                libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev
+                libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev libusb-1.0-0
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: bench-session
@@ -41,7 +41,7 @@ help:
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 
-$(STAMPS)/apt:
+$(STAMPS)/apt: Makefile
 	@mkdir -p $(STAMPS)
 	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q "ok installed" || echo $$p; done); \
 	if [ -n "$$missing" ]; then \

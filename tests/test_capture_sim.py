@@ -108,6 +108,15 @@ def test_unplugged_camera_mid_session_resumes(tmp_path, relief):
     assert s.frames[relief.lamp_indices[10]].attempt == 1
 
 
+def test_wedged_camera_is_usb_reset_and_the_session_completes(tmp_path, relief):
+    # On the bus but answering nothing but I/O errors: after two failed re-opens the engine resets its USB.
+    s, state, events = capture(tmp_path, relief, faults=["unplug:frame=12,wedged=1,replug_s=600"])
+    assert state == "done" and sorted(s.frames) == relief.lamp_indices
+    faults = [e["what"] for e in events if e["ev"] == "fault"]
+    assert faults.index("camera_not_answering") < faults.index("camera_usb_reset") < faults.index("camera_replugged")
+    assert any(j["ev"] == "camera_usb_reset" for j in s.read_journal())
+
+
 def test_controller_brownout_is_recovered(tmp_path, relief):
     s, state, events = capture(tmp_path, relief, faults=["brownout:frame=20"])
     assert state == "done" and len(s.frames) == 64

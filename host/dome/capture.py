@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from . import stack as st
-from .camera import Camera, CameraUnplugged
+from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
 from .protocol import LinkError, PortLost
 from .session import Session
@@ -169,9 +169,10 @@ class CaptureEngine:
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp} {STATUS_ADVICE.get(r.status, r.status)}")
         try:
             ev = self._wait_file()
-        except CameraUnplugged:
-            if not self._wait_replug():
-                self._stop_reason = (f"the camera was disconnected at lamp {r.lamp} and did not come back: "
+        except CameraError as exc:      # unplugged, or on the bus but not answering (wedged)
+            if not self._wait_replug(exc):
+                how = "was disconnected" if isinstance(exc, CameraUnplugged) else "stopped answering"
+                self._stop_reason = (f"the camera {how} at lamp {r.lamp} and did not come back: "
                                      "reconnect it, then `dome resume`")
                 return "abort"
             return "repeat"  # the file was lost with the camera: shoot the frame again
@@ -264,10 +265,12 @@ class CaptureEngine:
         except CameraUnplugged:
             self._wait_replug()
 
-    def _wait_replug(self) -> bool:
-        self.session.journal("camera_unplugged")
-        self._emit("fault", what="camera_unplugged")
+    def _wait_replug(self, why: CameraError | None = None) -> bool:
+        what = "camera_unplugged" if why is None or isinstance(why, CameraUnplugged) else "camera_not_answering"
+        self.session.journal(what, reason=str(why) if why else None)
+        self._emit("fault", what=what, reason=str(why) if why else None)
         deadline = time.monotonic() + self.policy.replug_wait_s
+        failures, reset = 0, False
         while time.monotonic() < deadline:
             try:
                 self.camera.wait_for_event(timeout=0.2)
@@ -275,5 +278,20 @@ class CaptureEngine:
                 self._emit("fault", what="camera_replugged")
                 return True
             except CameraUnplugged:
+                time.sleep(0.2)
+            except CameraError as exc:
+                # On the bus but not answering (wedged): reset its USB connection once, then keep trying.
+                failures += 1
+                if failures >= 2 and not reset:
+                    reset = True
+                    try:
+                        what = self.camera.reset_usb()
+                    except CameraError as err:
+                        what = None
+                        self.session.journal("camera_reset_failed", reason=str(err))
+                        self._emit("fault", what="camera_reset_failed", reason=str(err))
+                    if what:
+                        self.session.journal("camera_usb_reset", device=what, after=str(exc))
+                        self._emit("fault", what="camera_usb_reset", device=what)
                 time.sleep(0.2)
         return False

@@ -52,6 +52,7 @@ class DaemonConfig:
     policy: CapturePolicy = field(default_factory=CapturePolicy)
     fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
     modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
+    gpio: dict | None = None              # [gpio]: host lines (dome.gpio.GpioConfig), on an SBC host
     fit_params: dict = field(default_factory=dict)
 
     @classmethod
@@ -63,6 +64,13 @@ class DaemonConfig:
         cfg.socket = t.get("daemon", {}).get("socket", cfg.socket)
         cfg.tcp = t.get("daemon", {}).get("tcp") or cfg.tcp
         cfg.modbus = t.get("modbus", {}).get("listen") or cfg.modbus
+        if t.get("gpio"):
+            from .gpio import GpioConfig
+            try:
+                GpioConfig.from_dict(t["gpio"])
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{path}: {exc}") from None
+            cfg.gpio = dict(t["gpio"])
         cfg.token_file = t.get("daemon", {}).get("token_file") or cfg.token_file
         cfg.sessions_dir = t.get("sessions", {}).get("dir", cfg.sessions_dir)
         cfg.controller_port = t.get("controller", {}).get("port", cfg.controller_port)
@@ -104,11 +112,22 @@ class Devices:
         self.identity: dict = {}
         self.port_spec = None
         self.port_path: str | None = None
+        from .gpio import HostLines
+
+        self.lines = HostLines()           # the host's GPIO lines ([gpio]); none by default
         self.stack = None
         self.camera_file = None            # the configured camera file's model, read once at start
 
     def open(self):
         from .ports import PortError, PortSpec, open_controller
+
+        if self.cfg.gpio:
+            from .gpio import GpioConfig, GpioError, GpiodLines
+
+            try:
+                self.lines = GpiodLines(GpioConfig.from_dict(self.cfg.gpio))
+            except GpioError as exc:
+                raise SystemExit(f"domed: [gpio]: {exc}") from None
 
         if self.cfg.camera_model_file:
             from .calibration.camera import CameraCalibrationError, load_camera_file
@@ -192,7 +211,7 @@ class Devices:
     def reconnect(self, timeout: float):
         """Open the controller again after its port went away (unplugged, powered off, a USB reset): the port is
         found again from the configuration (a USB id may come back under another name) and re-identified."""
-        from .ports import reopen
+        from .ports import PortError, reopen
 
         old = self.link
         if old is not None:
@@ -201,13 +220,20 @@ class Devices:
                 old.port.close()
             except Exception:  # the port is gone already
                 pass
-        self.link, self.identity, self.port_path = reopen(self.port_spec, timeout=timeout)
+        try:
+            self.link, self.identity, self.port_path = reopen(self.port_spec, timeout=timeout / 2)
+        except PortError:
+            # Still nothing: a wedged board answers after a reset, if a host line is wired to its RESET pin.
+            if not self.lines.reset_controller():
+                raise
+            log.warning("controller silent: pulsed its reset line")
+            self.link, self.identity, self.port_path = reopen(self.port_spec, timeout=timeout / 2)
         log.warning("controller back on %s (boot %s, reset cause %s)", self.port_path, self.identity["boot_id"],
                     self.identity.get("reset_cause"))
         return self.link
 
     def close(self):
-        for closer in (getattr(self.camera, "close", None), getattr(self.link, "close", None)):
+        for closer in (getattr(self.camera, "close", None), getattr(self.link, "close", None), self.lines.close):
             if closer:
                 try:
                     closer()
@@ -285,6 +311,10 @@ class Daemon:
             roots = [Path(self.cfg.sessions_dir) / sid for sid in job["sessions"]]
             self._calibrate(roots, job, job["calibration"])
             return
+        if self.devices.lines.dome_closed() is False:
+            line = self.devices.lines.describe().get("interlock_line")
+            raise RuntimeError(f"the dome is open (host interlock, GPIO line {line}): close it, then start the "
+                               "session again")
         if job["kind"] == "resume":
             session = Session.open(Path(self.cfg.sessions_dir) / job["session"])
         else:
@@ -444,6 +474,7 @@ class Daemon:
                 "queue": [{"kind": j["kind"], "object": j.get("object"), "session": j.get("session")}
                           for j in self.pending],
                 "controller": self.devices.identity, "calibration_id": self.calibration_id,
+                "host_lines": dict(self.devices.lines.describe(), dome_closed=self.devices.lines.dome_closed()),
                 "calibration": self._calibration_summary(),
                 "camera": self.devices.camera.config() if self.devices.camera else None,
                 "sessions_dir": str(Path(self.cfg.sessions_dir).resolve())}

@@ -60,3 +60,30 @@ def test_quiet_camera_gives_a_timeout_event(vcam):
     cam, _ = vcam
     kinds = [cam.wait_for_event(timeout=0.3).kind for _ in range(6)]
     assert kinds[-1] == "timeout"
+
+
+def test_usb_reset_of_a_wedged_camera_resets_its_port_then_reopens(vcam, tmp_path):
+    # No physical USB here: the reset itself is a stand-in behind the same call; the port name comes from the
+    # real libgphoto2, and the camera is re-opened through it after the reset.
+    cam, _ = vcam
+    assert cam.port_path and cam.port_path.startswith("usb:")
+    resets = []
+    cam.usb_reset = lambda port: resets.append(port) or f"device at {port}"
+    assert cam.reset_usb() == f"device at {cam.port_path}" and resets == [cam.port_path]
+    assert cam.camera is None                       # closed for the reset ...
+    cam.trigger()                                   # ... and opened again on the next call
+    ev = cam.wait_for_event(timeout=5)
+    while ev.kind != "file_added":
+        assert ev.kind != "timeout"
+        ev = cam.wait_for_event(timeout=5)
+
+
+def test_usb_reset_here_says_why_it_cannot():
+    from dome.camera.usbreset import UsbResetError, parse_port, reset_port
+
+    assert parse_port("usb:001,005") == (1, 5)
+    with pytest.raises(UsbResetError, match="not a USB bus and address"):
+        parse_port("ptpip:192.168.1.5")
+    # this machine has no USB bus: libusb finds no device there (or is missing): a plain message either way
+    with pytest.raises(UsbResetError, match="no USB device at bus 1 address 5|libusb-1.0 is not installed"):
+        reset_port("usb:001,005")

@@ -49,6 +49,11 @@ class Camera(ABC):
         """The camera's full configuration, for the session record."""
         return {}
 
+    def reset_usb(self) -> str | None:
+        """Reset the camera's USB connection (a wedged camera: on the bus, not answering); returns what was reset,
+        None when this camera cannot be reset. Raises CameraError when the reset fails."""
+        return None
+
     def __enter__(self):
         self.open()
         return self

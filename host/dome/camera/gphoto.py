@@ -19,10 +19,16 @@ class GPhotoCamera(Camera):
     name = "gphoto2"
 
     def __init__(self, *, capture_target: str | None = "Memory card", busy_retries: int = 10,
-                 busy_wait_s: float = 0.1):
+                 busy_wait_s: float = 0.1, usb_reset=None):
+        """usb_reset(port): resets the USB device at a libgphoto2 port ("usb:001,005"); by default pyusb's
+        (dome.camera.usbreset.reset_port)."""
         import gphoto2 as gp
 
+        from .usbreset import reset_port
+
         self.gp = gp
+        self.usb_reset = usb_reset or reset_port
+        self.port_path: str | None = None      # where the camera was last opened (libgphoto2's port name)
         self.capture_target = capture_target
         self.busy_retries, self.busy_wait_s = busy_retries, busy_wait_s
         self.camera = None
@@ -59,6 +65,10 @@ class GPhotoCamera(Camera):
                 raise CameraUnplugged(f"no camera found ({exc}): connect it by USB and switch it on") from None
             raise CameraError(f"the camera could not be opened: {exc}") from None
         self.camera = cam
+        try:
+            self.port_path = cam.get_port_info().get_path()
+        except gp.GPhoto2Error:
+            pass
         if self.capture_target:
             self._set_config("capturetarget", self.capture_target)
 
@@ -84,6 +94,18 @@ class GPhotoCamera(Camera):
             except self.gp.GPhoto2Error:
                 pass
             self.camera = None
+
+    def reset_usb(self) -> str | None:
+        """Close the camera and reset its USB device (the port it was last opened on); the next call opens it."""
+        from .usbreset import UsbResetError
+
+        if not self.port_path or not self.port_path.startswith("usb:"):
+            return None
+        self.close()
+        try:
+            return self.usb_reset(self.port_path)
+        except UsbResetError as exc:
+            raise CameraError(f"the camera could not be reset: {exc}") from None
 
     def trigger(self):
         self._ensure()

@@ -34,10 +34,12 @@ class Drift:
 
 @dataclass
 class Unplug:
-    """The camera is unplugged at shot `frame` and comes back `replug_s` seconds later (never, if None)."""
+    """The camera is unplugged at shot `frame` and comes back `replug_s` seconds later (never, if None). Wedged:
+    it stays on the bus but stops answering (every call fails with an I/O error) until its USB is reset."""
 
     frame: int
     replug_s: float | None = 2.0
+    wedged: bool = False
 
 
 def shift_image(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
@@ -94,8 +96,16 @@ class SimulatedCamera(Camera):
     def _check_plugged(self):
         if self._unplugged_until is not None:
             if self._unplugged_until > time.monotonic():
+                if self.unplug and self.unplug.wedged:
+                    raise CameraError("I/O problem (simulated wedged camera: on the bus, not answering)")
                 raise CameraUnplugged("the camera is not connected (simulated unplug)")
             self._unplugged_until = None
+
+    def reset_usb(self) -> str | None:
+        """A USB reset: a wedged camera answers again at once."""
+        if self.unplug and self.unplug.wedged and self._unplugged_until is not None:
+            self._unplugged_until = None
+        return "simulated camera"
 
     def trigger(self):
         self._check_plugged()
@@ -109,6 +119,8 @@ class SimulatedCamera(Camera):
             self._check_plugged()
             return CameraEvent("timeout")
         if ev.kind == "unplugged":  # the USB link dropped while we were waiting
+            if self.unplug and self.unplug.wedged:
+                raise CameraError("I/O problem (simulated wedged camera: on the bus, not answering)")
             raise CameraUnplugged("the camera was disconnected (simulated unplug)")
         return ev
 

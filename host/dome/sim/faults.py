@@ -40,7 +40,8 @@ def split(specs) -> tuple[list[str], Drift | None, Unplug | None]:
         if name == "drift":
             drift = Drift(frame=int(p.get("frame", 0)), dx=p.get("dx", 0.0), dy=p.get("dy", 0.0))
         elif name == "unplug":
-            unplug = Unplug(frame=int(p.get("frame", 0)), replug_s=p.get("replug_s", 2.0))
+            unplug = Unplug(frame=int(p.get("frame", 0)), replug_s=p.get("replug_s", 2.0),
+                            wedged=bool(int(p.get("wedged", 0))))
         else:
             harness.append(spec)
     return harness, drift, unplug
