@@ -334,12 +334,12 @@ def _pixel_geometry(r, c, G, lamps, K, L, fall, v):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _fit_lobe(w, q, n, ps_min, ps_max, res):
+def _fit_lobe(w, q, n, ps_min, ps_max, res, beta):
     """Fit q = pa / (1 + (w/ps)^2) + fa*w + fs: for a fixed ps the model is linear in (pa, fa, fs), so search ps
-    (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms). False if < 4 samples."""
+    (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms); beta: scratch (3,).
+    False if < 4 samples."""
     if n < 4:
         return False
-    beta = np.empty(3)
     best_sse, best_ps = np.inf, ps_min
     ngrid = 14
     lr = math.log(ps_max / ps_min)
@@ -555,9 +555,8 @@ def _tangent_normal(n0, a, b, out):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _lambert_sse(L, m, S, n):
-    """Sum of squared residuals of the best Lambertian fit m = l.b over samples S."""
-    b = np.empty(3)
+def _lambert_sse(L, m, S, n, b):
+    """Sum of squared residuals of the best Lambertian fit m = l.b over samples S (b: scratch (3,))."""
     if not _ls(L, m, S, n, b):
         return np.inf
     sse = 0.0
@@ -656,7 +655,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
         return False
     # Keep the joint fit only where the lobe explains much of what a Lambertian surface cannot (on a matte
     # surface its extra freedom would only fit the noise).
-    slam = _lambert_sse(L, m, S, n)
+    slam = _lambert_sse(L, m, S, n, step)
     if not sse < prm[I_JOINT_GAIN] * slam:
         return False
     nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
@@ -916,7 +915,7 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                     e = lq[i] - (pa / (1.0 + t * t) + fa * lw[i] + 1.0)
                     se += e * e
                 o[20], o[21], o[22], o[23], o[24] = pa, ps, fa, 1.0, math.sqrt(se / nl)
-            elif _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res):
+            elif _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res, bt):
                 o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
             else:
                 o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
