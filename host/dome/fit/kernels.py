@@ -157,6 +157,18 @@ def _select_cumulative(m, valid, n, lo, hi, sel, minsamp):
     return cnt
 
 
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _rank_counts(a, n, x):
+    """(#(a[j] <= x), #(a[j] < x)) over a[:n]: x's rank range, by counting without branches (the loop vectorises;
+    for 64 samples it is cheaper than any selection)."""
+    n_le = 0
+    n_lt = 0
+    for j in range(n):
+        n_le += 1 if a[j] <= x else 0
+        n_lt += 1 if a[j] < x else 0
+    return n_le, n_lt
+
+
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _kth_smallest(a, n, k, tmp):
     """The k-th smallest (0-based) of a[:n], by quickselect in the scratch tmp (a is left as it is): O(n), and no
@@ -212,16 +224,10 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
         lo = max(0, hi - minsamp)
     # The rank band: samples whose value lies between the lo-th and the (hi-1)-th smallest, ties included.
     if n <= RANK_BY_COUNTING:
-        # By counting, without branches (vectorised; cheaper than any selection for 64 samples):
-        # key_i >= lo-th smallest  <=>  #(key_j <= key_i) > lo;  key_i <= (hi-1)-th  <=>  #(key_j < key_i) < hi.
+        # By counting (_rank_counts): key_i >= lo-th smallest  <=>  #(key_j <= key_i) > lo;  key_i <= (hi-1)-th  <=>  #(key_j < key_i) < hi.
         for i in range(n):
-            ki = key[i]
-            n_le = 0
-            n_lt = 0
-            for j in range(n):
-                n_le += 1 if key[j] <= ki else 0
-                n_lt += 1 if key[j] < ki else 0
-            sel[i] = ki != np.inf and n_le > lo and n_lt < hi
+            n_le, n_lt = _rank_counts(key, n, key[i])
+            sel[i] = key[i] != np.inf and n_le > lo and n_lt < hi
     else:
         # By selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
         thi = _kth_smallest(key, n, hi - 1, tmp)
@@ -274,14 +280,9 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
                     # the kk-th smallest is the value with kk smaller ones, or ties reaching past it
                     t = np.inf
                     for i in range(n):
-                        di = dev[i]
-                        n_le = 0
-                        n_lt = 0
-                        for j in range(n):
-                            n_le += 1 if dev[j] <= di else 0
-                            n_lt += 1 if dev[j] < di else 0
+                        n_le, n_lt = _rank_counts(dev, n, dev[i])
                         if n_lt <= kk < n_le:
-                            t = di
+                            t = dev[i]
                 else:
                     t = _kth_smallest(dev, n, kk, tmp)
                 for i in range(n):
