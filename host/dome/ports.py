@@ -88,6 +88,8 @@ def open_controller(spec: PortSpec, *, comports=_comports, baud: int = BAUD, pro
     carries the configured board id) wins. Returns (open Link, identity, device path); raises PortError."""
     import serial
 
+    reply_timeout = link_options.pop("reply_timeout", 0.25)    # what the link uses once the controller is found
+    retries = link_options.pop("retries", 12)
     found = candidates(spec, comports)
     if not found:
         seen = [f"{p.device} ({p.vid:04x}:{p.pid:04x} {p.description})" for p in comports() if p.vid is not None]
@@ -115,7 +117,7 @@ def open_controller(spec: PortSpec, *, comports=_comports, baud: int = BAUD, pro
             port.close()
             tried.append(f"{dev}: a dome controller, but board id {ident['board_id']} (configured: {spec.board_id})")
             continue
-        link.reply_timeout, link.retries = link_options.get("reply_timeout", 0.25), link_options.get("retries", 12)
+        link.reply_timeout, link.retries = reply_timeout, retries
         return link, ident, dev
     raise PortError(f"no dome controller answered on {spec.describe()}: " + "; ".join(tried))
 
