@@ -287,3 +287,33 @@ def test_per_lamp_quotients_on_request(stacks, tmp_path):
     assert np.allclose(np.nanmax(q[valid], axis=1), qmax[valid], rtol=1e-6)
     # A lamp that faces a pixel's mirror direction shows the gloss: the quotient spans far beyond 1.
     assert np.nanpercentile(q[valid], 99) > 3 and 0.7 < np.nanmedian(q[valid]) < 1.5
+
+
+def test_a_camera_model_with_distortion_and_rotation_goes_through_its_own_rays(stacks, tmp_path):
+    import dataclasses
+
+    from dome.calibration.camera import project
+    from dome.fit.geometry import light_geometry
+
+    s = stacks["lorentzian"]
+    # The pinhole camera of the rendered stack, told through the full model (a negligible distortion makes the
+    # fit take the per-pixel ray path): the same maps as the pinhole path.
+    modelled = dataclasses.replace(s, camera=dict(s.camera, distortion=[1e-12, 0, 0, 0, 0]))
+    assert light_geometry(modelled).vector()[0] == 2 and light_geometry(s).vector()[0] == 1
+    fit_stack(modelled, tmp_path / "rays")
+    fits_pinhole = tmp_path / "pinhole"
+    fit_stack(s, fits_pinhole)
+    e = angular_error_deg(read_map(tmp_path / "rays", "normals.exr"), read_map(fits_pinhole, "normals.exr"))
+    # (the undistortion's last-digit differences can flip a sample sitting on a selection threshold)
+    assert np.nanmedian(e) < 1e-3 and np.nanmax(e) < 0.1
+    # A real distortion and a tilted camera: each pixel's surface point projects back onto that pixel.
+    c, t = np.cos(np.radians(3)), np.sin(np.radians(3))
+    tilt = np.array([[1, 0, 0], [0, c, -t], [0, t, c]]) @ np.diag([1.0, -1.0, -1.0])
+    cam = dict(s.camera, distortion=[-0.12, 0.03, 0.001, -0.0005, 0], rotation=tilt.tolist())
+    geom = light_geometry(dataclasses.replace(s, camera=cam))
+    assert geom.rays
+    pts = geom.surface_points(10, 14, 160)
+    uv = project(cam, pts.reshape(-1, 3)).reshape(4, 160, 2)
+    rows, cols = np.mgrid[10:14, 0:160]
+    assert np.abs(uv[..., 0] - cols).max() < 1e-3 and np.abs(uv[..., 1] - rows).max() < 1e-3
+    assert np.allclose(pts[..., 2], 0.0)

@@ -1,11 +1,13 @@
 """Light geometry for the fit: near light (lamp positions + the camera model: a light vector and a 1/d^2 falloff
-per pixel) or far light (one direction per lamp), packed for the kernels."""
+per pixel) or far light (one direction per lamp), packed for the kernels. A camera model with lens distortion or a
+rotation other than straight down has its pixels' surface points computed through that model (surface_points)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..calibration.camera import LOOKING_DOWN, pixel_rays
 from ..stack import Stack
 
 
@@ -17,14 +19,37 @@ class LightGeometry:
     surface_height_mm: float = 0.0
     reference_mm: float = 1.0    # falloff factors are (d / reference)^2, so a lamp at the dome radius counts 1
 
+    @property
+    def rays(self) -> bool:
+        """Whether pixels must go through the full camera model (distortion, rotation) rather than the pinhole."""
+        if not self.near:
+            return False
+        cam = self.camera
+        rot = cam.get("rotation")
+        return (any(float(x) != 0.0 for x in cam.get("distortion") or []) or
+                (rot is not None and not np.allclose(np.asarray(rot, dtype=float), LOOKING_DOWN, atol=1e-12)))
+
     def vector(self) -> np.ndarray:
-        """G for the kernels: near flag, fx, fy, cx, cy, camera position (3), plane z, reference distance."""
+        """G for the kernels: mode (0 far, 1 near through the pinhole, 2 near at surface_points), fx, fy, cx, cy,
+        camera position (3), plane z, reference distance."""
         if not self.near:
             return np.zeros(10)
         cam = self.camera
         pos = cam.get("position_mm", [0.0, 0.0, 0.0])
-        return np.array([1.0, cam["fx"], cam.get("fy", cam["fx"]), cam["cx"], cam["cy"], pos[0], pos[1], pos[2],
-                         self.surface_height_mm, self.reference_mm], dtype=np.float64)
+        return np.array([2.0 if self.rays else 1.0, cam["fx"], cam.get("fy", cam["fx"]), cam["cx"], cam["cy"],
+                         pos[0], pos[1], pos[2], self.surface_height_mm, self.reference_mm], dtype=np.float64)
+
+    def surface_points(self, y0: int, y1: int, width: int) -> np.ndarray:
+        """(y1 - y0, width, 3) points (mm, dome frame) where the rays of pixel rows y0..y1 meet the surface plane,
+        through the camera model (its distortion and rotation: calibration.camera.pixel_rays)."""
+        cam = self.camera
+        rows, cols = np.mgrid[y0:y1, 0:width]
+        d = pixel_rays(cam, cols, rows)
+        o = np.asarray(cam["position_mm"], dtype=np.float64)
+        t = (self.surface_height_mm - o[2]) / d[:, 2]
+        if not np.all(t > 0):
+            raise ValueError("some pixels' rays do not reach the surface plane (the camera looks away from it)")
+        return np.ascontiguousarray((o + t[:, None] * d).reshape(y1 - y0, width, 3))
 
     def describe(self) -> str:
         if self.near:

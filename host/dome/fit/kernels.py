@@ -8,7 +8,8 @@ Everything here works on one strip of the stack at a time:
     hist  (Rout, B) int64        per-row counts of the quotient histogram (log-spaced bins from 0.1 to 1000; pixels
                                  in every HIST_STRIDE-th row and column)
 
-Geometry vector G (see geometry.py): near flag, fx, fy, cx, cy, camera position (3), plane z, reference distance.
+Geometry vector G (see geometry.py): mode (0 far light, 1 near light through the pinhole, 2 near light at given
+surface points), fx, fy, cx, cy, camera position (3), plane z, reference distance.
 Lamps (K, 3): positions in mm (near light) or unit directions (far light). gain (K, 3): per-lamp, per-channel
 intensity factors divided out of every sample.
 """
@@ -310,15 +311,22 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
     return cnt
 
 
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _pinhole_point(r, c, G):
+    """The surface point (mm, plane z = G[8]) seen by pixel (r, c) through the pinhole model of G, looking down."""
+    fx, fy, cx, cy = G[1], G[2], G[3], G[4]
+    ox, oy, oz, pz = G[5], G[6], G[7], G[8]
+    t = oz - pz
+    return ox + (c - cx) / fx * t, oy - (r - cy) / fy * t, pz
+
+
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _pixel_geometry(r, c, G, lamps, K, L, fall, v):
-    """Unit light vectors (K, 3), falloff factors (d/d_ref)^2 and the unit view vector for pixel (r, c)."""
+def _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v):
+    """Unit light vectors (K, 3), falloff factors (d/d_ref)^2 and the unit view vector at surface point
+    (px, py, pz) for near light (G[0] > 0.5: the camera's projection centre G[5:8]); the lamps' directions for far
+    light."""
     if G[0] > 0.5:
-        fx, fy, cx, cy = G[1], G[2], G[3], G[4]
-        ox, oy, oz, pz, dref = G[5], G[6], G[7], G[8], G[9]
-        t = oz - pz
-        px = ox + (c - cx) / fx * t
-        py = oy - (r - cy) / fy * t
+        ox, oy, oz, dref = G[5], G[6], G[7], G[9]
         vx, vy, vz = ox - px, oy - py, oz - pz
         vn = math.sqrt(vx * vx + vy * vy + vz * vz)
         v[0], v[1], v[2] = vx / vn, vy / vn, vz / vn
@@ -665,10 +673,11 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
-def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, hist, qout):
+def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...), pixels where mask (nout, W)
-    is nonzero. See the module docstring. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or an
-    empty array when they are not wanted."""
+    is nonzero. See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
+    (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
+    an empty array when they are not wanted."""
     want_q = qout.shape[0] > 0
     K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
@@ -722,7 +731,11 @@ def fit_strip(pix, row0, first, nout, G, lamps, gain, wmono, prm, mask, out, his
                 o[j] = 0.0
             if mask[ro, c] == 0:
                 continue
-            _pixel_geometry(rimg, c, G, lamps, K, L, fall, v)
+            if G[0] > 1.5:      # the camera model's own rays (distortion, rotation): points given per pixel
+                px, py, pz = pts[ro, c, 0], pts[ro, c, 1], pts[ro, c, 2]
+            else:
+                px, py, pz = _pinhole_point(rimg, c, G)
+            _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v)
             for k in range(K):
                 for ch in range(3):
                     scale[k, ch] = fall[k] * igain[k, ch]
@@ -951,7 +964,8 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
                 L[j, 0], L[j, 1], L[j, 2] = lights[j, 0], lights[j, 1], lights[j, 2]
         for c in range(W):
             if near:
-                _pixel_geometry(r, c, G, lights, J, L, fall, v)
+                px, py, pz = _pinhole_point(r, c, G)
+                _pixel_geometry(px, py, pz, G, lights, J, L, fall, v)
             nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
             a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]
             s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]

@@ -27,6 +27,7 @@ from .params import FitParams
 from .strips import FitError, MapWriter, StripReader, read_mask
 
 SCHEMA = "dome-fit/1"
+NO_POINTS = np.zeros((0, 0, 3))          # fit_strip's pts when the pinhole model serves
 # (file, kernel channel group, channel names)
 MAPS = [("normals.exr", "normal", "XYZ"), ("albedo.exr", "albedo", "RGB"), ("normals_ls.exr", "normal_ls", "XYZ"),
         ("albedo_ls.exr", "albedo_ls", "Y"), ("samples.exr", "used", "Y"), ("residual.exr", "residual", "Y"),
@@ -180,7 +181,9 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             hist = hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
-            fit_strip(pix, a, y0 - a, nout, G, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist, qout)
+            pts = geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS
+            fit_strip(pix, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist,
+                      qout)
             del pix
             tc = time.perf_counter()
             for w, (_, group, _) in zip(writers, MAPS):
