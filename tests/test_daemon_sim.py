@@ -19,6 +19,12 @@ def stack(tmp_path_factory):
     return synth.generate(tmp_path_factory.mktemp("stack"), synth.Scene(camera=synth.CameraModel(160, 120)))
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _start_domed(tmp_path, stack, *extra):
     sock = tmp_path / "domed.sock"
     proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket", str(sock),
@@ -208,10 +214,7 @@ def test_config_file_documented_defaults_load():
 
 
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = _free_port()
     token = tmp_path / "token"
     token.write_text("a-token-of-twenty-chars\n")
     sock, _, proc = _start_domed(tmp_path, stack, "--no-fit", "--tcp", f"127.0.0.1:{port}", "--token-file",
@@ -277,12 +280,6 @@ def test_controller_unplugged_mid_session_is_found_again_and_the_session_complet
         assert {r["lamp"] for r in json.loads(report.stdout) if r["status"] == "ok"} == set(range(64))
         with pytest.raises(DaemonError):
             c.call("sim.replug", seconds="soon")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):

@@ -5,7 +5,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
-from .protocol import ControllerError, Link, LinkError, PortLost
+from .protocol import ControllerError, Link, LinkError
 from .protocol.messages import ENUMS, TABLE
 
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
@@ -110,8 +110,7 @@ class Controller:
             ev = self.link.next_event(timeout=0.2)
             if ev is None:
                 if self.link.closed and self.link.lost:
-                    raise PortLost(f"the controller's port went away during sequence {seq_id} ({self.link.lost}): "
-                                   "check its USB cable and power")
+                    raise self.link.port_lost(f"sequence {seq_id}")
                 continue
             deadline = time.monotonic() + timeout_s  # progress: the timeout is for silence
             f = ev.fields

@@ -70,8 +70,8 @@ class ModbusView:
     def on_event(self, ev: dict):
         kind = ev.get("ev")
         if kind == "session_started":
-            self.state, self.done, self.total = "preparing", 0, int(ev.get("lamps") or 0)
-            self.done = self.total - int(ev.get("remaining", self.total))
+            self.state, self.total = "preparing", int(ev.get("lamps") or 0)
+            self.done = self.total - int(ev.get("remaining", self.total))    # (a resumed session has some)
         elif kind == "state" and ev.get("state") in STATE_CODES:
             self.state = ev["state"]
         elif kind == "frame_verified":

@@ -107,6 +107,11 @@ class Link:
         """Why the port stopped working (e.g. the controller was unplugged), or None while it works."""
         return self._lost
 
+    def port_lost(self, during: str) -> PortLost:
+        """The error for what was going on (`during`) when the port went away."""
+        return PortLost(f"{during}: the controller's port {getattr(self.port, 'port', self.port)} went away "
+                        f"({self._lost}): check its USB cable and power")
+
     @property
     def boot_id(self) -> int | None:
         """The controller's boot counter as last seen (IDENTITY or BOOT); it changes when the controller restarts."""
@@ -154,8 +159,7 @@ class Link:
         for attempt in range(self.retries + 1):
             if self._closed.is_set():
                 if self._lost:
-                    raise PortLost(f"{name}: the controller's port {getattr(self.port, 'port', self.port)} went "
-                                   f"away ({self._lost}): check its USB cable and power")
+                    raise self.port_lost(name)
                 raise LinkError(f"{name}: the link to the controller is closed")
             if attempt:
                 self.stats.retransmissions += 1
@@ -169,8 +173,7 @@ class Link:
                     self._state.wait(left)
                 if self._closed.is_set() and self._lost and self._reply is None:
                     self._waiting_seq = None
-                    raise PortLost(f"{name}: the controller's port {getattr(self.port, 'port', self.port)} went "
-                                   f"away ({self._lost}): check its USB cable and power")
+                    raise self.port_lost(name)
                 reply, self._nak = self._reply, False
                 if reply is not None:
                     self._waiting_seq = None
