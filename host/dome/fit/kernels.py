@@ -41,6 +41,7 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 I_BAND_HI = P["band_hi"]
 I_BAND_LO = P["band_lo"]
 I_CONE_DEG = P["cone_deg"]
+I_CONVERGE_DEG = P["converge_deg"]
 I_DARK_LEVEL = P["dark_level"]
 I_EXCLUDE_CONE_DEG = P["exclude_cone_deg"]
 I_HISTOGRAM_BINS = P["histogram_bins"]
@@ -78,9 +79,10 @@ def _solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
-    out[0] = (c00 * y0 + c01 * y1 + c02 * y2) / det
-    out[1] = (c01 * y0 + c11 * y1 + c12 * y2) / det
-    out[2] = (c02 * y0 + c12 * y1 + c22 * y2) / det
+    idet = 1.0 / det
+    out[0] = (c00 * y0 + c01 * y1 + c02 * y2) * idet
+    out[1] = (c01 * y0 + c11 * y1 + c12 * y2) * idet
+    out[2] = (c02 * y0 + c12 * y1 + c22 * y2) * idet
     return True
 
 
@@ -97,13 +99,13 @@ def _acos_deg(x):
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _ls(L, m, sel, n, b):
-    """Least squares m = L.b over the selected samples; False when fewer than 3 or degenerate."""
+    """Least squares m = L^T b over the selected samples (L (3, >= n)); False when fewer than 3 or degenerate."""
     a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = 0.0
     cnt = 0
     for i in range(n):
         # (weights 0 / 1 rather than a branch: the loop vectorises; unselected m may be anything finite)
         s = 1.0 if sel[i] else 0.0
-        lx, ly, lz = L[i, 0] * s, L[i, 1] * s, L[i, 2] * s
+        lx, ly, lz = L[0, i] * s, L[1, i] * s, L[2, i] * s
         v = m[i] if sel[i] else 0.0
         a00 += lx * lx
         a01 += lx * ly
@@ -243,6 +245,7 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
     min_cos = prm[I_MIN_COS]
     cos_cone = math.cos(prm[I_EXCLUDE_CONE_DEG] / _DEG)
     q_lo, q_hi = prm[I_Q_LO], prm[I_Q_HI]
+    cos2_tol = math.cos(prm[I_CONVERGE_DEG] / _DEG) ** 2
     cnt = 0
     for it in range(int(prm[I_ITERATIONS])):
         rho = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
@@ -256,8 +259,8 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
         for i in range(n):
             # eligible: lit, not in attached shadow, outside the specular cone (never a diffuse sample there);
             # written without branches so the loop vectorises
-            c = L[i, 0] * nx + L[i, 1] * ny + L[i, 2] * nz
-            d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
+            c = L[0, i] * nx + L[1, i] * ny + L[2, i] * nz
+            d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
             ok = key[i] != np.inf and c >= min_cos and d <= cos_cone
             q = m[i] * irho / max(c, 1e-12)
             dev[i] = q if ok else np.inf
@@ -304,7 +307,11 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
             sel[i] = newsel[i]
         if not _ls(L, m, sel, n, bt):
             break
+        dot = b[0] * bt[0] + b[1] * bt[1] + b[2] * bt[2]
+        nn = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]) * (bt[0] * bt[0] + bt[1] * bt[1] + bt[2] * bt[2])
         b[0], b[1], b[2] = bt[0], bt[1], bt[2]
+        if dot > 0.0 and dot * dot >= cos2_tol * nn:
+            break        # the normal has stopped moving: what still changes is the noise's samples at the band edges
     cnt = 0
     for i in range(n):
         cnt += 1 if sel[i] else 0
@@ -322,9 +329,9 @@ def _pinhole_point(r, c, G):
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v):
-    """Unit light vectors (K, 3), falloff factors (d/d_ref)^2 and the unit view vector at surface point
-    (px, py, pz) for near light (G[0] > 0.5: the camera's projection centre G[5:8]); the lamps' directions for far
-    light."""
+    """Unit light vectors L (3, K) (a column per lamp: the sample loops read contiguous rows, which vectorises
+    where (K, 3) rows did not), falloff factors (d/d_ref)^2 and the unit view vector at surface point (px, py, pz)
+    for near light (G[0] > 0.5: the camera's projection centre G[5:8]); the lamps' directions for far light."""
     if G[0] > 0.5:
         ox, oy, oz, dref = G[5], G[6], G[7], G[9]
         vx, vy, vz = ox - px, oy - py, oz - pz
@@ -333,56 +340,57 @@ def _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v):
         for k in range(K):
             dx, dy, dz = lamps[k, 0] - px, lamps[k, 1] - py, lamps[k, 2] - pz
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            L[k, 0], L[k, 1], L[k, 2] = dx / d, dy / d, dz / d
+            L[0, k], L[1, k], L[2, k] = dx / d, dy / d, dz / d
             fall[k] = (d / dref) ** 2
     else:
         v[0], v[1], v[2] = 0.0, 0.0, 1.0
         for k in range(K):
-            L[k, 0], L[k, 1], L[k, 2] = lamps[k, 0], lamps[k, 1], lamps[k, 2]
+            L[0, k], L[1, k], L[2, k] = lamps[k, 0], lamps[k, 1], lamps[k, 2]
             fall[k] = 1.0
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _fit_lobe(w, q, n, ps_min, ps_max, res, beta):
+def _fit_lobe(w, q, n, ps_min, ps_max, res, beta, mo):
     """Fit q = pa / (1 + (w/ps)^2) + fa*w + fs: for a fixed ps the model is linear in (pa, fa, fs), so search ps
-    (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms); beta: scratch (3,).
-    False if < 4 samples."""
+    (log grid, then golden section) with a linear solve inside. res <- (pa, ps, fa, fs, rms); beta (3,), mo (6,):
+    scratch. False if < 4 samples."""
     if n < 4:
         return False
+    _lobe_moments(w, q, n, mo)
     best_sse, best_ps = np.inf, ps_min
     ngrid = 14
-    lr = math.log(ps_max / ps_min)
+    step = math.exp(math.log(ps_max / ps_min) / (ngrid - 1))
+    ps = ps_min
     for g in range(ngrid):
-        ps = ps_min * math.exp(lr * g / (ngrid - 1))
-        sse = _lobe_sse(w, q, n, ps, beta)
+        sse = _lobe_sse(w, q, n, ps, mo, beta)
         if sse < best_sse:
             best_sse, best_ps = sse, ps
-    step = math.exp(lr / (ngrid - 1))
+        ps *= step
     a, bb = max(ps_min, best_ps / step), min(ps_max, best_ps * step)
     gr = 0.6180339887498949
     x1 = bb - gr * (bb - a)
     x2 = a + gr * (bb - a)
-    f1 = _lobe_sse(w, q, n, x1, beta)
-    f2 = _lobe_sse(w, q, n, x2, beta)
+    f1 = _lobe_sse(w, q, n, x1, mo, beta)
+    f2 = _lobe_sse(w, q, n, x2, mo, beta)
     for _ in range(8):
         if f1 < f2:
             bb, x2, f2 = x2, x1, f1
             x1 = bb - gr * (bb - a)
-            f1 = _lobe_sse(w, q, n, x1, beta)
+            f1 = _lobe_sse(w, q, n, x1, mo, beta)
         else:
             a, x1, f1 = x1, x2, f2
             x2 = a + gr * (bb - a)
-            f2 = _lobe_sse(w, q, n, x2, beta)
+            f2 = _lobe_sse(w, q, n, x2, mo, beta)
     ps = x1 if f1 < f2 else x2
     if min(f1, f2) > best_sse:
         ps = best_ps
-    sse = _lobe_sse(w, q, n, ps, beta)
+    sse = _lobe_sse(w, q, n, ps, mo, beta)
     res[0], res[1], res[2], res[3] = beta[0], ps, beta[1], beta[2]
     res[4] = math.sqrt(max(sse, 0.0) / n)
     return True
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
     """Least squares for (peak, flank slope, flank offset) from the normal equations, the peak kept >= 0 (with
     no peak, or an inverted one, the flank line alone). False when even the line is undetermined."""
@@ -398,24 +406,39 @@ def _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _lobe_sse(w, q, n, ps, beta):
-    """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals
-    (from the normal equations: one pass)."""
-    a00 = a01 = a02 = a11 = a12 = a22 = y0 = y1 = y2 = qq = 0.0
+def _lobe_moments(w, q, n, mo):
+    """The sums of the lobe fit's normal equations that do not depend on ps, computed once per fit:
+    mo <- (sum w^2, sum w, n, sum w q, sum q, sum q^2)."""
+    a11 = a12 = y1 = y2 = qq = 0.0
     for i in range(n):
-        t = w[i] / ps
-        g = 1.0 / (1.0 + t * t)
-        x = w[i]
-        a00 += g * g
-        a01 += g * x
-        a02 += g
-        a11 += x * x
-        a12 += x
-        a22 += 1.0
-        y0 += g * q[i]
-        y1 += x * q[i]
+        a11 += w[i] * w[i]
+        a12 += w[i]
+        y1 += w[i] * q[i]
         y2 += q[i]
         qq += q[i] * q[i]
+    mo[0], mo[1], mo[2], mo[3], mo[4], mo[5] = a11, a12, float(n), y1, y2, qq
+
+
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _lobe_sse(w, q, n, ps, mo, beta):
+    """Linear least squares of (pa, fa, fs) for a fixed ps (pa kept >= 0); returns the sum of squared residuals
+    (from the normal equations: one pass over the ps-dependent sums; mo from _lobe_moments)."""
+    a00 = a01 = a02 = y0 = 0.0
+    ips2 = 1.0 / (ps * ps)
+    for i in range(n):
+        g = 1.0 / (1.0 + w[i] * w[i] * ips2)
+        a00 += g * g
+        a01 += g * w[i]
+        a02 += g
+        y0 += g * q[i]
+    return _lobe_solve_sse(a00, a01, a02, y0, mo, beta)
+
+
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _lobe_solve_sse(a00, a01, a02, y0, mo, beta):
+    """Solve the lobe's linear coefficients from the ps-dependent sums and the moments mo; beta <- (pa, fa, fs);
+    returns the sum of squared residuals."""
+    a11, a12, a22, y1, y2, qq = mo[0], mo[1], mo[2], mo[3], mo[4], mo[5]
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, beta):
         beta[0], beta[1], beta[2] = 0.0, 0.0, y2 / a22
     b0, b1, b2 = beta[0], beta[1], beta[2]
@@ -429,9 +452,9 @@ def _compact(L, m, S, n, C):
     over contiguous arrays without branches (the compiler vectorises them). Returns their number."""
     j = 0
     for i in range(n):
-        if S[i]:
-            C[0, j], C[1, j], C[2, j], C[3, j] = L[i, 0], L[i, 1], L[i, 2], m[i]
-            j += 1
+        # (written every time, kept by advancing j: no branch to mispredict on a random selection)
+        C[0, j], C[1, j], C[2, j], C[3, j] = L[0, i], L[1, i], L[2, i], m[i]
+        j += 1 if S[i] else 0
     return j
 
 
@@ -571,7 +594,7 @@ def _lambert_sse(L, m, S, n, b):
     sse = 0.0
     for i in range(n):
         if S[i]:
-            e = m[i] - (L[i, 0] * b[0] + L[i, 1] * b[1] + L[i, 2] * b[2])
+            e = m[i] - (L[0, i] * b[0] + L[1, i] * b[1] + L[2, i] * b[2])
             sse += e * e
     return sse
 
@@ -582,7 +605,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
     nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
     and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
-    wk: scratch (16, >= n) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
+    wk: scratch (17, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
     C = wk[0:4]
@@ -590,27 +613,31 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     qs = wk[5]
     coef, ctrial, step, g, trial, cur, z = wk[6], wk[7], wk[8], wk[9], wk[10], wk[11], wk[12]
     A = wk[13:16, 0:3]
+    mo = wk[16, 0:6]
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
     # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
     nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
     mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
     nq = 0
     for i in range(n):
-        c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
+        c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
         S[i] = valid[i] and c >= min_cos
         if S[i]:
-            ws[nq] = _acos_deg(L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz)
+            ws[nq] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
             qs[nq] = m[i] / c
             nq += 1
     if nq < 8:
         return False
-    ps = 10.0
+    ps = ps_min
     best = np.inf
+    _lobe_moments(ws, qs, nq, mo)
+    ratio = math.exp(math.log(ps_max / ps_min) / 7)
+    p = ps_min
     for k in range(8):
-        p = ps_min * math.exp(math.log(ps_max / ps_min) * k / 7)
-        sse = _lobe_sse(ws, qs, nq, p, coef)
+        sse = _lobe_sse(ws, qs, nq, p, mo, coef)
         if sse < best:
             best, ps = sse, p
+        p *= ratio
     sse = np.inf
     for _ in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
@@ -620,10 +647,10 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
         for i in range(n):
-            c = L[i, 0] * cur[0] + L[i, 1] * cur[1] + L[i, 2] * cur[2]
+            c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
             S[i] = valid[i] and c >= min_cos
             if S[i]:
-                d = L[i, 0] * mx + L[i, 1] * my + L[i, 2] * mz
+                d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
                 w = _acos_deg(d)
                 pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
                 if pred > 0 and m[i] < q_lo * pred:
@@ -695,13 +722,13 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
         r = first + ro
         rimg = row0 + r
         NS = K * pool * pool
-        L = np.empty((K, 3))
+        L = np.empty((3, K))
         fall = np.empty(K)
         scale = np.empty((K, 3))
         v = np.empty(3)
-        Ls = np.empty((NS, 3))
+        Ls = np.empty((3, NS))
         ms = np.empty(NS)
-        Is = np.empty((NS, 3))
+        Is = np.empty((3, NS))
         vs = np.empty(NS, dtype=np.bool_)
         fin = np.empty(NS, dtype=np.bool_)
         sel = np.empty(NS, dtype=np.bool_)
@@ -720,7 +747,8 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
         lw = np.empty(K)
         lq = np.empty(K)
         res = np.empty(5)
-        wk = np.empty((16, max(K, 3)))
+        wk = np.empty((17, max(K, 6)))
+        mo = np.empty(6)
         aw = np.empty((3, NS))
         bt = np.empty(3)
         hrow = np.zeros(nb, dtype=np.int64)
@@ -760,9 +788,9 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                             ok = False
                         if raw >= sat_level:
                             unsat = False
-                        Is[ns, ch] = val
+                        Is[ch, ns] = val
                         mono += wmono[ch] * val
-                    Ls[ns, 0], Ls[ns, 1], Ls[ns, 2] = L[k, 0], L[k, 1], L[k, 2]
+                    Ls[0, ns], Ls[1, ns], Ls[2, ns] = L[0, k], L[1, k], L[2, k]
                     ms[ns] = mono if ok else 0.0
                     fin[ns] = ok
                     vs[ns] = ok and unsat
@@ -800,7 +828,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                 glossy = False
                 if rho > 0:
                     for k in range(K):
-                        ck = (L[k, 0] * b[0] + L[k, 1] * b[1] + L[k, 2] * b[2]) / rho
+                        ck = (L[0, k] * b[0] + L[1, k] * b[1] + L[2, k] * b[2]) / rho
                         if vs[k] and ck >= min_cos and ms[k] > prm[I_GLOSS_GATE] * rho * ck:
                             glossy = True
                             break
@@ -832,22 +860,22 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             s0 = s1 = s2 = t0 = t1 = t2 = 0.0
             for i in range(ns):
                 if sel[i]:
-                    cs = Ls[i, 0] * nx + Ls[i, 1] * ny + Ls[i, 2] * nz
+                    cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
                     xa, xb = cs, 0.0
                     if joint:
-                        d = Ls[i, 0] * mx + Ls[i, 1] * my + Ls[i, 2] * mz
+                        d = Ls[0, i] * mx + Ls[1, i] * my + Ls[2, i] * mz
                         w = _acos_deg(d)
                         xa = cs * (1.0 + jc[1] / jc[2] * w / 90.0)
                         xb = cs / (1.0 + (w / jc[3]) ** 2)
                     saa += xa * xa
                     sab += xa * xb
                     sbb += xb * xb
-                    s0 += Is[i, 0] * xa
-                    s1 += Is[i, 1] * xa
-                    s2 += Is[i, 2] * xa
-                    t0 += Is[i, 0] * xb
-                    t1 += Is[i, 1] * xb
-                    t2 += Is[i, 2] * xb
+                    s0 += Is[0, i] * xa
+                    s1 += Is[1, i] * xa
+                    s2 += Is[2, i] * xa
+                    t0 += Is[0, i] * xb
+                    t1 += Is[1, i] * xb
+                    t2 += Is[2, i] * xb
                     e = ms[i] / rho - xa - jc[0] / jc[2] * xb if joint else ms[i] / rho - cs
                     se += e * e
             det2 = saa * sbb - sab * sab
@@ -859,7 +887,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             # Step 2: the specular quotient of every lamp (centre pixel samples are the first K).
             qmax = 0.0
             for k in range(K):
-                ck = L[k, 0] * nx + L[k, 1] * ny + L[k, 2] * nz
+                ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
                 if fin[k] and ck >= min_cos:
                     q[k] = ms[k] / (rho * ck)
                     qmax = max(qmax, q[k])
@@ -875,12 +903,12 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             sx = sy = sz = sw = 0.0
             for k in range(K):
                 wq[k] = 0.0
-                if math.isfinite(q[k]) and L[k, 0] * mx + L[k, 1] * my + L[k, 2] * mz >= cos_spec:
+                if math.isfinite(q[k]) and L[0, k] * mx + L[1, k] * my + L[2, k] * mz >= cos_spec:
                     # clipped samples point the right way but would wash the colour out toward white
                     wq[k] = q[k] if vs[k] else 0.0
-                    sx += q[k] * L[k, 0]
-                    sy += q[k] * L[k, 1]
-                    sz += q[k] * L[k, 2]
+                    sx += q[k] * L[0, k]
+                    sy += q[k] * L[1, k]
+                    sz += q[k] * L[2, k]
                     sw += q[k]
             sn = math.sqrt(sx * sx + sy * sy + sz * sz)
             if sw > 0 and sn > 0:
@@ -901,10 +929,10 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                 c0 = c1 = c2 = 0.0
                 for k in range(K):
                     if wq[k] > 0:
-                        ck = L[k, 0] * nx + L[k, 1] * ny + L[k, 2] * nz
-                        c0 += wq[k] * max(Is[k, 0] - o[3] * ck, 0.0)
-                        c1 += wq[k] * max(Is[k, 1] - o[4] * ck, 0.0)
-                        c2 += wq[k] * max(Is[k, 2] - o[5] * ck, 0.0)
+                        ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
+                        c0 += wq[k] * max(Is[0, k] - o[3] * ck, 0.0)
+                        c1 += wq[k] * max(Is[1, k] - o[4] * ck, 0.0)
+                        c2 += wq[k] * max(Is[2, k] - o[5] * ck, 0.0)
                 o[17], o[18], o[19] = c0 / swc, c1 / swc, c2 / swc
             # Step 5: the lobe, fitted to the quotients against the angle from the axis.
             if axis_mirror:
@@ -915,7 +943,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             nl = 0
             for k in range(K):
                 if vs[k] and math.isfinite(q[k]) and q[k] >= lobe_min_q:
-                    d = L[k, 0] * ax + L[k, 1] * ay + L[k, 2] * az
+                    d = L[0, k] * ax + L[1, k] * ay + L[2, k] * az
                     lw[nl] = _acos_deg(d)
                     lq[nl] = q[k]
                     nl += 1
@@ -929,7 +957,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                     e = lq[i] - (pa / (1.0 + t * t) + fa * lw[i] + 1.0)
                     se += e * e
                 o[20], o[21], o[22], o[23], o[24] = pa, ps, fa, 1.0, math.sqrt(se / nl)
-            elif _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res, bt):
+            elif _fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res, bt, mo):
                 o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
             else:
                 o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
@@ -956,12 +984,12 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
     J = lights.shape[0]
     near = G[0] > 0.5
     for r in prange(H):
-        L = np.empty((J, 3))
+        L = np.empty((3, J))
         fall = np.ones(J)
         v = np.empty(3)
         if not near:
             for j in range(J):
-                L[j, 0], L[j, 1], L[j, 2] = lights[j, 0], lights[j, 1], lights[j, 2]
+                L[0, j], L[1, j], L[2, j] = lights[j, 0], lights[j, 1], lights[j, 2]
         for c in range(W):
             if near:
                 px, py, pz = _pinhole_point(r, c, G)
@@ -977,13 +1005,13 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
             ax, ay, az = spec_vec[r, c, 0], spec_vec[r, c, 1], spec_vec[r, c, 2]
             o0 = o1 = o2 = 0.0
             for j in range(J):
-                ln = L[j, 0] * nx + L[j, 1] * ny + L[j, 2] * nz
+                ln = L[0, j] * nx + L[1, j] * ny + L[2, j] * nz
                 if ln <= 0.0:
                     continue
                 e = ln / fall[j]
                 f1 = 0.0
                 if has_lobe:
-                    w = _acos_deg(L[j, 0] * ax + L[j, 1] * ay + L[j, 2] * az)
+                    w = _acos_deg(L[0, j] * ax + L[1, j] * ay + L[2, j] * az)
                     t = w / ps
                     f1 = pa / (1.0 + t * t) + fa * w + fs - 1.0
                 o0 += e * gains[j, 0] * max(a0 + f1 * s0 * k, 0.0)

@@ -28,6 +28,7 @@ class FitParams:
     q_lo: float = 0.85
     q_hi: float = 1.05
     iterations: int = 6
+    converge_deg: float = 0.05      # ... or until the normal moves less than this between iterations
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
@@ -97,5 +98,6 @@ class FitParams:
 
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
-                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain", "lm_iterations", "gloss_gate")
+                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain", "lm_iterations", "gloss_gate",
+                 "converge_deg")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}
