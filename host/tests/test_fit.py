@@ -238,6 +238,50 @@ def test_relight_several_lights_add_up(fits):
         parse_lights(["30"])
 
 
+def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
+    """A lamp position relights each pixel from its own surface point: through the pinhole when the camera has no
+    distortion, through the full model (distortion, tilt) when it has; checked against Eq. 3 in numpy."""
+    import copy
+
+    from dome.fit.geometry import LightGeometry
+    from dome.fit.relight import load_maps, relight
+
+    base = load_maps(fits["lorentzian"])
+    lamp = np.array([[150.0, -80.0, 380.0]])
+    plain = relight(base, lamp, near=True)
+    maps = load_maps(fits["lorentzian"])
+    maps.manifest = copy.deepcopy(maps.manifest)
+    c, t = np.cos(np.radians(4)), np.sin(np.radians(4))
+    tilt = np.array([[1, 0, 0], [0, c, -t], [0, t, c]]) @ np.diag([1.0, -1.0, -1.0])
+    cam = dict(maps.manifest["geometry"]["camera"], distortion=[-0.2, 0.05, 0.002, -0.001, 0], rotation=tilt.tolist())
+    maps.manifest["geometry"]["camera"] = cam
+    modelled = relight(maps, lamp, near=True)
+    assert maps._points is not None and maps._points.shape == (120, 160, 3)
+    g = maps.manifest["geometry"]
+    geom = LightGeometry(True, lamp, cam, g["surface_height_mm"], g["reference_mm"])
+    pts = geom.surface_points(0, 120, 160)
+    # Eq. 3 by hand at a spread of pixels, from their model points
+    rows, cols = np.mgrid[5:120:23, 7:160:29]
+    for r, cc in zip(rows.ravel(), cols.ravel()):
+        p = pts[r, cc]
+        d = lamp[0] - p
+        dist = np.linalg.norm(d)
+        l = d / dist
+        n, a, s = maps.normal[r, cc], maps.albedo[r, cc], maps.specular_colour[r, cc]
+        pa, ps, fa, fs = maps.lobe[r, cc]
+        ln = float(l @ n)
+        if not (ln > 0 and np.all(np.isfinite([pa, ps]))):
+            continue
+        w = np.degrees(np.arccos(np.clip(l @ maps.axis[r, cc], -1, 1)))
+        f1 = pa / (1 + (w / ps) ** 2) + fa * w + fs - 1
+        wm = np.array([0.2126, 0.7152, 0.0722])
+        k = (wm @ a) / (wm @ s) if wm @ s > 1e-9 else 0.0
+        want = ln / (dist / g["reference_mm"]) ** 2 * np.maximum(a + f1 * s * k, 0)
+        assert np.allclose(modelled[r, cc], want, rtol=2e-3, atol=1e-6), (r, cc, modelled[r, cc], want)
+    # and the model's points are not the pinhole's: the two renderings differ
+    assert np.abs(modelled - plain).max() > 1e-3 * plain.max()
+
+
 def test_relight_cli_and_report(fits, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "relight", str(fits["ggx"]), "--light", "45,30",
                         "--out", str(tmp_path / "r.png")], capture_output=True, text=True, timeout=120)

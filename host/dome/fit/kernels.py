@@ -973,12 +973,13 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains, wmono, out):
+def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, out):
     """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights
     (each light's contribution clamped at 0: a light adds light).
 
     normal, albedo, spec_vec (the lobe's axis), spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights
-    (J, 3) positions (near, G[0] = 1) or unit directions; gains (J, 3) colour and intensity of each light;
+    (J, 3) positions (near: G[0] = 1 through the pinhole, 2 at the surface points pts (H, W, 3), the camera
+    model's rays, as in fit_strip) or unit directions; gains (J, 3) colour and intensity of each light;
     out (H, W, 3)."""
     H, W = normal.shape[0], normal.shape[1]
     J = lights.shape[0]
@@ -992,7 +993,10 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, lights, gains
                 L[0, j], L[1, j], L[2, j] = lights[j, 0], lights[j, 1], lights[j, 2]
         for c in range(W):
             if near:
-                px, py, pz = _pinhole_point(r, c, G)
+                if G[0] > 1.5:
+                    px, py, pz = pts[r, c, 0], pts[r, c, 1], pts[r, c, 2]
+                else:
+                    px, py, pz = _pinhole_point(r, c, G)
                 _pixel_geometry(px, py, pz, G, lights, J, L, fall, v)
             nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
             a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]

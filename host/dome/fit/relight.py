@@ -3,18 +3,19 @@ measured against the Lambertian prediction A l.n):
 
     I_rgb = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m) / falloff,   f(w) = pa / (1 + (w/ps)^2) + fa*w + fs
 
-for any light direction (far) or 3-D position in mm (near, using the fit's camera model), several lights summed."""
+for any light direction (far) or 3-D position in mm (near, using the fit's camera model, its distortion and tilt
+included), several lights summed."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .geometry import LightGeometry, light_from_azel
 from .kernels import relight_kernel
-from .pipeline import read_map
+from .pipeline import NO_POINTS, read_map
 from .strips import FitError
 
 
@@ -27,20 +28,28 @@ class FittedMaps:
     specular_colour: np.ndarray
     lobe: np.ndarray            # (H, W, 4): pa, ps, fa, fs
     manifest: dict
+    _points: np.ndarray | None = field(default=None, repr=False)   # surface points, when the camera model needs them
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.normal.shape[:2]
 
-    def geometry(self, lights: np.ndarray, near: bool) -> np.ndarray:
-        """The G vector for the kernels: near light with the fit's camera, or far."""
+    def geometry(self, lights: np.ndarray, near: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(G, points) for the kernel: near light with the fit's camera, or far. With a camera model that has lens
+        distortion or a tilt, points (H, W, 3) are the pixels' surface points through that model (the fit's own,
+        computed once per FittedMaps), else an empty array (the pinhole serves)."""
         if not near:
-            return np.zeros(10)
+            return np.zeros(10), NO_POINTS
         g = self.manifest.get("geometry", {})
         if not g.get("camera"):
             raise FitError("this fit has no camera model (far light only): give light directions, not positions")
         lg = LightGeometry(True, lights, g["camera"], g.get("surface_height_mm", 0.0), g.get("reference_mm", 1.0))
-        return lg.vector()
+        if not lg.rays:
+            return lg.vector(), NO_POINTS
+        if self._points is None:
+            H, W = self.shape
+            self._points = lg.surface_points(0, H, W)
+        return lg.vector(), self._points
 
 
 def load_maps(fit_dir) -> FittedMaps:
@@ -92,6 +101,7 @@ def relight(maps: FittedMaps, lights: np.ndarray, near: bool = False, gains: np.
         lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
     gains = np.ones((len(lights), 3)) if gains is None else np.ascontiguousarray(gains, dtype=np.float64)
     out = np.zeros(maps.normal.shape, dtype=np.float32)
-    relight_kernel(maps.normal, maps.albedo, maps.axis, maps.specular_colour, maps.lobe,
-                   maps.geometry(lights, near), lights, gains, np.asarray(weights, dtype=np.float64), out)
+    G, pts = maps.geometry(lights, near)
+    relight_kernel(maps.normal, maps.albedo, maps.axis, maps.specular_colour, maps.lobe, G, pts, lights, gains,
+                   np.asarray(weights, dtype=np.float64), out)
     return out
