@@ -2,12 +2,16 @@
 against a straightforward vectorised numpy version of step 1 (the paper's cumulative band) run on the same
 strips in the same run.
 
-The stack: a 640x480 synthetic metal relief (Lorentzian lobe, near light, shadows, noise) tiled up to the asked
-size, 64 uncompressed 16-bit TIFFs (as a camera writes them; zip-compressed ones take 8x longer to decode, about
-2.4 s of CPU per megapixel of 64 images, JPEGs 0.5 s), cached in build/bench/. The fit runs in a child process so its peak RSS is its own.
+The stack: the synthetic metal relief (Lorentzian lobe, near light, cast shadows, noise) rendered at the asked
+size by the generator (dome.sim.synth: about 100 s per megapixel, once), stored as 64 uncompressed 16-bit TIFFs
+(as a camera writes them; zip-compressed ones take 8x longer to decode, about 2.4 s of CPU per megapixel of 64
+images, JPEGs 0.5 s), cached in build/bench/. With --tiled, a 640x480 rendering tiled up to the size instead (the
+figures before 2026-12-13): quick to make, but its outer tiles show the centre's shading under the lamps' angles
+for pixels far from the centre, an inconsistent stack on which the fit works harder than on any capture.
+The fit runs in a child process so its peak RSS is its own.
 Also prints the relight time of one full-size frame and the flyover's frames per second at 1080p.
 Last line: fit megapixels=P lamps=K seconds=S peak_rss_mib=R reference_seconds=T ratio=T/S
-Usage: python bench/fit.py [--megapixels 10] [--pool 3]
+Usage: python bench/fit.py [--megapixels 10] [--pool 3] [--tiled]
 """
 import argparse
 import json
@@ -22,19 +26,59 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def make_stack(mp: float) -> Path:
+def _size(mp: float) -> tuple[int, int]:
+    w = int(round(np.sqrt(mp * 1e6 * 4 / 3)))
+    return w, int(round(w * 3 / 4))
+
+
+def make_rendered_stack(mp: float) -> Path:
+    """The relief rendered at full size (cached), rewritten as uncompressed TIFFs."""
     from dome import stack as st
     from dome.sim import synth
 
-    w = int(round(np.sqrt(mp * 1e6 * 4 / 3)))
-    h = int(round(w * 3 / 4))
-    out = ROOT / f"build/bench/fit-{w}x{h}-tiff"
+    w, h = _size(mp)
+    out = ROOT / f"build/bench/fit-{w}x{h}-render"
     if (out / "stack.json").exists():
         return out
+    src = ROOT / f"build/bench/fit-{w}x{h}-render-src"
+    if not (src / "stack.json").exists():
+        t = time.perf_counter()
+        synth.generate(src, synth.Scene(camera=synth.CameraModel(width=w, height=h, field_mm=64.0)),
+                       progress=lambda i, n: print(f"\rrendering {w}x{h}: lamp {i}/{n}", end="", file=sys.stderr,
+                                                   flush=True))
+        print(f" ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+    s = st.open_stack(src)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    for i, im in enumerate(s.images):
+        st.write_image(out / im.file, s.read(i), "uint16", {"compression": "none"})
+        print(f"\rstoring uncompressed {i + 1}/{len(s.images)}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    m = json.loads((src / "stack.json").read_text())
+    st.write_manifest(out, "bench", s.lamps, [st.StackImage(lamp=im.lamp, file=im.file) for im in s.images],
+                      camera=m["camera"])
+    return out
+
+
+def base_stack() -> Path:
+    """The 640x480 rendering (cached): the tiled stack's tile, and the kernels' warm-up."""
+    from dome.sim import synth
+
     base = ROOT / "build/bench/fit-base"
     if not (base / "stack.json").exists():
         print("rendering the 640x480 base stack ...", file=sys.stderr)
         synth.generate(base, synth.Scene(camera=synth.CameraModel(width=640, height=480, field_mm=64.0)))
+    return base
+
+
+def make_stack(mp: float) -> Path:
+    """A 640x480 rendering tiled up to the size (cached; --tiled)."""
+    from dome import stack as st
+
+    w, h = _size(mp)
+    out = ROOT / f"build/bench/fit-{w}x{h}-tiff"
+    if (out / "stack.json").exists():
+        return out
+    base = base_stack()
     s = st.open_stack(base)
     (out / "images").mkdir(parents=True, exist_ok=True)
     ry, rx = -(-h // 480), -(-w // 640)
@@ -55,7 +99,7 @@ def child_fit(path: str, out: str, pool: int):
     from dome.fit import FitParams, fit_stack
 
     # Compile outside the timing (numba caches it on disk after the first run anyway).
-    small = ROOT / "build/bench/fit-base"
+    small = base_stack()
     fit_stack(small, out + "-warm", FitParams(pool=pool, strip_pixels=1 << 14))
     t = time.perf_counter()
     res = fit_stack(path, out, FitParams(pool=pool))
@@ -109,12 +153,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--megapixels", type=float, default=10.0)
     ap.add_argument("--pool", type=int, default=1, choices=[1, 3])
+    ap.add_argument("--tiled", action="store_true", help="a 640x480 rendering tiled up (the earlier figures)")
     ap.add_argument("--child", nargs=2)
     a = ap.parse_args()
     if a.child:
         child_fit(a.child[0], a.child[1], a.pool)
         return
-    path = make_stack(a.megapixels)
+    path = make_stack(a.megapixels) if a.tiled else make_rendered_stack(a.megapixels)
     out = ROOT / "build/bench/fit-out"
     r = subprocess.run([sys.executable, __file__, "--child", str(path), str(out), "--pool", str(a.pool)],
                        capture_output=True, text=True, check=True)
@@ -123,6 +168,7 @@ def main():
     m = json.loads((out / "fit.json").read_text())
     print(render_figures(out))
     st = child["stats"]
+    print(f"stack: {path.name} ({'tiled' if a.tiled else 'rendered at full size'})")
     print(f"fit mode: adaptive, pool {a.pool}; valid {m['stats']['valid_fraction']:.3f}; "
           f"{child['megapixels'] / child['seconds']:.3f} MP/s; reference: numpy cumulative band, step 1 only")
     print(f"fit wall split: kernels {st['kernel_seconds']:.2f} s, waiting for strips {st['read_wait_seconds']:.2f} s, "

@@ -188,6 +188,8 @@ def test_bad_parameters_are_refused():
         FitParams.from_dict({"band_low": 0.1})
     with pytest.raises(ValueError, match="band"):
         FitParams(band_lo=0.3, band_hi=0.2).validate()
+    with pytest.raises(ValueError, match="converge_deg"):
+        FitParams(converge_deg=-1).validate()
 
 
 # ---------------------------------------------------------------------------------------------- real data, CLI

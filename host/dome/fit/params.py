@@ -27,8 +27,8 @@ class FitParams:
     exclude_cone_deg: float = 30.0  # lamps this close to the mirror direction are not used for the diffuse fit
     q_lo: float = 0.85
     q_hi: float = 1.05
-    iterations: int = 6
-    converge_deg: float = 0.05      # ... or until the normal moves less than this between iterations
+    iterations: int = 6             # at most this many, and fewer once the normal moves less than converge_deg
+    converge_deg: float = 0.05      # between two iterations (what still changes then is noise at the band edges)
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
@@ -69,6 +69,8 @@ class FitParams:
             raise ValueError("ps_min/ps_max: need 0 < min < max")
         if not (0 < self.cone_deg < 90 and 0 <= self.exclude_cone_deg < 90):
             raise ValueError("cone angles must lie in (0, 90) degrees")
+        if not (self.iterations >= 0 and self.converge_deg >= 0):
+            raise ValueError("iterations and converge_deg: need >= 0")
         if self.min_samples < 3:
             raise ValueError("min_samples: at least 3 (three unknowns)")
         if self.map_compression not in MAP_COMPRESSIONS:
@@ -98,6 +100,6 @@ class FitParams:
 
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
-                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain", "lm_iterations", "gloss_gate",
-                 "converge_deg")
+                 "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
+                 "lm_iterations", "gloss_gate", "converge_deg")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}
