@@ -628,7 +628,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
             nq += 1
     if nq < 8:
         return False
-    ps = ps_min
+    ps = 10.0          # (kept if every trial fails)
     best = np.inf
     _lobe_moments(ws, qs, nq, mo)
     ratio = math.exp(math.log(ps_max / ps_min) / 7)
