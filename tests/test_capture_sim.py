@@ -94,6 +94,22 @@ def test_camera_drift_at_frame_40_detected(tmp_path, relief):
     assert max(x for x in shifts if x is not None) < 0.5  # no false alarm before the drift
 
 
+def test_quarter_pixel_drift_at_frame_40_detected_by_the_lighting_model(tmp_path, relief):
+    from dome.verify import VerifyConfig
+
+    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.25,dy=0"],
+                          verify=VerifyConfig(registration_method="lighting-model"))
+    assert state == "needs_attention"
+    assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
+    first = next(e for e in s.read_journal() if e["ev"] == "frame_failed")
+    assert first["lamp"] == relief.lamp_indices[40] and first["shots"] == 1
+    assert "camera moved 0.2" in first["reason"] and "lighting predicted from lamps" in first["reason"]  # 0.25 px
+    before = [s.frames[k].verification for k in relief.lamp_indices[:40]]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:40])
+    model = [v["shift_px"] for v in before if v["registration"] == "lighting-model"]
+    assert model and max(model) < 0.12                                   # and nothing before it, at that limit
+
+
 def test_serial_corruption_loses_duplicates_and_mixes_nothing(tmp_path, relief):
     s, state, _ = capture(tmp_path, relief, faults=["serial-noise:rate=0.001,seed=3"])
     assert state == "done" and len(s.frames) == 64

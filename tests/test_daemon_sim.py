@@ -211,6 +211,16 @@ def test_config_file_documented_defaults_load():
     assert cfg.controller_port == "/dev/dome" and cfg.policy.max_shots_per_lamp == 3
     assert cfg.policy.trigger == "CONTROLLER"
     assert cfg.policy.verify.shift_limit_px == 0.5 and cfg.policy.verify.fiducial_box is None
+    assert cfg.policy.verify.registration_method == "nearest-lamp" and cfg.policy.verify.model_shift_limit_px == 0.12
+
+
+def test_config_file_with_an_unknown_registration_method_is_refused(tmp_path):
+    from dome.daemon import DaemonConfig
+
+    bad = tmp_path / "domed.toml"
+    bad.write_text('[verify]\nregistration_method = "optical-flow"\n')
+    with pytest.raises(ValueError, match=r"\[verify\].*use one of nearest-lamp, lighting-model"):
+        DaemonConfig.load(bad)
 
 
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):

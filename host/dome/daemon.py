@@ -98,6 +98,10 @@ class DaemonConfig:
             if not hasattr(cfg.policy.verify, k):
                 raise ValueError(f"{path}: unknown [verify] key {k!r}")
             setattr(cfg.policy.verify, k, tuple(v) if k == "fiducial_box" else v)
+        try:
+            cfg.policy.verify.__post_init__()
+        except ValueError as exc:
+            raise ValueError(f"{path}: [verify]: {exc}") from None
         return cfg
 
 

@@ -4,15 +4,22 @@ not saturated, lit from the expected side, and in pixel register with the frames
 Plain functions over arrays: images are float32 linear RGB (H, W, 3); light directions are unit 3-vectors in the
 dome frame (x image right, y image top, z toward the camera).
 
-Registration: each frame is compared with the already-verified frame whose lamp direction is nearest to its own
-(neighbouring lamps shade the object most alike), by phase correlation of log-intensity gradient images
-(scikit-image's ``phase_cross_correlation``, upsampled to 1/100 px).
+Registration, two methods (VerifyConfig.registration_method; registration.py has the estimators):
+- "nearest-lamp" (the default): phase correlation of log-intensity gradient images against the verified frame whose
+  lamp is nearest in direction (scikit-image's ``phase_cross_correlation``, upsampled to 1/100 px).
+- "lighting-model": against the log image predicted for this lamp by a linear-in-direction model of the 4-8
+  verified lamps around it, refined by Lucas-Kanade with free gain, offset and direction terms. A frame with too
+  few verified neighbours, or whose prediction would reach too far beyond them (the first ring, the first lamp of
+  each new ring in a ring-by-ring order: about 22 of 64), falls back to nearest-lamp and its limit.
 
-NOT FINISHED (issue 4): shading alone moves this estimate. Measured on perfectly registered synthetic stacks
-(64 lamps, 320x240): 0.23 px p95, 0.32 px max between neighbouring lamps; on the real captures 0.21 px (item12)
-and 0.51 px (item9) p95. Phase normalisation also pulls sub-pixel estimates toward whole pixels (0.3 px reads as
-about 0.22). So the 0.25 px alarm limit would give false alarms; the default limit is 0.5 px until a lighting-robust
-estimate (a fiducial target, or references on both sides of the lamp) replaces it.
+NOT FINISHED (issue 4): the 0.25 px goal holds on synthetic renders only. Measured on perfectly registered synthetic
+stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
+(shading moves it, and phase normalisation pulls sub-pixel estimates toward whole pixels: 0.3 px reads about 0.22),
+hence its 0.5 px default limit; lighting-model reads at most 0.065 px on the 37-41 frames it registers, and a
+0.25 px shift reads 0.15-0.30 px (within 0.1 px), hence its 0.12 px limit. On the real captures (item9, item12:
+8-bit JPEG, 47-48 lamps ~20 deg apart) lighting-model reads up to 0.4 px (item9) and 0.97 px (item12) on frames whose
+true registration is unknown: it would stop those sessions, so it is not the default until it is validated on a
+capture with known registration (a fiducial in view gives one: fiducial_box).
 """
 from __future__ import annotations
 
@@ -22,6 +29,9 @@ import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 
+from .registration import (binned_log_mono, estimate_shift, gradient_of_log, local_lighting_model,
+                           refine_shift)
+
 
 @dataclass
 class VerifyConfig:
@@ -30,6 +40,15 @@ class VerifyConfig:
     dark_floor: float = 0.002                # ... or below this absolute level (linear, full scale 1)
     saturated_max: float = 0.10              # largest share of pixels at full scale
     shift_limit_px: float = 0.5              # flag a shift at or above this (0.25 is the goal: see above)
+    # "nearest-lamp": phase correlation against the nearest verified lamp (the default, see above);
+    # "lighting-model": against the image predicted from the verified lamps around this one (registration.py),
+    # flagged from model_shift_limit_px (figures above). Frames that have too few
+    # verified neighbours around them, or whose prediction would extrapolate too far, fall back to nearest-lamp.
+    registration_method: str = "nearest-lamp"
+    model_shift_limit_px: float = 0.12
+    model_lamps: int = 8                     # the model uses at most this many nearest verified lamps ...
+    model_min_lamps: int = 4                 # ... and at least this many, all within reference_max_deg
+    model_max_extrapolation: float = 2.5     # sum of |prediction weights| (1: the lamp lies among its neighbours)
     side_max_elevation_deg: float = 70.0     # only lamps lower than this have a clear "lit side"
     registration_size: int = 512             # frames are compared at most this wide (binned), for speed
     reference_max_deg: float = 35.0          # register only against a verified lamp at most this far away
@@ -42,6 +61,14 @@ class VerifyConfig:
     # with the lamp, which the gradient registration would read as camera motion. (A moved camera shows there as
     # a sphere limb that no longer fits a circle in the capture's mean image: the calibration's limb_rms_px.)
     registration: bool = True
+
+    def __post_init__(self):
+        if self.registration_method not in REGISTRATION_METHODS:
+            raise ValueError(f"registration_method {self.registration_method!r}: use one of "
+                             f"{', '.join(REGISTRATION_METHODS)}")
+
+
+REGISTRATION_METHODS = ("nearest-lamp", "lighting-model")
 
 
 @dataclass
@@ -56,39 +83,16 @@ class FrameCheck:
     saturated: float = 0.0
     side_score: float = 0.0
     reference_lamp: int | None = None        # None: not registered (no verified lamp near enough yet)
+    registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
+    model_lamps: tuple = ()                  # the lamps the lighting model was built from
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
         return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": shift,
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
-                "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp}
-
-
-def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
-    """(H', W') gradient magnitude of the log monochrome image (log: shading scale drops out), binned to at most
-    `size` wide, normalised to mean 1."""
-    mono = np.asarray(img, dtype=np.float32)
-    if mono.ndim == 3:
-        mono = mono.mean(axis=-1)
-    mono = np.log(mono + np.float32(0.01))
-    if size and mono.shape[1] > size:
-        f = int(np.ceil(mono.shape[1] / size))
-        h, w = mono.shape[0] // f * f, mono.shape[1] // f * f
-        mono = mono[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
-    gy, gx = np.gradient(mono)
-    g = np.hypot(gx, gy)
-    return g / max(float(g.mean()), 1e-12)
-
-
-def estimate_shift(reference: np.ndarray, moving: np.ndarray) -> tuple[float, float]:
-    """(dx, dy) in pixels that `moving` is displaced from `reference` (x right, y toward image top), from two
-    gradient images of the same shape."""
-    win = window("hann", reference.shape)
-    shift, _, _ = phase_cross_correlation(reference * win, moving * win, upsample_factor=100,
-                                          normalization="phase")
-    # phase_cross_correlation gives the shift that registers moving onto reference: the displacement negated.
-    return float(-shift[1]), float(shift[0])
+                "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp,
+                "registration": self.registration or None, "model_lamps": list(self.model_lamps)}
 
 
 def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
@@ -154,44 +158,74 @@ class Verifier:
             return r
         if cfg.fiducial_box is not None:
             return self._check_fiducial(r, lamp, light, img)
-        grad = gradient_magnitude(img, cfg.registration_size)
+        log_img, factor = binned_log_mono(img, cfg.registration_size)
+        grad = gradient_of_log(log_img)
+        direction = light / np.linalg.norm(light)
         near = None
         if self._refs:
-            dirs = np.array([d for _, d, _ in self._refs])
-            cosines = dirs @ (light / np.linalg.norm(light))
+            dirs = np.array([d for _, d, _, _ in self._refs])
+            cosines = dirs @ direction
             k = int(np.argmax(cosines))
             if np.degrees(np.arccos(np.clip(cosines[k], -1, 1))) <= cfg.reference_max_deg:
                 near = k
         if near is not None:
-            k = near
-            ref_lamp, _, ref_grad = self._refs[k]
-            r.dx, r.dy = estimate_shift(ref_grad, grad)
-            scale = img.shape[1] / grad.shape[1]
-            r.dx, r.dy = r.dx * scale, r.dy * scale
+            ref_lamp, _, ref_grad, _ = self._refs[near]
+            r.reference_lamp, r.registration, limit = ref_lamp, "nearest-lamp", cfg.shift_limit_px
+            model = self._lighting_model(direction) if cfg.registration_method == "lighting-model" else None
+            if model is not None:
+                predicted, derivatives, lamps = model
+                coarse = estimate_shift(gradient_of_log(predicted), grad)
+                fine = refine_shift(log_img, predicted, derivatives, coarse)
+                if np.hypot(fine[0] - coarse[0], fine[1] - coarse[1]) <= 1.0:  # else the refinement diverged
+                    r.dx, r.dy = fine
+                    r.registration, r.model_lamps, limit = "lighting-model", lamps, cfg.model_shift_limit_px
+                else:
+                    r.dx, r.dy = coarse
+            else:
+                r.dx, r.dy = estimate_shift(ref_grad, grad)
+            r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
-            r.reference_lamp = ref_lamp
-            if r.shift_px >= cfg.shift_limit_px:
+            if r.shift_px >= limit:
+                against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
+                           if r.model_lamps else f"lamp {ref_lamp}")
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
-                                         f"dy {r.dy:+.2f} against lamp {ref_lamp}): check the camera mount")
+                                         f"dy {r.dy:+.2f} against {against}): check the camera mount")
                 return r
-        self._refs.append((lamp, light / np.linalg.norm(light), grad))
+        keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
+        self._refs.append((lamp, direction, grad, keep))
         self._means.append(mean)
         return r
+
+    def _lighting_model(self, direction: np.ndarray):
+        """(predicted log image, its two direction derivatives, the lamps used) for a lamp at `direction`, from
+        the verified lamps around it; None when too few lie near enough or the prediction would extrapolate."""
+        cfg = self.config
+        dirs = np.array([d for _, d, _, _ in self._refs])
+        angles = np.degrees(np.arccos(np.clip(dirs @ direction, -1, 1)))
+        order = [int(i) for i in np.argsort(angles)[:cfg.model_lamps] if angles[i] <= cfg.reference_max_deg]
+        if len(order) < max(cfg.model_min_lamps, 3):
+            return None
+        logs = np.stack([self._refs[i][3] for i in order]).astype(np.float64)
+        predicted, derivatives, extrapolation = local_lighting_model(dirs[order], logs, direction)
+        if extrapolation > cfg.model_max_extrapolation:
+            return None
+        return predicted, derivatives, tuple(self._refs[i][0] for i in order)
 
     def _check_fiducial(self, r: FrameCheck, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
         x0, y0, x1, y1 = self.config.fiducial_box
         crop = img[y0:y1, x0:x1].mean(axis=-1).astype(np.float64)
         crop = crop / max(float(crop.mean()), 1e-12)
         if self._refs:
-            ref_lamp, _, ref = self._refs[0]
+            ref_lamp, _, ref, _ = self._refs[0]
             win = window(("tukey", 0.3), ref.shape)
             shift, _, _ = phase_cross_correlation(ref * win, crop * win, upsample_factor=100, normalization=None)
             r.dx, r.dy = float(-shift[1]), float(shift[0])
             r.shift_px, r.reference_lamp = float(np.hypot(r.dx, r.dy)), ref_lamp
+            r.registration = "fiducial"
             if r.shift_px >= self.config.fiducial_shift_limit_px:
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
                                          f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")
                 return r
-        self._refs.append((lamp, light / np.linalg.norm(light), crop))
+        self._refs.append((lamp, light / np.linalg.norm(light), crop, None))
         self._means.append(r.mean)
         return r

@@ -5,7 +5,8 @@ import pytest
 from dome import paths
 from dome import stack as st
 from dome.camera.simulated import shift_image
-from dome.verify import Verifier, VerifyConfig, estimate_shift, gradient_magnitude
+from dome.registration import estimate_shift, gradient_magnitude, local_lighting_model, refine_shift
+from dome.verify import Verifier, VerifyConfig
 
 ITEM12 = paths.realrti_stacks() / "item12"
 
@@ -106,3 +107,81 @@ def run_with(s, imgs, box, replace=None):
     v = Verifier(config=VerifyConfig(fiducial_box=box))
     return [v.check(im.lamp, s.lamp(im.lamp).direction, replace(i, imgs[i]) if replace else imgs[i])
             for i, im in enumerate(s.images)]
+
+
+def smooth_texture(shape=(128, 160), seed=0):
+    from skimage.filters import gaussian
+
+    rng = np.random.default_rng(seed)
+    base = gaussian(rng.random(shape), 2.0).astype(np.float32)
+    return (base - base.min()) / np.ptp(base) * 0.8 + 0.1
+
+
+def test_refinement_recovers_a_sub_pixel_translation_under_a_change_of_gain():
+    base = smooth_texture()
+    img = np.repeat(base[..., None], 3, axis=2)
+    moved = shift_image(img, 0.3, -0.2) * 0.6 + 0.02                   # 0.3 px right, 0.2 px up; dimmer
+    ref, frame = np.log(base + 0.01), np.log(moved.mean(axis=-1) + 0.01)
+    coarse = estimate_shift(gradient_magnitude(img), gradient_magnitude(moved))
+    dx, dy = refine_shift(frame, ref, [], coarse)
+    assert dx == pytest.approx(0.3, abs=0.02) and dy == pytest.approx(0.2, abs=0.02)
+    assert abs(dx - 0.3) < abs(coarse[0] - 0.3)                        # better than the phase correlation alone
+
+
+def test_lighting_model_predicts_between_lamps_and_says_when_it_extrapolates():
+    rng = np.random.default_rng(1)
+    a, bx, by = rng.random((3, 20, 30))
+    target = np.array([0.2, 0.1, 0.97])
+    target /= np.linalg.norm(target)
+
+    def log_image(d):                                                   # exactly linear in the direction
+        return a + bx * d[0] + by * d[1]
+
+    around = [target + e for e in ([0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0])]
+    around = np.array([d / np.linalg.norm(d) for d in around])
+    pred, derivs, ext = local_lighting_model(around, np.stack([log_image(d) for d in around]), target)
+    assert np.abs(pred - log_image(target)).max() < 5e-3 and ext == pytest.approx(1.0, abs=0.05)
+    assert len(derivs) == 2 and derivs[0].shape == (20, 30)
+    one_side = np.array([d / np.linalg.norm(d) for d in (target + [[0.2, 0, 0], [0.3, 0.05, 0], [0.3, -0.05, 0]])])
+    _, _, ext = local_lighting_model(one_side, np.stack([log_image(d) for d in one_side]), target)
+    assert ext > 2.5                                                    # beyond its neighbours: not trusted
+
+
+@pytest.fixture(scope="module")
+def glossy(tmp_path_factory):
+    from dome.sim import synth
+
+    scene = synth.Scene(seed=2, lobe=synth.Lobe(kind="ggx"), exposure=0.8)   # a dark, heavy-tailed metal
+    s = synth.generate(tmp_path_factory.mktemp("glossy") / "s", scene)
+    return s, [s.read(i) for i in range(len(s.images))]
+
+
+def run_model(s, imgs, replace=None):
+    v = Verifier(config=VerifyConfig(registration_method="lighting-model"))
+    return [v.check(im.lamp, s.lamp(im.lamp).direction, replace(i, imgs[i]) if replace else imgs[i])
+            for i, im in enumerate(s.images)]
+
+
+def test_lighting_model_registration_is_quiet_on_a_clean_stack(glossy):
+    s, imgs = glossy
+    clean = run_model(s, imgs)
+    assert all(r.ok for r in clean), [r.reason for r in clean if not r.ok]
+    model = [r.shift_px for r in clean if r.registration == "lighting-model"]
+    nearest = [r.shift_px for r in clean if r.registration == "nearest-lamp"]
+    assert len(model) >= len(s.images) // 2                            # most frames get the lighting-matched check
+    assert max(model) < 0.1 and max(model) < max(nearest) / 2          # shading no longer reads as motion
+
+
+@pytest.mark.parametrize("dx, dy", [(0.25, 0.0), (0.0, -0.25), (-0.18, 0.18)])
+def test_lighting_model_registration_flags_a_quarter_pixel(glossy, dx, dy):
+    s, imgs = glossy
+    moved = run_model(s, imgs, lambda i, img: shift_image(img, dx, -dy) if i >= 30 else img)
+    first = next(r for r in moved if not r.ok)
+    assert first.lamp == s.images[30].lamp and first.registration == "lighting-model"
+    assert "camera moved" in first.reason and "lighting predicted from lamps" in first.reason
+    assert first.dx == pytest.approx(dx, abs=0.1) and first.dy == pytest.approx(dy, abs=0.1)
+
+
+def test_unknown_registration_method_is_refused():
+    with pytest.raises(ValueError, match="nearest-lamp, lighting-model"):
+        VerifyConfig(registration_method="optical-flow")

@@ -1,0 +1,126 @@
+"""Sub-pixel camera-motion estimates between frames lit by different lamps: the coarse gradient phase correlation,
+and a refinement against a reference whose lighting is predicted from the frames already verified.
+
+Plain functions over arrays. Images are float32 linear RGB (H, W, 3) or monochrome (H, W); light directions are
+unit 3-vectors in the dome frame. Shifts are returned as (dx, dy) in pixels, x toward image right, y toward image
+top: how far the moving frame's content is displaced from the reference's.
+
+Why a predicted reference: between two lamps the shading of a relief changes, and any registration of one frame
+directly onto another reads part of that change as motion (measured: 0.23 px p95 between neighbouring lamps on
+perfectly registered synthetic stacks). Locally the log-image is close to linear in the light direction, so the
+frames of the verified lamps around the new lamp predict its image, and what is left between the prediction and the
+frame is mostly the camera's motion. The refinement is Lucas-Kanade (Gauss-Newton on the warp) with a free gain and
+offset and the model's two direction-derivative images as free terms (they absorb a lamp slightly off its nominal
+place), with Cauchy weights that set aside highlights and cast-shadow edges the model cannot predict.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from skimage.filters import window
+from skimage.registration import phase_cross_correlation
+
+LOG_FLOOR = 0.01  # added before the log: keeps shadows (and the sensor's noise floor) from dominating
+
+
+def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
+    """(log monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size`
+    wide, log(x + LOG_FLOOR)."""
+    mono = np.asarray(img, dtype=np.float64)
+    if mono.ndim == 3:
+        mono = mono.mean(axis=-1)
+    f = 1
+    if size and mono.shape[1] > size:
+        f = int(np.ceil(mono.shape[1] / size))
+        h, w = mono.shape[0] // f * f, mono.shape[1] // f * f
+        mono = mono[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
+    return np.log(np.clip(mono, 0, None) + LOG_FLOOR), f
+
+
+def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
+    """(H', W') gradient magnitude of the log monochrome image (log: shading scale drops out), binned to at most
+    `size` wide, normalised to mean 1."""
+    return gradient_of_log(binned_log_mono(img, size)[0])
+
+
+def gradient_of_log(log_img: np.ndarray) -> np.ndarray:
+    """(H, W) gradient magnitude of a log image, normalised to mean 1."""
+    gy, gx = np.gradient(log_img)
+    g = np.hypot(gx, gy)
+    return g / max(float(g.mean()), 1e-12)
+
+
+def estimate_shift(reference: np.ndarray, moving: np.ndarray) -> tuple[float, float]:
+    """(dx, dy) in pixels that `moving` is displaced from `reference`, from two gradient images of the same shape
+    (phase correlation upsampled to 1/100 px). Robust to large shifts, but biased: shading moves it, and the phase
+    normalisation pulls sub-pixel estimates toward whole pixels (0.3 px reads as about 0.22)."""
+    win = window("hann", reference.shape)
+    shift, _, _ = phase_cross_correlation(reference * win, moving * win, upsample_factor=100,
+                                          normalization="phase")
+    # phase_cross_correlation gives the shift that registers moving onto reference: the displacement negated.
+    return float(-shift[1]), float(shift[0])
+
+
+def _tangent_axes(light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane perpendicular to `light`."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(light[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(light, a)
+    u /= np.linalg.norm(u)
+    return u, np.cross(light, u)
+
+
+def local_lighting_model(directions: np.ndarray, log_images: np.ndarray, light: np.ndarray
+                         ) -> tuple[np.ndarray, list[np.ndarray], float]:
+    """Predict the log image under `light` from frames under nearby lamps.
+
+    directions: (M, 3) unit lamp directions, M >= 3; log_images: (M, H, W); light: (3,) unit.
+    Fits, per pixel, log I = a + b_u (l - light)·u + b_v (l - light)·v over the M frames (u, v span the plane
+    perpendicular to `light`; the design is the same for every pixel, so it is one pseudo-inverse).
+    Returns (prediction a (H, W), [b_u, b_v] (H, W) each, extrapolation): extrapolation is the sum of the absolute
+    weights the prediction gives the M frames — 1 when the lamp lies among its neighbours, larger the further the
+    prediction reaches beyond them (its error grows with it)."""
+    u, v = _tangent_axes(light)
+    rel = directions - light
+    design = np.stack([np.ones(len(directions)), rel @ u, rel @ v], axis=1)
+    pinv = np.linalg.pinv(design)                                   # (3, M)
+    coeffs = np.tensordot(pinv, log_images, axes=1)                 # (3, H, W)
+    return coeffs[0], [coeffs[1], coeffs[2]], float(np.abs(pinv[0]).sum())
+
+
+def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarray] = (),
+                 start: tuple[float, float] = (0.0, 0.0), *, iterations: int = 20, border: int = 4,
+                 robust_scale: float = 3.0, tolerance_px: float = 1e-3, max_step_px: float = 0.5
+                 ) -> tuple[float, float]:
+    """(dx, dy) that `frame` is displaced from `reference` (both (H, W), the same units, e.g. log images), refined
+    from `start` by Lucas-Kanade: frame(x) ≈ g·reference(x − d) + o + Σ c_k extra_k(x − d), solved for the shift d,
+    gain g, offset o and the c_k by Gauss-Newton with Cauchy weights (scale `robust_scale` × the residuals' robust
+    sigma), at most `max_step_px` per iteration, until a step is under `tolerance_px`."""
+    d = np.array([-start[1], start[0]], dtype=np.float64)           # (rows down, cols right)
+    h, w = frame.shape
+    b = border + int(np.ceil(np.abs(d).max())) + 2
+    if h <= 2 * b + 4 or w <= 2 * b + 4:
+        return float(start[0]), float(start[1])
+    inner = (slice(b, h - b), slice(b, w - b))
+    target = frame[inner].ravel()
+    weights = np.ones_like(target)
+    for it in range(iterations):
+        warped = ndimage.shift(reference, d, order=3, mode="nearest")
+        gy, gx = np.gradient(warped)
+        cols = [warped, np.ones_like(warped), -gy, -gx]
+        cols += [ndimage.shift(x, d, order=1, mode="nearest") for x in extra]
+        a = np.stack([c[inner].ravel() for c in cols])             # (k, N)
+        aw = a * weights
+        try:
+            sol = np.linalg.solve(aw @ a.T, aw @ target)
+        except np.linalg.LinAlgError:
+            break
+        resid = target - sol @ a
+        sigma = 1.4826 * float(np.median(np.abs(resid))) + 1e-12
+        weights = 1.0 / (1.0 + (resid / (robust_scale * sigma)) ** 2)
+        if abs(sol[0]) < 1e-9:
+            break
+        step = np.clip(sol[2:4] / sol[0], -max_step_px, max_step_px)
+        d += step
+        if np.abs(step).max() < tolerance_px and it >= 1:
+            break
+    return float(d[1]), float(-d[0])
