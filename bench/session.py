@@ -4,6 +4,9 @@ minimum, for the fast and the realistic (DSLR) camera profiles.
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
 decision sent back (NEXT): download, decode, atomic store with checksums, verification, journal.
 The camera-bound minimum = frames x (shutter lag + exposure + transfer) of the profile.
+Also the verifier's own cost per frame (it runs in a worker thread beside the capture, so it limits the session
+only when it is slower than the camera), for both registration methods, on frames of the largest size registration
+works at (512 wide; larger frames are binned down to it first).
 Last line: session frames=64 wall_s=W min_s=M ratio=R overhead_ms_median=O (the DSLR profile).
 """
 import statistics
@@ -18,6 +21,7 @@ from dome.capture import CaptureEngine, CapturePolicy
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim, synth
+from dome.verify import Verifier, VerifyConfig
 
 PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000) / 1e6}  # s per frame
 
@@ -40,10 +44,26 @@ def run(profile: str, stack, workdir: Path):
     return n, wall, minimum, statistics.median(overhead), max(overhead)
 
 
+def verify_cost(stack, method: str) -> tuple[float, float]:
+    """(median, max) CPU milliseconds of Verifier.check per frame over the stack, in capture order."""
+    v = Verifier(config=VerifyConfig(registration_method=method))
+    costs = []
+    for i, im in enumerate(stack.images):
+        img = stack.read(i)
+        t0 = time.process_time()
+        v.check(im.lamp, stack.lamp(im.lamp).direction, img)
+        costs.append(1000 * (time.process_time() - t0))
+    return statistics.median(costs), max(costs)
+
+
 def main():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         stack = synth.generate(tmp / "stack", synth.Scene(camera=synth.CameraModel(320, 240)))
+        wide = synth.generate(tmp / "wide", synth.Scene(camera=synth.CameraModel(512, 384)))
+        for method in ("nearest-lamp", "lighting-model"):
+            med, worst = verify_cost(wide, method)
+            print(f"verify {method}: {med:.0f} ms per frame median, {worst:.0f} ms max (512x384 frames)", flush=True)
         lines = []
         for profile in ("fast", "dslr"):
             n, wall, minimum, med, worst = run(profile, stack, tmp)
