@@ -222,11 +222,7 @@ class CaptureEngine:
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
-        if check.camera_moved:
-            # Not re-shot: a moved camera stays moved, and frames shot meanwhile would become the references.
-            self.session.journal("frame_failed", lamp=r.lamp, shots=shots, reason=check.reason)
-            self._stop_reason = self._stop_reason or check.reason
-        elif not check.ok:
+        if not check.ok:
             self._failed(r.lamp, shots, check.reason)
 
     def _disk_reason(self, lamp: int, exc: Exception) -> str:

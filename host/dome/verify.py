@@ -85,7 +85,6 @@ class FrameCheck:
     reference_lamp: int | None = None        # None: not registered (no verified lamp near enough yet)
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
-    camera_moved: bool = False               # failed for motion: re-shooting this lamp cannot help
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
@@ -189,9 +188,8 @@ class Verifier:
             if r.shift_px >= limit:
                 against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
                            if r.model_lamps else f"lamp {ref_lamp}")
-                r.ok, r.camera_moved = False, True
-                r.reason = (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
-                            f"dy {r.dy:+.2f} against {against}): check the camera mount")
+                r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
+                                         f"dy {r.dy:+.2f} against {against}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
         self._refs.append((lamp, direction, grad, keep))
@@ -225,9 +223,8 @@ class Verifier:
             r.shift_px, r.reference_lamp = float(np.hypot(r.dx, r.dy)), ref_lamp
             r.registration = "fiducial"
             if r.shift_px >= self.config.fiducial_shift_limit_px:
-                r.ok, r.camera_moved = False, True
-                r.reason = (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
-                            f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")
+                r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
+                                         f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")
                 return r
         self._refs.append((lamp, light / np.linalg.norm(light), crop, None))
         self._means.append(r.mean)
