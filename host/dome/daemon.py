@@ -99,7 +99,7 @@ class DaemonConfig:
                 raise ValueError(f"{path}: unknown [verify] key {k!r}")
             setattr(cfg.policy.verify, k, tuple(v) if k == "fiducial_box" else v)
         try:
-            cfg.policy.verify.__post_init__()
+            cfg.policy.verify.validate()
         except ValueError as exc:
             raise ValueError(f"{path}: [verify]: {exc}") from None
         return cfg

@@ -24,6 +24,7 @@ capture with known registration (a fiducial in view gives one: fiducial_box).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from skimage.filters import window
@@ -63,6 +64,10 @@ class VerifyConfig:
     registration: bool = True
 
     def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        """Raise ValueError for a setting out of its choices (also after fields were set one by one)."""
         if self.registration_method not in REGISTRATION_METHODS:
             raise ValueError(f"registration_method {self.registration_method!r}: use one of "
                              f"{', '.join(REGISTRATION_METHODS)}")
@@ -115,14 +120,21 @@ def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
     return float((cx * d[0] + cy * d[1]) / n) if n > 0 else 0.0
 
 
+class _Reference(NamedTuple):
+    """A verified frame, kept for registering the frames that follow."""
+    lamp: int
+    direction: np.ndarray          # (3,) unit
+    compared: np.ndarray           # what later frames are compared with: the gradient image, or the fiducial crop
+    log_image: np.ndarray | None   # the binned log frame, float32 (lighting-model only)
+
+
 @dataclass
 class Verifier:
     """Checks frames one by one; frames that pass become references for the following ones."""
 
     config: VerifyConfig = field(default_factory=VerifyConfig)
-    _refs: list = field(default_factory=list)      # (lamp, direction, gradient image)
+    _refs: list = field(default_factory=list)      # [_Reference]
     _means: list = field(default_factory=list)
-    _side_scores: list = field(default_factory=list)
 
     def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
         cfg = self.config
@@ -161,62 +173,59 @@ class Verifier:
         log_img, factor = binned_log_mono(img, cfg.registration_size)
         grad = gradient_of_log(log_img)
         direction = light / np.linalg.norm(light)
-        near = None
-        if self._refs:
-            dirs = np.array([d for _, d, _, _ in self._refs])
-            cosines = dirs @ direction
-            k = int(np.argmax(cosines))
-            if np.degrees(np.arccos(np.clip(cosines[k], -1, 1))) <= cfg.reference_max_deg:
-                near = k
-        if near is not None:
-            ref_lamp, _, ref_grad, _ = self._refs[near]
-            r.reference_lamp, r.registration, limit = ref_lamp, "nearest-lamp", cfg.shift_limit_px
-            model = self._lighting_model(direction) if cfg.registration_method == "lighting-model" else None
+        angles = np.degrees(np.arccos(np.clip(np.array([ref.direction for ref in self._refs]).reshape(-1, 3)
+                                              @ direction, -1, 1)))
+        if len(angles) and angles.min() <= cfg.reference_max_deg:
+            nearest = self._refs[int(np.argmin(angles))]
+            r.reference_lamp, r.registration, limit = nearest.lamp, "nearest-lamp", cfg.shift_limit_px
+            model = self._lighting_model(direction, angles) if cfg.registration_method == "lighting-model" else None
+            fine = None
             if model is not None:
                 predicted, derivatives, lamps = model
                 coarse = estimate_shift(gradient_of_log(predicted), grad)
                 fine = refine_shift(log_img, predicted, derivatives, coarse)
-                if np.hypot(fine[0] - coarse[0], fine[1] - coarse[1]) <= 1.0:  # else the refinement diverged
-                    r.dx, r.dy = fine
-                    r.registration, r.model_lamps, limit = "lighting-model", lamps, cfg.model_shift_limit_px
-                else:
-                    r.dx, r.dy = coarse
+                if np.hypot(fine[0] - coarse[0], fine[1] - coarse[1]) > 1.0:  # the refinement diverged
+                    fine = None
+            if fine is not None:
+                r.dx, r.dy = fine
+                r.registration, r.model_lamps, limit = "lighting-model", lamps, cfg.model_shift_limit_px
             else:
-                r.dx, r.dy = estimate_shift(ref_grad, grad)
+                r.dx, r.dy = estimate_shift(nearest.compared, grad)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
             if r.shift_px >= limit:
                 against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
-                           if r.model_lamps else f"lamp {ref_lamp}")
+                           if r.model_lamps else f"lamp {nearest.lamp}")
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
                                          f"dy {r.dy:+.2f} against {against}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
-        self._refs.append((lamp, direction, grad, keep))
+        self._refs.append(_Reference(lamp, direction, grad, keep))
         self._means.append(mean)
         return r
 
-    def _lighting_model(self, direction: np.ndarray):
+    def _lighting_model(self, direction: np.ndarray, angles: np.ndarray):
         """(predicted log image, its two direction derivatives, the lamps used) for a lamp at `direction`, from
-        the verified lamps around it; None when too few lie near enough or the prediction would extrapolate."""
+        the verified lamps around it (`angles`: degrees from each reference to it); None when too few lie near
+        enough or the prediction would extrapolate."""
         cfg = self.config
-        dirs = np.array([d for _, d, _, _ in self._refs])
-        angles = np.degrees(np.arccos(np.clip(dirs @ direction, -1, 1)))
         order = [int(i) for i in np.argsort(angles)[:cfg.model_lamps] if angles[i] <= cfg.reference_max_deg]
         if len(order) < max(cfg.model_min_lamps, 3):
             return None
-        logs = np.stack([self._refs[i][3] for i in order]).astype(np.float64)
-        predicted, derivatives, extrapolation = local_lighting_model(dirs[order], logs, direction)
+        refs = [self._refs[i] for i in order]
+        logs = np.stack([ref.log_image for ref in refs]).astype(np.float64)
+        dirs = np.array([ref.direction for ref in refs])
+        predicted, derivatives, extrapolation = local_lighting_model(dirs, logs, direction)
         if extrapolation > cfg.model_max_extrapolation:
             return None
-        return predicted, derivatives, tuple(self._refs[i][0] for i in order)
+        return predicted, derivatives, tuple(ref.lamp for ref in refs)
 
     def _check_fiducial(self, r: FrameCheck, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
         x0, y0, x1, y1 = self.config.fiducial_box
         crop = img[y0:y1, x0:x1].mean(axis=-1).astype(np.float64)
         crop = crop / max(float(crop.mean()), 1e-12)
         if self._refs:
-            ref_lamp, _, ref, _ = self._refs[0]
+            ref_lamp, ref = self._refs[0].lamp, self._refs[0].compared
             win = window(("tukey", 0.3), ref.shape)
             shift, _, _ = phase_cross_correlation(ref * win, crop * win, upsample_factor=100, normalization=None)
             r.dx, r.dy = float(-shift[1]), float(shift[0])
@@ -226,6 +235,6 @@ class Verifier:
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
                                          f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")
                 return r
-        self._refs.append((lamp, light / np.linalg.norm(light), crop, None))
+        self._refs.append(_Reference(lamp, light / np.linalg.norm(light), crop, None))
         self._means.append(r.mean)
         return r
