@@ -19,3 +19,18 @@ def test_monitor_flags_every_kind_of_violation():
     assert "outside a sequence" in what       # with no sequence running and no test fire
     assert "2 lamps lit at once" in what
     assert "while the interlock is open" in what
+
+
+def test_monitor_takes_resent_events_as_history_not_news():
+    """The controller resends unacknowledged events every 100 ms: a resent BOOT arriving just as a sequence runs
+    must not read as "no sequence" (a false alarm CI once hit with serial noise), and an old STATE(RUNNING) resent
+    after DONE must not read as a sequence running again (a missed violation)."""
+    replay = paths.domesim_bin().parent / "resend.elf"
+    with DomeSim(elf=replay) as sim:
+        time.sleep(0.6)
+        rc = sim.stop()
+        lit = [e["lamp"] for e in sim.trace() if e["ev"] == "lamp_on"]
+        what = [v["what"] for v in sim.violations()]
+    assert lit == [1, 2, 3]  # the program ran to its end
+    assert what == ["lamp 3 lit outside a sequence and not by a test fire"]
+    assert rc == 4

@@ -15,5 +15,10 @@ $(BUILD)/unsafe.elf: ../tests/unsafe_firmware.c ../../firmware/avr/wiring.h
 	@mkdir -p $(BUILD)
 	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I../../firmware/avr -o $@ $<
 
-all: $(BUILD)/domesim $(BUILD)/unsafe.elf
+# Replayed event retransmissions, for the monitor's test that a resent BOOT or STATE is not taken as news.
+$(BUILD)/resend.elf: ../tests/resend_firmware.c ../../firmware/avr/wiring.h $(CORE_SRC) $(wildcard $(CORE)/*.h)
+	@mkdir -p $(BUILD)
+	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I../../firmware/avr -I$(CORE) -o $@ $(filter %.c,$^)
+
+all: $(BUILD)/domesim $(BUILD)/unsafe.elf $(BUILD)/resend.elf
 .DEFAULT_GOAL := all
