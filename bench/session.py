@@ -3,7 +3,9 @@ minimum, for the fast and the realistic (DSLR) camera profiles.
 
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
 decision sent back (NEXT): download, decode, atomic store with checksums, verification, journal.
-The camera-bound minimum = frames x (shutter lag + exposure + transfer) of the profile.
+The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
+64 frames and the check shots (the first lamp fired again every 16 frames: 4 more); the figure against the
+64 frames alone, and a session without check shots, are printed too.
 Also the verifier's own cost per frame (it runs in a worker thread beside the capture, so it limits the session
 only when it is slower than the camera), for both registration methods, on frames of the largest size registration
 works at (512 wide; larger frames are binned down to it first).
@@ -26,13 +28,13 @@ from dome.verify import Verifier, VerifyConfig
 PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000) / 1e6}  # s per frame
 
 
-def run(profile: str, stack, workdir: Path):
+def run(profile: str, stack, workdir: Path, **policy):
     dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
     session = Session.create(workdir / profile, object_name=f"bench-{profile}", lamps=stack.lamp_indices,
                              light_dirs=dirs)
     with DomeSim(camera=profile) as sim:
         with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
-            engine = CaptureEngine(link, cam, session, CapturePolicy())
+            engine = CaptureEngine(link, cam, session, CapturePolicy(**policy))
             t0 = time.monotonic()
             state = engine.run()
             wall = time.monotonic() - t0
@@ -40,8 +42,9 @@ def run(profile: str, stack, workdir: Path):
         sys.exit(f"{profile}: the session ended {state}: {session.manifest['reason']}")
     overhead = [1000 * (t["decided"] - max(t["event"], t["file"])) for t in engine.timings]
     n = len(engine.timings)
-    minimum = n * PROFILES[profile]
-    return n, wall, minimum, statistics.median(overhead), max(overhead)
+    exposures = n + len(session.check_shots)
+    minimum = exposures * PROFILES[profile]
+    return n, exposures, wall, minimum, statistics.median(overhead), max(overhead)
 
 
 def verify_cost(stack, method: str) -> tuple[float, float]:
@@ -65,10 +68,14 @@ def main():
             med, worst = verify_cost(wide, method)
             print(f"verify {method}: {med:.0f} ms per frame median, {worst:.0f} ms max (512x384 frames)", flush=True)
         lines = []
+        n, exposures, wall, minimum, med, worst = run("dslr", stack, tmp / "plain", check_shot_every=0)
+        print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
+              f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.1f} ms", flush=True)
         for profile in ("fast", "dslr"):
-            n, wall, minimum, med, worst = run(profile, stack, tmp)
-            print(f"{profile:>4}: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
-                  f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.1f} ms, max {worst:.1f} ms "
+            n, exposures, wall, minimum, med, worst = run(profile, stack, tmp)
+            print(f"{profile:>4}: {n} frames and {exposures - n} check shots in {wall:.2f} s, camera-bound minimum "
+                  f"{minimum:.2f} s, ratio {wall / minimum:.3f} ({wall / (minimum * n / exposures):.3f} against the "
+                  f"{n} frames alone); host overhead per frame median {med:.1f} ms, max {worst:.1f} ms "
                   f"(320x240 frames)", flush=True)
             lines.append(f"session frames={n} wall_s={wall:.2f} min_s={minimum:.2f} ratio={wall / minimum:.3f} "
                          f"overhead_ms_median={med:.1f}")

@@ -85,19 +85,68 @@ def test_dead_lamp_stops_with_a_plain_reason(tmp_path, relief):
     assert all(s.frames[k].ok for k in relief.lamp_indices[:12])  # what came before is kept
 
 
+def exposures(lamps, every=16):
+    """What the camera exposes, in order, for one pass over `lamps`: a check shot of the first after every
+    `every` frames and at the end (CapturePolicy.check_shot_every); the simulator's faults count exposures."""
+    out = []
+    for i, k in enumerate(lamps):
+        out.append(("frame", k))
+        if (i + 1) % every == 0 or i + 1 == len(lamps):
+            out.append(("check", lamps[0]))
+    return out
+
+
 def test_camera_drift_at_frame_40_detected(tmp_path, relief):
-    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.6,dy=0"])
+    shots = exposures(relief.lamp_indices)
+    s, state, events = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.6,dy=0"])
     assert state == "needs_attention"
-    assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
-    assert all(s.frames[k].ok for k in relief.lamp_indices[:40])
-    shifts = [s.frames[k].verification["shift_px"] for k in relief.lamp_indices[:40]]
-    assert max(x for x in shifts if x is not None) < 0.5  # no false alarm before the drift
+    moved_at = shots[40][1]                                   # the lamp exposed when the camera moved
+    first = next(e for e in s.read_journal() if e["ev"] == "frame_failed")
+    assert first["lamp"] == moved_at and "camera moved" in first["reason"]  # the frame's own check names it
+    checks = s.check_shots
+    assert [c["status"] for c in checks] == ["ok", "ok", "moved"] and checks[2]["after_frames"] == 48
+    assert max(c["shift_px"] for c in checks[:2]) < 0.05 and abs(checks[2]["dx"] - 0.6) < 0.05
+    assert "camera moved 0.6" in s.manifest["reason"] and "measured on it fired again" in s.manifest["reason"]
+    good = relief.lamp_indices[:32]                           # shot before the last good check shot: kept
+    assert all(s.frames[k].ok for k in good)
+    shifts = [s.frames[k].verification["shift_px"] for k in good]
+    assert max(x for x in shifts if x is not None) < 0.5      # no false alarm before the drift
+    suspect = [k for k in relief.lamp_indices[32:48] if k in s.frames]
+    assert suspect and not any(s.frames[k].ok for k in suspect)  # shot since: marked failed, to be shot again
+    assert any(e["ev"] == "fault" and e["what"] == "camera_moved" for e in events)
+
+
+@pytest.mark.parametrize("dx,dy", [(0.15, 0.05), (-0.05, -0.25)])
+def test_small_drift_is_caught_by_the_check_shots_and_resume_checks_the_register_first(tmp_path, relief, dx, dy):
+    # Far under the per-frame limit (0.5 px without a fiducial): only the check shots see it.
+    s, state, _ = capture(tmp_path, relief, faults=[f"drift:frame=40,dx={dx},dy={dy}"])
+    assert state == "needs_attention"
+    frame_failures = [e for e in s.read_journal() if e["ev"] == "frame_failed" and "out of register" not in e["reason"]]
+    assert frame_failures == []                               # no frame's own check saw it
+    ok, moved = s.check_shots[:2], s.check_shots[2]
+    assert [c["status"] for c in ok] == ["ok", "ok"] and max(c["shift_px"] for c in ok) < 0.05
+    assert moved["status"] == "moved" and abs(moved["dx"] - dx) < 0.03 and abs(moved["dy"] - dy) < 0.03
+    assert sorted(s.remaining())[:1] == [relief.lamp_indices[32]] and all(s.frames[k].ok for k in relief.lamp_indices[:32])
+    # resumed with the camera still displaced: the first shot is a check, it fails, nothing else is shot
+    again = Session.open(s.root)
+    assert again.remaining() == s.remaining() and len(again.check_shots) == 3  # all of it journalled
+    shot_before = {k: r.sha256 for k, r in again.frames.items()}
+    again, state, _ = capture(tmp_path, relief, faults=[f"drift:frame=0,dx={dx},dy={dy}"], session=again)
+    assert state == "needs_attention" and again.check_shots[-1]["status"] == "moved"
+    assert {k: r.sha256 for k, r in again.frames.items() if k in shot_before} == shot_before
+    # resumed with the camera put back: a check first, then the rest, and every frame in register
+    again, state, _ = capture(tmp_path, relief, session=Session.open(s.root))
+    assert state == "done" and again.remaining() == []
+    assert [c["status"] for c in again.check_shots[4:]] == ["ok"] * len(again.check_shots[4:])
+    first, rest = [e for e in again.read_journal() if e["ev"] == "sequence"][-2:]
+    assert first["shots"] == [relief.lamp_indices[0]] and rest["lamps"][0] == relief.lamp_indices[32]
 
 
 def test_quarter_pixel_drift_at_frame_40_detected_by_the_lighting_model(tmp_path, relief):
     from dome.verify import VerifyConfig
 
-    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.25,dy=0"],
+    # Without check shots (they would see it too): this is the per-frame registration on its own.
+    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.25,dy=0"], check_shot_every=0,
                           verify=VerifyConfig(registration_method="lighting-model"))
     assert state == "needs_attention"
     assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]

@@ -7,8 +7,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.session import Session
 from dome.sim import synth
@@ -212,6 +214,7 @@ def test_config_file_documented_defaults_load():
     assert cfg.policy.trigger == "CONTROLLER"
     assert cfg.policy.verify.shift_limit_px == 0.5 and cfg.policy.verify.fiducial_box is None
     assert cfg.policy.verify.registration_method == "nearest-lamp" and cfg.policy.verify.model_shift_limit_px == 0.12
+    assert cfg.policy.check_shot_every == 16 and cfg.policy.verify.check_shot_limit_px == 0.1
 
 
 def test_config_file_with_an_unknown_registration_method_is_refused(tmp_path):
@@ -220,6 +223,16 @@ def test_config_file_with_an_unknown_registration_method_is_refused(tmp_path):
     bad = tmp_path / "domed.toml"
     bad.write_text('[verify]\nregistration_method = "optical-flow"\n')
     with pytest.raises(ValueError, match=r"\[verify\].*use one of nearest-lamp, lighting-model"):
+        DaemonConfig.load(bad)
+
+
+@pytest.mark.parametrize("value", ["-1", "2.5", '"often"'])
+def test_config_file_with_a_bad_check_shot_interval_is_refused(tmp_path, value):
+    from dome.daemon import DaemonConfig
+
+    bad = tmp_path / "domed.toml"
+    bad.write_text(f"[capture]\ncheck_shot_every = {value}\n")
+    with pytest.raises(ValueError, match=r"check_shot_every.*whole number of frames, 0 for no check shots"):
         DaemonConfig.load(bad)
 
 
@@ -261,7 +274,7 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
     assert bad.returncode != 0 and "localhost only" in bad.stderr
 
 
-def test_controller_unplugged_mid_session_is_found_again_and_the_session_completes(domed):
+def test_controller_unplugged_mid_session_is_found_again_and_the_session_completes(domed, stack):
     # The simulator stops (its pty vanishes, as /dev/ttyACM0 does when the USB cable is pulled) and comes back a
     # second later behind the same link (as udev's /dev/dome does); the firmware boots afresh.
     sock, sessions, _ = domed
@@ -288,6 +301,11 @@ def test_controller_unplugged_mid_session_is_found_again_and_the_session_complet
                                 capture_output=True, text=True)
         assert report.returncode == 0, report.stderr
         assert {r["lamp"] for r in json.loads(report.stdout) if r["status"] == "ok"} == set(range(64))
+        truth = [stack.read(i) for i in range(len(stack.images))]
+        for k in range(64):  # and no file went to the wrong lamp (a late file once put them all one out)
+            got = st.read_image(s.root / s.frames[k].linear)
+            assert int(np.argmin([np.abs(got - t).mean() for t in truth])) == stack.lamp_indices.index(k), k
+        assert all(c["status"] == "ok" for c in s.check_shots) and len(s.check_shots) >= 4
         with pytest.raises(DaemonError):
             c.call("sim.replug", seconds="soon")
 

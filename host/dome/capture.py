@@ -1,6 +1,11 @@
 """Run one capture session: the controller fires each lamp, the camera delivers, every frame is stored and
 verified as it arrives, failed frames are re-shot (bounded), and the session ends done or with a plain reason.
 
+Check shots: every `check_shot_every` frames and at the end of each sequence (and alone, before anything else, on
+a resume), the session's first lamp is fired again and compared with its frame (verify.check_repeat). A camera found to have
+moved stops the session: the frames shot since the last good check shot are marked failed (they may be out of
+register), and `dome resume` begins with a check shot, so a camera not put back is caught before anything is shot.
+
 The hot path per frame is short: the camera's file is stored (temp, fsync, rename) and journalled, and the
 controller is told NEXT at once. Decoding, verification and the linear 16-bit copy run meanwhile in a worker
 thread; a frame that fails verification is shot again in the next pass over the remaining lamps.
@@ -27,7 +32,7 @@ from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
 from .protocol import LinkError, PortLost
 from .session import Session
-from .verify import Verifier, VerifyConfig
+from .verify import Verifier, VerifyConfig, check_repeat
 
 STATUS_ADVICE = {
     "NO_FLASH": "did not fire — check the flash unit and its trigger cable",
@@ -49,6 +54,7 @@ class CapturePolicy:
     stray_file_s: float = 1.0            # after a failed frame, how long a stray file may still arrive
     replug_wait_s: float = 30.0          # how long an unplugged camera may take to come back
     max_controller_resets: int = 2
+    check_shot_every: int = 16           # fire the first lamp again after this many frames (0: no check shots)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
@@ -73,6 +79,11 @@ class CaptureEngine:
         self._worker.start()
         # Per frame, monotonic seconds: frame event in, camera file announced, frame stored, decision made.
         self.timings: list[dict] = []
+        self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
+        self._since_check: list[int] = []    # lamps verified since the last good check shot (worker's order)
+        self._moved: str | None = None       # set by a check shot that found the camera moved
+        self._check_reference = None         # (sha256, linear image) of the frame check shots are compared with
+        self._stray_possible = False         # a camera file timed out: it may still arrive, late
 
     def request_abort(self):
         self._abort_requested = True
@@ -84,14 +95,21 @@ class CaptureEngine:
     # ------------------------------------------------------------------ the run
     def run(self) -> str:
         s = self.session
+        # A file from an exposure before this run may still be queued: taken for this run's first, it would put
+        # every file one lamp out. (A run that stops early waits for its own late files: see below.)
+        self._drain_stray_files(quiet_s=0.05)
         self._seed_verifier()
         s.set_state("capturing")
         self._emit("state", state="capturing")
         resets = 0
+        # A resume checks the register before it shoots anything: a camera not put back would spoil every frame.
+        check = self._check_lamp()
+        confirm_first = check is not None and check in s.frames and s.frames[check].ok and bool(s.remaining())
         while s.remaining() and self._stop_reason is None and not self._abort_requested:
-            lamps = s.remaining()
+            lamps = [] if confirm_first else s.remaining()
             try:
                 self._run_sequence(lamps)
+                confirm_first = False
             except PortLost as exc:
                 resets += 1
                 s.journal("controller_lost", reason=str(exc))
@@ -119,6 +137,8 @@ class CaptureEngine:
                 self.link.identify()  # re-sync, then shoot what is left
         self._work.put(None)
         self._worker.join()
+        if self._abort_requested or self._stop_reason:
+            self._drain_stray_files()  # the frame in flight when it stopped may still deliver its file
         if self._abort_requested:
             s.set_state("aborted", "aborted by request")
             self._emit("state", state="aborted")
@@ -140,12 +160,37 @@ class CaptureEngine:
             if rec and rec.ok:
                 self.verifier.check(k, self.session.light_direction(k), st.read_image(self.session.root / rec.linear))
 
+    def _check_lamp(self) -> int | None:
+        p = self.policy
+        if p.check_shot_every <= 0 or not p.verify.registration or not self.session.manifest["lamps"]:
+            return None
+        return self.session.manifest["lamps"][0]
+
+    def _shot_list(self, lamps: list[int]) -> tuple[list[int], list[str]]:
+        """The sequence to run: the lamps, with a check shot after every check_shot_every frames and at the end;
+        no lamps: a check shot alone."""
+        check = self._check_lamp()
+        if check is None:
+            return list(lamps), ["frame"] * len(lamps)
+        if not lamps:
+            return [check], ["check"]
+        shots, kinds = [], []
+        for i, k in enumerate(lamps):
+            shots.append(k), kinds.append("frame")
+            if (i + 1) % self.policy.check_shot_every == 0 or i + 1 == len(lamps):
+                shots.append(check), kinds.append("check")
+        return shots, kinds
+
     def _run_sequence(self, lamps: list[int]):
         p = self.policy
-        plan = self.controller.plan(lamps, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
+        if self._stray_possible:  # a file that timed out may arrive now, before this sequence's first
+            self._stray_possible = False
+            self._drain_stray_files()
+        shots, self._kinds = self._shot_list(lamps)
+        plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
-        self.session.journal("sequence", seq_id=seq, lamps=lamps)
+        self.session.journal("sequence", seq_id=seq, lamps=lamps, shots=shots)
         out = self.controller.run(seq, on_frame=self._on_frame,
                                   on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
                                   timeout_s=max(30.0, p.camera_timeout_s * 2))
@@ -161,6 +206,8 @@ class CaptureEngine:
         t_event = time.monotonic()
         if self._abort_requested or self._stop_reason:
             return "abort"
+        if r.frame < len(self._kinds) and self._kinds[r.frame] == "check":
+            return self._on_check_shot(r)
         shots = s.attempts.get(r.lamp, 0) + 1
         s.attempts[r.lamp] = shots
         self._emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
@@ -178,6 +225,9 @@ class CaptureEngine:
             return "repeat"  # the file was lost with the camera: shoot the frame again
         t_file = time.monotonic()
         if ev is None:
+            # Its file may still come, late: taken for the next frame's it would put every file one lamp out.
+            self._drain_stray_file()
+            self._stray_possible = True
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
         data = self.camera.download(ev.folder, ev.name)
@@ -192,13 +242,83 @@ class CaptureEngine:
         self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
         return "advance"
 
+    def _on_check_shot(self, r: FrameResult) -> str:
+        """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
+        s = self.session
+        after = sum(1 for kind in self._kinds[:r.frame] if kind == "frame")
+        self._emit("check_shot_captured", lamp=r.lamp, frame=r.frame, status=r.status)
+        if r.status != "OK":
+            self._drain_stray_file()
+            s.journal("check_shot_missed", lamp=r.lamp, status=r.status)
+            return "advance"
+        try:
+            ev = self._wait_file()
+        except CameraError as exc:
+            if not self._wait_replug(exc):
+                self._stop_reason = (f"the camera stopped answering at a check shot of lamp {r.lamp} and did not "
+                                     "come back: reconnect it, then `dome resume`")
+                return "abort"
+            return "repeat"
+        if ev is None:
+            self._drain_stray_file()
+            self._stray_possible = True
+            s.journal("check_shot_missed", lamp=r.lamp, status="NO_FILE")
+            return "advance"
+        data = self.camera.download(ev.folder, ev.name)
+        try:
+            stored = s.store_check_shot(r.lamp, data, Path(ev.name).suffix or ".jpg")
+        except OSError as exc:
+            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            return "abort"
+        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        self._work.put(("check", r, stored, ts, after))
+        return "advance"
+
+    def _check_one(self, r: FrameResult, stored: str, ts: dict, after: int):
+        s = self.session
+        rec = s.frames.get(r.lamp)
+        if rec is None or not rec.ok:
+            return  # its frame failed: nothing to compare with until it is shot again
+        if self._check_reference is None or self._check_reference[0] != rec.linear_sha256:
+            self._check_reference = (rec.linear_sha256, st.read_image(s.root / rec.linear))
+        try:
+            img = st.read_image(s.root / stored)
+        except st.StackError as exc:
+            s.journal("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
+            return
+        check = check_repeat(r.lamp, self._check_reference[1], img, self.verifier.config)
+        s.add_check_shot(file=stored, after_frames=after, timestamps_us=ts, check=check.as_dict())
+        self._emit("check_shot_verified", lamp=r.lamp, status=check.status,
+                   shift_px=None if check.shift_px is None else round(check.shift_px, 3), reason=check.reason)
+        if not check.failed:
+            if check.status == "ok":
+                self._since_check = []
+            return
+        suspect = list(self._since_check)
+        self._moved = check.reason
+        why = "out of register" if check.status == "moved" else "not its lamp's picture"
+        for lamp in suspect:
+            s.invalidate(lamp, f"{check.reason}: this frame may be {why}")
+        what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
+        s.journal(what, shift_px=check.shift_px, dx=check.dx, dy=check.dy, correlation=check.correlation,
+                  frames=suspect)
+        self._emit("fault", what=what, shift_px=round(check.shift_px, 3), frames=suspect)
+        since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
+                 f"{_lamp_ranges(suspect)}) are marked failed" if suspect else "")
+        advice = ("check the camera mount and put it back, then `dome resume` (it checks the register first)"
+                  if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
+        self._stop_reason = self._stop_reason or f"{check.reason}{since}: {advice}"
+
     def _verify_worker(self):
         while True:
             item = self._work.get()
             try:
                 if item is None:
                     return
-                self._verify_one(*item)
+                if item[0] == "check":
+                    self._check_one(*item[1:])
+                else:
+                    self._verify_one(*item)
             except Exception as exc:  # a bug here must not hang the session
                 self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
             finally:
@@ -212,6 +332,8 @@ class CaptureEngine:
             self._failed(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
             return
         check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
+        if self._moved and check.ok:  # shot after a failed check shot: not to be trusted
+            check.ok, check.reason = False, f"{self._moved}: this frame may be out of register"
         try:
             s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
                         timestamps_us=ts, verification=check.as_dict())
@@ -224,6 +346,8 @@ class CaptureEngine:
                    total=len(s.manifest["lamps"]))
         if not check.ok:
             self._failed(r.lamp, shots, check.reason)
+        else:
+            self._since_check.append(r.lamp)
 
     def _disk_reason(self, lamp: int, exc: Exception) -> str:
         why = getattr(exc, "strerror", None) or str(exc)
@@ -262,8 +386,24 @@ class CaptureEngine:
             ev = self.camera.wait_for_event(timeout=self.policy.stray_file_s)
             if ev.kind == "file_added":
                 self.camera.delete(ev.folder, ev.name)
+                self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
         except CameraUnplugged:
             self._wait_replug()
+
+    def _drain_stray_files(self, quiet_s: float | None = None):
+        """Take off the camera every file that arrives until none has for quiet_s (default stray_file_s)."""
+        quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
+        deadline = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
+        try:
+            while time.monotonic() < deadline:
+                ev = self.camera.wait_for_event(timeout=quiet)
+                if ev.kind == "timeout":
+                    return
+                if ev.kind == "file_added":
+                    self.camera.delete(ev.folder, ev.name)
+                    self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
+        except CameraError:
+            return  # unplugged or not answering: the frames' own waits deal with that
 
     def _wait_replug(self, why: CameraError | None = None) -> bool:
         what = "camera_unplugged" if why is None or isinstance(why, CameraUnplugged) else "camera_not_answering"
@@ -295,3 +435,15 @@ class CaptureEngine:
                         self._emit("fault", what="camera_usb_reset", device=what)
                 time.sleep(0.2)
         return False
+
+
+def _lamp_ranges(lamps: list[int]) -> str:
+    """"3, 5-9, 12": a list of lamps for a message."""
+    out, run = [], []
+    for k in sorted(lamps):
+        if run and k != run[-1] + 1:
+            out.append(run)
+            run = []
+        run.append(k)
+    out += [run] if run else []
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in out)

@@ -176,6 +176,10 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
             line = f"{_bar(ev['done'], total)} lamp {ev['lamp']:2d} shift {shift}  {mark}"
             print(("\r" + line) if tty and ev["ok"] else line, end="" if tty and ev["ok"] else "\n",
                   file=out, flush=True)
+        elif ev["ev"] == "check_shot_verified":
+            shift = f"{ev['shift_px']:.3f} px" if ev["shift_px"] is not None else "not measured"
+            mark = "in register" if ev["status"] == "ok" else f"{ev['status'].upper()}: {ev['reason']}"
+            print(f"\n  check shot (lamp {ev['lamp']} again): {shift}, {mark}", file=out, flush=True)
         elif ev["ev"] == "retry":
             print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
         elif ev["ev"] == "fault":
@@ -287,13 +291,19 @@ def cmd_verify(args):
         report = Session.open(path).verification_report()
     except SessionError as exc:
         raise SystemExit(f"dome verify: {exc}") from None
+    checks = Session.open(path, check_files=False).check_shots
     if args.json:
         print(json.dumps(report, indent=1))
     else:
         for r in report:
             print(f"lamp {r['lamp']:2d} {r['status']:<8} shift {r['shift_px'] if r['shift_px'] is not None else '-':>6}"
                   f"  {r['reason']}")
-    return 0 if all(r["status"] == "ok" for r in report) else 1
+        for c in checks:
+            shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
+            print(f"check shot after {c['after_frames']:2d} frames (lamp {c['lamp']} again) {c['status']:<8} "
+                  f"shift {shift:>6}  {c.get('reason', '')}")
+    return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
+                                                                     for c in checks) else 1
 
 
 def _setting_pair(text: str):

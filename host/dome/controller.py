@@ -1,6 +1,8 @@
 """Capture sequences on the dome controller: load, start, pace and collect per-frame results over a Link."""
 from __future__ import annotations
 
+import itertools
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
@@ -63,17 +65,23 @@ class ControllerReset(SequenceError):
                          f"{seq_id} after {len(frames)} reported frames: check its power supply, then resume")
 
 
+# Sequence ids come from one counter per process: the controller runs a SEQ_START naming the sequence that has just
+# finished never again (PROTOCOL.md section 4), so two Controller objects made in the same second (a session, then
+# its resume) must not hand out the same id. Seeded from the clock so a restarted daemon is unlikely to repeat one.
+_SEQUENCE_IDS = itertools.count(int(time.time() * 10) % 60000)
+_SEQUENCE_IDS_LOCK = threading.Lock()
+
+
 class Controller:
     """High-level use of one controller. `link` must be open (Link.open() done)."""
 
     def __init__(self, link: Link):
         self.link = link
-        self._next_id = int(time.time()) % 60000 + 1
         self._pacing: dict[int, str] = {}
 
     def new_sequence_id(self) -> int:
-        self._next_id = self._next_id % 65535 + 1
-        return self._next_id
+        with _SEQUENCE_IDS_LOCK:
+            return next(_SEQUENCE_IDS) % 65535 + 1
 
     def load(self, plan: list[FramePlan], *, trigger: str = "CONTROLLER", pacing: str = "HOST_ACK",
              focus_lead_ms: int = 0, release_ms: int = 50, interval_ms: int = 0, verify: bool = True) -> int:

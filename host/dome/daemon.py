@@ -86,6 +86,9 @@ class DaemonConfig:
             if not hasattr(cfg.policy, k) or k == "verify":
                 raise ValueError(f"{path}: unknown [capture] key {k!r}")
             setattr(cfg.policy, k, v)
+        if not isinstance(cfg.policy.check_shot_every, int) or cfg.policy.check_shot_every < 0:
+            raise ValueError(f"{path}: [capture] check_shot_every = {cfg.policy.check_shot_every!r}: a whole number "
+                             "of frames, 0 for no check shots")
         fit = dict(t.get("fit", {}))
         cfg.fit_after_capture = bool(fit.pop("after_capture", cfg.fit_after_capture))
         from .fit.params import FitParams

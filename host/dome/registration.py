@@ -1,5 +1,6 @@
 """Sub-pixel camera-motion estimates between frames lit by different lamps: the coarse gradient phase correlation,
-and a refinement against a reference whose lighting is predicted from the frames already verified.
+and a refinement against a reference whose lighting is predicted from the frames already verified; and between two
+shots under the same lamp (check shots), where the lighting drops out altogether.
 
 Plain functions over arrays. Images are float32 linear RGB (H, W, 3) or monochrome (H, W); light directions are
 unit 3-vectors in the dome frame. Shifts are returned as (dx, dy) in pixels, x toward image right, y toward image
@@ -23,9 +24,8 @@ from skimage.registration import phase_cross_correlation
 LOG_FLOOR = 0.01  # added before the log: keeps shadows (and the sensor's noise floor) from dominating
 
 
-def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
-    """(log monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size`
-    wide, log(x + LOG_FLOOR)."""
+def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
+    """(monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size` wide."""
     mono = np.asarray(img, dtype=np.float64)
     if mono.ndim == 3:
         mono = mono.mean(axis=-1)
@@ -34,6 +34,12 @@ def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarra
         f = int(np.ceil(mono.shape[1] / size))
         h, w = mono.shape[0] // f * f, mono.shape[1] // f * f
         mono = mono[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
+    return mono, f
+
+
+def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
+    """(log monochrome image (H', W') float64, binning factor): binned_mono, then log(x + LOG_FLOOR)."""
+    mono, f = binned_mono(img, size)
     return np.log(np.clip(mono, 0, None) + LOG_FLOOR), f
 
 
@@ -124,3 +130,36 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
         if np.abs(step).max() < tolerance_px and it >= 1:
             break
     return float(d[1]), float(-d[0])
+
+
+def repeat_shift(reference: np.ndarray, frame: np.ndarray, size: int | None = None) -> tuple[float, float]:
+    """(dx, dy) in full-resolution pixels that `frame` is displaced from `reference`, two shots under the same
+    lamp (images (H, W, 3) or (H, W)): with the lighting the same, nothing but the camera's motion (and noise) is
+    left between them, so the coarse phase correlation refined by Lucas-Kanade reads it to about 0.01 px
+    (measured on the real captures replayed with fresh noise and JPEG coding: clean <= 0.004 px, 0.07-0.35 px
+    shifts read to within 0.01 px). The refinement works on linear intensity, where a motion of the scene is a
+    shift of the image (on log images sharp edges read about 10 % short); gain and offset absorb a flash's
+    energy varying from shot to shot. `size`: binned to at most this wide first."""
+    ref, factor = binned_mono(reference, size)
+    mono, _ = binned_mono(frame, size)
+    log = lambda x: np.log(np.clip(x, 0, None) + LOG_FLOOR)  # noqa: E731 (the coarse step is on log gradients)
+    coarse = estimate_shift(gradient_of_log(log(ref)), gradient_of_log(log(mono)))
+    dx, dy = refine_shift(mono, ref, [], coarse)
+    if np.hypot(dx - coarse[0], dy - coarse[1]) > 1.0:  # diverged: keep the coarse reading
+        dx, dy = coarse
+    return dx * factor, dy * factor
+
+
+def aligned_correlation(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float,
+                        size: int | None = None) -> float:
+    """Correlation coefficient of the monochrome images once `frame` is moved back by (dx, dy) (full-resolution
+    pixels, as repeat_shift gives them): close to 1 for two shots of the same scene under the same lamp (measured
+    >= 0.992 on the real captures with fresh noise), lower for another lamp's image (nearest lamps <= 0.925)."""
+    ref, factor = binned_mono(reference, size)
+    mono, _ = binned_mono(frame, size)
+    back = ndimage.shift(mono, (dy / factor, -dx / factor), order=1, mode="nearest")  # rows down, cols right
+    b = 2 + int(np.ceil(max(abs(dx), abs(dy)) / factor))
+    a, c = ref[b:-b, b:-b].ravel(), back[b:-b, b:-b].ravel()
+    if a.std() == 0 or c.std() == 0:
+        return 0.0
+    return float(np.corrcoef(a, c)[0, 1])

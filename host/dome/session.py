@@ -6,6 +6,8 @@ Layout of a session folder:
     journal.jsonl       append-only, one JSON object per line, fsync'd: the record of truth
     original/           images exactly as the camera delivered them (lampNN.<ext>)
     linear/             16-bit linear TIFF copies for processing (lampNN.tif)
+    check/              check shots: the first lamp fired again every so many frames (checkNN-lampKK.<ext>),
+                        compared with its frame to catch camera motion (verify.check_repeat)
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
     export/dirs.lp      RTIBuilder/relight light directions
     export/lights.dome  relight's dome file: lamp positions (cm) and, when calibrated, their output
@@ -65,6 +67,7 @@ class Session:
     manifest: dict
     frames: dict[int, FrameRecord] = field(default_factory=dict)   # lamp -> latest record
     attempts: dict[int, int] = field(default_factory=dict)          # lamp -> shots taken (all attempts)
+    check_shots: list[dict] = field(default_factory=list)           # journalled check shots, in order
 
     # ------------------------------------------------------------------ creation and opening
     @classmethod
@@ -81,7 +84,7 @@ class Session:
         while root.exists():
             n += 1
             root = sessions_dir / f"{sid}-{n}"
-        for sub in ("original", "linear", "export"):
+        for sub in ("original", "linear", "export", "check"):
             (root / sub).mkdir(parents=True)
         manifest = {"schema": SCHEMA, "id": root.name, "object": object_name, "operator": operator, "notes": notes,
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "state": "preparing", "reason": "",
@@ -109,7 +112,7 @@ class Session:
         if manifest.get("schema") != SCHEMA:
             raise SessionError(f"{root}: schema {manifest.get('schema')!r}, this software reads {SCHEMA!r}")
         s = cls(root=root, manifest=manifest)
-        for sub in ("original", "linear"):  # temp files a crash left behind were never a frame: sweep them
+        for sub in ("original", "linear", "check"):  # temp files a crash left behind were never a frame: sweep them
             for stray in (root / sub).glob(".*.part*"):
                 stray.unlink(missing_ok=True)
         for entry in s.read_journal():
@@ -117,6 +120,8 @@ class Session:
                 rec = FrameRecord(**{k: entry[k] for k in FrameRecord.__dataclass_fields__})
                 s.frames[rec.lamp] = rec
                 s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
+            elif entry.get("ev") == "check_shot":
+                s.check_shots.append({k: v for k, v in entry.items() if k not in ("t", "ev")})
             elif entry.get("ev") == "state":
                 s.manifest["state"], s.manifest["reason"] = entry["state"], entry.get("reason", "")
         for lamp, rec in list(s.frames.items()) if check_files else ():
@@ -169,6 +174,7 @@ class Session:
 
     def save_manifest(self):
         self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}
+        self.manifest["check_shots"] = self.check_shots
         atomic_write_json(self.root / "session.json", self.manifest)
 
     def store_original(self, lamp: int, data: bytes, suffix: str) -> str:
@@ -192,6 +198,30 @@ class Session:
         self.frames[lamp] = rec
         self.attempts[lamp] = max(self.attempts.get(lamp, 0), attempt + 1)
         return rec
+
+    def store_check_shot(self, lamp: int, data: bytes, suffix: str) -> str:
+        """Store a check shot as the camera delivered it (atomically) and journal that; returns its name."""
+        (self.root / "check").mkdir(exist_ok=True)  # sessions from before check shots had no such folder
+        name = f"check/check{len(self.check_shots) + 1:02d}-lamp{lamp:02d}{suffix.lower()}"
+        atomic_write_bytes(self.root / name, data)
+        self.journal("stored", lamp=lamp, file=name)
+        return name
+
+    def add_check_shot(self, *, file: str, after_frames: int, timestamps_us: dict, check: dict) -> dict:
+        """Journal a check shot's result (verify.RepeatCheck.as_dict()); after_frames: frames shot before it."""
+        rec = {"file": file, "sha256": st.sha256_file(self.root / file), "after_frames": after_frames,
+               "timestamps_us": timestamps_us, **check}
+        self.journal("check_shot", **rec)
+        self.check_shots.append(rec)
+        return rec
+
+    def invalidate(self, lamp: int, reason: str):
+        """Mark a done frame failed after the fact (a later check shot found the camera had moved): journalled as
+        a new record of the frame, so resume shoots it again; its files stay."""
+        rec = self.frames[lamp]
+        rec = FrameRecord(**{**vars(rec), "verification": {**rec.verification, "status": "failed", "reason": reason}})
+        self.journal("frame", **vars(rec))
+        self.frames[lamp] = rec
 
     # ------------------------------------------------------------------ reading
     def remaining(self) -> list[int]:

@@ -13,6 +13,7 @@ class TraceTail:
         self.path = Path(path)
         self._pos = 0
         self._partial = ""
+        self.restarts = 0  # how many times the trace began again (the simulator restarted)
 
     def new_events(self) -> list[dict]:
         if not self.path.exists():
@@ -21,6 +22,7 @@ class TraceTail:
             if os.fstat(f.fileno()).st_size < self._pos:
                 # a shorter file: the simulator restarted (a replugged controller) and began a new trace
                 self._pos, self._partial = 0, ""
+                self.restarts += 1
             f.seek(self._pos)
             data = f.read()
             self._pos = f.tell()

@@ -12,7 +12,13 @@ Registration, two methods (VerifyConfig.registration_method; registration.py has
   few verified neighbours, or whose prediction would reach too far beyond them (the first ring, the first lamp of
   each new ring in a ring-by-ring order: about 22 of 64), falls back to nearest-lamp and its limit.
 
-NOT FINISHED (issue 4): the 0.25 px goal holds on synthetic renders only. Measured on perfectly registered synthetic
+Check shots (the capture's `check_shot_every`, on by default): every so many frames the session's first lamp is
+fired again and the shot compared with its first frame (check_repeat). The lighting is the same, so nothing but
+the camera's motion is left between them: read to about 0.01 px on the real captures, flagged from
+check_shot_limit_px (0.1). That catches slow drift and a knock to the camera at the 0.1 px goal, on any object,
+at the cost of the extra shots and of knowing only which stretch of frames moved, not which frame.
+
+NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly registered synthetic
 stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
 (shading moves it, and phase normalisation pulls sub-pixel estimates toward whole pixels: 0.3 px reads about 0.22),
 hence its 0.5 px default limit; lighting-model reads at most 0.065 px on the 37-41 frames it registers, and a
@@ -30,8 +36,8 @@ import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 
-from .registration import (binned_log_mono, estimate_shift, gradient_of_log, local_lighting_model,
-                           refine_shift)
+from .registration import (aligned_correlation, binned_log_mono, estimate_shift, gradient_of_log,
+                           local_lighting_model, refine_shift, repeat_shift)
 
 
 @dataclass
@@ -58,6 +64,12 @@ class VerifyConfig:
     # stacks: clean frames read <= 0.01 px, true shifts are read to within 0.11 px; hence the lower limit.
     fiducial_box: tuple[int, int, int, int] | None = None
     fiducial_shift_limit_px: float = 0.15
+    # A check shot (the first lamp fired again) against that lamp's frame: flagged from this shift. Measured on the
+    # real captures replayed with fresh noise: clean shots read <= 0.004 px, shifts within 0.01 px.
+    check_shot_limit_px: float = 0.10
+    # ... and taken as another picture than that lamp's below this correlation with its frame (after alignment):
+    # the files out of step with the lamps, or the object moved. Measured: same lamp >= 0.992, nearest lamp <= 0.925.
+    check_shot_min_correlation: float = 0.96
     # Off for calibration targets: chrome balls on a bare plate show nothing but glints and cast shadows that move
     # with the lamp, which the gradient registration would read as camera motion. (A moved camera shows there as
     # a sphere limb that no longer fits a circle in the capture's mean image: the calibration's limb_rms_px.)
@@ -74,6 +86,52 @@ class VerifyConfig:
 
 
 REGISTRATION_METHODS = ("nearest-lamp", "lighting-model")
+
+
+@dataclass
+class RepeatCheck:
+    """A check shot: `lamp` fired again, compared with its verified frame."""
+    lamp: int
+    status: str                 # "ok", "moved", "mismatch" (not that lamp's picture) or "inconclusive" (dark, or
+    shift_px: float | None = None  # another size: nothing measured)
+    dx: float = 0.0
+    dy: float = 0.0
+    correlation: float | None = None
+    reason: str = ""
+
+    @property
+    def failed(self) -> bool:
+        return self.status in ("moved", "mismatch")
+
+    def as_dict(self) -> dict:
+        return {"lamp": self.lamp, "status": self.status,
+                "shift_px": None if self.shift_px is None else round(self.shift_px, 4),
+                "dx": round(self.dx, 4), "dy": round(self.dy, 4),
+                "correlation": None if self.correlation is None else round(self.correlation, 5), "reason": self.reason}
+
+
+def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: VerifyConfig) -> RepeatCheck:
+    """Compare a check shot `img` with `reference`, the verified frame of the same lamp (both (H, W, 3) linear)."""
+    if img.shape != reference.shape:
+        return RepeatCheck(lamp, "inconclusive", reason=f"check shot of lamp {lamp}: the image is {img.shape[1]}x"
+                           f"{img.shape[0]}, the frame is {reference.shape[1]}x{reference.shape[0]}")
+    mean, ref_mean = float(img.mean()), float(reference.mean())
+    if mean < config.dark_floor or mean < 0.5 * ref_mean:
+        return RepeatCheck(lamp, "inconclusive", reason=f"check shot of lamp {lamp} is dark (mean {mean:.4f}, the "
+                           f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
+    dx, dy = repeat_shift(reference, img, config.registration_size)
+    shift = float(np.hypot(dx, dy))
+    corr = aligned_correlation(reference, img, dx, dy, config.registration_size)
+    if corr < config.check_shot_min_correlation:
+        return RepeatCheck(lamp, "mismatch", shift, dx, dy, corr,
+                           f"the check shot of lamp {lamp} is not the picture its frame is (correlation {corr:.3f}, "
+                           f"the same lamp gives above {config.check_shot_min_correlation}): the camera's files are "
+                           "out of step with the lamps (a late or lost file), or the object moved")
+    if shift >= config.check_shot_limit_px:
+        return RepeatCheck(lamp, "moved", shift, dx, dy, corr,
+                           f"camera moved {shift:.2f} px (dx {dx:+.2f}, dy {dy:+.2f}) since the first shot of "
+                           f"lamp {lamp}, measured on it fired again")
+    return RepeatCheck(lamp, "ok", shift, dx, dy, corr)
 
 
 @dataclass

@@ -185,3 +185,42 @@ def test_lighting_model_registration_flags_a_quarter_pixel(glossy, dx, dy):
 def test_unknown_registration_method_is_refused():
     with pytest.raises(ValueError, match="nearest-lamp, lighting-model"):
         VerifyConfig(registration_method="optical-flow")
+
+
+def _reshoot(img: np.ndarray, seed: int, dx: float = 0.0, dy: float = 0.0, gain: float = 1.0) -> np.ndarray:
+    """The same lamp shot again: displaced by (dx, dy) px (y toward image top), another flash energy, fresh shot
+    and read noise, and 8-bit sRGB coding as a JPEG camera gives it."""
+    x = shift_image(img, dx, -dy) * np.float32(gain)
+    rng = np.random.default_rng(seed)
+    x = rng.poisson(np.clip(x, 0, None) * 20000.0).astype(np.float32) / 20000.0
+    x = np.clip(x + rng.normal(0, 0.002, x.shape).astype(np.float32), 0, 1)
+    return st.srgb_to_linear(np.round(st.linear_to_srgb(x) * 255) / 255).astype(np.float32)
+
+
+@pytest.mark.parametrize("which", ["item9", "item12"])
+def test_check_shots_read_the_real_captures_to_a_hundredth_of_a_pixel(which):
+    from dome.verify import check_repeat
+
+    s = st.open_stack(paths.realrti_stacks() / which)
+    cfg = VerifyConfig()
+    for i in (0, len(s.images) // 2):
+        frame = _reshoot(s.read(i), 1)
+        clean = [check_repeat(0, frame, _reshoot(s.read(i), 10 + k, gain=g), cfg) for k, g in enumerate((1, 0.9))]
+        assert [c.status for c in clean] == ["ok", "ok"] and max(c.shift_px for c in clean) < 0.02
+        assert min(c.correlation for c in clean) > 0.98
+        for k, (dx, dy) in enumerate([(0.1, 0.05), (-0.07, -0.12), (0.25, -0.25)]):
+            c = check_repeat(0, frame, _reshoot(s.read(i), 20 + k, dx, dy), cfg)
+            assert c.status == "moved" and abs(c.dx - dx) < 0.02 and abs(c.dy - dy) < 0.02, (which, i, dx, dy, c)
+            assert "camera moved" in c.reason
+
+
+def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item12):
+    from dome.verify import check_repeat
+
+    s, imgs = item12
+    d = np.array([s.lamp(im.lamp).direction for im in s.images])
+    near = np.argsort(-(d @ d[0]))[1]                    # the lamp nearest lamp 0: the hardest to tell apart
+    other = check_repeat(0, imgs[0], _reshoot(imgs[near], 3), VerifyConfig())
+    assert other.status == "mismatch" and other.failed and "not the picture its frame is" in other.reason
+    dark = check_repeat(0, imgs[0], _reshoot(imgs[0] * 0.05, 4), VerifyConfig())
+    assert dark.status == "inconclusive" and not dark.failed and "dark" in dark.reason

@@ -189,11 +189,18 @@ class SimulatedCamera(Camera):
             return name, path.read_bytes()
 
     def _run(self):
+        restarts = 0
         while not self._stop.is_set():
             try:
                 events = self._tail.new_events()
             except (OSError, json.JSONDecodeError):
                 events = []
+            if self._tail.restarts != restarts:
+                # The simulator restarted (a replugged controller) before its camera model said "written": a
+                # real camera, which the controller does not power, finishes writing those files regardless.
+                restarts = self._tail.restarts
+                while self._pending:
+                    self._events.put(self._pending.pop(0))
             for e in events:
                 if e["ev"] == "camera_ready" and self._pending:
                     # the camera has written the file: now it exists for the host
