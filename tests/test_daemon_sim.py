@@ -109,6 +109,9 @@ def test_queue_of_objects_captured_unattended(domed):
         assert sorted((x["object"], x["frames"]) for x in listed) == [("coin A", 64), ("coin B", 4)]
         got = c.call("session.get", session_id=finished[1]["session"])
         assert [v["status"] for v in got["verification"]] == ["ok"] * 4
+        assert [(x["lamp"], x["status"], x["after_frames"]) for x in got["check_shots"]] == [(0, "ok", 4)]
+        first = c.call("session.get", session_id=finished[0]["session"])["check_shots"]
+        assert [x["after_frames"] for x in first] == [16, 32, 48, 64] and {x["status"] for x in first} == {"ok"}
         assert c.call("status")["state"] == "idle"
 
 

@@ -564,7 +564,7 @@ class Daemon:
     def m_session_get(self, session_id=None):
         s = Session.open(self._session_dir(session_id))
         return {"manifest": {k: v for k, v in s.manifest.items() if k != "frames"}, "folder": str(s.root.resolve()),
-                "verification": s.verification_report(), "remaining": s.remaining()}
+                "verification": s.verification_report(), "check_shots": s.check_shots, "remaining": s.remaining()}
 
     def _calibration_summary(self) -> dict | None:
         from .calibration.store import summary

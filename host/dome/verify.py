@@ -16,10 +16,11 @@ Check shots (the capture's `check_shot_every`, on by default): every so many fra
 fired again and the shot compared with its first frame (check_repeat). The lighting is the same, so nothing but
 the camera's motion is left between them: read to about 0.01 px on the real captures, flagged from
 check_shot_limit_px (0.1). That catches slow drift and a knock to the camera at the 0.1 px goal, on any object,
-at the cost of the extra shots and of knowing only which stretch of frames moved, not which frame.
+at the cost of the extra shots and of knowing only which stretch of frames moved, not which frame. A check shot
+that does not correlate with its frame at all is another picture: files out of step with the lamps.
 
-NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly registered synthetic
-stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
+NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
+registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
 (shading moves it, and phase normalisation pulls sub-pixel estimates toward whole pixels: 0.3 px reads about 0.22),
 hence its 0.5 px default limit; lighting-model reads at most 0.065 px on the 37-41 frames it registers, and a
 0.25 px shift reads 0.15-0.30 px (within 0.1 px), hence its 0.12 px limit. On the real captures (item9, item12:
