@@ -162,7 +162,8 @@ class CaptureEngine:
 
     def _check_lamp(self) -> int | None:
         p = self.policy
-        if p.check_shot_every <= 0 or not p.verify.registration or not self.session.manifest["lamps"]:
+        # (Also for calibration targets, whose per-frame registration is off: a glint is the same in both shots.)
+        if p.check_shot_every <= 0 or not self.session.manifest["lamps"]:
             return None
         return self.session.manifest["lamps"][0]
 

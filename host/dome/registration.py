@@ -150,16 +150,29 @@ def repeat_shift(reference: np.ndarray, frame: np.ndarray, size: int | None = No
     return dx * factor, dy * factor
 
 
-def aligned_correlation(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float,
-                        size: int | None = None) -> float:
-    """Correlation coefficient of the monochrome images once `frame` is moved back by (dx, dy) (full-resolution
-    pixels, as repeat_shift gives them): close to 1 for two shots of the same scene under the same lamp (measured
-    >= 0.992 on the real captures with fresh noise), lower for another lamp's image (nearest lamps <= 0.925)."""
+def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float,
+                      size: int | None = None) -> tuple[float, float]:
+    """(correlation, standard error in px) of a repeat_shift reading (dx, dy), full-resolution pixels.
+
+    correlation: of the monochrome images once `frame` is moved back by (dx, dy): close to 1 for two shots of the
+    same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for another
+    lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
+    alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
+    its worse axis): large where the scene has too little texture to register (a white card)."""
     ref, factor = binned_mono(reference, size)
     mono, _ = binned_mono(frame, size)
     back = ndimage.shift(mono, (dy / factor, -dx / factor), order=1, mode="nearest")  # rows down, cols right
     b = 2 + int(np.ceil(max(abs(dx), abs(dy)) / factor))
-    a, c = ref[b:-b, b:-b].ravel(), back[b:-b, b:-b].ravel()
+    inner = (slice(b, -b), slice(b, -b))
+    a, c = ref[inner].ravel(), back[inner].ravel()
     if a.std() == 0 or c.std() == 0:
-        return 0.0
-    return float(np.corrcoef(a, c)[0, 1])
+        return 0.0, float("inf")
+    corr = float(np.corrcoef(a, c)[0, 1])
+    gain, offset = np.polyfit(a, c, 1)
+    resid = c - (gain * a + offset)
+    sigma = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    gy, gx = np.gradient(gain * ref)
+    gx, gy = gx[inner].ravel(), gy[inner].ravel()
+    info = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]]) / max(sigma, 1e-12) ** 2
+    smallest = float(np.linalg.eigvalsh(info)[0])
+    return corr, (factor / np.sqrt(smallest) if smallest > 0 else float("inf"))

@@ -37,7 +37,7 @@ import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 
-from .registration import (aligned_correlation, binned_log_mono, estimate_shift, gradient_of_log,
+from .registration import (alignment_quality, binned_log_mono, estimate_shift, gradient_of_log,
                            local_lighting_model, refine_shift, repeat_shift)
 
 
@@ -122,12 +122,18 @@ def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: Veri
                            f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
     dx, dy = repeat_shift(reference, img, config.registration_size)
     shift = float(np.hypot(dx, dy))
-    corr = aligned_correlation(reference, img, dx, dy, config.registration_size)
+    corr, se = alignment_quality(reference, img, dx, dy, config.registration_size)
     if corr < config.check_shot_min_correlation:
         return RepeatCheck(lamp, "mismatch", shift, dx, dy, corr,
                            f"the check shot of lamp {lamp} is not the picture its frame is (correlation {corr:.3f}, "
                            f"the same lamp gives above {config.check_shot_min_correlation}): the camera's files are "
                            "out of step with the lamps (a late or lost file), or the object moved")
+    # The readings err by up to ~10x this ideal bound (JPEG noise is not white; measured on the real captures and
+    # a rendered white card): beyond a tenth of the limit the scene cannot tell.
+    if se > config.check_shot_limit_px / 10:
+        return RepeatCheck(lamp, "inconclusive", shift, dx, dy, corr,
+                           f"check shot of lamp {lamp}: too little texture to register to "
+                           f"{config.check_shot_limit_px} px (standard error {se:.3f} px); registration not measured")
     if shift >= config.check_shot_limit_px:
         return RepeatCheck(lamp, "moved", shift, dx, dy, corr,
                            f"camera moved {shift:.2f} px (dx {dx:+.2f}, dy {dy:+.2f}) since the first shot of "

@@ -224,3 +224,8 @@ def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item1
     assert other.status == "mismatch" and other.failed and "not the picture its frame is" in other.reason
     dark = check_repeat(0, imgs[0], _reshoot(imgs[0] * 0.05, 4), VerifyConfig())
     assert dark.status == "inconclusive" and not dark.failed and "dark" in dark.reason
+    # a scene with nothing to register on (a smooth falloff, as on a white card): said so, not guessed at
+    ys, xs = np.mgrid[0:200, 0:300]
+    card = np.repeat((0.3 + 0.2 * xs / 300 + 0.1 * ys / 200)[..., None], 3, axis=2).astype(np.float32)
+    blank = check_repeat(0, _reshoot(card, 5), _reshoot(card, 6, 0.3, 0.0), VerifyConfig())
+    assert blank.status == "inconclusive" and "too little texture" in blank.reason
