@@ -306,7 +306,8 @@ class CaptureEngine:
         self._emit("fault", what=what, shift_px=round(check.shift_px, 3), frames=suspect)
         since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
                  f"{_lamp_ranges(suspect)}) are marked failed" if suspect else "")
-        advice = ("check the camera mount and put it back, then `dome resume` (it checks the register first)"
+        advice = (f"check the camera mount; `dome resume` checks the register first and goes on only if the camera "
+                  f"is back within {self.verifier.config.check_shot_limit_px} px, otherwise capture the object again"
                   if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
         self._stop_reason = self._stop_reason or f"{check.reason}{since}: {advice}"
 
