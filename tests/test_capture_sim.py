@@ -269,3 +269,22 @@ def test_full_disk_stops_with_a_clear_message_and_keeps_completed_frames(tmp_pat
     s = Session.open(kept)
     assert 3 <= len(s.frames) < 64  # what fitted is there, and intact (open() checked every checksum)
     assert not [p for p in (kept / "original").iterdir() if p.name.startswith(".")]  # no partial file
+
+
+def test_files_falling_one_behind_the_lamps_stop_the_session_at_once(tmp_path, relief):
+    # From exposure 20 on, each file comes one exposure late (as a file held across a restart once did): after
+    # the timeout and re-shot of that lamp, the next lamp is handed its picture again, which must not pass.
+    late = exposures(relief.lamp_indices)[20][1]                      # exposure 20 (a check shot came before)
+    after = relief.lamp_indices[relief.lamp_indices.index(late) + 1]
+    s, state, events = capture(tmp_path, relief, faults=["late-file:frame=20"], camera_timeout_s=1.5)
+    assert state == "needs_attention"
+    assert "the same picture again" in s.manifest["reason"] and "out of step" in s.manifest["reason"]
+    out_of_step = next(j for j in s.read_journal() if j["ev"] == "files_out_of_step")
+    assert (out_of_step["same_as"], out_of_step["lamp"]) == (late, after)
+    assert not s.frames[late].ok and not s.frames[after].ok            # both shot again on resume
+    truth = [relief.read(i) for i in range(len(relief.images))]
+    for k, rec in s.frames.items():                                    # what is kept is each lamp's own picture
+        if rec.ok:
+            got = st.read_image(s.root / rec.linear)
+            assert int(np.argmin([np.abs(got - t).mean() for t in truth])) == relief.lamp_indices.index(k), k
+    assert any(e["ev"] == "fault" and e["what"] == "files_out_of_step" for e in events)

@@ -346,6 +346,16 @@ class CaptureEngine:
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
+        if check.same_as is not None and not self._moved:
+            # Files out of step: this and every later file belongs to another exposure, and the one before may too.
+            self._moved = check.reason
+            if check.same_as in s.frames and s.frames[check.same_as].ok:
+                s.invalidate(check.same_as, f"{check.reason}: this frame may hold another lamp's picture")
+            s.journal("files_out_of_step", lamp=r.lamp, same_as=check.same_as)
+            self._emit("fault", what="files_out_of_step", lamp=r.lamp, same_as=check.same_as)
+            self._stop_reason = self._stop_reason or (
+                f"{check.reason}; lamps {check.same_as} and {r.lamp} will be shot again: check the camera's USB "
+                "connection, then `dome resume`")
         if not check.ok:
             self._failed(r.lamp, shots, check.reason)
         else:

@@ -151,8 +151,9 @@ def repeat_shift(reference: np.ndarray, frame: np.ndarray, size: int | None = No
 
 
 def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float,
-                      size: int | None = None) -> tuple[float, float]:
-    """(correlation, standard error in px) of a repeat_shift reading (dx, dy), full-resolution pixels.
+                      size: int | None = None) -> tuple[float, float, float]:
+    """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy), full-resolution
+    pixels; the lighting change (see lighting_change) once the frame is moved back, so motion does not count.
 
     correlation: of the monochrome images once `frame` is moved back by (dx, dy): close to 1 for two shots of the
     same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for another
@@ -165,8 +166,9 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     b = 2 + int(np.ceil(max(abs(dx), abs(dy)) / factor))
     inner = (slice(b, -b), slice(b, -b))
     a, c = ref[inner].ravel(), back[inner].ravel()
+    change = lighting_change(block_means(ref[inner]), block_means(back[inner]))
     if a.std() == 0 or c.std() == 0:
-        return 0.0, float("inf")
+        return 0.0, float("inf"), change
     corr = float(np.corrcoef(a, c)[0, 1])
     gain, offset = np.polyfit(a, c, 1)
     resid = c - (gain * a + offset)
@@ -175,4 +177,31 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     gx, gy = gx[inner].ravel(), gy[inner].ravel()
     info = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]]) / max(sigma, 1e-12) ** 2
     smallest = float(np.linalg.eigvalsh(info)[0])
-    return corr, (factor / np.sqrt(smallest) if smallest > 0 else float("inf"))
+    return corr, (factor / np.sqrt(smallest) if smallest > 0 else float("inf")), change
+
+
+def block_means(img: np.ndarray, blocks: int = 8) -> np.ndarray:
+    """(blocks, blocks) means of the monochrome image over a regular grid (the remainder rows and columns dropped);
+    empty when the image is smaller than the grid."""
+    mono, _ = binned_mono(img)
+    h, w = mono.shape
+    fy, fx = h // blocks, w // blocks
+    if fy < 1 or fx < 1:
+        return np.empty((0, 0))
+    return mono[:fy * blocks, :fx * blocks].reshape(blocks, fy, blocks, fx).mean(axis=(1, 3))
+
+
+def lighting_change(reference: np.ndarray, frame: np.ndarray, floor: float = 0.01) -> float:
+    """How differently two images are lit, from their block_means (two arrays of one shape): the spread (standard
+    deviation) of the log ratio of the block means, over blocks where both exceed `floor` (linear). Large blocks
+    average the noise away and ignore sub-pixel motion; a constant ratio (another flash energy) drops out.
+    Measured: two shots under the same lamp <= 0.007 (the real captures, a synthetic relief, a white card); the
+    nearest other lamp >= 0.03 (synthetic relief), >= 0.09 (white card, where only the falloff differs), >= 0.11
+    (real captures). NaN with fewer than 16 usable blocks."""
+    a, b = reference, frame
+    if a.shape != b.shape or a.size == 0:
+        return float("nan")
+    ok = (a > floor) & (b > floor)
+    if ok.sum() < 16:
+        return float("nan")
+    return float(np.std(np.log(b[ok] / a[ok])))

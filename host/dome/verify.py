@@ -17,7 +17,8 @@ fired again and the shot compared with its first frame (check_repeat). The light
 the camera's motion is left between them: read to about 0.01 px on the real captures, flagged from
 check_shot_limit_px (0.1). That catches slow drift and a knock to the camera at the 0.1 px goal, on any object,
 at the cost of the extra shots and of knowing only which stretch of frames moved, not which frame. A check shot
-that does not correlate with its frame at all is another picture: files out of step with the lamps.
+not lit as its frame was is another lamp's picture, and a frame lit exactly as the frame before it (another lamp)
+is that picture again: either way the camera's files are out of step with the lamps.
 
 NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
 registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
@@ -37,7 +38,7 @@ import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 
-from .registration import (alignment_quality, binned_log_mono, estimate_shift, gradient_of_log,
+from .registration import (alignment_quality, binned_log_mono, block_means, lighting_change, estimate_shift, gradient_of_log,
                            local_lighting_model, refine_shift, repeat_shift)
 
 
@@ -68,9 +69,11 @@ class VerifyConfig:
     # A check shot (the first lamp fired again) against that lamp's frame: flagged from this shift. Measured on the
     # real captures replayed with fresh noise: clean shots read <= 0.004 px, shifts within 0.01 px.
     check_shot_limit_px: float = 0.10
-    # ... and taken as another picture than that lamp's below this correlation with its frame (after alignment):
-    # the files out of step with the lamps, or the object moved. Measured: same lamp >= 0.992, nearest lamp <= 0.925.
-    check_shot_min_correlation: float = 0.96
+    # Two images whose lighting differs less than this (registration.lighting_change: same lamp <= 0.007, the nearest
+    # other lamp >= 0.03) are the same lamp's: a check shot that differs more from its frame is another lamp's
+    # picture, and a frame that differs less from the frame before it (another lamp) is that frame's picture again;
+    # either way the camera's files are out of step with the lamps.
+    same_light_max_change: float = 0.015
     # Off for calibration targets: chrome balls on a bare plate show nothing but glints and cast shadows that move
     # with the lamp, which the gradient registration would read as camera motion. (A moved camera shows there as
     # a sphere limb that no longer fits a circle in the capture's mean image: the calibration's limb_rms_px.)
@@ -122,12 +125,12 @@ def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: Veri
                            f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
     dx, dy = repeat_shift(reference, img, config.registration_size)
     shift = float(np.hypot(dx, dy))
-    corr, se = alignment_quality(reference, img, dx, dy, config.registration_size)
-    if corr < config.check_shot_min_correlation:
+    corr, se, change = alignment_quality(reference, img, dx, dy, config.registration_size)
+    if change > config.same_light_max_change:
         return RepeatCheck(lamp, "mismatch", shift, dx, dy, corr,
-                           f"the check shot of lamp {lamp} is not the picture its frame is (correlation {corr:.3f}, "
-                           f"the same lamp gives above {config.check_shot_min_correlation}): the camera's files are "
-                           "out of step with the lamps (a late or lost file), or the object moved")
+                           f"the check shot of lamp {lamp} is not lit as its frame is (lighting change {change:.3f}, "
+                           f"the same lamp gives below {config.same_light_max_change}): the camera's files are out "
+                           "of step with the lamps (a late or lost file), or the object moved")
     # The readings err by up to ~10x this ideal bound (JPEG noise is not white; measured on the real captures and
     # a rendered white card): beyond a tenth of the limit the scene cannot tell.
     if se > config.check_shot_limit_px / 10:
@@ -155,6 +158,7 @@ class FrameCheck:
     reference_lamp: int | None = None        # None: not registered (no verified lamp near enough yet)
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
+    same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
@@ -162,7 +166,8 @@ class FrameCheck:
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
                 "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp,
-                "registration": self.registration or None, "model_lamps": list(self.model_lamps)}
+                "registration": self.registration or None, "model_lamps": list(self.model_lamps),
+                "same_as": self.same_as}
 
 
 def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
@@ -200,6 +205,7 @@ class Verifier:
     config: VerifyConfig = field(default_factory=VerifyConfig)
     _refs: list = field(default_factory=list)      # [_Reference]
     _means: list = field(default_factory=list)
+    _previous: tuple | None = None                 # (lamp, block means) of the frame checked last
 
     def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
         cfg = self.config
@@ -214,6 +220,8 @@ class Verifier:
         mean = float(img.mean())
         sat = float((img.max(axis=-1) >= 0.999).mean())
         r = FrameCheck(lamp, True, mean=mean, saturated=sat)
+        blocks, previous = block_means(img), self._previous
+        self._previous = (lamp, blocks)
         typical = float(np.median(self._means)) if self._means else None
         if mean < cfg.dark_floor or (typical and mean < cfg.dark_fraction * typical):
             r.ok, r.reason = False, (f"lamp {lamp}: the image is dark (mean {mean:.4f}"
@@ -224,6 +232,14 @@ class Verifier:
             r.ok, r.reason = False, (f"lamp {lamp}: {100 * sat:.1f} % of the pixels are saturated "
                                      f"(limit {100 * cfg.saturated_max:.0f} %): reduce the exposure or flash power")
             return r
+        if previous is not None and previous[0] != lamp:
+            change = lighting_change(previous[1], blocks)
+            if change <= cfg.same_light_max_change:  # (NaN, nothing to compare, passes)
+                r.ok, r.same_as = False, previous[0]
+                r.reason = (f"lamp {lamp}: the image is lit exactly as lamp {previous[0]}'s was (lighting change "
+                            f"{change:.4f}): the same picture again — the camera's files are out of step with the "
+                            "lamps (a late file)")
+                return r
         elevation = np.degrees(np.arcsin(np.clip(light[2] / np.linalg.norm(light), -1, 1)))
         r.side_score = lit_side_score(img, light)
         if elevation < cfg.side_max_elevation_deg and r.side_score < 0:

@@ -221,7 +221,7 @@ def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item1
     d = np.array([s.lamp(im.lamp).direction for im in s.images])
     near = np.argsort(-(d @ d[0]))[1]                    # the lamp nearest lamp 0: the hardest to tell apart
     other = check_repeat(0, imgs[0], _reshoot(imgs[near], 3), VerifyConfig())
-    assert other.status == "mismatch" and other.failed and "not the picture its frame is" in other.reason
+    assert other.status == "mismatch" and other.failed and "not lit as its frame is" in other.reason
     dark = check_repeat(0, imgs[0], _reshoot(imgs[0] * 0.05, 4), VerifyConfig())
     assert dark.status == "inconclusive" and not dark.failed and "dark" in dark.reason
     # a scene with nothing to register on (a smooth falloff, as on a white card): said so, not guessed at

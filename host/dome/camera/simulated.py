@@ -65,12 +65,15 @@ class SimulatedCamera(Camera):
 
     def __init__(self, trace_path, trigger, stack: Stack, *, profile: str = "fast", file_format: str = "tiff",
                  gain: float = 1.0, read_noise: float = 0.002, full_well_e: float = 20000.0, seed: int = 0,
-                 drift: Drift | None = None, unplug: Unplug | None = None):
+                 drift: Drift | None = None, unplug: Unplug | None = None, late_file: int | None = None):
         self.trace_path, self._trigger, self.profile = Path(trace_path), trigger, profile
         self.stack = stack
         self.file_format, self.gain = file_format, gain
         self.read_noise, self.full_well_e = read_noise, full_well_e
         self.seed, self.drift, self.unplug = seed, drift, unplug
+        # late_file: the file of this shot is announced one shot late, and so is every file after it (a camera
+        # whose files fall one behind its exposures: what a file held across a restart did to the host)
+        self.late_file, self._skip_ready = late_file, False
         self._events: queue.Queue[CameraEvent] = queue.Queue()
         self._card: dict[str, bytes] = {}
         self._cache: dict[int, np.ndarray] = {}
@@ -203,6 +206,9 @@ class SimulatedCamera(Camera):
                     self._events.put(self._pending.pop(0))
             for e in events:
                 if e["ev"] == "camera_ready" and self._pending:
+                    if self._skip_ready:      # late-file fault: this file waits for the next one's
+                        self._skip_ready = False
+                        continue
                     # the camera has written the file: now it exists for the host
                     self._events.put(self._pending.pop(0))
                     continue
@@ -217,6 +223,7 @@ class SimulatedCamera(Camera):
                     self.records.append(dict(e, file=None))  # taken, but lost to the host
                     continue
                 name, data = self._encode(self.render(e), shot)
+                self._skip_ready = self._skip_ready or shot == self.late_file
                 self._card[name] = data
                 self.records.append(dict(e, file=name))
                 self._pending.append(CameraEvent("file_added", "/sim", name))
@@ -241,4 +248,4 @@ def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> Simul
     drift = Drift(**desc["drift"]) if desc.get("drift") else None
     unplug = Unplug(**desc["unplug"]) if desc.get("unplug") else None
     return SimulatedCamera(desc["trace"], trigger, stack, profile=desc["camera"], drift=drift, unplug=unplug,
-                           **options)
+                           late_file=desc.get("late_file"), **options)

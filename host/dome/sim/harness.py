@@ -53,7 +53,7 @@ class DomeSim:
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
         self.camera = camera
         # Harness faults go to domesim; the camera's (drift, unplug) are for SimulatedCamera (camera_faults).
-        harness_faults, self.drift, self.unplug = fault_specs.split(faults)
+        harness_faults, self.drift, self.unplug, self.late_file = fault_specs.split(faults)
         self.argv += [a for f in harness_faults for a in ("--fault", f)]
         if interlock_open:
             self.argv.append("--interlock-open")
@@ -100,17 +100,18 @@ class DomeSim:
         desc = {"pty": str(self.link_path), "trace": str(self.trace_path), "control": str(self.control_path),
                 "camera": self.camera, "stack": self.stack,
                 "drift": vars(self.drift) if self.drift else None,
-                "unplug": vars(self.unplug) if self.unplug else None, "pid": self.proc.pid}
+                "unplug": vars(self.unplug) if self.unplug else None, "late_file": self.late_file,
+                "pid": self.proc.pid}
         tmp = self.workdir / "sim.json.tmp"
         tmp.write_text(json.dumps(desc, indent=1))
         os.replace(tmp, self.workdir / "sim.json")
 
     def simulated_camera(self, stack, **options):
-        """A SimulatedCamera on this dome replaying `stack`, with this dome's drift and unplug faults."""
+        """A SimulatedCamera on this dome replaying `stack`, with this dome's drift, unplug and late-file faults."""
         from ..camera.simulated import SimulatedCamera
 
         return SimulatedCamera(self.trace_path, lambda: self.command("trigger"), stack, profile=self.camera,
-                               drift=self.drift, unplug=self.unplug, **options)
+                               drift=self.drift, unplug=self.unplug, late_file=self.late_file, **options)
 
     def command(self, text: str, timeout: float = 5.0):
         """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.
