@@ -162,7 +162,7 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     its worse axis): large where the scene has too little texture to register (a white card)."""
     ref, factor = binned_mono(reference, size)
     mono, _ = binned_mono(frame, size)
-    back = ndimage.shift(mono, (dy / factor, -dx / factor), order=1, mode="nearest")  # rows down, cols right
+    back = ndimage.shift(mono, (dy / factor, -dx / factor), order=3, mode="nearest")  # rows down, cols right
     b = 2 + int(np.ceil(max(abs(dx), abs(dy)) / factor))
     inner = (slice(b, -b), slice(b, -b))
     a, c = ref[inner].ravel(), back[inner].ravel()
@@ -193,7 +193,8 @@ def block_means(img: np.ndarray, blocks: int = 8) -> np.ndarray:
 
 def lighting_change(reference: np.ndarray, frame: np.ndarray, floor: float = 0.01) -> float:
     """How differently two images are lit, from their block_means (two arrays of one shape): the spread (standard
-    deviation) of the log ratio of the block means, over blocks where both exceed `floor` (linear). Large blocks
+    deviation) of the log ratio of the block means, over blocks where both exceed `floor` (linear) and a quarter of
+    their image's median block. Large blocks
     average the noise away and ignore sub-pixel motion; a constant ratio (another flash energy) drops out.
     Measured: two shots under the same lamp <= 0.007 (the real captures, a synthetic relief, a white card); the
     nearest other lamp >= 0.03 (synthetic relief), >= 0.09 (white card, where only the falloff differs), >= 0.11
@@ -201,7 +202,9 @@ def lighting_change(reference: np.ndarray, frame: np.ndarray, floor: float = 0.0
     a, b = reference, frame
     if a.shape != b.shape or a.size == 0:
         return float("nan")
-    ok = (a > floor) & (b > floor)
+    # Dark blocks (shadow, the plate's edge) are left out: there a little interpolation or clipping error is a
+    # large ratio.
+    ok = (a > max(floor, 0.25 * float(np.median(a)))) & (b > max(floor, 0.25 * float(np.median(b))))
     if ok.sum() < 16:
         return float("nan")
     return float(np.std(np.log(b[ok] / a[ok])))

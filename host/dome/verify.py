@@ -69,11 +69,14 @@ class VerifyConfig:
     # A check shot (the first lamp fired again) against that lamp's frame: flagged from this shift. Measured on the
     # real captures replayed with fresh noise: clean shots read <= 0.004 px, shifts within 0.01 px.
     check_shot_limit_px: float = 0.10
-    # Two images whose lighting differs less than this (registration.lighting_change: same lamp <= 0.007, the nearest
-    # other lamp >= 0.03) are the same lamp's: a check shot that differs more from its frame is another lamp's
-    # picture, and a frame that differs less from the frame before it (another lamp) is that frame's picture again;
-    # either way the camera's files are out of step with the lamps.
+    # Lighting change (registration.lighting_change) between the same lamp's pictures: <= 0.007 measured, up to
+    # 0.023 for a synthetic check shot after sub-pixel motion (the simulator's spline shift clipped in dark metal);
+    # the nearest other lamp >= 0.03 (synthetic relief), >= 0.09 (white card), >= 0.11 (real captures). A frame that
+    # differs less than same_light_max_change from the frame before it (another lamp) is that frame's picture again;
+    # a check shot that differs more than check_shot_max_change from its frame is another lamp's picture. Either
+    # way the camera's files are out of step with the lamps.
     same_light_max_change: float = 0.015
+    check_shot_max_change: float = 0.05
     # Off for calibration targets: chrome balls on a bare plate show nothing but glints and cast shadows that move
     # with the lamp, which the gradient registration would read as camera motion. (A moved camera shows there as
     # a sphere limb that no longer fits a circle in the capture's mean image: the calibration's limb_rms_px.)
@@ -126,10 +129,10 @@ def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: Veri
     dx, dy = repeat_shift(reference, img, config.registration_size)
     shift = float(np.hypot(dx, dy))
     corr, se, change = alignment_quality(reference, img, dx, dy, config.registration_size)
-    if change > config.same_light_max_change:
+    if change > config.check_shot_max_change:
         return RepeatCheck(lamp, "mismatch", shift, dx, dy, corr,
                            f"the check shot of lamp {lamp} is not lit as its frame is (lighting change {change:.3f}, "
-                           f"the same lamp gives below {config.same_light_max_change}): the camera's files are out "
+                           f"the same lamp gives below {config.check_shot_max_change}): the camera's files are out "
                            "of step with the lamps (a late or lost file), or the object moved")
     # The readings err by up to ~10x this ideal bound (JPEG noise is not white; measured on the real captures and
     # a rendered white card): beyond a tenth of the limit the scene cannot tell.
