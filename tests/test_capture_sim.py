@@ -126,7 +126,8 @@ def test_small_drift_is_caught_by_the_check_shots_and_resume_checks_the_register
     ok, moved = s.check_shots[:2], s.check_shots[2]
     assert [c["status"] for c in ok] == ["ok", "ok"] and max(c["shift_px"] for c in ok) < 0.05
     assert moved["status"] == "moved" and abs(moved["dx"] - dx) < 0.03 and abs(moved["dy"] - dy) < 0.03
-    assert sorted(s.remaining())[:1] == [relief.lamp_indices[32]] and all(s.frames[k].ok for k in relief.lamp_indices[:32])
+    assert sorted(s.remaining())[:1] == [relief.lamp_indices[32]]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:32])
     shown = subprocess.run([sys.executable, "-m", "dome.cli", "verify", str(s.root)], capture_output=True, text=True)
     assert shown.returncode == 1 and "check shot after 48 frames (lamp 0 again) moved" in shown.stdout
     # resumed with the camera still displaced: the first shot is a check, it fails, nothing else is shot

@@ -2,9 +2,11 @@
 verified as it arrives, failed frames are re-shot (bounded), and the session ends done or with a plain reason.
 
 Check shots: every `check_shot_every` frames and at the end of each sequence (and alone, before anything else, on
-a resume), the session's first lamp is fired again and compared with its frame (verify.check_repeat). A camera found to have
-moved stops the session: the frames shot since the last good check shot are marked failed (they may be out of
-register), and `dome resume` begins with a check shot, so a camera not put back is caught before anything is shot.
+a resume), the session's first lamp is fired again and compared with its frame (verify.check_repeat). A camera
+found to have moved stops the session: the frames shot since the last good check shot are marked failed (they may
+be out of register), and `dome resume` begins with a check shot, so a camera not put back is caught before anything
+is shot. A frame lit exactly as the one before it (verify: same_as) means the camera's files have fallen out of
+step with the lamps: the session stops too.
 
 The hot path per frame is short: the camera's file is stored (temp, fsync, rename) and journalled, and the
 controller is told NEXT at once. Decoding, verification and the linear 16-bit copy run meanwhile in a worker

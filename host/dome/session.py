@@ -208,7 +208,8 @@ class Session:
         return name
 
     def add_check_shot(self, *, file: str, after_frames: int, timestamps_us: dict, check: dict) -> dict:
-        """Journal a check shot's result (verify.RepeatCheck.as_dict()); after_frames: frames shot before it."""
+        """Journal a check shot's result (verify.RepeatCheck.as_dict()); after_frames: the frames its sequence shot
+        before it."""
         rec = {"file": file, "sha256": st.sha256_file(self.root / file), "after_frames": after_frames,
                "timestamps_us": timestamps_us, **check}
         self.journal("check_shot", **rec)

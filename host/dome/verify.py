@@ -21,13 +21,13 @@ not lit as its frame was is another lamp's picture, and a frame lit exactly as t
 is that picture again: either way the camera's files are out of step with the lamps.
 
 NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
-registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads 0.23 px p95, 0.36 px max
-(shading moves it, and phase normalisation pulls sub-pixel estimates toward whole pixels: 0.3 px reads about 0.22),
-hence its 0.5 px default limit; lighting-model reads at most 0.065 px on the 37-41 frames it registers, and a
-0.25 px shift reads 0.15-0.30 px (within 0.1 px), hence its 0.12 px limit. On the real captures (item9, item12:
-8-bit JPEG, 47-48 lamps ~20 deg apart) lighting-model reads up to 0.4 px (item9) and 0.97 px (item12) on frames whose
-true registration is unknown: it would stop those sessions, so it is not the default until it is validated on a
-capture with known registration (a fiducial in view gives one: fiducial_box).
+registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads
+0.23 px p95, 0.36 px max (shading moves it, and phase normalisation pulls sub-pixel estimates toward whole
+pixels: 0.3 px reads about 0.22), hence its 0.5 px default limit; lighting-model reads at most 0.065 px on the
+37-41 frames it registers, and a 0.25 px shift reads 0.15-0.30 px (within 0.1 px), hence its 0.12 px limit. On
+the real captures (item9, item12: 8-bit JPEG, 47-48 lamps ~20 deg apart) lighting-model reads up to 0.4 px (item9)
+and 0.97 px (item12) on frames whose true registration is unknown: it would stop those sessions, so it is not the
+default until it is validated on a capture with known registration (a fiducial in view gives one: fiducial_box).
 """
 from __future__ import annotations
 
