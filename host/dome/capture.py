@@ -83,7 +83,8 @@ class CaptureEngine:
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
         self._since_check: list[int] = []    # lamps verified since the last good check shot (worker's order)
-        self._moved: str | None = None       # set by a check shot that found the camera moved
+        self._distrust: str | None = None    # why frames from now on cannot be trusted (camera moved, files out
+                                             # of step): they are stored, and marked failed with this reason
         self._check_reference = None         # (sha256, linear image) of the frame check shots are compared with
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
 
@@ -215,7 +216,7 @@ class CaptureEngine:
         s.attempts[r.lamp] = shots
         self._emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
         if r.status != "OK":
-            self._drain_stray_file()
+            self._drain_stray_files()
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp} {STATUS_ADVICE.get(r.status, r.status)}")
         try:
             ev = self._wait_file()
@@ -229,7 +230,7 @@ class CaptureEngine:
         t_file = time.monotonic()
         if ev is None:
             # Its file may still come, late: taken for the next frame's it would put every file one lamp out.
-            self._drain_stray_file()
+            self._drain_stray_files()
             self._stray_possible = True
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
@@ -251,7 +252,7 @@ class CaptureEngine:
         after = sum(1 for kind in self._kinds[:r.frame] if kind == "frame")
         self._emit("check_shot_captured", lamp=r.lamp, frame=r.frame, status=r.status)
         if r.status != "OK":
-            self._drain_stray_file()
+            self._drain_stray_files()
             s.journal("check_shot_missed", lamp=r.lamp, status=r.status)
             return "advance"
         try:
@@ -263,7 +264,7 @@ class CaptureEngine:
                 return "abort"
             return "repeat"
         if ev is None:
-            self._drain_stray_file()
+            self._drain_stray_files()
             self._stray_possible = True
             s.journal("check_shot_missed", lamp=r.lamp, status="NO_FILE")
             return "advance"
@@ -298,10 +299,10 @@ class CaptureEngine:
                 self._since_check = []
             return
         suspect = list(self._since_check)
-        self._moved = check.reason
         why = "out of register" if check.status == "moved" else "not its lamp's picture"
+        self._distrust = f"{check.reason}: this frame may be {why}"
         for lamp in suspect:
-            s.invalidate(lamp, f"{check.reason}: this frame may be {why}")
+            s.invalidate(lamp, self._distrust)
         what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
         s.journal(what, shift_px=check.shift_px, dx=check.dx, dy=check.dy, correlation=check.correlation,
                   frames=suspect)
@@ -336,8 +337,8 @@ class CaptureEngine:
             self._failed(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
             return
         check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
-        if self._moved and check.ok:  # shot after a failed check shot: not to be trusted
-            check.ok, check.reason = False, f"{self._moved}: this frame may be out of register"
+        if self._distrust and check.ok:  # shot after the camera moved or its files fell out of step
+            check.ok, check.reason = False, self._distrust
         try:
             s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
                         timestamps_us=ts, verification=check.as_dict())
@@ -348,11 +349,11 @@ class CaptureEngine:
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
                    reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
-        if check.same_as is not None and not self._moved:
+        if check.same_as is not None and not self._distrust:
             # Files out of step: this and every later file belongs to another exposure, and the one before may too.
-            self._moved = check.reason
+            self._distrust = f"{check.reason}: this frame may hold another lamp's picture"
             if check.same_as in s.frames and s.frames[check.same_as].ok:
-                s.invalidate(check.same_as, f"{check.reason}: this frame may hold another lamp's picture")
+                s.invalidate(check.same_as, self._distrust)
             s.journal("files_out_of_step", lamp=r.lamp, same_as=check.same_as)
             self._emit("fault", what="files_out_of_step", lamp=r.lamp, same_as=check.same_as)
             self._stop_reason = self._stop_reason or (
@@ -394,18 +395,9 @@ class CaptureEngine:
                 return ev
         return None
 
-    def _drain_stray_file(self):
-        """A failed frame may still have exposed (without flash): take that file off the camera, unused."""
-        try:
-            ev = self.camera.wait_for_event(timeout=self.policy.stray_file_s)
-            if ev.kind == "file_added":
-                self.camera.delete(ev.folder, ev.name)
-                self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
-        except CameraUnplugged:
-            self._wait_replug()
-
     def _drain_stray_files(self, quiet_s: float | None = None):
-        """Take off the camera every file that arrives until none has for quiet_s (default stray_file_s)."""
+        """Take off the camera, unused, every file that arrives until none has for quiet_s (default stray_file_s):
+        a failed frame may still have exposed (without flash), a timed-out file may come late."""
         quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
         deadline = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
         try:
@@ -416,8 +408,10 @@ class CaptureEngine:
                 if ev.kind == "file_added":
                     self.camera.delete(ev.folder, ev.name)
                     self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
+        except CameraUnplugged:
+            self._wait_replug()
         except CameraError:
-            return  # unplugged or not answering: the frames' own waits deal with that
+            return  # on the bus but not answering: the next frame's own wait deals with that
 
     def _wait_replug(self, why: CameraError | None = None) -> bool:
         what = "camera_unplugged" if why is None or isinstance(why, CameraUnplugged) else "camera_not_answering"
