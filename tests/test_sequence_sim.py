@@ -27,7 +27,7 @@ def test_64_frame_sequence_each_exposure_holds_exactly_its_lamp(dome):
 
     out = ctl.run(seq, on_frame=on_frame, timeout_s=10)
     assert (out.state, out.alarm) == ("DONE", "NONE")
-    assert [r.lamp for r in shots] == lamps and all(r.ok for r in shots)
+    assert [r.lamp for r in shots] == lamps and all(r.ok for r in shots), [(r.lamp, r.status) for r in shots if not r.ok]
     ex = exposures(sim)
     assert len(ex) == 64
     for e, lamp in zip(ex, lamps):
