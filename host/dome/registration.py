@@ -37,10 +37,15 @@ def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, i
     return mono, f
 
 
+def log_of(mono: np.ndarray) -> np.ndarray:
+    """log(x + LOG_FLOOR) of a linear image, negatives taken as 0."""
+    return np.log(np.clip(mono, 0, None) + LOG_FLOOR)
+
+
 def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
-    """(log monochrome image (H', W') float64, binning factor): binned_mono, then log(x + LOG_FLOOR)."""
+    """(log monochrome image (H', W') float64, binning factor): binned_mono, then log_of."""
     mono, f = binned_mono(img, size)
-    return np.log(np.clip(mono, 0, None) + LOG_FLOOR), f
+    return log_of(mono), f
 
 
 def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
@@ -132,38 +137,35 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
     return float(d[1]), float(-d[0])
 
 
-def repeat_shift(reference: np.ndarray, frame: np.ndarray, size: int | None = None) -> tuple[float, float]:
-    """(dx, dy) in full-resolution pixels that `frame` is displaced from `reference`, two shots under the same
-    lamp (images (H, W, 3) or (H, W)): with the lighting the same, nothing but the camera's motion (and noise) is
+def repeat_shift(reference: np.ndarray, frame: np.ndarray) -> tuple[float, float]:
+    """(dx, dy) in pixels that `frame` is displaced from `reference`, two monochrome linear images (H, W) (e.g.
+    binned_mono's) shot under the same lamp: with the lighting the same, nothing but the camera's motion (and noise) is
     left between them, so the coarse phase correlation refined by Lucas-Kanade reads it to about 0.01 px
     (measured on the real captures replayed with fresh noise and JPEG coding: clean <= 0.004 px, 0.07-0.35 px
     shifts read to within 0.01 px). The refinement works on linear intensity, where a motion of the scene is a
     shift of the image (on log images sharp edges read about 10 % short); gain and offset absorb a flash's
-    energy varying from shot to shot. `size`: binned to at most this wide first."""
-    ref, factor = binned_mono(reference, size)
-    mono, _ = binned_mono(frame, size)
-    log = lambda x: np.log(np.clip(x, 0, None) + LOG_FLOOR)  # noqa: E731 (the coarse step is on log gradients)
-    coarse = estimate_shift(gradient_of_log(log(ref)), gradient_of_log(log(mono)))
-    dx, dy = refine_shift(mono, ref, [], coarse)
+    energy varying from shot to shot; the coarse step is on log gradients, as between lamps."""
+    coarse = estimate_shift(gradient_of_log(log_of(reference)), gradient_of_log(log_of(frame)))
+    dx, dy = refine_shift(frame, reference, [], coarse)
     if np.hypot(dx - coarse[0], dy - coarse[1]) > 1.0:  # diverged: keep the coarse reading
-        dx, dy = coarse
-    return dx * factor, dy * factor
+        return coarse
+    return dx, dy
 
 
-def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float,
-                      size: int | None = None) -> tuple[float, float, float]:
-    """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy), full-resolution
-    pixels; the lighting change (see lighting_change) once the frame is moved back, so motion does not count.
+def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float
+                      ) -> tuple[float, float, float]:
+    """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy) on the same two
+    monochrome images; the lighting change (see lighting_change) once the frame is moved back, so motion does not
+    count.
 
     correlation: of the monochrome images once `frame` is moved back by (dx, dy): close to 1 for two shots of the
     same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for another
     lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
     alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
     its worse axis): large where the scene has too little texture to register (a white card)."""
-    ref, factor = binned_mono(reference, size)
-    mono, _ = binned_mono(frame, size)
-    back = ndimage.shift(mono, (dy / factor, -dx / factor), order=3, mode="nearest")  # rows down, cols right
-    b = 2 + int(np.ceil(max(abs(dx), abs(dy)) / factor))
+    ref = reference
+    back = ndimage.shift(frame, (dy, -dx), order=3, mode="nearest")  # rows down, cols right
+    b = 2 + int(np.ceil(max(abs(dx), abs(dy))))
     inner = (slice(b, -b), slice(b, -b))
     a, c = ref[inner].ravel(), back[inner].ravel()
     change = lighting_change(block_means(ref[inner]), block_means(back[inner]))
@@ -177,7 +179,7 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     gx, gy = gx[inner].ravel(), gy[inner].ravel()
     info = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]]) / max(sigma, 1e-12) ** 2
     smallest = float(np.linalg.eigvalsh(info)[0])
-    return corr, (factor / np.sqrt(smallest) if smallest > 0 else float("inf")), change
+    return corr, (1.0 / np.sqrt(smallest) if smallest > 0 else float("inf")), change
 
 
 def block_means(img: np.ndarray, blocks: int = 8) -> np.ndarray:
@@ -194,8 +196,8 @@ def block_means(img: np.ndarray, blocks: int = 8) -> np.ndarray:
 def lighting_change(reference: np.ndarray, frame: np.ndarray, floor: float = 0.01) -> float:
     """How differently two images are lit, from their block_means (two arrays of one shape): the spread (standard
     deviation) of the log ratio of the block means, over blocks where both exceed `floor` (linear) and a quarter of
-    their image's median block. Large blocks
-    average the noise away and ignore sub-pixel motion; a constant ratio (another flash energy) drops out.
+    their image's median block. Large blocks average the noise away and ignore sub-pixel motion; a constant ratio
+    (another flash energy) drops out.
     Measured: two shots under the same lamp <= 0.007 (the real captures, a synthetic relief, a white card); the
     nearest other lamp >= 0.03 (synthetic relief), >= 0.09 (white card, where only the falloff differs), >= 0.11
     (real captures). NaN with fewer than 16 usable blocks."""

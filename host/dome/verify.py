@@ -38,8 +38,8 @@ import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 
-from .registration import (alignment_quality, binned_log_mono, block_means, lighting_change, estimate_shift, gradient_of_log,
-                           local_lighting_model, refine_shift, repeat_shift)
+from .registration import (alignment_quality, binned_mono, block_means, estimate_shift, gradient_of_log,
+                           lighting_change, local_lighting_model, log_of, refine_shift, repeat_shift)
 
 
 @dataclass
@@ -126,9 +126,12 @@ def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: Veri
     if mean < config.dark_floor or mean < 0.5 * ref_mean:
         return RepeatCheck(lamp, "inconclusive", reason=f"check shot of lamp {lamp} is dark (mean {mean:.4f}, the "
                            f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
-    dx, dy = repeat_shift(reference, img, config.registration_size)
+    ref_mono, factor = binned_mono(reference, config.registration_size)
+    mono, _ = binned_mono(img, config.registration_size)
+    bdx, bdy = repeat_shift(ref_mono, mono)
+    corr, se, change = alignment_quality(ref_mono, mono, bdx, bdy)
+    dx, dy, se = bdx * factor, bdy * factor, se * factor              # binned pixels -> the frame's
     shift = float(np.hypot(dx, dy))
-    corr, se, change = alignment_quality(reference, img, dx, dy, config.registration_size)
     if change > config.check_shot_max_change:
         return RepeatCheck(lamp, "mismatch", shift, dx, dy, corr,
                            f"the check shot of lamp {lamp} is not lit as its frame is (lighting change {change:.3f}, "
@@ -223,7 +226,9 @@ class Verifier:
         mean = float(img.mean())
         sat = float((img.max(axis=-1) >= 0.999).mean())
         r = FrameCheck(lamp, True, mean=mean, saturated=sat)
-        blocks, previous = block_means(img), self._previous
+        # (binned once: the same-picture check and registration both work on it)
+        mono, factor = binned_mono(img, cfg.registration_size)
+        blocks, previous = block_means(mono), self._previous
         self._previous = (lamp, blocks)
         typical = float(np.median(self._means)) if self._means else None
         if mean < cfg.dark_floor or (typical and mean < cfg.dark_fraction * typical):
@@ -254,7 +259,7 @@ class Verifier:
             return r
         if cfg.fiducial_box is not None:
             return self._check_fiducial(r, lamp, light, img)
-        log_img, factor = binned_log_mono(img, cfg.registration_size)
+        log_img = log_of(mono)
         grad = gradient_of_log(log_img)
         direction = light / np.linalg.norm(light)
         angles = np.degrees(np.arccos(np.clip(np.array([ref.direction for ref in self._refs]).reshape(-1, 3)
