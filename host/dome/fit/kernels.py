@@ -204,10 +204,10 @@ def _kth_smallest(a, n, k, tmp):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
+def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
     """Adaptive bounded regression, stage 1: start from a rank band of the lit samples, then iterate on the current
-    normal's predictions. Returns the number of samples used (0: no fit). Scratch: prev (n,) bool, aw (3, >= n),
-    bt (3,)."""
+    normal's predictions. Returns the number of samples used (0: no fit). The n samples are blocks of K (one per
+    lamp; several blocks when pooling a neighbourhood). Scratch: prev (n,) bool, aw (3, >= n), bt (3,)."""
     dark = prm[I_DARK_LEVEL]
     key, dev, tmp = aw[0], aw[1], aw[2]
     nl = 0
@@ -232,9 +232,29 @@ def _adaptive(L, m, valid, n, v, prm, sel, newsel, prev, b, aw, bt):
             n_le, n_lt = _rank_counts(key, n, key[i])
             sel[i] = key[i] != np.inf and n_le > lo and n_lt < hi
     else:
-        # By selection, not sorting (O(n): it matters with 9 x 64 pooled samples).
-        thi = _kth_smallest(key, n, hi - 1, tmp)
-        tlo = _kth_smallest(key, n, lo, tmp) if lo > 0 else -np.inf
+        # Pooled (9 x 64 samples): the band's bounds are the lo-th and (hi-1)-th of the lamps' means over the
+        # neighbourhood, ranked by counting. (Selecting the bounds among all the samples took two quickselects
+        # whose branches the data defeats: about a third of the 3x3 fit's time, for a start the iterations
+        # re-choose anyway.)
+        nb = n // K
+        nlk = 0
+        for k in range(K):
+            s = 0.0
+            c = 0
+            for j in range(nb):
+                x = key[j * K + k]
+                s += x if x != np.inf else 0.0
+                c += 1 if x != np.inf else 0
+            dev[k] = s / c if c > 0 else np.inf
+            nlk += 1 if c > 0 else 0
+        klo = int(math.floor(prm[I_INIT_RANK_LO] * nlk))
+        khi = max(int(math.ceil(prm[I_INIT_RANK_HI] * nlk)), min(nlk, klo + 1))
+        tlo, thi = np.inf, -np.inf
+        for k in range(K):
+            n_le, n_lt = _rank_counts(dev, K, dev[k])
+            x = dev[k]
+            tlo = x if n_lt <= klo < n_le else tlo
+            thi = x if n_lt <= khi - 1 < n_le else thi
         for i in range(n):
             sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
     if not _ls(L, m, sel, n, b):
@@ -804,7 +824,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                     o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
             # Step 1: the selected regression.
             if mode == 0:
-                cnt = _adaptive(Ls, ms, vs, ns, v, prm, sel, newsel, prev, b, aw, bt)
+                cnt = _adaptive(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt)
                 ok = cnt >= 3
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
