@@ -212,7 +212,7 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
     key, dev, tmp = aw[0], aw[1], aw[2]
     nl = 0
     for i in range(n):
-        lit = valid[i] and m[i] > dark
+        lit = valid[i] & (m[i] > dark)
         key[i] = m[i] if lit else np.inf
         if lit:
             nl += 1
@@ -230,7 +230,7 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
         # By counting (_rank_counts): key_i >= lo-th smallest  <=>  #(key_j <= key_i) > lo;  key_i <= (hi-1)-th  <=>  #(key_j < key_i) < hi.
         for i in range(n):
             n_le, n_lt = _rank_counts(key, n, key[i])
-            sel[i] = key[i] != np.inf and n_le > lo and n_lt < hi
+            sel[i] = (key[i] != np.inf) & (n_le > lo) & (n_lt < hi)
     else:
         # Pooled (9 x 64 samples): the band's bounds are the lo-th and (hi-1)-th of the lamps' means over the
         # neighbourhood, ranked by counting. (Selecting the bounds among all the samples took two quickselects
@@ -256,7 +256,7 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
             tlo = x if n_lt <= klo < n_le else tlo
             thi = x if n_lt <= khi - 1 < n_le else thi
         for i in range(n):
-            sel[i] = key[i] != np.inf and tlo <= key[i] <= thi
+            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     if not _ls(L, m, sel, n, b):
         for i in range(n):
             sel[i] = key[i] != np.inf
@@ -281,10 +281,10 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
             # written without branches so the loop vectorises
             c = L[0, i] * nx + L[1, i] * ny + L[2, i] * nz
             d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
-            ok = key[i] != np.inf and c >= min_cos and d <= cos_cone
+            ok = (key[i] != np.inf) & (c >= min_cos) & (d <= cos_cone)
             q = m[i] * irho / max(c, 1e-12)
             dev[i] = q if ok else np.inf
-            inb = ok and q_lo <= q <= q_hi
+            inb = ok & (q >= q_lo) & (q <= q_hi)
             newsel[i] = inb
             cnt += 1 if inb else 0
         if cnt < minsamp:
@@ -315,12 +315,13 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
                         cnt += 1
             if cnt < 3:
                 break
-        same = True
-        cycle = it > 0
+        # (counted, not and-ed: short-circuit branches kept the loop from vectorising)
+        nsame = 0
+        ncycle = 0
         for i in range(n):
-            same = same and newsel[i] == sel[i]
-            cycle = cycle and newsel[i] == prev[i]
-        if same or cycle:
+            nsame += 1 if newsel[i] == sel[i] else 0
+            ncycle += 1 if newsel[i] == prev[i] else 0
+        if nsame == n or (it > 0 and ncycle == n):
             break        # converged, or back to the selection before this one (a two-cycle: keep this one)
         for i in range(n):
             prev[i] = sel[i]
@@ -641,11 +642,11 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     nq = 0
     for i in range(n):
         c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
-        S[i] = valid[i] and c >= min_cos
-        if S[i]:
-            ws[nq] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
-            qs[nq] = m[i] / c
-            nq += 1
+        S[i] = valid[i] & (c >= min_cos)
+        # (packed by advancing nq, without a branch; nq <= i, so the writes stay in bounds)
+        ws[nq] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
+        qs[nq] = m[i] / max(c, 1e-12)
+        nq += 1 if S[i] else 0
     if nq < 8:
         return False
     ps = 10.0          # (kept if every trial fails)
@@ -668,13 +669,10 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
         cnt = 0
         for i in range(n):
             c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
-            S[i] = valid[i] and c >= min_cos
-            if S[i]:
-                d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
-                w = _acos_deg(d)
-                pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
-                if pred > 0 and m[i] < q_lo * pred:
-                    S[i] = False
+            d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
+            w = _acos_deg(d)
+            pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
+            S[i] = valid[i] & (c >= min_cos) & ~((pred > 0) & (m[i] < q_lo * pred))
             cnt += 1 if S[i] else 0
         if cnt < 8:
             return False
@@ -813,7 +811,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                     Ls[0, ns], Ls[1, ns], Ls[2, ns] = L[0, k], L[1, k], L[2, k]
                     ms[ns] = mono if ok else 0.0
                     fin[ns] = ok
-                    vs[ns] = ok and unsat
+                    vs[ns] = ok & unsat
                     ns += 1
             # Baseline: plain least squares over every sample (shadows and highlights included).
             for i in range(K):
@@ -908,11 +906,9 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             qmax = 0.0
             for k in range(K):
                 ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
-                if fin[k] and ck >= min_cos:
-                    q[k] = ms[k] / (rho * ck)
-                    qmax = max(qmax, q[k])
-                else:
-                    q[k] = np.nan
+                qk = ms[k] / (rho * max(ck, 1e-12)) if fin[k] & (ck >= min_cos) else np.nan
+                q[k] = qk
+                qmax = max(qmax, qk) if qk == qk else qmax
             o[12] = qmax
             if want_q:
                 for k in range(K):
@@ -962,11 +958,10 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             o[29], o[30], o[31] = ax, ay, az
             nl = 0
             for k in range(K):
-                if vs[k] and math.isfinite(q[k]) and q[k] >= lobe_min_q:
-                    d = L[0, k] * ax + L[1, k] * ay + L[2, k] * az
-                    lw[nl] = _acos_deg(d)
-                    lq[nl] = q[k]
-                    nl += 1
+                # (packed without a branch; q is NaN or finite, and NaN >= x is false)
+                lw[nl] = _acos_deg(L[0, k] * ax + L[1, k] * ay + L[2, k] * az)
+                lq[nl] = q[k]
+                nl += 1 if vs[k] & (q[k] >= lobe_min_q) else 0
             if joint and axis_mirror and nl >= 4:
                 # The joint fit already fitted this lobe about this axis, to the same samples (in intensity, i.e.
                 # quotients weighted by (rho l.n)^2): report it rather than fit it again; fs = 1 by its albedo.
