@@ -703,7 +703,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
                     improved = True
                     break
                 lam *= 4.0
-            if not improved or gain < 1e-4 * sse or (abs(da) + abs(db) < 1e-5 and abs(du) < 1e-3):
+            # Stop once a step gains less than a tenth of the noise variance (sse / (nc - 5): one unit of
+            # chi-square is a one-sigma change of the parameters), or moves the normal less than 1e-4 rad.
+            if not improved or gain < 0.1 * sse / max(nc - 5, 1) or (abs(da) + abs(db) < 1e-4 and abs(du) < 1e-2):
                 break
     if cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2] <= 0.0:
         return False
