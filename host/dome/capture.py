@@ -72,7 +72,9 @@ class CaptureEngine:
         self.controller = Controller(link)
         # A copy: the verifier learns the frame size from the session's first frame; the next session (another
         # camera mode, another object) starts afresh.
-        self.verifier = Verifier(config=dataclasses.replace(self.policy.verify))
+        # With check shots a lone over-limit reading (no second reference to confirm it) is left to the next one.
+        self.verifier = Verifier(config=dataclasses.replace(
+            self.policy.verify, single_reference_defers=self.policy.check_shot_every > 0))
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
@@ -347,7 +349,7 @@ class CaptureEngine:
             return
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
-                   reason=check.reason, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
+                   reason=check.reason, note=check.note, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
         if check.same_as is not None and not self._distrust:
             # Files out of step: this and every later file belongs to another exposure, and the one before may too.

@@ -172,9 +172,12 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
             continue
         elif ev["ev"] == "frame_verified":
             mark = "ok" if ev["ok"] else "FAILED: " + ev["reason"]
+            if ev["ok"] and ev.get("note"):
+                mark = f"ok ({ev['note']})"
             shift = f"{ev['shift_px']:.2f} px" if ev["shift_px"] is not None else "  — px"
             line = f"{_bar(ev['done'], total)} lamp {ev['lamp']:2d} shift {shift}  {mark}"
-            print(("\r" + line) if tty and ev["ok"] else line, end="" if tty and ev["ok"] else "\n",
+            quiet = tty and ev["ok"] and not ev.get("note")
+            print(("\r" + line) if quiet else line, end="" if quiet else "\n",
                   file=out, flush=True)
         elif ev["ev"] == "check_shot_verified":
             shift = f"{ev['shift_px']:.3f} px" if ev["shift_px"] is not None else "not measured"

@@ -242,6 +242,8 @@ class Session:
                 v = dict(rec.verification)
                 if v.get("shift_px") is None and v.get("status") == "ok":
                     v["reason"] = "registration not measured: no verified lamp within reach yet"
+                elif v.get("status") == "ok" and v.get("note"):
+                    v["reason"] = v["note"]
                 if rec.status != "OK":
                     v["status"], v["reason"] = "failed", f"controller reported {rec.status}"
                 out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),

@@ -20,6 +20,13 @@ at the cost of the extra shots and of knowing only which stretch of frames moved
 not lit as its frame was is another lamp's picture, and a frame lit exactly as the frame before it (another lamp)
 is that picture again: either way the camera's files are out of step with the lamps.
 
+A nearest-lamp reading at the limit is measured again against the next nearest verified lamps, and the smallest
+reading stands (confirm_references): a camera motion shows against every earlier frame, while the shading pulls
+the estimate differently against each. On item9 (lamps 20-25 deg apart) real frame pairs read 0.15 px RMS at
+< 15 deg apart, 0.25 px at 15-22, 0.44 at 22-28 and 0.67 at 28-36 deg, and no set of frame positions explains
+them (0.38 px RMS left over): that is bias, not motion. A reading no second lamp can confirm is left to the next
+check shot when the capture fires them (single_reference_defers), with a note on the frame.
+
 NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
 registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads
 0.23 px p95, 0.36 px max (shading moves it, and phase normalisation pulls sub-pixel estimates toward whole
@@ -61,6 +68,18 @@ class VerifyConfig:
     side_max_elevation_deg: float = 70.0     # only lamps lower than this have a clear "lit side"
     registration_size: int = 512             # frames are compared at most this wide (binned), for speed
     reference_max_deg: float = 35.0          # register only against a verified lamp at most this far away
+    # A shift at the limit against the nearest lamp is measured against up to this many next-nearest verified lamps
+    # too, and the smallest reading stands (Verifier._confirm). On item9 (lamps 20-25 deg apart) pairs of real
+    # frames read 0.15 px RMS at < 15 deg apart, 0.25 at 15-22, 0.44 at 22-28 and 0.67 at 28-36 deg, and no set of
+    # frame positions explains them (0.38 px RMS left): the shading's pull, not motion. Frames 20 and 21 read 0.51
+    # and 0.57 px against their nearest lamp and 0.12 and 0.04 against the next: no longer false alarms.
+    confirm_references: int = 2
+    # A reading at the limit that no second verified lamp within reference_max_deg can confirm passes, with a note,
+    # when the capture fires check shots (it sets this): the next check shot measures the camera against the same
+    # light to 0.01 px, and a motion found there has the frames since the last good one re-shot. On item9 lamps 6
+    # and 15 read 0.64 and 0.50 px against their one neighbour; the next frames read 0.05-0.11 px against them.
+    # What it gives up: a knock that comes back before the next check shot, at such a frame.
+    single_reference_defers: bool = False
     # A matte fiducial target in view (x0, y0, x1, y1 in pixels): registration uses only that box, whose look does
     # not change with the light but for its brightness, against the first verified frame. Measured on synthetic
     # stacks: clean frames read <= 0.01 px, true shifts are read to within 0.11 px; hence the lower limit.
@@ -165,6 +184,8 @@ class FrameCheck:
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
+    readings: tuple = ()                     # ((reference lamp, shift px), ...) when the shift was confirmed
+    note: str = ""                           # for an ok frame: what was seen and left to a later check
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
@@ -173,7 +194,7 @@ class FrameCheck:
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
                 "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp,
                 "registration": self.registration or None, "model_lamps": list(self.model_lamps),
-                "same_as": self.same_as}
+                "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note}
 
 
 def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
@@ -282,16 +303,39 @@ class Verifier:
                 r.dx, r.dy = estimate_shift(nearest.compared, grad)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
+            if r.shift_px >= limit and not r.model_lamps:
+                self._confirm(r, grad, factor, angles)
+                if len(r.readings) == 1 and cfg.single_reference_defers:
+                    r.note = (f"{r.shift_px:.2f} px against lamp {r.reference_lamp}, the only verified lamp within "
+                              f"{cfg.reference_max_deg:.0f} deg: unconfirmed, left to the next check shot")
+                    limit = np.inf
             if r.shift_px >= limit:
                 against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
-                           if r.model_lamps else f"lamp {nearest.lamp}")
+                           if r.model_lamps else f"lamp {r.reference_lamp}")
+                others = [f"{ref} ({px:.2f} px)" for ref, px in r.readings if ref != r.reference_lamp]
+                also = f"; and against lamp {', '.join(others)}" if others else ""
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
-                                         f"dy {r.dy:+.2f} against {against}): check the camera mount")
+                                         f"dy {r.dy:+.2f} against {against}{also}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
         self._refs.append(_Reference(lamp, direction, grad, keep))
         self._means.append(mean)
         return r
+
+    def _confirm(self, r: FrameCheck, grad: np.ndarray, factor: float, angles: np.ndarray):
+        """A shift at the limit against the nearest lamp, measured again against the next nearest verified lamps
+        (up to confirm_references, within reference_max_deg); the smallest reading stands. A camera motion shows
+        against every earlier frame; the shading's pull on the estimate differs from one reference to the next."""
+        cfg = self.config
+        readings = [(r.reference_lamp, r.shift_px, r.dx, r.dy)]
+        for i in np.argsort(angles)[1:1 + cfg.confirm_references]:
+            if angles[i] > cfg.reference_max_deg:
+                break
+            dx, dy = estimate_shift(self._refs[int(i)].compared, grad)
+            dx, dy = dx * factor, dy * factor
+            readings.append((self._refs[int(i)].lamp, float(np.hypot(dx, dy)), dx, dy))
+        r.readings = tuple((ref, round(px, 4)) for ref, px, _, _ in readings)
+        r.reference_lamp, r.shift_px, r.dx, r.dy = min(readings, key=lambda x: x[1])
 
     def _lighting_model(self, direction: np.ndarray, angles: np.ndarray):
         """(predicted log image, its two direction derivatives, the lamps used) for a lamp at `direction`, from

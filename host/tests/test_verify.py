@@ -17,8 +17,8 @@ def item12():
     return s, [s.read(i) for i in range(len(s.images))]
 
 
-def run(stack, imgs, replace=None):
-    v = Verifier()
+def run(stack, imgs, replace=None, config=None):
+    v = Verifier(config=config or VerifyConfig())
     out = []
     for i, im in enumerate(stack.images):
         img = replace(i, imgs[i]) if replace else imgs[i]
@@ -70,6 +70,44 @@ def test_camera_motion_of_a_pixel_is_caught(item12):
     first = next(x for x in r if not x.ok and "camera moved" in x.reason)
     assert first.lamp == s.images[30].lamp and 0.7 < first.dx < 1.3
     assert "check the camera mount" in first.reason
+
+
+@pytest.fixture(scope="module")
+def item9():
+    s = st.open_stack(paths.realrti_stacks() / "item9")
+    return s, [s.read(i) for i in range(len(s.images))]
+
+
+def test_a_shift_read_against_one_reference_only_is_not_taken_for_motion(item9):
+    # item9's lamps are 20-25 deg apart: the shading pulls the nearest-lamp estimate by up to 0.64 px, and
+    # differently against each reference; a camera motion would show against all of them.
+    s, imgs = item9
+    results = run(s, imgs)
+    over = [r for r in results if r.readings]          # read at the limit against the nearest lamp
+    assert over
+    for r in over:
+        assert r.readings[0][1] >= VerifyConfig().shift_limit_px
+        assert r.shift_px == pytest.approx(min(px for _, px in r.readings), abs=1e-3)
+    cleared = [r for r in over if r.ok]
+    assert cleared and all(len(r.readings) > 1 for r in cleared)
+    lone = [r for r in over if len(r.readings) == 1]
+    assert lone and all(not r.ok and "camera moved" in r.reason for r in lone)
+    # With check shots (the capture sets single_reference_defers) a lone reading is left to the next one.
+    deferred = run(s, imgs, config=VerifyConfig(single_reference_defers=True))
+    for r in lone:
+        d = next(x for x in deferred if x.lamp == r.lamp)
+        assert d.ok and "check shot" in d.note
+    assert not [x for x in deferred if not x.ok and "camera moved" in x.reason]
+
+
+@pytest.mark.parametrize("which", ["item9", "item12"])
+def test_camera_motion_is_confirmed_against_every_reference(item9, item12, which):
+    s, imgs = item9 if which == "item9" else item12
+    r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img,
+            config=VerifyConfig(single_reference_defers=True))
+    first = next(x for x in r if not x.ok and "camera moved" in x.reason)
+    assert first.lamp == s.images[30].lamp
+    assert 0.6 < first.dx < 1.4 and len(first.readings) > 1
 
 
 def test_shift_estimate_recovers_a_pure_translation():
