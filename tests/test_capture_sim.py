@@ -25,7 +25,8 @@ def relief(tmp_path_factory):
 
 def new_session(tmp_path, stack, name="coin"):
     dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
-    pos = {im.lamp: stack.lamp(im.lamp).position_mm for im in stack.images}
+    pos = {im.lamp: stack.lamp(im.lamp).position_mm for im in stack.images
+           if stack.lamp(im.lamp).position_mm is not None} or None          # (an .lp folder has directions only)
     return Session.create(tmp_path / "sessions", object_name=name, lamps=stack.lamp_indices, light_dirs=dirs,
                           positions_mm=pos)
 
@@ -85,6 +86,29 @@ def test_dead_lamp_stops_with_a_plain_reason(tmp_path, relief):
     assert all(s.frames[k].ok for k in relief.lamp_indices[:12])  # what came before is kept
 
 
+def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_again(tmp_path):
+    # The real item9 capture replayed: its lamps are 20-25 deg apart, and two frames read 0.5-0.73 px against their
+    # one verified neighbour (the shading's pull): left to the check shots, which read the camera in register.
+    # Lamp 46 (overhead, on a polished coin) is 14 % saturated: the session stops there at once.
+    from dome import paths
+
+    coin = st.open_stack(paths.realrti_stacks() / "item9")
+    s, state, events = capture(tmp_path, coin)
+    assert state == "needs_attention"
+    assert "lamp 46" in s.manifest["reason"] and "saturated" in s.manifest["reason"]
+    assert "not shot again" in s.manifest["reason"]
+    assert not [e for e in events if e["ev"] == "retry"]
+    shots_46 = [e for e in events if e["ev"] == "frame_verified" and e["lamp"] == 46]
+    assert len(shots_46) == 1 and not shots_46[0]["ok"]
+    assert all(s.frames[k].ok for k in coin.lamp_indices[:46])       # no camera-motion false alarm
+    noted = [e for e in events if e["ev"] == "frame_verified" and e.get("note")]
+    assert noted and all("check shot" in e["note"] for e in noted)
+    checks = [e for e in events if e["ev"] == "check_shot_verified"]
+    assert checks and all(e["status"] == "ok" for e in checks)
+    report = {r["lamp"]: r for r in s.verification_report()}
+    assert all("check shot" in report[e["lamp"]]["reason"] for e in noted)
+
+
 def exposures(lamps, every=16):
     """What the camera exposes, in order, for one pass over `lamps`: a check shot of the first after every
     `every` frames and at the end (CapturePolicy.check_shot_every); the simulator's faults count exposures."""
@@ -101,8 +125,10 @@ def test_camera_drift_at_frame_40_detected(tmp_path, relief):
     s, state, events = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.6,dy=0"])
     assert state == "needs_attention"
     moved_at = shots[40][1]                                   # the lamp exposed when the camera moved
-    first = next(e for e in s.read_journal() if e["ev"] == "frame_failed")
-    assert first["lamp"] == moved_at and "camera moved" in first["reason"]  # the frame's own check names it
+    # The frame's own reading names it, and leaves it to the next check shot (under the 1.5 px knock limit).
+    noted = next(e for e in events if e["ev"] == "frame_verified" and e.get("note"))
+    assert noted["lamp"] == moved_at and noted["ok"] and "0.6" in noted["note"] and "check shot" in noted["note"]
+    assert not [e for e in events if e["ev"] == "retry" and e["lamp"] == moved_at]
     checks = s.check_shots
     assert [c["status"] for c in checks] == ["ok", "ok", "moved"] and checks[2]["after_frames"] == 48
     assert max(c["shift_px"] for c in checks[:2]) < 0.05 and abs(checks[2]["dx"] - 0.6) < 0.05

@@ -72,9 +72,9 @@ class CaptureEngine:
         self.controller = Controller(link)
         # A copy: the verifier learns the frame size from the session's first frame; the next session (another
         # camera mode, another object) starts afresh.
-        # With check shots a lone over-limit reading (no second reference to confirm it) is left to the next one.
+        # With check shots a per-frame reading under the knock limit is left to the next one (verify.py).
         self.verifier = Verifier(config=dataclasses.replace(
-            self.policy.verify, single_reference_defers=self.policy.check_shot_every > 0))
+            self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0))
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
@@ -362,7 +362,7 @@ class CaptureEngine:
                 f"{check.reason}; lamps {check.same_as} and {r.lamp} will be shot again: check the camera's USB "
                 "connection, then `dome resume`")
         if not check.ok:
-            self._failed(r.lamp, shots, check.reason)
+            self._failed(r.lamp, shots, check.reason, reshoot=check.reshoot)
         else:
             self._since_check.append(r.lamp)
 
@@ -371,10 +371,14 @@ class CaptureEngine:
         return (f"cannot store lamp {lamp} in {self.session.root}: {why} — free space on that disk (or check it), "
                 "then `dome resume`; every frame stored before is intact")
 
-    def _failed(self, lamp: int, shots: int, reason: str):
-        """A stored frame that did not verify: shot again in the next pass, or the session stops."""
+    def _failed(self, lamp: int, shots: int, reason: str, reshoot: bool = True):
+        """A stored frame that did not verify: shot again in the next pass, or the session stops (at once when
+        another shot under the same settings would fail the same way: each flash is light on the object)."""
         self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)
-        if shots < self.policy.max_shots_per_lamp:
+        if not reshoot:
+            self._stop_reason = self._stop_reason or (f"{reason}, then `dome resume` (not shot again: the same "
+                                                      "settings would give the same picture)")
+        elif shots < self.policy.max_shots_per_lamp:
             self._emit("retry", lamp=lamp, reason=reason)
         else:
             times = {2: "twice", 3: "three times"}.get(shots, f"{shots} times")

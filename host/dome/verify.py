@@ -24,8 +24,10 @@ A nearest-lamp reading at the limit is measured again against the next nearest v
 reading stands (confirm_references): a camera motion shows against every earlier frame, while the shading pulls
 the estimate differently against each. On item9 (lamps 20-25 deg apart) real frame pairs read 0.15 px RMS at
 < 15 deg apart, 0.25 px at 15-22, 0.44 at 22-28 and 0.67 at 28-36 deg, and no set of frame positions explains
-them (0.38 px RMS left over): that is bias, not motion. A reading no second lamp can confirm is left to the next
-check shot when the capture fires them (single_reference_defers), with a note on the frame.
+them (0.38 px RMS left over): that is bias, not motion. Even so, two references on the same side pull the same
+way. So when the capture fires check shots, a reading under knock_limit_px (1.5) is left to the next one, with a
+note on the frame (defer_to_check_shots); a frame over the limit is not shot again (the camera moved for the next
+shot too): the session stops.
 
 NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
 registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads
@@ -74,12 +76,15 @@ class VerifyConfig:
     # frame positions explains them (0.38 px RMS left): the shading's pull, not motion. Frames 20 and 21 read 0.51
     # and 0.57 px against their nearest lamp and 0.12 and 0.04 against the next: no longer false alarms.
     confirm_references: int = 2
-    # A reading at the limit that no second verified lamp within reference_max_deg can confirm passes, with a note,
-    # when the capture fires check shots (it sets this): the next check shot measures the camera against the same
-    # light to 0.01 px, and a motion found there has the frames since the last good one re-shot. On item9 lamps 6
-    # and 15 read 0.64 and 0.50 px against their one neighbour; the next frames read 0.05-0.11 px against them.
-    # What it gives up: a knock that comes back before the next check shot, at such a frame.
-    single_reference_defers: bool = False
+    # With check shots (the capture sets defer_to_check_shots) a nearest-lamp reading at the limit but under
+    # knock_limit_px passes, with a note: the next check shot measures the camera against the same light to 0.01 px,
+    # and a motion found there has the frames since the last good one shot again. Replayed through the simulator
+    # with fresh noise, item9's lamp 2 read 0.51 and 1.18 px against lamps 1 and 0 (both on the same side along the
+    # ring, so their pulls add), lamps 6 and 15 read 0.64-0.73 and 0.50-0.53 px against their one neighbour; the
+    # check shots read the camera in register to 0.002 px. What it gives up: a knock under the knock limit that
+    # comes back before the next check shot.
+    defer_to_check_shots: bool = False
+    knock_limit_px: float = 1.5
     # A matte fiducial target in view (x0, y0, x1, y1 in pixels): registration uses only that box, whose look does
     # not change with the light but for its brightness, against the first verified frame. Measured on synthetic
     # stacks: clean frames read <= 0.01 px, true shifts are read to within 0.11 px; hence the lower limit.
@@ -186,6 +191,7 @@ class FrameCheck:
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
     readings: tuple = ()                     # ((reference lamp, shift px), ...) when the shift was confirmed
     note: str = ""                           # for an ok frame: what was seen and left to a later check
+    reshoot: bool = True                     # False: another shot under the same settings would fail the same way
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
@@ -258,8 +264,9 @@ class Verifier:
                                      "light this exposure: check the flash unit and the X-sync cable")
             return r
         if sat > cfg.saturated_max:
-            r.ok, r.reason = False, (f"lamp {lamp}: {100 * sat:.1f} % of the pixels are saturated "
-                                     f"(limit {100 * cfg.saturated_max:.0f} %): reduce the exposure or flash power")
+            r.ok, r.reshoot = False, False
+            r.reason = (f"lamp {lamp}: {100 * sat:.1f} % of the pixels are saturated (limit "
+                        f"{100 * cfg.saturated_max:.0f} %): reduce the exposure or flash power")
             return r
         if previous is not None and previous[0] != lamp:
             change = lighting_change(previous[1], blocks)
@@ -305,17 +312,19 @@ class Verifier:
             r.shift_px = float(np.hypot(r.dx, r.dy))
             if r.shift_px >= limit and not r.model_lamps:
                 self._confirm(r, grad, factor, angles)
-                if len(r.readings) == 1 and cfg.single_reference_defers:
-                    r.note = (f"{r.shift_px:.2f} px against lamp {r.reference_lamp}, the only verified lamp within "
-                              f"{cfg.reference_max_deg:.0f} deg: unconfirmed, left to the next check shot")
+                if cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px:
+                    against = ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
+                    r.note = (f"{r.shift_px:.2f} px against lamp {against}: under the {cfg.knock_limit_px} px knock "
+                              "limit, left to the next check shot")
                     limit = np.inf
             if r.shift_px >= limit:
                 against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
                            if r.model_lamps else f"lamp {r.reference_lamp}")
                 others = [f"{ref} ({px:.2f} px)" for ref, px in r.readings if ref != r.reference_lamp]
                 also = f"; and against lamp {', '.join(others)}" if others else ""
-                r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
-                                         f"dy {r.dy:+.2f} against {against}{also}): check the camera mount")
+                r.ok, r.reshoot = False, False     # (a camera that moved moves every shot after it too)
+                r.reason = (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, dy {r.dy:+.2f} "
+                            f"against {against}{also}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
         self._refs.append(_Reference(lamp, direction, grad, keep))

@@ -67,7 +67,7 @@ def test_wrong_lamp_is_caught_by_the_lit_side():
 def test_camera_motion_of_a_pixel_is_caught(item12):
     s, imgs = item12
     r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img)
-    first = next(x for x in r if not x.ok and "camera moved" in x.reason)
+    first = next(x for x in r[30:] if not x.ok and "camera moved" in x.reason)    # (item9 reads lamps 6, 15 alone)
     assert first.lamp == s.images[30].lamp and 0.7 < first.dx < 1.3
     assert "check the camera mount" in first.reason
 
@@ -91,23 +91,27 @@ def test_a_shift_read_against_one_reference_only_is_not_taken_for_motion(item9):
     cleared = [r for r in over if r.ok]
     assert cleared and all(len(r.readings) > 1 for r in cleared)
     lone = [r for r in over if len(r.readings) == 1]
-    assert lone and all(not r.ok and "camera moved" in r.reason for r in lone)
-    # With check shots (the capture sets single_reference_defers) a lone reading is left to the next one.
-    deferred = run(s, imgs, config=VerifyConfig(single_reference_defers=True))
-    for r in lone:
+    assert lone and all(not r.ok and not r.reshoot and "camera moved" in r.reason for r in lone)
+    # With check shots (the capture sets defer_to_check_shots) readings under the knock limit are left to them.
+    deferred = run(s, imgs, config=VerifyConfig(defer_to_check_shots=True))
+    for r in over:
         d = next(x for x in deferred if x.lamp == r.lamp)
-        assert d.ok and "check shot" in d.note
+        assert d.ok and "check shot" in d.note and f"{d.shift_px:.2f} px" in d.note
     assert not [x for x in deferred if not x.ok and "camera moved" in x.reason]
 
 
 @pytest.mark.parametrize("which", ["item9", "item12"])
 def test_camera_motion_is_confirmed_against_every_reference(item9, item12, which):
     s, imgs = item9 if which == "item9" else item12
-    r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img,
-            config=VerifyConfig(single_reference_defers=True))
-    first = next(x for x in r if not x.ok and "camera moved" in x.reason)
+    r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img)
+    first = next(x for x in r[30:] if not x.ok and "camera moved" in x.reason)    # (item9 reads lamps 6, 15 alone)
     assert first.lamp == s.images[30].lamp
     assert 0.6 < first.dx < 1.4 and len(first.readings) > 1
+    # a knock over the knock limit stops the session at the frame even with check shots on
+    r = run(s, imgs, lambda i, img: shift_image(img, 2.5, 0.0) if i >= 30 else img,
+            config=VerifyConfig(defer_to_check_shots=True))
+    first = next(x for x in r if not x.ok and "camera moved" in x.reason)
+    assert first.lamp == s.images[30].lamp and first.dx > 1.5
 
 
 def test_shift_estimate_recovers_a_pure_translation():
