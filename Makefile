@@ -18,7 +18,7 @@ bench-session: $(STAMPS)/venv firmware sim
 
 .PHONY: bench-fit
 bench-fit: $(STAMPS)/venv
-	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10)
+	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10) --pool $(or $(POOL),1)
 
 .PHONY: bench-calibration
 bench-calibration: $(STAMPS)/venv
@@ -37,7 +37,7 @@ help:
 	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
-	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n to change) against a numpy reference"
+	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n, POOL=3 for 3x3 pooling) against a numpy reference"
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 
