@@ -341,6 +341,7 @@ class CaptureEngine:
         check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
         if self._distrust and check.ok:  # shot after the camera moved or its files fell out of step
             check.ok, check.reason = False, self._distrust
+            check.reshoot = False           # (shot again on `dome resume`, once the camera is put right)
         try:
             s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
                         timestamps_us=ts, verification=check.as_dict())
