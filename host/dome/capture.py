@@ -350,7 +350,8 @@ class CaptureEngine:
             return
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
-                   reason=check.reason, note=check.note, done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
+                   reason=check.reason, note=check.note,
+                   done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
         if check.same_as is not None and not self._distrust:
             # Files out of step: this and every later file belongs to another exposure, and the one before may too.

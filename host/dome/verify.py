@@ -71,10 +71,7 @@ class VerifyConfig:
     registration_size: int = 512             # frames are compared at most this wide (binned), for speed
     reference_max_deg: float = 35.0          # register only against a verified lamp at most this far away
     # A shift at the limit against the nearest lamp is measured against up to this many next-nearest verified lamps
-    # too, and the smallest reading stands (Verifier._confirm). On item9 (lamps 20-25 deg apart) pairs of real
-    # frames read 0.15 px RMS at < 15 deg apart, 0.25 at 15-22, 0.44 at 22-28 and 0.67 at 28-36 deg, and no set of
-    # frame positions explains them (0.38 px RMS left): the shading's pull, not motion. Frames 20 and 21 read 0.51
-    # and 0.57 px against their nearest lamp and 0.12 and 0.04 against the next: no longer false alarms.
+    # too, and the smallest reading stands (Verifier._confirm; the figures behind it in the module docstring).
     confirm_references: int = 2
     # With check shots (the capture sets defer_to_check_shots) a nearest-lamp reading at the limit but under
     # knock_limit_px passes, with a note: the next check shot measures the camera against the same light to 0.01 px,
@@ -189,7 +186,8 @@ class FrameCheck:
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
-    readings: tuple = ()                     # ((reference lamp, shift px), ...) when the shift was confirmed
+    readings: tuple = ()                     # ((reference lamp, shift px), ...): a shift at the limit, measured
+                                             # against the next nearest lamps too
     note: str = ""                           # for an ok frame: what was seen and left to a later check
     reshoot: bool = True                     # False: another shot under the same settings would fail the same way
 
@@ -310,21 +308,20 @@ class Verifier:
                 r.dx, r.dy = estimate_shift(nearest.compared, grad)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
+            deferred = False
             if r.shift_px >= limit and not r.model_lamps:
                 self._confirm(r, grad, factor, angles)
-                if cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px:
-                    against = ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
-                    r.note = (f"{r.shift_px:.2f} px against lamp {against}: under the {cfg.knock_limit_px} px knock "
-                              "limit, left to the next check shot")
-                    limit = np.inf
-            if r.shift_px >= limit:
-                against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}"
-                           if r.model_lamps else f"lamp {r.reference_lamp}")
-                others = [f"{ref} ({px:.2f} px)" for ref, px in r.readings if ref != r.reference_lamp]
-                also = f"; and against lamp {', '.join(others)}" if others else ""
+                deferred = cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px
+            against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}" if r.model_lamps
+                       else "lamp " + ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
+                       if r.readings else f"lamp {r.reference_lamp}")
+            if deferred:
+                r.note = (f"{r.shift_px:.2f} px against {against}: under the {cfg.knock_limit_px} px knock limit, "
+                          "left to the next check shot")
+            elif r.shift_px >= limit:
                 r.ok, r.reshoot = False, False     # (a camera that moved moves every shot after it too)
                 r.reason = (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, dy {r.dy:+.2f} "
-                            f"against {against}{also}): check the camera mount")
+                            f"against {against}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
         self._refs.append(_Reference(lamp, direction, grad, keep))
