@@ -97,7 +97,8 @@ def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_agai
     assert state == "needs_attention"
     assert "lamp 46" in s.manifest["reason"] and "saturated" in s.manifest["reason"]
     assert "not shot again" in s.manifest["reason"]
-    assert not [e for e in events if e["ev"] == "retry"]
+    # (no re-shot for a camera-motion reading or the saturated frame; a transient misfire may be re-shot)
+    assert not [e for e in events if e["ev"] == "retry" and ("camera moved" in e["reason"] or e["lamp"] == 46)]
     shots_46 = [e for e in events if e["ev"] == "frame_verified" and e["lamp"] == 46]
     assert len(shots_46) == 1 and not shots_46[0]["ok"]
     assert all(s.frames[k].ok for k in coin.lamp_indices[:46])       # no camera-motion false alarm
