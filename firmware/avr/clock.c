@@ -24,6 +24,18 @@ static inline uint32_t ovf_for(uint16_t ticks)
     return ovf;
 }
 
+/* The overflow count for a tick value captured at most half a period ago, read while interrupts are off. The
+ * overflow's interrupt outranks the photodiode's capture: with both pending it runs first, and has then already
+ * counted an overflow that came after the capture (which ovf_for, seeing no pending flag, would add to it). */
+static inline uint32_t ovf_for_past(uint16_t ticks)
+{
+    uint16_t now = TCNT4;
+    uint32_t ovf = ovf_for(now);
+    if (ticks > now)
+        ovf--; /* captured before the last overflow */
+    return ovf;
+}
+
 void clock_init(void)
 {
     TCCR4A = 0;
@@ -120,7 +132,7 @@ ISR(TIMER5_CAPT_vect)
     if (!cap.fired)
         return; /* light before the fire is not a confirmation */
     if (cap.confirm_count++ == 0)
-        cap.t_confirm = to_us(ovf_for(t4), t4);
+        cap.t_confirm = to_us(ovf_for_past(t4), t4);
 }
 
 void port_fire_arm(uint16_t pulse_us)

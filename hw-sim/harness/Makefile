@@ -20,5 +20,11 @@ $(BUILD)/resend.elf: ../tests/resend_firmware.c ../../firmware/avr/wiring.h $(CO
 	@mkdir -p $(BUILD)
 	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I../../firmware/avr -I$(CORE) -o $@ $(filter %.c,$^)
 
-all: $(BUILD)/domesim $(BUILD)/unsafe.elf $(BUILD)/resend.elf
+# A flash confirmed across a timer overflow, for the clock's test (tests/test_clock_race.py).
+AVR := ../../firmware/avr
+$(BUILD)/clock_race.elf: ../tests/clock_race_firmware.c $(AVR)/clock.c $(AVR)/lamps.c $(wildcard $(AVR)/*.h $(CORE)/*.h)
+	@mkdir -p $(BUILD)
+	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I$(AVR) -I$(CORE) -o $@ $(filter %.c,$^)
+
+all: $(BUILD)/domesim $(BUILD)/unsafe.elf $(BUILD)/resend.elf $(BUILD)/clock_race.elf
 .DEFAULT_GOAL := all
