@@ -15,7 +15,7 @@ static volatile struct sync_capture cap;
 /* Ticks to microseconds: 2^16 ticks per overflow = 2^15 us. Wraps at 2^32 us as port.h promises. */
 static inline uint32_t to_us(uint32_t ovf, uint16_t ticks) { return (ovf << 15) + (ticks >> 1); }
 
-/* The overflow count that belongs to a tick value read while interrupts are off. */
+/* The overflow count that belongs to a tick value of TCNT4 just read, interrupts off. */
 static inline uint32_t ovf_for(uint16_t ticks)
 {
     uint32_t ovf = overflows;
@@ -24,9 +24,10 @@ static inline uint32_t ovf_for(uint16_t ticks)
     return ovf;
 }
 
-/* The overflow count for a tick value captured at most half a period ago, read while interrupts are off. The
- * overflow's interrupt outranks the photodiode's capture: with both pending it runs first, and has then already
- * counted an overflow that came after the capture (which ovf_for, seeing no pending flag, would add to it). */
+/* The overflow count for a tick value captured at most half a period ago (ICR4, ICR5), read while interrupts are
+ * off. It holds whichever interrupt ran first: the overflow's outranks the photodiode's capture, so with both
+ * pending it has already counted an overflow that came after the capture (which ovf_for, seeing no pending flag,
+ * would add to it). */
 static inline uint32_t ovf_for_past(uint16_t ticks)
 {
     uint16_t now = TCNT4;
@@ -109,7 +110,7 @@ void __vector_xsync_body(void)
 {
     uint16_t icr = ICR4;
     if (cap.xsync_count++ == 0)
-        cap.t_xsync = to_us(ovf_for(icr), icr);
+        cap.t_xsync = to_us(ovf_for_past(icr), icr);
     if (ARMED_GPIOR & _BV(ARMED_BIT)) {
         ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
         pulse_started(fire_ticks);

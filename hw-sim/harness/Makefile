@@ -22,7 +22,8 @@ $(BUILD)/resend.elf: ../tests/resend_firmware.c ../../firmware/avr/wiring.h $(CO
 
 # A flash confirmed across a timer overflow, for the clock's test (tests/test_clock_race.py).
 AVR := ../../firmware/avr
-$(BUILD)/clock_race.elf: ../tests/clock_race_firmware.c $(AVR)/clock.c $(AVR)/lamps.c $(wildcard $(AVR)/*.h $(CORE)/*.h)
+$(BUILD)/clock_race.elf: ../tests/clock_race_firmware.c $(addprefix $(AVR)/,clock.c lamps.c uart.c watchdog.c) \
+                         $(wildcard $(AVR)/*.h $(CORE)/*.h)
 	@mkdir -p $(BUILD)
 	avr-gcc -mmcu=atmega2560 -DF_CPU=16000000UL -Os -I$(AVR) -I$(CORE) -o $@ $(filter %.c,$^)
 

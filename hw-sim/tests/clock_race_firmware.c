@@ -2,7 +2,7 @@
  * fires a lamp so that the photodiode's edge is captured about 60 us before timer 4 overflows, with interrupts
  * off until after the overflow. Both interrupts are then pending, and the overflow's outranks the photodiode's
  * capture. Each round reports the confirmation delay over UART0 as "confirm_us=N" (the flash starts 20 us after
- * the fire in the simulator). Uses the firmware's own clock.c and lamps.c. */
+ * the fire in the simulator). Uses the firmware's own clock.c, lamps.c, uart.c and watchdog.c. */
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <util/delay.h>
@@ -10,41 +10,28 @@
 #include "pins.h"
 #include "port.h"
 
-static void put(char c)
-{
-    while (!(UCSR0A & _BV(UDRE0)))
-        ;
-    UDR0 = (uint8_t)c;
-}
-
 static void say(const char *s)
 {
     while (*s)
-        put(*s++);
+        port_serial_write((const uint8_t *)s++, 1);
 }
 
 static void say_u32(uint32_t v)
 {
-    char b[10];
+    uint8_t b[10];
     uint8_t n = 0;
     do {
-        b[n++] = (char)('0' + v % 10);
+        b[sizeof b - 1 - n++] = (uint8_t)('0' + v % 10);
         v /= 10;
     } while (v);
-    while (n)
-        put(b[--n]);
+    port_serial_write(b + sizeof b - n, n);
 }
 
 int main(void)
 {
-    OE_PORT |= _BV(OE_BIT);
-    OE_DDR |= _BV(OE_BIT);
-    SRCLR_DDR |= _BV(SRCLR_BIT);
-    lamps_init();
+    lamps_init(); /* (watchdog.c's early_init has gated the lamps off) */
     clock_init();
-    UBRR0 = 3; /* 250000 baud at 16 MHz */
-    UCSR0B = _BV(TXEN0);
-    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    uart_init();
     sei();
     for (uint8_t lamp = 0; lamp < 3; lamp++) {
         port_sync_reset();
