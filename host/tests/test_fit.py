@@ -190,6 +190,8 @@ def test_bad_parameters_are_refused():
         FitParams(band_lo=0.3, band_hi=0.2).validate()
     with pytest.raises(ValueError, match="converge_deg"):
         FitParams(converge_deg=-1).validate()
+    with pytest.raises(ValueError, match="lm_damping"):
+        FitParams(lm_damping=0.0).validate()
 
 
 # ---------------------------------------------------------------------------------------------- real data, CLI

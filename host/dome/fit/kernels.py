@@ -54,6 +54,7 @@ I_LOBE_REFINE = P["lobe_refine"]
 I_SATURATION = P["saturation"]
 I_JOINT_GAIN = P["joint_gain"]
 I_LM_ITERATIONS = P["lm_iterations"]
+I_LM_DAMPING = P["lm_damping"]
 I_GLOSS_GATE = P["gloss_gate"]
 I_MIN_COS = P["min_cos"]
 I_MIN_SAMPLES = P["min_samples"]
@@ -639,13 +640,19 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
     nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
     mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
-    nq = 0
+    # Angles and quotients of every sample first (this loop vectorises), then the chosen ones packed: packing in
+    # the same loop made the arccos scalar, and that loop cost as much as two Levenberg-Marquardt steps.
+    wall, qall = C[0], C[1]          # (C is free until the first pass packs into it)
     for i in range(n):
         c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
         S[i] = valid[i] & (c >= min_cos)
+        wall[i] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
+        qall[i] = m[i] / max(c, 1e-12)
+    nq = 0
+    for i in range(n):
         # (packed by advancing nq, without a branch; nq <= i, so the writes stay in bounds)
-        ws[nq] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
-        qs[nq] = m[i] / max(c, 1e-12)
+        ws[nq] = wall[i]
+        qs[nq] = qall[i]
         nq += 1 if S[i] else 0
     if nq < 8:
         return False
@@ -676,7 +683,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
             cnt += 1 if S[i] else 0
         if cnt < 8:
             return False
-        lam = 1e-3
+        lam = prm[I_LM_DAMPING]
         nc = _compact(L, m, S, n, C)
         sse = _joint_eval(C, nc, cur, v, ps, coef)
         for it in range(int(prm[I_LM_ITERATIONS])):
@@ -958,10 +965,13 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
             else:
                 ax, ay, az = sx, sy, sz
             o[29], o[30], o[31] = ax, ay, az
+            wall = aw[0]          # (free after step 1) every lamp's angle, in a loop that vectorises, then packed
+            for k in range(K):
+                wall[k] = _acos_deg(L[0, k] * ax + L[1, k] * ay + L[2, k] * az)
             nl = 0
             for k in range(K):
                 # (packed without a branch; q is NaN or finite, and NaN >= x is false)
-                lw[nl] = _acos_deg(L[0, k] * ax + L[1, k] * ay + L[2, k] * az)
+                lw[nl] = wall[k]
                 lq[nl] = q[k]
                 nl += 1 if vs[k] & (q[k] >= lobe_min_q) else 0
             if joint and axis_mirror and nl >= 4:

@@ -31,6 +31,8 @@ class FitParams:
     converge_deg: float = 0.05      # between two iterations (what still changes then is noise at the band edges)
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
+    lm_damping: float = 0.01        # its starting damping (relative to the diagonal): the first step from the biased
+                                    # start is the one that overshoots; at 1e-3 it landed in a worse minimum more often
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
     lobe_refine: int = 1            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
@@ -71,6 +73,8 @@ class FitParams:
             raise ValueError("cone angles must lie in (0, 90) degrees")
         if not (self.iterations >= 0 and self.converge_deg >= 0):
             raise ValueError("iterations and converge_deg: need >= 0")
+        if not (self.lm_iterations >= 0 and 0.0 < self.lm_damping <= 1e3):
+            raise ValueError("lm_iterations >= 0 and 0 < lm_damping <= 1000")
         if self.min_samples < 3:
             raise ValueError("min_samples: at least 3 (three unknowns)")
         if self.map_compression not in MAP_COMPRESSIONS:
@@ -101,5 +105,5 @@ class FitParams:
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
-                 "lm_iterations", "gloss_gate", "converge_deg")
+                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}
