@@ -110,6 +110,25 @@ def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_agai
     assert all("check shot" in report[e["lamp"]]["reason"] for e in noted)
 
 
+def test_real_face_session_completes_with_every_frame_verified(tmp_path):
+    # The real item12 capture replayed (a bronze face filling the view): its brightness centroid put lamps 0, 1, 10
+    # and 33 on the wrong side, and lamp 10 (a quarter of its neighbours' light) reads tens of pixels against each
+    # neighbour once the simulator's noise is on it. The shading decides the side; readings that disagree are the
+    # estimator failing, not a motion.
+    from dome import paths
+
+    face = st.open_stack(paths.realrti_stacks() / "item12")
+    s, state, events = capture(tmp_path, face)
+    assert state == "done", s.manifest.get("reason")
+    assert all(s.frames[k].ok for k in face.lamp_indices)
+    assert not [e for e in events if e["ev"] == "retry"]
+    report = s.verification_report()
+    assert len(report) == len(face.lamp_indices) and all(r["status"] == "ok" for r in report)
+    unreliable = [r for r in report if "unreliable" in r["reason"]]
+    assert all(r["shift_px"] is None for r in unreliable)
+    assert max(r["shift_px"] for r in report if r["shift_px"] is not None) < 1.5
+
+
 def exposures(lamps, every=16):
     """What the camera exposes, in order, for one pass over `lamps`: a check shot of the first after every
     `every` frames and at the end (CapturePolicy.check_shot_every); the simulator's faults count exposures."""

@@ -48,6 +48,7 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
         from .stack import open_stack
 
         true_lamps = open_stack(target).truth["lamp_positions_mm"]
+    recorded = stack_dir is not None
     if stack_dir is None:
         print("rendering a synthetic metallic relief under the same lamps, ground truth kept ...", file=out,
               flush=True)
@@ -80,8 +81,14 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
                     return 1
                 c.call("sim.place", stack=str(Path(stack_dir).resolve()))
                 print("the relief is in the dome", file=out)
-            job = c.call("session.start", object="demo relief", operator="dome demo",
-                         notes="synthetic metallic relief, simulated dome")
+            if recorded:
+                from .stack import open_stack
+
+                name = open_stack(Path(stack_dir)).name or Path(stack_dir).name
+                what = f"recorded stack {Path(stack_dir).resolve()} replayed"
+            else:
+                name, what = "demo relief", "synthetic metallic relief"
+            job = c.call("session.start", object=name, operator="dome demo", notes=f"{what}, simulated dome")
             ev = _follow(c, job["job"], out=out)
     finally:
         daemon.terminate()
@@ -91,9 +98,10 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
     if ok:
         s = Session.open(folder)
         report = s.verification_report()
-        ok = len(report) == 64 and all(r["status"] == "ok" for r in report)
+        n = len(s.manifest["lamps"])
+        ok = len(report) == n and all(r["status"] == "ok" for r in report)
         shifts = [r["shift_px"] for r in report if r["shift_px"] is not None]
-        print(f"verified: {sum(r['status'] == 'ok' for r in report)}/64 frames; largest measured shift "
+        print(f"verified: {sum(r['status'] == 'ok' for r in report)}/{n} frames; largest measured shift "
               f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
         ok = ok and _fit_checks(folder, stack_dir, out)
     print(f"wall time {time.monotonic() - t0:.1f} s", file=out)

@@ -240,10 +240,10 @@ class Session:
                 out.append({"lamp": k, "status": "missing", "shift_px": None, "reason": "not captured"})
             else:
                 v = dict(rec.verification)
-                if v.get("shift_px") is None and v.get("status") == "ok":
-                    v["reason"] = "registration not measured: no verified lamp within reach yet"
-                elif v.get("status") == "ok" and v.get("note"):
+                if v.get("status") == "ok" and v.get("note"):
                     v["reason"] = v["note"]
+                elif v.get("shift_px") is None and v.get("status") == "ok":
+                    v["reason"] = "registration not measured: no verified lamp within reach yet"
                 if rec.status != "OK":
                     v["status"], v["reason"] = "failed", f"controller reported {rec.status}"
                 out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),

@@ -20,6 +20,14 @@ at the cost of the extra shots and of knowing only which stretch of frames moved
 not lit as its frame was is another lamp's picture, and a frame lit exactly as the frame before it (another lamp)
 is that picture again: either way the camera's files are out of step with the lamps.
 
+Lit from the expected side: once a few verified frames span the lamp directions (side_min_references), the
+frame's 32x32 block means are compared with two Lambertian predictions from those frames (per block, least
+squares over the verified lamps): for its own lamp and for the lamp mirrored through the dome's axis. A wrong
+lamp across the dome matches the mirror better (shading_side_score < 0). On the real captures, every clean frame
+from the seventh on scored >= 0.075 (item9) and >= 0.36 (item12), and the opposite lamp's picture <= -0.13 and
+<= -0.43. Before that, the brightness centroid (lit_side_score) decides, and only past side_centroid_margin: on
+item12 (a face filling the view) clean frames scored down to -0.29 with it, a false alarm at any threshold near 0.
+
 A nearest-lamp reading at the limit is measured again against the next nearest verified lamps, and the smallest
 reading stands (confirm_references): a camera motion shows against every earlier frame, while the shading pulls
 the estimate differently against each. On item9 (lamps 20-25 deg apart) real frame pairs read 0.15 px RMS at
@@ -68,6 +76,8 @@ class VerifyConfig:
     model_min_lamps: int = 4                 # ... and at least this many, all within reference_max_deg
     model_max_extrapolation: float = 2.5     # sum of |prediction weights| (1: the lamp lies among its neighbours)
     side_max_elevation_deg: float = 70.0     # only lamps lower than this have a clear "lit side"
+    side_min_references: int = 6             # verified frames before the side is judged by shading (see above) ...
+    side_centroid_margin: float = 0.1        # ... until then by the brightness centroid, from -this
     registration_size: int = 512             # frames are compared at most this wide (binned), for speed
     reference_max_deg: float = 35.0          # register only against a verified lamp at most this far away
     # A shift at the limit against the nearest lamp is measured against up to this many next-nearest verified lamps
@@ -111,6 +121,8 @@ class VerifyConfig:
         if self.registration_method not in REGISTRATION_METHODS:
             raise ValueError(f"registration_method {self.registration_method!r}: use one of "
                              f"{', '.join(REGISTRATION_METHODS)}")
+        if self.side_min_references < 3 or self.side_centroid_margin < 0:
+            raise ValueError("side_min_references: at least 3 (three unknowns per block); side_centroid_margin: >= 0")
 
 
 REGISTRATION_METHODS = ("nearest-lamp", "lighting-model")
@@ -182,21 +194,24 @@ class FrameCheck:
     mean: float = 0.0
     saturated: float = 0.0
     side_score: float = 0.0
+    side_method: str = ""              # "shading" or "centroid" (shading_side_score, lit_side_score)
     reference_lamp: int | None = None        # None: not registered (no verified lamp near enough yet)
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
+    consistent: bool = True                  # False: the readings below disagree (not a motion; see _confirm)
     readings: tuple = ()                     # ((reference lamp, shift px), ...): a shift at the limit, measured
                                              # against the next nearest lamps too
     note: str = ""                           # for an ok frame: what was seen and left to a later check
     reshoot: bool = True                     # False: another shot under the same settings would fail the same way
 
     def as_dict(self) -> dict:
-        shift = round(self.shift_px, 4) if self.reference_lamp is not None else None
+        shift = round(self.shift_px, 4) if self.reference_lamp is not None and self.consistent else None
         return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": shift,
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
-                "side_score": round(self.side_score, 4), "reference_lamp": self.reference_lamp,
+                "side_score": round(self.side_score, 4), "side_method": self.side_method or None,
+                "reference_lamp": self.reference_lamp,
                 "registration": self.registration or None, "model_lamps": list(self.model_lamps),
                 "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note}
 
@@ -221,6 +236,29 @@ def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
     return float((cx * d[0] + cy * d[1]) / n) if n > 0 else 0.0
 
 
+def shading_side_score(ref_dirs: np.ndarray, ref_blocks: np.ndarray, blocks: np.ndarray,
+                       light: np.ndarray) -> float | None:
+    """How much better the frame's block means (B,) match the Lambertian prediction for its lamp `light` (3,) than
+    for that lamp mirrored through the dome's axis (-x, -y, z): the difference of the two correlations, in [-2, 2].
+
+    The prediction fits, per block, albedo x normal to the verified frames (ref_dirs (N, 3) unit, ref_blocks (N, B))
+    by least squares. None when those directions do not span 3-D well enough or a prediction is flat."""
+    L = np.asarray(ref_dirs, dtype=np.float64)
+    if len(L) < 3 or np.linalg.svd(L, compute_uv=False)[-1] < 0.1 * np.sqrt(len(L)):
+        return None
+    X = np.linalg.lstsq(L, np.asarray(ref_blocks, dtype=np.float64), rcond=None)[0]      # (3, B)
+    light = np.asarray(light, dtype=np.float64) / np.linalg.norm(light)
+    own = np.maximum(light @ X, 0.0)
+    mirrored = np.maximum((light * np.array([-1.0, -1.0, 1.0])) @ X, 0.0)
+    b = np.asarray(blocks, dtype=np.float64)
+    if min(own.std(), mirrored.std(), b.std()) <= 0.0:
+        return None
+    return float(np.corrcoef(b, own)[0, 1] - np.corrcoef(b, mirrored)[0, 1])
+
+
+SIDE_BLOCKS = 32       # the side check's grid of block means
+
+
 class _Reference(NamedTuple):
     """A verified frame, kept for registering the frames that follow."""
     lamp: int
@@ -236,6 +274,7 @@ class Verifier:
     config: VerifyConfig = field(default_factory=VerifyConfig)
     _refs: list = field(default_factory=list)      # [_Reference]
     _means: list = field(default_factory=list)
+    _side: list = field(default_factory=list)      # [(direction (3,), block means (SIDE_BLOCKS**2,))] past the side check
     _previous: tuple | None = None                 # (lamp, block means) of the frame checked last
 
     def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
@@ -275,11 +314,26 @@ class Verifier:
                             "lamps (a late file)")
                 return r
         elevation = np.degrees(np.arcsin(np.clip(light[2] / np.linalg.norm(light), -1, 1)))
-        r.side_score = lit_side_score(img, light)
-        if elevation < cfg.side_max_elevation_deg and r.side_score < 0:
+        side_blocks = block_means(mono, SIDE_BLOCKS).ravel()
+        shading = None
+        if cfg.registration and len(self._side) >= cfg.side_min_references:
+            shading = shading_side_score(np.array([d for d, _ in self._side]), np.array([b for _, b in self._side]),
+                                         side_blocks, light)
+        if shading is not None:
+            r.side_score, r.side_method = shading, "shading"
+            wrong_side = r.side_score < 0
+        else:
+            r.side_score, r.side_method = lit_side_score(img, light), "centroid"
+            wrong_side = r.side_score < (-cfg.side_centroid_margin if cfg.registration else 0.0)
+        if elevation < cfg.side_max_elevation_deg and wrong_side:
+            how = ("its shading matches the lamp across the dome better than this one" if shading is not None
+                   else "its brightness lies on the far side")
             r.ok, r.reason = False, (f"lamp {lamp}: the image is lit from the other side than lamp {lamp} is "
-                                     f"(score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is wrong")
+                                     f"({how}, score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is "
+                                     "wrong")
             return r
+        if side_blocks.size:
+            self._side.append((light / np.linalg.norm(light), side_blocks))
         if not cfg.registration:
             self._means.append(mean)
             return r
@@ -312,10 +366,14 @@ class Verifier:
             if r.shift_px >= limit and not r.model_lamps:
                 self._confirm(r, grad, factor, angles)
                 deferred = cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px
+            unreliable = not r.consistent
             against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}" if r.model_lamps
                        else "lamp " + ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
                        if r.readings else f"lamp {r.reference_lamp}")
-            if deferred:
+            if unreliable:
+                r.note = (f"registration unreliable on this frame ({against} disagree): not a camera motion, which "
+                          "reads the same against every frame; a motion shows on the following frames and check shots")
+            elif deferred:
                 r.note = (f"{r.shift_px:.2f} px against {against}: under the {cfg.knock_limit_px} px knock limit, "
                           "left to the next check shot")
             elif r.shift_px >= limit:
@@ -324,7 +382,8 @@ class Verifier:
                             f"against {against}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
-        self._refs.append(_Reference(lamp, direction, grad, keep))
+        if r.consistent:       # (a frame the estimator failed on would mislead the frames registered against it)
+            self._refs.append(_Reference(lamp, direction, grad, keep))
         self._means.append(mean)
         return r
 
@@ -342,6 +401,12 @@ class Verifier:
             readings.append((self._refs[int(i)].lamp, float(np.hypot(dx, dy)), dx, dy))
         r.readings = tuple((ref, round(px, 4)) for ref, px, _, _ in readings)
         r.reference_lamp, r.shift_px, r.dx, r.dy = min(readings, key=lambda x: x[1])
+        # The same motion against every reference, or not a motion: readings whose vectors differ by more than half
+        # the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp 10, a quarter of
+        # its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator, 0.55 px without noise).
+        if len(readings) > 1:
+            spread = max(np.hypot(a[2] - b[2], a[3] - b[3]) for a in readings for b in readings)
+            r.consistent = bool(spread <= max(0.5 * r.shift_px, cfg.shift_limit_px))
 
     def _lighting_model(self, direction: np.ndarray, angles: np.ndarray):
         """(predicted log image, its two direction derivatives, the lamps used) for a lamp at `direction`, from

@@ -1,4 +1,6 @@
 """Per-frame checks: size, dark, saturated, lit from the wrong side, camera motion."""
+import copy
+
 import numpy as np
 import pytest
 
@@ -29,8 +31,29 @@ def run(stack, imgs, replace=None, config=None):
 def test_clean_real_capture_passes_every_check(item12):
     s, imgs = item12
     results = run(s, imgs)
-    bad = [r.reason for r in results if not r.ok and "lit from the other side" not in r.reason]
-    assert bad == []
+    assert [r.reason for r in results if not r.ok] == []
+    # (the brightness centroid alone put lamp 10 of this face at -0.29: on the wrong side)
+    assert sum(r.side_method == "shading" for r in results) >= 30
+
+
+@pytest.mark.parametrize("name", ["item9", "item12"])
+def test_wrong_lamp_mid_session_is_caught_by_the_shading(name):
+    s = st.open_stack(paths.realrti_stacks() / name)
+    imgs = [s.read(i) for i in range(len(s.images))]
+    d = s.directions()
+    low = [i for i in range(8, len(d)) if np.degrees(np.arcsin(d[i, 2])) < 60]
+    caught = []
+    v = Verifier()
+    for i in range(len(d)):
+        if i in low:
+            opposite = int(np.argmin(d[:, :2] @ d[i, :2]))  # the lamp across the dome fired instead
+            r = copy.deepcopy(v).check(s.images[i].lamp, d[i], imgs[opposite])
+            assert r.side_method == "shading"
+            caught.append((not r.ok) and "other side" in r.reason and "shading" in r.reason)
+        v.check(s.images[i].lamp, d[i], imgs[i])
+    assert len(low) >= 20 and all(caught)
+    with pytest.raises(ValueError, match="side_min_references"):
+        VerifyConfig(side_min_references=2)
 
 
 def test_dark_saturated_and_resized_frames_fail_with_reasons(item12):
@@ -49,7 +72,7 @@ def test_dark_saturated_and_resized_frames_fail_with_reasons(item12):
     assert not r[10].ok and "dark" in r[10].reason and "flash" in r[10].reason
     assert not r[11].ok and "saturated" in r[11].reason
     assert not r[12].ok and "500x498" in r[12].reason
-    assert r[13].ok or "lit from the other side" in r[13].reason
+    assert r[13].ok
 
 
 def test_wrong_lamp_is_caught_by_the_lit_side():
