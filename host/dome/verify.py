@@ -199,14 +199,15 @@ class FrameCheck:
     registration: str = ""                   # how: "nearest-lamp", "lighting-model" or "fiducial"
     model_lamps: tuple = ()                  # the lamps the lighting model was built from
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
-    consistent: bool = True                  # False: the readings below disagree (not a motion; see _confirm)
+    unreliable: bool = False                 # the readings below disagree, far past any shading pull: the
+                                             # estimator failed on this frame (not a motion; see check())
     readings: tuple = ()                     # ((reference lamp, shift px), ...): a shift at the limit, measured
                                              # against the next nearest lamps too
     note: str = ""                           # for an ok frame: what was seen and left to a later check
     reshoot: bool = True                     # False: another shot under the same settings would fail the same way
 
     def as_dict(self) -> dict:
-        shift = round(self.shift_px, 4) if self.reference_lamp is not None and self.consistent else None
+        shift = round(self.shift_px, 4) if self.reference_lamp is not None and not self.unreliable else None
         return {"lamp": self.lamp, "status": "ok" if self.ok else "failed", "shift_px": shift,
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
@@ -332,7 +333,7 @@ class Verifier:
                                      f"({how}, score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is "
                                      "wrong")
             return r
-        if side_blocks.size:
+        if cfg.registration and side_blocks.size:
             self._side.append((light / np.linalg.norm(light), side_blocks))
         if not cfg.registration:
             self._means.append(mean)
@@ -362,15 +363,19 @@ class Verifier:
                 r.dx, r.dy = estimate_shift(nearest.compared, grad)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
-            deferred = False
+            deferred, agreeing = False, True
             if r.shift_px >= limit and not r.model_lamps:
-                self._confirm(r, grad, factor, angles)
+                agreeing = self._confirm(r, grad, factor, angles)
                 deferred = cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px
-            unreliable = not r.consistent
+            # A motion reads the same against every reference. Readings past the knock limit of which none
+            # agrees with the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp
+            # 10, a quarter of its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator,
+            # 0.55 px without its noise); a motion there shows on the frames that follow, and at the check shots.
+            r.unreliable = not agreeing and r.shift_px >= cfg.knock_limit_px
             against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}" if r.model_lamps
                        else "lamp " + ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
                        if r.readings else f"lamp {r.reference_lamp}")
-            if unreliable:
+            if r.unreliable:
                 r.note = (f"registration unreliable on this frame ({against} disagree): not a camera motion, which "
                           "reads the same against every frame; a motion shows on the following frames and check shots")
             elif deferred:
@@ -382,15 +387,16 @@ class Verifier:
                             f"against {against}): check the camera mount")
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
-        if r.consistent:       # (a frame the estimator failed on would mislead the frames registered against it)
+        if not r.unreliable:   # (a frame the estimator failed on would mislead the frames registered against it)
             self._refs.append(_Reference(lamp, direction, grad, keep))
         self._means.append(mean)
         return r
 
-    def _confirm(self, r: FrameCheck, grad: np.ndarray, factor: float, angles: np.ndarray):
+    def _confirm(self, r: FrameCheck, grad: np.ndarray, factor: float, angles: np.ndarray) -> bool:
         """A shift at the limit against the nearest lamp, measured again against the next nearest verified lamps
         (up to confirm_references, within reference_max_deg); the smallest reading stands. A camera motion shows
-        against every earlier frame; the shading's pull on the estimate differs from one reference to the next."""
+        against every earlier frame; the shading's pull on the estimate differs from one reference to the next.
+        Returns whether another reading agrees with the one that stands (True when there is no other)."""
         cfg = self.config
         readings = [(r.reference_lamp, r.shift_px, r.dx, r.dy)]
         for i in np.argsort(angles)[1:1 + cfg.confirm_references]:
@@ -401,12 +407,10 @@ class Verifier:
             readings.append((self._refs[int(i)].lamp, float(np.hypot(dx, dy)), dx, dy))
         r.readings = tuple((ref, round(px, 4)) for ref, px, _, _ in readings)
         r.reference_lamp, r.shift_px, r.dx, r.dy = min(readings, key=lambda x: x[1])
-        # The same motion against every reference, or not a motion: readings whose vectors differ by more than half
-        # the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp 10, a quarter of
-        # its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator, 0.55 px without noise).
-        if len(readings) > 1:
-            spread = max(np.hypot(a[2] - b[2], a[3] - b[3]) for a in readings for b in readings)
-            r.consistent = bool(spread <= max(0.5 * r.shift_px, cfg.shift_limit_px))
+        # Does another reading agree with the one that stands (to half its length, or the limit)? True with no other.
+        tol = max(0.5 * r.shift_px, cfg.shift_limit_px)
+        others = [(dx, dy) for ref, _, dx, dy in readings if ref != r.reference_lamp]
+        return not others or any(np.hypot(dx - r.dx, dy - r.dy) <= tol for dx, dy in others)
 
     def _lighting_model(self, direction: np.ndarray, angles: np.ndarray):
         """(predicted log image, its two direction derivatives, the lamps used) for a lamp at `direction`, from

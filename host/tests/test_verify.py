@@ -87,6 +87,20 @@ def test_wrong_lamp_is_caught_by_the_lit_side():
     assert caught >= 0.8 * len(low)
 
 
+def test_readings_that_disagree_far_past_the_limit_are_the_estimator_failing(item12):
+    # item12's lamp 10 has a quarter of its neighbours' light; with noise on it, phase correlation locks onto noise
+    s, imgs = item12
+    d = s.directions()
+    v = Verifier()
+    for i in range(10):
+        assert v.check(s.images[i].lamp, d[i], imgs[i]).ok
+    noisy = np.clip(imgs[10] + np.random.default_rng(1).normal(0, 0.01, imgs[10].shape).astype(np.float32), 0, 1)
+    r = v.check(s.images[10].lamp, d[10], noisy)
+    assert len(r.readings) >= 2 and min(px for _, px in r.readings) > 1.5
+    assert r.ok and r.unreliable and "unreliable" in r.note and r.as_dict()["shift_px"] is None
+    assert [ref.lamp for ref in v._refs][-1] != s.images[10].lamp      # not a reference for the frames after it
+
+
 def test_camera_motion_of_a_pixel_is_caught(item12):
     s, imgs = item12
     r = run(s, imgs, lambda i, img: shift_image(img, 1.0, 0.0) if i >= 30 else img)
