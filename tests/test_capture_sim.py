@@ -86,6 +86,21 @@ def test_dead_lamp_stops_with_a_plain_reason(tmp_path, relief):
     assert all(s.frames[k].ok for k in relief.lamp_indices[:12])  # what came before is kept
 
 
+def test_a_miswired_lamp_is_caught_by_the_shading_and_stops_the_session(tmp_path, relief):
+    # Lamp 37's output cable goes to the flash unit across the dome: the flash is confirmed, the light is wrong.
+    d = relief.directions()
+    k = relief.lamp_indices.index(37)
+    assert np.degrees(np.arcsin(d[k, 2])) < 60
+    across = relief.lamp_indices[int(np.argmin(d[:, :2] @ d[k, :2]))]
+    s, state, events = capture(tmp_path, relief, faults=[f"miswired:lamp=37,to={across}"])
+    assert state == "needs_attention"
+    reason = s.manifest["reason"]
+    assert reason.startswith("lamp 37: the image is lit from the other side") and "shading" in reason
+    assert "a wrong lamp fired, or the lamp map is wrong" in reason and "three times" in reason
+    assert sum(e["ev"] == "retry" and e["lamp"] == 37 for e in events) == 2
+    assert all(s.frames[j].ok for j in relief.lamp_indices[:k])       # what came before is kept
+
+
 def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_again(tmp_path):
     # The real item9 capture replayed: its lamps are 20-25 deg apart, and two frames read 0.5-0.73 px against their
     # one verified neighbour (the shading's pull): left to the check shots, which read the camera in register.

@@ -76,20 +76,23 @@ static void trigger_on(int lamp)
     sim.last_fire[lamp] = now;
     sim.ever_fired[lamp] = 1;
     trace_event("\"ev\":\"lamp_on\",\"lamp\":%d", lamp);
-    if (!sim.dead[lamp]) {
+    /* The light comes from the flash unit wired to this output (another lamp's place under a miswired fault):
+       the photodiode sees it all the same, the camera sees that unit's lighting. */
+    int unit = sim.wired[lamp];
+    if (!sim.dead[unit]) {
         /* A flash tube fires once per trigger edge: light for flash_us after flash_delay_us. */
         avr_cycle_count_t start = now + avr_usec_to_cycles(sim.avr, sim.flash_delay_us);
         avr_cycle_count_t end = start + avr_usec_to_cycles(sim.avr, sim.flash_us);
-        avr_cycle_timer_register(sim.avr, start - now, flash_on, (void *)(intptr_t)lamp);
-        avr_cycle_timer_register(sim.avr, end - now, flash_off, (void *)(intptr_t)(lamp + LAMPS));
-        camera_on_flash(lamp, start, end);
+        avr_cycle_timer_register(sim.avr, start - now, flash_on, (void *)(intptr_t)unit);
+        avr_cycle_timer_register(sim.avr, end - now, flash_off, (void *)(intptr_t)(unit + LAMPS));
+        camera_on_flash(unit, start, end);
         int frame = (int)sim.triggers - 1;
         if (lamp == sim.fault_double_lamp || (sim.fault_double_frame >= 0 && frame == sim.fault_double_frame)) {
             /* Fault double-flash: the unit fires again 3 ms later (a bouncing trigger, a faulty unit). */
             avr_cycle_count_t gap = avr_usec_to_cycles(sim.avr, 3000);
-            avr_cycle_timer_register(sim.avr, start - now + gap, flash_on, (void *)(intptr_t)(lamp + 2 * LAMPS));
-            avr_cycle_timer_register(sim.avr, end - now + gap, flash_off, (void *)(intptr_t)(lamp + 3 * LAMPS));
-            camera_on_flash_extra(lamp, start + gap, end + gap);
+            avr_cycle_timer_register(sim.avr, start - now + gap, flash_on, (void *)(intptr_t)(unit + 2 * LAMPS));
+            avr_cycle_timer_register(sim.avr, end - now + gap, flash_off, (void *)(intptr_t)(unit + 3 * LAMPS));
+            camera_on_flash_extra(unit, start + gap, end + gap);
             trace_event("\"ev\":\"fault\",\"what\":\"double-flash\",\"lamp\":%d", lamp);
         }
     }

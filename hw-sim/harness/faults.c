@@ -22,6 +22,8 @@ void faults_init(void)
     sim.fault_double_lamp = sim.fault_double_frame = -1;
     sim.fault_misfire_frame = sim.fault_misfire_lamp = -1;
     sim.fault_interlock_close_ms = -1;
+    for (int k = 0; k < LAMPS; k++)
+        sim.wired[k] = (uint8_t)k;
 }
 
 int faults_parse(const char *spec)
@@ -45,6 +47,11 @@ int faults_parse(const char *spec)
         } else {
             sim.dead[(int)v] = 1;
         }
+    } else if (!strcmp(name, "miswired")) {
+        double to;
+        if (!get(args, "lamp", &v) || v < 0 || v >= LAMPS || !get(args, "to", &to) || to < 0 || to >= LAMPS)
+            goto need;
+        sim.wired[(int)v] = (uint8_t)to;     /* lamp v's output cable goes to the flash unit at lamp to's place */
     } else if (!strcmp(name, "double-flash")) {
         if (get(args, "lamp", &v))
             sim.fault_double_lamp = (int)v;
@@ -74,7 +81,7 @@ int faults_parse(const char *spec)
         if (get(args, "seed", &v))
             sim.noise_seed = (uint32_t)v;
     } else {
-        fprintf(stderr, "domesim: unknown fault %s (misfire, double-flash, late-xsync, no-xsync, camera-busy, "
+        fprintf(stderr, "domesim: unknown fault %s (misfire, miswired, double-flash, late-xsync, no-xsync, camera-busy, "
                         "brownout, interlock, serial-noise; drift and unplug are the Python camera's)\n", name);
         return -1;
     }

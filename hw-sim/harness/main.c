@@ -35,7 +35,7 @@ static void usage(void)
             "               [--control FIFO]\n"
             "faults (frame = camera trigger index from 0): misfire:lamp=K[,frame=F] double-flash:lamp=K|frame=F\n"
             "  late-xsync:[frame=F,]us=N no-xsync:frame=F camera-busy:frame=F brownout:frame=F\n"
-            "  interlock:frame=F[,close_ms=T] serial-noise:rate=R[,seed=S]\n"
+            "  interlock:frame=F[,close_ms=T] serial-noise:rate=R[,seed=S] miswired:lamp=K,to=J\n"
             "commands (stdin or --control): interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE, quit\n");
 }
 

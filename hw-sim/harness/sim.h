@@ -28,6 +28,7 @@ struct sim {
     /* flashes */
     uint32_t flash_delay_us, flash_us;
     uint8_t dead[LAMPS];
+    uint8_t wired[LAMPS];     /* the flash unit on each lamp output (the identity unless a miswired fault) */
     avr_cycle_count_t flash_start[LAMPS], flash_end[LAMPS];
     int emitting;             /* flashes giving light now */
     /* camera */

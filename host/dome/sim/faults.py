@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from ..camera.simulated import Drift, Unplug
 
-HARNESS = {"misfire", "double-flash", "late-xsync", "no-xsync", "camera-busy", "brownout", "interlock",
+HARNESS = {"misfire", "miswired", "double-flash", "late-xsync", "no-xsync", "camera-busy", "brownout", "interlock",
            "serial-noise"}
 CAMERA = {"drift", "unplug", "late-file"}
 
