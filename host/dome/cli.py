@@ -365,8 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")
     c.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="NAME[:key=value,...]: drift, misfire, double-flash, late-xsync, no-xsync, camera-busy, "
-                        "unplug, serial-noise, brownout, interlock (see hw-sim/README.md)")
+                   help="NAME[:key=value,...]: drift, misfire, miswired, double-flash, late-xsync, no-xsync, "
+                        "camera-busy, unplug, late-file, serial-noise, brownout, interlock (see hw-sim/README.md)")
     c.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per second (0: flat out)")
     c.add_argument("--workdir", help="folder for the pty link, trace and endpoint (default: a temporary one)")
     c.set_defaults(func=cmd_sim)
