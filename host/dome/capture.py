@@ -342,14 +342,15 @@ class CaptureEngine:
         if self._distrust and check.ok:  # shot after the camera moved or its files fell out of step
             check.ok, check.reason = False, self._distrust
             check.reshoot = False           # (shot again on `dome resume`, once the camera is put right)
+        verification = check.as_dict()
         try:
             s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
-                        timestamps_us=ts, verification=check.as_dict())
+                        timestamps_us=ts, verification=verification)
         except (OSError, st.StackError) as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
             return
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
-                   shift_px=round(check.shift_px, 3) if check.reference_lamp is not None else None,
+                   shift_px=None if verification["shift_px"] is None else round(verification["shift_px"], 3),
                    reason=check.reason, note=check.note,
                    done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))

@@ -27,6 +27,7 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
     from .cli import _follow
     from .sim import synth
     from .sim.calibscene import CalibrationScene, generate
+    from .stack import open_stack
 
     t0 = time.monotonic()
     root = Path(out_root).resolve()
@@ -45,8 +46,6 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
                   flush=True)
             generate(target, CalibrationScene(camera=synth.CameraModel(width=1000, height=750, field_mm=440.0)),
                      name="demo-sphere-target")
-        from .stack import open_stack
-
         true_lamps = open_stack(target).truth["lamp_positions_mm"]
     recorded = stack_dir is not None
     if stack_dir is None:
@@ -82,8 +81,6 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
                 c.call("sim.place", stack=str(Path(stack_dir).resolve()))
                 print("the relief is in the dome", file=out)
             if recorded:
-                from .stack import open_stack
-
                 name = open_stack(Path(stack_dir)).name or Path(stack_dir).name
                 what = f"recorded stack {Path(stack_dir).resolve()} replayed"
             else:

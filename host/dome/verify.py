@@ -275,7 +275,7 @@ class Verifier:
     config: VerifyConfig = field(default_factory=VerifyConfig)
     _refs: list = field(default_factory=list)      # [_Reference]
     _means: list = field(default_factory=list)
-    _side: list = field(default_factory=list)      # [(direction (3,), block means (SIDE_BLOCKS**2,))] past the side check
+    _side: list = field(default_factory=list)      # [(direction, SIDE_BLOCKS**2 block means)] past the side check
     _previous: tuple | None = None                 # (lamp, block means) of the frame checked last
 
     def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
@@ -314,12 +314,13 @@ class Verifier:
                             f"{change:.4f}): the same picture again — the camera's files are out of step with the "
                             "lamps (a late file)")
                 return r
-        elevation = np.degrees(np.arcsin(np.clip(light[2] / np.linalg.norm(light), -1, 1)))
-        side_blocks = block_means(mono, SIDE_BLOCKS).ravel()
+        direction = light / np.linalg.norm(light)
+        elevation = np.degrees(np.arcsin(np.clip(direction[2], -1, 1)))
+        side_blocks = block_means(mono, SIDE_BLOCKS).ravel() if cfg.registration else np.empty(0)
         shading = None
         if cfg.registration and len(self._side) >= cfg.side_min_references:
             shading = shading_side_score(np.array([d for d, _ in self._side]), np.array([b for _, b in self._side]),
-                                         side_blocks, light)
+                                         side_blocks, direction)
         if shading is not None:
             r.side_score, r.side_method = shading, "shading"
             wrong_side = r.side_score < 0
@@ -333,16 +334,15 @@ class Verifier:
                                      f"({how}, score {r.side_score:.3f}): a wrong lamp fired, or the lamp map is "
                                      "wrong")
             return r
-        if cfg.registration and side_blocks.size:
-            self._side.append((light / np.linalg.norm(light), side_blocks))
+        if side_blocks.size:
+            self._side.append((direction, side_blocks))
         if not cfg.registration:
             self._means.append(mean)
             return r
         if cfg.fiducial_box is not None:
-            return self._check_fiducial(r, lamp, light, img)
+            return self._check_fiducial(r, lamp, direction, img)
         log_img = log_of(mono)
         grad = gradient_of_log(log_img)
-        direction = light / np.linalg.norm(light)
         angles = np.degrees(np.arccos(np.clip(np.array([ref.direction for ref in self._refs]).reshape(-1, 3)
                                               @ direction, -1, 1)))
         if len(angles) and angles.min() <= cfg.reference_max_deg:
@@ -428,7 +428,7 @@ class Verifier:
             return None
         return predicted, derivatives, tuple(ref.lamp for ref in refs)
 
-    def _check_fiducial(self, r: FrameCheck, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
+    def _check_fiducial(self, r: FrameCheck, lamp: int, direction: np.ndarray, img: np.ndarray) -> FrameCheck:
         x0, y0, x1, y1 = self.config.fiducial_box
         crop = img[y0:y1, x0:x1].mean(axis=-1).astype(np.float64)
         crop = crop / max(float(crop.mean()), 1e-12)
@@ -443,6 +443,6 @@ class Verifier:
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
                                          f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")
                 return r
-        self._refs.append(_Reference(lamp, light / np.linalg.norm(light), crop, None))
+        self._refs.append(_Reference(lamp, direction, crop, None))
         self._means.append(r.mean)
         return r
