@@ -172,7 +172,7 @@ def main():
     print(f"fit mode: adaptive, pool {a.pool}; valid {m['stats']['valid_fraction']:.3f}; "
           f"{child['megapixels'] / child['seconds']:.3f} MP/s; reference: numpy cumulative band, step 1 only")
     print(f"fit wall split: kernels {st['kernel_seconds']:.2f} s, waiting for strips {st['read_wait_seconds']:.2f} s, "
-          f"writing maps {st['write_seconds']:.2f} s")
+          f"last maps written {st['write_seconds']:.2f} s (the others while fitting)")
     print(f"fit megapixels={child['megapixels']:.2f} lamps={child['lamps']} seconds={child['seconds']:.2f} "
           f"peak_rss_mib={child['peak_rss_mib']:.0f} reference_seconds={ref:.2f} ratio={ref / child['seconds']:.3f}")
 

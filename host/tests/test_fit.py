@@ -117,11 +117,29 @@ def test_pooled_3x3_mode_runs_and_stays_close(stacks, tmp_path):
 
 def test_peak_memory_is_bounded_by_the_strip_not_the_image(stacks, tmp_path):
     # Tiny strips give the same maps: the fit does not depend on holding the stack in memory.
+    # (2048 pixels: 12 rows of 160 per strip, the last strip 12 of 120 rows; every map, each its own channel block)
+    from dome.fit.pipeline import MAPS
+
     fit_stack(stacks["ggx"], tmp_path / "small", FitParams(strip_pixels=2048))
-    a = read_map(tmp_path / "small", "normals.exr")
     fit_stack(stacks["ggx"], tmp_path / "big", FitParams(strip_pixels=1 << 20))
-    b = read_map(tmp_path / "big", "normals.exr")
-    assert np.allclose(a, b, atol=1e-5)
+    for name, _, channels in MAPS:
+        a, b = read_map(tmp_path / "small", name), read_map(tmp_path / "big", name)
+        assert a.shape == (120, 160, len(channels)), name
+        assert np.allclose(a, b, atol=1e-5, equal_nan=True), name
+    assert np.array_equal(read_map(tmp_path / "small", "valid.png"), read_map(tmp_path / "big", "valid.png"))
+
+
+def test_a_full_disk_while_writing_maps_is_an_error_and_leaves_no_map(stacks, tmp_path):
+    # The maps are written by a thread of their own while the next strip is fitted: a write that fails there (a
+    # full disk: this map's temporary file is /dev/full) must end the fit with the reason, and discard every map.
+    import os
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / f".normals.exr.tmp{os.getpid()}.exr").symlink_to("/dev/full")
+    with pytest.raises(FitError, match=r"normals\.exr.*(disk full|No space)"):
+        fit_stack(stacks["ggx"], out, FitParams(strip_pixels=2048))
+    assert sorted(p.name for p in out.iterdir()) == []
 
 
 # ---------------------------------------------------------------------------------------------- bad input

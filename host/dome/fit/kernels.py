@@ -4,7 +4,9 @@ selection, normals and albedo, specular quotient, specular vector and colour, th
 Everything here works on one strip of the stack at a time:
 
     pix   (K, R, W, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling)
-    out   (Rout, W, NCH) float32 the maps for the strip's output rows, channels as in CH below
+    out   (Rout * W * NCH,) float32 the maps for the strip's output rows, one block per channel group of CH below:
+                                 group [lo, hi) is out[Rout*W*lo : Rout*W*hi] as (Rout, W, hi - lo) (group_views),
+                                 so each map is written to its file without a copy
     hist  (Rout, B) int64        per-row counts of the quotient histogram (log-spaced bins from 0.1 to 1000; pixels
                                  in every HIST_STRIDE-th row and column)
 
@@ -28,6 +30,9 @@ CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), 
       "specular_colour": (17, 20), "pa": (20, 21), "ps": (21, 22), "fa": (22, 23), "fs": (23, 24),
       "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32)}
 NCH = 32
+# Per channel: the first channel of its group, and the group's width (for the kernel's group-planar stores).
+_CH_LO = np.array([lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
+_CH_N = np.array([hi - lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
 HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
 RANK_BY_COUNTING = 160                # up to this many samples, ranks are counted (O(n^2) but vectorised)
 HIST_STRIDE = 4                       # the histogram counts the pixels in every 4th row and column
@@ -780,8 +785,9 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
         bt = np.empty(3)
         hrow = np.zeros(nb, dtype=np.int64)
         hist_row = rimg % HIST_STRIDE == 0
+        orow = np.empty((W, NCH), dtype=np.float32)     # the row's maps, pixel-interleaved (scattered at the end)
         for c in range(W):
-            o = out[ro, c]
+            o = orow[c]
             for j in range(NCH):
                 o[j] = 0.0
             if mask[ro, c] == 0:
@@ -997,6 +1003,17 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                         hrow[min(max(bi, 0), nb - 1)] += 1
         for j in range(nb):
             hist[ro, j] = hrow[j]
+        plane = nout * W
+        for c in range(W):
+            p = ro * W + c
+            for j in range(NCH):
+                out[plane * _CH_LO[j] + p * _CH_N[j] + (j - _CH_LO[j])] = orow[c, j]
+
+
+def group_views(out: np.ndarray, nout: int, W: int) -> dict:
+    """fit_strip's flat `out` as one (nout, W, channels) array per channel group of CH (views, no copy)."""
+    plane = nout * W
+    return {g: out[plane * lo:plane * hi].reshape(nout, W, hi - lo) for g, (lo, hi) in CH.items()}
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)

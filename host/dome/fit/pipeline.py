@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import stack as st
 from .geometry import LightGeometry, light_geometry
-from .kernels import CH, HIST_HI, HIST_LO, NCH, fit_strip
+from .kernels import HIST_HI, HIST_LO, NCH, fit_strip, group_views
 from .params import FitParams
 from .strips import FitError, MapWriter, StripReader, read_mask
 
@@ -157,7 +157,9 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     med_samples = {k: [] for k in ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms",
                                    "quotient_max")}
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
-    out_buf = np.empty(rows * W * NCH, dtype=np.float32)
+    # Two map buffers in turn: one strip's maps are written to their files (a thread of its own) while the next
+    # strip is fitted. Copying and writing ~1.2 GB of maps at 10 MP cost a tenth of the fit's wall time in line.
+    out_bufs = [np.empty(rows * W * NCH, dtype=np.float32) for _ in range(2)]
     hist_buf = np.empty(rows * params.histogram_bins, dtype=np.int64)
     t0 = time.perf_counter()
     t_wait = t_kernel = t_write = 0.0      # where the wall time goes (fit.json "stats")
@@ -167,17 +169,28 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
         a, b = max(0, y0 - halo), min(H, y1 + halo)
         return a, reader.read(a, b)
 
-    with ThreadPoolExecutor(1) as pool:
+    def write(maps, qout):
+        for w, (_, group, _) in zip(writers, MAPS):
+            w.write(maps[group])
+        writers[len(MAPS)].write(maps["valid"])
+        if params.write_quotients:
+            writers[len(MAPS) + 1].write(qout)
+
+    with ThreadPoolExecutor(1) as pool, ThreadPoolExecutor(1) as writer:
         nxt = pool.submit(load, 0)
+        pending = [None, None]             # the write of each buffer's maps, not yet finished
         for i, (y0, y1) in enumerate(strips):
             ta = time.perf_counter()
             a, pix = nxt.result()
+            if pending[i % 2] is not None:     # the buffer's previous maps must be in their files first
+                pending[i % 2].result()
+                pending[i % 2] = None
             tb = time.perf_counter()
             if i + 1 < len(strips):
                 nxt = pool.submit(load, i + 1)
             nout = y1 - y0
             # (the kernel writes every channel of every output pixel and every histogram row: no zeroing)
-            out = out_buf[:nout * W * NCH].reshape(nout, W, NCH)
+            out = out_bufs[i % 2][:nout * W * NCH]
             hist = hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
@@ -186,36 +199,35 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
                       qout)
             del pix
             tc = time.perf_counter()
-            for w, (_, group, _) in zip(writers, MAPS):
-                lo, hi = CH[group]
-                w.write(out[:, :, lo:hi])
-            valid = out[:, :, CH["valid"][0]]
-            writers[len(MAPS)].write(valid[..., None])
-            if params.write_quotients:
-                writers[len(MAPS) + 1].write(qout)
-            td = time.perf_counter()
-            t_wait, t_kernel, t_write = t_wait + tb - ta, t_kernel + tc - tb, t_write + td - tc
+            maps = group_views(out, nout, W)
+            pending[i % 2] = writer.submit(write, maps, qout)
+            t_wait, t_kernel = t_wait + tb - ta, t_kernel + tc - tb
             hist_total += hist.sum(axis=0)
-            ok = valid > 0
+            ok = maps["valid"][:, :, 0] > 0
             n_valid += int(ok.sum())
-            sub = out[::stride, ::stride]
-            oks = sub[:, :, CH["valid"][0]] > 0
+            sub = {g: v[::stride, ::stride] for g, v in maps.items()}
+            oks = sub["valid"][:, :, 0] > 0
             if oks.any():
-                s = sub[oks]
-                nz = np.degrees(np.arccos(np.clip(s[:, CH["normal"][0] + 2], -1, 1)))
-                sz = np.degrees(np.arccos(np.clip(s[:, CH["specular_normal"][0] + 2], -1, 1)))
-                scatter.append(np.stack([nz, sz, s[:, CH["specular_angle"][0]]], axis=1))
+                nz = np.degrees(np.arccos(np.clip(sub["normal"][oks][:, 2], -1, 1)))
+                sz = np.degrees(np.arccos(np.clip(sub["specular_normal"][oks][:, 2], -1, 1)))
+                scatter.append(np.stack([nz, sz, sub["specular_angle"][oks][:, 0]], axis=1))
                 for k in med_samples:
-                    med_samples[k].append(s[:, CH[k][0]])
+                    med_samples[k].append(sub[k][oks][:, 0])
             if progress:
                 progress(y1, H)
+        td = time.perf_counter()
+        for p in pending:
+            if p is not None:
+                p.result()
+        t_write = time.perf_counter() - td
     seconds = time.perf_counter() - t0
     if n_valid == 0:
         raise FitError(f"{stack.name}: no pixel could be fitted (all dark, all invalid, or masked out) — check the "
                        "exposure and that the images are of a lit object")
     stats = {"valid_pixels": n_valid, "valid_fraction": round(n_valid / (H * W if mask is None else int(mask.sum())), 6),
              "seconds": round(seconds, 3), "megapixels_per_second": round(H * W / 1e6 / seconds, 3),
-             # wall seconds spent waiting for strips to be read, in the kernels, and writing maps
+             # wall seconds spent waiting for strips to be read (and for a map buffer to be written out), in the
+             # kernels, and waiting at the end for the last maps to be written
              "read_wait_seconds": round(t_wait, 3), "kernel_seconds": round(t_kernel, 3),
              "write_seconds": round(t_write, 3)}
     for k, parts in med_samples.items():

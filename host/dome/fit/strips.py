@@ -3,6 +3,7 @@ JPEG is decoded once), and output maps written strip by strip to temporary files
 from __future__ import annotations
 
 import os
+import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -145,16 +146,24 @@ class MapWriter:
             raise FitError(f"cannot write {self.path}: {oiio.geterror()}")
         self.dtype = dtype
         self.row = 0
+        self.failure: str | None = None
 
     def write(self, rows: np.ndarray):
+        # After one failed write the file is lost, and OpenEXR blocks for ever in the next: none is attempted.
+        if self.failure:
+            raise FitError(self.failure)
         rows = np.ascontiguousarray(rows, dtype=np.float32)
         if self.dtype in ("uint16", "uint8"):
             rows = np.clip(rows, 0, 1)
         if not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
-            raise FitError(f"cannot write {self.path}: {self.out.geterror() or 'the write failed (disk full?)'}")
+            self.failure = (f"cannot write {self.path}: {self.out.geterror() or 'the write failed'} "
+                            f"({_free_space(self.path.parent)}: disk full? free space there, then fit again)")
+            raise FitError(self.failure)
         self.row += rows.shape[0]
 
     def commit(self):
+        if self.failure:
+            raise FitError(self.failure)
         if not self.out.close():
             raise FitError(f"cannot write {self.path}: {oiio.geterror() or 'the write failed (disk full?)'}")
         self.out = None
@@ -167,6 +176,13 @@ class MapWriter:
             self.out.close()
             self.out = None
         self.tmp.unlink(missing_ok=True)
+
+
+def _free_space(folder: Path) -> str:
+    try:
+        return f"{shutil.disk_usage(folder).free / 1e6:.0f} MB free on its disk"
+    except OSError:
+        return "free space unknown"
 
 
 def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
