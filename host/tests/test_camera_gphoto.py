@@ -87,3 +87,30 @@ def test_usb_reset_here_says_why_it_cannot():
     # this machine has no USB bus: libusb finds no device there (or is missing): a plain message either way
     with pytest.raises(UsbResetError, match="no USB device at bus 1 address 5|libusb-1.0 is not installed"):
         reset_port("usb:001,005")
+
+
+def test_a_camera_that_goes_away_is_reported_unplugged_then_reopened_when_back(vcam, tmp_path):
+    # The virtual camera with its card taken away answers libgphoto2's generic error, as a camera whose cable is
+    # pulled does on most calls: the backend drops the handle and says so; the next call after it is back opens it
+    # again through libgphoto2 and captures.
+    from dome.camera import CameraUnplugged
+
+    cam, dcim = vcam
+    card = Path(os.environ["VCAMERADIR"])
+    card.rename(tmp_path / "away")
+    with pytest.raises(CameraUnplugged, match="went away during waiting for an event.*re-opened when it is back"):
+        cam.trigger()
+        cam.wait_for_event(timeout=2)
+    assert cam.camera is None
+    (tmp_path / "away").rename(card)
+    cam.trigger()
+    ev = cam.wait_for_event(timeout=5)
+    while ev.kind != "file_added":
+        assert ev.kind != "timeout", "no FILE_ADDED after the camera came back"
+        ev = cam.wait_for_event(timeout=5)
+    assert read_image_bytes(cam.download(ev.folder, ev.name), tmp_path).shape == (289, 279, 3)
+
+
+def read_image_bytes(data: bytes, folder: Path):
+    (folder / "got.jpg").write_bytes(data)
+    return read_image(folder / "got.jpg")
