@@ -129,6 +129,22 @@ def test_peak_memory_is_bounded_by_the_strip_not_the_image(stacks, tmp_path):
     assert np.array_equal(read_map(tmp_path / "small", "valid.png"), read_map(tmp_path / "big", "valid.png"))
 
 
+def test_16_bit_strips_read_as_stored_scale_to_the_same_linear_values(stacks):
+    from dome.fit.strips import StripReader
+
+    s = stacks["ggx"]
+    native, plain = StripReader(s, native=True), StripReader(s)
+    try:
+        assert native.native and native.dtype == np.uint16 and not plain.native
+        for y0, y1 in ((0, 40), (39, 120)):          # (the second overlaps: served partly from the kept rows)
+            a = native.read(y0, y1).astype(np.float64) * native.pixel_scale[:, None, None, None]
+            b = plain.read(y0, y1)
+            assert a.shape == b.shape == (len(s.images), y1 - y0, 160, 3)
+            assert np.allclose(a, b, rtol=1e-6, atol=1e-7) and a.max() > 0.05
+    finally:
+        native.close(), plain.close()
+
+
 def test_a_full_disk_while_writing_maps_is_an_error_and_leaves_no_map(stacks, tmp_path):
     # The maps are written by a thread of their own while the next strip is fitted: a write that fails there (a
     # full disk: this map's temporary file is /dev/full) must end the fit with the reason, and discard every map.

@@ -3,7 +3,8 @@ selection, normals and albedo, specular quotient, specular vector and colour, th
 
 Everything here works on one strip of the stack at a time:
 
-    pix   (K, R, W, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling)
+    pix   (K, R, W, 3) float32  linear RGB of K images for R rows (the strip plus a one-row halo when pooling),
+          or uint16             the images' own values, linear once multiplied by pscale (K,) (strips.StripReader)
     out   (Rout * W * NCH,) float32 the maps for the strip's output rows, one block per channel group of CH below:
                                  group [lo, hi) is out[Rout*W*lo : Rout*W*hi] as (Rout, W, hi - lo) (group_views),
                                  so each map is written to its file without a copy
@@ -732,9 +733,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
-def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
-    """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...), pixels where mask (nout, W)
-    is nonzero. See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
+def fit_strip(pix, pscale, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
+    """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
+    pix * pscale[k]), pixels where mask (nout, W) is nonzero. See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
     (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
     an empty array when they are not wanted."""
     want_q = qout.shape[0] > 0
@@ -815,7 +816,7 @@ def fit_strip(pix, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out
                     unsat = True
                     mono = 0.0
                     for ch in range(3):
-                        raw = pix[k, rr, cc, ch]
+                        raw = pix[k, rr, cc, ch] * pscale[k]
                         val = raw * scale[k, ch]
                         if not math.isfinite(val):
                             ok = False

@@ -89,7 +89,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
         raise FitError(f"{stack.name}: a lamp position or direction is not a number")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    reader = StripReader(stack)
+    reader = StripReader(stack, native=True)
     H, W = reader.height, reader.width
     if mask is not None:
         mask = read_mask(mask, (H, W)) if not isinstance(mask, np.ndarray) else (mask != 0).astype(np.uint8)
@@ -150,6 +150,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     lamps = np.ascontiguousarray(geom.lamps, dtype=np.float64)
     gains = np.ascontiguousarray(gains, dtype=np.float64)
     wmono = np.asarray(params.mono_weights, dtype=np.float64)
+    pscale = np.ascontiguousarray(reader.pixel_scale, dtype=np.float64)
     hist_total = np.zeros(params.histogram_bins, dtype=np.int64)
     stride = max(1, int(np.sqrt(H * W / 20000)))
     scatter = []
@@ -195,8 +196,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
             pts = geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS
-            fit_strip(pix, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m), out, hist,
-                      qout)
+            fit_strip(pix, pscale, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m), out,
+                      hist, qout)
             del pix
             tc = time.perf_counter()
             maps = group_views(out, nout, W)

@@ -23,10 +23,15 @@ class StripReader:
     images are decoded on `threads` threads (OpenImageIO releases the GIL while it decodes). A returned strip stays
     valid until the read after the next one (two buffers in turn).
 
+    native=True: when every image is linear 16-bit (a session's processing copies, 16-bit TIFF/PNG), strips are
+    the images' own uint16 values, and `pixel_scale` (K,) is what turns them into linear values (1/65535 and the
+    exposure): the kernel scales them as it reads (converting to float32 here was two thirds of the reading's CPU
+    time, and half the bytes go through memory). Otherwise strips are float32 and `pixel_scale` is 1.
+
     Requests must move forward; a request may start up to `keep` rows before the end of the previous one (the
     halo of a 3x3 neighbourhood), those rows are served from memory."""
 
-    def __init__(self, stack: Stack, keep: int = 2, threads: int | None = None):
+    def __init__(self, stack: Stack, keep: int = 2, threads: int | None = None, native: bool = False):
         self.stack = stack
         self.inputs, self.encodings, self.scale, self.formats = [], [], [], []
         shape = None
@@ -57,6 +62,14 @@ class StripReader:
             raise
         self.height, self.width = shape
         self.nchannels = [inp.spec().nchannels for inp in self.inputs]
+        self.native = native and all(enc == "linear" and inp.spec().format == oiio.UINT16
+                                     for enc, inp in zip(self.encodings, self.inputs))
+        if self.native:
+            self.formats = ["uint16"] * len(self.inputs)
+            self.pixel_scale = np.array(self.scale) / 65535.0
+        else:
+            self.pixel_scale = np.ones(len(self.inputs))
+        self.dtype = np.uint16 if self.native else np.float32
         self.keep = keep
         self._pool = ThreadPoolExecutor(max(1, threads or os.cpu_count() or 1))
         # Two strip buffers used in turn (the caller fits one while the next is read): fresh ones for every
@@ -89,16 +102,17 @@ class StripReader:
         return out
 
     def _buffer(self, shape) -> np.ndarray:
-        """A C-contiguous float32 array of `shape` in the buffer whose turn it is (valid until the read after next)."""
+        """A C-contiguous array of `shape` (self.dtype) in the buffer whose turn it is (valid until the read after
+        next)."""
         n = int(np.prod(shape))
         buf = self._buffers[self._turn]
         if buf is None or buf.size < n:
-            buf = self._buffers[self._turn] = np.empty(n, dtype=np.float32)
+            buf = self._buffers[self._turn] = np.empty(n, dtype=self.dtype)
         self._turn ^= 1
         return buf[:n].reshape(shape)
 
     def _decode(self, k: int, start: int, stop: int, dest: np.ndarray):
-        """Rows [start, stop) of image k, linear and exposure-scaled, into dest (rows, W, 3)."""
+        """Rows [start, stop) of image k, linear and exposure-scaled (native: as stored), into dest (rows, W, 3)."""
         inp = self.inputs[k]
         nch = self.nchannels[k]
         arr = inp.read_scanlines(0, 0, start, stop, 0, 0, min(nch, 3), self.formats[k])
@@ -106,6 +120,9 @@ class StripReader:
             raise FitError(f"cannot decode rows {start}-{stop} of {self.stack.images[k].file}: "
                            f"{inp.geterror() or oiio.geterror()}")
         arr = np.asarray(arr).reshape(stop - start, self.width, -1)
+        if self.native:
+            dest[...] = arr        # (scaled by the kernel: pixel_scale)
+            return
         if self.formats[k] == "uint8":
             arr = _SRGB8[arr]
         elif self.encodings[k] == "srgb":
