@@ -145,6 +145,25 @@ def test_16_bit_strips_read_as_stored_scale_to_the_same_linear_values(stacks):
         native.close(), plain.close()
 
 
+def test_clipping_is_judged_on_the_stored_values_not_after_the_exposure_is_divided_out(stacks, tmp_path):
+    # Lamp 5's image blown out (full scale everywhere) and taken at twice the exposure: divided out, its values are
+    # 0.5, but the camera clipped them: no pixel may use that lamp (with "all", every unclipped sample is used).
+    root = _copy(stacks["ggx"], tmp_path / "s")
+    img = st.read_image(root / "images/lamp05.tif")
+    st.write_image(root / "images/lamp05.tif", np.ones_like(img), "uint16")
+    m = json.loads((root / "stack.json").read_text())
+    for e in m["images"]:
+        e.pop("sha256", None)
+        if e["lamp"] == 5:
+            e["exposure"] = 2.0
+    (root / "stack.json").write_text(json.dumps(m))
+    fit_stack(root, tmp_path / "f", FitParams(selection="all", lobe_refine=0))
+    fit_stack(stacks["ggx"], tmp_path / "ref", FitParams(selection="all", lobe_refine=0))
+    used, ref = read_map(tmp_path / "f", "samples.exr")[..., 0], read_map(tmp_path / "ref", "samples.exr")[..., 0]
+    valid = read_map(tmp_path / "f", "valid.png")[..., 0] > 0
+    assert valid.mean() > 0.5 and np.all(used[valid] <= ref[valid] - 1)
+
+
 def test_a_full_disk_while_writing_maps_is_an_error_and_leaves_no_map(stacks, tmp_path):
     # The maps are written by a thread of their own while the next strip is fitted: a write that fails there (a
     # full disk: this map's temporary file is /dev/full) must end the fit with the reason, and discard every map.

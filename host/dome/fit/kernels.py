@@ -57,7 +57,6 @@ I_ITERATIONS = P["iterations"]
 I_LOBE_AXIS = P["lobe_axis"]
 I_LOBE_MIN_Q = P["lobe_min_q"]
 I_LOBE_REFINE = P["lobe_refine"]
-I_SATURATION = P["saturation"]
 I_JOINT_GAIN = P["joint_gain"]
 I_LM_ITERATIONS = P["lm_iterations"]
 I_LM_DAMPING = P["lm_damping"]
@@ -733,9 +732,10 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
-def fit_strip(pix, pscale, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
+def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
-    pix * pscale[k]), pixels where mask (nout, W) is nonzero. See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
+    pix * pscale[k]), pixels where mask (nout, W) is nonzero. psat (K,): a sample of image k is clipped from this
+    linear value (the saturation level as stored, times the exposure scaling: clipping happens in the camera). See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
     (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
     an empty array when they are not wanted."""
     want_q = qout.shape[0] > 0
@@ -750,7 +750,6 @@ def fit_strip(pix, pscale, row0, first, nout, G, pts, lamps, gain, wmono, prm, m
     axis_mirror = prm[I_LOBE_AXIS] > 0.5
     minsamp = int(prm[I_MIN_SAMPLES])
     refine = int(prm[I_LOBE_REFINE])
-    sat_level = prm[I_SATURATION]
     for ro in prange(nout):
         r = first + ro
         rimg = row0 + r
@@ -820,7 +819,7 @@ def fit_strip(pix, pscale, row0, first, nout, G, pts, lamps, gain, wmono, prm, m
                         val = raw * scale[k, ch]
                         if not math.isfinite(val):
                             ok = False
-                        if raw >= sat_level:
+                        if raw >= psat[k]:
                             unsat = False
                         Is[ch, ns] = val
                         mono += wmono[ch] * val

@@ -151,6 +151,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     gains = np.ascontiguousarray(gains, dtype=np.float64)
     wmono = np.asarray(params.mono_weights, dtype=np.float64)
     pscale = np.ascontiguousarray(reader.pixel_scale, dtype=np.float64)
+    # (the saturation level is of the values as stored: an image with a longer exposure divided out clips lower)
+    psat = params.saturation * np.asarray(reader.scale, dtype=np.float64)
     hist_total = np.zeros(params.histogram_bins, dtype=np.int64)
     stride = max(1, int(np.sqrt(H * W / 20000)))
     scatter = []
@@ -196,8 +198,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
             pts = geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS
-            fit_strip(pix, pscale, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m), out,
-                      hist, qout)
+            fit_strip(pix, pscale, psat, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m),
+                      out, hist, qout)
             del pix
             tc = time.perf_counter()
             maps = group_views(out, nout, W)
