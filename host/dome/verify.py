@@ -48,12 +48,14 @@ default until it is validated on a capture with known registration (a fiducial i
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 from skimage.filters import window
 from skimage.registration import phase_cross_correlation
+from threadpoolctl import ThreadpoolController
 
 from .registration import (alignment_quality, binned_mono, block_means, estimate_shift, gradient_of_log,
                            lighting_change, local_lighting_model, log_of, refine_shift, repeat_shift)
@@ -150,6 +152,24 @@ class RepeatCheck:
                 "correlation": None if self.correlation is None else round(self.correlation, 5), "reason": self.reason}
 
 
+_blas = None
+
+
+def _one_blas_thread(fn):
+    """Run fn with BLAS on one thread. Its matrices here are small (the upsampled DFT's, least squares over a few
+    dozen lamps): OpenBLAS's second thread only spun, and doubled a check's CPU time (47 -> 96 ms per 512x384
+    frame) beside a capture that needs that core for the camera's files."""
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        global _blas
+        if _blas is None:
+            _blas = ThreadpoolController()
+        with _blas.limit(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return run
+
+
+@_one_blas_thread
 def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: VerifyConfig) -> RepeatCheck:
     """Compare a check shot `img` with `reference`, the verified frame of the same lamp (both (H, W, 3) linear)."""
     if img.shape != reference.shape:
@@ -278,6 +298,7 @@ class Verifier:
     _side: list = field(default_factory=list)      # [(direction, SIDE_BLOCKS**2 block means)] past the side check
     _previous: tuple | None = None                 # (lamp, block means) of the frame checked last
 
+    @_one_blas_thread
     def check(self, lamp: int, light: np.ndarray, img: np.ndarray) -> FrameCheck:
         cfg = self.config
         light = np.asarray(light, dtype=np.float64)
