@@ -169,11 +169,13 @@ class SimulatedCamera(Camera):
         if self.drift and shot >= self.drift.frame:
             img = shift_image(img, self.drift.dx, -self.drift.dy)  # dy is toward image top (dome frame)
         rng = np.random.default_rng(self.seed * 100003 + shot)
-        if self.full_well_e > 0:
-            electrons = rng.poisson(np.clip(img, 0, None) * self.full_well_e).astype(np.float32)
-            img = electrons / np.float32(self.full_well_e)
-        if self.read_noise > 0:
-            img = img + rng.normal(0, self.read_noise, img.shape).astype(np.float32)
+        if self.full_well_e > 0 or self.read_noise > 0:
+            # Shot noise (variance signal / full well) and read noise in one Gaussian draw: the normal approximation
+            # of the Poisson count is exact to within a percent from about 20 electrons, and 4x cheaper; Poisson
+            # draws made a 320x240 frame take longer than the fast profile's 30 ms transfer (files came late).
+            var = np.clip(img, 0, None) * np.float32(1.0 / self.full_well_e if self.full_well_e > 0 else 0.0)
+            var += np.float32(self.read_noise ** 2)
+            img = img + np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
         return np.clip(img, 0.0, 1.0)  # saturation
 
     def _encode(self, img: np.ndarray, shot: int) -> tuple[str, bytes]:
