@@ -29,6 +29,12 @@ def vcam(tmp_path, monkeypatch):
     cam.close()
 
 
+def _decoded(data: bytes, folder: Path):
+    """A downloaded JPEG, decoded through OpenImageIO."""
+    (folder / "got.jpg").write_bytes(data)
+    return read_image(folder / "got.jpg")
+
+
 def test_open_sets_and_checks_the_capture_target_and_dumps_config(vcam):
     cam, _ = vcam
     cfg = cam.config()
@@ -50,9 +56,7 @@ def test_trigger_then_file_added_event_then_download(vcam, tmp_path):
         assert ev.kind != "timeout", "no FILE_ADDED after a release"
         ev = cam.wait_for_event(timeout=5)
     assert ev.name.upper().endswith(".JPG") and ev.folder.startswith("/")
-    data = cam.download(ev.folder, ev.name)
-    (tmp_path / "got.jpg").write_bytes(data)
-    img = read_image(tmp_path / "got.jpg")
+    img = _decoded(cam.download(ev.folder, ev.name), tmp_path)
     assert img.shape == (289, 279, 3)  # one of the virtual card's JPEGs, decoded through OpenImageIO
 
 
@@ -108,9 +112,4 @@ def test_a_camera_that_goes_away_is_reported_unplugged_then_reopened_when_back(v
     while ev.kind != "file_added":
         assert ev.kind != "timeout", "no FILE_ADDED after the camera came back"
         ev = cam.wait_for_event(timeout=5)
-    assert read_image_bytes(cam.download(ev.folder, ev.name), tmp_path).shape == (289, 279, 3)
-
-
-def read_image_bytes(data: bytes, folder: Path):
-    (folder / "got.jpg").write_bytes(data)
-    return read_image(folder / "got.jpg")
+    assert _decoded(cam.download(ev.folder, ev.name), tmp_path).shape == (289, 279, 3)
