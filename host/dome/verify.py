@@ -152,7 +152,10 @@ class RepeatCheck:
                 "correlation": None if self.correlation is None else round(self.correlation, 5), "reason": self.reason}
 
 
-_blas = None
+@functools.cache
+def _blas() -> ThreadpoolController:
+    """The BLAS libraries loaded (looked up once, at the first check: by then numpy's and scipy's are in)."""
+    return ThreadpoolController()
 
 
 def _one_blas_thread(fn):
@@ -161,10 +164,7 @@ def _one_blas_thread(fn):
     frame) beside a capture that needs that core for the camera's files."""
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        global _blas
-        if _blas is None:
-            _blas = ThreadpoolController()
-        with _blas.limit(limits=1, user_api="blas"):
+        with _blas().limit(limits=1, user_api="blas"):
             return fn(*args, **kwargs)
     return run
 

@@ -734,8 +734,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
-    pix * pscale[k]), pixels where mask (nout, W) is nonzero. psat (K,): a sample of image k is clipped from this
-    linear value (the saturation level as stored, times the exposure scaling: clipping happens in the camera). See the module docstring. pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
+    pix * pscale[k]), pixels where mask (nout, W) is nonzero. See the module docstring. psat (K,): a sample of image
+    k is clipped from this linear value (the saturation level as stored, times the exposure scaling: clipping
+    happens in the camera). pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
     (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
     an empty array when they are not wanted."""
     want_q = qout.shape[0] > 0

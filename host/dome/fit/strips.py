@@ -173,16 +173,19 @@ class MapWriter:
         if self.dtype in ("uint16", "uint8"):
             rows = np.clip(rows, 0, 1)
         if not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
-            self.failure = (f"cannot write {self.path}: {self.out.geterror() or 'the write failed'} "
-                            f"({_free_space(self.path.parent)}: disk full? free space there, then fit again)")
-            raise FitError(self.failure)
+            self._fail(self.out.geterror())
         self.row += rows.shape[0]
+
+    def _fail(self, error: str):
+        self.failure = (f"cannot write {self.path}: {error or 'the write failed'} "
+                        f"({_free_space(self.path.parent)}: disk full? free space there, then fit again)")
+        raise FitError(self.failure)
 
     def commit(self):
         if self.failure:
             raise FitError(self.failure)
         if not self.out.close():
-            raise FitError(f"cannot write {self.path}: {oiio.geterror() or 'the write failed (disk full?)'}")
+            self._fail(oiio.geterror())
         self.out = None
         with open(self.tmp, "rb+") as f:
             os.fsync(f.fileno())
