@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "host"))
-from dome.protocol import codec, messages  # noqa: E402
+from dome.protocol import codec, digest, messages  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "vectors" / "frames.vec"
 E = messages.ENUMS["error"]
@@ -117,6 +117,14 @@ def main():
     v.append(frame_vector("event_ack", 13, "EVENT_ACK", reply=ok(13, "EVENT_ACK"), event_seq=0))
     v.append(frame_vector("clear_alarm_idle", 14, "CLEAR_ALARM", reply=ok(14, "CLEAR_ALARM")))
     v.append(frame_vector("get_frame_unloaded", 15, "GET_FRAME", reply=error_reply(15, 0x10, "NOT_LOADED"), index=0))
+    v.append(frame_vector("get_seq_digest_unloaded", 18, "GET_SEQ_DIGEST",
+                          reply=error_reply(18, 0x11, "NOT_LOADED")))
+    v.append(frame_vector("seq_digest", 19, "SEQ_DIGEST", seq_id=513, frame_count=2, crc=0xBEEF))
+    # The digest of a small sequence: the bytes it covers, and its CRC (firmware/tests/test_sequencer.c loads the
+    # same sequence and must answer the same CRC).
+    ex = digest.digest_bytes(seq_id=513, trigger="CONTROLLER", pacing="HOST_ACK", focus_lead_ms=0, release_ms=20,
+                             interval_ms=0, frames=[(37, 500, 2000, 5000), (0, 10, 30000, 50)])
+    v.append(f"vector seq_digest_example\ncrc_input {hx(ex)}\ncrc {codec.crc16(ex):04X}\nend\n")
     v.append(frame_vector("seq_zero_in_payload", 0, "SEQ_CONFIG", seq_id=256, frame_count=1, trigger="HOST",
                           pacing="FREE_RUN", focus_lead_ms=0, release_ms=10, interval_ms=0))
     v.append(frame_vector("ok", 200, "OK", cmd=3))

@@ -130,3 +130,21 @@ def test_busy_caller_cannot_starve_event_acknowledgements():
                 pass
         assert link.call("STATUS")["events_pending"] <= 1
         link.close()
+
+
+def test_a_loaded_sequence_is_checked_by_its_digest_and_a_changed_frame_is_named(dome):
+    from dome.controller import Controller, FramePlan, SequenceError
+
+    sim, link = dome
+    ctl = Controller(link)
+    plan = [FramePlan(lamp=k) for k in (3, 7, 11)]
+    config = dict(trigger="CONTROLLER", pacing="HOST_ACK", focus_lead_ms=0, release_ms=50, interval_ms=0)
+    seq = ctl.load(plan, **config)                 # the digest agrees (load verifies)
+    assert link.call("GET_SEQ_DIGEST")["seq_id"] == seq
+    # frame 1 changed behind the host's back: the digest differs, and the read-back names the frame
+    link.call("SEQ_FRAME", index=1, lamp=8, pulse_us=500, xsync_timeout_ms=2000, confirm_us=5000)
+    with pytest.raises(SequenceError, match="frame 1, not lamp 7"):
+        ctl.verify(seq, plan, **config)
+    # the same frames under another release time: only the digest can tell, and it does
+    with pytest.raises(SequenceError, match="configured otherwise"):
+        ctl.verify(seq, [FramePlan(lamp=k) for k in (3, 8, 11)], **dict(config, release_ms=60))

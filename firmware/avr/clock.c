@@ -184,6 +184,8 @@ void port_sync_read(struct sync_capture *c)
     }
 }
 
+uint8_t port_sync_fired(void) { return cap.fired; }
+
 void port_sync_reset(void)
 {
     ATOMIC_BLOCK(ATOMIC_FORCEON) {

@@ -14,9 +14,11 @@ static volatile uint8_t tx_buf[TX_SIZE], tx_head, tx_tail;
 
 void uart_init(void)
 {
-    UBRR0 = (uint16_t)(F_CPU / (8UL * HOST_BAUD) - 1);
+    /* Double speed first, then the divisor: the chip does not care about the order, but simavr works the bit rate
+     * out when UBRR is written, from the U2X bit as it is then (set afterwards, it simulated half the rate). */
     UCSR0A = _BV(U2X0);
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00); /* 8N1 */
+    UBRR0 = (uint16_t)(F_CPU / (8UL * HOST_BAUD) - 1);
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 }
 

@@ -157,6 +157,13 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
             return;
         }
         break;
+    case MSG_GET_SEQ_DIGEST:
+        err = seq_digest(reply);
+        if (!err) {
+            send_reply(seq, MSG_SEQ_DIGEST, reply, 1);
+            return;
+        }
+        break;
     default:
         err = ERROR_UNKNOWN_MSG;
         break;

@@ -32,6 +32,9 @@ void port_fire_now(uint16_t pulse_us);
 uint8_t port_outputs_on(void);
 
 void port_sync_read(struct sync_capture *c);
+/* Whether the armed lamp has fired: one byte, read without turning interrupts off (a poll loop of port_sync_read
+ * kept them off much of the time, and an X-sync edge then waited for them, delaying its lamp by microseconds). */
+uint8_t port_sync_fired(void);
 void port_sync_reset(void);
 
 /* Camera remote release lines (through optocouplers): focus/wake and shutter. */

@@ -18,16 +18,18 @@ const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM = {
     {MSG_EVENT_ACK, PK_COMMAND, 1, 21, 1},
     {MSG_CLEAR_ALARM, PK_COMMAND, 0, 22, 0},
     {MSG_GET_FRAME, PK_COMMAND, 1, 22, 1},
+    {MSG_GET_SEQ_DIGEST, PK_COMMAND, 0, 23, 0},
     {MSG_OK, PK_REPLY, 1, 23, 1},
     {MSG_IDENTITY, PK_REPLY, 12, 24, 20},
     {MSG_STATUS_REPLY, PK_REPLY, 9, 36, 13},
     {MSG_SETTING, PK_REPLY, 2, 45, 5},
     {MSG_FRAME_INFO, PK_REPLY, 5, 47, 8},
-    {MSG_ERROR, PK_REPLY, 4, 52, 5},
-    {MSG_BOOT, PK_EVENT, 3, 56, 4},
-    {MSG_FRAME, PK_EVENT, 11, 59, 25},
-    {MSG_ARMED, PK_EVENT, 5, 70, 9},
-    {MSG_STATE, PK_EVENT, 4, 75, 5},
+    {MSG_SEQ_DIGEST, PK_REPLY, 3, 52, 5},
+    {MSG_ERROR, PK_REPLY, 4, 55, 5},
+    {MSG_BOOT, PK_EVENT, 3, 59, 4},
+    {MSG_FRAME, PK_EVENT, 11, 62, 25},
+    {MSG_ARMED, PK_EVENT, 5, 73, 9},
+    {MSG_STATE, PK_EVENT, 4, 78, 5},
 };
 
 const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
@@ -83,6 +85,9 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {2, 0UL, 65535UL}, /* FRAME_INFO.pulse_us */
     {2, 0UL, 65535UL}, /* FRAME_INFO.xsync_timeout_ms */
     {2, 0UL, 65535UL}, /* FRAME_INFO.confirm_us */
+    {2, 0UL, 65535UL}, /* SEQ_DIGEST.seq_id */
+    {1, 0UL, 255UL}, /* SEQ_DIGEST.frame_count */
+    {2, 0UL, 65535UL}, /* SEQ_DIGEST.crc */
     {1, 0UL, 255UL}, /* ERROR.cmd */
     {1, 0UL, 255UL}, /* ERROR.code */
     {1, 0UL, 255UL}, /* ERROR.field */
@@ -139,11 +144,13 @@ const char *const proto_msg_names[PROTO_NMSGS] = {
     "EVENT_ACK",
     "CLEAR_ALARM",
     "GET_FRAME",
+    "GET_SEQ_DIGEST",
     "OK",
     "IDENTITY",
     "STATUS_REPLY",
     "SETTING",
     "FRAME_INFO",
+    "SEQ_DIGEST",
     "ERROR",
     "BOOT",
     "FRAME",
@@ -203,6 +210,9 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "pulse_us",
     "xsync_timeout_ms",
     "confirm_us",
+    "seq_id",
+    "frame_count",
+    "crc",
     "cmd",
     "code",
     "field",

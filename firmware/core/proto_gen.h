@@ -31,11 +31,13 @@
 #define MSG_EVENT_ACK 0x0E
 #define MSG_CLEAR_ALARM 0x0F
 #define MSG_GET_FRAME 0x10
+#define MSG_GET_SEQ_DIGEST 0x11
 #define MSG_OK 0x40
 #define MSG_IDENTITY 0x41
 #define MSG_STATUS_REPLY 0x42
 #define MSG_SETTING 0x4A
 #define MSG_FRAME_INFO 0x50
+#define MSG_SEQ_DIGEST 0x51
 #define MSG_ERROR 0x7F
 #define MSG_BOOT 0x80
 #define MSG_FRAME 0x81
@@ -82,6 +84,7 @@
 #define NF_CLEAR_ALARM 0
 #define F_GET_FRAME_INDEX 0
 #define NF_GET_FRAME 1
+#define NF_GET_SEQ_DIGEST 0
 #define F_OK_CMD 0
 #define NF_OK 1
 #define F_IDENTITY_PROTO 0
@@ -116,6 +119,10 @@
 #define F_FRAME_INFO_XSYNC_TIMEOUT_MS 3
 #define F_FRAME_INFO_CONFIRM_US 4
 #define NF_FRAME_INFO 5
+#define F_SEQ_DIGEST_SEQ_ID 0
+#define F_SEQ_DIGEST_FRAME_COUNT 1
+#define F_SEQ_DIGEST_CRC 2
+#define NF_SEQ_DIGEST 3
 #define F_ERROR_CMD 0
 #define F_ERROR_CODE 1
 #define F_ERROR_FIELD 2
@@ -232,8 +239,8 @@ struct proto_field { uint8_t size; uint32_t min, max; };
 struct proto_msg { uint8_t id, kind, nfields, first_field, length; };
 struct setting_desc { uint8_t key; uint32_t def, min, max; };
 
-#define PROTO_NMSGS 26
-#define PROTO_NFIELDS 79
+#define PROTO_NMSGS 28
+#define PROTO_NFIELDS 82
 extern const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM;
 extern const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM;
 extern const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM;

@@ -2,6 +2,7 @@
  * The X-sync edge itself fires the lamp inside the port's capture interrupt; this code runs in the main loop,
  * arms the lamp beforehand and reads the captured times afterwards, so it needs no cycle-exact timing. */
 #include "sequencer.h"
+#include "crc16.h"
 #include "elapsed.h"
 #include "events.h"
 #include "port.h"
@@ -143,6 +144,33 @@ static uint8_t all_loaded(void)
         if (!(loaded[i >> 3] & (1 << (i & 7))))
             return 0;
     return s.frame_count > 0;
+}
+
+static uint16_t crc_u16(uint16_t crc, uint16_t v) { return crc16_update(crc16_update(crc, (uint8_t)v), (uint8_t)(v >> 8)); }
+
+uint8_t seq_digest(uint32_t *reply)
+{
+    /* The digest bytes (PROTOCOL.md, section 8): the configuration as SEQ_CONFIG carries it, then each frame as
+     * SEQ_FRAME does without its index; little-endian. */
+    if (!all_loaded())
+        return ERROR_NOT_LOADED;
+    uint16_t crc = crc_u16(CRC16_INIT, s.config_id);
+    crc = crc16_update(crc, s.frame_count);
+    crc = crc16_update(crc, s.trigger);
+    crc = crc16_update(crc, s.pacing);
+    crc = crc_u16(crc, s.focus_lead_ms);
+    crc = crc_u16(crc, s.release_ms);
+    crc = crc_u16(crc, s.interval_ms);
+    for (uint8_t i = 0; i < s.frame_count; i++) {
+        crc = crc16_update(crc, frames[i].lamp);
+        crc = crc_u16(crc, frames[i].pulse_us);
+        crc = crc_u16(crc, frames[i].xsync_timeout_ms);
+        crc = crc_u16(crc, frames[i].confirm_us);
+    }
+    reply[F_SEQ_DIGEST_SEQ_ID] = s.config_id;
+    reply[F_SEQ_DIGEST_FRAME_COUNT] = s.frame_count;
+    reply[F_SEQ_DIGEST_CRC] = crc;
+    return ERROR_NONE;
 }
 
 static void begin_frame(uint32_t now)
@@ -327,12 +355,15 @@ static void frame_done(uint32_t now)
 
 static void start_release(uint32_t now)
 {
-    /* (Re)load the lamp: an ALL_OFF during the focus lead has cleared the chain since WAIT_SAFE. */
-    port_lamp_select(frames[s.cur].lamp);
-    port_fire_arm(frames[s.cur].pulse_us);
+    /* The shutter first, then the lamp: it is loaded and armed during the camera's shutter lag (milliseconds; the
+     * chain write takes 8 us, 0.8 ms in simavr), off the path from NEXT to the release. An X-sync before the
+     * arming would find no lamp armed: a frame reported without its flash, never a stray one. Loaded here, not
+     * before the focus lead: an ALL_OFF during the lead would clear the chain. */
     port_release(1, 1);
     s.release_held = 1;
     s.t_release = now;
+    port_lamp_select(frames[s.cur].lamp);
+    port_fire_arm(frames[s.cur].pulse_us);
     s.phase = PHASE_WAIT_XSYNC;
 }
 
@@ -357,9 +388,9 @@ static void poll_running(uint32_t now)
             (s.release_held || elapsed_us(now, s.t_release_end) < RELEASE_GAP_MS * 1000UL))
             return;
         port_sync_reset();
-        port_lamp_select(f->lamp); /* pre-load: the X-sync interrupt only has to open the gate */
         if (s.trigger == TRIGGER_HOST) {
             uint32_t v[NF_ARMED];
+            port_lamp_select(f->lamp); /* pre-load: the X-sync interrupt only has to open the gate */
             port_fire_arm(f->pulse_us);
             s.t_release = now;
             s.phase = PHASE_WAIT_XSYNC;
@@ -382,8 +413,8 @@ static void poll_running(uint32_t now)
             start_release(now);
         return;
     case PHASE_WAIT_XSYNC:
-        port_sync_read(&c);
-        if (c.fired) {
+        if (port_sync_fired()) {
+            port_sync_read(&c);
             safety_note_fire(f->lamp, c.t_fire);
             s.phase = PHASE_CONFIRM;
         } else if (elapsed_us(now, s.t_release) >= f->xsync_timeout_ms * 1000UL) {

@@ -18,6 +18,7 @@ void seq_view(struct seq_view *v);
 uint8_t seq_config(const uint32_t *v, uint16_t *detail);
 uint8_t seq_load_frame(const uint32_t *v, uint16_t *detail);
 uint8_t seq_get_frame(uint8_t index, uint32_t *reply);
+uint8_t seq_digest(uint32_t *reply);                      /* CRC-16 of the loaded sequence */
 uint8_t seq_start(uint16_t seq_id, uint32_t now_us, uint16_t *detail);
 uint8_t seq_next(uint8_t frame, uint8_t action, uint32_t now_us, uint16_t *detail);
 uint8_t seq_test_fire(uint8_t lamp, uint16_t pulse_us, uint16_t confirm_us, uint32_t now_us, uint16_t *detail);

@@ -121,7 +121,7 @@ void port_lamps_off(void)
 void port_fire_arm(uint16_t pulse_us) { fake.armed = 1; fake.pulse_us = pulse_us; }
 void port_fire_now(uint16_t pulse_us) { fake.pulse_us = pulse_us; start_pulse(); }
 uint8_t port_outputs_on(void) { return fake.gate_on; }
-void port_sync_read(struct sync_capture *c)
+uint8_t port_sync_fired(void)
 {
     if (fake.xsync_in_read) {
         /* The main loop read `now` a moment ago; the capture that happens now is later than that. */
@@ -129,8 +129,9 @@ void port_sync_read(struct sync_capture *c)
         fake.now += 3;
         fake_xsync();
     }
-    *c = fake.cap;
+    return fake.cap.fired;
 }
+void port_sync_read(struct sync_capture *c) { *c = fake.cap; }
 void port_sync_reset(void) { memset(&fake.cap, 0, sizeof(fake.cap)); }
 
 void port_release(uint8_t focus, uint8_t shutter)

@@ -61,7 +61,7 @@ static void test_vectors_crc_and_cobs(void **state)
             checked++;
         }
     }
-    assert_int_equal(checked, 6);
+    assert_int_equal(checked, 7);
 }
 
 static void test_vectors_frames_decode_and_encode(void **state)

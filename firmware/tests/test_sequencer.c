@@ -3,10 +3,13 @@
 #include <stddef.h>
 #include <setjmp.h>
 #include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
 #include <cmocka.h>
 #include "fake_port.h"
 #include "host_sim.h"
 #include "proto_gen.h"
+#include "vectors.h"
 
 static void configure(uint16_t id, uint8_t n, uint8_t trigger, uint8_t pacing, const uint8_t *lamps)
 {
@@ -336,6 +339,34 @@ static void test_incomplete_load_refuses_start(void **state)
     assert_int_equal(call1(MSG_GET_FRAME, 1).v[F_ERROR_CODE], ERROR_NOT_LOADED);
 }
 
+/* The digest of the sequence in vector seq_digest_example (loaded here through the commands) is the CRC the Python
+ * side computed from the same sequence; a frame changed afterwards changes it; a partial load has none. */
+static void test_sequence_digest_matches_the_shared_vector(void **state)
+{
+    (void)state;
+    static struct vec vs[128];
+    int n = vectors_load(vs, 128), want = -1;
+    for (int i = 0; i < n; i++)
+        if (!strcmp(vs[i].name, "seq_digest_example"))
+            want = vs[i].crc;
+    assert_true(want >= 0);
+    assert_int_equal(host_call(MSG_GET_SEQ_DIGEST, NULL).v[F_ERROR_CODE], ERROR_NOT_LOADED);
+    uint32_t c[NF_SEQ_CONFIG] = {513, 2, TRIGGER_CONTROLLER, PACING_HOST_ACK, 0, 20, 0};
+    assert_int_equal(host_call(MSG_SEQ_CONFIG, c).id, MSG_OK);
+    uint32_t f0[NF_SEQ_FRAME] = {0, 37, 500, 2000, 5000}, f1[NF_SEQ_FRAME] = {1, 0, 10, 30000, 50};
+    assert_int_equal(host_call(MSG_SEQ_FRAME, f0).id, MSG_OK);
+    assert_int_equal(host_call(MSG_GET_SEQ_DIGEST, NULL).v[F_ERROR_CODE], ERROR_NOT_LOADED);
+    assert_int_equal(host_call(MSG_SEQ_FRAME, f1).id, MSG_OK);
+    struct hmsg r = host_call(MSG_GET_SEQ_DIGEST, NULL);
+    assert_int_equal(r.id, MSG_SEQ_DIGEST);
+    assert_int_equal(r.v[F_SEQ_DIGEST_SEQ_ID], 513);
+    assert_int_equal(r.v[F_SEQ_DIGEST_FRAME_COUNT], 2);
+    assert_int_equal(r.v[F_SEQ_DIGEST_CRC], want);
+    f1[1] = 1;
+    assert_int_equal(host_call(MSG_SEQ_FRAME, f1).id, MSG_OK);
+    assert_int_not_equal(host_call(MSG_GET_SEQ_DIGEST, NULL).v[F_SEQ_DIGEST_CRC], want);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -353,6 +384,7 @@ int main(void)
         cmocka_unit_test_setup(test_next_is_idempotent_and_checked, setup),
         cmocka_unit_test_setup(test_config_refused_while_running, setup),
         cmocka_unit_test_setup(test_incomplete_load_refuses_start, setup),
+        cmocka_unit_test_setup(test_sequence_digest_matches_the_shared_vector, setup),
     };
     return cmocka_run_group_tests_name("sequencer", tests, NULL, NULL);
 }

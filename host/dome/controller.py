@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 from .protocol import ControllerError, Link, LinkError
+from .protocol.digest import sequence_digest
 from .protocol.messages import ENUMS, TABLE
 
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
@@ -85,7 +86,9 @@ class Controller:
 
     def load(self, plan: list[FramePlan], *, trigger: str = "CONTROLLER", pacing: str = "HOST_ACK",
              focus_lead_ms: int = 0, release_ms: int = 50, interval_ms: int = 0, verify: bool = True) -> int:
-        """Send a sequence; with verify, read every frame back. Returns its id for start()."""
+        """Send a sequence; with verify, check what the controller holds against it (its digest: one round trip; a
+        frame-by-frame read-back when the digests differ, to name the frame, or when the firmware has no digest).
+        Returns its id for start()."""
         if not plan:
             raise ValueError("a sequence needs at least one frame")
         seq_id = self.new_sequence_id()
@@ -96,11 +99,39 @@ class Controller:
             self.link.call("SEQ_FRAME", index=i, lamp=f.lamp, pulse_us=f.pulse_us,
                            xsync_timeout_ms=f.xsync_timeout_ms, confirm_us=f.confirm_us)
         if verify:
-            for i, f in enumerate(plan):
-                back = self.link.call("GET_FRAME", index=i)
-                if (back["lamp"], back["pulse_us"]) != (f.lamp, f.pulse_us):
-                    raise SequenceError(f"controller holds lamp {back['lamp']} for frame {i}, not {f.lamp}")
+            self.verify(seq_id, plan, trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms,
+                        release_ms=release_ms, interval_ms=interval_ms)
         return seq_id
+
+    def verify(self, seq_id: int, plan: list[FramePlan], *, trigger: str, pacing: str, focus_lead_ms: int,
+               release_ms: int, interval_ms: int):
+        """Check that the controller holds this sequence: its digest (one round trip), and when that differs, or
+        the firmware has none, every frame read back. Raises SequenceError naming what differs."""
+        want = sequence_digest(seq_id=seq_id, trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms,
+                               release_ms=release_ms, interval_ms=interval_ms,
+                               frames=[(f.lamp, f.pulse_us, f.xsync_timeout_ms, f.confirm_us) for f in plan])
+        try:
+            back = self.link.call("GET_SEQ_DIGEST")
+        except ControllerError as exc:
+            if exc.code != "UNKNOWN_MSG":
+                raise
+            self._read_back(plan)              # firmware older than the digest: frame by frame
+            return
+        if (back["seq_id"], back["frame_count"], back["crc"]) != (seq_id, len(plan), want):
+            self._read_back(plan)
+            raise SequenceError(f"the controller holds sequence {back['seq_id']} of {back['frame_count']} frames "
+                                f"configured otherwise than sent (digest {back['crc']:04X}, expected {want:04X}): "
+                                "load it again")
+
+    def _read_back(self, plan: list[FramePlan]):
+        """Every frame read back and compared; raises SequenceError naming the first that differs."""
+        for i, f in enumerate(plan):
+            back = self.link.call("GET_FRAME", index=i)
+            held = (back["lamp"], back["pulse_us"], back["xsync_timeout_ms"], back["confirm_us"])
+            if held != (f.lamp, f.pulse_us, f.xsync_timeout_ms, f.confirm_us):
+                raise SequenceError(f"controller holds lamp {held[0]} (pulse {held[1]} us, X-sync timeout {held[2]} "
+                                    f"ms, confirm {held[3]} us) for frame {i}, not lamp {f.lamp} (pulse {f.pulse_us} "
+                                    f"us, {f.xsync_timeout_ms} ms, {f.confirm_us} us)")
 
     def run(self, seq_id: int, *, on_frame: Callable[[FrameResult], str] | None = None,
             on_armed: Callable[[dict], None] | None = None, timeout_s: float = 60.0) -> SequenceOutcome:

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from dome.protocol import codec, messages
+from dome.protocol import codec, digest, messages
 
 from . import vectors
 
@@ -30,6 +30,18 @@ def test_crc_and_cobs_anchors():
     for v in cobs_vectors:
         assert codec.cobs.encode(v["raw"]) == v["encoded"]
         assert codec.cobs.decode(v["encoded"]) == v["raw"]
+
+
+def test_sequence_digest_covers_the_bytes_of_the_shared_vector():
+    v = next(v for v in ALL if v["name"] == "seq_digest_example")
+    config = dict(seq_id=513, trigger="CONTROLLER", pacing="HOST_ACK", focus_lead_ms=0, release_ms=20, interval_ms=0,
+                  frames=[(37, 500, 2000, 5000), (0, 10, 30000, 50)])
+    assert digest.digest_bytes(**config) == v["crc_input"]
+    assert digest.sequence_digest(**config) == v["crc"]
+    # every part counts: another lamp, pulse, release time or sequence id gives another digest
+    for change in (dict(frames=[(37, 500, 2000, 5000), (1, 10, 30000, 50)]), dict(frames=[(37, 501, 2000, 5000),
+                   (0, 10, 30000, 50)]), dict(release_ms=21), dict(seq_id=514), dict(pacing="FREE_RUN")):
+        assert digest.sequence_digest(**{**config, **change}) != v["crc"], change
 
 
 @pytest.mark.parametrize("v", FRAMES, ids=lambda v: v["name"])
