@@ -102,3 +102,5 @@ void hostlink_poll(void)
         avr_raise_irq(uart_in, b);
     }
 }
+
+int hostlink_idle(void) { return pending_pos == pending_len; }

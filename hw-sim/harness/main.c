@@ -4,6 +4,7 @@
 #define _GNU_SOURCE
 #include <fcntl.h>
 #include <getopt.h>
+#include <poll.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -165,7 +166,8 @@ int main(int argc, char **argv)
     monitor_reset();
     board_init();
     camera_init();
-    if (hostlink_init(link) < 0) {
+    int link_fd = hostlink_init(link);
+    if (link_fd < 0) {
         perror("domesim: pty");
         return 1;
     }
@@ -204,8 +206,14 @@ int main(int argc, char **argv)
         if (sim.time_scale > 0) {
             double ahead = sim_s / sim.time_scale - (wall_s() - t0);
             if (ahead > 0.0005) {
+                /* Sleep until simulated time is due, or until the host writes: its bytes go in at once rather
+                 * than after the sleep (which added a quarter of a millisecond to every command on average). */
                 struct timespec ts = {0, (long)(ahead * 1e9)};
-                nanosleep(&ts, NULL);
+                struct pollfd pf = {.fd = link_fd, .events = POLLIN};
+                if (hostlink_idle())
+                    ppoll(&pf, 1, &ts, NULL);
+                else
+                    nanosleep(&ts, NULL); /* (bytes held back by flow control: the pty stays readable) */
             }
         }
     }

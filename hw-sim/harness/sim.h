@@ -84,5 +84,6 @@ void monitor_lamp_on(int lamp);
 void monitor_reset(void);
 int hostlink_init(const char *link_path);    /* returns the pty master fd */
 void hostlink_poll(void);
+int hostlink_idle(void);                     /* every byte read from the pty is delivered */
 
 #endif

@@ -229,7 +229,9 @@ class SimulatedCamera(Camera):
                 self._card[name] = data
                 self.records.append(dict(e, file=name))
                 self._pending.append(CameraEvent("file_added", "/sim", name))
-            time.sleep(0.002)
+            # A file waiting for its camera_ready is looked for often: the host's wait for it is the camera's
+            # delivery time (at 2 ms, a millisecond a frame on average that a real camera does not take).
+            time.sleep(0.0005 if self._pending else 0.002)
 
 
 def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> SimulatedCamera:
