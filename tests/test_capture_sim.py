@@ -61,6 +61,23 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
     assert sum(e["ev"] == "frame_verified" for e in events) == 64
 
 
+def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
+    session = new_session(tmp_path, relief)
+    with DomeSim() as sim:
+        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        with Link(port) as link, sim.simulated_camera(relief, seed=7, file_format="tiff") as cam:
+            cam.trigger()                   # an exposure before the run, without a flash: its file is queued
+            sim.wait_camera_ready(1)
+            state = CaptureEngine(link, cam, session, CapturePolicy()).run()
+            stray = cam.records[0]["file"]
+        port.close()
+    assert state == "done" and [r["status"] for r in session.verification_report()] == ["ok"] * 64
+    assert [e["file"] for e in session.read_journal() if e["ev"] == "stray_file_discarded"] == [f"/sim/{stray}"]
+    got = st.open_stack(session.root)
+    err = [np.abs(got.read(got.lamp_indices.index(0)) - relief.read(j)).mean() for j in range(64)]
+    assert int(np.argmin(err)) == 0         # the first lamp's own picture
+
+
 def test_raw_session_keeps_the_raw_originals_and_verifies_their_linear_copies(tmp_path, relief):
     s, state, _ = capture(tmp_path, relief, file_format="dng")
     assert state == "done" and [r["status"] for r in s.verification_report()] == ["ok"] * 64

@@ -89,6 +89,7 @@ class CaptureEngine:
                                              # of step): they are stored, and marked failed with this reason
         self._check_reference = None         # (sha256, linear image) of the frame check shots are compared with
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
+        self._quiet_since: float | None = None  # run(): since when the camera's queued events wait to be drained
 
     def request_abort(self):
         self._abort_requested = True
@@ -101,8 +102,10 @@ class CaptureEngine:
     def run(self) -> str:
         s = self.session
         # A file from an exposure before this run may still be queued: taken for this run's first, it would put
-        # every file one lamp out. (A run that stops early waits for its own late files: see below.)
-        self._drain_stray_files(quiet_s=0.05)
+        # every file one lamp out. It is taken off before the first sequence starts, after it is loaded: the
+        # camera's quiet while it loads counts (see _run_sequence). (A run that stops early waits for its own
+        # late files: see below.)
+        self._quiet_since = time.monotonic()
         self._seed_verifier()
         s.set_state("capturing")
         self._emit("state", state="capturing")
@@ -196,6 +199,9 @@ class CaptureEngine:
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
+        if self._quiet_since is not None:
+            self._drain_stray_files(quiet_s=0.05, since=self._quiet_since)
+            self._quiet_since = None
         self.session.journal("sequence", seq_id=seq, lamps=lamps, shots=shots)
         out = self.controller.run(seq, on_frame=self._on_frame,
                                   on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
@@ -404,14 +410,17 @@ class CaptureEngine:
                 return ev
         return None
 
-    def _drain_stray_files(self, quiet_s: float | None = None):
+    def _drain_stray_files(self, quiet_s: float | None = None, since: float | None = None):
         """Take off the camera, unused, every file that arrives until none has for quiet_s (default stray_file_s):
-        a failed frame may still have exposed (without flash), a timed-out file may come late."""
+        a failed frame may still have exposed (without flash), a timed-out file may come late. since: the
+        monotonic time from which the camera's events have been left queued (its quiet since then counts)."""
         quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
         deadline = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
+        first_wait = quiet if since is None else max(0.005, quiet - (time.monotonic() - since))
         try:
             while time.monotonic() < deadline:
-                ev = self.camera.wait_for_event(timeout=quiet)
+                ev = self.camera.wait_for_event(timeout=first_wait)
+                first_wait = quiet             # (after an event, the quiet is counted afresh)
                 if ev.kind == "timeout":
                     return
                 if ev.kind == "file_added":
