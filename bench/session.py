@@ -2,7 +2,8 @@
 minimum, for the fast and the realistic (DSLR) camera profiles.
 
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
-decision sent back (NEXT): download, decode, atomic store with checksums, verification, journal.
+decision sent back (NEXT): download, atomic store, journal (decoding and verification run in a worker thread
+beside the capture). Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
 The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
 64 frames and the check shots (the first lamp fired again every 16 frames: 4 more); the figure against the
 64 frames alone, and a session without check shots, are printed too.
@@ -44,7 +45,23 @@ def run(profile: str, stack, workdir: Path, **policy):
     n = len(engine.timings)
     exposures = n + len(session.check_shots)
     minimum = exposures * PROFILES[profile]
-    return n, exposures, wall, minimum, statistics.median(overhead), max(overhead)
+    return n, exposures, wall, minimum, statistics.median(overhead), max(overhead), _where(engine.timings, t0, wall)
+
+
+def _where(timings: list[dict], t0: float, wall: float) -> str:
+    """Where a frame's cycle goes, medians over the session's frames (host clock, ms): from the frame event to the
+    camera's file, the host's work on it (download, store, journal: the overhead above), from that decision to the
+    next frame's event (NEXT over the link, release, shutter lag, fire, confirm); and the fixed costs: from the
+    start to the first frame event (preparing, loading the sequence, the first shutter lag) and after the last
+    decision (the last verification, exports)."""
+    T = sorted(timings, key=lambda t: t["event"])
+    med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
+    to_file = med([1000 * (t["file"] - t["event"]) for t in T])
+    host = med([1000 * (t["decided"] - max(t["event"], t["file"])) for t in T])
+    to_next = med([1000 * (b["event"] - a["decided"]) for a, b in zip(T, T[1:]) if b["event"] > a["decided"]])
+    return (f"per frame: event -> file {to_file:.1f} ms, host {host:.1f} ms, decision -> next event {to_next:.1f} ms; "
+            f"start -> first event {1000 * (T[0]['event'] - t0):.0f} ms, last decision -> end "
+            f"{1000 * (t0 + wall - T[-1]['decided']):.0f} ms")
 
 
 def verify_cost(stack, method: str) -> tuple[float, float]:
@@ -68,15 +85,15 @@ def main():
             med, worst = verify_cost(wide, method)
             print(f"verify {method}: {med:.0f} ms per frame median, {worst:.0f} ms max (512x384 frames)", flush=True)
         lines = []
-        n, exposures, wall, minimum, med, worst = run("dslr", stack, tmp / "plain", check_shot_every=0)
+        n, exposures, wall, minimum, med, worst, _ = run("dslr", stack, tmp / "plain", check_shot_every=0)
         print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
               f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.1f} ms", flush=True)
         for profile in ("fast", "dslr"):
-            n, exposures, wall, minimum, med, worst = run(profile, stack, tmp)
+            n, exposures, wall, minimum, med, worst, where = run(profile, stack, tmp)
             print(f"{profile:>4}: {n} frames and {exposures - n} check shots in {wall:.2f} s, camera-bound minimum "
                   f"{minimum:.2f} s, ratio {wall / minimum:.3f} ({wall / (minimum * n / exposures):.3f} against the "
                   f"{n} frames alone); host overhead per frame median {med:.1f} ms, max {worst:.1f} ms "
-                  f"(320x240 frames)", flush=True)
+                  f"(320x240 frames)\n      {where}", flush=True)
             lines.append(f"session frames={n} wall_s={wall:.2f} min_s={minimum:.2f} ratio={wall / minimum:.3f} "
                          f"overhead_ms_median={med:.1f}")
         print(lines[-1])
