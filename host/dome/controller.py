@@ -25,6 +25,10 @@ class FramePlan:
     xsync_timeout_ms: int = 2000
     confirm_us: int = 5000
 
+    def as_tuple(self) -> tuple[int, int, int, int]:
+        """(lamp, pulse_us, xsync_timeout_ms, confirm_us): a frame as SEQ_FRAME carries it, without its index."""
+        return self.lamp, self.pulse_us, self.xsync_timeout_ms, self.confirm_us
+
 
 @dataclass
 class FrameResult:
@@ -109,7 +113,7 @@ class Controller:
         the firmware has none, every frame read back. Raises SequenceError naming what differs."""
         want = sequence_digest(seq_id=seq_id, trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms,
                                release_ms=release_ms, interval_ms=interval_ms,
-                               frames=[(f.lamp, f.pulse_us, f.xsync_timeout_ms, f.confirm_us) for f in plan])
+                               frames=[f.as_tuple() for f in plan])
         try:
             back = self.link.call("GET_SEQ_DIGEST")
         except ControllerError as exc:
@@ -128,7 +132,7 @@ class Controller:
         for i, f in enumerate(plan):
             back = self.link.call("GET_FRAME", index=i)
             held = (back["lamp"], back["pulse_us"], back["xsync_timeout_ms"], back["confirm_us"])
-            if held != (f.lamp, f.pulse_us, f.xsync_timeout_ms, f.confirm_us):
+            if held != f.as_tuple():
                 raise SequenceError(f"controller holds lamp {held[0]} (pulse {held[1]} us, X-sync timeout {held[2]} "
                                     f"ms, confirm {held[3]} us) for frame {i}, not lamp {f.lamp} (pulse {f.pulse_us} "
                                     f"us, {f.xsync_timeout_ms} ms, {f.confirm_us} us)")
