@@ -79,20 +79,6 @@ def test_lorentzian_lobe_parameters_are_recovered(stacks, fits):
     assert abs(med["fa"] - lobe["fa"]) < 0.002, med
 
 
-def test_the_joint_fits_warm_start_finds_the_surface_a_cold_start_finds(stacks, fits, tmp_path):
-    # Each glossy pixel's joint fit starts from its left neighbour's width and normal correction: it must land on
-    # the same surface as a fit that starts every pixel afresh, and no less accurately.
-    s = stacks["lorentzian"]
-    fit_stack(s, tmp_path / "cold", FitParams(warm_start=False))
-    mask = st.read_image(s.root / "truth/mask.png")[..., 0] > 0.5
-    diff = angular_error_deg(read_map(fits["lorentzian"], "normals.exr"), read_map(tmp_path / "cold", "normals.exr"))
-    assert np.median(diff[mask]) < 0.05 and np.percentile(diff[mask], 99) < 1.0, np.percentile(diff[mask], [50, 99])
-    for region in ("silver", "gold"):
-        warm, _ = _errors(s, fits["lorentzian"], region)
-        cold, _ = _errors(s, tmp_path / "cold", region)
-        assert warm <= cold + 0.02, f"{region}: warm start {warm:.3f} deg, cold {cold:.3f} deg"
-
-
 def test_albedo_and_specular_colour_tell_gold_from_silver(stacks, fits):
     s = stacks["lorentzian"]
     pts = st.read_image(s.root / "truth/points.exr")

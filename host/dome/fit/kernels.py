@@ -61,7 +61,6 @@ I_JOINT_GAIN = P["joint_gain"]
 I_LM_ITERATIONS = P["lm_iterations"]
 I_LM_DAMPING = P["lm_damping"]
 I_GLOSS_GATE = P["gloss_gate"]
-I_WARM_START = P["warm_start"]
 I_MIN_COS = P["min_cos"]
 I_MIN_SAMPLES = P["min_samples"]
 I_POOL = P["pool"]
@@ -628,12 +627,11 @@ def _lambert_sse(L, m, S, n, b):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, ps0):
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients solved
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
     nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
     and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
-    ps0: the start width (degrees; a neighbour's), or 0 to search for it (8 widths at the start normal).
     wk: scratch (17, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
@@ -644,16 +642,6 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, ps0):
     A = wk[13:16, 0:3]
     mo = wk[16, 0:6]
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
-    if ps0 > 0.0:
-        # Warm start (the neighbour's width): no search.
-        cnt = 0
-        for i in range(n):
-            c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
-            S[i] = valid[i] & (c >= min_cos)
-            cnt += 1 if S[i] else 0
-        if cnt < 8:
-            return False
-        return _joint_passes(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, cur, ps0)
     # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
     nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
     mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
@@ -683,17 +671,6 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, ps0):
         if sse < best:
             best, ps = sse, p
         p *= ratio
-    return _joint_passes(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, cur, ps)
-
-
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _joint_passes(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, cur, ps):
-    """_joint_fit's passes from the normal cur (wk[11]) and width ps, samples S chosen at cur."""
-    min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
-    ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
-    C = wk[0:4]
-    coef, ctrial, step, g, trial, z = wk[6], wk[7], wk[8], wk[9], wk[10], wk[12]
-    A = wk[13:16, 0:3]
     sse = np.inf
     for _ in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
@@ -774,7 +751,6 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
     axis_mirror = prm[I_LOBE_AXIS] > 0.5
     minsamp = int(prm[I_MIN_SAMPLES])
     refine = int(prm[I_LOBE_REFINE])
-    warm_on = prm[I_WARM_START] > 0.5
     for ro in prange(nout):
         r = first + ro
         rimg = row0 + r
@@ -811,11 +787,6 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
         hrow = np.zeros(nb, dtype=np.int64)
         hist_row = rimg % HIST_STRIDE == 0
         orow = np.empty((W, NCH), dtype=np.float32)     # the row's maps, pixel-interleaved (scattered at the end)
-        # The joint fit's warm start carries along the row only (reset at its start): every row is fitted alone,
-        # so the maps do not depend on the strip size or on the number of threads.
-        warm = False
-        wdn = np.zeros(3)
-        wps = 0.0
         for c in range(W):
             o = orow[c]
             for j in range(NCH):
@@ -896,26 +867,9 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                             glossy = True
                             break
                 if glossy:
-                    ax0, ay0, az0 = b[0] / rho, b[1] / rho, b[2] / rho
-                    n0[0], n0[1], n0[2] = ax0, ay0, az0
-                    ps0 = 0.0
-                    if warm:
-                        # Warm start from the left neighbour: its width, and this pixel's bounded-regression normal
-                        # moved by the correction the joint fit made to the neighbour's (the regression's lean
-                        # toward the mirror direction varies slowly across the surface; the relief need not).
-                        tx, ty, tz = ax0 + wdn[0], ay0 + wdn[1], az0 + wdn[2]
-                        tn = math.sqrt(tx * tx + ty * ty + tz * tz)
-                        n0[0], n0[1], n0[2] = tx / tn, ty / tn, tz / tn
-                        ps0 = wps
+                    n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    okj = _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, ps0) and jc[2] > 0
-                    if not okj and warm:
-                        n0[0], n0[1], n0[2] = ax0, ay0, az0
-                        okj = _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, 0.0) and jc[2] > 0
-                    warm = okj and warm_on
-                    if okj:
-                        wdn[0], wdn[1], wdn[2] = n0[0] - ax0, n0[1] - ay0, n0[2] - az0
-                        wps = jc[3]
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]

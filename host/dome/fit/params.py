@@ -34,8 +34,6 @@ class FitParams:
     lm_damping: float = 0.01        # its starting damping (relative to the diagonal): the first step from the biased
                                     # start is the one that overshoots; at 1e-3 it landed in a worse minimum more often
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
-    warm_start: bool = True         # joint fit: start from the left neighbour's width and normal correction (False:
-                                    # every pixel from the bounded regression's normal and a width search)
     lobe_refine: int = 1            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
     saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
@@ -107,5 +105,5 @@ class FitParams:
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
-                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping", "warm_start")
+                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}
