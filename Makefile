@@ -20,6 +20,10 @@ bench-session: $(STAMPS)/venv firmware sim
 bench-fit: $(STAMPS)/venv
 	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10) --pool $(or $(POOL),1)
 
+.PHONY: bench-relight
+bench-relight: $(STAMPS)/venv
+	$(PY) bench/relight.py
+
 .PHONY: bench-calibration
 bench-calibration: $(STAMPS)/venv
 	$(PY) bench/calibration.py

@@ -1,0 +1,76 @@
+"""Leave-one-out relighting quality: fit without lamp k, render lamp k, compare with the photograph (PSNR, SSIM),
+for the fitting model and for a plain PTM and HSH fit of the same images — on the two real captures
+(../shared/stacks/realrti: item9, a bimetallic coin, 48 lamps; item12, a bronze face, 47 lamps) and on two
+synthetic reliefs (Lorentzian and GGX lobes, 64 lamps, near light). Every fourth lamp is left out in turn.
+
+This is the guard for changes to the fit that the synthetic tests cannot see: a change that keeps the synthetic
+normals but lands real pixels in worse minima shows here as lower held-out PSNR on item9.
+Last line: relight-loo stacks=N lamps=L model_psnr_median=M ptm_psnr_median=P hsh_psnr_median=H (real captures)
+Usage: python bench/relight.py [--every N]
+"""
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from dome.fit import FitParams
+from dome.fit.loo import leave_one_out
+from dome.paths import realrti_stacks
+from dome.sim import synth
+from dome import stack as st
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def synthetic(kind: str, seed: int) -> st.Stack:
+    path = ROOT / f"build/bench/loo-{kind}"
+    if not (path / "stack.json").exists():
+        print(f"rendering the synthetic {kind} relief ...", file=sys.stderr)
+        scene = synth.Scene(camera=synth.CameraModel(width=320, height=240, field_mm=64.0), lobe=synth.Lobe(kind=kind),
+                            seed=seed)
+        synth.generate(path, scene, name=f"loo-{kind}")
+    return st.open_stack(path)
+
+
+def summarise(name: str, rows: list[dict], seconds: float) -> None:
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lamp"}
+    wins = sum(r["model_psnr"] > max(r["ptm_psnr"], r["hsh_psnr"]) for r in rows)
+    print(f"{name}: {len(rows)} lamps left out ({seconds:.0f} s); median PSNR model {med['model_psnr']:.2f} dB, "
+          f"PTM {med['ptm_psnr']:.2f}, HSH {med['hsh_psnr']:.2f}; median SSIM model {med['model_ssim']:.3f}, "
+          f"PTM {med['ptm_ssim']:.3f}, HSH {med['hsh_ssim']:.3f}; model best on {wins} of {len(rows)}")
+    print("  per lamp (model / PTM / HSH dB): " + ", ".join(
+        f"{r['lamp']}: {r['model_psnr']:.1f}/{r['ptm_psnr']:.1f}/{r['hsh_psnr']:.1f}" for r in rows))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--every", type=int, default=4, help="leave out every N-th lamp (default 4)")
+    a = ap.parse_args()
+    params = FitParams()
+    real_rows = []
+    stacks = []
+    root = realrti_stacks()
+    for item in ("item9", "item12"):
+        if (root / item).is_dir():
+            stacks.append((item, st.open_stack(root / item), True))
+        else:
+            print(f"{root / item}: not found (set DOME_REALRTI); the real capture is left out", file=sys.stderr)
+    stacks += [(f"synthetic {k}", synthetic(k, seed), False) for k, seed in (("lorentzian", 3), ("ggx", 4))]
+    for name, s, real in stacks:
+        lamps = s.lamp_indices[::a.every]
+        t = time.perf_counter()
+        rows = leave_one_out(s, lamps, params)
+        summarise(name, rows, time.perf_counter() - t)
+        if real:
+            real_rows += rows
+    if not real_rows:
+        sys.exit("no real capture found: nothing to report on the last line")
+    med = {k: statistics.median(r[k] for r in real_rows) for k in ("model_psnr", "ptm_psnr", "hsh_psnr")}
+    n_real = sum(1 for _, _, real in stacks if real)
+    print(f"relight-loo stacks={n_real} lamps={len(real_rows)} model_psnr_median={med['model_psnr']:.2f} "
+          f"ptm_psnr_median={med['ptm_psnr']:.2f} hsh_psnr_median={med['hsh_psnr']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
