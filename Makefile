@@ -42,6 +42,7 @@ help:
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
 	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n, POOL=3 for 3x3 pooling) against a numpy reference"
+	@echo "make bench-relight  leave-one-out relighting (PSNR, SSIM) on the real captures and synthetic reliefs, against PTM and HSH"
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
 

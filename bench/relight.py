@@ -14,11 +14,11 @@ import sys
 import time
 from pathlib import Path
 
+from dome import stack as st
 from dome.fit import FitParams
 from dome.fit.loo import leave_one_out
 from dome.paths import realrti_stacks
 from dome.sim import synth
-from dome import stack as st
 
 ROOT = Path(__file__).resolve().parent.parent
 
