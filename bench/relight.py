@@ -33,8 +33,13 @@ def synthetic(kind: str, seed: int) -> st.Stack:
     return st.open_stack(path)
 
 
+def medians(rows: list[dict]) -> dict:
+    """The median of every figure (PSNR, SSIM per method) over the rows (one per lamp left out)."""
+    return {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lamp"}
+
+
 def summarise(name: str, rows: list[dict], seconds: float) -> None:
-    med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lamp"}
+    med = medians(rows)
     wins = sum(r["model_psnr"] > max(r["ptm_psnr"], r["hsh_psnr"]) for r in rows)
     print(f"{name}: {len(rows)} lamps left out ({seconds:.0f} s); median PSNR model {med['model_psnr']:.2f} dB, "
           f"PTM {med['ptm_psnr']:.2f}, HSH {med['hsh_psnr']:.2f}; median SSIM model {med['model_ssim']:.3f}, "
@@ -66,7 +71,7 @@ def main():
             real_rows += rows
     if not real_rows:
         sys.exit("no real capture found: nothing to report on the last line")
-    med = {k: statistics.median(r[k] for r in real_rows) for k in ("model_psnr", "ptm_psnr", "hsh_psnr")}
+    med = medians(real_rows)
     n_real = sum(1 for _, _, real in stacks if real)
     print(f"relight-loo stacks={n_real} lamps={len(real_rows)} model_psnr_median={med['model_psnr']:.2f} "
           f"ptm_psnr_median={med['ptm_psnr']:.2f} hsh_psnr_median={med['hsh_psnr']:.2f}")

@@ -97,23 +97,21 @@ class Controller:
             raise ValueError("a sequence needs at least one frame")
         seq_id = self.new_sequence_id()
         self._pacing[seq_id] = pacing
-        self.link.call("SEQ_CONFIG", seq_id=seq_id, frame_count=len(plan), trigger=trigger, pacing=pacing,
-                       focus_lead_ms=focus_lead_ms, release_ms=release_ms, interval_ms=interval_ms)
+        config = dict(trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms, release_ms=release_ms,
+                      interval_ms=interval_ms)
+        self.link.call("SEQ_CONFIG", seq_id=seq_id, frame_count=len(plan), **config)
         for i, f in enumerate(plan):
             self.link.call("SEQ_FRAME", index=i, lamp=f.lamp, pulse_us=f.pulse_us,
                            xsync_timeout_ms=f.xsync_timeout_ms, confirm_us=f.confirm_us)
         if verify:
-            self.verify(seq_id, plan, trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms,
-                        release_ms=release_ms, interval_ms=interval_ms)
+            self.verify(seq_id, plan, **config)
         return seq_id
 
-    def verify(self, seq_id: int, plan: list[FramePlan], *, trigger: str, pacing: str, focus_lead_ms: int,
-               release_ms: int, interval_ms: int):
-        """Check that the controller holds this sequence: its digest (one round trip), and when that differs, or
-        the firmware has none, every frame read back. Raises SequenceError naming what differs."""
-        want = sequence_digest(seq_id=seq_id, trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms,
-                               release_ms=release_ms, interval_ms=interval_ms,
-                               frames=[f.as_tuple() for f in plan])
+    def verify(self, seq_id: int, plan: list[FramePlan], **config):
+        """Check that the controller holds this sequence, configured as config (SEQ_CONFIG's trigger, pacing,
+        focus_lead_ms, release_ms, interval_ms): its digest (one round trip), and when that differs, or the
+        firmware has none, every frame read back. Raises SequenceError naming what differs."""
+        want = sequence_digest(seq_id=seq_id, frames=[f.as_tuple() for f in plan], **config)
         try:
             back = self.link.call("GET_SEQ_DIGEST")
         except ControllerError as exc:
