@@ -305,14 +305,14 @@ def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
 
     base = load_maps(fits["lorentzian"])
     lamp = np.array([[150.0, -80.0, 380.0]])
-    plain = relight(base, lamp, near=True)
+    plain = relight(base, lamp, near=True, shadows=False)
     maps = load_maps(fits["lorentzian"])
     maps.manifest = copy.deepcopy(maps.manifest)
     c, t = np.cos(np.radians(4)), np.sin(np.radians(4))
     tilt = np.array([[1, 0, 0], [0, c, -t], [0, t, c]]) @ np.diag([1.0, -1.0, -1.0])
     cam = dict(maps.manifest["geometry"]["camera"], distortion=[-0.2, 0.05, 0.002, -0.001, 0], rotation=tilt.tolist())
     maps.manifest["geometry"]["camera"] = cam
-    modelled = relight(maps, lamp, near=True)
+    modelled = relight(maps, lamp, near=True, shadows=False)      # (Eq. 3 alone: the shadows are tested below)
     assert maps._points is not None and maps._points.shape == (120, 160, 3)
     g = maps.manifest["geometry"]
     geom = LightGeometry(True, lamp, cam, g["surface_height_mm"], g["reference_mm"])
@@ -339,13 +339,78 @@ def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
     assert np.abs(modelled - plain).max() > 1e-3 * plain.max()
 
 
+def test_the_visibility_map_holds_each_lamps_cast_shadows(stacks, fits):
+    """The synthetic relief casts shadows under low lamps: where a photograph is black but the model lights the
+    pixel, the lamp's visibility level is 0; where the photograph shows the model's light it is 1; relit at that
+    lamp, the shadow is there (and not without the visibility map)."""
+    from dome.fit.pipeline import visibility_levels
+    from dome.fit.relight import load_maps, relight
+    s = stacks["lorentzian"]
+    maps = load_maps(fits["lorentzian"])
+    assert maps.visibility.shape == (120, 160, 16) and maps.visibility.dtype == np.uint8
+    pos = s.positions_mm()
+    valid = read_map(fits["lorentzian"], "valid.png")[..., 0] > 0.5
+    checked = 0
+    for i in (0, 8, 20, 28):
+        photo = s.read(i).mean(axis=2)
+        bare = relight(maps, pos[i][None, :], near=True, shadows=False).mean(axis=2)
+        shaded = relight(maps, pos[i][None, :], near=True).mean(axis=2)
+        v = visibility_levels(maps.visibility, i)
+        shadow = valid & (photo < 1e-3) & (bare > 0.02)
+        lit = valid & (np.abs(photo - bare) < 0.1 * bare) & (bare > 0.02)
+        assert shadow.sum() > 50, (i, shadow.sum())
+        assert (v[shadow] == 0).mean() > 0.97, i
+        assert (v[lit] == 1).mean() > 0.97, i
+        # relit from the lamp itself, the shadow is back: its own level all but alone decides
+        assert np.median(shaded[shadow]) < 0.02 * np.median(bare[shadow]), i
+        assert (np.abs(shaded[lit] - bare[lit]) < 0.02 * bare[lit]).mean() > 0.97, i
+        checked += 1
+    assert checked == 4
+
+
+def test_visibility_weights_follow_the_nearest_lamps_continuously():
+    from dome.fit.relight import visibility_weights
+    rng = np.random.default_rng(5)
+    lamps = rng.normal(size=(40, 3))
+    lamps[:, 2] = np.abs(lamps[:, 2])
+    lamps /= np.linalg.norm(lamps, axis=1, keepdims=True)
+    # at a lamp's own direction that lamp carries almost all the weight
+    idx, w = visibility_weights(lamps, lamps[[7]])
+    assert idx[0, 0] == 7 and w[0, 0] > 0.98 and np.isclose(w.sum(), 1.0)
+    # along a path, each lamp's total weight changes by small steps (no jump when the nearest set changes)
+    t = np.linspace(0, 1, 2001)[:, None]
+    path = (1 - t) * lamps[3] + t * lamps[11]
+    path /= np.linalg.norm(path, axis=1, keepdims=True)
+    idx, w = visibility_weights(lamps, path)
+    dense = np.zeros((len(path), len(lamps)))
+    np.put_along_axis(dense, idx, w, axis=1)
+    assert np.allclose(dense.sum(axis=1), 1.0)
+    assert np.abs(np.diff(dense, axis=0)).max() < 0.05
+    # fewer lamps than neighbours, and lights equidistant from all: still weights that sum to 1
+    idx, w = visibility_weights(lamps[:2], np.array([[0.0, 0.0, 1.0]]))
+    assert idx.shape == (1, 2) and np.isclose(w.sum(), 1.0)
+
+
+def test_leave_one_out_carries_cast_shadows_from_the_neighbouring_lamps(stacks):
+    """A low lamp left out: its shadows come from its neighbours' visibility, and the held-out photograph is
+    matched better than by the model's light alone."""
+    from dome.fit.loo import leave_one_out
+    (row,) = leave_one_out(stacks["ggx"], [0])
+    assert row["model_psnr"] > row["model_noshadow_psnr"] + 1.0, row
+    assert row["model_ssim"] > row["model_noshadow_ssim"], row
+
+
 def test_relight_cli_and_report(fits, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "relight", str(fits["ggx"]), "--light", "45,30",
                         "--out", str(tmp_path / "r.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert st.read_image(tmp_path / "r.png").shape == (120, 160, 3)
     html = write_report(fits["ggx"]).read_text()
-    assert "Against ground truth" in html and "plot_specular_vs_normal.png" in html
+    assert "Against ground truth" in html and "plot_specular_vs_normal.png" in html and "shadows.png" in html
+    # the shadow preview: the fraction of lamps each pixel is shadowed from — some pixels beside the relief's
+    # raised parts under a few low lamps, most pixels under none
+    shade = st.read_image(fits["ggx"] / "shadows.png", encoding="linear")[..., 0]
+    assert shade.shape == (120, 160) and 0 < shade.mean() < 0.5 and shade.max() > 0.05
     t = truth_errors(fits["ggx"])
     assert t["ratio_ls_over_fit"] > 3
 

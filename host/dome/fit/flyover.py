@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from .geometry import light_from_azel
-from .kernels import _acos_deg
+from .kernels import _acos_deg, _visibility
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -85,14 +85,17 @@ def _tap(src, iy, ix, fy, fx, ch):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def _render_crop(normal, albedo, axis, spec_colour, lobe, x0, y0, sx, sy, light, wmono, exposure, table, out):
+def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0, sx, sy, light, wmono, exposure, table,
+                 out):
     """One frame in one pass: for every output pixel, the maps sampled bilinearly at x0 + sx*j, y0 + sy*i
-    (black outside the image), relit by the far light (Eq. 3, as relight_kernel) and tone mapped to 8-bit sRGB
-    through `table`."""
+    (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the visibility of the
+    light's nearest fitted lamps vidx (1, n) weighted vw (1, n), when vis is not empty) and tone mapped to 8-bit
+    sRGB through `table`."""
     H, W = normal.shape[0], normal.shape[1]
     h, w = out.shape[0], out.shape[1]
     lx, ly, lz = light[0], light[1], light[2]
     top = table.shape[0] - 1
+    shadows = vis.shape[0] > 0
     for i in prange(h):
         y = y0 + sy * (i + 0.5) - 0.5
         for j in range(w):
@@ -122,6 +125,10 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, x0, y0, sx, sy, light,
                 t = wd / ps
                 f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
             e = ln * exposure
+            if shadows:
+                e *= ((_visibility(vis, iy, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy, ix + 1, vidx, vw, 0) * fx)
+                      * (1 - fy) + (_visibility(vis, iy + 1, ix, vidx, vw, 0) * (1 - fx)
+                                    + _visibility(vis, iy + 1, ix + 1, vidx, vw, 0) * fx) * fy)
             v0 = min(max(e * (a0 + f1 * s0 * k), 0.0), 1.0)
             v1 = min(max(e * (a1 + f1 * s1 * k), 0.0), 1.0)
             v2 = min(max(e * (a2 + f1 * s2 * k), 0.0), 1.0)
@@ -144,8 +151,10 @@ class FrameRenderer:
     """Frames of (height, width) from the maps: each one sampled from the crop, relit and tone mapped to 8-bit
     sRGB in a single compiled pass."""
 
-    def __init__(self, maps: FittedMaps, width: int = 1920, height: int = 1080, exposure: float | None = None):
+    def __init__(self, maps: FittedMaps, width: int = 1920, height: int = 1080, exposure: float | None = None,
+                 shadows: bool = True):
         self.w, self.h = width, height
+        self.shadows = shadows
         self.lobe = np.ascontiguousarray(np.nan_to_num(maps.lobe))
         self.maps = maps
         if exposure is None:
@@ -159,8 +168,10 @@ class FrameRenderer:
         x, y, cw, ch = crop
         out = np.empty((self.h, self.w, 3), dtype=np.uint8)
         m = self.maps
-        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, x, y, cw / self.w, ch / self.h,
-                     np.asarray(light, dtype=np.float64), self.wmono, self.exposure, SRGB8, out)
+        light = np.asarray(light, dtype=np.float64)
+        vis, vidx, vw = m.shadows(light[None, :], False, self.shadows)
+        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, x, y, cw / self.w,
+                     ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
         return out
 
 
@@ -175,7 +186,7 @@ def av_frame(img: np.ndarray):
 
 
 def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, height=1080, fps=30, step_deg=0.1,
-                  crf=20, preset="ultrafast", progress=None) -> dict:
+                  crf=20, preset="ultrafast", shadows=True, progress=None) -> dict:
     """Encode the flyover to `out` (.mp4, H.264). Returns frames, seconds and frames per second."""
     import time
 
@@ -183,7 +194,7 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
 
     out = Path(out)
     frames = trajectory(keys, maps.shape, step_deg, width / height)
-    renderer = FrameRenderer(maps, width, height)
+    renderer = FrameRenderer(maps, width, height, shadows=shadows)
     tmp = out.with_name(f".{out.name}.tmp.mp4")
     t0 = time.perf_counter()
     try:

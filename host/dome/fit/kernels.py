@@ -37,6 +37,9 @@ _CH_N = np.array([hi - lo for j in range(NCH) for lo, hi in CH.values() if lo <=
 HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
 RANK_BY_COUNTING = 160                # up to this many samples, ranks are counted (O(n^2) but vectorised)
 HIST_STRIDE = 4                       # the histogram counts the pixels in every 4th row and column
+VIS_BITS = 2                          # visibility: bits per lamp (levels 0..3 = 0, 1/3, 2/3, 1 of the model's light)
+VIS_PER_BYTE = 8 // VIS_BITS
+VIS_TOP = (1 << VIS_BITS) - 1
 
 _DEG = 180.0 / math.pi
 # Fast-math without the no-NaN / no-infinity assumptions: the kernels test for both (masked, unlit, clipped).
@@ -732,14 +735,16 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
-def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout):
+def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout, vis):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
     pix * pscale[k]), pixels where mask (nout, W) is nonzero. See the module docstring. psat (K,): a sample of image
     k is clipped from this linear value (the saturation level as stored, times the exposure scaling: clipping
     happens in the camera). pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
     (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
-    an empty array when they are not wanted."""
+    an empty array when they are not wanted. vis: (nout, W, ceil(K / VIS_PER_BYTE)) uint8, each lamp's visibility
+    (see visibility_levels), or an empty array."""
     want_q = qout.shape[0] > 0
+    want_v = vis.shape[0] > 0
     K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
     half = 1 if pool == 3 else 0
@@ -791,6 +796,9 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
             o = orow[c]
             for j in range(NCH):
                 o[j] = 0.0
+            if want_v:          # (a pixel not fitted is not shadowed: the model's own light stands)
+                for j in range(vis.shape[2]):
+                    vis[ro, c, j] = 255
             if mask[ro, c] == 0:
                 continue
             if G[0] > 1.5:      # the camera model's own rays (distortion, rotation): points given per pixel
@@ -995,6 +1003,8 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 o[20], o[21], o[22], o[23], o[24] = res[0], res[1], res[2], res[3], res[4]
             else:
                 o[20], o[21], o[22], o[23], o[24] = np.nan, np.nan, np.nan, np.nan, np.nan
+            if want_v:
+                _visibility_levels(q, vs, wall, K, o[20], o[21], o[22], o[23], wq, vis[ro, c])
             # The quotient histogram, on one pixel in HIST_STRIDE^2 (a logarithm per lamp and pixel cost as much
             # as the rest of steps 2-4; the distribution of a subsample is the same), counted per row.
             if hist_row and c % HIST_STRIDE == 0:
@@ -1011,6 +1021,45 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 out[plane * _CH_LO[j] + p * _CH_N[j] + (j - _CH_LO[j])] = orow[c, j]
 
 
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _visibility_levels(q, vs, w, K, pa, ps, fa, fs, ratio, dest):
+    """Each lamp's visibility at a pixel, packed VIS_BITS per lamp into dest (lamp k at bits VIS_BITS * (k %
+    VIS_PER_BYTE) of byte k // VIS_PER_BYTE): the light measured over the light the fitted model predicts, q_k /
+    f(w_k), clipped to [0, 1] and rounded to VIS_TOP + 1 levels. It is what the model cannot know — a cast shadow,
+    a penumbra, a highlight its one lobe overshoots — kept so that relighting can carry it between the lamps.
+    Undefined quotients (attached shadow, l.n below min_cos) and clipped samples count as fully visible.
+    ratio (K,): scratch."""
+    lobe = math.isfinite(pa) and math.isfinite(ps) and ps > 0.0
+    ips = 1.0 / ps if lobe else 0.0
+    if not lobe:
+        pa = fa = 0.0
+        fs = 1.0
+    for k in range(K):          # (no branch on the lamp: this loop vectorises)
+        u = w[k] * ips
+        f = pa / (1.0 + u * u) + fa * w[k] + fs
+        f = f if f > 0.05 else 1.0       # a lobe fit far off at this angle: judge against the diffuse level
+        r = q[k] / f
+        ratio[k] = r if vs[k] and r < 1.0 else 1.0     # (NaN < 1 is false: undefined counts as visible)
+    for j in range(dest.shape[0]):
+        acc = 0
+        for t in range(VIS_PER_BYTE):
+            k = j * VIS_PER_BYTE + t
+            lev = int(max(ratio[k], 0.0) * VIS_TOP + 0.5) if k < K else VIS_TOP
+            acc |= lev << (VIS_BITS * t)
+        dest[j] = acc
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _visibility(vis, r, c, vidx, vw, j):
+    """Light j's visibility at pixel (r, c): its nearest fitted lamps' levels (vidx[j]), weighted vw[j]."""
+    s = 0.0
+    for i in range(vidx.shape[1]):
+        k = vidx[j, i]
+        lev = (vis[r, c, k // VIS_PER_BYTE] >> (VIS_BITS * (k % VIS_PER_BYTE))) & VIS_TOP
+        s += vw[j, i] * lev
+    return s / VIS_TOP
+
+
 def group_views(out: np.ndarray, nout: int, W: int) -> dict:
     """fit_strip's flat `out` as one (nout, W, channels) array per channel group of CH (views, no copy)."""
     plane = nout * W
@@ -1018,9 +1067,11 @@ def group_views(out: np.ndarray, nout: int, W: int) -> dict:
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, out):
+def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, vis, vidx, vw, out):
     """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights
-    (each light's contribution clamped at 0: a light adds light).
+    (each light's contribution clamped at 0: a light adds light), each times its visibility at the pixel: the
+    fitted lamps' visibility levels (vis, packed as fit_strip writes them, or an empty array: no shadows) of
+    lamps vidx (J, n), weighted vw (J, n) (relight.visibility_weights).
 
     normal, albedo, spec_vec (the lobe's axis), spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights
     (J, 3) positions (near: G[0] = 1 through the pinhole, 2 at the surface points pts (H, W, 3), the camera
@@ -1029,6 +1080,7 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
     H, W = normal.shape[0], normal.shape[1]
     J = lights.shape[0]
     near = G[0] > 0.5
+    shadows = vis.shape[0] > 0
     for r in prange(H):
         L = np.empty((3, J))
         fall = np.ones(J)
@@ -1058,6 +1110,8 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
                 if ln <= 0.0:
                     continue
                 e = ln / fall[j]
+                if shadows:
+                    e *= _visibility(vis, r, c, vidx, vw, j)
                 f1 = 0.0
                 if has_lobe:
                     w = _acos_deg(L[0, j] * ax + L[1, j] * ay + L[2, j] * az)

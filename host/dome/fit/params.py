@@ -50,6 +50,8 @@ class FitParams:
     surface_height_mm: float = 0.0  # near light: the plane the pixels' surface points are taken on
     # --- outputs
     write_quotients: bool = False   # also quotients.exr: every lamp's quotient per pixel (K channels, NaN = undefined)
+    write_visibility: bool = True   # visibility.tif: every lamp's light measured over the model's, 2 bits per lamp (the
+                                    # cast shadows relighting carries; ceil(K/4) bytes per pixel, 160 MB at 10 MP x 64)
     map_compression: str = "none"   # EXR compression of the float maps: "none" (noisy floats barely compress: zip
                                     # saved ~4 % and tripled the write time), "zip", "zips", "piz", "pxr24" (lossy)
     # --- tiling

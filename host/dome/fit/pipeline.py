@@ -7,7 +7,8 @@ Outputs (float EXR, dome-frame axes: x image right, y image top, z toward the ca
     quotient_max.exr, specular_normal.exr (3), specular_vector.exr (3), specular_angle.exr (degrees),
     specular_colour.exr (3), pa.exr, ps.exr (degrees), fa.exr (per degree), fs.exr, lobe_rms.exr, lobe_axis.exr (3: the
     direction w is measured from), residual.exr,
-    samples.exr (samples used by step 1), valid.png (1 = fitted), fit.json (parameters, geometry, statistics).
+    samples.exr (samples used by step 1), valid.png (1 = fitted), fit.json (parameters, geometry, statistics);
+    visibility.tif (uint8, ceil(K/4) channels: each lamp's visibility, 2 bits per lamp, see read_visibility).
 """
 from __future__ import annotations
 
@@ -22,11 +23,14 @@ import numpy as np
 
 from .. import stack as st
 from .geometry import LightGeometry, light_geometry
-from .kernels import HIST_HI, HIST_LO, NCH, fit_strip, group_views
+from .kernels import HIST_HI, HIST_LO, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, fit_strip, group_views
 from .params import FitParams
 from .strips import FitError, MapWriter, StripReader, read_mask
 
 SCHEMA = "dome-fit/1"
+VISIBILITY_LAYOUT = (f"{VIS_BITS} bits per lamp, lamps in the fit's order (fit.json 'lamps'): lamp k at bits "
+                     f"{VIS_BITS}*(k % {VIS_PER_BYTE}) of channel k // {VIS_PER_BYTE}; level / {VIS_TOP} = the light "
+                     "measured over the light the fitted model predicts, clipped to 1")
 NO_POINTS = np.zeros((0, 0, 3))          # fit_strip's pts when the pinhole model serves
 # (file, kernel channel group, channel names)
 MAPS = [("normals.exr", "normal", "XYZ"), ("albedo.exr", "albedo", "RGB"), ("normals_ls.exr", "normal_ls", "XYZ"),
@@ -108,6 +112,10 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
         if params.write_quotients:
             writers.append(MapWriter(out / "quotients.exr", W, H, [f"q{im.lamp:02d}" for im in stack.images],
                                      "float", attrs, params.map_compression))
+        if params.write_visibility:
+            nv = -(-K // VIS_PER_BYTE)
+            writers.append(MapWriter(out / "visibility.tif", W, H, [f"v{j:02d}" for j in range(nv)], "uint8",
+                                     dict(attrs, **{"dome:visibility": VISIBILITY_LAYOUT}), "zip"))
         result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
@@ -125,7 +133,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                 "gains": np.round(gains, 6).tolist(), "encoding": stack.encoding,
                 "params": params.as_dict(), "seconds": round(result.seconds, 3), "stats": result.stats,
                 "histogram": {"log10_range": [HIST_LO, HIST_HI], "counts": result.histogram.tolist()},
-                "maps": [f for f, _, _ in MAPS] + ["valid.png"] + (["quotients.exr"] if params.write_quotients else []),
+                "maps": [f for f, _, _ in MAPS] + ["valid.png"] + (["quotients.exr"] if params.write_quotients else [])
+                + (["visibility.tif"] if params.write_visibility else []),
                 "truth": _truth_paths(stack)}
     if workers_note:
         manifest["worker"] = workers_note
@@ -164,6 +173,8 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     # strip is fitted. Copying and writing ~1.2 GB of maps at 10 MP cost a tenth of the fit's wall time in line.
     out_bufs = [np.empty(rows * W * NCH, dtype=np.float32) for _ in range(2)]
     hist_buf = np.empty(rows * params.histogram_bins, dtype=np.int64)
+    nv = -(-K // VIS_PER_BYTE) if params.write_visibility else 0
+    vis_bufs = [np.empty(rows * W * nv, dtype=np.uint8) for _ in range(2)]
     t0 = time.perf_counter()
     t_wait = t_kernel = t_write = 0.0      # where the wall time goes (fit.json "stats")
 
@@ -172,12 +183,15 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
         a, b = max(0, y0 - halo), min(H, y1 + halo)
         return a, reader.read(a, b)
 
-    def write(maps, qout):
+    def write(maps, qout, vis):
         for w, (_, group, _) in zip(writers, MAPS):
             w.write(maps[group])
         writers[len(MAPS)].write(maps["valid"])
+        extra = writers[len(MAPS) + 1:]
         if params.write_quotients:
-            writers[len(MAPS) + 1].write(qout)
+            extra.pop(0).write(qout)
+        if params.write_visibility:
+            extra.pop(0).write(vis)
 
     with ThreadPoolExecutor(1) as pool, ThreadPoolExecutor(1) as writer:
         nxt = pool.submit(load, 0)
@@ -197,13 +211,14 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             hist = hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
             qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
+            vis = vis_bufs[i % 2][:nout * W * nv].reshape((nout, W, nv) if nv else (0, 0, 0))
             pts = geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS
             fit_strip(pix, pscale, psat, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m),
-                      out, hist, qout)
+                      out, hist, qout, vis)
             del pix
             tc = time.perf_counter()
             maps = group_views(out, nout, W)
-            pending[i % 2] = writer.submit(write, maps, qout)
+            pending[i % 2] = writer.submit(write, maps, qout, vis)
             t_wait, t_kernel = t_wait + tb - ta, t_kernel + tc - tb
             hist_total += hist.sum(axis=0)
             ok = maps["valid"][:, :, 0] > 0
@@ -258,6 +273,29 @@ def read_map(out: Path, name: str) -> np.ndarray:
     if not path.exists():
         raise FitError(f"{path} is missing: run `dome fit` on the stack first (or it was an older fit)")
     return st.read_image(path, encoding="linear") if name.endswith(".png") else _read_exr(path)
+
+
+def read_visibility(out: Path, lamps: int) -> np.ndarray:
+    """visibility.tif as (H, W, ceil(lamps / VIS_PER_BYTE)) uint8, packed as written (VISIBILITY_LAYOUT)."""
+    import OpenImageIO as oiio
+    path = Path(out) / "visibility.tif"
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise FitError(f"cannot read {path}: {oiio.geterror()} — fit the stack again to remake it")
+    try:
+        spec = inp.spec()
+        if spec.nchannels != -(-lamps // VIS_PER_BYTE):
+            raise FitError(f"{path} has {spec.nchannels} channels for {lamps} lamps: it is not this fit's (fit again)")
+        arr = inp.read_image(0, 0, 0, spec.nchannels, "uint8")
+    finally:
+        inp.close()
+    return np.ascontiguousarray(np.asarray(arr, dtype=np.uint8).reshape(spec.height, spec.width, spec.nchannels))
+
+
+def visibility_levels(vis: np.ndarray, k: int) -> np.ndarray:
+    """Lamp k's visibility (fit order) from the packed map (H, W, C): (H, W) float32 in [0, 1]."""
+    lev = (vis[..., k // VIS_PER_BYTE] >> (VIS_BITS * (k % VIS_PER_BYTE))) & VIS_TOP
+    return lev.astype(np.float32) / VIS_TOP
 
 
 def _read_exr(path: Path) -> np.ndarray:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
-from .pipeline import read_map
+from .pipeline import read_map, read_visibility, visibility_levels
 
 
 def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -43,7 +43,7 @@ def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None) -> dict | N
 
 def write_previews(fit_dir: Path) -> list[str]:
     """normals.png (colour-coded (n+1)/2), albedo.png (sRGB, exposed to the 99.5th percentile), gloss.png
-    (log of the quotient maximum), 16-bit PNG."""
+    (log of the quotient maximum), shadows.png (shadow_fraction, when the fit has a visibility map), 16-bit PNG."""
     fit_dir = Path(fit_dir)
     n = read_map(fit_dir, "normals.exr")
     valid = read_map(fit_dir, "valid.png")[..., :1] > 0.5
@@ -53,7 +53,22 @@ def write_previews(fit_dir: Path) -> list[str]:
     st.write_image(fit_dir / "albedo.png", st.linear_to_srgb(a / max(scale, 1e-6)), "uint16")
     q = read_map(fit_dir, "quotient_max.exr")
     st.write_image(fit_dir / "gloss.png", np.clip(np.log10(np.maximum(q, 1)) / 2, 0, 1), "uint16")
-    return ["normals.png", "albedo.png", "gloss.png"]
+    files = ["normals.png", "albedo.png", "gloss.png"]
+    m = json.loads((fit_dir / "fit.json").read_text())
+    if "visibility.tif" in m.get("maps", []):
+        st.write_image(fit_dir / "shadows.png", shadow_fraction(read_visibility(fit_dir, len(m["lamps"])),
+                                                                len(m["lamps"]))[..., None], "uint16")
+        files.append("shadows.png")
+    return files
+
+
+def shadow_fraction(vis: np.ndarray, lamps: int) -> np.ndarray:
+    """(H, W) float32: the fraction of the lamps whose visibility at the pixel is below one half (white = in
+    shadow under many lamps: the relief's hollows, the ground beside a tall object)."""
+    count = np.zeros(vis.shape[:2], dtype=np.float32)
+    for k in range(lamps):
+        count += visibility_levels(vis, k) < 0.5
+    return count / max(lamps, 1)
 
 
 def write_plots(fit_dir: Path) -> list[str]:

@@ -156,7 +156,7 @@ class MapWriter:
         spec.channelnames = tuple(channels)
         for k, v in (attributes or {}).items():
             spec.attribute(k, v)
-        if self.path.suffix == ".exr":
+        if self.path.suffix in (".exr", ".tif"):
             spec.attribute("compression", compression)
         self.out = oiio.ImageOutput.create(str(self.tmp))
         if self.out is None or not self.out.open(str(self.tmp), spec):
@@ -169,9 +169,12 @@ class MapWriter:
         # After one failed write the file is lost, and OpenEXR blocks for ever in the next: none is attempted.
         if self.failure:
             raise FitError(self.failure)
-        rows = np.ascontiguousarray(rows, dtype=np.float32)
-        if self.dtype in ("uint16", "uint8"):
-            rows = np.clip(rows, 0, 1)
+        if self.dtype == "uint8" and rows.dtype == np.uint8:
+            rows = np.ascontiguousarray(rows)          # bytes as they are (packed bits: visibility.tif)
+        else:
+            rows = np.ascontiguousarray(rows, dtype=np.float32)
+            if self.dtype in ("uint16", "uint8"):
+                rows = np.clip(rows, 0, 1)
         if not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
             self._fail(self.out.geterror())
         self.row += rows.shape[0]
