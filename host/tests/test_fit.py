@@ -301,6 +301,7 @@ def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
     import copy
 
     from dome.fit.geometry import LightGeometry
+    from dome.fit.kernels import SPECULAR_COLOUR_MIN
     from dome.fit.relight import load_maps, relight
 
     base = load_maps(fits["lorentzian"])
@@ -332,11 +333,31 @@ def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
         w = np.degrees(np.arccos(np.clip(l @ maps.axis[r, cc], -1, 1)))
         f1 = pa / (1 + (w / ps) ** 2) + fa * w + fs - 1
         wm = np.array([0.2126, 0.7152, 0.0722])
+        if not wm @ s > SPECULAR_COLOUR_MIN * (wm @ a):     # no specular colour measured: the albedo's
+            s = a
         k = (wm @ a) / (wm @ s) if wm @ s > 1e-9 else 0.0
         want = ln / (dist / g["reference_mm"]) ** 2 * np.maximum(a + f1 * s * k, 0)
         assert np.allclose(modelled[r, cc], want, rtol=2e-3, atol=1e-6), (r, cc, modelled[r, cc], want)
     # and the model's points are not the pinhole's: the two renderings differ
     assert np.abs(modelled - plain).max() > 1e-3 * plain.max()
+
+
+def test_a_pixel_without_a_measured_specular_colour_keeps_its_lobe():
+    """S = 0 (no lamp measured inside the specular cone): the relit pixel still follows the fitted lobe, in the
+    albedo's colour — I = l.n A f(w) — and not the Lambertian part alone; with a measured colour, Eq. 3."""
+    from dome.fit.relight import FittedMaps, relight
+    one = lambda *v: np.array(v, dtype=np.float32).reshape(1, 1, -1)
+    maps = FittedMaps(normal=one(0, 0, 1), albedo=one(0.3, 0.2, 0.1), axis=one(0, 0, 1),
+                      specular_colour=one(0, 0, 0), lobe=one(2.0, 10.0, -0.004, 1.0), manifest={})
+    light = np.array([[np.sin(np.radians(10)), 0.0, np.cos(np.radians(10))]])
+    f = 2.0 / (1 + 1.0) - 0.004 * 10 + 1.0
+    got = relight(maps, light)[0, 0]
+    assert np.allclose(got, np.cos(np.radians(10)) * f * np.array([0.3, 0.2, 0.1]), rtol=1e-4), got
+    maps.specular_colour = one(0.5, 0.5, 0.5)        # a grey highlight measured: the excess is grey
+    got = relight(maps, light)[0, 0]
+    am = 0.2126 * 0.3 + 0.7152 * 0.2 + 0.0722 * 0.1
+    want = np.cos(np.radians(10)) * (np.array([0.3, 0.2, 0.1]) + (f - 1) * am)
+    assert np.allclose(got, want, rtol=1e-4), (got, want)
 
 
 def test_the_visibility_map_holds_each_lamps_cast_shadows(stacks, fits):

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from .geometry import light_from_azel
-from .kernels import _acos_deg, _visibility
+from .kernels import SPECULAR_COLOUR_MIN, _acos_deg, _visibility
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -115,6 +115,8 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
             s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
             am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
             sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
+            if not sm > SPECULAR_COLOUR_MIN * am:       # (as relight_kernel)
+                s0, s1, s2, sm = a0, a1, a2, am
             k = am / sm if sm > 1e-9 else 0.0
             pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
             f1 = 0.0

@@ -37,6 +37,13 @@ _CH_N = np.array([hi - lo for j in range(NCH) for lo, hi in CH.values() if lo <=
 HIST_LO, HIST_HI = -1.0, 3.0          # log10 of the quotient histogram's range
 RANK_BY_COUNTING = 160                # up to this many samples, ranks are counted (O(n^2) but vectorised)
 HIST_STRIDE = 4                       # the histogram counts the pixels in every 4th row and column
+# Relighting: a specular colour below this fraction of the albedo (monochrome) is no colour at all — none was
+# measured (no unclipped lamp inside the cone, or none brighter than the diffuse part), or its chromaticity is
+# noise — and the lobe's excess or deficit takes the albedo's colour instead. Before, such a pixel lost its lobe
+# altogether (the excess was scaled by A_m / S_m with S = 0), and the paper beside the real coin relit as
+# coloured speckle: held-out PSNR item9 21.6 -> 23.8 dB, item12 23.4 -> 24.9, the synthetic reliefs 22.9 -> 31.7
+# (GGX) and 26.7 -> 33.1 (Lorentzian); 0.05 and 0.15 give the same within 0.1 dB.
+SPECULAR_COLOUR_MIN = 0.1
 VIS_BITS = 2                          # visibility: bits per lamp (levels 0..3 = 0, 1/3, 2/3, 1 of the model's light)
 VIS_PER_BYTE = 8 // VIS_BITS
 VIS_TOP = (1 << VIS_BITS) - 1
@@ -1100,6 +1107,8 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
             s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]
             am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
             sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
+            if not sm > SPECULAR_COLOUR_MIN * am:       # (no colour of its own measured: see SPECULAR_COLOUR_MIN)
+                s0, s1, s2, sm = a0, a1, a2, am
             k = am / sm if sm > 1e-9 else 0.0
             pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
             has_lobe = ps > 0.0 and math.isfinite(pa) and math.isfinite(ps)

@@ -4,7 +4,8 @@ measured against the Lambertian prediction A l.n):
     I_rgb = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m) / falloff,   f(w) = pa / (1 + (w/ps)^2) + fa*w + fs
 
 for any light direction (far) or 3-D position in mm (near, using the fit's camera model, its distortion and tilt
-included), several lights summed.
+included), several lights summed. Where no specular colour was measured (S_m below kernels.SPECULAR_COLOUR_MIN of
+A_m), S is the albedo's colour: the lobe still shapes the light (in monochrome I = l.n A_m f(w), the fitted model).
 
 Cast shadows are not in Eq. 3: each light is also weighted by the visibility the fit measured at its nearest
 fitted lamps (visibility.tif: the light a lamp gave over the light the model predicts, clipped to 1), so a shadow
