@@ -84,6 +84,14 @@ def _tap(src, iy, ix, fy, fx, ch):
             + (src[iy + 1, ix, ch] * (1 - fx) + src[iy + 1, ix + 1, ch] * fx) * fy)
 
 
+@njit(cache=True, inline="always")
+def _tap_visibility(vis, iy, ix, fy, fx, vidx, vw):
+    """The light's visibility (relight_kernel's, of light 0 of vidx, vw) interpolated bilinearly, as _tap."""
+    return ((_visibility(vis, iy, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy, ix + 1, vidx, vw, 0) * fx) * (1 - fy)
+            + (_visibility(vis, iy + 1, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy + 1, ix + 1, vidx, vw, 0) * fx)
+            * fy)
+
+
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
 def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0, sx, sy, light, wmono, exposure, table,
                  out):
@@ -128,9 +136,7 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
                 f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
             e = ln * exposure
             if shadows:
-                e *= ((_visibility(vis, iy, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy, ix + 1, vidx, vw, 0) * fx)
-                      * (1 - fy) + (_visibility(vis, iy + 1, ix, vidx, vw, 0) * (1 - fx)
-                                    + _visibility(vis, iy + 1, ix + 1, vidx, vw, 0) * fx) * fy)
+                e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
             v0 = min(max(e * (a0 + f1 * s0 * k), 0.0), 1.0)
             v1 = min(max(e * (a1 + f1 * s1 * k), 0.0), 1.0)
             v2 = min(max(e * (a2 + f1 * s2 * k), 0.0), 1.0)
@@ -171,7 +177,7 @@ class FrameRenderer:
         out = np.empty((self.h, self.w, 3), dtype=np.uint8)
         m = self.maps
         light = np.asarray(light, dtype=np.float64)
-        vis, vidx, vw = m.shadows(light[None, :], False, self.shadows)
+        vis, vidx, vw = m.visibility_for(light[None, :], False, self.shadows)
         _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, x, y, cw / self.w,
                      ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
         return out

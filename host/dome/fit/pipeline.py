@@ -113,8 +113,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
             writers.append(MapWriter(out / "quotients.exr", W, H, [f"q{im.lamp:02d}" for im in stack.images],
                                      "float", attrs, params.map_compression))
         if params.write_visibility:
-            nv = -(-K // VIS_PER_BYTE)
-            writers.append(MapWriter(out / "visibility.tif", W, H, [f"v{j:02d}" for j in range(nv)], "uint8",
+            names = [f"v{j:02d}" for j in range(visibility_channels(K))]
+            writers.append(MapWriter(out / "visibility.tif", W, H, names, "uint8",
                                      dict(attrs, **{"dome:visibility": VISIBILITY_LAYOUT}), "zip"))
         result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
@@ -173,7 +173,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     # strip is fitted. Copying and writing ~1.2 GB of maps at 10 MP cost a tenth of the fit's wall time in line.
     out_bufs = [np.empty(rows * W * NCH, dtype=np.float32) for _ in range(2)]
     hist_buf = np.empty(rows * params.histogram_bins, dtype=np.int64)
-    nv = -(-K // VIS_PER_BYTE) if params.write_visibility else 0
+    nv = visibility_channels(K) if params.write_visibility else 0
     vis_bufs = [np.empty(rows * W * nv, dtype=np.uint8) for _ in range(2)]
     t0 = time.perf_counter()
     t_wait = t_kernel = t_write = 0.0      # where the wall time goes (fit.json "stats")
@@ -275,6 +275,11 @@ def read_map(out: Path, name: str) -> np.ndarray:
     return st.read_image(path, encoding="linear") if name.endswith(".png") else _read_exr(path)
 
 
+def visibility_channels(lamps: int) -> int:
+    """Bytes per pixel of visibility.tif: ceil(lamps / VIS_PER_BYTE)."""
+    return -(-lamps // VIS_PER_BYTE)
+
+
 def read_visibility(out: Path, lamps: int) -> np.ndarray:
     """visibility.tif as (H, W, ceil(lamps / VIS_PER_BYTE)) uint8, packed as written (VISIBILITY_LAYOUT)."""
     import OpenImageIO as oiio
@@ -284,7 +289,7 @@ def read_visibility(out: Path, lamps: int) -> np.ndarray:
         raise FitError(f"cannot read {path}: {oiio.geterror()} — fit the stack again to remake it")
     try:
         spec = inp.spec()
-        if spec.nchannels != -(-lamps // VIS_PER_BYTE):
+        if spec.nchannels != visibility_channels(lamps):
             raise FitError(f"{path} has {spec.nchannels} channels for {lamps} lamps: it is not this fit's (fit again)")
         arr = inp.read_image(0, 0, 0, spec.nchannels, "uint8")
     finally:

@@ -57,7 +57,6 @@ class FittedMaps:
             self._points = lg.surface_points(0, H, W)
         return lg.vector(), self._points
 
-
     def lamp_directions(self) -> np.ndarray:
         """(K, 3) unit directions of the fitted lamps from the scene centre (the baseplate's, raised to the fit's
         surface height): how near a light is to each lamp, for the visibility."""
@@ -67,7 +66,7 @@ class FittedMaps:
             lamps = lamps - np.array([0.0, 0.0, g.get("surface_height_mm", 0.0)])
         return lamps / np.linalg.norm(lamps, axis=1, keepdims=True)
 
-    def shadows(self, lights: np.ndarray, near: bool, use: bool = True):
+    def visibility_for(self, lights: np.ndarray, near: bool, use: bool = True):
         """(vis, vidx, vw) for the kernels: the visibility levels and, per light (J, 3), its nearest lamps and
         their weights; empty arrays when the fit has no visibility map or `use` is false."""
         if not use or self.visibility is None:
@@ -160,7 +159,7 @@ def relight(maps: FittedMaps, lights: np.ndarray, near: bool = False, gains: np.
     gains = np.ones((len(lights), 3)) if gains is None else np.ascontiguousarray(gains, dtype=np.float64)
     out = np.zeros(maps.normal.shape, dtype=np.float32)
     G, pts = maps.geometry(lights, near)
-    vis, vidx, vw = maps.shadows(lights, near, shadows)
+    vis, vidx, vw = maps.visibility_for(lights, near, shadows)
     relight_kernel(maps.normal, maps.albedo, maps.axis, maps.specular_colour, maps.lobe, G, pts, lights, gains,
                    np.asarray(weights, dtype=np.float64), vis, vidx, vw, out)
     return out
