@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from .geometry import light_from_azel
-from .kernels import SPECULAR_COLOUR_MIN, _acos_deg, _visibility
+from .kernels import _acos_deg, _excess_colour, _visibility
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -121,11 +121,7 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
             s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
             s1 = _tap(spec_colour, iy, ix, fy, fx, 1)
             s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
-            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
-            sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
-            if not sm > SPECULAR_COLOUR_MIN * am:       # (as relight_kernel)
-                s0, s1, s2, sm = a0, a1, a2, am
-            k = am / sm if sm > 1e-9 else 0.0
+            s0, s1, s2 = _excess_colour(a0, a1, a2, s0, s1, s2, wmono)
             pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
             f1 = 0.0
             if ps > 0.0:
@@ -137,9 +133,9 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
             e = ln * exposure
             if shadows:
                 e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
-            v0 = min(max(e * (a0 + f1 * s0 * k), 0.0), 1.0)
-            v1 = min(max(e * (a1 + f1 * s1 * k), 0.0), 1.0)
-            v2 = min(max(e * (a2 + f1 * s2 * k), 0.0), 1.0)
+            v0 = min(max(e * (a0 + f1 * s0), 0.0), 1.0)
+            v1 = min(max(e * (a1 + f1 * s1), 0.0), 1.0)
+            v2 = min(max(e * (a2 + f1 * s2), 0.0), 1.0)
             out[i, j, 0] = table[int(v0 * top + 0.5)]
             out[i, j, 1] = table[int(v1 * top + 0.5)]
             out[i, j, 2] = table[int(v2 * top + 0.5)]

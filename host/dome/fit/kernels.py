@@ -1073,6 +1073,19 @@ def group_views(out: np.ndarray, nout: int, W: int) -> dict:
     return {g: out[plane * lo:plane * hi].reshape(nout, W, hi - lo) for g, (lo, hi) in CH.items()}
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _excess_colour(a0, a1, a2, s0, s1, s2, wmono):
+    """Eq. 3's S_rgb * A_m / S_m: the colour the lobe's excess (f - 1) is painted in, scaled so that in
+    monochrome it is the albedo's — the albedo's own colour where no specular colour was measured
+    (SPECULAR_COLOUR_MIN)."""
+    am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
+    sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
+    if not sm > SPECULAR_COLOUR_MIN * am:
+        return a0, a1, a2
+    k = am / sm if sm > 1e-9 else 0.0
+    return s0 * k, s1 * k, s2 * k
+
+
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
 def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, vis, vidx, vw, out):
     """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights
@@ -1105,11 +1118,7 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
             nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
             a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]
             s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]
-            am = wmono[0] * a0 + wmono[1] * a1 + wmono[2] * a2
-            sm = wmono[0] * s0 + wmono[1] * s1 + wmono[2] * s2
-            if not sm > SPECULAR_COLOUR_MIN * am:       # (no colour of its own measured: see SPECULAR_COLOUR_MIN)
-                s0, s1, s2, sm = a0, a1, a2, am
-            k = am / sm if sm > 1e-9 else 0.0
+            s0, s1, s2 = _excess_colour(a0, a1, a2, s0, s1, s2, wmono)
             pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
             has_lobe = ps > 0.0 and math.isfinite(pa) and math.isfinite(ps)
             ax, ay, az = spec_vec[r, c, 0], spec_vec[r, c, 1], spec_vec[r, c, 2]
@@ -1126,9 +1135,9 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
                     w = _acos_deg(L[0, j] * ax + L[1, j] * ay + L[2, j] * az)
                     t = w / ps
                     f1 = pa / (1.0 + t * t) + fa * w + fs - 1.0
-                o0 += e * gains[j, 0] * max(a0 + f1 * s0 * k, 0.0)
-                o1 += e * gains[j, 1] * max(a1 + f1 * s1 * k, 0.0)
-                o2 += e * gains[j, 2] * max(a2 + f1 * s2 * k, 0.0)
+                o0 += e * gains[j, 0] * max(a0 + f1 * s0, 0.0)
+                o1 += e * gains[j, 1] * max(a1 + f1 * s1, 0.0)
+                o2 += e * gains[j, 2] * max(a2 + f1 * s2, 0.0)
             out[r, c, 0] = o0
             out[r, c, 1] = o1
             out[r, c, 2] = o2
