@@ -90,3 +90,28 @@ def test_interlock_opened_mid_sequence_raises_alarm(dome):
     out = ctl.run(seq, on_frame=on_frame, timeout_s=10)
     assert out.state == "ALARM" and out.alarm == "INTERLOCK"
     assert len([e for e in sim.trace() if e["ev"] == "lamp_on"]) == 3
+
+
+def test_every_lamp_lights_within_a_microsecond_of_its_x_sync_edge(dome_factory):
+    """The X-sync edge fires the lamp from its interrupt's first instructions: nothing the main loop does may hold
+    it. (It did: copying the capture record and reading the clock with interrupts off held an edge up to 4 us.)
+    Three free-running sequences, simulated flat out, measured on the simulator's cycle-exact trace."""
+    with dome_factory(time_scale=0) as (sim, link):
+        link.call("SET_SETTING", key="HOST_TIMEOUT_MS", value=60000)
+        link.call("SET_SETTING", key="DUTY_REFILL_MS", value=20)
+        ctl = Controller(link)
+        for start in (0, 64, 128):
+            sim.wait_camera_idle()
+            seq = ctl.load(ctl.plan([(start + k) % 64 for k in range(64)], pulse_us=300, xsync_timeout_ms=500,
+                                    confirm_us=2000), pacing="FREE_RUN", release_ms=10, interval_ms=60)
+            out = ctl.run(seq, timeout_s=60)
+            assert out.state == "DONE" and all(r.ok for r in out.frames)
+        latencies, edge = [], None
+        for e in sim.trace():
+            if e["ev"] == "xsync" and e["closed"] == 1:
+                edge = e["cycle"]
+            elif e["ev"] == "lamp_on" and edge is not None:
+                latencies.append((e["cycle"] - edge) / 16.0)  # cycles at 16 MHz -> us
+                edge = None
+    assert len(latencies) == 192
+    assert max(latencies) <= 1.0, sorted(latencies)[-5:]

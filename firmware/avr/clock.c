@@ -11,6 +11,9 @@ static volatile uint32_t overflows;
 static volatile uint16_t pulse_ticks;
 static volatile uint16_t t5_offset;      /* TCNT4 - TCNT5, constant once both run */
 static volatile struct sync_capture cap;
+/* Changed by every interrupt that writes cap, after writing: port_sync_read copies cap with interrupts on (a copy
+ * with them off held an X-sync edge, and so the flash, up to 4 us) and copies again if one ran meanwhile. */
+static volatile uint8_t cap_gen;
 
 /* Ticks to microseconds: 2^16 ticks per overflow = 2^15 us. Wraps at 2^32 us as port.h promises. */
 static inline uint32_t to_us(uint32_t ovf, uint16_t ticks) { return (ovf << 15) + (ticks >> 1); }
@@ -63,12 +66,13 @@ ISR(TIMER4_OVF_vect) { overflows++; }
 
 uint32_t port_time_us(void)
 {
-    uint32_t t;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-        uint16_t ticks = TCNT4;
-        t = to_us(ovf_for(ticks), ticks);
+    uint16_t ticks;
+    uint32_t ovf;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { /* only the reads: an X-sync edge waits for what runs with interrupts off */
+        ticks = TCNT4;
+        ovf = ovf_for(ticks);
     }
-    return t;
+    return to_us(ovf, ticks);
 }
 
 /* Open the gate and schedule its closing; interrupts are off. */
@@ -115,6 +119,7 @@ void __vector_xsync_body(void)
         ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
         pulse_started(fire_ticks);
     }
+    cap_gen++;
 }
 
 /* The hardware timer ends every pulse, whatever the main loop is doing. */
@@ -125,6 +130,7 @@ ISR(TIMER4_COMPA_vect)
     uint16_t ticks = TCNT4;
     cap.ended = 1;
     cap.t_end = to_us(ovf_for(ticks), ticks);
+    cap_gen++;
 }
 
 ISR(TIMER5_CAPT_vect)
@@ -134,6 +140,7 @@ ISR(TIMER5_CAPT_vect)
         return; /* light before the fire is not a confirmation */
     if (cap.confirm_count++ == 0)
         cap.t_confirm = to_us(ovf_for_past(t4), t4);
+    cap_gen++;
 }
 
 void port_fire_arm(uint16_t pulse_us)
@@ -172,7 +179,9 @@ uint8_t port_outputs_on(void) { return !(OE_PORT & _BV(OE_BIT)); }
 
 void port_sync_read(struct sync_capture *c)
 {
-    ATOMIC_BLOCK(ATOMIC_FORCEON) {
+    uint8_t gen;
+    do {
+        gen = cap_gen;
         c->xsync_count = cap.xsync_count;
         c->t_xsync = cap.t_xsync;
         c->fired = cap.fired;
@@ -181,7 +190,7 @@ void port_sync_read(struct sync_capture *c)
         c->t_end = cap.t_end;
         c->confirm_count = cap.confirm_count;
         c->t_confirm = cap.t_confirm;
-    }
+    } while (gen != cap_gen);
 }
 
 uint8_t port_sync_fired(void) { return cap.fired; }
