@@ -37,12 +37,14 @@ def main():
         done = 0
         while done < args.frames:
             n = min(128, args.frames - done)
+            sim.wait_camera_idle()  # the last sequence's last file written: a release now is not ignored
             seq = ctl.load(ctl.plan([(done + k) % 64 for k in range(n)], pulse_us=300, xsync_timeout_ms=500,
                                     confirm_us=2000), pacing="FREE_RUN", release_ms=10, interval_ms=60,
                            verify=False)
             out = ctl.run(seq, timeout_s=60)
             if out.state != "DONE" or not all(r.ok for r in out.frames):
-                sys.exit(f"sequence ended {out.state}/{out.alarm} with {sum(not r.ok for r in out.frames)} bad frames")
+                sys.exit(f"sequence ended {out.state}/{out.alarm} with {sum(not r.ok for r in out.frames)} bad frames: "
+                         f"{[r for r in out.frames if not r.ok][:3]}")
             done += n
         link.close()
         port.close()

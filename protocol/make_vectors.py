@@ -125,6 +125,9 @@ def main():
     ex = digest.digest_bytes(seq_id=513, trigger="CONTROLLER", pacing="HOST_ACK", focus_lead_ms=0, release_ms=20,
                              interval_ms=0, frames=[(37, 500, 2000, 5000), (0, 10, 30000, 50)])
     v.append(f"vector seq_digest_example\ncrc_input {hx(ex)}\ncrc {codec.crc16(ex):04X}\nend\n")
+    lamps = {f"lamp_{i}": (i * 29 + 5) % 64 if i < 3 else 0 for i in range(40)}
+    v.append(frame_vector("seq_lamps", 27, "SEQ_LAMPS", reply=error_reply(27, 0x12, "NOT_LOADED"), index=61, count=3,
+                          pulse_us=500, xsync_timeout_ms=2000, confirm_us=3000, **lamps))
     v.append(frame_vector("seq_zero_in_payload", 0, "SEQ_CONFIG", seq_id=256, frame_count=1, trigger="HOST",
                           pacing="FREE_RUN", focus_lead_ms=0, release_ms=10, interval_ms=0))
     v.append(frame_vector("ok", 200, "OK", cmd=3))
@@ -150,6 +153,8 @@ def main():
                             "RANGE", 5))
     v.append(refused_vector("pulse_over_max", 25, 0x08, struct.pack("<BHH", 1, 10001, 1000), "RANGE", 1))
     v.append(refused_vector("set_setting_below_floor", 12, 0x0B, struct.pack("<BI", 2, 50), "RANGE", 1))
+    v.append(refused_vector("seq_lamps_count_zero", 28, 0x12, struct.pack("<BBHHH", 0, 0, 500, 100, 1000) + bytes(40),
+                            "RANGE", 1))
     v.append(refused_vector("seq_id_zero", 26, 0x05, struct.pack("<H", 0), "RANGE", 0))
     # Frames the receiver drops (answered with an uncached ERROR, seq 0, cmd 0: the host takes it as a NAK).
     good = codec.encode(30, "STATUS")

@@ -148,3 +148,40 @@ def test_a_loaded_sequence_is_checked_by_its_digest_and_a_changed_frame_is_named
     # the same frames under another release time: only the digest can tell, and it does
     with pytest.raises(SequenceError, match="configured otherwise"):
         ctl.verify(seq, [FramePlan(lamp=k) for k in (3, 8, 11)], **dict(config, release_ms=60))
+
+
+def test_a_sequence_loads_in_runs_of_shared_limits_and_without_seq_lamps_frame_by_frame(dome):
+    """68 frames with one odd frame in them: SEQ_LAMPS carries the runs (at most 40 frames each), SEQ_FRAME the
+    odd one; every frame reads back as planned. A firmware that does not know SEQ_LAMPS (UNKNOWN_MSG) gets the
+    same sequence frame by frame."""
+    from dome.controller import Controller, FramePlan
+
+    sim, link = dome
+    plan = [FramePlan(lamp=(k * 37) % 64) for k in range(68)]
+    plan[50] = FramePlan(lamp=9, pulse_us=700)
+    config = dict(trigger="CONTROLLER", pacing="HOST_ACK", focus_lead_ms=0, release_ms=50, interval_ms=0)
+
+    class Counting:
+        """The real link, counting the commands sent, and (old=True) refusing SEQ_LAMPS as older firmware does."""
+
+        def __init__(self, old=False):
+            self.old, self.sent = old, []
+
+        def call(self, name, **fields):
+            self.sent.append(name)
+            if self.old and name == "SEQ_LAMPS":
+                raise ControllerError(name, "UNKNOWN_MSG", None, 0)
+            return link.call(name, **fields)
+
+    for old in (False, True):
+        counting = Counting(old)
+        ctl = Controller(counting)
+        ctl.load(plan, **config)  # verified by the digest
+        loads = [n for n in counting.sent if n in ("SEQ_LAMPS", "SEQ_FRAME")]
+        if old:
+            assert loads == ["SEQ_LAMPS"] + ["SEQ_FRAME"] * 68
+        else:
+            assert loads == ["SEQ_LAMPS", "SEQ_LAMPS", "SEQ_FRAME", "SEQ_LAMPS"]  # 0-39, 40-49, 50, 51-67
+        for i in (0, 39, 40, 49, 50, 51, 67):
+            back = link.call("GET_FRAME", index=i)
+            assert (back["lamp"], back["pulse_us"], back["xsync_timeout_ms"], back["confirm_us"]) == plan[i].as_tuple()

@@ -111,6 +111,11 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
         if (err == ERROR_RANGE)
             field = F_SEQ_FRAME_INDEX;
         break;
+    case MSG_SEQ_LAMPS:
+        err = seq_load_lamps(v, &detail);
+        if (err == ERROR_RANGE)
+            field = F_SEQ_LAMPS_COUNT;
+        break;
     case MSG_SEQ_START:
         err = seq_start((uint16_t)v[F_SEQ_START_SEQ_ID], now, &detail);
         break;

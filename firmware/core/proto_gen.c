@@ -19,17 +19,18 @@ const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM = {
     {MSG_CLEAR_ALARM, PK_COMMAND, 0, 22, 0},
     {MSG_GET_FRAME, PK_COMMAND, 1, 22, 1},
     {MSG_GET_SEQ_DIGEST, PK_COMMAND, 0, 23, 0},
-    {MSG_OK, PK_REPLY, 1, 23, 1},
-    {MSG_IDENTITY, PK_REPLY, 12, 24, 20},
-    {MSG_STATUS_REPLY, PK_REPLY, 9, 36, 13},
-    {MSG_SETTING, PK_REPLY, 2, 45, 5},
-    {MSG_FRAME_INFO, PK_REPLY, 5, 47, 8},
-    {MSG_SEQ_DIGEST, PK_REPLY, 3, 52, 5},
-    {MSG_ERROR, PK_REPLY, 4, 55, 5},
-    {MSG_BOOT, PK_EVENT, 3, 59, 4},
-    {MSG_FRAME, PK_EVENT, 11, 62, 25},
-    {MSG_ARMED, PK_EVENT, 5, 73, 9},
-    {MSG_STATE, PK_EVENT, 4, 78, 5},
+    {MSG_SEQ_LAMPS, PK_COMMAND, 45, 23, 48},
+    {MSG_OK, PK_REPLY, 1, 68, 1},
+    {MSG_IDENTITY, PK_REPLY, 12, 69, 20},
+    {MSG_STATUS_REPLY, PK_REPLY, 9, 81, 13},
+    {MSG_SETTING, PK_REPLY, 2, 90, 5},
+    {MSG_FRAME_INFO, PK_REPLY, 5, 92, 8},
+    {MSG_SEQ_DIGEST, PK_REPLY, 3, 97, 5},
+    {MSG_ERROR, PK_REPLY, 4, 100, 5},
+    {MSG_BOOT, PK_EVENT, 3, 104, 4},
+    {MSG_FRAME, PK_EVENT, 11, 107, 25},
+    {MSG_ARMED, PK_EVENT, 5, 118, 9},
+    {MSG_STATE, PK_EVENT, 4, 123, 5},
 };
 
 const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
@@ -56,6 +57,51 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {4, 0UL, 4294967295UL}, /* SET_SETTING.value */
     {1, 0UL, 255UL}, /* EVENT_ACK.event_seq */
     {1, 0UL, 127UL}, /* GET_FRAME.index */
+    {1, 0UL, 127UL}, /* SEQ_LAMPS.index */
+    {1, 1UL, 40UL}, /* SEQ_LAMPS.count */
+    {2, 10UL, 10000UL}, /* SEQ_LAMPS.pulse_us */
+    {2, 10UL, 30000UL}, /* SEQ_LAMPS.xsync_timeout_ms */
+    {2, 50UL, 50000UL}, /* SEQ_LAMPS.confirm_us */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_0 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_1 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_2 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_3 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_4 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_5 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_6 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_7 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_8 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_9 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_10 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_11 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_12 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_13 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_14 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_15 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_16 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_17 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_18 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_19 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_20 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_21 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_22 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_23 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_24 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_25 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_26 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_27 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_28 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_29 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_30 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_31 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_32 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_33 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_34 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_35 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_36 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_37 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_38 */
+    {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_39 */
     {1, 0UL, 255UL}, /* OK.cmd */
     {1, 0UL, 255UL}, /* IDENTITY.proto */
     {1, 0UL, 255UL}, /* IDENTITY.fw_major */
@@ -145,6 +191,7 @@ const char *const proto_msg_names[PROTO_NMSGS] = {
     "CLEAR_ALARM",
     "GET_FRAME",
     "GET_SEQ_DIGEST",
+    "SEQ_LAMPS",
     "OK",
     "IDENTITY",
     "STATUS_REPLY",
@@ -181,6 +228,51 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "value",
     "event_seq",
     "index",
+    "index",
+    "count",
+    "pulse_us",
+    "xsync_timeout_ms",
+    "confirm_us",
+    "lamp_0",
+    "lamp_1",
+    "lamp_2",
+    "lamp_3",
+    "lamp_4",
+    "lamp_5",
+    "lamp_6",
+    "lamp_7",
+    "lamp_8",
+    "lamp_9",
+    "lamp_10",
+    "lamp_11",
+    "lamp_12",
+    "lamp_13",
+    "lamp_14",
+    "lamp_15",
+    "lamp_16",
+    "lamp_17",
+    "lamp_18",
+    "lamp_19",
+    "lamp_20",
+    "lamp_21",
+    "lamp_22",
+    "lamp_23",
+    "lamp_24",
+    "lamp_25",
+    "lamp_26",
+    "lamp_27",
+    "lamp_28",
+    "lamp_29",
+    "lamp_30",
+    "lamp_31",
+    "lamp_32",
+    "lamp_33",
+    "lamp_34",
+    "lamp_35",
+    "lamp_36",
+    "lamp_37",
+    "lamp_38",
+    "lamp_39",
     "cmd",
     "proto",
     "fw_major",

@@ -32,6 +32,7 @@
 #define MSG_CLEAR_ALARM 0x0F
 #define MSG_GET_FRAME 0x10
 #define MSG_GET_SEQ_DIGEST 0x11
+#define MSG_SEQ_LAMPS 0x12
 #define MSG_OK 0x40
 #define MSG_IDENTITY 0x41
 #define MSG_STATUS_REPLY 0x42
@@ -85,6 +86,53 @@
 #define F_GET_FRAME_INDEX 0
 #define NF_GET_FRAME 1
 #define NF_GET_SEQ_DIGEST 0
+#define F_SEQ_LAMPS_INDEX 0
+#define F_SEQ_LAMPS_COUNT 1
+#define F_SEQ_LAMPS_PULSE_US 2
+#define F_SEQ_LAMPS_XSYNC_TIMEOUT_MS 3
+#define F_SEQ_LAMPS_CONFIRM_US 4
+#define F_SEQ_LAMPS_LAMP_0 5
+#define R_SEQ_LAMPS_LAMP 40
+#define F_SEQ_LAMPS_LAMP_1 6
+#define F_SEQ_LAMPS_LAMP_2 7
+#define F_SEQ_LAMPS_LAMP_3 8
+#define F_SEQ_LAMPS_LAMP_4 9
+#define F_SEQ_LAMPS_LAMP_5 10
+#define F_SEQ_LAMPS_LAMP_6 11
+#define F_SEQ_LAMPS_LAMP_7 12
+#define F_SEQ_LAMPS_LAMP_8 13
+#define F_SEQ_LAMPS_LAMP_9 14
+#define F_SEQ_LAMPS_LAMP_10 15
+#define F_SEQ_LAMPS_LAMP_11 16
+#define F_SEQ_LAMPS_LAMP_12 17
+#define F_SEQ_LAMPS_LAMP_13 18
+#define F_SEQ_LAMPS_LAMP_14 19
+#define F_SEQ_LAMPS_LAMP_15 20
+#define F_SEQ_LAMPS_LAMP_16 21
+#define F_SEQ_LAMPS_LAMP_17 22
+#define F_SEQ_LAMPS_LAMP_18 23
+#define F_SEQ_LAMPS_LAMP_19 24
+#define F_SEQ_LAMPS_LAMP_20 25
+#define F_SEQ_LAMPS_LAMP_21 26
+#define F_SEQ_LAMPS_LAMP_22 27
+#define F_SEQ_LAMPS_LAMP_23 28
+#define F_SEQ_LAMPS_LAMP_24 29
+#define F_SEQ_LAMPS_LAMP_25 30
+#define F_SEQ_LAMPS_LAMP_26 31
+#define F_SEQ_LAMPS_LAMP_27 32
+#define F_SEQ_LAMPS_LAMP_28 33
+#define F_SEQ_LAMPS_LAMP_29 34
+#define F_SEQ_LAMPS_LAMP_30 35
+#define F_SEQ_LAMPS_LAMP_31 36
+#define F_SEQ_LAMPS_LAMP_32 37
+#define F_SEQ_LAMPS_LAMP_33 38
+#define F_SEQ_LAMPS_LAMP_34 39
+#define F_SEQ_LAMPS_LAMP_35 40
+#define F_SEQ_LAMPS_LAMP_36 41
+#define F_SEQ_LAMPS_LAMP_37 42
+#define F_SEQ_LAMPS_LAMP_38 43
+#define F_SEQ_LAMPS_LAMP_39 44
+#define NF_SEQ_LAMPS 45
 #define F_OK_CMD 0
 #define NF_OK 1
 #define F_IDENTITY_PROTO 0
@@ -155,7 +203,7 @@
 #define F_STATE_SEQ_ID 2
 #define F_STATE_FRAME 3
 #define NF_STATE 4
-#define PROTO_MAX_FIELDS 12
+#define PROTO_MAX_FIELDS 45
 
 /* enum trigger */
 #define TRIGGER_CONTROLLER 0
@@ -239,8 +287,8 @@ struct proto_field { uint8_t size; uint32_t min, max; };
 struct proto_msg { uint8_t id, kind, nfields, first_field, length; };
 struct setting_desc { uint8_t key; uint32_t def, min, max; };
 
-#define PROTO_NMSGS 28
-#define PROTO_NFIELDS 82
+#define PROTO_NMSGS 29
+#define PROTO_NFIELDS 127
 extern const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM;
 extern const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM;
 extern const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM;

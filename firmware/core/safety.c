@@ -8,6 +8,11 @@ static uint32_t last_fire[PROTO_LAMP_COUNT];
 static uint8_t recent[PROTO_LAMP_COUNT / 8]; /* bit set: last_fire is within the re-fire interval */
 static uint8_t tokens;
 static uint32_t t_refill;
+/* A reset forgets when each lamp last fired, and the host may fire again at once (a brown-out mid-sequence: the
+ * host reloads the rest and starts it within milliseconds). Any lamp may have fired just before the reset, so
+ * none fires until the compiled-in floor interval has passed since boot. */
+static uint8_t boot_hold;
+static uint32_t t_boot;
 
 /* A lowered DUTY_BURST takes effect at once, not at the next refill. */
 static void clamp_tokens(void)
@@ -26,11 +31,15 @@ void safety_init(uint32_t now_us)
         recent[i] = 0;
     tokens = (uint8_t)settings_get(SETTING_DUTY_BURST);
     t_refill = now_us;
+    boot_hold = 1;
+    t_boot = now_us;
 }
 
 void safety_poll(uint32_t now_us)
 {
     uint32_t interval = refire_us();
+    if (boot_hold && elapsed_us(now_us, t_boot) >= PROTO_MIN_REFIRE_FLOOR_MS * 1000UL)
+        boot_hold = 0;
     for (uint8_t lamp = 0; lamp < PROTO_LAMP_COUNT; lamp++)
         if ((recent[lamp >> 3] & (1 << (lamp & 7))) && elapsed_us(now_us, last_fire[lamp]) >= interval)
             recent[lamp >> 3] &= (uint8_t)~(1 << (lamp & 7));
@@ -58,6 +67,13 @@ uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why)
         uint32_t elapsed = elapsed_us(now_us, last_fire[lamp]), interval = refire_us();
         if (elapsed < interval) {
             wait_us = interval - elapsed;
+            *why = ERROR_SAFETY_REFIRE;
+        }
+    }
+    if (boot_hold) {
+        uint32_t since = elapsed_us(now_us, t_boot), floor_us = PROTO_MIN_REFIRE_FLOOR_MS * 1000UL;
+        if (since < floor_us && floor_us - since > wait_us) {
+            wait_us = floor_us - since;
             *why = ERROR_SAFETY_REFIRE;
         }
     }

@@ -126,6 +126,29 @@ uint8_t seq_load_frame(const uint32_t *v, uint16_t *detail)
     return ERROR_NONE;
 }
 
+uint8_t seq_load_lamps(const uint32_t *v, uint16_t *detail)
+{
+    uint8_t err = busy_error(detail);
+    if (err)
+        return err;
+    uint8_t first = (uint8_t)v[F_SEQ_LAMPS_INDEX], count = (uint8_t)v[F_SEQ_LAMPS_COUNT];
+    if (s.frame_count == 0)
+        return ERROR_NOT_LOADED;
+    if ((uint16_t)first + count > s.frame_count) { /* nothing is written: the host's plan is wrong */
+        *detail = s.frame_count;
+        return ERROR_RANGE;
+    }
+    for (uint8_t k = 0; k < count; k++) {
+        uint8_t i = (uint8_t)(first + k);
+        frames[i].lamp = (uint8_t)v[F_SEQ_LAMPS_LAMP_0 + k];
+        frames[i].pulse_us = (uint16_t)v[F_SEQ_LAMPS_PULSE_US];
+        frames[i].xsync_timeout_ms = (uint16_t)v[F_SEQ_LAMPS_XSYNC_TIMEOUT_MS];
+        frames[i].confirm_us = (uint16_t)v[F_SEQ_LAMPS_CONFIRM_US];
+        loaded[i >> 3] |= (uint8_t)(1 << (i & 7));
+    }
+    return ERROR_NONE;
+}
+
 uint8_t seq_get_frame(uint8_t index, uint32_t *reply)
 {
     if (index >= s.frame_count || !(loaded[index >> 3] & (1 << (index & 7))))

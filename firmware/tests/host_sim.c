@@ -118,6 +118,10 @@ void host_reset(void)
     host.auto_ack = 1;
     controller_init(RESET_CAUSE_POWER_ON);
     host_pump();
+    /* A host connects after the boot hold-off (no lamp fires within the re-fire floor of a reset): tests begin
+     * there, as a host's handshake does; test_sequencer.c tests the hold-off itself. */
+    fake_run(PROTO_MIN_REFIRE_FLOOR_MS * 1000UL, 1000);
+    host_pump();
 }
 
 int host_wait_event(uint8_t id, uint32_t timeout_us)

@@ -6,6 +6,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <cmocka.h>
+#include "controller.h"
 #include "fake_port.h"
 #include "host_sim.h"
 #include "proto_gen.h"
@@ -367,6 +368,76 @@ static void test_sequence_digest_matches_the_shared_vector(void **state)
     assert_int_not_equal(host_call(MSG_GET_SEQ_DIGEST, NULL).v[F_SEQ_DIGEST_CRC], want);
 }
 
+/* SEQ_LAMPS loads in one command what SEQ_FRAME loads frame by frame (the digests agree), refuses a run past
+ * frame_count without writing any of it, and the sequence it loads fires its lamps in order. */
+static void test_seq_lamps_loads_what_seq_frame_loads(void **state)
+{
+    (void)state;
+    enum { N = 45 };
+    uint8_t lamps[N];
+    for (int i = 0; i < N; i++)
+        lamps[i] = (uint8_t)((i * 29 + 5) % 64);
+    configure(600, N, TRIGGER_CONTROLLER, PACING_HOST_ACK, lamps);
+    struct hmsg r = host_call(MSG_GET_SEQ_DIGEST, NULL);
+    assert_int_equal(r.id, MSG_SEQ_DIGEST);
+    uint32_t want = r.v[F_SEQ_DIGEST_CRC];
+
+    uint32_t c[NF_SEQ_CONFIG] = {600, N, TRIGGER_CONTROLLER, PACING_HOST_ACK, 0, 50, 200};
+    assert_int_equal(host_call(MSG_SEQ_CONFIG, c).id, MSG_OK);
+    uint32_t m[NF_SEQ_LAMPS] = {0};
+    m[F_SEQ_LAMPS_PULSE_US] = 500, m[F_SEQ_LAMPS_XSYNC_TIMEOUT_MS] = 200, m[F_SEQ_LAMPS_CONFIRM_US] = 2000;
+    m[F_SEQ_LAMPS_INDEX] = 40, m[F_SEQ_LAMPS_COUNT] = 6; /* frames 40..45: one past the end */
+    for (int k = 0; k < 6; k++)
+        m[F_SEQ_LAMPS_LAMP_0 + k] = 9;
+    r = host_call(MSG_SEQ_LAMPS, m);
+    assert_int_equal(r.v[F_ERROR_CODE], ERROR_RANGE);
+    assert_int_equal(r.v[F_ERROR_FIELD], F_SEQ_LAMPS_COUNT);
+    assert_int_equal(r.v[F_ERROR_DETAIL], N);
+    assert_int_equal(call1(MSG_GET_FRAME, 40).v[F_ERROR_CODE], ERROR_NOT_LOADED);
+    for (int first = 0; first < N; first += R_SEQ_LAMPS_LAMP) {
+        int count = N - first < R_SEQ_LAMPS_LAMP ? N - first : R_SEQ_LAMPS_LAMP;
+        m[F_SEQ_LAMPS_INDEX] = (uint32_t)first, m[F_SEQ_LAMPS_COUNT] = (uint32_t)count;
+        for (int k = 0; k < R_SEQ_LAMPS_LAMP; k++)
+            m[F_SEQ_LAMPS_LAMP_0 + k] = k < count ? lamps[first + k] : 0;
+        assert_int_equal(call1(MSG_SEQ_START, 600).v[F_ERROR_CODE], ERROR_NOT_LOADED); /* not all loaded yet */
+        assert_int_equal(host_call(MSG_SEQ_LAMPS, m).id, MSG_OK);
+    }
+    r = host_call(MSG_GET_SEQ_DIGEST, NULL);
+    assert_int_equal(r.id, MSG_SEQ_DIGEST);
+    assert_int_equal(r.v[F_SEQ_DIGEST_CRC], want);
+    r = call1(MSG_GET_FRAME, 41);
+    assert_int_equal(r.v[F_FRAME_INFO_LAMP], lamps[41]);
+    assert_int_equal(r.v[F_FRAME_INFO_CONFIRM_US], 2000);
+    assert_int_equal(call1(MSG_SEQ_START, 600).id, MSG_OK);
+    assert_int_equal(run_acked(N), N);
+    assert_int_equal(fake.nfires, N);
+    for (int i = 0; i < N; i++)
+        assert_int_equal(fake.fires[i].lamp, lamps[i]);
+}
+
+/* A reset forgets when each lamp last fired: a lamp that fired just before a brown-out is not fired again within
+ * the re-fire floor, whether a test fire asks (refused, with the time to wait) or a sequence reloaded at once. */
+static void test_no_lamp_fires_within_the_floor_of_a_reset(void **state)
+{
+    (void)state;
+    uint32_t tf[NF_TEST_FIRE] = {5, 500, 1000};
+    assert_int_equal(host_call(MSG_TEST_FIRE, tf).id, MSG_OK);
+    fake_run(20000, 100);
+    assert_int_equal(fake.nfires, 1);
+    uint32_t t_boot = fake.now;
+    controller_init(RESET_CAUSE_BROWN_OUT); /* RAM lost: lamp 5's fire is forgotten */
+    host_pump();
+    struct hmsg r = host_call(MSG_TEST_FIRE, tf);
+    assert_int_equal(r.v[F_ERROR_CODE], ERROR_SAFETY_REFIRE);
+    assert_true(r.v[F_ERROR_DETAIL] > 90 && r.v[F_ERROR_DETAIL] <= PROTO_MIN_REFIRE_FLOOR_MS);
+    uint8_t lamps[1] = {5};
+    configure(40, 1, TRIGGER_CONTROLLER, PACING_HOST_ACK, lamps);
+    assert_int_equal(call1(MSG_SEQ_START, 40).id, MSG_OK);
+    assert_int_equal(run_acked(1), 1);
+    assert_int_equal(fake.nfires, 2);
+    assert_true(fake.fires[1].t_on - t_boot >= PROTO_MIN_REFIRE_FLOOR_MS * 1000UL);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -385,6 +456,8 @@ int main(void)
         cmocka_unit_test_setup(test_config_refused_while_running, setup),
         cmocka_unit_test_setup(test_incomplete_load_refuses_start, setup),
         cmocka_unit_test_setup(test_sequence_digest_matches_the_shared_vector, setup),
+        cmocka_unit_test_setup(test_seq_lamps_loads_what_seq_frame_loads, setup),
+        cmocka_unit_test_setup(test_no_lamp_fires_within_the_floor_of_a_reset, setup),
     };
     return cmocka_run_group_tests_name("sequencer", tests, NULL, NULL);
 }

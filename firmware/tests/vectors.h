@@ -5,7 +5,7 @@
 #include <stdint.h>
 
 #define VEC_BYTES 512
-#define VEC_FIELDS 16
+#define VEC_FIELDS 48
 
 struct vec {
     char name[64];

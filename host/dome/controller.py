@@ -14,6 +14,8 @@ from .protocol.messages import ENUMS, TABLE
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
 STATE = {v: k for k, v in ENUMS["state"].items()}
 ALARM = {v: k for k, v in ENUMS["alarm"].items()}
+SEQ_LAMPS_MAX = next(f["repeat"] for m in TABLE["messages"] if m["name"] == "SEQ_LAMPS" for f in m["fields"]
+                     if f.get("group") == "lamp")  # frames one SEQ_LAMPS loads at most
 
 
 @dataclass
@@ -83,6 +85,7 @@ class Controller:
     def __init__(self, link: Link):
         self.link = link
         self._pacing: dict[int, str] = {}
+        self._seq_lamps = True  # until the firmware says it does not know SEQ_LAMPS
 
     def new_sequence_id(self) -> int:
         with _SEQUENCE_IDS_LOCK:
@@ -100,12 +103,38 @@ class Controller:
         config = dict(trigger=trigger, pacing=pacing, focus_lead_ms=focus_lead_ms, release_ms=release_ms,
                       interval_ms=interval_ms)
         self.link.call("SEQ_CONFIG", seq_id=seq_id, frame_count=len(plan), **config)
-        for i, f in enumerate(plan):
-            self.link.call("SEQ_FRAME", index=i, lamp=f.lamp, pulse_us=f.pulse_us,
-                           xsync_timeout_ms=f.xsync_timeout_ms, confirm_us=f.confirm_us)
+        self._load_frames(plan)
         if verify:
             self.verify(seq_id, plan, **config)
         return seq_id
+
+    def _load_frames(self, plan: list[FramePlan]):
+        """Every frame of the plan: runs of frames with the same limits as SEQ_LAMPS (up to 40 frames a round trip;
+        a session's 68 took 130 ms one SEQ_FRAME at a time), the rest one by one; a firmware without SEQ_LAMPS
+        is loaded frame by frame."""
+        per_message = SEQ_LAMPS_MAX if self._seq_lamps else 1
+        i = 0
+        while i < len(plan):
+            limits = plan[i].as_tuple()[1:]
+            n = 1
+            while n < per_message and i + n < len(plan) and plan[i + n].as_tuple()[1:] == limits:
+                n += 1
+            if n > 1:
+                lamps = {f"lamp_{k}": plan[i + k].lamp if k < n else 0 for k in range(SEQ_LAMPS_MAX)}
+                try:
+                    self.link.call("SEQ_LAMPS", index=i, count=n, pulse_us=limits[0], xsync_timeout_ms=limits[1],
+                                   confirm_us=limits[2], **lamps)
+                except ControllerError as exc:
+                    if exc.code != "UNKNOWN_MSG":
+                        raise
+                    self._seq_lamps, per_message = False, 1  # firmware older than SEQ_LAMPS
+                    continue
+                i += n
+                continue
+            f = plan[i]
+            self.link.call("SEQ_FRAME", index=i, lamp=f.lamp, pulse_us=f.pulse_us,
+                           xsync_timeout_ms=f.xsync_timeout_ms, confirm_us=f.confirm_us)
+            i += 1
 
     def verify(self, seq_id: int, plan: list[FramePlan], **config):
         """Check that the controller holds this sequence, configured as config (SEQ_CONFIG's trigger, pacing,
@@ -136,12 +165,16 @@ class Controller:
                                     f"us, {f.xsync_timeout_ms} ms, {f.confirm_us} us)")
 
     def run(self, seq_id: int, *, on_frame: Callable[[FrameResult], str] | None = None,
-            on_armed: Callable[[dict], None] | None = None, timeout_s: float = 60.0) -> SequenceOutcome:
+            on_armed: Callable[[dict], None] | None = None, after_next: Callable[[FrameResult], None] | None = None,
+            timeout_s: float = 60.0) -> SequenceOutcome:
         """Start seq_id and see it through.
 
         on_frame(result) is called for every reported frame and returns "advance", "repeat" or "abort" (host-ack
-        pacing; it is where the caller stores and checks the image). on_armed(fields) is called in host-trigger mode
-        when the lamp is ready and the camera should be fired.
+        pacing: it is where the caller waits for the image). after_next(result) is called once the controller has
+        been told (NEXT answered, or at once with free-running pacing), whatever on_frame returned, unless it
+        aborted: the caller's slower work on the frame (download, store) then overlaps the next frame's release,
+        shutter lag and exposure instead of delaying them. on_armed(fields) is called in host-trigger mode when the
+        lamp is ready and the camera should be fired.
         """
         boot_id = self.link.boot_id
         self.link.call("SEQ_START", seq_id=seq_id)
@@ -178,6 +211,8 @@ class Controller:
                         if exc.code not in ("ALARM_ACTIVE", "BAD_STATE"):
                             raise
                         # the sequence ended meanwhile (alarm, abort); its STATE event says how
+                if after_next:
+                    after_next(r)
             elif ev.name == "STATE" and f["seq_id"] == seq_id and f["state"] != ENUMS["state"]["RUNNING"]:
                 out.state, out.alarm = STATE[f["state"]], ALARM.get(f["alarm"], str(f["alarm"]))
                 return out

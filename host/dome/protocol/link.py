@@ -80,10 +80,20 @@ class Link:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> dict:
-        """Start the threads and perform the identity handshake; returns the IDENTITY fields."""
+        """Start the threads and perform the identity handshake; returns the IDENTITY fields. A controller that
+        has only just booted fires no lamp within the re-fire floor of its reset (PROTOCOL.md section 9): open()
+        returns once that has passed, so a first TEST_FIRE is not refused."""
         for t in self._threads:
             t.start()
-        return self.identify()
+        ident = self.identify()
+        # (The clock counts from boot; when it has wrapped, 71 minutes on, this may wait 0.1 s for nothing.)
+        floor_us = messages.PROTOCOL["min_refire_floor_ms"] * 1000
+        for _ in range(20):
+            hold_us = floor_us - self.call("STATUS")["time_us"]
+            if hold_us <= 0:
+                break
+            time.sleep(hold_us / 1e6)
+        return ident
 
     def close(self):
         self._closed.set()
