@@ -2,8 +2,9 @@
 minimum, for the fast and the realistic (DSLR) camera profiles.
 
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
-decision sent back (NEXT): download, atomic store, journal (decoding and verification run in a worker thread
-beside the capture). Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
+decision sent back (NEXT). The download, atomic store and journal follow NEXT, beside the next frame's release and
+exposure (their time is printed too); decoding and verification run in a worker thread beside the capture. Each
+profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it. Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
 The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
 64 frames and the check shots (the first lamp fired again every 16 frames: 4 more); the figure against the
 64 frames alone, and a session without check shots, are printed too.
@@ -30,6 +31,7 @@ PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000
 
 
 def run(profile: str, stack, workdir: Path, **policy):
+    policy.setdefault("camera_cycle_s", PROFILES[profile])  # as the daemon's config would say for this camera
     dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
     session = Session.create(workdir / profile, object_name=f"bench-{profile}", lamps=stack.lamp_indices,
                              light_dirs=dirs)
@@ -58,8 +60,10 @@ def _where(timings: list[dict], t0: float, wall: float) -> str:
     med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
     to_file = med([1000 * (t["file"] - t["event"]) for t in T])
     host = med([1000 * (t["decided"] - max(t["event"], t["file"])) for t in T])
+    store = med([1000 * (t["stored"] - t["decided"]) for t in T if "stored" in t])
     to_next = med([1000 * (b["event"] - a["decided"]) for a, b in zip(T, T[1:]) if b["event"] > a["decided"]])
-    return (f"per frame: event -> file {to_file:.1f} ms, host {host:.1f} ms, decision -> next event {to_next:.1f} ms; "
+    return (f"per frame: event -> file {to_file:.1f} ms, host {host:.1f} ms, decision -> next event {to_next:.1f} ms "
+            f"(download and store after the decision {store:.1f} ms); "
             f"start -> first event {1000 * (T[0]['event'] - t0):.0f} ms, last decision -> end "
             f"{1000 * (t0 + wall - T[-1]['decided']):.0f} ms")
 
@@ -87,15 +91,15 @@ def main():
         lines = []
         n, exposures, wall, minimum, med, worst, _ = run("dslr", stack, tmp / "plain", check_shot_every=0)
         print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
-              f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.1f} ms", flush=True)
+              f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.2f} ms", flush=True)
         for profile in ("fast", "dslr"):
             n, exposures, wall, minimum, med, worst, where = run(profile, stack, tmp)
             print(f"{profile:>4}: {n} frames and {exposures - n} check shots in {wall:.2f} s, camera-bound minimum "
                   f"{minimum:.2f} s, ratio {wall / minimum:.3f} ({wall / (minimum * n / exposures):.3f} against the "
-                  f"{n} frames alone); host overhead per frame median {med:.1f} ms, max {worst:.1f} ms "
+                  f"{n} frames alone); host overhead per frame median {med:.2f} ms, max {worst:.2f} ms "
                   f"(320x240 frames)\n      {where}", flush=True)
             lines.append(f"session frames={n} wall_s={wall:.2f} min_s={minimum:.2f} ratio={wall / minimum:.3f} "
-                         f"overhead_ms_median={med:.1f}")
+                         f"overhead_ms_median={med:.2f}")
         print(lines[-1])
 
 

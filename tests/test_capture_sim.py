@@ -367,3 +367,53 @@ def test_files_falling_one_behind_the_lamps_stop_the_session_at_once(tmp_path, r
             got = st.read_image(s.root / rec.linear)
             assert int(np.argmin([np.abs(got - t).mean() for t in truth])) == relief.lamp_indices.index(k), k
     assert any(e["ev"] == "fault" and e["what"] == "files_out_of_step" for e in events)
+
+
+def test_a_file_lost_in_its_download_after_next_is_shot_again_and_nothing_shifts(tmp_path, relief):
+    """NEXT goes to the controller as soon as the camera announces a file; the download follows. A download that
+    fails then leaves that frame missing, to be shot again in the next pass, and every other frame its own."""
+    from dome.camera import CameraError
+    from dome.camera.simulated import SimulatedCamera
+
+    class FlakyDownload(SimulatedCamera):
+        def download(self, folder, name):
+            if name == "IMG_0010.tif" and not getattr(self, "failed_once", False):
+                self.failed_once = True
+                raise CameraError("I/O problem (simulated: the transfer broke off)")
+            return super().download(folder, name)
+
+    session, events = new_session(tmp_path, relief), []
+    with DomeSim() as sim:
+        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        cam = FlakyDownload(sim.trace_path, lambda: sim.command("trigger"), relief, seed=7)
+        with Link(port) as link, cam:
+            engine = CaptureEngine(link, cam, session, CapturePolicy(), on_event=events.append)
+            state = engine.run()
+        port.close()
+        assert sim.stop() == 0 and not sim.violations()
+    lost = relief.lamp_indices[10]                     # exposure 10: no check shot before frame 16
+    assert state == "done" and sorted(session.frames) == relief.lamp_indices
+    assert session.frames[lost].attempt == 1 and session.frames[relief.lamp_indices[11]].attempt == 0
+    assert any(j["ev"] == "download_failed" and j["lamp"] == lost for j in session.read_journal())
+    assert any(e["ev"] == "retry" and e["lamp"] == lost for e in events)
+    exported = st.open_stack(session.root)
+    for k in (relief.lamp_indices[9], lost, relief.lamp_indices[11]):
+        got = exported.read(exported.lamp_indices.index(k))
+        assert int(np.argmin([np.abs(got - relief.read(j)).mean() for j in range(64)])) == relief.lamp_indices.index(k)
+    # the decision went out before the file was stored, every time
+    assert all(t["decided"] <= t["stored"] for t in engine.timings if "stored" in t)
+
+
+def test_check_shots_are_spaced_for_their_lamp_to_recover_when_the_camera_is_quick(tmp_path, relief):
+    """The fast camera (55 ms a frame) shoots 16 frames in under the lamps' 1 s re-fire interval: told its cycle,
+    the engine spreads 3 check shots instead of 4 (after 21, 43 and 64 frames), and none waits for its lamp."""
+    s, state, _ = capture(tmp_path, relief, camera_cycle_s=0.055)
+    assert state == "done"
+    checks = s.check_shots
+    assert [c["after_frames"] for c in checks] == [21, 43, 64] and all(c["status"] == "ok" for c in checks)
+    order = relief.lamp_indices
+    for c in checks:
+        before = s.frames[order[c["after_frames"] - 1]].timestamps_us["t_release"]
+        assert c["timestamps_us"]["t_release"] - before < 80_000  # one camera cycle, no re-fire wait (~100 ms)
+    first = s.frames[order[0]].timestamps_us["t_release"]
+    assert checks[0]["timestamps_us"]["t_release"] - first >= 1_000_000  # its lamp had recovered

@@ -239,6 +239,18 @@ def test_config_file_with_a_bad_check_shot_interval_is_refused(tmp_path, value):
         DaemonConfig.load(bad)
 
 
+@pytest.mark.parametrize("value", ["0", "-0.05", '"fast"', "true"])
+def test_config_file_with_a_bad_camera_cycle_is_refused_and_a_good_one_taken(tmp_path, value):
+    from dome.daemon import DaemonConfig
+
+    bad = tmp_path / "domed.toml"
+    bad.write_text(f"[capture]\ncamera_cycle_s = {value}\n")
+    with pytest.raises(ValueError, match=r"camera_cycle_s.*release-to-ready time in seconds"):
+        DaemonConfig.load(bad)
+    bad.write_text("[capture]\ncamera_cycle_s = 0.7\n")
+    assert DaemonConfig.load(bad).policy.camera_cycle_s == 0.7
+
+
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
     port = _free_port()
     token = tmp_path / "token"

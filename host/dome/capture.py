@@ -8,9 +8,10 @@ be out of register), and `dome resume` begins with a check shot, so a camera not
 is shot. A frame lit exactly as the one before it (verify: same_as) means the camera's files have fallen out of
 step with the lamps: the session stops too.
 
-The hot path per frame is short: the camera's file is stored (temp, fsync, rename) and journalled, and the
-controller is told NEXT at once. Decoding, verification and the linear 16-bit copy run meanwhile in a worker
-thread; a frame that fails verification is shot again in the next pass over the remaining lamps.
+The hot path per frame is short: as soon as the camera announces the frame's file the controller is told NEXT;
+the file is then downloaded and stored (temp, fsync, rename) and journalled while the next frame is released and
+exposed. Decoding, verification and the linear 16-bit copy run meanwhile in a worker thread; a frame that fails
+verification, or whose file is lost before it is stored, is shot again in the next pass over the remaining lamps.
 
 Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
 Session, so it runs the same against the simulated dome and a real one.
@@ -18,6 +19,7 @@ Session, so it runs the same against the simulated dome and a real one.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import queue
 import tempfile
@@ -57,6 +59,8 @@ class CapturePolicy:
     replug_wait_s: float = 30.0          # how long an unplugged camera may take to come back
     max_controller_resets: int = 2
     check_shot_every: int = 16           # fire the first lamp again after this many frames (0: no check shots)
+    camera_cycle_s: float | None = None  # the camera's release-to-ready time, when known: check shots are then
+                                         # spaced so their lamp has recovered (the controller's MIN_REFIRE_MS)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
@@ -81,7 +85,7 @@ class CaptureEngine:
         self._work: queue.Queue = queue.Queue()
         self._worker = threading.Thread(target=self._verify_worker, name="verify", daemon=True)
         self._worker.start()
-        # Per frame, monotonic seconds: frame event in, camera file announced, frame stored, decision made.
+        # Per frame, monotonic seconds: frame event in, camera file announced, decision made (NEXT), frame stored.
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
         self._since_check: list[int] = []    # lamps verified since the last good check shot (worker's order)
@@ -90,6 +94,9 @@ class CaptureEngine:
         self._check_reference = None         # (sha256, linear image) of the frame check shots are compared with
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
         self._quiet_since: float | None = None  # run(): since when the camera's queued events wait to be drained
+        self._refire_ms: int | None = None   # the controller's MIN_REFIRE_MS, read when check shots need it
+        self._pending: tuple | None = None   # ("frame" | "check", result, camera event, shots | after): a file in,
+                                             # to download and store once the controller is told to go on
 
     def request_abort(self):
         self._abort_requested = True
@@ -177,18 +184,41 @@ class CaptureEngine:
 
     def _shot_list(self, lamps: list[int]) -> tuple[list[int], list[str]]:
         """The sequence to run: the lamps, with a check shot after every check_shot_every frames and at the end;
-        no lamps: a check shot alone."""
+        no lamps: a check shot alone.
+
+        A camera quicker than the lamps (policy.camera_cycle_s x check_shot_every under the controller's re-fire
+        interval) would make the controller hold each check shot until its lamp has recovered (a 55 ms camera:
+        about 100 ms a check shot). Then the check shots are spread evenly, as many as fit with that many frames
+        between them, the last still at the end."""
         check = self._check_lamp()
         if check is None:
             return list(lamps), ["frame"] * len(lamps)
         if not lamps:
             return [check], ["check"]
+        every = self.policy.check_shot_every
+        ends = set(range(every, len(lamps), every)) | {len(lamps)}  # frames shot when each check shot comes
+        spacing = self._check_spacing()
+        if spacing > every:
+            n = max(1, len(lamps) // spacing)
+            ends = {round(len(lamps) * (j + 1) / n) for j in range(n)}
         shots, kinds = [], []
         for i, k in enumerate(lamps):
             shots.append(k), kinds.append("frame")
-            if (i + 1) % self.policy.check_shot_every == 0 or i + 1 == len(lamps):
+            if i + 1 in ends:
                 shots.append(check), kinds.append("check")
         return shots, kinds
+
+    def _check_spacing(self) -> int:
+        """Frames between check shots for the check lamp to recover: 0 when the camera's cycle is not known."""
+        cycle = self.policy.camera_cycle_s
+        if not cycle or cycle <= 0:
+            return 0
+        if self._refire_ms is None:
+            try:
+                self._refire_ms = int(self.link.call("GET_SETTING", key="MIN_REFIRE_MS")["value"])
+            except LinkError:
+                return 0     # (the controller waits, as it always does: only the speed is lost)
+        return math.ceil(self._refire_ms / 1000 / cycle)
 
     def _run_sequence(self, lamps: list[int]):
         p = self.policy
@@ -203,9 +233,12 @@ class CaptureEngine:
             self._drain_stray_files(quiet_s=0.05, since=self._quiet_since)
             self._quiet_since = None
         self.session.journal("sequence", seq_id=seq, lamps=lamps, shots=shots)
-        out = self.controller.run(seq, on_frame=self._on_frame,
-                                  on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
-                                  timeout_s=max(30.0, p.camera_timeout_s * 2))
+        try:
+            out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
+                                      on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
+                                      timeout_s=max(30.0, p.camera_timeout_s * 2))
+        finally:
+            self._store_pending()  # a file that came in just before the sequence ended (or failed) is kept
         self._work.join()  # every stored frame verified before deciding what is left
         if out.state == "ALARM" and self._stop_reason is None:
             self._stop_reason = {"INTERLOCK": "the dome was opened during the capture: close it, then `dome resume`",
@@ -242,17 +275,45 @@ class CaptureEngine:
             self._stray_possible = True
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
-        data = self.camera.download(ev.folder, ev.name)
-        suffix = Path(ev.name).suffix or ".jpg"
-        try:
-            stored = s.store_original(r.lamp, data, suffix)  # safely on disk: the controller may go on
-        except OSError as exc:
-            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
-            return "abort"
-        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        self._work.put((r, shots, stored, ts))
+        # The camera has its file: the controller goes on at once, and the file is downloaded and stored while
+        # the next frame is released and exposed (_store_pending, after NEXT). A frame counts as taken only once
+        # it is stored and journalled: one lost before that (a killed daemon, a camera gone mid-download) is
+        # simply still missing, and shot again.
+        self._pending = ("frame", r, ev, shots)
         self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
         return "advance"
+
+    def _store_pending(self, r: FrameResult | None = None):
+        """Download and store the frame (or check shot) whose file came in; then decode and verify it in the worker."""
+        if self._pending is None:
+            return
+        kind, r, ev, extra = self._pending
+        self._pending = None
+        s = self.session
+        try:
+            data = self.camera.download(ev.folder, ev.name)
+        except CameraError as exc:
+            # The frame is shot again in the next pass (bounded). A camera that has gone away altogether is
+            # found by the next frame's wait for its file, which waits for it to come back.
+            s.journal("download_failed", lamp=r.lamp, file=f"{ev.folder}/{ev.name}", reason=str(exc))
+            self._emit("fault", what="download_failed", lamp=r.lamp, reason=str(exc))
+            if kind == "frame":
+                self._failed(r.lamp, extra, f"lamp {r.lamp}: its file could not be downloaded from the camera "
+                                            f"({exc}) — check its USB cable")
+            return
+        suffix = Path(ev.name).suffix or ".jpg"
+        try:
+            if kind == "frame":
+                stored = s.store_original(r.lamp, data, suffix)
+            else:
+                stored = s.store_check_shot(r.lamp, data, suffix)
+        except OSError as exc:
+            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            return
+        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
+        if kind == "frame" and self.timings and self.timings[-1]["lamp"] == r.lamp:
+            self.timings[-1]["stored"] = time.monotonic()
 
     def _on_check_shot(self, r: FrameResult) -> str:
         """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
@@ -276,14 +337,7 @@ class CaptureEngine:
             self._stray_possible = True
             s.journal("check_shot_missed", lamp=r.lamp, status="NO_FILE")
             return "advance"
-        data = self.camera.download(ev.folder, ev.name)
-        try:
-            stored = s.store_check_shot(r.lamp, data, Path(ev.name).suffix or ".jpg")
-        except OSError as exc:
-            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
-            return "abort"
-        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        self._work.put(("check", r, stored, ts, after))
+        self._pending = ("check", r, ev, after)  # stored after NEXT, as a frame is
         return "advance"
 
     def _check_one(self, r: FrameResult, stored: str, ts: dict, after: int):

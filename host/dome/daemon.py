@@ -89,6 +89,10 @@ class DaemonConfig:
         if not isinstance(cfg.policy.check_shot_every, int) or cfg.policy.check_shot_every < 0:
             raise ValueError(f"{path}: [capture] check_shot_every = {cfg.policy.check_shot_every!r}: a whole number "
                              "of frames, 0 for no check shots")
+        cycle = cfg.policy.camera_cycle_s
+        if cycle is not None and (isinstance(cycle, bool) or not isinstance(cycle, (int, float)) or cycle <= 0):
+            raise ValueError(f"{path}: [capture] camera_cycle_s = {cycle!r}: the camera's release-to-ready time in "
+                             "seconds (a positive number), or leave it out")
         fit = dict(t.get("fit", {}))
         cfg.fit_after_capture = bool(fit.pop("after_capture", cfg.fit_after_capture))
         from .fit.params import FitParams
