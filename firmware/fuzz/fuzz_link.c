@@ -36,7 +36,7 @@ static void send_command(void)
     static const uint8_t commands[] = {
         MSG_IDENTIFY, MSG_STATUS, MSG_SEQ_CONFIG, MSG_SEQ_FRAME, MSG_SEQ_START, MSG_NEXT, MSG_ABORT,
         MSG_TEST_FIRE, MSG_ALL_OFF, MSG_GET_SETTING, MSG_SET_SETTING, MSG_SAVE_SETTINGS, MSG_DEFAULT_SETTINGS,
-        MSG_EVENT_ACK, MSG_CLEAR_ALARM, MSG_GET_FRAME};
+        MSG_EVENT_ACK, MSG_CLEAR_ALARM, MSG_GET_FRAME, MSG_SEQ_LAMPS, MSG_GET_SEQ_DIGEST};
     uint8_t id = commands[take() % sizeof(commands)];
     int8_t idx = proto_find(id);
     uint8_t len = proto_length(idx), payload[PROTO_MAX_PAYLOAD], wire[FRAME_WIRE_MAX];
