@@ -211,7 +211,7 @@ class CaptureEngine:
     def _check_spacing(self) -> int:
         """Frames between check shots for the check lamp to recover: 0 when the camera's cycle is not known."""
         cycle = self.policy.camera_cycle_s
-        if not cycle or cycle <= 0:
+        if not cycle:
             return 0
         if self._refire_ms is None:
             try:
@@ -283,8 +283,9 @@ class CaptureEngine:
         self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
         return "advance"
 
-    def _store_pending(self, r: FrameResult | None = None):
-        """Download and store the frame (or check shot) whose file came in; then decode and verify it in the worker."""
+    def _store_pending(self, _reported: FrameResult | None = None):
+        """Download and store the frame (or check shot) whose file came in; then decode and verify it in the worker.
+        (Controller.run's after_next passes the frame reported; the pending record already holds it.)"""
         if self._pending is None:
             return
         kind, r, ev, extra = self._pending
