@@ -109,9 +109,9 @@ class CaptureEngine:
     def run(self) -> str:
         s = self.session
         # A file from an exposure before this run may still be queued: taken for this run's first, it would put
-        # every file one lamp out. It is taken off before the first sequence starts, after it is loaded: the
-        # camera's quiet while it loads counts (see _run_sequence). (A run that stops early waits for its own
-        # late files: see below.)
+        # every file one lamp out. It is taken off when the first frame event comes (see _on_frame): the camera's
+        # quiet while the sequence loads and the first frame is released and exposed counts. (A run that stops
+        # early waits for its own late files: see below.)
         self._quiet_since = time.monotonic()
         self._seed_verifier()
         s.set_state("capturing")
@@ -229,9 +229,6 @@ class CaptureEngine:
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
-        if self._quiet_since is not None:
-            self._drain_stray_files(quiet_s=0.05, since=self._quiet_since)
-            self._quiet_since = None
         self.session.journal("sequence", seq_id=seq, lamps=lamps, shots=shots)
         try:
             out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
@@ -249,6 +246,14 @@ class CaptureEngine:
     def _on_frame(self, r: FrameResult) -> str:
         s, p = self.session, self.policy
         t_event = time.monotonic()
+        if self._quiet_since is not None:
+            # The run's first frame event: any file the camera announces until it has been quiet for 50 ms since
+            # the run began is from before the run (this frame's own file comes only after its exposure and the
+            # camera's writing it). Waiting for that quiet here, during the first exposure, rather than before
+            # SEQ_START, takes it off the session's time. (A camera that exposed and wrote the first frame within
+            # 50 ms of the run's start would see it discarded, and shot again.)
+            self._drain_stray_files(quiet_s=0.05, since=self._quiet_since)
+            self._quiet_since = None
         if self._abort_requested or self._stop_reason:
             return "abort"
         if r.frame < len(self._kinds) and self._kinds[r.frame] == "check":
@@ -467,20 +472,30 @@ class CaptureEngine:
 
     def _drain_stray_files(self, quiet_s: float | None = None, since: float | None = None):
         """Take off the camera, unused, every file that arrives until none has for quiet_s (default stray_file_s):
-        a failed frame may still have exposed (without flash), a timed-out file may come late. since: the
-        monotonic time from which the camera's events have been left queued (its quiet since then counts)."""
+        a failed frame may still have exposed (without flash), a timed-out file may come late.
+
+        since: the monotonic time from which the camera's events have been left queued. Then the files announced
+        until since + quiet_s are taken off, and no later one: this is the wait at a run's first frame event,
+        whose own file may come soon after (with a quiet counted afresh after each file, a file from before the
+        run found there would have pushed the wait past the first frame's own)."""
         quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
-        deadline = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
-        first_wait = quiet if since is None else max(0.005, quiet - (time.monotonic() - since))
+        now = time.monotonic()
+        until = None if since is None else since + quiet
+        stop_by = now + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
+        wait = quiet if until is None else max(0.0, until - now)
         try:
-            while time.monotonic() < deadline:
-                ev = self.camera.wait_for_event(timeout=first_wait)
-                first_wait = quiet             # (after an event, the quiet is counted afresh)
+            for _ in range(1000):
+                ev = self.camera.wait_for_event(timeout=wait)
                 if ev.kind == "timeout":
                     return
                 if ev.kind == "file_added":
                     self.camera.delete(ev.folder, ev.name)
                     self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
+                now = time.monotonic()
+                if now >= stop_by:
+                    return
+                # after an event the quiet is counted afresh; with `since`, after `until` only what is queued
+                wait = quiet if until is None else max(0.0, until - now)
         except CameraUnplugged:
             self._wait_replug()
         except CameraError:
