@@ -4,7 +4,8 @@ minimum, for the fast and the realistic (DSLR) camera profiles.
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
 decision sent back (NEXT). The download, atomic store and journal follow NEXT, beside the next frame's release and
 exposure (their time is printed too); decoding and verification run in a worker thread beside the capture. Each
-profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it. Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
+profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it.
+Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
 The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
 64 frames and the check shots (the first lamp fired again every 16 frames: 4 more); the figure against the
 64 frames alone, and a session without check shots, are printed too.

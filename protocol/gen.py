@@ -76,6 +76,8 @@ def c_header(t):
         out.append(f"#define NF_{m['name']} {len(m['fields'])}")
         max_fields = max(max_fields, len(m["fields"]))
     out.append(f"#define PROTO_MAX_FIELDS {max_fields}")
+    max_reply = max(len(m["fields"]) for m in t["messages"] if m["kind"] != "command")
+    out.append(f"#define PROTO_MAX_REPLY_FIELDS {max_reply} /* replies and events: what the controller packs */")
     out.append("")
     for group in ("enum", "flags"):
         for ename, members in t[group].items():

@@ -94,7 +94,7 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
 {
     uint8_t err = ERROR_NONE, field = PROTO_NO_FIELD;
     uint16_t detail = 0;
-    uint32_t reply[PROTO_MAX_FIELDS];
+    uint32_t reply[PROTO_MAX_REPLY_FIELDS];
 
     switch (cmd) {
     case MSG_IDENTIFY:

@@ -204,6 +204,7 @@
 #define F_STATE_FRAME 3
 #define NF_STATE 4
 #define PROTO_MAX_FIELDS 45
+#define PROTO_MAX_REPLY_FIELDS 12 /* replies and events: what the controller packs */
 
 /* enum trigger */
 #define TRIGGER_CONTROLLER 0

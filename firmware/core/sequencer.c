@@ -106,47 +106,49 @@ uint8_t seq_config(const uint32_t *v, uint16_t *detail)
     return ERROR_NONE;
 }
 
-uint8_t seq_load_frame(const uint32_t *v, uint16_t *detail)
+/* Whether frames first .. first+count-1 may be loaded now: not while running, into a configured sequence, and
+ * within its frame_count (RANGE, detail = frame_count; nothing is written). */
+static uint8_t load_check(uint8_t first, uint8_t count, uint16_t *detail)
 {
     uint8_t err = busy_error(detail);
     if (err)
         return err;
-    uint8_t i = (uint8_t)v[F_SEQ_FRAME_INDEX];
     if (s.frame_count == 0)
         return ERROR_NOT_LOADED;
-    if (i >= s.frame_count) {
+    if ((uint16_t)first + count > s.frame_count) {
         *detail = s.frame_count;
         return ERROR_RANGE;
     }
-    frames[i].lamp = (uint8_t)v[F_SEQ_FRAME_LAMP];
-    frames[i].pulse_us = (uint16_t)v[F_SEQ_FRAME_PULSE_US];
-    frames[i].xsync_timeout_ms = (uint16_t)v[F_SEQ_FRAME_XSYNC_TIMEOUT_MS];
-    frames[i].confirm_us = (uint16_t)v[F_SEQ_FRAME_CONFIRM_US];
-    loaded[i >> 3] |= (uint8_t)(1 << (i & 7));
     return ERROR_NONE;
+}
+
+static void store_frame(uint8_t i, uint8_t lamp, uint16_t pulse_us, uint16_t xsync_timeout_ms, uint16_t confirm_us)
+{
+    frames[i].lamp = lamp;
+    frames[i].pulse_us = pulse_us;
+    frames[i].xsync_timeout_ms = xsync_timeout_ms;
+    frames[i].confirm_us = confirm_us;
+    loaded[i >> 3] |= (uint8_t)(1 << (i & 7));
+}
+
+uint8_t seq_load_frame(const uint32_t *v, uint16_t *detail)
+{
+    uint8_t i = (uint8_t)v[F_SEQ_FRAME_INDEX];
+    uint8_t err = load_check(i, 1, detail);
+    if (!err)
+        store_frame(i, (uint8_t)v[F_SEQ_FRAME_LAMP], (uint16_t)v[F_SEQ_FRAME_PULSE_US],
+                    (uint16_t)v[F_SEQ_FRAME_XSYNC_TIMEOUT_MS], (uint16_t)v[F_SEQ_FRAME_CONFIRM_US]);
+    return err;
 }
 
 uint8_t seq_load_lamps(const uint32_t *v, uint16_t *detail)
 {
-    uint8_t err = busy_error(detail);
-    if (err)
-        return err;
     uint8_t first = (uint8_t)v[F_SEQ_LAMPS_INDEX], count = (uint8_t)v[F_SEQ_LAMPS_COUNT];
-    if (s.frame_count == 0)
-        return ERROR_NOT_LOADED;
-    if ((uint16_t)first + count > s.frame_count) { /* nothing is written: the host's plan is wrong */
-        *detail = s.frame_count;
-        return ERROR_RANGE;
-    }
-    for (uint8_t k = 0; k < count; k++) {
-        uint8_t i = (uint8_t)(first + k);
-        frames[i].lamp = (uint8_t)v[F_SEQ_LAMPS_LAMP_0 + k];
-        frames[i].pulse_us = (uint16_t)v[F_SEQ_LAMPS_PULSE_US];
-        frames[i].xsync_timeout_ms = (uint16_t)v[F_SEQ_LAMPS_XSYNC_TIMEOUT_MS];
-        frames[i].confirm_us = (uint16_t)v[F_SEQ_LAMPS_CONFIRM_US];
-        loaded[i >> 3] |= (uint8_t)(1 << (i & 7));
-    }
-    return ERROR_NONE;
+    uint8_t err = load_check(first, count, detail);
+    for (uint8_t k = 0; !err && k < count; k++)
+        store_frame((uint8_t)(first + k), (uint8_t)v[F_SEQ_LAMPS_LAMP_0 + k], (uint16_t)v[F_SEQ_LAMPS_PULSE_US],
+                    (uint16_t)v[F_SEQ_LAMPS_XSYNC_TIMEOUT_MS], (uint16_t)v[F_SEQ_LAMPS_CONFIRM_US]);
+    return err;
 }
 
 uint8_t seq_get_frame(uint8_t index, uint32_t *reply)
