@@ -188,6 +188,15 @@ def _rank_counts(a, n, x):
     return n_le, n_lt
 
 
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _count_below(a, n, x):
+    """#(a[j] < x) over a[:n], without branches (the loop vectorises)."""
+    n_lt = 0
+    for j in range(n):
+        n_lt += 1 if a[j] < x else 0
+    return n_lt
+
+
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _kth_smallest(a, n, k, tmp):
     """The k-th smallest (0-based) of a[:n], by quickselect in the scratch tmp (a is left as it is): O(n), and no
@@ -243,10 +252,15 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
         lo = max(0, hi - minsamp)
     # The rank band: samples whose value lies between the lo-th and the (hi-1)-th smallest, ties included.
     if n <= RANK_BY_COUNTING:
-        # By counting (_rank_counts): key_i >= lo-th smallest  <=>  #(key_j <= key_i) > lo;  key_i <= (hi-1)-th  <=>  #(key_j < key_i) < hi.
+        # By counting: the r-th smallest (from 0, ties included) is the largest value with at most r smaller ones
+        # (one comparison per pair; ranking each sample by #(<=) and #(<) took two, and most of this stage's time).
+        tlo, thi = -np.inf, -np.inf
         for i in range(n):
-            n_le, n_lt = _rank_counts(key, n, key[i])
-            sel[i] = (key[i] != np.inf) & (n_le > lo) & (n_lt < hi)
+            n_lt = _count_below(key, n, key[i])
+            tlo = max(tlo, key[i]) if n_lt <= lo else tlo
+            thi = max(thi, key[i]) if n_lt <= hi - 1 else thi
+        for i in range(n):
+            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     else:
         # Pooled (9 x 64 samples): the band's bounds are the lo-th and (hi-1)-th of the lamps' means over the
         # neighbourhood, ranked by counting. (Selecting the bounds among all the samples took two quickselects
@@ -496,10 +510,12 @@ def _compact(L, m, S, n, C):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _joint_eval(C, nc, nvec, v, ps, coef):
+def _joint_eval(C, nc, nvec, v, ps, coef, keep):
     """The model m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2), g = 1 / (1 + (w/ps)^2), w the angle (degrees) from
     the mirror direction of nvec: solve c by least squares over the nc packed samples C (c0 >= 0) and return the
-    sum of squared residuals (from the normal equations: one pass)."""
+    sum of squared residuals (from the normal equations: one pass).
+    keep (5, >= nc): <- each sample's l.n (clipped at 0), w, cos w, g, and in keep[4, :6] the sums of the model's
+    normal equations, which the Gauss-Newton step at this point takes rather than compute them again."""
     nx, ny, nz = nvec[0], nvec[1], nvec[2]
     nv = nx * v[0] + ny * v[1] + nz * v[2]
     mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
@@ -508,9 +524,12 @@ def _joint_eval(C, nc, nvec, v, ps, coef):
     for i in range(nc):
         lx, ly, lz, mi = C[0, i], C[1, i], C[2, i], C[3, i]
         c = max(lx * nx + ly * ny + lz * nz, 0.0)
-        w = _acos_deg(lx * mx + ly * my + lz * mz)
+        d = min(1.0, max(-1.0, lx * mx + ly * my + lz * mz))
+        w = _acos_deg(d)
         t = w * ips
-        x0 = c / (1.0 + t * t)
+        gg = 1.0 / (1.0 + t * t)
+        keep[0, i], keep[1, i], keep[2, i], keep[3, i] = c, w, d, gg
+        x0 = c * gg
         x1 = c * w * (1.0 / 90.0)
         a00 += x0 * x0
         a01 += x0 * x1
@@ -522,6 +541,7 @@ def _joint_eval(C, nc, nvec, v, ps, coef):
         y1 += x1 * mi
         y2 += c * mi
         mm += mi * mi
+    keep[4, 0], keep[4, 1], keep[4, 2], keep[4, 3], keep[4, 4], keep[4, 5] = a00, a01, a02, a11, a12, a22
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
         return np.inf
     c0, c1, c2 = coef[0], coef[1], coef[2]
@@ -531,10 +551,10 @@ def _joint_eval(C, nc, nvec, v, ps, coef):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z):
+def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z, keep):
     """Gauss-Newton normal equations for (tangent angles a, b of the normal; log ps) at fixed coefficients, over
     the nc packed samples C: A = D^T D, g = D^T r with D = d model / d theta (analytic), r the residuals.
-    z: scratch (3,)."""
+    keep: what _joint_eval kept at this point (nvec, ps; its coefficients are coef). z: scratch (3,)."""
     nx, ny, nz = nvec[0], nvec[1], nvec[2]
     if abs(nz) < 0.9:
         tx, ty, tz = -ny, nx, 0.0
@@ -551,16 +571,12 @@ def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z):
     dmbx, dmby, dmbz = 2 * uv * nx + 2 * nv * ux, 2 * uv * ny + 2 * nv * uy, 2 * uv * nz + 2 * nv * uz
     c0, c1, c2 = coef[0], coef[1], coef[2]
     ips = 1.0 / ps
-    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
     b00 = b01 = b02 = b10 = b11 = b12 = b20 = b21 = b22 = 0.0
     a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = 0.0
     for i in range(nc):
         lx, ly, lz, mi = C[0, i], C[1, i], C[2, i], C[3, i]
-        c = max(lx * nx + ly * ny + lz * nz, 0.0)
-        d = min(1.0, max(-1.0, lx * mx + ly * my + lz * mz))
-        w = _acos_deg(d)
+        c, w, d, gg = keep[0, i], keep[1, i], keep[2, i], keep[3, i]
         t = w * ips
-        gg = 1.0 / (1.0 + t * t)
         shape = c0 * gg + c1 * w * (1.0 / 90.0) + c2
         r = mi - c * shape
         dw_dd = -_DEG / max(math.sqrt(1.0 - d * d), 1e-3)
@@ -569,12 +585,6 @@ def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z):
         db = (lx * ux + ly * uy + lz * uz) * shape + dmodel_dw * dw_dd * (lx * dmbx + ly * dmby + lz * dmbz)
         du = c * c0 * 2.0 * t * t * gg * gg
         x0, x1 = c * gg, c * w * (1.0 / 90.0)
-        m00 += x0 * x0
-        m01 += x0 * x1
-        m02 += x0 * c
-        m11 += x1 * x1
-        m12 += x1 * c
-        m22 += c * c
         b00 += x0 * da
         b01 += x0 * db
         b02 += x0 * du
@@ -597,6 +607,7 @@ def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z):
     g[0], g[1], g[2] = g0, g1, g2
     # Variable projection (Kaufman): the coefficients follow theta, so only the part of D that the model's own
     # columns X cannot absorb counts: A <- D^T D - (X^T D)^T (X^T X)^-1 (X^T D).
+    m00, m01, m02, m11, m12, m22 = keep[4, 0], keep[4, 1], keep[4, 2], keep[4, 3], keep[4, 4], keep[4, 5]
     if _solve3(m00, m01, m02, m11, m12, m22, b00, b10, b20, z):
         A[0, 0] -= b00 * z[0] + b10 * z[1] + b20 * z[2]
         A[0, 1] -= b01 * z[0] + b11 * z[1] + b21 * z[2]
@@ -637,12 +648,15 @@ def _lambert_sse(L, m, S, n, b):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
+def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
     """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients solved
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
     nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
     and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
-    wk: scratch (17, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
+    warm (5,): (normal, ps, 1) of the neighbouring pixel's joint fit, or warm[4] = 0 for none: the start where it
+    fits this pixel's samples better than nvec does (neighbours' normals differ little on most of a surface, and
+    from there the fit converges in fewer steps, without the search for a starting ps).
+    wk: scratch (27, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
     C = wk[0:4]
@@ -651,41 +665,56 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
     coef, ctrial, step, g, trial, cur, z = wk[6], wk[7], wk[8], wk[9], wk[10], wk[11], wk[12]
     A = wk[13:16, 0:3]
     mo = wk[16, 0:6]
+    # What the evaluation at the current point kept for its Gauss-Newton step, and what a trial's keeps (swapped
+    # when the trial is taken).
+    kc, kt = wk[17:22], wk[22:27]
     cur[0], cur[1], cur[2] = nvec[0], nvec[1], nvec[2]
-    # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
-    nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
-    mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
-    # Angles and quotients of every sample first (this loop vectorises), then the chosen ones packed: packing in
-    # the same loop made the arccos scalar, and that loop cost as much as two Levenberg-Marquardt steps.
-    wall, qall = C[0], C[1]          # (C is free until the first pass packs into it)
-    for i in range(n):
-        c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
-        S[i] = valid[i] & (c >= min_cos)
-        wall[i] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
-        qall[i] = m[i] / max(c, 1e-12)
     nq = 0
     for i in range(n):
-        # (packed by advancing nq, without a branch; nq <= i, so the writes stay in bounds)
-        ws[nq] = wall[i]
-        qs[nq] = qall[i]
+        S[i] = valid[i] & (L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2] >= min_cos)
         nq += 1 if S[i] else 0
     if nq < 8:
         return False
     ps = 10.0          # (kept if every trial fails)
-    best = np.inf
-    _lobe_moments(ws, qs, nq, mo)
-    ratio = math.exp(math.log(ps_max / ps_min) / 7)
-    p = ps_min
-    for k in range(8):
-        sse = _lobe_sse(ws, qs, nq, p, mo, coef)
-        if sse < best:
-            best, ps = sse, p
-        p *= ratio
+    warm_started = False
+    if warm[4] > 0.5:
+        # The neighbour's solution, if it explains these samples better than the start does at the same ps.
+        nc = _compact(L, m, S, n, C)
+        trial[0], trial[1], trial[2] = warm[0], warm[1], warm[2]
+        if _joint_eval(C, nc, trial, v, warm[3], ctrial, kt) <= _joint_eval(C, nc, cur, v, warm[3], coef, kt):
+            cur[0], cur[1], cur[2] = warm[0], warm[1], warm[2]
+            ps = warm[3]
+            warm_started = True
+    if not warm_started:
+        # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
+        nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
+        mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
+        # Angles and quotients of every sample first (this loop vectorises), then the chosen ones packed: packing
+        # in the same loop made the arccos scalar, and that loop cost as much as two Levenberg-Marquardt steps.
+        wall, qall = C[0], C[1]          # (C is free until the first pass packs into it)
+        for i in range(n):
+            wall[i] = _acos_deg(L[0, i] * mx + L[1, i] * my + L[2, i] * mz)
+            qall[i] = m[i] / max(L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2], 1e-12)
+        nq = 0
+        for i in range(n):
+            # (packed by advancing nq, without a branch; nq <= i, so the writes stay in bounds)
+            ws[nq] = wall[i]
+            qs[nq] = qall[i]
+            nq += 1 if S[i] else 0
+        best = np.inf
+        _lobe_moments(ws, qs, nq, mo)
+        ratio = math.exp(math.log(ps_max / ps_min) / 7)
+        p = ps_min
+        for k in range(8):
+            sse = _lobe_sse(ws, qs, nq, p, mo, coef)
+            if sse < best:
+                best, ps = sse, p
+            p *= ratio
     sse = np.inf
     for _ in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
         nc = _compact(L, m, S, n, C)
-        _joint_eval(C, nc, cur, v, ps, coef)
+        _joint_eval(C, nc, cur, v, ps, coef, kt)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
@@ -700,9 +729,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
             return False
         lam = prm[I_LM_DAMPING]
         nc = _compact(L, m, S, n, C)
-        sse = _joint_eval(C, nc, cur, v, ps, coef)
+        sse = _joint_eval(C, nc, cur, v, ps, coef, kc)
         for it in range(int(prm[I_LM_ITERATIONS])):
-            _joint_normal_equations(C, nc, cur, v, ps, coef, A, g, z)
+            _joint_normal_equations(C, nc, cur, v, ps, coef, A, g, z, kc)
             improved = False
             da = db = du = gain = 0.0
             for _t in range(6):
@@ -714,8 +743,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk):
                 du = max(-1.0, min(1.0, step[2]))
                 _tangent_normal(cur, da, db, trial)
                 pt = min(ps_max, max(ps_min, ps * math.exp(du)))
-                st = _joint_eval(C, nc, trial, v, pt, ctrial)
+                st = _joint_eval(C, nc, trial, v, pt, ctrial, kt)
                 if st < sse:
+                    kc, kt = kt, kc
                     cur[0], cur[1], cur[2] = trial[0], trial[1], trial[2]
                     coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
                     ps = pt
@@ -792,7 +822,9 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
         lw = np.empty(K)
         lq = np.empty(K)
         res = np.empty(5)
-        wk = np.empty((17, max(K, 6)))
+        wk = np.empty((27, max(K, 6)))
+        warm = np.zeros(5)
+        warm_col = -2
         mo = np.empty(6)
         aw = np.empty((3, NS))
         bt = np.empty(3)
@@ -868,6 +900,8 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
             if not ok:
                 continue
             joint = False
+            # (a start from the pixel to the left only: the rows are fitted in parallel, each from left to right)
+            warm[4] = 1.0 if warm_col == c - 1 else 0.0
             if mode == 0 and refine > 0:
                 # Adaptive, second stage: a glossy lobe reaches far (a Lorentzian's tail falls only as 1/w^2), so
                 # no sample is purely diffuse and the bounded regression leans toward the mirror direction. Fit
@@ -884,9 +918,11 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk) and jc[2] > 0:
+                    if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
+                        warm[0], warm[1], warm[2], warm[3] = n0[0], n0[1], n0[2], jc[3]
+                        warm_col = c
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
                         cnt = 0
                         for i in range(ns):
