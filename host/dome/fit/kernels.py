@@ -771,6 +771,61 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
     return True
 
 
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o):
+    """RGB albedo o[3:6] of I_c = A_c (l.n) over the selected samples, and the residual o[11] (in units of l.n).
+    (Selected by value, not by branch: the loop vectorises; an unselected sample may be NaN.)"""
+    saa = se = s0 = s1 = s2 = 0.0
+    for i in range(ns):
+        cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
+        x = cs if sel[i] else 0.0
+        saa += x * x
+        s0 += Is[0, i] * x if sel[i] else 0.0
+        s1 += Is[1, i] * x if sel[i] else 0.0
+        s2 += Is[2, i] * x if sel[i] else 0.0
+        e = ms[i] / rho - cs if sel[i] else 0.0
+        se += e * e
+    if saa > 0:
+        o[3], o[4], o[5] = s0 / saa, s1 / saa, s2 / saa
+    o[11] = math.sqrt(se / max(cnt, 1))
+
+
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
+    """With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the specular
+    part may have its own colour (gold): A_c -> o[3:6], and the residual o[11]. (m, n) the mirror direction,
+    jc the joint fit's (c0, c1, c2, ps)."""
+    saa = sab = sbb = se = 0.0
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    fa, pk, ips = jc[1] / jc[2] / 90.0, jc[0] / jc[2], 1.0 / jc[3]
+    for i in range(ns):
+        cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
+        w = _acos_deg(Ls[0, i] * mx + Ls[1, i] * my + Ls[2, i] * mz)
+        t = w * ips
+        xa = cs * (1.0 + fa * w) if sel[i] else 0.0
+        xb = cs / (1.0 + t * t) if sel[i] else 0.0
+        i0 = Is[0, i] if sel[i] else 0.0
+        i1 = Is[1, i] if sel[i] else 0.0
+        i2 = Is[2, i] if sel[i] else 0.0
+        saa += xa * xa
+        sab += xa * xb
+        sbb += xb * xb
+        s0 += i0 * xa
+        s1 += i1 * xa
+        s2 += i2 * xa
+        t0 += i0 * xb
+        t1 += i1 * xb
+        t2 += i2 * xb
+        e = ms[i] / rho - xa - pk * xb if sel[i] else 0.0
+        se += e * e
+    det2 = saa * sbb - sab * sab
+    if det2 > 1e-9 * saa * sbb:
+        o[3], o[4], o[5] = (sbb * s0 - sab * t0) / det2, (sbb * s1 - sab * t1) / det2, (sbb * s2 - sab * t2) / det2
+    elif saa > 0:
+        o[3], o[4], o[5] = s0 / saa, s1 / saa, s2 / saa
+    o[11] = math.sqrt(se / max(cnt, 1))
+
+
 @njit(parallel=True, cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout, vis):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
@@ -936,39 +991,12 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
             o[6] = cnt
             o[25] = 1.0
             # RGB albedo from the same subset, and the fit's residual (in units of l.n).
-            # With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the
-            # specular part may have its own colour (gold); otherwise I_c = A_c * (l.n).
             if joint:
                 nv = nx * v[0] + ny * v[1] + nz * v[2]
                 mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
-            saa = sab = sbb = se = 0.0
-            s0 = s1 = s2 = t0 = t1 = t2 = 0.0
-            for i in range(ns):
-                if sel[i]:
-                    cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
-                    xa, xb = cs, 0.0
-                    if joint:
-                        d = Ls[0, i] * mx + Ls[1, i] * my + Ls[2, i] * mz
-                        w = _acos_deg(d)
-                        xa = cs * (1.0 + jc[1] / jc[2] * w / 90.0)
-                        xb = cs / (1.0 + (w / jc[3]) ** 2)
-                    saa += xa * xa
-                    sab += xa * xb
-                    sbb += xb * xb
-                    s0 += Is[0, i] * xa
-                    s1 += Is[1, i] * xa
-                    s2 += Is[2, i] * xa
-                    t0 += Is[0, i] * xb
-                    t1 += Is[1, i] * xb
-                    t2 += Is[2, i] * xb
-                    e = ms[i] / rho - xa - jc[0] / jc[2] * xb if joint else ms[i] / rho - cs
-                    se += e * e
-            det2 = saa * sbb - sab * sab
-            if joint and det2 > 1e-9 * saa * sbb:
-                o[3], o[4], o[5] = (sbb * s0 - sab * t0) / det2, (sbb * s1 - sab * t1) / det2, (sbb * s2 - sab * t2) / det2
-            elif saa > 0:
-                o[3], o[4], o[5] = s0 / saa, s1 / saa, s2 / saa
-            o[11] = math.sqrt(se / max(cnt, 1))
+                _albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o)
+            else:
+                _albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o)
             # Step 2: the specular quotient of every lamp (centre pixel samples are the first K).
             qmax = 0.0
             for k in range(K):
