@@ -684,6 +684,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         if _joint_eval(C, nc, trial, v, warm[3], ctrial, kt) <= _joint_eval(C, nc, cur, v, warm[3], coef, kt):
             cur[0], cur[1], cur[2] = warm[0], warm[1], warm[2]
             ps = warm[3]
+            coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
             warm_started = True
     if not warm_started:
         # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
@@ -711,10 +712,11 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
                 best, ps = sse, p
             p *= ratio
     sse = np.inf
-    for _ in range(passes):
+    for p_i in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
-        nc = _compact(L, m, S, n, C)
-        _joint_eval(C, nc, cur, v, ps, coef, kt)
+        if p_i > 0 or not warm_started:          # (a warm start's coefficients are those of these samples)
+            nc = _compact(L, m, S, n, C)
+            _joint_eval(C, nc, cur, v, ps, coef, kt)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
