@@ -881,7 +881,9 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
         res = np.empty(5)
         wk = np.empty((27, max(K, 6)))
         warm = np.zeros(5)
-        warm_col = -2
+        prev1 = np.zeros(4)
+        prev2 = np.zeros(4)
+        col1 = col2 = -3
         mo = np.empty(6)
         aw = np.empty((3, NS))
         bt = np.empty(3)
@@ -958,7 +960,15 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 continue
             joint = False
             # (a start from the pixel to the left only: the rows are fitted in parallel, each from left to right)
-            warm[4] = 1.0 if warm_col == c - 1 else 0.0
+            warm[4] = 0.0
+            if col1 == c - 1:
+                warm[0], warm[1], warm[2], warm[3], warm[4] = prev1[0], prev1[1], prev1[2], prev1[3], 1.0
+                if col2 == c - 2:
+                    # extrapolated from the two to the left (a smooth surface's normal turns steadily)
+                    ex, ey, ez = 2 * prev1[0] - prev2[0], 2 * prev1[1] - prev2[1], 2 * prev1[2] - prev2[2]
+                    en = math.sqrt(ex * ex + ey * ey + ez * ez)
+                    if en > 0.5:
+                        warm[0], warm[1], warm[2] = ex / en, ey / en, ez / en
             if mode == 0 and refine > 0:
                 # Adaptive, second stage: a glossy lobe reaches far (a Lorentzian's tail falls only as 1/w^2), so
                 # no sample is purely diffuse and the bounded regression leans toward the mirror direction. Fit
@@ -978,8 +988,9 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                     if _joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm) and jc[2] > 0:
                         # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
                         joint = True
-                        warm[0], warm[1], warm[2], warm[3] = n0[0], n0[1], n0[2], jc[3]
-                        warm_col = c
+                        prev2[0], prev2[1], prev2[2], prev2[3] = prev1[0], prev1[1], prev1[2], prev1[3]
+                        prev1[0], prev1[1], prev1[2], prev1[3] = n0[0], n0[1], n0[2], jc[3]
+                        col2, col1 = col1, c
                         b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
                         cnt = 0
                         for i in range(ns):
