@@ -1025,15 +1025,15 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
             nv = nx * v[0] + ny * v[1] + nz * v[2]
             mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
             sx = sy = sz = sw = 0.0
-            for k in range(K):
-                wq[k] = 0.0
-                if math.isfinite(q[k]) and L[0, k] * mx + L[1, k] * my + L[2, k] * mz >= cos_spec:
-                    # clipped samples point the right way but would wash the colour out toward white
-                    wq[k] = q[k] if vs[k] else 0.0
-                    sx += q[k] * L[0, k]
-                    sy += q[k] * L[1, k]
-                    sz += q[k] * L[2, k]
-                    sw += q[k]
+            for k in range(K):          # (selected by value, not by branch: the loop vectorises)
+                inc = math.isfinite(q[k]) & (L[0, k] * mx + L[1, k] * my + L[2, k] * mz >= cos_spec)
+                qk = q[k] if inc else 0.0
+                # clipped samples point the right way but would wash the colour out toward white
+                wq[k] = qk if vs[k] else 0.0
+                sx += qk * L[0, k]
+                sy += qk * L[1, k]
+                sz += qk * L[2, k]
+                sw += qk
             sn = math.sqrt(sx * sx + sy * sy + sz * sz)
             if sw > 0 and sn > 0:
                 sx, sy, sz = sx / sn, sy / sn, sz / sn
@@ -1046,17 +1046,16 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
             o[13], o[14], o[15] = hx, hy, hz
             o[16] = math.acos(min(1.0, max(-1.0, hx * nx + hy * ny + hz * nz))) * _DEG
             # Step 4: the specular colour: the same weights on what the R, G, B values exceed the diffuse part by.
-            swc = 0.0
+            swc = c0 = c1 = c2 = 0.0
+            a0, a1, a2 = o[3], o[4], o[5]
             for k in range(K):
                 swc += wq[k]
+                pos = wq[k] > 0         # (an unweighted sample's colour may be NaN: selected, not multiplied)
+                ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
+                c0 += wq[k] * max(Is[0, k] - a0 * ck, 0.0) if pos else 0.0
+                c1 += wq[k] * max(Is[1, k] - a1 * ck, 0.0) if pos else 0.0
+                c2 += wq[k] * max(Is[2, k] - a2 * ck, 0.0) if pos else 0.0
             if swc > 0:
-                c0 = c1 = c2 = 0.0
-                for k in range(K):
-                    if wq[k] > 0:
-                        ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
-                        c0 += wq[k] * max(Is[0, k] - o[3] * ck, 0.0)
-                        c1 += wq[k] * max(Is[1, k] - o[4] * ck, 0.0)
-                        c2 += wq[k] * max(Is[2, k] - o[5] * ck, 0.0)
                 o[17], o[18], o[19] = c0 / swc, c1 / swc, c2 / swc
             # Step 5: the lobe, fitted to the quotients against the angle from the axis.
             if axis_mirror:
