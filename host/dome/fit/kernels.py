@@ -653,9 +653,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
     nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
     and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
-    warm (5,): (normal, ps, 1) of the neighbouring pixel's joint fit, or warm[4] = 0 for none: the start where it
-    fits this pixel's samples better than nvec does (neighbours' normals differ little on most of a surface, and
-    from there the fit converges in fewer steps, without the search for a starting ps).
+    warm (5,): (normal, ps, 1) proposed from the joint fits of the pixels to the left, or warm[4] = 0 for none:
+    the start where it fits this pixel's samples better than nvec does at the same ps (neighbours' normals differ
+    little on most of a surface, and from there the fit converges in fewer steps, without the search for a ps).
     wk: scratch (27, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the arithmetic)."""
     min_cos, q_lo = prm[I_MIN_COS], prm[I_Q_LO]
     ps_min, ps_max = prm[I_PS_MIN], prm[I_PS_MAX]
@@ -795,8 +795,8 @@ def _albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o):
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
     """With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the specular
-    part may have its own colour (gold): A_c -> o[3:6], and the residual o[11]. (m, n) the mirror direction,
-    jc the joint fit's (c0, c1, c2, ps)."""
+    part may have its own colour (gold): A_c -> o[3:6], and the residual o[11]. (mx, my, mz): the mirror direction
+    of the normal (nx, ny, nz); jc: the joint fit's (c0, c1, c2, ps)."""
     saa = sab = sbb = se = 0.0
     s0 = s1 = s2 = t0 = t1 = t2 = 0.0
     fa, pk, ips = jc[1] / jc[2] / 90.0, jc[0] / jc[2], 1.0 / jc[3]
