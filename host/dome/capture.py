@@ -479,23 +479,17 @@ class CaptureEngine:
         whose own file may come soon after (with a quiet counted afresh after each file, a file from before the
         run found there would have pushed the wait past the first frame's own)."""
         quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
-        now = time.monotonic()
         until = None if since is None else since + quiet
-        stop_by = now + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
-        wait = quiet if until is None else max(0.0, until - now)
+        stop_by = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
         try:
-            for _ in range(1000):
-                ev = self.camera.wait_for_event(timeout=wait)
+            while (now := time.monotonic()) < stop_by:
+                # the quiet is counted afresh after each event; with `since`, after `until` only what is queued
+                ev = self.camera.wait_for_event(timeout=quiet if until is None else max(0.0, until - now))
                 if ev.kind == "timeout":
                     return
                 if ev.kind == "file_added":
                     self.camera.delete(ev.folder, ev.name)
                     self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
-                now = time.monotonic()
-                if now >= stop_by:
-                    return
-                # after an event the quiet is counted afresh; with `since`, after `until` only what is queued
-                wait = quiet if until is None else max(0.0, until - now)
         except CameraUnplugged:
             self._wait_replug()
         except CameraError:
