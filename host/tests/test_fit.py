@@ -109,6 +109,24 @@ def test_kernel_cumulative_band_matches_the_numpy_reference(stacks, tmp_path):
     assert np.median(e) < 0.01 and np.mean(e < 0.1) > 0.97, f"only {np.mean(e < 0.1):.1%} of pixels agree"
 
 
+def test_the_rank_bands_walk_from_a_guess_finds_the_exact_order_statistic():
+    from dome.fit.kernels import _order_statistic
+
+    rng = np.random.default_rng(7)
+    for trial in range(3000):
+        n = int(rng.integers(3, 70))
+        # ties (integer values) on half the trials, the unlit samples as +inf, guesses near and far
+        a = rng.integers(1, 30, n).astype(float) if trial % 2 else rng.random(n) + 0.01
+        a[rng.random(n) < 0.2] = np.inf
+        finite = np.sort(a[np.isfinite(a)])
+        if finite.size == 0:
+            continue
+        r = int(rng.integers(0, finite.size))
+        guess = abs(rng.choice(finite) + rng.normal() * (0.05 if trial % 3 else 5.0))
+        got = _order_statistic(a.view(np.int64), n, r, np.array([guess]).view(np.int64)[0])
+        assert np.array([got]).view(np.float64)[0] == finite[r], (a, r, guess)
+
+
 def test_pooled_3x3_mode_runs_and_stays_close(stacks, tmp_path):
     fit_stack(stacks["lorentzian"], tmp_path / "p", FitParams(pool=3))
     err, _ = _errors(stacks["lorentzian"], tmp_path / "p", "silver")

@@ -197,6 +197,49 @@ def _count_below(a, n, x):
     return n_lt
 
 
+_BITS_INF = 0x7FF0000000000000          # +inf as an int64 bit pattern
+
+
+@njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _split(a, n, x):
+    """(#(a[j] < x), min of a[j] >= x, max of a[j] < x) over a[:n] (int64; -1 and _BITS_INF when there is none), in
+    one pass without branches (integer min and max vectorise; the float ones, with NaN to honour, did not)."""
+    n_lt = 0
+    above, below = np.int64(_BITS_INF), np.int64(-1)
+    for j in range(n):
+        lt = a[j] < x
+        n_lt += 1 if lt else 0
+        above = min(above, np.int64(_BITS_INF) if lt else a[j])
+        below = max(below, a[j] if lt else np.int64(-1))
+    return n_lt, above, below
+
+
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def _order_statistic(a, n, r, x):
+    """The r-th smallest (from 0, ties counted) of a[:n] (r < n), by walking from the guess x one distinct value
+    at a time: exact whatever the guess, and a few passes when it is near (a neighbouring pixel's value).
+    a and x are the bit patterns (int64) of non-negative floats or +inf, which order as the floats do. The r-th
+    smallest is the value v with #(a < v) <= r < #(a <= v)."""
+    n_lt, above, below = _split(a, n, x)
+    if n_lt == r:
+        return above
+    if n_lt == r + 1:
+        return below
+    if n_lt < r:
+        # Up: `above` (the least value >= x) has n_lt below it; it is the one if more than r are <= it.
+        while True:
+            n_le, nxt, _ = _split(a, n, above + 1)
+            if n_le > r:
+                return above
+            above = nxt
+    # Down: `below` (the greatest value < x) has more than r at or below it; it is the one if at most r are < it.
+    while True:
+        n_lt, _, nxt = _split(a, n, below)
+        if n_lt <= r:
+            return below
+        below = nxt
+
+
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _kth_smallest(a, n, k, tmp):
     """The k-th smallest (0-based) of a[:n], by quickselect in the scratch tmp (a is left as it is): O(n), and no
@@ -229,10 +272,12 @@ def _kth_smallest(a, n, k, tmp):
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
+def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt, band):
     """Adaptive bounded regression, stage 1: start from a rank band of the lit samples, then iterate on the current
     normal's predictions. Returns the number of samples used (0: no fit). The n samples are blocks of K (one per
-    lamp; several blocks when pooling a neighbourhood). Scratch: prev (n,) bool, aw (3, >= n), bt (3,)."""
+    lamp; several blocks when pooling a neighbourhood). Scratch: prev (n,) bool, aw (3, >= n), bt (3,).
+    band (2,): the rank band's bounds at the previous pixel of the row (NaN: none), where the search for this
+    pixel's starts; <- this pixel's."""
     dark = prm[I_DARK_LEVEL]
     key, dev, tmp = aw[0], aw[1], aw[2]
     nl = 0
@@ -251,14 +296,25 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt):
         hi = min(nl, lo + minsamp)
         lo = max(0, hi - minsamp)
     # The rank band: samples whose value lies between the lo-th and the (hi-1)-th smallest, ties included.
-    if n <= RANK_BY_COUNTING:
+    if n <= RANK_BY_COUNTING and dark >= 0.0 and math.isfinite(band[0]) and math.isfinite(band[1]):
+        # From the previous pixel's bounds: the neighbours' light differs little, so the walk to this pixel's
+        # takes a few passes (the counting below takes n). The keys are positive (above the dark level) or inf:
+        # their bit patterns order as they do.
+        keyb, bandb = key.view(np.int64), band.view(np.int64)
+        bandb[0] = _order_statistic(keyb, n, lo, bandb[0])
+        bandb[1] = _order_statistic(keyb, n, hi - 1, bandb[1])
+        tlo, thi = band[0], band[1]
+        for i in range(n):
+            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
+    elif n <= RANK_BY_COUNTING:
         # By counting: the r-th smallest (from 0, ties included) is the largest value with at most r smaller ones
-        # (one comparison per pair; ranking each sample by #(<=) and #(<) took two, and most of this stage's time).
+        # (one comparison per pair; ranking each sample by #(<=) and #(<) took two).
         tlo, thi = -np.inf, -np.inf
         for i in range(n):
             n_lt = _count_below(key, n, key[i])
             tlo = max(tlo, key[i]) if n_lt <= lo else tlo
             thi = max(thi, key[i]) if n_lt <= hi - 1 else thi
+        band[0], band[1] = tlo, thi
         for i in range(n):
             sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     else:
@@ -881,6 +937,7 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
         res = np.empty(5)
         wk = np.empty((27, max(K, 6)))
         warm = np.zeros(5)
+        band = np.full(2, np.nan)
         prev1 = np.zeros(4)
         prev2 = np.zeros(4)
         col1 = col2 = -3
@@ -944,7 +1001,7 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                     o[7], o[8], o[9], o[10] = b[0] / rl, b[1] / rl, b[2] / rl, rl
             # Step 1: the selected regression.
             if mode == 0:
-                cnt = _adaptive(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt)
+                cnt = _adaptive(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt, band)
                 ok = cnt >= 3
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
