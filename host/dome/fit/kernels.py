@@ -599,6 +599,7 @@ def _joint_eval(C, nc, nvec, v, ps, coef, keep):
         mm += mi * mi
     keep[4, 0], keep[4, 1], keep[4, 2], keep[4, 3], keep[4, 4], keep[4, 5] = a00, a01, a02, a11, a12, a22
     if not _solve_lobe(a00, a01, a02, a11, a12, a22, y0, y1, y2, coef):
+        coef[0], coef[1], coef[2] = 0.0, 0.0, 0.0       # (defined, not what an earlier solve left)
         return np.inf
     c0, c1, c2 = coef[0], coef[1], coef[2]
     quad = (c0 * c0 * a00 + c1 * c1 * a11 + c2 * c2 * a22
@@ -737,7 +738,9 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         # The neighbour's solution, if it explains these samples better than the start does at the same ps.
         nc = _compact(L, m, S, n, C)
         trial[0], trial[1], trial[2] = warm[0], warm[1], warm[2]
-        if _joint_eval(C, nc, trial, v, warm[3], ctrial, kt) <= _joint_eval(C, nc, cur, v, warm[3], coef, kt):
+        # (a start whose model cannot be solved at all is no start)
+        s_warm = _joint_eval(C, nc, trial, v, warm[3], ctrial, kt)
+        if s_warm < np.inf and s_warm <= _joint_eval(C, nc, cur, v, warm[3], coef, kt):
             cur[0], cur[1], cur[2] = warm[0], warm[1], warm[2]
             ps = warm[3]
             coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
@@ -788,6 +791,8 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         lam = prm[I_LM_DAMPING]
         nc = _compact(L, m, S, n, C)
         sse = _joint_eval(C, nc, cur, v, ps, coef, kc)
+        if not sse < np.inf:
+            return False         # (the model's coefficients are undetermined on these samples: no joint fit)
         for it in range(int(prm[I_LM_ITERATIONS])):
             _joint_normal_equations(C, nc, cur, v, ps, coef, A, g, z, kc)
             improved = False
