@@ -304,8 +304,6 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt, band):
         bandb[0] = _order_statistic(keyb, n, lo, bandb[0])
         bandb[1] = _order_statistic(keyb, n, hi - 1, bandb[1])
         tlo, thi = band[0], band[1]
-        for i in range(n):
-            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     elif n <= RANK_BY_COUNTING:
         # By counting: the r-th smallest (from 0, ties included) is the largest value with at most r smaller ones
         # (one comparison per pair; ranking each sample by #(<=) and #(<) took two).
@@ -315,8 +313,6 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt, band):
             tlo = max(tlo, key[i]) if n_lt <= lo else tlo
             thi = max(thi, key[i]) if n_lt <= hi - 1 else thi
         band[0], band[1] = tlo, thi
-        for i in range(n):
-            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     else:
         # Pooled (9 x 64 samples): the band's bounds are the lo-th and (hi-1)-th of the lamps' means over the
         # neighbourhood, ranked by counting. (Selecting the bounds among all the samples took two quickselects
@@ -341,8 +337,8 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt, band):
             x = dev[k]
             tlo = x if n_lt <= klo < n_le else tlo
             thi = x if n_lt <= khi - 1 < n_le else thi
-        for i in range(n):
-            sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
+    for i in range(n):
+        sel[i] = (key[i] != np.inf) & (key[i] >= tlo) & (key[i] <= thi)
     if not _ls(L, m, sel, n, b):
         for i in range(n):
             sel[i] = key[i] != np.inf
