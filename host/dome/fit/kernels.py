@@ -296,23 +296,24 @@ def _adaptive(L, m, valid, n, K, v, prm, sel, newsel, prev, b, aw, bt, band):
         hi = min(nl, lo + minsamp)
         lo = max(0, hi - minsamp)
     # The rank band: samples whose value lies between the lo-th and the (hi-1)-th smallest, ties included.
-    if n <= RANK_BY_COUNTING and dark >= 0.0 and math.isfinite(band[0]) and math.isfinite(band[1]):
-        # From the previous pixel's bounds: the neighbours' light differs little, so the walk to this pixel's
-        # takes a few passes (the counting below takes n). The keys are positive (above the dark level) or inf:
-        # their bit patterns order as they do.
-        keyb, bandb = key.view(np.int64), band.view(np.int64)
-        bandb[0] = _order_statistic(keyb, n, lo, bandb[0])
-        bandb[1] = _order_statistic(keyb, n, hi - 1, bandb[1])
+    if n <= RANK_BY_COUNTING:
+        if dark >= 0.0 and math.isfinite(band[0]) and math.isfinite(band[1]):
+            # From the previous pixel's bounds: the neighbours' light differs little, so the walk to this pixel's
+            # takes a few passes (the counting below takes n). The keys are positive (above the dark level) or
+            # inf: their bit patterns order as they do.
+            keyb, bandb = key.view(np.int64), band.view(np.int64)
+            bandb[0] = _order_statistic(keyb, n, lo, bandb[0])
+            bandb[1] = _order_statistic(keyb, n, hi - 1, bandb[1])
+        else:
+            # By counting: the r-th smallest (from 0, ties included) is the largest value with at most r smaller
+            # ones (one comparison per pair; ranking each sample by #(<=) and #(<) took two).
+            tlo, thi = -np.inf, -np.inf
+            for i in range(n):
+                n_lt = _count_below(key, n, key[i])
+                tlo = max(tlo, key[i]) if n_lt <= lo else tlo
+                thi = max(thi, key[i]) if n_lt <= hi - 1 else thi
+            band[0], band[1] = tlo, thi
         tlo, thi = band[0], band[1]
-    elif n <= RANK_BY_COUNTING:
-        # By counting: the r-th smallest (from 0, ties included) is the largest value with at most r smaller ones
-        # (one comparison per pair; ranking each sample by #(<=) and #(<) took two).
-        tlo, thi = -np.inf, -np.inf
-        for i in range(n):
-            n_lt = _count_below(key, n, key[i])
-            tlo = max(tlo, key[i]) if n_lt <= lo else tlo
-            thi = max(thi, key[i]) if n_lt <= hi - 1 else thi
-        band[0], band[1] = tlo, thi
     else:
         # Pooled (9 x 64 samples): the band's bounds are the lo-th and (hi-1)-th of the lamps' means over the
         # neighbourhood, ranked by counting. (Selecting the bounds among all the samples took two quickselects
