@@ -80,6 +80,9 @@ class SimulatedCamera(Camera):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._unplugged_until: float | None = None
+        # set once the host has been told of the current unplug by a failed call, so that the queued
+        # "unplugged" event announcing the same unplug is not reported a second time after the replug
+        self._unplug_reported = False
         self._shape = stack.shape()
         self.records: list[dict] = []   # every exposure record seen, with the file it became (or None)
         self._pending: list[CameraEvent] = []  # rendered, announced when the camera has finished writing
@@ -99,6 +102,7 @@ class SimulatedCamera(Camera):
     def _check_plugged(self):
         if self._unplugged_until is not None:
             if self._unplugged_until > time.monotonic():
+                self._unplug_reported = True
                 if self.unplug and self.unplug.wedged:
                     raise CameraError("I/O problem (simulated wedged camera: on the bus, not answering)")
                 raise CameraUnplugged("the camera is not connected (simulated unplug)")
@@ -115,17 +119,23 @@ class SimulatedCamera(Camera):
         self._trigger()
 
     def wait_for_event(self, timeout: float) -> CameraEvent:
-        self._check_plugged()
-        try:
-            ev = self._events.get(timeout=timeout)
-        except queue.Empty:
+        deadline = time.monotonic() + timeout
+        while True:
             self._check_plugged()
-            return CameraEvent("timeout")
-        if ev.kind == "unplugged":  # the USB link dropped while we were waiting
+            try:
+                ev = self._events.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                self._check_plugged()
+                return CameraEvent("timeout")
+            if ev.kind != "unplugged":
+                return ev
+            if self._unplug_reported:  # the host already learnt of this unplug from a failed call
+                self._unplug_reported = False
+                continue
+            # the USB link dropped while we were waiting
             if self.unplug and self.unplug.wedged:
                 raise CameraError("I/O problem (simulated wedged camera: on the bus, not answering)")
             raise CameraUnplugged("the camera was disconnected (simulated unplug)")
-        return ev
 
     def download(self, folder: str, name: str) -> bytes:
         self._check_plugged()
@@ -193,6 +203,13 @@ class SimulatedCamera(Camera):
                 write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"})
             return name, path.read_bytes()
 
+    def _pull_plug(self):
+        """The unplug fault strikes: calls fail until the replug, and a waiting host is told by an event."""
+        self._unplug_reported = False  # before the window opens, so that a call which sees the window reports it
+        self._unplugged_until = (time.monotonic() + self.unplug.replug_s
+                                 if self.unplug.replug_s is not None else float("inf"))
+        self._events.put(CameraEvent("unplugged"))
+
     def _run(self):
         restarts = 0
         while not self._stop.is_set():
@@ -218,9 +235,7 @@ class SimulatedCamera(Camera):
                     continue
                 shot = e["shot"]
                 if self.unplug and shot == self.unplug.frame:
-                    self._unplugged_until = (time.monotonic() + self.unplug.replug_s
-                                             if self.unplug.replug_s is not None else float("inf"))
-                    self._events.put(CameraEvent("unplugged"))
+                    self._pull_plug()
                 if self._unplugged_until is not None and self._unplugged_until > time.monotonic():
                     self.records.append(dict(e, file=None))  # taken, but lost to the host
                     continue

@@ -1,0 +1,36 @@
+"""The simulated camera's unplug fault, driven by hand (no simulator): one unplug is reported once."""
+import time
+
+import numpy as np
+import pytest
+
+from dome import stack as st
+from dome.camera.base import CameraUnplugged
+from dome.camera.simulated import SimulatedCamera, Unplug
+
+
+@pytest.fixture
+def camera(tmp_path):
+    (tmp_path / "images").mkdir()
+    pos = np.array([0.0, 0.0, 400.0])
+    st.write_image(tmp_path / "images/l0.tif", np.full((4, 5, 3), 0.2, np.float32))
+    st.write_manifest(tmp_path, "t", [st.Lamp(index=0, direction=pos / 400, position_mm=pos)],
+                      [st.StackImage(lamp=0, file="images/l0.tif")], camera={"width": 5, "height": 4})
+    return SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, st.open_stack(tmp_path),
+                           unplug=Unplug(frame=1, replug_s=0.3))
+
+
+def test_an_unplug_seen_by_a_call_is_not_reported_again_after_the_replug(camera):
+    camera._pull_plug()                     # the window opens before the host's next call
+    with pytest.raises(CameraUnplugged):
+        camera.wait_for_event(timeout=0.01)  # told by the failed call; the queued event is still there
+    time.sleep(0.35)
+    assert camera.wait_for_event(timeout=0.01).kind == "timeout"   # replugged: not told a second time
+
+
+def test_an_unplug_while_waiting_is_reported_by_its_event(camera):
+    camera._pull_plug()
+    camera._unplugged_until = time.monotonic() - 1   # the window is already over: only the event tells
+    with pytest.raises(CameraUnplugged, match="disconnected"):
+        camera.wait_for_event(timeout=0.01)
+    assert camera.wait_for_event(timeout=0.01).kind == "timeout"
