@@ -45,6 +45,11 @@ pixels: 0.3 px reads about 0.22), hence its 0.5 px default limit; lighting-model
 the real captures (item9, item12: 8-bit JPEG, 47-48 lamps ~20 deg apart) lighting-model reads up to 0.4 px (item9)
 and 0.97 px (item12) on frames whose true registration is unknown: it would stop those sessions, so it is not the
 default until it is validated on a capture with known registration (a fiducial in view gives one: fiducial_box).
+What limits it there was measured frame by frame (only earlier frames as references, as in a capture): the phase
+correlation against the prediction, before the Lucas-Kanade refinement, reads clean frames at most 0.19 px (item9,
+289x279) and 0.14 px (item12, 500x500), the refinement up to 0.75 and 0.64 px; but a true 0.25 px shift of those
+frames reads 0.04-0.45 px (median 0.20) by the phase correlation, 0.05-0.86 px refined. An estimator spread of
+about 0.2 px on images this small and 8-bit leaves no threshold that flags 0.25 px without false alarms.
 """
 from __future__ import annotations
 
