@@ -6,7 +6,8 @@ synthetic reliefs (Lorentzian and GGX lobes, 64 lamps, near light). Every fourth
 This is the guard for changes to the fit that the synthetic tests cannot see: a change that keeps the synthetic
 normals but lands real pixels in worse minima shows here as lower held-out PSNR on item9.
 Last line: relight-loo stacks=N lamps=L model_psnr_median=M ptm_psnr_median=P hsh_psnr_median=H
-noshadow_psnr_median=S (real captures; S: the model without the cast shadows of its visibility map)
+noshadow_psnr_median=S noambient_psnr_median=A (real captures; S: the model without the cast shadows of its
+visibility map; A: without its ambient floor)
 Usage: python bench/relight.py [--every N]
 """
 import argparse
@@ -43,7 +44,8 @@ def summarise(name: str, rows: list[dict], seconds: float) -> None:
     med = medians(rows)
     wins = sum(r["model_psnr"] > max(r["ptm_psnr"], r["hsh_psnr"]) for r in rows)
     print(f"{name}: {len(rows)} lamps left out ({seconds:.0f} s); median PSNR model {med['model_psnr']:.2f} dB "
-          f"(without its cast shadows {med['model_noshadow_psnr']:.2f}), PTM {med['ptm_psnr']:.2f}, "
+          f"(without its cast shadows {med['model_noshadow_psnr']:.2f}, without its ambient floor "
+          f"{med['model_noambient_psnr']:.2f}), PTM {med['ptm_psnr']:.2f}, "
           f"HSH {med['hsh_psnr']:.2f}; median SSIM model {med['model_ssim']:.3f} "
           f"({med['model_noshadow_ssim']:.3f}), PTM {med['ptm_ssim']:.3f}, HSH {med['hsh_ssim']:.3f}; "
           f"model best on {wins} of {len(rows)}")
@@ -79,7 +81,7 @@ def main():
     n_real = sum(1 for _, _, real in stacks if real)
     print(f"relight-loo stacks={n_real} lamps={len(real_rows)} model_psnr_median={med['model_psnr']:.2f} "
           f"ptm_psnr_median={med['ptm_psnr']:.2f} hsh_psnr_median={med['hsh_psnr']:.2f} "
-          f"noshadow_psnr_median={med['model_noshadow_psnr']:.2f}")
+          f"noshadow_psnr_median={med['model_noshadow_psnr']:.2f} noambient_psnr_median={med['model_noambient_psnr']:.2f}")
 
 
 if __name__ == "__main__":

@@ -439,6 +439,48 @@ def test_leave_one_out_carries_cast_shadows_from_the_neighbouring_lamps(stacks):
     assert row["model_ssim"] > row["model_noshadow_ssim"], row
 
 
+def test_the_ambient_floor_gives_a_lamp_behind_the_surface_the_light_its_photograph_shows(stacks, tmp_path):
+    """Ambient light added to every photograph of the relief: fitted without the lowest lamp, the pixels that lamp
+    lights from behind are relit at the ambient level the other lamps behind them showed, not black."""
+    from dome.fit.relight import load_maps, relight
+    src, amb = stacks["lorentzian"], 0.02
+    root = tmp_path / "ambient"
+    shutil.copytree(src.root, root)
+    s = st.open_stack(root)
+    for im in s.images:
+        st.write_image(root / im.file, s.read(s.images.index(im)) + np.float32(amb), "uint16")
+    s = st.open_stack(root)
+    pos = s.positions_mm()
+    k = int(np.argmin(pos[:, 2]))                        # the lowest lamp
+    fit_stack(s, tmp_path / "f", exclude=[s.lamp_indices[k]])
+    maps = load_maps(tmp_path / "f")
+    tn = st.read_image(root / s.truth["normals"])
+    pts = st.read_image(root / s.truth["points_mm"])
+    to_lamp = pos[k] - pts
+    behind = (np.einsum("hwc,hwc->hw", tn, to_lamp) <= 0) & (st.read_image(root / s.truth["mask"])[..., 0] > 0.5)
+    assert behind.sum() > 50, "the scene should have pixels facing away from its lowest lamp"
+    photo = s.read(k).mean(axis=-1)[behind]
+    floored = relight(maps, pos[k][None, :], near=True).mean(axis=-1)[behind]
+    dark = relight(maps, pos[k][None, :], near=True, ambient=False).mean(axis=-1)[behind]
+    assert abs(np.median(photo) - amb) < 0.2 * amb                   # (what the photograph shows there)
+    assert abs(np.median(floored) - np.median(photo)) < 0.15 * amb, (np.median(floored), np.median(photo))
+    assert np.median(dark) < 0.1 * amb, np.median(dark)
+    a = read_map(tmp_path / "f", "ambient.exr")
+    assert a.shape == tn.shape and np.all(a >= 0)
+
+
+def test_the_ambient_floor_on_the_real_captures(tmp_path):
+    """Held out, a low lamp of the bronze face (item12) is matched far better with the ambient floor (the face's
+    attached shadows are not black in the photographs: the room and the face light them), and the coin on paper
+    (item9) is not made worse."""
+    from dome.fit.loo import leave_one_out
+    (face,) = leave_one_out(st.open_stack(REAL / "item12"), [16])
+    assert face["model_psnr"] > face["model_noambient_psnr"] + 3.0, face
+    assert face["model_psnr"] > face["ptm_psnr"] and face["model_ssim"] > face["ptm_ssim"], face
+    (coin,) = leave_one_out(st.open_stack(REAL / "item9"), [8])
+    assert coin["model_psnr"] > coin["model_noambient_psnr"] - 0.05, coin
+
+
 def test_relight_cli_and_report(fits, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "relight", str(fits["ggx"]), "--light", "45,30",
                         "--out", str(tmp_path / "r.png")], capture_output=True, text=True, timeout=120)

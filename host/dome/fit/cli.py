@@ -72,7 +72,7 @@ def cmd_relight(args) -> int:
     try:
         maps = load_maps(args.fit)
         lights, near = parse_lights(args.light)
-        img = relight(maps, lights, near, shadows=not args.no_shadows) * args.exposure
+        img = relight(maps, lights, near, shadows=not args.no_shadows, ambient=not args.no_ambient) * args.exposure
         out = Path(args.out)
         if out.suffix.lower() == ".exr":
             st.write_image(out, img, "float")
@@ -99,6 +99,7 @@ def cmd_flyover(args) -> int:
         maps = load_maps(args.fit)
         info = write_flyover(maps, parse_keys(args.keys), Path(args.out), width=int(w), height=int(h), fps=args.fps,
                              step_deg=args.step, crf=args.crf, preset=args.preset, shadows=not args.no_shadows,
+                             ambient=not args.no_ambient,
                              progress=_progress("rendering", args.quiet))
     except (FitError, StackError, ValueError) as exc:
         print(f"dome flyover: {exc}", file=sys.stderr)
@@ -133,6 +134,8 @@ def add_commands(sub) -> None:
     c.add_argument("--out", default="relit.png", help=".exr (linear float), .png/.tif (16-bit sRGB) or .jpg")
     c.add_argument("--no-shadows", action="store_true",
                    help="leave out the cast shadows the fit measured (visibility.tif): the model's light alone")
+    c.add_argument("--no-ambient", action="store_true",
+                   help="no ambient floor (ambient.exr): surfaces a light does not reach relight black")
     c.set_defaults(func=cmd_relight)
     c = sub.add_parser("flyover", help="an MP4 of the object under a moving light, with pan and zoom")
     c.add_argument("fit", help="a fit folder (from dome fit)")
@@ -147,5 +150,7 @@ def add_commands(sub) -> None:
     c.add_argument("--out", default="flyover.mp4")
     c.add_argument("--no-shadows", action="store_true",
                    help="leave out the cast shadows the fit measured (visibility.tif): the model's light alone")
+    c.add_argument("--no-ambient", action="store_true",
+                   help="no ambient floor (ambient.exr): surfaces a light does not reach relight black")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_flyover)

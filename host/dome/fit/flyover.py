@@ -93,17 +93,18 @@ def _tap_visibility(vis, iy, ix, fy, fx, vidx, vw):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0, sx, sy, light, wmono, exposure, table,
-                 out):
+def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient, x0, y0, sx, sy, light, wmono,
+                 exposure, table, out):
     """One frame in one pass: for every output pixel, the maps sampled bilinearly at x0 + sx*j, y0 + sy*i
     (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the visibility of the
-    light's nearest fitted lamps vidx (1, n) weighted vw (1, n), when vis is not empty) and tone mapped to 8-bit
-    sRGB through `table`."""
+    light's nearest fitted lamps vidx (1, n) weighted vw (1, n), when vis is not empty, and at least the ambient
+    level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`."""
     H, W = normal.shape[0], normal.shape[1]
     h, w = out.shape[0], out.shape[1]
     lx, ly, lz = light[0], light[1], light[2]
     top = table.shape[0] - 1
     shadows = vis.shape[0] > 0
+    floor = ambient.shape[0] > 0
     for i in prange(h):
         y = y0 + sy * (i + 0.5) - 0.5
         for j in range(w):
@@ -114,8 +115,16 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
             fx, fy = x - ix, y - iy
             nx, ny, nz = _tap(normal, iy, ix, fy, fx, 0), _tap(normal, iy, ix, fy, fx, 1), _tap(normal, iy, ix, fy, fx, 2)
+            m0 = m1 = m2 = 0.0
+            if floor:
+                m0 = _tap(ambient, iy, ix, fy, fx, 0) * exposure
+                m1 = _tap(ambient, iy, ix, fy, fx, 1) * exposure
+                m2 = _tap(ambient, iy, ix, fy, fx, 2) * exposure
             ln = lx * nx + ly * ny + lz * nz
             if ln <= 0.0:
+                out[i, j, 0] = table[int(min(m0, 1.0) * top + 0.5)]
+                out[i, j, 1] = table[int(min(m1, 1.0) * top + 0.5)]
+                out[i, j, 2] = table[int(min(m2, 1.0) * top + 0.5)]
                 continue
             a0, a1, a2 = _tap(albedo, iy, ix, fy, fx, 0), _tap(albedo, iy, ix, fy, fx, 1), _tap(albedo, iy, ix, fy, fx, 2)
             s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
@@ -133,9 +142,9 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, x0, y0,
             e = ln * exposure
             if shadows:
                 e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
-            v0 = min(max(e * (a0 + f1 * s0), 0.0), 1.0)
-            v1 = min(max(e * (a1 + f1 * s1), 0.0), 1.0)
-            v2 = min(max(e * (a2 + f1 * s2), 0.0), 1.0)
+            v0 = min(max(e * (a0 + f1 * s0), m0), 1.0)
+            v1 = min(max(e * (a1 + f1 * s1), m1), 1.0)
+            v2 = min(max(e * (a2 + f1 * s2), m2), 1.0)
             out[i, j, 0] = table[int(v0 * top + 0.5)]
             out[i, j, 1] = table[int(v1 * top + 0.5)]
             out[i, j, 2] = table[int(v2 * top + 0.5)]
@@ -156,9 +165,11 @@ class FrameRenderer:
     sRGB in a single compiled pass."""
 
     def __init__(self, maps: FittedMaps, width: int = 1920, height: int = 1080, exposure: float | None = None,
-                 shadows: bool = True):
+                 shadows: bool = True, ambient: bool = True):
         self.w, self.h = width, height
         self.shadows = shadows
+        self.ambient = (np.ascontiguousarray(np.nan_to_num(maps.ambient)) if ambient and maps.ambient is not None
+                        else np.zeros((0, 0, 3), dtype=np.float32))
         self.lobe = np.ascontiguousarray(np.nan_to_num(maps.lobe))
         self.maps = maps
         if exposure is None:
@@ -174,8 +185,8 @@ class FrameRenderer:
         m = self.maps
         light = np.asarray(light, dtype=np.float64)
         vis, vidx, vw = m.visibility_for(light[None, :], False, self.shadows)
-        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, x, y, cw / self.w,
-                     ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
+        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, self.ambient, x, y,
+                     cw / self.w, ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
         return out
 
 
@@ -190,7 +201,7 @@ def av_frame(img: np.ndarray):
 
 
 def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, height=1080, fps=30, step_deg=0.1,
-                  crf=20, preset="ultrafast", shadows=True, progress=None) -> dict:
+                  crf=20, preset="ultrafast", shadows=True, ambient=True, progress=None) -> dict:
     """Encode the flyover to `out` (.mp4, H.264). Returns frames, seconds and frames per second."""
     import time
 
@@ -198,7 +209,7 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
 
     out = Path(out)
     frames = trajectory(keys, maps.shape, step_deg, width / height)
-    renderer = FrameRenderer(maps, width, height, shadows=shadows)
+    renderer = FrameRenderer(maps, width, height, shadows=shadows, ambient=ambient)
     tmp = out.with_name(f".{out.name}.tmp.mp4")
     t0 = time.perf_counter()
     try:

@@ -29,8 +29,9 @@ from .params import P
 CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), "albedo_ls": (10, 11),
       "residual": (11, 12), "quotient_max": (12, 13), "specular_normal": (13, 16), "specular_angle": (16, 17),
       "specular_colour": (17, 20), "pa": (20, 21), "ps": (21, 22), "fa": (22, 23), "fs": (23, 24),
-      "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32)}
-NCH = 32
+      "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32),
+      "ambient": (32, 35)}
+NCH = 35
 # Per channel: the first channel of its group, and the group's width (for the kernel's group-planar stores).
 _CH_LO = np.array([lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
 _CH_N = np.array([hi - lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
@@ -1069,14 +1070,25 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 _albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o)
             else:
                 _albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o)
-            # Step 2: the specular quotient of every lamp (centre pixel samples are the first K).
+            # Step 2: the specular quotient of every lamp (centre pixel samples are the first K). And the ambient
+            # level: the mean light of the lamps behind the surface (l.n <= 0), which give it no direct light, so
+            # what they show is the light the room and the object itself send back (relighting's floor).
             qmax = 0.0
+            e0 = e1 = e2 = 0.0
+            na = 0
             for k in range(K):
                 ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
                 qk = ms[k] / (rho * max(ck, 1e-12)) if fin[k] & (ck >= min_cos) else np.nan
                 q[k] = qk
                 qmax = max(qmax, qk) if qk == qk else qmax
+                behind = vs[k] & (ck <= 0.0)
+                e0 += Is[0, k] if behind else 0.0
+                e1 += Is[1, k] if behind else 0.0
+                e2 += Is[2, k] if behind else 0.0
+                na += 1 if behind else 0
             o[12] = qmax
+            if na > 0:
+                o[32], o[33], o[34] = max(e0 / na, 0.0), max(e1 / na, 0.0), max(e2 / na, 0.0)
             if want_q:
                 for k in range(K):
                     qout[ro, c, k] = q[k]
@@ -1222,11 +1234,14 @@ def _excess_colour(a0, a1, a2, s0, s1, s2, wmono):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, vis, vidx, vw, out):
+def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, gains, wmono, vis, vidx, vw, ambient,
+                   out):
     """Eq. 3 for one or more lights: I = l.n * (A_rgb + (f(w) - 1) * S_rgb * A_m / S_m), summed over the lights
     (each light's contribution clamped at 0: a light adds light), each times its visibility at the pixel: the
     fitted lamps' visibility levels (vis, packed as fit_strip writes them, or an empty array: no shadows) of
-    lamps vidx (J, n), weighted vw (J, n) (relight.visibility_weights).
+    lamps vidx (J, n), weighted vw (J, n) (relight.visibility_weights). Each light's contribution is at least
+    the ambient level (H, W, 3) the fit measured, scaled by the light's gain and falloff (ambient (0, 0, 3): no
+    floor): a surface the light does not reach still shows the light the room and the object send back.
 
     normal, albedo, spec_vec (the lobe's axis), spec_colour: (H, W, 3); lobe: (H, W, 4) = pa, ps, fa, fs; lights
     (J, 3) positions (near: G[0] = 1 through the pinhole, 2 at the surface points pts (H, W, 3), the camera
@@ -1236,6 +1251,7 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
     J = lights.shape[0]
     near = G[0] > 0.5
     shadows = vis.shape[0] > 0
+    floor = ambient.shape[0] > 0
     for r in prange(H):
         L = np.empty((3, J))
         fall = np.ones(J)
@@ -1257,10 +1273,15 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
             pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
             has_lobe = ps > 0.0 and math.isfinite(pa) and math.isfinite(ps)
             ax, ay, az = spec_vec[r, c, 0], spec_vec[r, c, 1], spec_vec[r, c, 2]
+            m0 = m1 = m2 = 0.0
+            if floor:
+                m0, m1, m2 = ambient[r, c, 0], ambient[r, c, 1], ambient[r, c, 2]
             o0 = o1 = o2 = 0.0
             for j in range(J):
+                d0, d1, d2 = m0 * gains[j, 0] / fall[j], m1 * gains[j, 1] / fall[j], m2 * gains[j, 2] / fall[j]
                 ln = L[0, j] * nx + L[1, j] * ny + L[2, j] * nz
                 if ln <= 0.0:
+                    o0, o1, o2 = o0 + d0, o1 + d1, o2 + d2
                     continue
                 e = ln / fall[j]
                 if shadows:
@@ -1270,9 +1291,9 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
                     w = _acos_deg(L[0, j] * ax + L[1, j] * ay + L[2, j] * az)
                     t = w / ps
                     f1 = pa / (1.0 + t * t) + fa * w + fs - 1.0
-                o0 += e * gains[j, 0] * max(a0 + f1 * s0, 0.0)
-                o1 += e * gains[j, 1] * max(a1 + f1 * s1, 0.0)
-                o2 += e * gains[j, 2] * max(a2 + f1 * s2, 0.0)
+                o0 += max(e * gains[j, 0] * max(a0 + f1 * s0, 0.0), d0)
+                o1 += max(e * gains[j, 1] * max(a1 + f1 * s1, 0.0), d1)
+                o2 += max(e * gains[j, 2] * max(a2 + f1 * s2, 0.0), d2)
             out[r, c, 0] = o0
             out[r, c, 1] = o1
             out[r, c, 2] = o2

@@ -1,5 +1,6 @@
 """Leave-one-out relighting: fit without lamp k, render lamp k, compare with the photograph (PSNR and SSIM on
-the sRGB-encoded images) — for this module's model (with and without its cast shadows) and, as references, a
+the sRGB-encoded images) — for this module's model (with and without its cast shadows, with and without its
+ambient floor) and, as references, a
 plain PTM (6 terms) and HSH (order 2, 9 terms) fitted per pixel and channel to the same images by least squares
 with far light."""
 from __future__ import annotations
@@ -57,7 +58,8 @@ def psnr_ssim(pred_lin: np.ndarray, ref_lin: np.ndarray, mask: np.ndarray | None
 
 def leave_one_out(source, lamps: list[int], params: FitParams | None = None, progress=None) -> list[dict]:
     """Per left-out lamp: PSNR and SSIM of this model (with the cast shadows its visibility map carries from the
-    neighbouring lamps, and without: model_noshadow), PTM and HSH against the photograph."""
+    neighbouring lamps, and without: model_noshadow; with its ambient floor, and without: model_noambient), PTM
+    and HSH against the photograph."""
     stack = source if isinstance(source, st.Stack) else st.open_stack(source)
     images = np.stack([stack.read(i) for i in range(len(stack.images))])
     dirs = stack.directions()
@@ -74,11 +76,13 @@ def leave_one_out(source, lamps: list[int], params: FitParams | None = None, pro
             gain = np.array([stack.lamp(lamp).gain or (1.0, 1.0, 1.0)])
             model = relight(maps, light[None, :], near, gain)
             unshadowed = relight(maps, light[None, :], near, gain, shadows=False)
+            unfloored = relight(maps, light[None, :], near, gain, ambient=False)
             keep = np.arange(len(stack.images)) != i
             ptm = basis_relight(images[keep], dirs[keep], dirs[i], ptm_basis)
             hsh = basis_relight(images[keep], dirs[keep], dirs[i], hsh_basis)
             row = {"lamp": lamp}
-            for name, img in (("model", model), ("model_noshadow", unshadowed), ("ptm", ptm), ("hsh", hsh)):
+            for name, img in (("model", model), ("model_noshadow", unshadowed), ("model_noambient", unfloored),
+                              ("ptm", ptm), ("hsh", hsh)):
                 p, s = psnr_ssim(img, images[i])
                 row[f"{name}_psnr"], row[f"{name}_ssim"] = round(p, 3), round(s, 4)
             results.append(row)

@@ -6,7 +6,8 @@ Outputs (float EXR, dome-frame axes: x image right, y image top, z toward the ca
     normals.exr (3), albedo.exr (3, linear RGB), normals_ls.exr (3, the plain least-squares baseline),
     quotient_max.exr, specular_normal.exr (3), specular_vector.exr (3), specular_angle.exr (degrees),
     specular_colour.exr (3), pa.exr, ps.exr (degrees), fa.exr (per degree), fs.exr, lobe_rms.exr, lobe_axis.exr (3: the
-    direction w is measured from), residual.exr,
+    direction w is measured from), ambient.exr (3, linear RGB: the mean light of the lamps behind the surface,
+    which give it no direct light: relighting's floor), residual.exr,
     samples.exr (samples used by step 1), valid.png (1 = fitted), fit.json (parameters, geometry, statistics);
     visibility.tif (uint8, ceil(K/4) channels: each lamp's visibility, 2 bits per lamp, see read_visibility).
 """
@@ -39,7 +40,7 @@ MAPS = [("normals.exr", "normal", "XYZ"), ("albedo.exr", "albedo", "RGB"), ("nor
         ("specular_vector.exr", "specular_vector", "XYZ"), ("specular_angle.exr", "specular_angle", "Y"),
         ("specular_colour.exr", "specular_colour", "RGB"), ("pa.exr", "pa", "Y"), ("ps.exr", "ps", "Y"),
         ("fa.exr", "fa", "Y"), ("fs.exr", "fs", "Y"), ("lobe_rms.exr", "lobe_rms", "Y"),
-        ("lobe_axis.exr", "lobe_axis", "XYZ")]
+        ("lobe_axis.exr", "lobe_axis", "XYZ"), ("ambient.exr", "ambient", "RGB")]
 
 
 @dataclass

@@ -34,6 +34,7 @@ class FittedMaps:
     lobe: np.ndarray            # (H, W, 4): pa, ps, fa, fs
     manifest: dict
     visibility: np.ndarray | None = None    # (H, W, ceil(K/4)) uint8: the fitted lamps' visibility levels, packed
+    ambient: np.ndarray | None = None       # (H, W, 3): the ambient level each light's contribution is floored at
     _points: np.ndarray | None = field(default=None, repr=False)   # surface points, when the camera model needs them
 
     @property
@@ -115,9 +116,11 @@ def load_maps(fit_dir) -> FittedMaps:
     lobe = np.concatenate([read_map(fit_dir, f"{k}.exr") for k in ("pa", "ps", "fa", "fs")], axis=2)
     # (a fit written before the visibility map, or with write_visibility off, relights without cast shadows)
     vis = read_visibility(fit_dir, len(manifest["lamps"])) if "visibility.tif" in manifest.get("maps", []) else None
+    # (and one written before the ambient map relights without its floor)
+    ambient = read_map(fit_dir, "ambient.exr") if "ambient.exr" in manifest.get("maps", []) else None
     return FittedMaps(normal=read_map(fit_dir, "normals.exr"), albedo=read_map(fit_dir, "albedo.exr"),
                       axis=read_map(fit_dir, "lobe_axis.exr"), specular_colour=read_map(fit_dir, "specular_colour.exr"),
-                      lobe=np.ascontiguousarray(lobe), manifest=manifest, visibility=vis)
+                      lobe=np.ascontiguousarray(lobe), manifest=manifest, visibility=vis, ambient=ambient)
 
 
 def parse_lights(specs: list[str]) -> tuple[np.ndarray, bool]:
@@ -150,9 +153,10 @@ def parse_lights(specs: list[str]) -> tuple[np.ndarray, bool]:
 
 
 def relight(maps: FittedMaps, lights: np.ndarray, near: bool = False, gains: np.ndarray | None = None,
-            weights=(0.2126, 0.7152, 0.0722), shadows: bool = True) -> np.ndarray:
+            weights=(0.2126, 0.7152, 0.0722), shadows: bool = True, ambient: bool = True) -> np.ndarray:
     """(H, W, 3) linear RGB under the lights (J, 3), each with optional (J, 3) colour/intensity gains; with the
-    cast shadows the fit measured (shadows=True, when it has a visibility map) or without."""
+    cast shadows the fit measured (shadows=True, when it has a visibility map) or without; with each light's
+    contribution floored at the ambient level the fit measured (ambient=True, when it has the map) or not."""
     lights = np.ascontiguousarray(np.atleast_2d(lights), dtype=np.float64)
     if not near:
         lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
@@ -160,6 +164,7 @@ def relight(maps: FittedMaps, lights: np.ndarray, near: bool = False, gains: np.
     out = np.zeros(maps.normal.shape, dtype=np.float32)
     G, pts = maps.geometry(lights, near)
     vis, vidx, vw = maps.visibility_for(lights, near, shadows)
+    amb = maps.ambient if ambient and maps.ambient is not None else np.zeros((0, 0, 3), dtype=np.float32)
     relight_kernel(maps.normal, maps.albedo, maps.axis, maps.specular_colour, maps.lobe, G, pts, lights, gains,
-                   np.asarray(weights, dtype=np.float64), vis, vidx, vw, out)
+                   np.asarray(weights, dtype=np.float64), vis, vidx, vw, np.ascontiguousarray(amb), out)
     return out
