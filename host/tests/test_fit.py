@@ -486,8 +486,15 @@ def test_relight_cli_and_report(fits, tmp_path):
                         "--out", str(tmp_path / "r.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert st.read_image(tmp_path / "r.png").shape == (120, 160, 3)
+    for name, extra in (("floored.exr", []), ("dark.exr", ["--no-ambient"])):
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "relight", str(fits["ggx"]), "--light", "45,12",
+                            "--out", str(tmp_path / name)] + extra, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    floored, dark = st.read_image(tmp_path / "floored.exr"), st.read_image(tmp_path / "dark.exr")
+    assert np.all(floored >= dark - 1e-7) and (floored > dark).any()    # the floor only ever adds light
     html = write_report(fits["ggx"]).read_text()
     assert "Against ground truth" in html and "plot_specular_vs_normal.png" in html and "shadows.png" in html
+    assert "ambient.png" in html
     # the shadow preview: the fraction of lamps each pixel is shadowed from — some pixels beside the relief's
     # raised parts under a few low lamps, most pixels under none
     shade = st.read_image(fits["ggx"] / "shadows.png", encoding="linear")[..., 0]

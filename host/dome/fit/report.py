@@ -43,7 +43,8 @@ def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None) -> dict | N
 
 def write_previews(fit_dir: Path) -> list[str]:
     """normals.png (colour-coded (n+1)/2), albedo.png (sRGB, exposed to the 99.5th percentile), gloss.png
-    (log of the quotient maximum), shadows.png (shadow_fraction, when the fit has a visibility map), 16-bit PNG."""
+    (log of the quotient maximum), shadows.png (shadow_fraction, when the fit has a visibility map), ambient.png
+    (the ambient floor, sRGB, exposed to its own 99.5th percentile, when the fit has one), 16-bit PNG."""
     fit_dir = Path(fit_dir)
     n = read_map(fit_dir, "normals.exr")
     valid = read_map(fit_dir, "valid.png")[..., :1] > 0.5
@@ -59,6 +60,12 @@ def write_previews(fit_dir: Path) -> list[str]:
         st.write_image(fit_dir / "shadows.png", shadow_fraction(read_visibility(fit_dir, len(m["lamps"])),
                                                                 len(m["lamps"]))[..., None], "uint16")
         files.append("shadows.png")
+    if "ambient.exr" in m.get("maps", []):
+        amb = read_map(fit_dir, "ambient.exr")
+        lit = valid[..., 0] & (amb.max(axis=-1) > 0)
+        top = np.percentile(amb[lit], 99.5) if lit.any() else 1.0
+        st.write_image(fit_dir / "ambient.png", st.linear_to_srgb(np.clip(amb / max(top, 1e-6), 0, 1)), "uint16")
+        files.append("ambient.png")
     return files
 
 
