@@ -93,12 +93,14 @@ def _tap_visibility(vis, iy, ix, fy, fx, vidx, vw):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient, x0, y0, sx, sy, light, wmono,
-                 exposure, table, out):
+def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient, ambient_bound, x0, y0, sx, sy,
+                 light, wmono, exposure, table, out):
     """One frame in one pass: for every output pixel, the maps sampled bilinearly at x0 + sx*j, y0 + sy*i
     (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the visibility of the
     light's nearest fitted lamps vidx (1, n) weighted vw (1, n), when vis is not empty, and at least the ambient
-    level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`."""
+    level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`. ambient_bound (H, W): the
+    largest ambient channel over each pixel's 2x2 taps (FrameRenderer), so the ambient is interpolated only where
+    it can be above the light (one read instead of twelve elsewhere: a tenth of the frame's time)."""
     H, W = normal.shape[0], normal.shape[1]
     h, w = out.shape[0], out.shape[1]
     lx, ly, lz = light[0], light[1], light[2]
@@ -115,16 +117,13 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
             fx, fy = x - ix, y - iy
             nx, ny, nz = _tap(normal, iy, ix, fy, fx, 0), _tap(normal, iy, ix, fy, fx, 1), _tap(normal, iy, ix, fy, fx, 2)
-            m0 = m1 = m2 = 0.0
-            if floor:
-                m0 = _tap(ambient, iy, ix, fy, fx, 0) * exposure
-                m1 = _tap(ambient, iy, ix, fy, fx, 1) * exposure
-                m2 = _tap(ambient, iy, ix, fy, fx, 2) * exposure
+            bound = ambient_bound[iy, ix] * exposure if floor else 0.0
             ln = lx * nx + ly * ny + lz * nz
             if ln <= 0.0:
-                out[i, j, 0] = table[int(min(m0, 1.0) * top + 0.5)]
-                out[i, j, 1] = table[int(min(m1, 1.0) * top + 0.5)]
-                out[i, j, 2] = table[int(min(m2, 1.0) * top + 0.5)]
+                if bound > 0.0:
+                    out[i, j, 0] = table[int(min(_tap(ambient, iy, ix, fy, fx, 0) * exposure, 1.0) * top + 0.5)]
+                    out[i, j, 1] = table[int(min(_tap(ambient, iy, ix, fy, fx, 1) * exposure, 1.0) * top + 0.5)]
+                    out[i, j, 2] = table[int(min(_tap(ambient, iy, ix, fy, fx, 2) * exposure, 1.0) * top + 0.5)]
                 continue
             a0, a1, a2 = _tap(albedo, iy, ix, fy, fx, 0), _tap(albedo, iy, ix, fy, fx, 1), _tap(albedo, iy, ix, fy, fx, 2)
             s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
@@ -142,9 +141,12 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient
             e = ln * exposure
             if shadows:
                 e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
-            v0 = min(max(e * (a0 + f1 * s0), m0), 1.0)
-            v1 = min(max(e * (a1 + f1 * s1), m1), 1.0)
-            v2 = min(max(e * (a2 + f1 * s2), m2), 1.0)
+            v0, v1, v2 = e * (a0 + f1 * s0), e * (a1 + f1 * s1), e * (a2 + f1 * s2)
+            if min(v0, v1, v2) < bound:
+                v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
+                v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)
+                v2 = max(v2, _tap(ambient, iy, ix, fy, fx, 2) * exposure)
+            v0, v1, v2 = min(max(v0, 0.0), 1.0), min(max(v1, 0.0), 1.0), min(max(v2, 0.0), 1.0)
             out[i, j, 0] = table[int(v0 * top + 0.5)]
             out[i, j, 1] = table[int(v1 * top + 0.5)]
             out[i, j, 2] = table[int(v2 * top + 0.5)]
@@ -168,8 +170,15 @@ class FrameRenderer:
                  shadows: bool = True, ambient: bool = True):
         self.w, self.h = width, height
         self.shadows = shadows
-        self.ambient = (np.ascontiguousarray(np.nan_to_num(maps.ambient)) if ambient and maps.ambient is not None
-                        else np.zeros((0, 0, 3), dtype=np.float32))
+        if ambient and maps.ambient is not None:
+            self.ambient = np.ascontiguousarray(np.nan_to_num(maps.ambient), dtype=np.float32)
+            b = self.ambient.max(axis=2)                 # the largest channel, then over each pixel's 2x2 taps
+            b[:-1] = np.maximum(b[:-1], b[1:])
+            b[:, :-1] = np.maximum(b[:, :-1], b[:, 1:])
+            self.ambient_bound = np.ascontiguousarray(b)
+        else:
+            self.ambient = np.zeros((0, 0, 3), dtype=np.float32)
+            self.ambient_bound = np.zeros((0, 0), dtype=np.float32)
         self.lobe = np.ascontiguousarray(np.nan_to_num(maps.lobe))
         self.maps = maps
         if exposure is None:
@@ -185,8 +194,8 @@ class FrameRenderer:
         m = self.maps
         light = np.asarray(light, dtype=np.float64)
         vis, vidx, vw = m.visibility_for(light[None, :], False, self.shadows)
-        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, self.ambient, x, y,
-                     cw / self.w, ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
+        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, self.ambient,
+                     self.ambient_bound, x, y, cw / self.w, ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
         return out
 
 
