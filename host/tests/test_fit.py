@@ -467,6 +467,14 @@ def test_the_ambient_floor_gives_a_lamp_behind_the_surface_the_light_its_photogr
     assert np.median(dark) < 0.1 * amb, np.median(dark)
     a = read_map(tmp_path / "f", "ambient.exr")
     assert a.shape == tn.shape and np.all(a >= 0)
+    # the flyover's frames too: where the (far) light is behind the fitted surface, the ambient level, not black
+    from dome.fit.flyover import FrameRenderer
+    d = pos[k] / np.linalg.norm(pos[k])
+    away = (maps.normal @ d <= 0) & (maps.ambient.max(axis=-1) > 0.5 * amb)
+    lit, unlit = (FrameRenderer(maps, 160, 120, exposure=10.0, ambient=f).render(d, (0, 0, 160, 120))
+                  for f in (True, False))
+    assert away.sum() > 50 and np.all(lit >= unlit)
+    assert lit[away].mean() > 80 and unlit[away].max() == 0      # (0.2 linear is about 124 in 8-bit sRGB)
 
 
 def test_the_ambient_floor_on_the_real_captures(tmp_path):
