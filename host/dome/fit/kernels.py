@@ -1278,7 +1278,9 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
                 m0, m1, m2 = ambient[r, c, 0], ambient[r, c, 1], ambient[r, c, 2]
             o0 = o1 = o2 = 0.0
             for j in range(J):
-                d0, d1, d2 = m0 * gains[j, 0] / fall[j], m1 * gains[j, 1] / fall[j], m2 * gains[j, 2] / fall[j]
+                d0 = d1 = d2 = 0.0
+                if floor:       # (this light's ambient level: the fit's, at the light's gain and falloff)
+                    d0, d1, d2 = m0 * gains[j, 0] / fall[j], m1 * gains[j, 1] / fall[j], m2 * gains[j, 2] / fall[j]
                 ln = L[0, j] * nx + L[1, j] * ny + L[2, j] * nz
                 if ln <= 0.0:
                     o0, o1, o2 = o0 + d0, o1 + d1, o2 + d2
