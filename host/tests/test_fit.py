@@ -447,8 +447,8 @@ def test_the_ambient_floor_gives_a_lamp_behind_the_surface_the_light_its_photogr
     root = tmp_path / "ambient"
     shutil.copytree(src.root, root)
     s = st.open_stack(root)
-    for im in s.images:
-        st.write_image(root / im.file, s.read(s.images.index(im)) + np.float32(amb), "uint16")
+    for i, im in enumerate(s.images):
+        st.write_image(root / im.file, s.read(i) + np.float32(amb), "uint16")
     s = st.open_stack(root)
     pos = s.positions_mm()
     k = int(np.argmin(pos[:, 2]))                        # the lowest lamp

@@ -119,29 +119,28 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient
             nx, ny, nz = _tap(normal, iy, ix, fy, fx, 0), _tap(normal, iy, ix, fy, fx, 1), _tap(normal, iy, ix, fy, fx, 2)
             bound = ambient_bound[iy, ix] * exposure if floor else 0.0
             ln = lx * nx + ly * ny + lz * nz
-            if ln <= 0.0:
-                if bound > 0.0:
-                    out[i, j, 0] = table[int(min(_tap(ambient, iy, ix, fy, fx, 0) * exposure, 1.0) * top + 0.5)]
-                    out[i, j, 1] = table[int(min(_tap(ambient, iy, ix, fy, fx, 1) * exposure, 1.0) * top + 0.5)]
-                    out[i, j, 2] = table[int(min(_tap(ambient, iy, ix, fy, fx, 2) * exposure, 1.0) * top + 0.5)]
-                continue
-            a0, a1, a2 = _tap(albedo, iy, ix, fy, fx, 0), _tap(albedo, iy, ix, fy, fx, 1), _tap(albedo, iy, ix, fy, fx, 2)
-            s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
-            s1 = _tap(spec_colour, iy, ix, fy, fx, 1)
-            s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
-            s0, s1, s2 = _excess_colour(a0, a1, a2, s0, s1, s2, wmono)
-            pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
-            f1 = 0.0
-            if ps > 0.0:
-                fa, fs = _tap(lobe, iy, ix, fy, fx, 2), _tap(lobe, iy, ix, fy, fx, 3)
-                d = lx * _tap(axis, iy, ix, fy, fx, 0) + ly * _tap(axis, iy, ix, fy, fx, 1) + lz * _tap(axis, iy, ix, fy, fx, 2)
-                wd = _acos_deg(d)
-                t = wd / ps
-                f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
-            e = ln * exposure
-            if shadows:
-                e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
-            v0, v1, v2 = e * (a0 + f1 * s0), e * (a1 + f1 * s1), e * (a2 + f1 * s2)
+            v0 = v1 = v2 = 0.0     # (a surface facing away from the light gets no direct light)
+            if ln > 0.0:
+                a0 = _tap(albedo, iy, ix, fy, fx, 0)
+                a1 = _tap(albedo, iy, ix, fy, fx, 1)
+                a2 = _tap(albedo, iy, ix, fy, fx, 2)
+                s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
+                s1 = _tap(spec_colour, iy, ix, fy, fx, 1)
+                s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
+                s0, s1, s2 = _excess_colour(a0, a1, a2, s0, s1, s2, wmono)
+                pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
+                f1 = 0.0
+                if ps > 0.0:
+                    fa, fs = _tap(lobe, iy, ix, fy, fx, 2), _tap(lobe, iy, ix, fy, fx, 3)
+                    d = (lx * _tap(axis, iy, ix, fy, fx, 0) + ly * _tap(axis, iy, ix, fy, fx, 1)
+                         + lz * _tap(axis, iy, ix, fy, fx, 2))
+                    wd = _acos_deg(d)
+                    t = wd / ps
+                    f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
+                e = ln * exposure
+                if shadows:
+                    e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
+                v0, v1, v2 = e * (a0 + f1 * s0), e * (a1 + f1 * s1), e * (a2 + f1 * s2)
             if min(v0, v1, v2) < bound:
                 v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
                 v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)

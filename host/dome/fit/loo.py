@@ -1,8 +1,7 @@
 """Leave-one-out relighting: fit without lamp k, render lamp k, compare with the photograph (PSNR and SSIM on
 the sRGB-encoded images) — for this module's model (with and without its cast shadows, with and without its
-ambient floor) and, as references, a
-plain PTM (6 terms) and HSH (order 2, 9 terms) fitted per pixel and channel to the same images by least squares
-with far light."""
+ambient floor) and, as references, a plain PTM (6 terms) and HSH (order 2, 9 terms) fitted per pixel and channel
+to the same images by least squares with far light."""
 from __future__ import annotations
 
 import tempfile
