@@ -5,7 +5,8 @@ Host overhead per frame = from the moment both the controller's FRAME event and 
 decision sent back (NEXT). The download, atomic store and journal follow NEXT, beside the next frame's release and
 exposure (their time is printed too); decoding and verification run in a worker thread beside the capture. Each
 profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it.
-Per profile, also where a frame's cycle goes and the session's fixed costs (_where).
+Per profile, also where a frame's cycle goes and the session's fixed costs (_where), and from the simulator's trace
+the gap between the camera being ready and the next release (_link_path).
 The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
 64 frames and the check shots (the first lamp fired again every 16 frames: 4 more); the figure against the
 64 frames alone, and a session without check shots, are printed too.
@@ -42,13 +43,15 @@ def run(profile: str, stack, workdir: Path, **policy):
             t0 = time.monotonic()
             state = engine.run()
             wall = time.monotonic() - t0
+        trace = sim.trace()
     if state != "done":
         sys.exit(f"{profile}: the session ended {state}: {session.manifest['reason']}")
     overhead = [1000 * (t["decided"] - max(t["event"], t["file"])) for t in engine.timings]
     n = len(engine.timings)
     exposures = n + len(session.check_shots)
     minimum = exposures * PROFILES[profile]
-    return n, exposures, wall, minimum, statistics.median(overhead), max(overhead), _where(engine.timings, t0, wall)
+    return (n, exposures, wall, minimum, statistics.median(overhead), max(overhead),
+            _where(engine.timings, t0, wall) + _link_path(trace))
 
 
 def _where(timings: list[dict], t0: float, wall: float) -> str:
@@ -67,6 +70,29 @@ def _where(timings: list[dict], t0: float, wall: float) -> str:
             f"(download and store after the decision {store:.1f} ms); "
             f"start -> first event {1000 * (T[0]['event'] - t0):.0f} ms, last decision -> end "
             f"{1000 * (t0 + wall - T[-1]['decided']):.0f} ms")
+
+
+def _link_path(trace: list[dict]) -> str:
+    """The gap between the camera being ready again and the next release, from the simulator's trace (simulated
+    time, medians over the frames): camera ready -> the host's NEXT reaching the controller's UART (the simulated
+    camera's delivery of the file to the host, the host's decision, the pty), then NEXT in -> release (the 8 bytes
+    of the frame at 250 kbaud, 0.32 ms, and the firmware's reaction)."""
+    ready_to_next, next_to_release, ready = [], [], None
+    for i, e in enumerate(trace):
+        if e["ev"] == "camera_ready":
+            ready = e["t_us"]
+        elif e["ev"] == "next_in":
+            release = next((x for x in trace[i + 1:] if x["ev"] in ("release", "next_in")), None)
+            if release is None or release["ev"] != "release":
+                continue                 # the last NEXT, or one that led to no release
+            next_to_release.append((release["t_us"] - e["t_us"]) / 1000)
+            if ready is not None and ready <= e["t_us"]:
+                ready_to_next.append((e["t_us"] - ready) / 1000)
+            ready = None
+    if not next_to_release:
+        return ""
+    return (f"; camera ready -> NEXT in {statistics.median(ready_to_next):.2f} ms, NEXT in -> release "
+            f"{statistics.median(next_to_release):.2f} ms (simulated time)")
 
 
 def verify_cost(stack, method: str) -> tuple[float, float]:

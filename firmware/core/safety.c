@@ -7,6 +7,7 @@
 static uint32_t last_fire[PROTO_LAMP_COUNT];
 static uint8_t recent[PROTO_LAMP_COUNT / 8]; /* bit set: last_fire is within the re-fire interval */
 static uint8_t tokens;
+static uint8_t sweep;                         /* the lamp safety_poll looks at next */
 static uint32_t t_refill;
 /* A reset forgets when each lamp last fired, and the host may fire again at once (a brown-out mid-sequence: the
  * host reloads the rest and starts it within milliseconds). Any lamp may have fired just before the reset, so
@@ -37,12 +38,16 @@ void safety_init(uint32_t now_us)
 
 void safety_poll(uint32_t now_us)
 {
-    uint32_t interval = refire_us();
     if (boot_hold && elapsed_us(now_us, t_boot) >= PROTO_MIN_REFIRE_FLOOR_MS * 1000UL)
         boot_hold = 0;
-    for (uint8_t lamp = 0; lamp < PROTO_LAMP_COUNT; lamp++)
-        if ((recent[lamp >> 3] & (1 << (lamp & 7))) && elapsed_us(now_us, last_fire[lamp]) >= interval)
-            recent[lamp >> 3] &= (uint8_t)~(1 << (lamp & 7));
+    /* One lamp a pass: a record only has to go before its elapsed time wraps (71 minutes), and every lamp is
+     * looked at within 64 passes of the main loop. A sweep of all 64 took a quarter of a millisecond at 16 MHz,
+     * on every pass: it was most of the wait between a NEXT arriving and the next release. */
+    uint8_t lamp = sweep;
+    sweep = (uint8_t)((sweep + 1) % PROTO_LAMP_COUNT);
+    uint8_t bit = (uint8_t)(1 << (lamp & 7));
+    if ((recent[lamp >> 3] & bit) && elapsed_us(now_us, last_fire[lamp]) >= refire_us())
+        recent[lamp >> 3] &= (uint8_t)~bit;
     uint8_t burst = (uint8_t)settings_get(SETTING_DUTY_BURST);
     if (tokens >= burst) {
         tokens = burst; /* the budget is full: the refill clock starts at the next fire */

@@ -5,7 +5,8 @@
 #include <stdint.h>
 
 void safety_init(uint32_t now_us);
-/* Forget fires older than the re-fire interval and refill the duty budget; call often. */
+/* Forget fires older than the re-fire interval (one lamp a call, in turn) and refill the duty budget; call often:
+ * every lamp's record is looked at within PROTO_LAMP_COUNT calls, and must be before its elapsed time wraps. */
 void safety_poll(uint32_t now_us);
 /* 0 when lamp may fire now; otherwise the ms to wait, with *why set to ERROR_SAFETY_REFIRE or _DUTY. */
 uint16_t safety_wait_ms(uint8_t lamp, uint32_t now_us, uint8_t *why);

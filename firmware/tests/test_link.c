@@ -294,6 +294,47 @@ static void test_refire_interval_enforced(void **state)
     assert_true(fake.fires[3].t_on - fake.fires[2].t_on >= 1000000);
 }
 
+static void test_fire_records_go_before_their_elapsed_time_wraps(void **state)
+{
+    (void)state;
+    /* Fire times are u32 microseconds: 71.6 minutes after a fire its elapsed time reads small again. The record
+     * must be gone by then, or the lamp would be refused as fired a moment ago. safety_poll looks at one lamp a
+     * pass, so every lamp's record is dropped within 64 passes once its interval is over. */
+    const uint32_t lamps[3] = {0, 37, 63};
+    for (int i = 0; i < 3; i++) {
+        uint32_t tf[NF_TEST_FIRE] = {lamps[i], 100, 500};
+        assert_int_equal(host_call(MSG_TEST_FIRE, tf).id, MSG_OK);
+        fake_run(2000, 10);
+    }
+    uint32_t t_first = fake.fires[0].t_on;
+    fake.now += 1000000;              /* the 1 s re-fire interval over, no pass of the main loop meanwhile */
+    fake_run(64 * 1000, 1000);        /* then exactly 64 passes */
+    fake.now = t_first + 500000;      /* 2^32 us later, 0.5 s after the first fire as the u32 clock reads it */
+    for (int i = 0; i < 3; i++) {
+        uint32_t tf[NF_TEST_FIRE] = {lamps[i], 100, 500};
+        struct hmsg r = host_call(MSG_TEST_FIRE, tf);
+        assert_int_equal(r.id, MSG_OK);
+        fake_run(2000, 10);
+    }
+    assert_int_equal(fake.nfires, 6);
+}
+
+static void test_crc_equals_the_bitwise_division(void **state)
+{
+    (void)state;
+    /* crc16_update folds the eight shift steps into one: the same as the bit-by-bit loop for every input. */
+    for (uint32_t crc = 0; crc < 65536; crc++)
+        for (uint32_t b = 0; b < 256; b++) {
+            uint16_t want = (uint16_t)(crc ^ (b << 8));
+            for (int i = 0; i < 8; i++)
+                want = (want & 0x8000u) ? (uint16_t)((want << 1) ^ 0x1021u) : (uint16_t)(want << 1);
+            if (crc16_update((uint16_t)crc, (uint8_t)b) != want)
+                fail_msg("crc %04X byte %02X: %04X, the bitwise division gives %04X", crc, b,
+                         crc16_update((uint16_t)crc, (uint8_t)b), want);
+        }
+    assert_int_equal(crc16((const uint8_t *)"123456789", 9), 0x29B1); /* the standard check value */
+}
+
 static void test_duty_budget_enforced(void **state)
 {
     (void)state;
@@ -383,6 +424,8 @@ int main(void)
         cmocka_unit_test_setup(test_events_retransmitted_until_acked, setup),
         cmocka_unit_test_setup(test_bad_crc_is_nacked_and_changes_nothing, setup),
         cmocka_unit_test_setup(test_refire_interval_enforced, setup),
+        cmocka_unit_test_setup(test_fire_records_go_before_their_elapsed_time_wraps, setup),
+        cmocka_unit_test(test_crc_equals_the_bitwise_division),
         cmocka_unit_test_setup(test_duty_budget_enforced, setup),
         cmocka_unit_test_setup(test_pulse_never_longer_than_asked_or_max, setup),
         cmocka_unit_test_setup(test_settings_persist_and_corruption_gives_defaults, setup),
