@@ -58,12 +58,12 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from skimage.filters import window
 from skimage.registration import phase_cross_correlation
 from threadpoolctl import ThreadpoolController
 
-from .registration import (alignment_quality, binned_mono, block_means, estimate_shift, gradient_of_log,
-                           lighting_change, local_lighting_model, log_of, refine_shift, repeat_shift)
+from .registration import (alignment_quality, apodisation, binned_mono, block_means, estimate_shift,
+                           gradient_of_log, lighting_change, local_lighting_model, log_of, refine_shift,
+                           repeat_shift)
 
 
 @dataclass
@@ -460,7 +460,7 @@ class Verifier:
         crop = crop / max(float(crop.mean()), 1e-12)
         if self._refs:
             ref_lamp, ref = self._refs[0].lamp, self._refs[0].compared
-            win = window(("tukey", 0.3), ref.shape)
+            win = apodisation(("tukey", 0.3), ref.shape)
             shift, _, _ = phase_cross_correlation(ref * win, crop * win, upsample_factor=100, normalization=None)
             r.dx, r.dy = float(-shift[1]), float(shift[0])
             r.shift_px, r.reference_lamp = float(np.hypot(r.dx, r.dy)), ref_lamp
