@@ -7,7 +7,7 @@ import pytest
 from dome import paths
 from dome import stack as st
 from dome.camera.simulated import shift_image
-from dome.registration import estimate_shift, gradient_magnitude, local_lighting_model, refine_shift
+from dome.registration import CubicShifter, estimate_shift, gradient_magnitude, local_lighting_model, refine_shift
 from dome.verify import Verifier, VerifyConfig
 
 ITEM12 = paths.realrti_stacks() / "item12"
@@ -205,6 +205,18 @@ def test_refinement_recovers_a_sub_pixel_translation_under_a_change_of_gain():
     dx, dy = refine_shift(frame, ref, [], coarse)
     assert dx == pytest.approx(0.3, abs=0.02) and dy == pytest.approx(0.2, abs=0.02)
     assert abs(dx - 0.3) < abs(coarse[0] - 0.3)                        # better than the phase correlation alone
+
+
+@pytest.mark.parametrize("d", [(0.3, -0.7), (-0.01, 0.002), (0.0, 0.5), (0.0, 0.0), (2.6, -1.3), (-3.5, 4.25)])
+def test_cubic_shifter_moves_an_image_as_ndimage_shift_does(d):
+    from scipy import ndimage
+
+    base = smooth_texture().astype(np.float64)
+    want = ndimage.shift(base, d, order=3, mode="nearest")
+    got = CubicShifter(base)(d)
+    edge = 6 + int(np.ceil(max(abs(d[0]), abs(d[1]))))             # ndimage pads before its spline filter
+    assert np.abs(got - want)[edge:-edge, edge:-edge].max() < 1e-5 * np.ptp(base)
+    assert got.shape == base.shape
 
 
 def test_lighting_model_predicts_between_lamps_and_says_when_it_extrapolates():
