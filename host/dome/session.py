@@ -5,7 +5,7 @@ Layout of a session folder:
     session.json        manifest (schema dome-session/1), rewritten atomically; derivable from the journal
     journal.jsonl       append-only, one JSON object per line, fsync'd: the record of truth
     original/           images exactly as the camera delivered them (lampNN.<ext>)
-    linear/             16-bit linear TIFF copies for processing (lampNN.tif)
+    linear/             16-bit linear TIFF copies for processing (lampNN.tif, uncompressed: see add_frame)
     check/              check shots: the first lamp fired again every so many frames (checkNN-lampKK.<ext>),
                         compared with its frame to catch camera motion (verify.check_repeat)
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
@@ -189,7 +189,10 @@ class Session:
         """Add the linear 16-bit copy of a stored original and journal the frame: from then on it is done."""
         name = stored
         lin = f"linear/lamp{lamp:02d}.tif"
-        st.write_image(self.root / lin, linear, "uint16")
+        # Uncompressed: OpenImageIO's default (zip) saved a fifth of the space on a camera's noisy 16-bit frames
+        # but took 6x as long to write (25 ms for 320x240, beside a fast camera's 55 ms frame) and 14x as long to
+        # read back, which the fit does for every frame (2.4 s of CPU per megapixel of 64 frames, zipped).
+        st.write_image(self.root / lin, linear, "uint16", {"compression": "none"})
         fsync_dir(self.root / "linear")
         rec = FrameRecord(lamp=lamp, file=name, linear=lin, sha256=st.sha256_file(self.root / name),
                           linear_sha256=st.sha256_file(self.root / lin), status=status, attempt=attempt,
