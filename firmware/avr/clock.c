@@ -68,10 +68,21 @@ uint32_t port_time_us(void)
 {
     uint16_t ticks;
     uint32_t ovf;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { /* only the reads: an X-sync edge waits for what runs with interrupts off */
+    if (!(SREG & _BV(SREG_I))) { /* interrupts already off: the overflow's cannot run, ovf_for sees its flag */
         ticks = TCNT4;
-        ovf = ovf_for(ticks);
+        return to_us(ovf_for(ticks), ticks);
     }
+    /* With interrupts on, none are turned off here: an X-sync edge that met this read with them off waited up to
+     * 1.5 us for its lamp, and the main loop reads the clock on every pass. The overflow interrupt runs as soon
+     * as TCNT4 wraps, so an overflow count that reads the same before and after TCNT4 belongs to it; and the
+     * Timer 4 interrupts that use its 16-bit registers (and so the high-byte latch TCNT4 is read through) change
+     * cap_gen, so a read they cut into is done again. */
+    uint8_t gen;
+    do {
+        gen = cap_gen;
+        ovf = overflows;
+        ticks = TCNT4;
+    } while (ovf != overflows || gen != cap_gen);
     return to_us(ovf, ticks);
 }
 

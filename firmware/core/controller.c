@@ -237,8 +237,10 @@ void controller_rx(uint8_t byte)
 void controller_poll(void)
 {
     uint32_t now = port_time_us();
-    struct sync_capture c;
-    struct seq_view sv;
+    /* Static, not on the stack: GCC sets a frame this size up with interrupts off for two instructions, and this
+     * runs on every pass of the main loop (an X-sync edge that met them waited half a microsecond more). */
+    static struct sync_capture c;
+    static struct seq_view sv;
 
     port_watchdog_kick();
     /* Last line of defence behind the port's hardware pulse timer. */
