@@ -15,8 +15,13 @@ static volatile struct sync_capture cap;
  * with them off held an X-sync edge, and so the flash, up to 4 us) and copies again if one ran meanwhile. */
 static volatile uint8_t cap_gen;
 
-/* Ticks to microseconds: 2^16 ticks per overflow = 2^15 us. Wraps at 2^32 us as port.h promises. */
-static inline uint32_t to_us(uint32_t ovf, uint16_t ticks) { return (ovf << 15) + (ticks >> 1); }
+/* Ticks to microseconds: 2^16 ticks per overflow = 2^15 us. Wraps at 2^32 us as port.h promises. Put together
+ * from bytes: (ovf << 15) + (ticks >> 1) compiles to a 15-step shift loop, 75 cycles on every clock read and in
+ * the timer interrupts. The low half is the overflow count's lowest bit over the ticks' top 15 bits. */
+static inline uint32_t to_us(uint32_t ovf, uint16_t ticks)
+{
+    return (uint32_t)(uint16_t)(ovf >> 1) << 16 | (uint16_t)(((uint16_t)ovf & 1u) << 15 | ticks >> 1);
+}
 
 /* The overflow count that belongs to a tick value of TCNT4 just read, interrupts off. */
 static inline uint32_t ovf_for(uint16_t ticks)
