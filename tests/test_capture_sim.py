@@ -1,4 +1,5 @@
 """Capture sessions end to end on the simulated dome: store, verify, re-shoot, stop with a reason, resume."""
+import errno
 import json
 import os
 import signal
@@ -308,6 +309,20 @@ def test_daemon_killed_mid_session_resumes_with_every_frame_intact(tmp_path, rel
     resumed, state, _ = capture(tmp_path, relief, session=before)
     assert state == "done" and len(resumed.frames) == 64
     assert {k: resumed.frames[k].sha256 for k in done_before} == done_before  # nothing earlier was touched
+
+
+def test_exports_that_cannot_be_written_stop_the_session_with_what_to_do(tmp_path, relief, monkeypatch):
+    """Every frame in, then the disk fills as the exports are written: needs attention, saying so, not a crash
+    and not "done"; the frames stand and `dome resume` has nothing left to shoot."""
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Session, "write_exports", full)
+    s, state, events = capture(tmp_path, relief, check_shot_every=0)
+    assert state == "needs_attention"
+    assert "write the session's exports" in s.manifest["reason"] and "free space" in s.manifest["reason"]
+    assert events[-1]["ev"] == "state" and events[-1]["state"] == "needs_attention"
+    assert len(Session.open(s.root).frames) == 64
 
 
 DISK_WORKER = """

@@ -127,7 +127,7 @@ class CaptureEngine:
                 confirm_first = False
             except PortLost as exc:
                 resets += 1
-                s.journal("controller_lost", reason=str(exc))
+                self._note("controller_lost", reason=str(exc))
                 self._emit("fault", what="controller_lost", reason=str(exc))
                 if self.reconnect is None or resets > self.policy.max_controller_resets:
                     self._stop_reason = f"{exc}; then `dome resume {s.id}`"
@@ -138,12 +138,12 @@ class CaptureEngine:
                     self._stop_reason = f"{again}: plug the controller in, then `dome resume {s.id}`"
                     break
                 self.controller = Controller(self.link)
-                s.journal("controller_reconnected", port=str(getattr(self.link.port, "port", "")),
+                self._note("controller_reconnected", port=str(getattr(self.link.port, "port", "")),
                           boot_id=self.link.boot_id)
                 self._emit("controller_reconnected", boot_id=self.link.boot_id)
             except ControllerReset as exc:
                 resets += 1
-                s.journal("controller_reset", cause=exc.reset_cause, frames=len(exc.frames))
+                self._note("controller_reset", cause=exc.reset_cause, frames=len(exc.frames))
                 self._emit("fault", what="controller_reset", cause=exc.reset_cause)
                 if resets > self.policy.max_controller_resets:
                     self._stop_reason = f"the controller restarted {resets} times ({', '.join(exc.reset_cause)}): " \
@@ -163,7 +163,13 @@ class CaptureEngine:
             self._emit("state", state="needs_attention", reason=self._stop_reason)
             return s.state
         s.set_state("verifying")
-        s.write_exports()
+        try:
+            s.write_exports()
+        except OSError as exc:
+            reason = self._disk_reason("write the session's exports", exc)
+            s.set_state("needs_attention", reason)
+            self._emit("state", state="needs_attention", reason=reason)
+            return s.state
         s.set_state("done")
         self._emit("state", state="done")
         return s.state
@@ -229,7 +235,7 @@ class CaptureEngine:
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
-        self.session.journal("sequence", seq_id=seq, lamps=lamps, shots=shots)
+        self._note("sequence", seq_id=seq, lamps=lamps, shots=shots)
         try:
             out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
                                       on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
@@ -301,7 +307,7 @@ class CaptureEngine:
         except CameraError as exc:
             # The frame is shot again in the next pass (bounded). A camera that has gone away altogether is
             # found by the next frame's wait for its file, which waits for it to come back.
-            s.journal("download_failed", lamp=r.lamp, file=f"{ev.folder}/{ev.name}", reason=str(exc))
+            self._note("download_failed", lamp=r.lamp, file=f"{ev.folder}/{ev.name}", reason=str(exc))
             self._emit("fault", what="download_failed", lamp=r.lamp, reason=str(exc))
             if kind == "frame":
                 self._failed(r.lamp, extra, f"lamp {r.lamp}: its file could not be downloaded from the camera "
@@ -314,7 +320,7 @@ class CaptureEngine:
             else:
                 stored = s.store_check_shot(r.lamp, data, suffix)
         except OSError as exc:
-            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             return
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
         self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
@@ -328,7 +334,7 @@ class CaptureEngine:
         self._emit("check_shot_captured", lamp=r.lamp, frame=r.frame, status=r.status)
         if r.status != "OK":
             self._drain_stray_files()
-            s.journal("check_shot_missed", lamp=r.lamp, status=r.status)
+            self._note("check_shot_missed", lamp=r.lamp, status=r.status)
             return "advance"
         try:
             ev = self._wait_file()
@@ -341,7 +347,7 @@ class CaptureEngine:
         if ev is None:
             self._drain_stray_files()
             self._stray_possible = True
-            s.journal("check_shot_missed", lamp=r.lamp, status="NO_FILE")
+            self._note("check_shot_missed", lamp=r.lamp, status="NO_FILE")
             return "advance"
         self._pending = ("check", r, ev, after)  # stored after NEXT, as a frame is
         return "advance"
@@ -356,7 +362,7 @@ class CaptureEngine:
         try:
             img = st.read_image(s.root / stored)
         except st.StackError as exc:
-            s.journal("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
+            self._note("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
             return
         check = check_repeat(r.lamp, self._check_reference[1], img, self.verifier.config)
         s.add_check_shot(file=stored, after_frames=after, timestamps_us=ts, check=check.as_dict())
@@ -372,7 +378,7 @@ class CaptureEngine:
         for lamp in suspect:
             s.invalidate(lamp, self._distrust)
         what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
-        s.journal(what, shift_px=check.shift_px, dx=check.dx, dy=check.dy, correlation=check.correlation,
+        self._note(what, shift_px=check.shift_px, dx=check.dx, dy=check.dy, correlation=check.correlation,
                   frames=suspect)
         self._emit("fault", what=what, shift_px=round(check.shift_px, 3), frames=suspect)
         since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
@@ -392,6 +398,8 @@ class CaptureEngine:
                     self._check_one(*item[1:])
                 else:
                     self._verify_one(*item)
+            except OSError as exc:    # a full or failing disk (a check shot's record, an invalidated frame)
+                self._stop_reason = self._stop_reason or self._disk_reason("write the session's journal", exc)
             except Exception as exc:  # a bug here must not hang the session
                 self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
             finally:
@@ -413,7 +421,7 @@ class CaptureEngine:
             s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
                         timestamps_us=ts, verification=verification)
         except (OSError, st.StackError) as exc:
-            self._stop_reason = self._stop_reason or self._disk_reason(r.lamp, exc)
+            self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             return
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=None if verification["shift_px"] is None else round(verification["shift_px"], 3),
@@ -425,7 +433,7 @@ class CaptureEngine:
             self._distrust = f"{check.reason}: this frame may hold another lamp's picture"
             if check.same_as in s.frames and s.frames[check.same_as].ok:
                 s.invalidate(check.same_as, self._distrust)
-            s.journal("files_out_of_step", lamp=r.lamp, same_as=check.same_as)
+            self._note("files_out_of_step", lamp=r.lamp, same_as=check.same_as)
             self._emit("fault", what="files_out_of_step", lamp=r.lamp, same_as=check.same_as)
             self._stop_reason = self._stop_reason or (
                 f"{check.reason}; lamps {check.same_as} and {r.lamp} will be shot again: check the camera's USB "
@@ -435,15 +443,25 @@ class CaptureEngine:
         else:
             self._since_check.append(r.lamp)
 
-    def _disk_reason(self, lamp: int, exc: Exception) -> str:
+    def _disk_reason(self, what: str, exc: Exception) -> str:
+        """The operator's reason for a session stopped by a write that failed (`what`: "store lamp 12", ...)."""
         why = getattr(exc, "strerror", None) or str(exc)
-        return (f"cannot store lamp {lamp} in {self.session.root}: {why} — free space on that disk (or check it), "
+        return (f"cannot {what} in {self.session.root}: {why} — free space on that disk (or check it), "
                 "then `dome resume`; every frame stored before is intact")
+
+    def _note(self, ev: str, **fields):
+        """Journal what happened (a fault, a failed frame, a discarded file). A full or failing disk stops the
+        session, saying so, rather than crashing it: what is journalled already stands, and a frame whose failure
+        could not be written down is simply missing on resume, and shot again."""
+        try:
+            self.session.journal(ev, **fields)
+        except OSError as exc:
+            self._stop_reason = self._stop_reason or self._disk_reason("write the session's journal", exc)
 
     def _failed(self, lamp: int, shots: int, reason: str, reshoot: bool = True):
         """A stored frame that did not verify: shot again in the next pass, or the session stops (at once when
         another shot under the same settings would fail the same way: each flash is light on the object)."""
-        self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)
+        self._note("frame_failed", lamp=lamp, shots=shots, reason=reason)
         if not reshoot:
             self._stop_reason = self._stop_reason or (f"{reason}, then `dome resume` (not shot again: the same "
                                                       "settings would give the same picture)")
@@ -454,7 +472,7 @@ class CaptureEngine:
             self._stop_reason = self._stop_reason or f"{reason} ({times})"
 
     def _retry_or_stop(self, lamp: int, shots: int, reason: str) -> str:
-        self.session.journal("frame_failed", lamp=lamp, shots=shots, reason=reason)
+        self._note("frame_failed", lamp=lamp, shots=shots, reason=reason)
         if shots < self.policy.max_shots_per_lamp:
             self._emit("retry", lamp=lamp, reason=reason)
             return "repeat"
@@ -489,7 +507,7 @@ class CaptureEngine:
                     return
                 if ev.kind == "file_added":
                     self.camera.delete(ev.folder, ev.name)
-                    self.session.journal("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
+                    self._note("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
         except CameraUnplugged:
             self._wait_replug()
         except CameraError:
@@ -497,14 +515,14 @@ class CaptureEngine:
 
     def _wait_replug(self, why: CameraError | None = None) -> bool:
         what = "camera_unplugged" if why is None or isinstance(why, CameraUnplugged) else "camera_not_answering"
-        self.session.journal(what, reason=str(why) if why else None)
+        self._note(what, reason=str(why) if why else None)
         self._emit("fault", what=what, reason=str(why) if why else None)
         deadline = time.monotonic() + self.policy.replug_wait_s
         failures, reset = 0, False
         while time.monotonic() < deadline:
             try:
                 self.camera.wait_for_event(timeout=0.2)
-                self.session.journal("camera_replugged")
+                self._note("camera_replugged")
                 self._emit("fault", what="camera_replugged")
                 return True
             except CameraUnplugged:
@@ -518,10 +536,10 @@ class CaptureEngine:
                         what = self.camera.reset_usb()
                     except CameraError as err:
                         what = None
-                        self.session.journal("camera_reset_failed", reason=str(err))
+                        self._note("camera_reset_failed", reason=str(err))
                         self._emit("fault", what="camera_reset_failed", reason=str(err))
                     if what:
-                        self.session.journal("camera_usb_reset", device=what, after=str(exc))
+                        self._note("camera_usb_reset", device=what, after=str(exc))
                         self._emit("fault", what="camera_usb_reset", device=what)
                 time.sleep(0.2)
         return False
