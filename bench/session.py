@@ -4,7 +4,8 @@ minimum, for the fast and the realistic (DSLR) camera profiles.
 Host overhead per frame = from the moment both the controller's FRAME event and the camera's file are in, to the
 decision sent back (NEXT). The download, atomic store and journal follow NEXT, beside the next frame's release and
 exposure (their time is printed too); decoding and verification run in a worker thread beside the capture. Each
-profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it.
+profile runs with its camera's cycle known (CapturePolicy.camera_cycle_s), as the daemon's config would give it;
+the fast profile three times (the median run printed, the spread of the ratio beside it).
 Per profile, also where a frame's cycle goes and the session's fixed costs (_where), and from the simulator's trace
 the gap between the camera being ready and the next release (_link_path).
 The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of the profile, the exposures being the
@@ -120,10 +121,16 @@ def main():
         print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
               f"ratio {wall / minimum:.3f}; host overhead per frame median {med:.2f} ms", flush=True)
         for profile in ("fast", "dslr"):
-            n, exposures, wall, minimum, med, worst, where = run(profile, stack, tmp)
+            # The fast camera's session is short (4 s) and swings with the machine's load: three runs, the median
+            # printed in full, the spread beside it.
+            runs = [run(profile, stack, tmp / f"{profile}{i}") for i in range(3 if profile == "fast" else 1)]
+            runs.sort(key=lambda r: r[2])
+            n, exposures, wall, minimum, med, worst, where = runs[len(runs) // 2]
+            spread = (f" (of {len(runs)} runs: {runs[0][2] / minimum:.3f}-{runs[-1][2] / minimum:.3f})"
+                      if len(runs) > 1 else "")
             print(f"{profile:>4}: {n} frames and {exposures - n} check shots in {wall:.2f} s, camera-bound minimum "
-                  f"{minimum:.2f} s, ratio {wall / minimum:.3f} ({wall / (minimum * n / exposures):.3f} against the "
-                  f"{n} frames alone); host overhead per frame median {med:.2f} ms, max {worst:.2f} ms "
+                  f"{minimum:.2f} s, ratio {wall / minimum:.3f}{spread} ({wall / (minimum * n / exposures):.3f} "
+                  f"against the {n} frames alone); host overhead per frame median {med:.2f} ms, max {worst:.2f} ms "
                   f"(320x240 frames)\n      {where}", flush=True)
             lines.append(f"session frames={n} wall_s={wall:.2f} min_s={minimum:.2f} ratio={wall / minimum:.3f} "
                          f"overhead_ms_median={med:.2f}")
