@@ -73,12 +73,15 @@ class CubicShifter:
     """An (H, W) image displaced by sub-pixel amounts with cubic-spline interpolation, as
     ndimage.shift(image, d, order=3, mode="nearest") does, for many shifts of the same image: the spline
     coefficients are computed once, and a translation is then two 1-D four-tap filters (one per axis: its weights
-    are the same for every pixel). 0.7 ms against ndimage.shift's 5-14 ms for 320x240. Agrees with ndimage.shift
-    to 1e-5 of the image's range beyond 6 px of the edges (ndimage pads the image before its spline filter, which
-    changes the coefficients near the edges a little); the callers use only that inner part."""
+    are the same for every pixel). 3 ms against ndimage.shift's 15 ms for 320x240. The image is padded as
+    ndimage.shift pads it before its spline filter (PAD pixels, edge values), so the two agree to rounding over the
+    whole image for shifts of up to PAD - 2 pixels."""
+
+    PAD = 12
 
     def __init__(self, image: np.ndarray):
-        self.coeffs = ndimage.spline_filter(np.asarray(image, dtype=np.float64), order=3, mode="nearest")
+        padded = np.pad(np.asarray(image, dtype=np.float64), self.PAD, mode="edge")
+        self.coeffs = ndimage.spline_filter(padded, order=3, mode="mirror")
 
     def __call__(self, d) -> np.ndarray:
         """The image displaced by d = (rows down, columns right), as ndimage.shift's `shift`."""
@@ -92,7 +95,8 @@ class CubicShifter:
             kernel = np.zeros(2 * half + 1)
             kernel[(offsets + half).astype(int)] = weights
             out = ndimage.correlate1d(out, kernel, axis=axis, mode="nearest")
-        return out
+        p = self.PAD
+        return out[p:-p, p:-p]
 
 
 @functools.lru_cache(maxsize=8)

@@ -214,9 +214,8 @@ def test_cubic_shifter_moves_an_image_as_ndimage_shift_does(d):
     base = smooth_texture().astype(np.float64)
     want = ndimage.shift(base, d, order=3, mode="nearest")
     got = CubicShifter(base)(d)
-    edge = 6 + int(np.ceil(max(abs(d[0]), abs(d[1]))))             # ndimage pads before its spline filter
-    assert np.abs(got - want)[edge:-edge, edge:-edge].max() < 1e-5 * np.ptp(base)
     assert got.shape == base.shape
+    assert np.abs(got - want).max() < 1e-9 * np.ptp(base)             # the edges too
 
 
 def test_lighting_model_predicts_between_lamps_and_says_when_it_extrapolates():
