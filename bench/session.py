@@ -78,18 +78,17 @@ def _link_path(trace: list[dict]) -> str:
     time, medians over the frames): camera ready -> the host's NEXT reaching the controller's UART (the simulated
     camera's delivery of the file to the host, the host's decision, the pty), then NEXT in -> release (the 8 bytes
     of the frame at 250 kbaud, 0.32 ms, and the firmware's reaction)."""
-    ready_to_next, next_to_release, ready = [], [], None
-    for i, e in enumerate(trace):
+    ready_to_next, next_to_release, ready, next_in = [], [], None, None
+    for e in trace:
         if e["ev"] == "camera_ready":
             ready = e["t_us"]
         elif e["ev"] == "next_in":
-            release = next((x for x in trace[i + 1:] if x["ev"] in ("release", "next_in")), None)
-            if release is None or release["ev"] != "release":
-                continue                 # the last NEXT, or one that led to no release
-            next_to_release.append((release["t_us"] - e["t_us"]) / 1000)
-            if ready is not None and ready <= e["t_us"]:
-                ready_to_next.append((e["t_us"] - ready) / 1000)
-            ready = None
+            next_in = e["t_us"]          # (a NEXT that leads to no release, e.g. the last, is overtaken or left)
+        elif e["ev"] == "release" and next_in is not None:
+            next_to_release.append((e["t_us"] - next_in) / 1000)
+            if ready is not None and ready <= next_in:
+                ready_to_next.append((next_in - ready) / 1000)
+            ready = next_in = None
     if not next_to_release:
         return ""
     return (f"; camera ready -> NEXT in {statistics.median(ready_to_next):.2f} ms, NEXT in -> release "

@@ -109,6 +109,14 @@ def cmd_flyover(args) -> int:
     return 0
 
 
+def _lighting_options(c) -> None:
+    """The switches relight and flyover share: what of the fit's measured light to leave out."""
+    c.add_argument("--no-shadows", action="store_true",
+                   help="leave out the cast shadows the fit measured (visibility.tif): the model's light alone")
+    c.add_argument("--no-ambient", action="store_true",
+                   help="no ambient floor (ambient.exr): surfaces a light does not reach relight black")
+
+
 def add_commands(sub) -> None:
     c = sub.add_parser("fit", help="photometric fit of a session, stack or .lp folder: normals, albedo, gloss maps")
     c.add_argument("source", help="session folder, stack folder (stack.json) or RTIBuilder/relight .lp folder")
@@ -132,10 +140,7 @@ def add_commands(sub) -> None:
                    help="AZ,EL in degrees (a far light), or @X,Y,Z in mm (a lamp position); repeat for several")
     c.add_argument("--exposure", type=float, default=1.0)
     c.add_argument("--out", default="relit.png", help=".exr (linear float), .png/.tif (16-bit sRGB) or .jpg")
-    c.add_argument("--no-shadows", action="store_true",
-                   help="leave out the cast shadows the fit measured (visibility.tif): the model's light alone")
-    c.add_argument("--no-ambient", action="store_true",
-                   help="no ambient floor (ambient.exr): surfaces a light does not reach relight black")
+    _lighting_options(c)
     c.set_defaults(func=cmd_relight)
     c = sub.add_parser("flyover", help="an MP4 of the object under a moving light, with pan and zoom")
     c.add_argument("fit", help="a fit folder (from dome fit)")
@@ -148,9 +153,6 @@ def add_commands(sub) -> None:
     c.add_argument("--preset", default="ultrafast",
                    help="x264 speed preset: ultrafast (default, keeps up with rendering) ... veryslow (smaller files)")
     c.add_argument("--out", default="flyover.mp4")
-    c.add_argument("--no-shadows", action="store_true",
-                   help="leave out the cast shadows the fit measured (visibility.tif): the model's light alone")
-    c.add_argument("--no-ambient", action="store_true",
-                   help="no ambient floor (ambient.exr): surfaces a light does not reach relight black")
+    _lighting_options(c)
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_flyover)
