@@ -36,7 +36,7 @@ from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
 from .protocol import LinkError, PortLost
 from .session import Session
-from .verify import Verifier, VerifyConfig, check_repeat
+from .verify import Verifier, VerifyConfig, check_repeat, prepare_check_reference
 
 STATUS_ADVICE = {
     "NO_FLASH": "did not fire — check the flash unit and its trigger cable",
@@ -91,7 +91,8 @@ class CaptureEngine:
         self._since_check: list[int] = []    # lamps verified since the last good check shot (worker's order)
         self._distrust: str | None = None    # why frames from now on cannot be trusted (camera moved, files out
                                              # of step): they are stored, and marked failed with this reason
-        self._check_reference = None         # (sha256, linear image) of the frame check shots are compared with
+        self._check_reference = None         # (sha256, prepared linear image) of the frame check shots are
+                                             # compared with (verify.prepare_check_reference)
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
         self._quiet_since: float | None = None  # run(): since when the camera's queued events wait to be drained
         self._refire_ms: int | None = None   # the controller's MIN_REFIRE_MS, read when check shots need it
@@ -358,7 +359,8 @@ class CaptureEngine:
         if rec is None or not rec.ok:
             return  # its frame failed: nothing to compare with until it is shot again
         if self._check_reference is None or self._check_reference[0] != rec.linear_sha256:
-            self._check_reference = (rec.linear_sha256, st.read_image(s.root / rec.linear))
+            self._check_reference = (rec.linear_sha256, prepare_check_reference(st.read_image(s.root / rec.linear),
+                                                                                self.verifier.config))
         try:
             img = st.read_image(s.root / stored)
         except st.StackError as exc:

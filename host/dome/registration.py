@@ -20,17 +20,36 @@ import functools
 
 import numpy as np
 from scipy import ndimage
+from scipy import fft as sp_fft
 from skimage.filters import window
-from skimage.registration import phase_cross_correlation
 
 LOG_FLOOR = 0.01  # added before the log: keeps shadows (and the sensor's noise floor) from dominating
+
+
+def channel_mean(img: np.ndarray) -> np.ndarray:
+    """(H, W) float64 mean of an (H, W, C) image's channels: the value of img.mean(axis=-1) in float64, summed
+    plane by plane (numpy reduces a 3-long inner axis slowly: 2 ms for 320x240, against 0.3 ms)."""
+    img = np.asarray(img)
+    out = img[..., 0].astype(np.float64)
+    for c in range(1, img.shape[-1]):
+        out += img[..., c]
+    out /= img.shape[-1]
+    return out
+
+
+def channel_max(img: np.ndarray) -> np.ndarray:
+    """(H, W) maximum of an (H, W, C) image's channels (img.max(axis=-1), plane by plane: see channel_mean)."""
+    out = np.array(img[..., 0])
+    for c in range(1, img.shape[-1]):
+        np.maximum(out, img[..., c], out=out)
+    return out
 
 
 def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
     """(monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size` wide."""
     mono = np.asarray(img, dtype=np.float64)
     if mono.ndim == 3:
-        mono = mono.mean(axis=-1)
+        mono = channel_mean(mono)
     f = 1
     if size and mono.shape[1] > size:
         f = int(np.ceil(mono.shape[1] / size))
@@ -108,15 +127,48 @@ def apodisation(name, shape: tuple[int, int]) -> np.ndarray:
     return win
 
 
+def phase_correlation(reference: np.ndarray, moving: np.ndarray, upsample: int = 100,
+                      normalization: str | None = "phase") -> tuple[float, float]:
+    """(rows, cols) shift that registers `moving` onto `reference` (two (H, W) images), to 1/`upsample` px: the
+    peak of their cross-correlation (of its phase only, with normalization "phase"), whole pixels by FFT, then
+    sampled on finer grids around it by matrix DFTs (Guizar-Sicairos, Thurman & Fienup 2008).
+
+    The same estimate as scikit-image's phase_cross_correlation (its sign convention, its grid), reached in
+    stages: at 1/100 px it samples 150x150 points over 1.5 px at once, 8 ms for 320x240 beside every frame's
+    capture; here 15x15 at 1/10 px, then 31x31 at 1/100 px around that peak (1.5 ms). The two agree wherever the
+    correlation peak is single within a tenth of a pixel, as it is for images that register at all."""
+    product, other = sp_fft.fft2(reference), sp_fft.fft2(moving)
+    product *= np.conj(other, out=other)        # (in place: the temporaries cost as much as the FFTs)
+    if normalization == "phase":
+        magnitude = np.abs(product)
+        product /= np.maximum(magnitude, 100 * np.finfo(product.real.dtype).eps, out=magnitude)
+    elif normalization is not None:
+        raise ValueError("normalization must be 'phase' or None")
+    shape = np.array(product.shape)
+    peak = np.array(np.unravel_index(np.argmax(np.abs(sp_fft.ifft2(product))), product.shape), dtype=np.float64)
+    peak[peak > shape // 2] -= shape[peak > shape // 2]
+    if upsample <= 1:
+        return float(peak[0]), float(peak[1])
+    stages = [(10, 15), (upsample, 31)] if upsample > 10 and upsample % 10 == 0 else \
+        [(upsample, int(np.ceil(1.5 * upsample)))]
+    freq_rows, freq_cols = sp_fft.fftfreq(product.shape[0]), sp_fft.fftfreq(product.shape[1])
+    for factor, size in stages:
+        offsets = (np.arange(size) - size // 2) / factor
+        rows = np.exp(2j * np.pi * np.outer(peak[0] + offsets, freq_rows))      # (size, H)
+        cols = np.exp(2j * np.pi * np.outer(freq_cols, peak[1] + offsets))      # (W, size)
+        best = np.unravel_index(np.argmax(np.abs(rows @ product @ cols)), (size, size))
+        peak = peak + offsets[list(best)]
+    return float(peak[0]), float(peak[1])
+
+
 def estimate_shift(reference: np.ndarray, moving: np.ndarray, upsample: int = 100) -> tuple[float, float]:
     """(dx, dy) in pixels that `moving` is displaced from `reference`, from two gradient images of the same shape
     (phase correlation upsampled to 1/`upsample` px). Robust to large shifts, but biased: shading moves it, and the
     phase normalisation pulls sub-pixel estimates toward whole pixels (0.3 px reads as about 0.22)."""
     win = apodisation("hann", reference.shape)
-    shift, _, _ = phase_cross_correlation(reference * win, moving * win, upsample_factor=upsample,
-                                          normalization="phase")
-    # phase_cross_correlation gives the shift that registers moving onto reference: the displacement negated.
-    return float(-shift[1]), float(shift[0])
+    rows, cols = phase_correlation(reference * win, moving * win, upsample)
+    # phase_correlation gives the shift that registers moving onto reference: the displacement negated.
+    return -cols, rows
 
 
 def _tangent_axes(light: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,12 +199,13 @@ def local_lighting_model(directions: np.ndarray, log_images: np.ndarray, light: 
 
 def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarray] = (),
                  start: tuple[float, float] = (0.0, 0.0), *, iterations: int = 20, border: int = 4,
-                 robust_scale: float = 3.0, tolerance_px: float = 1e-3, max_step_px: float = 0.5
-                 ) -> tuple[float, float]:
+                 robust_scale: float = 3.0, tolerance_px: float = 1e-3, max_step_px: float = 0.5,
+                 shifter: CubicShifter | None = None) -> tuple[float, float]:
     """(dx, dy) that `frame` is displaced from `reference` (both (H, W), the same units, e.g. log images), refined
     from `start` by Lucas-Kanade: frame(x) ≈ g·reference(x − d) + o + Σ c_k extra_k(x − d), solved for the shift d,
     gain g, offset o and the c_k by Gauss-Newton with Cauchy weights (scale `robust_scale` × the residuals' robust
-    sigma), at most `max_step_px` per iteration, until a step is under `tolerance_px`."""
+    sigma), at most `max_step_px` per iteration, until a step is under `tolerance_px`. shifter: the reference's
+    CubicShifter, when the caller keeps one (a reference compared with many frames)."""
     d = np.array([-start[1], start[0]], dtype=np.float64)           # (rows down, cols right)
     h, w = frame.shape
     b = border + int(np.ceil(np.abs(d).max())) + 2
@@ -161,7 +214,10 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
     inner = (slice(b, h - b), slice(b, w - b))
     target = frame[inner].ravel()
     weights = np.ones_like(target)
-    shifted = CubicShifter(reference)
+    shifted = shifter or CubicShifter(reference)
+    # The robust sigma from every k-th residual: a median of 16k samples or more is within a percent of the whole
+    # one's (the weights hardly move), at a quarter of the cost for 320x240 (np.median partitions a copy).
+    every = max(1, target.size // 16384)
     for it in range(iterations):
         warped = shifted(d)
         gy, gx = np.gradient(warped)
@@ -174,7 +230,7 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
         except np.linalg.LinAlgError:
             break
         resid = target - sol @ a
-        sigma = 1.4826 * float(np.median(np.abs(resid))) + 1e-12
+        sigma = 1.4826 * float(np.median(np.abs(resid[::every]))) + 1e-12
         weights = 1.0 / (1.0 + (resid / (robust_scale * sigma)) ** 2)
         if abs(sol[0]) < 1e-9:
             break
@@ -185,7 +241,23 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
     return float(d[1]), float(-d[0])
 
 
-def repeat_shift(reference: np.ndarray, frame: np.ndarray) -> tuple[float, float]:
+class RepeatReference:
+    """The frame check shots are compared with (a monochrome linear image (H, W), e.g. binned_mono's), with what
+    every comparison needs of it made once: its log-gradient image (the coarse step), its spline coefficients (the
+    refinement) and its gradients (the standard error). A session compares every check shot with the same frame."""
+
+    def __init__(self, mono: np.ndarray):
+        self.mono = np.asarray(mono, dtype=np.float64)
+        self.log_gradient = gradient_of_log(log_of(self.mono))
+        self.shifter = CubicShifter(self.mono)
+        self.gy, self.gx = np.gradient(self.mono)
+
+    @classmethod
+    def of(cls, reference) -> "RepeatReference":
+        return reference if isinstance(reference, cls) else cls(reference)
+
+
+def repeat_shift(reference: np.ndarray | RepeatReference, frame: np.ndarray) -> tuple[float, float]:
     """(dx, dy) in pixels that `frame` is displaced from `reference`, two monochrome linear images (H, W) (e.g.
     binned_mono's) shot under the same lamp: with the lighting the same, nothing but the camera's motion (and noise) is
     left between them, so the coarse phase correlation refined by Lucas-Kanade reads it to about 0.01 px
@@ -194,14 +266,15 @@ def repeat_shift(reference: np.ndarray, frame: np.ndarray) -> tuple[float, float
     shift of the image (on log images sharp edges read about 10 % short); gain and offset absorb a flash's
     energy varying from shot to shot; the coarse step is on log gradients, as between lamps."""
     # (the coarse reading to 1/10 px: it only starts the refinement; 1/100 px took 6 ms more for 320x240)
-    coarse = estimate_shift(gradient_of_log(log_of(reference)), gradient_of_log(log_of(frame)), upsample=10)
-    dx, dy = refine_shift(frame, reference, [], coarse)
+    ref = RepeatReference.of(reference)
+    coarse = estimate_shift(ref.log_gradient, gradient_of_log(log_of(frame)), upsample=10)
+    dx, dy = refine_shift(frame, ref.mono, [], coarse, shifter=ref.shifter)
     if np.hypot(dx - coarse[0], dy - coarse[1]) > 1.0:  # diverged: keep the coarse reading
         return coarse
     return dx, dy
 
 
-def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: float
+def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray, dx: float, dy: float
                       ) -> tuple[float, float, float]:
     """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy) on the same two
     monochrome images; the lighting change (see lighting_change) once the frame is moved back, so motion does not
@@ -212,7 +285,8 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
     alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
     its worse axis): large where the scene has too little texture to register (a white card)."""
-    ref = reference
+    prepared = RepeatReference.of(reference)
+    ref = prepared.mono
     back = CubicShifter(frame)((dy, -dx))  # rows down, cols right
     b = 2 + int(np.ceil(max(abs(dx), abs(dy))))
     inner = (slice(b, -b), slice(b, -b))
@@ -226,8 +300,7 @@ def alignment_quality(reference: np.ndarray, frame: np.ndarray, dx: float, dy: f
     offset = mc - gain * ma
     resid = c - (gain * a + offset)
     sigma = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
-    gy, gx = np.gradient(gain * ref)
-    gx, gy = gx[inner].ravel(), gy[inner].ravel()
+    gx, gy = gain * prepared.gx[inner].ravel(), gain * prepared.gy[inner].ravel()
     info = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]]) / max(sigma, 1e-12) ** 2
     smallest = float(np.linalg.eigvalsh(info)[0])
     return corr, (1.0 / np.sqrt(smallest) if smallest > 0 else float("inf")), change

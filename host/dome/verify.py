@@ -6,7 +6,7 @@ dome frame (x image right, y image top, z toward the camera).
 
 Registration, two methods (VerifyConfig.registration_method; registration.py has the estimators):
 - "nearest-lamp" (the default): phase correlation of log-intensity gradient images against the verified frame whose
-  lamp is nearest in direction (scikit-image's ``phase_cross_correlation``, upsampled to 1/100 px).
+  lamp is nearest in direction (phase correlation upsampled to 1/100 px: registration.phase_correlation).
 - "lighting-model": against the log image predicted for this lamp by a linear-in-direction model of the 4-8
   verified lamps around it, refined by Lucas-Kanade with free gain, offset and direction terms. A frame with too
   few verified neighbours, or whose prediction would reach too far beyond them (the first ring, the first lamp of
@@ -58,12 +58,12 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from skimage.registration import phase_cross_correlation
 from threadpoolctl import ThreadpoolController
 
-from .registration import (alignment_quality, apodisation, binned_mono, block_means, estimate_shift,
-                           gradient_of_log, lighting_change, local_lighting_model, log_of, refine_shift,
-                           repeat_shift)
+from .registration import (alignment_quality, apodisation, binned_mono, block_means, channel_max,
+                           channel_mean, estimate_shift, gradient_of_log, lighting_change, local_lighting_model,
+                           log_of, phase_correlation, refine_shift, repeat_shift,
+                           RepeatReference)
 
 
 @dataclass
@@ -174,17 +174,36 @@ def _one_blas_thread(fn):
     return run
 
 
+class CheckReference(NamedTuple):
+    """The verified frame check shots of its lamp are compared with, prepared once (prepare_check_reference)."""
+    shape: tuple                   # (H, W, 3) of the frame
+    mean: float
+    factor: int                    # binning factor of the comparison
+    repeat: RepeatReference        # its binned monochrome image, prepared
+
+
+def prepare_check_reference(reference: np.ndarray, config: VerifyConfig) -> CheckReference:
+    """The verified frame (H, W, 3) linear, prepared for check_repeat: a session compares every check shot with
+    the same frame (this is a third of a comparison's cost)."""
+    mono, factor = binned_mono(reference, config.registration_size)
+    return CheckReference(reference.shape, float(reference.mean()), factor, RepeatReference(mono))
+
+
 @_one_blas_thread
-def check_repeat(lamp: int, reference: np.ndarray, img: np.ndarray, config: VerifyConfig) -> RepeatCheck:
-    """Compare a check shot `img` with `reference`, the verified frame of the same lamp (both (H, W, 3) linear)."""
+def check_repeat(lamp: int, reference: np.ndarray | CheckReference, img: np.ndarray,
+                 config: VerifyConfig) -> RepeatCheck:
+    """Compare a check shot `img` with `reference`, the verified frame of the same lamp (both (H, W, 3) linear;
+    the frame may come prepared by prepare_check_reference)."""
+    if not isinstance(reference, CheckReference):
+        reference = prepare_check_reference(reference, config)
     if img.shape != reference.shape:
         return RepeatCheck(lamp, "inconclusive", reason=f"check shot of lamp {lamp}: the image is {img.shape[1]}x"
                            f"{img.shape[0]}, the frame is {reference.shape[1]}x{reference.shape[0]}")
-    mean, ref_mean = float(img.mean()), float(reference.mean())
+    mean, ref_mean = float(img.mean()), reference.mean
     if mean < config.dark_floor or mean < 0.5 * ref_mean:
         return RepeatCheck(lamp, "inconclusive", reason=f"check shot of lamp {lamp} is dark (mean {mean:.4f}, the "
                            f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
-    ref_mono, factor = binned_mono(reference, config.registration_size)
+    ref_mono, factor = reference.repeat, reference.factor
     mono, _ = binned_mono(img, config.registration_size)
     bdx, bdy = repeat_shift(ref_mono, mono)
     corr, se, change = alignment_quality(ref_mono, mono, bdx, bdy)
@@ -249,7 +268,7 @@ def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
     lit by the opposite lamp scores negative."""
     mono = np.asarray(img, dtype=np.float64)
     if mono.ndim == 3:
-        mono = mono.mean(axis=-1)
+        mono = channel_mean(mono)
     h, w = mono.shape
     ys, xs = np.mgrid[0:h, 0:w]
     total = mono.sum()
@@ -315,7 +334,7 @@ class Verifier:
             return FrameCheck(lamp, False, f"lamp {lamp}: the image is {img.shape[1]}x{img.shape[0]}, the session's "
                               f"are {cfg.shape[1]}x{cfg.shape[0]}: were camera settings changed?")
         mean = float(img.mean())
-        sat = float((img.max(axis=-1) >= 0.999).mean())
+        sat = float((channel_max(img) >= 0.999).mean())
         r = FrameCheck(lamp, True, mean=mean, saturated=sat)
         # (binned once: the same-picture check and registration both work on it)
         mono, factor = binned_mono(img, cfg.registration_size)
@@ -461,8 +480,8 @@ class Verifier:
         if self._refs:
             ref_lamp, ref = self._refs[0].lamp, self._refs[0].compared
             win = apodisation(("tukey", 0.3), ref.shape)
-            shift, _, _ = phase_cross_correlation(ref * win, crop * win, upsample_factor=100, normalization=None)
-            r.dx, r.dy = float(-shift[1]), float(shift[0])
+            rows, cols = phase_correlation(ref * win, crop * win, 100, normalization=None)
+            r.dx, r.dy = -cols, rows
             r.shift_px, r.reference_lamp = float(np.hypot(r.dx, r.dy)), ref_lamp
             r.registration = "fiducial"
             if r.shift_px >= self.config.fiducial_shift_limit_px:

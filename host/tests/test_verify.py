@@ -7,7 +7,8 @@ import pytest
 from dome import paths
 from dome import stack as st
 from dome.camera.simulated import shift_image
-from dome.registration import CubicShifter, estimate_shift, gradient_magnitude, local_lighting_model, refine_shift
+from dome.registration import (CubicShifter, apodisation, channel_max, channel_mean, estimate_shift,
+                               gradient_magnitude, local_lighting_model, phase_correlation, refine_shift)
 from dome.verify import Verifier, VerifyConfig
 
 ITEM12 = paths.realrti_stacks() / "item12"
@@ -216,6 +217,29 @@ def test_cubic_shifter_moves_an_image_as_ndimage_shift_does(d):
     got = CubicShifter(base)(d)
     assert got.shape == base.shape
     assert np.abs(got - want).max() < 1e-9 * np.ptp(base)             # the edges too
+
+
+@pytest.mark.parametrize("upsample,normalization", [(100, "phase"), (100, None), (10, "phase"), (20, "phase")])
+def test_staged_phase_correlation_reads_as_scikit_image_does(upsample, normalization):
+    from scipy import ndimage
+    from skimage.registration import phase_cross_correlation
+
+    rng = np.random.default_rng(4)
+    win = apodisation("hann", (96, 128))
+    for _ in range(12):
+        base = ndimage.gaussian_filter(rng.standard_normal((96, 128)), 2.0)
+        d = rng.uniform(-3, 3, 2)
+        moving = ndimage.shift(base, d, order=3, mode="nearest") + 0.05 * rng.standard_normal(base.shape)
+        want = phase_cross_correlation(base * win, moving * win, upsample_factor=upsample,
+                                       normalization=normalization)[0]
+        got = phase_correlation(base * win, moving * win, upsample, normalization)
+        assert np.abs(np.array(got) - want).max() < 1e-9          # the same point of the same 1/upsample grid
+
+
+def test_channel_mean_and_max_are_numpys():
+    img = np.random.default_rng(5).random((7, 9, 3)).astype(np.float32)
+    assert np.array_equal(channel_mean(img), img.astype(np.float64).mean(axis=-1))
+    assert np.array_equal(channel_max(img), img.max(axis=-1))
 
 
 def test_lighting_model_predicts_between_lamps_and_says_when_it_extrapolates():
