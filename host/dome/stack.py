@@ -166,9 +166,11 @@ def read_raw(path: Path) -> np.ndarray:
     return rgb.astype(np.float32) / np.float32(65535)
 
 
-def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: dict | None = None):
+def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: dict | None = None,
+                durable: bool = True):
     """Write float (H, W, C) data atomically (temp file, fsync, rename). dtype: "uint16" (TIFF/PNG, values in
-    [0, 1] scaled to 65535), "uint8" (JPEG: give sRGB-encoded values) or "float"/"half" (EXR)."""
+    [0, 1] scaled to 65535), "uint8" (JPEG: give sRGB-encoded values) or "float"/"half" (EXR). durable=False:
+    no fsync, for a scratch file read back at once (the fsync can wait tens of ms on a busy disk)."""
     path = Path(path)
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     if arr.ndim == 2:
@@ -189,8 +191,9 @@ def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: 
         if not ok:
             _raise_if_disk_full(path, arr.nbytes)
             raise StackError(f"cannot write {path}: {oiio.geterror() or 'the write failed'}")
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

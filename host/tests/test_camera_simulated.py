@@ -34,3 +34,24 @@ def test_an_unplug_while_waiting_is_reported_by_its_event(camera):
     with pytest.raises(CameraUnplugged, match="disconnected"):
         camera.wait_for_event(timeout=0.01)
     assert camera.wait_for_event(timeout=0.01).kind == "timeout"
+
+
+def test_sensor_noise_follows_its_model_and_saturates(tmp_path):
+    (tmp_path / "images").mkdir()
+    pos = np.array([0.0, 0.0, 400.0])
+    st.write_image(tmp_path / "images/l0.tif", np.full((200, 300, 3), 0.4, np.float32))
+    st.write_manifest(tmp_path, "t", [st.Lamp(index=0, direction=pos / 400, position_mm=pos)],
+                      [st.StackImage(lamp=0, file="images/l0.tif")], camera={"width": 300, "height": 200})
+    cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, st.open_stack(tmp_path), read_noise=0.01,
+                          full_well_e=2000.0, seed=3)
+    level = st.open_stack(tmp_path).read(0).mean()          # 0.4 as stored in 16 bits
+    img = cam.render({"shot": 1, "lamps": {"0": 1.0}})
+    assert img.dtype == np.float32 and img.shape == (200, 300, 3)
+    assert img.mean() == pytest.approx(level, abs=1e-3)
+    assert img.std() == pytest.approx(np.sqrt(level / 2000.0 + 0.01 ** 2), rel=0.02)   # shot and read noise
+    again = cam.render({"shot": 1, "lamps": {"0": 1.0}})
+    assert np.array_equal(img, again) and not np.array_equal(img, cam.render({"shot": 2, "lamps": {"0": 1.0}}))
+    bright = cam.render({"shot": 3, "lamps": {"0": 3.0}})    # 1.2 before the sensor clips it
+    assert bright.max() == 1.0 and (bright == 1.0).mean() > 0.99
+    dark = cam.render({"shot": 4, "lamps": {}})
+    assert dark.min() == 0.0 and dark.std() > 0             # read noise, clipped at black

@@ -9,6 +9,7 @@ JPEG, like a camera's JPEG).
 from __future__ import annotations
 
 import json
+import os
 import queue
 import tempfile
 import threading
@@ -17,10 +18,32 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from ..stack import Stack, linear_to_srgb, write_image
 from ..simtrace import TraceTail
 from .base import Camera, CameraError, CameraEvent, CameraUnplugged
+
+
+# The camera's scratch folder for encoding its files: memory where the machine has it
+_SCRATCH = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+
+
+@njit(nogil=True, cache=True)
+def _add_noise(img, normal, inv_full_well, read_var):
+    """Sensor noise and saturation, in place on the linear image (H, W, 3) float32, from `normal`, standard normal
+    draws of the same shape: shot noise (variance signal / full well) and read noise in one Gaussian draw (the
+    normal approximation of the Poisson count is exact to within a percent from about 20 electrons), then clipped
+    to [0, 1].
+
+    Compiled, and without the GIL: this runs beside the host's capture in the same process, and as a dozen numpy
+    calls it took 18 ms instead of 5 there (each call waited for the GIL between the verifier's), so the fast
+    profile's files came late for the 30 ms its camera takes to write them."""
+    flat, z = img.reshape(-1), normal.reshape(-1)
+    for i in range(flat.size):
+        v = flat[i]
+        v += np.float32(np.sqrt(max(v, np.float32(0.0)) * inv_full_well + read_var)) * z[i]
+        flat[i] = min(max(v, np.float32(0.0)), np.float32(1.0))
 
 
 @dataclass
@@ -86,10 +109,13 @@ class SimulatedCamera(Camera):
         self._shape = stack.shape()
         self.records: list[dict] = []   # every exposure record seen, with the file it became (or None)
         self._pending: list[CameraEvent] = []  # rendered, announced when the camera has finished writing
+        self._delivered = 0.0                   # monotonic time the last file was announced
 
     # -------------------------------------------------------------- Camera
     def open(self):
         if self._thread is None:
+            # compiled (or loaded from numba's cache) now, not at the first exposure: that took 0.3-1 s
+            _add_noise(np.zeros((1, 1, 3), np.float32), np.zeros((1, 1, 3), np.float32), np.float32(0), np.float32(0))
             self._tail = TraceTail(self.trace_path)
             self._thread = threading.Thread(target=self._run, name="simcam", daemon=True)
             self._thread.start()
@@ -178,29 +204,29 @@ class SimulatedCamera(Camera):
         shot = record["shot"]
         if self.drift and shot >= self.drift.frame:
             img = shift_image(img, self.drift.dx, -self.drift.dy)  # dy is toward image top (dome frame)
-        rng = np.random.default_rng(self.seed * 100003 + shot)
         if self.full_well_e > 0 or self.read_noise > 0:
-            # Shot noise (variance signal / full well) and read noise in one Gaussian draw: the normal approximation
-            # of the Poisson count is exact to within a percent from about 20 electrons, and 4x cheaper; Poisson
-            # draws made a 320x240 frame take longer than the fast profile's 30 ms transfer (files came late).
-            var = np.clip(img, 0, None) * np.float32(1.0 / self.full_well_e if self.full_well_e > 0 else 0.0)
-            var += np.float32(self.read_noise ** 2)
-            img = img + np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
+            rng = np.random.default_rng(self.seed * 100003 + shot)
+            normal = rng.standard_normal(img.shape, dtype=np.float32)   # (numpy draws them without the GIL)
+            _add_noise(img, normal, np.float32(1.0 / self.full_well_e if self.full_well_e > 0 else 0.0),
+                       np.float32(self.read_noise ** 2))
+            return img
         return np.clip(img, 0.0, 1.0)  # saturation
 
     def _encode(self, img: np.ndarray, shot: int) -> tuple[str, bytes]:
         suffix = {"tiff": "tif", "dng": "dng"}.get(self.file_format, "jpg")
         name = f"IMG_{shot:04d}.{suffix}"
-        with tempfile.TemporaryDirectory() as tmp:
+        # Encoded through a scratch file, not synced: an fsync here waited up to 150 ms on a disk busy with the
+        # session's own writes, and a real camera's file does not wait for the host's disk.
+        with tempfile.TemporaryDirectory(dir=_SCRATCH) as tmp:
             path = Path(tmp) / name
             if self.file_format == "tiff":
-                write_image(path, img, "uint16", {"compression": "none"})  # as cameras write TIFF: fast
+                write_image(path, img, "uint16", {"compression": "none"}, durable=False)  # as cameras write TIFF
             elif self.file_format == "dng":
                 from .dng import write_dng
 
                 write_dng(path, img)                                         # raw: a 12-bit Bayer mosaic
             else:
-                write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"})
+                write_image(path, linear_to_srgb(img), "uint8", {"Compression": "jpeg:95"}, durable=False)
             return name, path.read_bytes()
 
     def _pull_plug(self):
@@ -230,6 +256,7 @@ class SimulatedCamera(Camera):
                         continue
                     # the camera has written the file: now it exists for the host
                     self._events.put(self._pending.pop(0))
+                    self._delivered = time.monotonic()
                     continue
                 if e["ev"] != "exposure":
                     continue
@@ -244,9 +271,19 @@ class SimulatedCamera(Camera):
                 self._card[name] = data
                 self.records.append(dict(e, file=name))
                 self._pending.append(CameraEvent("file_added", "/sim", name))
+            if not events and not self._pending and time.monotonic() - self._delivered > 0.003:
+                self._prefetch()
             # A file waiting for its camera_ready is looked for often: the host's wait for it is the camera's
             # delivery time (at 2 ms, a millisecond a frame on average that a real camera does not take).
             time.sleep(0.0005 if self._pending else 0.002)
+
+    def _prefetch(self):
+        """Decode one more of the stack's images while the camera is idle (not between a file's delivery and the
+        host's answer to it): read at the exposure, the decoding made the files of a 55 ms camera late."""
+        for lamp in self.stack.lamp_indices:
+            if lamp not in self._cache:
+                self._lamp_image(lamp)
+                return
 
 
 def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> SimulatedCamera:
