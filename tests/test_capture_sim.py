@@ -195,6 +195,19 @@ def test_camera_drift_at_frame_40_detected(tmp_path, relief):
     assert any(e["ev"] == "fault" and e["what"] == "camera_moved" for e in events)
 
 
+def test_a_move_only_the_last_check_shot_sees_leaves_no_exports_until_resumed(tmp_path, relief):
+    """The exports are written while the last check shot is compared: when it fails they go again."""
+    shots = exposures(relief.lamp_indices)
+    s, state, events = capture(tmp_path, relief, faults=[f"drift:frame={len(shots) - 4},dx=0.6,dy=0"])
+    assert state == "needs_attention" and [c["status"] for c in s.check_shots] == ["ok", "ok", "ok", "moved"]
+    assert any(e["ev"] == "state" and e["state"] == "verifying" for e in events)  # they were written meanwhile
+    assert not any((s.root / name).exists() for name in Session.EXPORTS)
+    assert s.remaining() == relief.lamp_indices[48:]          # shot since the last good check: again
+    again, state, _ = capture(tmp_path, relief, session=Session.open(s.root))
+    assert state == "done" and len(st.open_stack(again.root).images) == 64
+    assert (again.root / "export" / "dirs.lp").read_text().splitlines()[0] == "64"
+
+
 @pytest.mark.parametrize("dx,dy", [(0.15, 0.05), (-0.05, -0.25)])
 def test_small_drift_is_caught_by_the_check_shots_and_resume_checks_the_register_first(tmp_path, relief, dx, dy):
     # Far under the per-frame limit (0.5 px without a fiducial): only the check shots see it.

@@ -83,6 +83,8 @@ class CaptureEngine:
         self._abort_requested = False
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
         self._work: queue.Queue = queue.Queue()
+        self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)
+        self._frames_done = threading.Condition()
         self._worker = threading.Thread(target=self._verify_worker, name="verify", daemon=True)
         self._worker.start()
         # Per frame, monotonic seconds: frame event in, camera file announced, decision made (NEXT), frame stored.
@@ -122,6 +124,9 @@ class CaptureEngine:
         check = self._check_lamp()
         confirm_first = check is not None and check in s.frames and s.frames[check].ok and bool(s.remaining())
         while s.remaining() and self._stop_reason is None and not self._abort_requested:
+            self._work.join()  # the last pass's check shot may still be compared: its verdict before shooting more
+            if self._stop_reason is not None:
+                break
             lamps = [] if confirm_first else s.remaining()
             try:
                 self._run_sequence(lamps)
@@ -151,8 +156,11 @@ class CaptureEngine:
                                         "check its power supply, then `dome resume`"
                     break
                 self.link.identify()  # re-sync, then shoot what is left
+        exports = self._exports_beside_the_last_check()
         self._work.put(None)
         self._worker.join()
+        if exports is True and (self._abort_requested or self._stop_reason):
+            s.remove_exports()    # the last check shot failed: the session is not done
         if self._abort_requested or self._stop_reason:
             self._drain_stray_files()  # the frame in flight when it stopped may still deliver its file
         if self._abort_requested:
@@ -163,17 +171,35 @@ class CaptureEngine:
             s.set_state("needs_attention", self._stop_reason)
             self._emit("state", state="needs_attention", reason=self._stop_reason)
             return s.state
-        s.set_state("verifying")
-        try:
-            s.write_exports()
-        except OSError as exc:
-            reason = self._disk_reason("write the session's exports", exc)
+        if exports is not True:
+            reason = self._disk_reason("write the session's exports", exports)
             s.set_state("needs_attention", reason)
             self._emit("state", state="needs_attention", reason=reason)
             return s.state
         s.set_state("done")
         self._emit("state", state="done")
         return s.state
+
+    def _exports_beside_the_last_check(self) -> bool | OSError | None:
+        """Every frame shot and verified: the state and the exports are written while the worker still compares
+        the last check shot (its 30-50 ms and their 10-20 ms of disk were one after the other at the end of every
+        session). True once written, the OSError that stopped them, None when the session is not complete."""
+        s = self.session
+        if self._abort_requested or self._stop_reason or s.remaining():
+            return None
+        s.set_state("verifying")
+        self._emit("state", state="verifying")
+        try:
+            s.write_exports()
+        except OSError as exc:
+            return exc
+        return True
+
+    def _frames_verified(self):
+        """Wait until the worker has verified every frame handed to it (a check shot after them may still be
+        compared)."""
+        with self._frames_done:
+            self._frames_done.wait_for(lambda: self._frames_queued == 0)
 
     def _seed_verifier(self):
         """On resume, the frames already verified are the registration references again."""
@@ -243,7 +269,7 @@ class CaptureEngine:
                                       timeout_s=max(30.0, p.camera_timeout_s * 2))
         finally:
             self._store_pending()  # a file that came in just before the sequence ended (or failed) is kept
-        self._work.join()  # every stored frame verified before deciding what is left
+        self._frames_verified()  # every stored frame verified before deciding what is left
         if out.state == "ALARM" and self._stop_reason is None:
             self._stop_reason = {"INTERLOCK": "the dome was opened during the capture: close it, then `dome resume`",
                                  "HOST_TIMEOUT": "the controller lost contact with this computer: `dome resume`",
@@ -324,6 +350,9 @@ class CaptureEngine:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             return
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        if kind == "frame":
+            with self._frames_done:
+                self._frames_queued += 1
         self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
         if kind == "frame" and self.timings and self.timings[-1]["lamp"] == r.lamp:
             self.timings[-1]["stored"] = time.monotonic()
@@ -399,7 +428,12 @@ class CaptureEngine:
                 if item[0] == "check":
                     self._check_one(*item[1:])
                 else:
-                    self._verify_one(*item)
+                    try:
+                        self._verify_one(*item)
+                    finally:
+                        with self._frames_done:
+                            self._frames_queued -= 1
+                            self._frames_done.notify_all()
             except OSError as exc:    # a full or failing disk (a check shot's record, an invalidated frame)
                 self._stop_reason = self._stop_reason or self._disk_reason("write the session's journal", exc)
             except Exception as exc:  # a bug here must not hang the session

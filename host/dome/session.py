@@ -253,6 +253,14 @@ class Session:
                             "reason": v.get("reason", ""), "attempt": rec.attempt})
         return out
 
+    EXPORTS = ("stack.json", "export/dirs.lp", "export/lights.dome")
+
+    def remove_exports(self):
+        """Take the exports away again (written while a last check could still fail: a session that is not done
+        has none)."""
+        for name in self.EXPORTS:
+            (self.root / name).unlink(missing_ok=True)
+
     def write_exports(self):
         """stack.json over linear/, export/dirs.lp and export/lights.dome, from the frames that passed."""
         good = [self.frames[k] for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok]
