@@ -300,6 +300,8 @@ uint8_t seq_clear_alarm(uint32_t now_us)
     return ERROR_NONE;
 }
 
+static void poll_running(uint32_t now);
+
 uint8_t seq_next(uint8_t frame, uint8_t action, uint32_t now_us, uint16_t *detail)
 {
     *detail = s.cur;
@@ -326,6 +328,9 @@ uint8_t seq_next(uint8_t frame, uint8_t action, uint32_t now_us, uint16_t *detai
         }
     }
     begin_frame(now_us);
+    /* Released now, when it is safe to, rather than on the next pass of the main loop: that waited for this
+     * NEXT's answer to be built and queued, 0.1-0.2 ms on every frame of a session. */
+    poll_running(now_us);
     return ERROR_NONE;
 }
 

@@ -126,7 +126,12 @@ void host_reset(void)
 
 int host_wait_event(uint8_t id, uint32_t timeout_us)
 {
-    uint32_t start = host.nevents, waited = 0;
+    return host_wait_event_since(id, host.nevents, timeout_us);
+}
+
+int host_wait_event_since(uint8_t id, uint32_t start, uint32_t timeout_us)
+{
+    uint32_t waited = 0;
     for (;;) {
         host_pump();
         for (uint32_t i = start; i < host.nevents; i++)

@@ -34,6 +34,8 @@ int host_raw(const uint8_t *wire, uint32_t len, struct hmsg *replies, int max);
 void host_pump(void);
 /* Run time forward while pumping; returns when an event of type id has arrived (index into events) or -1. */
 int host_wait_event(uint8_t id, uint32_t timeout_us);
+/* The same, counting the events from index `start` on (host.nevents before a call: events its handling pushed). */
+int host_wait_event_since(uint8_t id, uint32_t start, uint32_t timeout_us);
 uint32_t host_count_events(uint8_t id);
 /* Index of the most recent logged event of type id, or -1. */
 int host_last_event(uint8_t id);

@@ -167,9 +167,10 @@ static void test_host_trigger_mode_arms_then_fires_on_xsync(void **state)
     uint8_t lamps[2] = {40, 41};
     fake.cam.enabled = 0; /* the host triggers the camera; the test plays the camera */
     configure(4, 2, TRIGGER_HOST, PACING_HOST_ACK, lamps);
+    uint32_t since = host.nevents; /* (the next frame is armed as NEXT is handled, before its answer) */
     call1(MSG_SEQ_START, 4);
     for (uint8_t k = 0; k < 2; k++) {
-        int a = host_wait_event(MSG_ARMED, 100000);
+        int a = host_wait_event_since(MSG_ARMED, since, 100000);
         assert_true(a >= 0);
         assert_int_equal(host.events[a].v[F_ARMED_LAMP], lamps[k]);
         assert_int_equal(fake.shutter, 0); /* never touches the release line in this mode */
@@ -179,6 +180,7 @@ static void test_host_trigger_mode_arms_then_fires_on_xsync(void **state)
         fake_photodiode();
         int f = host_wait_event(MSG_FRAME, 100000);
         assert_int_equal(host.events[f].v[F_FRAME_STATUS], FRAME_STATUS_OK);
+        since = host.nevents;
         call2(MSG_NEXT, k, NEXT_ACTION_ADVANCE);
     }
     assert_int_equal(fake.nfires, 2);
