@@ -81,6 +81,7 @@ class CaptureEngine:
             self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0))
         self._stop_reason: str | None = None
         self._abort_requested = False
+        self._state_writer: threading.Thread | None = None
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
         self._work: queue.Queue = queue.Queue()
         self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)
@@ -117,7 +118,10 @@ class CaptureEngine:
         # early waits for its own late files: see below.)
         self._quiet_since = time.monotonic()
         self._seed_verifier()
-        s.set_state("capturing")
+        # The state's journal line and manifest (three fsyncs, 3-5 ms) are written while the sequence loads over
+        # the link; _run_sequence waits for them before it journals the sequence.
+        self._state_writer = threading.Thread(target=s.set_state, args=("capturing",), name="state", daemon=True)
+        self._state_writer.start()
         self._emit("state", state="capturing")
         resets = 0
         # A resume checks the register before it shoots anything: a camera not put back would spoil every frame.
@@ -156,6 +160,7 @@ class CaptureEngine:
                                         "check its power supply, then `dome resume`"
                     break
                 self.link.identify()  # re-sync, then shoot what is left
+        self._state_written()
         exports = self._exports_beside_the_last_check()
         self._work.put(None)
         self._worker.join()
@@ -194,6 +199,13 @@ class CaptureEngine:
         except OSError as exc:
             return exc
         return True
+
+    def _state_written(self):
+        """Wait for the run's "capturing" state to be on disk (written beside the first load: run())."""
+        writer = self._state_writer
+        if writer is not None:
+            writer.join()
+            self._state_writer = None
 
     def _frames_verified(self):
         """Wait until the worker has verified every frame handed to it (a check shot after them may still be
@@ -262,6 +274,7 @@ class CaptureEngine:
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
+        self._state_written()
         self._note("sequence", seq_id=seq, lamps=lamps, shots=shots)
         try:
             out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
@@ -489,6 +502,7 @@ class CaptureEngine:
         """Journal what happened (a fault, a failed frame, a discarded file). A full or failing disk stops the
         session, saying so, rather than crashing it: what is journalled already stands, and a frame whose failure
         could not be written down is simply missing on resume, and shot again."""
+        self._state_written()  # (after the run's state line)
         try:
             self.session.journal(ev, **fields)
         except OSError as exc:
