@@ -329,8 +329,10 @@ uint8_t seq_next(uint8_t frame, uint8_t action, uint32_t now_us, uint16_t *detai
     }
     begin_frame(now_us);
     /* Released now, when it is safe to, rather than on the next pass of the main loop: that waited for this
-     * NEXT's answer to be built and queued, 0.1-0.2 ms on every frame of a session. */
-    poll_running(now_us);
+     * NEXT's answer to be built and queued, 0.1-0.2 ms on every frame of a session. Not with the dome open: the
+     * main loop's pass raises the interlock alarm first, as it would have before any release. */
+    if (port_interlock_closed())
+        poll_running(now_us);
     return ERROR_NONE;
 }
 

@@ -96,6 +96,11 @@ struct hmsg host_call(uint8_t id, const uint32_t *v)
     return reply;
 }
 
+void host_send(uint8_t id, const uint32_t *v)
+{
+    send(++host.seq, id, v);
+}
+
 int host_raw(const uint8_t *wire, uint32_t len, struct hmsg *replies, int max)
 {
     struct hmsg m;

@@ -32,6 +32,9 @@ struct hmsg host_call(uint8_t id, const uint32_t *v);
 int host_raw(const uint8_t *wire, uint32_t len, struct hmsg *replies, int max);
 /* Read controller output: log new events (in order, once each) and ack them when auto_ack is set. */
 void host_pump(void);
+/* Send a command and nothing else: the controller handles it between two passes of its main loop (no pump
+ * before; its answer is read by the next host_pump or host_call). */
+void host_send(uint8_t id, const uint32_t *v);
 /* Run time forward while pumping; returns when an event of type id has arrived (index into events) or -1. */
 int host_wait_event(uint8_t id, uint32_t timeout_us);
 /* The same, counting the events from index `start` on (host.nevents before a call: events its handling pushed). */

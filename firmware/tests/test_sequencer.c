@@ -273,6 +273,29 @@ static void test_interlock_open_refuses_and_aborts(void **state)
     assert_int_equal(host_call(MSG_STATUS, NULL).v[F_STATUS_REPLY_STATE], STATE_IDLE);
 }
 
+static void test_next_with_the_dome_open_releases_nothing(void **state)
+{
+    (void)state;
+    uint8_t lamps[2] = {1, 2};
+    configure(12, 2, TRIGGER_CONTROLLER, PACING_HOST_ACK, lamps);
+    assert_int_equal(call1(MSG_SEQ_START, 12).id, MSG_OK);
+    int f = host_wait_event(MSG_FRAME, 1000000);
+    assert_true(f >= 0);
+    fake_run(100000, 10);               /* the release is over, and low long enough for the next */
+    uint32_t released = fake.t_shutter;
+    fake.interlock_closed = 0;          /* opened between two passes of the main loop, just before NEXT */
+    uint32_t next[2] = {0, NEXT_ACTION_ADVANCE};
+    host_send(MSG_NEXT, next);
+    assert_int_equal(fake.shutter, 0);  /* handling NEXT did not release with the dome open */
+    fake_run(100000, 10);
+    assert_int_equal(fake.t_shutter, released); /* NEXT started no release of its own */
+    assert_int_equal(fake.shutter, 0);
+    assert_int_equal(fake.nfires, 1);
+    struct hmsg st = host_call(MSG_STATUS, NULL);
+    assert_int_equal(st.v[F_STATUS_REPLY_STATE], STATE_ALARM);
+    assert_int_equal(st.v[F_STATUS_REPLY_ALARM], ALARM_INTERLOCK);
+}
+
 static void test_host_silence_aborts_running_sequence(void **state)
 {
     (void)state;
@@ -453,6 +476,7 @@ int main(void)
         cmocka_unit_test_setup(test_free_run_completes_without_next, setup),
         cmocka_unit_test_setup(test_abort_turns_everything_off, setup),
         cmocka_unit_test_setup(test_interlock_open_refuses_and_aborts, setup),
+        cmocka_unit_test_setup(test_next_with_the_dome_open_releases_nothing, setup),
         cmocka_unit_test_setup(test_host_silence_aborts_running_sequence, setup),
         cmocka_unit_test_setup(test_next_is_idempotent_and_checked, setup),
         cmocka_unit_test_setup(test_config_refused_while_running, setup),
