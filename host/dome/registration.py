@@ -135,8 +135,8 @@ def phase_correlation(reference: np.ndarray, moving: np.ndarray, upsample: int =
 
     The same estimate as scikit-image's phase_cross_correlation (its sign convention, its grid), reached in
     stages: at 1/100 px it samples 150x150 points over 1.5 px at once, 8 ms for 320x240 beside every frame's
-    capture; here 15x15 at 1/10 px, then 31x31 at 1/100 px around that peak (1.5 ms). The two agree wherever the
-    correlation peak is single within a tenth of a pixel, as it is for images that register at all."""
+    capture; here 15x15 at 1/10 px, then 31x31 at 1/100 px around that peak (under 2 ms for both). The two agree
+    wherever the correlation peak is single within a tenth of a pixel, as it is for images that register at all."""
     product, other = sp_fft.fft2(reference), sp_fft.fft2(moving)
     product *= np.conj(other, out=other)        # (in place: the temporaries cost as much as the FFTs)
     if normalization == "phase":
