@@ -9,14 +9,19 @@ from dome.camera.base import CameraUnplugged
 from dome.camera.simulated import SimulatedCamera, Unplug
 
 
+def one_lamp_stack(root, level: float, height: int, width: int) -> st.Stack:
+    """A stack of one lamp (0, overhead) whose image is `level` everywhere."""
+    (root / "images").mkdir()
+    pos = np.array([0.0, 0.0, 400.0])
+    st.write_image(root / "images/l0.tif", np.full((height, width, 3), level, np.float32))
+    st.write_manifest(root, "t", [st.Lamp(index=0, direction=pos / 400, position_mm=pos)],
+                      [st.StackImage(lamp=0, file="images/l0.tif")], camera={"width": width, "height": height})
+    return st.open_stack(root)
+
+
 @pytest.fixture
 def camera(tmp_path):
-    (tmp_path / "images").mkdir()
-    pos = np.array([0.0, 0.0, 400.0])
-    st.write_image(tmp_path / "images/l0.tif", np.full((4, 5, 3), 0.2, np.float32))
-    st.write_manifest(tmp_path, "t", [st.Lamp(index=0, direction=pos / 400, position_mm=pos)],
-                      [st.StackImage(lamp=0, file="images/l0.tif")], camera={"width": 5, "height": 4})
-    return SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, st.open_stack(tmp_path),
+    return SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, one_lamp_stack(tmp_path, 0.2, 4, 5),
                            unplug=Unplug(frame=1, replug_s=0.3))
 
 
@@ -37,14 +42,10 @@ def test_an_unplug_while_waiting_is_reported_by_its_event(camera):
 
 
 def test_sensor_noise_follows_its_model_and_saturates(tmp_path):
-    (tmp_path / "images").mkdir()
-    pos = np.array([0.0, 0.0, 400.0])
-    st.write_image(tmp_path / "images/l0.tif", np.full((200, 300, 3), 0.4, np.float32))
-    st.write_manifest(tmp_path, "t", [st.Lamp(index=0, direction=pos / 400, position_mm=pos)],
-                      [st.StackImage(lamp=0, file="images/l0.tif")], camera={"width": 300, "height": 200})
-    cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, st.open_stack(tmp_path), read_noise=0.01,
-                          full_well_e=2000.0, seed=3)
-    level = st.open_stack(tmp_path).read(0).mean()          # 0.4 as stored in 16 bits
+    stack = one_lamp_stack(tmp_path, 0.4, 200, 300)
+    cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, stack, read_noise=0.01, full_well_e=2000.0,
+                          seed=3)
+    level = stack.read(0).mean()                            # 0.4 as stored in 16 bits
     img = cam.render({"shot": 1, "lamps": {"0": 1.0}})
     assert img.dtype == np.float32 and img.shape == (200, 300, 3)
     assert img.mean() == pytest.approx(level, abs=1e-3)
