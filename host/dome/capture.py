@@ -176,8 +176,6 @@ class CaptureEngine:
             s.set_state("needs_attention", self._stop_reason)
             self._emit("state", state="needs_attention", reason=self._stop_reason)
             return s.state
-        if exports is None:  # (complete only with the worker's last results: not seen, but not to be lost)
-            exports = self._exports_beside_the_last_check()
         if exports is not True:
             reason = (self._disk_reason("write the session's exports", exports) if exports is not None else
                       f"lamps {_lamp_ranges(s.remaining())} are still to be shot: `dome resume {s.id}`")

@@ -253,7 +253,8 @@ class Session:
                             "reason": v.get("reason", ""), "attempt": rec.attempt})
         return out
 
-    EXPORTS = ("stack.json", "export/dirs.lp", "export/lights.dome")
+    DIRS_LP, LIGHTS_DOME = "export/dirs.lp", "export/lights.dome"
+    EXPORTS = (st.MANIFEST, DIRS_LP, LIGHTS_DOME)   # what write_exports writes
 
     def remove_exports(self):
         """Take the exports away again (written while a last check could still fail: a session that is not done
@@ -275,7 +276,7 @@ class Session:
                           encoding="linear", camera=self.manifest.get("camera_model"))
         lines = [str(len(good))] + [f"../{r.linear} " + " ".join(f"{x:.6f}" for x in self.light_direction(r.lamp))
                                     for r in good]
-        atomic_write_bytes(self.root / "export" / "dirs.lp", ("\n".join(lines) + "\n").encode())
+        atomic_write_bytes(self.root / self.DIRS_LP, ("\n".join(lines) + "\n").encode())
         if good and all(str(r.lamp) in positions for r in good):
             from .calibration.exports import dome_json, image_width_mm
 
@@ -284,4 +285,4 @@ class Session:
                              image_width_mm=image_width_mm(self.manifest.get("camera_model")),
                              gains=[gains.get(str(r.lamp)) for r in good] if gains else None,
                              label=f"{self.id} (calibration {self.manifest.get('calibration_id') or 'none'})")
-            atomic_write_bytes(self.root / "export" / "lights.dome", text.encode())
+            atomic_write_bytes(self.root / self.LIGHTS_DOME, text.encode())

@@ -60,10 +60,9 @@ from typing import NamedTuple
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from .registration import (alignment_quality, apodisation, binned_mono, block_means, channel_max,
-                           channel_mean, estimate_shift, gradient_of_log, lighting_change, local_lighting_model,
-                           log_of, phase_correlation, refine_shift, repeat_shift,
-                           RepeatReference)
+from .registration import (RepeatReference, alignment_quality, apodisation, binned_mono, block_means,
+                           channel_max, channel_mean, estimate_shift, gradient_of_log, lighting_change,
+                           local_lighting_model, log_of, phase_correlation, refine_shift, repeat_shift)
 
 
 @dataclass
