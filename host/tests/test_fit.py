@@ -529,6 +529,25 @@ def test_flyover_writes_an_h264_mp4_with_one_frame_per_step(fits, tmp_path):
         parse_keys("0,30")
 
 
+def test_a_flyover_frame_is_the_relit_image_where_it_samples_the_maps_pixel_for_pixel(fits):
+    """A frame whose crop maps output pixels onto map pixels one to one shows what relight() gives, tone mapped
+    (within a code of rounding): the records the frame taps hold the maps' quantities as relight_kernel reads
+    them, its excess colour and lobe included."""
+    from dome.fit.flyover import SRGB8, FrameRenderer
+    from dome.fit.geometry import light_from_azel
+    from dome.fit.relight import load_maps, relight
+    maps = load_maps(fits["lorentzian"])
+    H, W = maps.shape
+    for az, el in ((30, 40), (200, 15)):
+        d = light_from_azel(az, el)
+        r = FrameRenderer(maps, W, H, exposure=4.0)
+        frame = r.render(d, (0, 0, W, H)).astype(int)
+        lin = np.clip(relight(maps, d[None, :]) * 4.0, 0, 1)
+        want = SRGB8[np.round(lin * (len(SRGB8) - 1)).astype(int)].astype(int)
+        assert frame.shape == (H, W, 3) and np.abs(frame - want).max() <= 1
+        assert 20 < frame.mean() < 235, frame.mean()       # (a test of something lit, not of two black images)
+
+
 def test_batch_fit_on_a_dask_local_cluster(stacks, tmp_path):
     from dask.distributed import Client, LocalCluster
     from dome.fit.batch import fit_many

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 from .geometry import light_from_azel
-from .kernels import _acos_deg, _excess_colour, _visibility
+from .kernels import VIS_BITS, VIS_PER_BYTE, VIS_TOP, _acos_deg, _excess_colour
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -78,6 +78,38 @@ def _fit_aspect(crop, aspect, W, H):
     return (x + w / 2 - w2 / 2, y + h / 2 - h2 / 2, w2, h2)
 
 
+# The light-independent part of a pixel, packed in one float32 record of 16 (64 bytes: one cache line), so a
+# bilinear tap of every quantity is four records read and one loop over 16 contiguous values that the compiler
+# vectorises (six maps tapped channel by channel cost half the frame's time).
+R_NORMAL, R_ALBEDO, R_EXCESS, R_PA, R_IPS, R_FA, R_FS1, R_AXIS, R_LEN = 0, 3, 6, 9, 10, 11, 12, 13, 16
+
+
+@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+def _pack_records(normal, albedo, spec_colour, lobe, axis, wmono, rec):
+    """rec (H, W, R_LEN) <- per pixel: normal, albedo, Eq. 3's excess colour (S A_m / S_m), pa, 1/ps (0 where
+    the pixel has no lobe), fa, fs - 1, the lobe's axis; 0 for what is not a number (a pixel not fitted)."""
+    H, W = normal.shape[0], normal.shape[1]
+    for r in prange(H):
+        o = rec[r]
+        for c in range(W):
+            for j in range(3):
+                o[c, R_NORMAL + j] = normal[r, c, j]
+                o[c, R_ALBEDO + j] = albedo[r, c, j]
+                o[c, R_AXIS + j] = axis[r, c, j]
+            s0, s1, s2 = _excess_colour(albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2], spec_colour[r, c, 0],
+                                        spec_colour[r, c, 1], spec_colour[r, c, 2], wmono)
+            o[c, R_EXCESS], o[c, R_EXCESS + 1], o[c, R_EXCESS + 2] = s0, s1, s2
+            pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
+            lobed = ps > 0.0 and math.isfinite(pa) and math.isfinite(ps) and math.isfinite(fa) and math.isfinite(fs)
+            o[c, R_PA] = pa if lobed else 0.0
+            o[c, R_IPS] = 1.0 / ps if lobed else 0.0
+            o[c, R_FA] = fa if lobed else 0.0
+            o[c, R_FS1] = fs - 1.0 if lobed else 0.0
+            for j in range(R_LEN):
+                if not math.isfinite(o[c, j]):
+                    o[c, j] = 0.0
+
+
 @njit(cache=True, inline="always")
 def _tap(src, iy, ix, fy, fx, ch):
     return ((src[iy, ix, ch] * (1 - fx) + src[iy, ix + 1, ch] * fx) * (1 - fy)
@@ -85,29 +117,39 @@ def _tap(src, iy, ix, fy, fx, ch):
 
 
 @njit(cache=True, inline="always")
-def _tap_visibility(vis, iy, ix, fy, fx, vidx, vw):
-    """The light's visibility (relight_kernel's, of light 0 of vidx, vw) interpolated bilinearly, as _tap."""
-    return ((_visibility(vis, iy, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy, ix + 1, vidx, vw, 0) * fx) * (1 - fy)
-            + (_visibility(vis, iy + 1, ix, vidx, vw, 0) * (1 - fx) + _visibility(vis, iy + 1, ix + 1, vidx, vw, 0) * fx)
-            * fy)
+def _level(vis, iy, ix, sel, wt):
+    """The light's visibility at a pixel: its four nearest lamps' levels, at byte sel[0, i] and bit sel[1, i] of
+    the pixel's packed levels, weighted wt[i] (FrameRenderer.render: relight_kernel's weights over VIS_TOP).
+    Four lamps written out: the loop over a light's lamps, with their bytes and bits worked out per tap, was a
+    third of the frame's time."""
+    px = vis[iy, ix]
+    return (((px[sel[0, 0]] >> sel[1, 0]) & VIS_TOP) * wt[0] + ((px[sel[0, 1]] >> sel[1, 1]) & VIS_TOP) * wt[1]
+            + ((px[sel[0, 2]] >> sel[1, 2]) & VIS_TOP) * wt[2] + ((px[sel[0, 3]] >> sel[1, 3]) & VIS_TOP) * wt[3])
+
+
+@njit(cache=True, inline="always")
+def _tap_visibility(vis, iy, ix, w00, w01, w10, w11, sel, wt):
+    """The light's visibility (_level) interpolated bilinearly (w: the four taps' weights)."""
+    return (w00 * _level(vis, iy, ix, sel, wt) + w01 * _level(vis, iy, ix + 1, sel, wt)
+            + w10 * _level(vis, iy + 1, ix, sel, wt) + w11 * _level(vis, iy + 1, ix + 1, sel, wt))
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient, ambient_bound, x0, y0, sx, sy,
-                 light, wmono, exposure, table, out):
-    """One frame in one pass: for every output pixel, the maps sampled bilinearly at x0 + sx*j, y0 + sy*i
-    (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the visibility of the
-    light's nearest fitted lamps vidx (1, n) weighted vw (1, n), when vis is not empty, and at least the ambient
-    level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`. ambient_bound (H, W): the
-    largest ambient channel over each pixel's 2x2 taps (FrameRenderer), so the ambient is interpolated only where
-    it can be above the light (one read instead of twelve elsewhere: a tenth of the frame's time)."""
-    H, W = normal.shape[0], normal.shape[1]
+def _render_crop(rec, vis, vsel, vwt, ambient, ambient_bound, x0, y0, sx, sy, light, exposure, table, out):
+    """One frame in one pass: for every output pixel, the records rec (_pack_records) sampled bilinearly at
+    x0 + sx*j, y0 + sy*i (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the
+    visibility of the light's nearest fitted lamps, vsel and vwt as _level takes them, when vis is not empty, and at
+    least the ambient level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`.
+    ambient_bound (H, W): the largest ambient channel over each pixel's 2x2 taps (FrameRenderer), so the ambient
+    is interpolated only where it can be above the light (one read instead of twelve elsewhere)."""
+    H, W = rec.shape[0], rec.shape[1]
     h, w = out.shape[0], out.shape[1]
     lx, ly, lz = light[0], light[1], light[2]
     top = table.shape[0] - 1
     shadows = vis.shape[0] > 0
     floor = ambient.shape[0] > 0
     for i in prange(h):
+        p = np.empty(R_LEN, dtype=np.float32)
         y = y0 + sy * (i + 0.5) - 0.5
         for j in range(w):
             x = x0 + sx * (j + 0.5) - 0.5
@@ -115,32 +157,28 @@ def _render_crop(normal, albedo, axis, spec_colour, lobe, vis, vidx, vw, ambient
             if x < 0 or y < 0 or x > W - 1 or y > H - 1:
                 continue
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
-            fx, fy = x - ix, y - iy
-            nx, ny, nz = _tap(normal, iy, ix, fy, fx, 0), _tap(normal, iy, ix, fy, fx, 1), _tap(normal, iy, ix, fy, fx, 2)
+            fx, fy = np.float32(x - ix), np.float32(y - iy)
+            w00, w01 = (1 - fx) * (1 - fy), fx * (1 - fy)
+            w10, w11 = (1 - fx) * fy, fx * fy
+            r00, r01, r10, r11 = rec[iy, ix], rec[iy, ix + 1], rec[iy + 1, ix], rec[iy + 1, ix + 1]
+            for k in range(R_LEN):
+                p[k] = w00 * r00[k] + w01 * r01[k] + w10 * r10[k] + w11 * r11[k]
             bound = ambient_bound[iy, ix] * exposure if floor else 0.0
-            ln = lx * nx + ly * ny + lz * nz
+            ln = lx * p[R_NORMAL] + ly * p[R_NORMAL + 1] + lz * p[R_NORMAL + 2]
             v0 = v1 = v2 = 0.0     # (a surface facing away from the light gets no direct light)
             if ln > 0.0:
-                a0 = _tap(albedo, iy, ix, fy, fx, 0)
-                a1 = _tap(albedo, iy, ix, fy, fx, 1)
-                a2 = _tap(albedo, iy, ix, fy, fx, 2)
-                s0 = _tap(spec_colour, iy, ix, fy, fx, 0)
-                s1 = _tap(spec_colour, iy, ix, fy, fx, 1)
-                s2 = _tap(spec_colour, iy, ix, fy, fx, 2)
-                s0, s1, s2 = _excess_colour(a0, a1, a2, s0, s1, s2, wmono)
-                pa, ps = _tap(lobe, iy, ix, fy, fx, 0), _tap(lobe, iy, ix, fy, fx, 1)
                 f1 = 0.0
-                if ps > 0.0:
-                    fa, fs = _tap(lobe, iy, ix, fy, fx, 2), _tap(lobe, iy, ix, fy, fx, 3)
-                    d = (lx * _tap(axis, iy, ix, fy, fx, 0) + ly * _tap(axis, iy, ix, fy, fx, 1)
-                         + lz * _tap(axis, iy, ix, fy, fx, 2))
+                if p[R_IPS] > 0.0:
+                    d = lx * p[R_AXIS] + ly * p[R_AXIS + 1] + lz * p[R_AXIS + 2]
                     wd = _acos_deg(d)
-                    t = wd / ps
-                    f1 = pa / (1.0 + t * t) + fa * wd + fs - 1.0
+                    t = wd * p[R_IPS]
+                    f1 = p[R_PA] / (1.0 + t * t) + p[R_FA] * wd + p[R_FS1]
                 e = ln * exposure
                 if shadows:
-                    e *= _tap_visibility(vis, iy, ix, fy, fx, vidx, vw)
-                v0, v1, v2 = e * (a0 + f1 * s0), e * (a1 + f1 * s1), e * (a2 + f1 * s2)
+                    e *= _tap_visibility(vis, iy, ix, w00, w01, w10, w11, vsel, vwt)
+                v0 = e * (p[R_ALBEDO] + f1 * p[R_EXCESS])
+                v1 = e * (p[R_ALBEDO + 1] + f1 * p[R_EXCESS + 1])
+                v2 = e * (p[R_ALBEDO + 2] + f1 * p[R_EXCESS + 2])
             if min(v0, v1, v2) < bound:
                 v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
                 v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)
@@ -178,13 +216,14 @@ class FrameRenderer:
         else:
             self.ambient = np.zeros((0, 0, 3), dtype=np.float32)
             self.ambient_bound = np.zeros((0, 0), dtype=np.float32)
-        self.lobe = np.ascontiguousarray(np.nan_to_num(maps.lobe))
         self.maps = maps
+        self.wmono = np.array([0.2126, 0.7152, 0.0722])
+        self.records = np.empty(maps.shape + (R_LEN,), dtype=np.float32)
+        _pack_records(maps.normal, maps.albedo, maps.specular_colour, maps.lobe, maps.axis, self.wmono, self.records)
         if exposure is None:
             a = maps.albedo[np.isfinite(maps.albedo).all(axis=2)]
             exposure = 0.5 / max(float(np.percentile(a.mean(axis=1), 99)) if a.size else 1.0, 1e-4)
         self.exposure = exposure
-        self.wmono = np.array([0.2126, 0.7152, 0.0722])
 
     def render(self, light: np.ndarray, crop) -> np.ndarray:
         """A new (h, w, 3) uint8 frame."""
@@ -193,8 +232,14 @@ class FrameRenderer:
         m = self.maps
         light = np.asarray(light, dtype=np.float64)
         vis, vidx, vw = m.visibility_for(light[None, :], False, self.shadows)
-        _render_crop(m.normal, m.albedo, m.axis, m.specular_colour, self.lobe, vis, vidx, vw, self.ambient,
-                     self.ambient_bound, x, y, cw / self.w, ch / self.h, light, self.wmono, self.exposure, SRGB8, out)
+        if vidx.shape[1] > 4:
+            raise ValueError("the flyover weighs a light's visibility over its four nearest lamps at most")
+        vsel = np.zeros((2, 4), dtype=np.int64)         # (byte, bit) of each lamp's level, and its weight: _level
+        vwt = np.zeros(4, dtype=np.float32)
+        for i, (k, wk) in enumerate(zip(vidx[0], vw[0])):
+            vsel[0, i], vsel[1, i], vwt[i] = k // VIS_PER_BYTE, VIS_BITS * (k % VIS_PER_BYTE), wk / VIS_TOP
+        _render_crop(self.records, vis, vsel, vwt, self.ambient, self.ambient_bound, x, y, cw / self.w, ch / self.h,
+                     light, self.exposure, SRGB8, out)
         return out
 
 
