@@ -513,7 +513,7 @@ def test_relight_cli_and_report(fits, tmp_path):
 
 def test_flyover_writes_an_h264_mp4_with_one_frame_per_step(fits, tmp_path):
     import av
-    from dome.fit.flyover import parse_keys, trajectory, write_flyover
+    from dome.fit.flyover import FrameRenderer, parse_keys, trajectory, write_flyover
     from dome.fit.relight import load_maps
     maps = load_maps(fits["ggx"])
     keys = parse_keys("0,30;3,30,40,30,60,40")
@@ -523,10 +523,21 @@ def test_flyover_writes_an_h264_mp4_with_one_frame_per_step(fits, tmp_path):
     with av.open(str(tmp_path / "f.mp4")) as c:
         s = c.streams.video[0]
         assert s.codec_context.name == "h264" and (s.width, s.height) == (320, 180)
-        n = sum(1 for _ in c.decode(s))
-    assert n == info["frames"] == len(frames)
+        decoded = [f for f in c.decode(s)]
+    assert len(decoded) == info["frames"] == len(frames)
+    # A player shows what was rendered: the frames' BT.709 limited-range Y'CbCr, as tagged, decodes to the
+    # rendered sRGB (within H.264's loss at crf 20 on a relief's fine detail; read as full range, 14 codes off).
+    first = decoded[0]
+    assert (first.colorspace, first.color_range) == (1, 1)
+    shown = first.to_ndarray(format="rgb24").astype(int)
+    rendered = FrameRenderer(maps, 320, 180).render(*frames[0]).astype(int)
+    assert 30 < rendered.mean() < 225
+    assert np.abs(shown.mean(axis=(0, 1)) - rendered.mean(axis=(0, 1))).max() < 2.5
+    assert np.median(np.abs(shown - rendered)) <= 3, np.median(np.abs(shown - rendered))
     with pytest.raises(FitError):
         parse_keys("0,30")
+    with pytest.raises(FitError, match="even"):
+        write_flyover(maps, keys, tmp_path / "odd.mp4", width=321, height=180)
 
 
 def test_a_flyover_frame_is_the_relit_image_where_it_samples_the_maps_pixel_for_pixel(fits):

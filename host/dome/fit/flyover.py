@@ -243,14 +243,54 @@ class FrameRenderer:
         return out
 
 
-def _encode(container, stream, img: np.ndarray):
-    for packet in stream.encode(av_frame(img)):
-        container.mux(packet)
+@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+def rgb_to_yuv420(rgb, out):
+    """8-bit R'G'B' (h, w, 3) -> planar Y'CbCr 4:2:0 in out (h * 3 // 2, w) uint8, FFmpeg's yuv420p layout (the
+    Y' plane, then Cb and Cr at half size each): BT.709, limited range (Y' 16-235, Cb, Cr 16-240), chroma from
+    the mean of each 2x2 block. h and w even. (FFmpeg's own conversion, in the encoder's thread, took 12-16 ms a
+    1080p frame, a tenth of the flyover's CPU time.)"""
+    h, w = rgb.shape[0], rgb.shape[1]
+    flat = out.reshape(-1)
+    cb0 = h * w
+    cr0 = cb0 + (h // 2) * (w // 2)
+    for i in prange(h // 2):
+        for r in range(2 * i, 2 * i + 2):
+            for j in range(w):
+                y = (np.float32(16.5) + np.float32(0.1826) * rgb[r, j, 0] + np.float32(0.6142) * rgb[r, j, 1]
+                     + np.float32(0.0620) * rgb[r, j, 2])
+                flat[r * w + j] = np.uint8(y)
+        for j in range(w // 2):
+            # the block's sums of R', G', B' (0..1020): a quarter of the coefficients
+            sr = np.float32(rgb[2 * i, 2 * j, 0] + rgb[2 * i, 2 * j + 1, 0] + rgb[2 * i + 1, 2 * j, 0]
+                            + rgb[2 * i + 1, 2 * j + 1, 0])
+            sg = np.float32(rgb[2 * i, 2 * j, 1] + rgb[2 * i, 2 * j + 1, 1] + rgb[2 * i + 1, 2 * j, 1]
+                            + rgb[2 * i + 1, 2 * j + 1, 1])
+            sb = np.float32(rgb[2 * i, 2 * j, 2] + rgb[2 * i, 2 * j + 1, 2] + rgb[2 * i + 1, 2 * j, 2]
+                            + rgb[2 * i + 1, 2 * j + 1, 2])
+            flat[cb0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) - np.float32(0.1006 / 4) * sr
+                                                    - np.float32(0.3386 / 4) * sg + np.float32(0.4392 / 4) * sb)
+            flat[cr0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) + np.float32(0.4392 / 4) * sr
+                                                    - np.float32(0.3989 / 4) * sg - np.float32(0.0403 / 4) * sb)
+
+
+BT709 = 1           # FFmpeg's AVCOL_PRI_BT709 = AVCOL_TRC_BT709 = AVCOL_SPC_BT709
+LIMITED_RANGE = 1   # AVCOL_RANGE_MPEG
 
 
 def av_frame(img: np.ndarray):
+    """An (h, w, 3) uint8 sRGB frame as a PyAV yuv420p frame (rgb_to_yuv420), tagged BT.709 limited range."""
     import av
-    return av.VideoFrame.from_ndarray(img, format="rgb24")
+    yuv = np.empty((img.shape[0] * 3 // 2, img.shape[1]), dtype=np.uint8)
+    rgb_to_yuv420(img, yuv)
+    frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+    frame.colorspace, frame.color_range = BT709, LIMITED_RANGE
+    frame.color_primaries, frame.color_trc = BT709, BT709
+    return frame
+
+
+def _encode(container, stream, frame):
+    for packet in stream.encode(frame):
+        container.mux(packet)
 
 
 def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, height=1080, fps=30, step_deg=0.1,
@@ -261,6 +301,8 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
     import av
 
     out = Path(out)
+    if width % 2 or height % 2:
+        raise FitError(f"video size {width}x{height}: H.264 in 4:2:0 needs an even width and height")
     frames = trajectory(keys, maps.shape, step_deg, width / height)
     renderer = FrameRenderer(maps, width, height, shadows=shadows, ambient=ambient)
     tmp = out.with_name(f".{out.name}.tmp.mp4")
@@ -271,14 +313,16 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
             stream.width, stream.height = width, height
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(crf), "preset": preset}
+            cc = stream.codec_context
+            cc.colorspace, cc.color_range, cc.color_primaries, cc.color_trc = BT709, LIMITED_RANGE, BT709, BT709
             # Render the next frame while the encoder (in its own thread) compresses this one.
             with ThreadPoolExecutor(1) as encoder:
                 pending = None
                 for i, (light, crop) in enumerate(frames):
-                    img = renderer.render(light, crop)
+                    frame = av_frame(renderer.render(light, crop))
                     if pending is not None:
                         pending.result()
-                    pending = encoder.submit(_encode, container, stream, img)
+                    pending = encoder.submit(_encode, container, stream, frame)
                     if progress:
                         progress(i + 1, len(frames))
                 if pending is not None:
