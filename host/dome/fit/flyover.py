@@ -110,6 +110,25 @@ def _pack_records(normal, albedo, spec_colour, lobe, axis, wmono, rec):
                     o[c, j] = 0.0
 
 
+@njit(parallel=True, cache=True, nogil=True)
+def _ambient_and_bound(ambient, clean, bound):
+    """clean (H, W, 3) <- the ambient map with 0 for what is not a number; bound (H, W) <- the largest channel of
+    clean over each pixel's 2x2 taps (the pixel, the one right, below, below right; fewer at the edges)."""
+    H, W = ambient.shape[0], ambient.shape[1]
+    for r in prange(H):
+        for c in range(W):
+            for ch in range(3):
+                v = ambient[r, c, ch]
+                clean[r, c, ch] = v if math.isfinite(v) else 0.0
+    for r in prange(H):
+        for c in range(W):
+            b = -np.inf
+            for rr in range(r, min(r + 2, H)):
+                for cc in range(c, min(c + 2, W)):
+                    b = max(b, clean[rr, cc, 0], clean[rr, cc, 1], clean[rr, cc, 2])
+            bound[r, c] = b
+
+
 @njit(cache=True, inline="always")
 def _tap(src, iy, ix, fy, fx, ch):
     return ((src[iy, ix, ch] * (1 - fx) + src[iy, ix + 1, ch] * fx) * (1 - fy)
@@ -157,12 +176,13 @@ def _render_crop(rec, vis, vsel, vwt, ambient, ambient_bound, x0, y0, sx, sy, li
             if x < 0 or y < 0 or x > W - 1 or y > H - 1:
                 continue
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
+            # (float32 throughout: an int or float64 term here made the 16-wide loop convert every value twice)
             fx, fy = np.float32(x - ix), np.float32(y - iy)
-            w00, w01 = (1 - fx) * (1 - fy), fx * (1 - fy)
-            w10, w11 = (1 - fx) * fy, fx * fy
-            r00, r01, r10, r11 = rec[iy, ix], rec[iy, ix + 1], rec[iy + 1, ix], rec[iy + 1, ix + 1]
+            gx, gy = np.float32(1.0) - fx, np.float32(1.0) - fy
+            w00, w01, w10, w11 = gx * gy, fx * gy, gx * fy, fx * fy
             for k in range(R_LEN):
-                p[k] = w00 * r00[k] + w01 * r01[k] + w10 * r10[k] + w11 * r11[k]
+                p[k] = (w00 * rec[iy, ix, k] + w01 * rec[iy, ix + 1, k] + w10 * rec[iy + 1, ix, k]
+                        + w11 * rec[iy + 1, ix + 1, k])
             bound = ambient_bound[iy, ix] * exposure if floor else 0.0
             ln = lx * p[R_NORMAL] + ly * p[R_NORMAL + 1] + lz * p[R_NORMAL + 2]
             v0 = v1 = v2 = 0.0     # (a surface facing away from the light gets no direct light)
@@ -208,11 +228,9 @@ class FrameRenderer:
         self.w, self.h = width, height
         self.shadows = shadows
         if ambient and maps.ambient is not None:
-            self.ambient = np.ascontiguousarray(np.nan_to_num(maps.ambient), dtype=np.float32)
-            b = self.ambient.max(axis=2)                 # the largest channel, then over each pixel's 2x2 taps
-            b[:-1] = np.maximum(b[:-1], b[1:])
-            b[:, :-1] = np.maximum(b[:, :-1], b[:, 1:])
-            self.ambient_bound = np.ascontiguousarray(b)
+            self.ambient = np.empty(maps.ambient.shape, dtype=np.float32)
+            self.ambient_bound = np.empty(maps.ambient.shape[:2], dtype=np.float32)
+            _ambient_and_bound(np.ascontiguousarray(maps.ambient, dtype=np.float32), self.ambient, self.ambient_bound)
         else:
             self.ambient = np.zeros((0, 0, 3), dtype=np.float32)
             self.ambient_bound = np.zeros((0, 0), dtype=np.float32)
@@ -220,9 +238,10 @@ class FrameRenderer:
         self.wmono = np.array([0.2126, 0.7152, 0.0722])
         self.records = np.empty(maps.shape + (R_LEN,), dtype=np.float32)
         _pack_records(maps.normal, maps.albedo, maps.specular_colour, maps.lobe, maps.axis, self.wmono, self.records)
-        if exposure is None:
-            a = maps.albedo[np.isfinite(maps.albedo).all(axis=2)]
-            exposure = 0.5 / max(float(np.percentile(a.mean(axis=1), 99)) if a.size else 1.0, 1e-4)
+        if exposure is None:        # (the 99th percentile of the finite pixels' mean albedo at half the range)
+            a = maps.albedo.mean(axis=2)
+            a = a[np.isfinite(a)]
+            exposure = 0.5 / max(float(np.percentile(a, 99)) if a.size else 1.0, 1e-4)
         self.exposure = exposure
 
     def render(self, light: np.ndarray, crop) -> np.ndarray:
