@@ -732,16 +732,21 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         return False
     ps = 10.0          # (kept if every trial fails)
     warm_started = False
+    # The sum of squares of the evaluation kc holds: at cur, ps, coef over the samples C packs (those of S), or
+    # inf for none. An evaluation is not repeated while none of these has changed (a sample choice that comes out
+    # as it was is the common case): a fifth of the joint fit's evaluations were such repeats.
+    kept = np.inf
     if warm[4] > 0.5:
         # The neighbour's solution, if it explains these samples better than the start does at the same ps.
         nc = _compact(L, m, S, n, C)
         trial[0], trial[1], trial[2] = warm[0], warm[1], warm[2]
         # (a start whose model cannot be solved at all is no start)
-        s_warm = _joint_eval(C, nc, trial, v, warm[3], ctrial, kt)
+        s_warm = _joint_eval(C, nc, trial, v, warm[3], ctrial, kc)
         if s_warm < np.inf and s_warm <= _joint_eval(C, nc, cur, v, warm[3], coef, kt):
             cur[0], cur[1], cur[2] = warm[0], warm[1], warm[2]
             ps = warm[3]
             coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
+            kept = s_warm
             warm_started = True
     if not warm_started:
         # Start ps from a coarse search at the start normal (the lobe fit to its quotients: angles computed once).
@@ -770,25 +775,32 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
             p *= ratio
     sse = np.inf
     for p_i in range(passes):
-        # Samples: the lit, valid ones, minus those far below the current model (cast shadow).
-        if p_i > 0 or not warm_started:          # (a warm start's coefficients are those of these samples)
+        # Samples: the lit, valid ones, minus those far below the current model (cast shadow). (A warm start's
+        # coefficients, and a later pass's, are those of the current samples already.)
+        if not kept < np.inf:
             nc = _compact(L, m, S, n, C)
-            _joint_eval(C, nc, cur, v, ps, coef, kt)
+            kept = _joint_eval(C, nc, cur, v, ps, coef, kc)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
+        changed = 0
         for i in range(n):
             c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
             d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
             w = _acos_deg(d)
             pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
-            S[i] = valid[i] & (c >= min_cos) & ~((pred > 0) & (m[i] < q_lo * pred))
-            cnt += 1 if S[i] else 0
+            chosen = valid[i] & (c >= min_cos) & ~((pred > 0) & (m[i] < q_lo * pred))
+            changed += 1 if chosen != S[i] else 0
+            S[i] = chosen
+            cnt += 1 if chosen else 0
         if cnt < 8:
             return False
         lam = prm[I_LM_DAMPING]
-        nc = _compact(L, m, S, n, C)
-        sse = _joint_eval(C, nc, cur, v, ps, coef, kc)
+        if changed > 0 or not kept < np.inf:
+            nc = _compact(L, m, S, n, C)
+            sse = _joint_eval(C, nc, cur, v, ps, coef, kc)
+        else:
+            sse = kept
         if not sse < np.inf:
             return False         # (the model's coefficients are undetermined on these samples: no joint fit)
         for it in range(int(prm[I_LM_ITERATIONS])):
@@ -820,6 +832,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
             # chi-square is a one-sigma change of the parameters), or moves the normal less than 1e-4 rad.
             if not improved or gain < 0.1 * sse / max(nc - 5, 1) or (abs(da) + abs(db) < 1e-4 and abs(du) < 1e-2):
                 break
+        kept = sse           # (kc: the evaluation at the point the steps ended on, swapped in with each step taken)
     if cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2] <= 0.0:
         return False
     # Keep the joint fit only where the lobe explains much of what a Lambertian surface cannot (on a matte
