@@ -115,8 +115,10 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                                      "float", attrs, params.map_compression))
         if params.write_visibility:
             names = [f"v{j:02d}" for j in range(visibility_channels(K))]
+            # (PackBits: the levels are mostly runs of 'lit' bytes; on the 10 MP bench fit 28 MB against zip's 6 MB,
+            # but 0.4 against 3.0 s of CPU, which the writer's thread takes from the kernels beside it)
             writers.append(MapWriter(out / "visibility.tif", W, H, names, "uint8",
-                                     dict(attrs, **{"dome:visibility": VISIBILITY_LAYOUT}), "zip"))
+                                     dict(attrs, **{"dome:visibility": VISIBILITY_LAYOUT}), "packbits"))
         result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
