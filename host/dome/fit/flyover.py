@@ -80,7 +80,8 @@ def _fit_aspect(crop, aspect, W, H):
 
 # The light-independent part of a pixel, packed in one float32 record of 16 (64 bytes: one cache line), so a
 # bilinear tap of every quantity is four records read and one loop over 16 contiguous values that the compiler
-# vectorises (six maps tapped channel by channel cost half the frame's time).
+# vectorises. (With the visibility's set-up once per frame, _level, frames came 1.6 times as fast as from the six
+# maps tapped channel by channel.)
 R_NORMAL, R_ALBEDO, R_EXCESS, R_PA, R_IPS, R_FA, R_FS1, R_AXIS, R_LEN = 0, 3, 6, 9, 10, 11, 12, 13, 16
 
 
@@ -139,8 +140,7 @@ def _tap(src, iy, ix, fy, fx, ch):
 def _level(vis, iy, ix, sel, wt):
     """The light's visibility at a pixel: its four nearest lamps' levels, at byte sel[0, i] and bit sel[1, i] of
     the pixel's packed levels, weighted wt[i] (FrameRenderer.render: relight_kernel's weights over VIS_TOP).
-    Four lamps written out: the loop over a light's lamps, with their bytes and bits worked out per tap, was a
-    third of the frame's time."""
+    Four lamps written out, their bytes and bits worked out once per frame rather than at every tap."""
     px = vis[iy, ix]
     return (((px[sel[0, 0]] >> sel[1, 0]) & VIS_TOP) * wt[0] + ((px[sel[0, 1]] >> sel[1, 1]) & VIS_TOP) * wt[1]
             + ((px[sel[0, 2]] >> sel[1, 2]) & VIS_TOP) * wt[2] + ((px[sel[0, 3]] >> sel[1, 3]) & VIS_TOP) * wt[3])
@@ -176,7 +176,7 @@ def _render_crop(rec, vis, vsel, vwt, ambient, ambient_bound, x0, y0, sx, sy, li
             if x < 0 or y < 0 or x > W - 1 or y > H - 1:
                 continue
             ix, iy = min(int(x), W - 2), min(int(y), H - 2)
-            # (float32 throughout: an int or float64 term here made the 16-wide loop convert every value twice)
+            # (float32 throughout, so the 16-wide loop converts nothing)
             fx, fy = np.float32(x - ix), np.float32(y - iy)
             gx, gy = np.float32(1.0) - fx, np.float32(1.0) - fy
             w00, w01, w10, w11 = gx * gy, fx * gy, gx * fy, fx * fy
@@ -266,8 +266,8 @@ class FrameRenderer:
 def rgb_to_yuv420(rgb, out):
     """8-bit R'G'B' (h, w, 3) -> planar Y'CbCr 4:2:0 in out (h * 3 // 2, w) uint8, FFmpeg's yuv420p layout (the
     Y' plane, then Cb and Cr at half size each): BT.709, limited range (Y' 16-235, Cb, Cr 16-240), chroma from
-    the mean of each 2x2 block. h and w even. (FFmpeg's own conversion, in the encoder's thread, took 12-16 ms a
-    1080p frame, a tenth of the flyover's CPU time.)"""
+    the mean of each 2x2 block. h and w even. (Done here rather than by FFmpeg in the encoder's thread, whose
+    default is BT.601 and untagged: 8-9 against 11-12 ms of CPU a 1080p frame.)"""
     h, w = rgb.shape[0], rgb.shape[1]
     flat = out.reshape(-1)
     cb0 = h * w

@@ -734,7 +734,7 @@ def _joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
     warm_started = False
     # The sum of squares of the evaluation kc holds: at cur, ps, coef over the samples C packs (those of S), or
     # inf for none. An evaluation is not repeated while none of these has changed (a sample choice that comes out
-    # as it was is the common case): a fifth of the joint fit's evaluations were such repeats.
+    # as it was is the common case; 3-4 % of the kernels' time on the bench stack).
     kept = np.inf
     if warm[4] > 0.5:
         # The neighbour's solution, if it explains these samples better than the start does at the same ps.
