@@ -235,9 +235,9 @@ class FrameRenderer:
             self.ambient = np.zeros((0, 0, 3), dtype=np.float32)
             self.ambient_bound = np.zeros((0, 0), dtype=np.float32)
         self.maps = maps
-        self.wmono = np.array([0.2126, 0.7152, 0.0722])
+        wmono = np.array([0.2126, 0.7152, 0.0722])     # (the excess colour's monochrome, as relight()'s default)
         self.records = np.empty(maps.shape + (R_LEN,), dtype=np.float32)
-        _pack_records(maps.normal, maps.albedo, maps.specular_colour, maps.lobe, maps.axis, self.wmono, self.records)
+        _pack_records(maps.normal, maps.albedo, maps.specular_colour, maps.lobe, maps.axis, wmono, self.records)
         if exposure is None:        # (the 99th percentile of the finite pixels' mean albedo at half the range)
             a = maps.albedo.mean(axis=2)
             a = a[np.isfinite(a)]
