@@ -559,6 +559,46 @@ def test_a_flyover_frame_is_the_relit_image_where_it_samples_the_maps_pixel_for_
         assert 20 < frame.mean() < 235, frame.mean()       # (a test of something lit, not of two black images)
 
 
+def test_a_flyover_frame_takes_the_cast_shadows_of_the_nearest_map_pixel_unless_it_is_magnified(fits):
+    """With every odd column shadowed from every lamp and every even one in full light: a frame of half the
+    size, whose samples fall midway between two columns, takes each sample's visibility from the nearer pixel
+    (the odd one) and is dark throughout; pixel for pixel, the columns alternate; zoomed in twice, the
+    visibility is interpolated between them (levels between the two)."""
+    import dataclasses
+
+    from dome.fit.flyover import FrameRenderer
+    from dome.fit.geometry import light_from_azel
+    from dome.fit.relight import load_maps
+    maps = load_maps(fits["lorentzian"])
+    H, W = maps.shape
+    assert maps.visibility is not None
+    vis = np.zeros_like(maps.visibility)
+    vis[:, 0::2] = 0xFF                          # (every lamp's level at its top: 2 bits each)
+    striped = dataclasses.replace(maps, visibility=vis)
+    d = light_from_azel(30, 75)
+    lit = maps.normal @ d > 0.2
+    assert lit.mean() > 0.9
+
+    def frame(m, w, h, crop, shadows=True, exposure=4.0):
+        return FrameRenderer(m, w, h, exposure=exposure, shadows=shadows, ambient=False).render(d, crop).astype(int)
+
+    half = frame(striped, W // 2, H // 2, (0, 0, W, H))
+    assert frame(striped, W // 2, H // 2, (0, 0, W, H), shadows=False).mean() > 40
+    assert half.max() == 0
+    full = frame(striped, W, H, (0, 0, W, H))
+    even, odd = full[:, 0::2][lit[:, 0::2]], full[:, 1::2][lit[:, 1::2]]
+    assert even.min() > 0 and odd.max() == 0
+    zoom = frame(striped, W, H, (W / 4, H / 4, W / 2, H / 2), exposure=1.5)[..., 1]
+    unshadowed = dataclasses.replace(maps, visibility=np.full_like(maps.visibility, 0xFF))
+    plain = frame(unshadowed, W, H, (W / 4, H / 4, W / 2, H / 2), exposure=1.5)[..., 1]
+    bright = (plain > 60) & (plain < 250)       # (lit, and not clipped)
+    assert bright.sum() > 1000
+    # magnified, every sample falls a quarter or three quarters of the way between a lit and a shadowed column,
+    # so it gets 3/4 or 1/4 of the light (in sRGB codes at most 0.89 of the unshadowed): never none, never all
+    between = (zoom[bright] > 0) & (zoom[bright] < 0.92 * plain[bright])
+    assert between.mean() > 0.95, between.mean()
+
+
 def test_batch_fit_on_a_dask_local_cluster(stacks, tmp_path):
     from dask.distributed import Client, LocalCluster
     from dome.fit.batch import fit_many

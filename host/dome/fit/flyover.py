@@ -154,13 +154,16 @@ def _tap_visibility(vis, iy, ix, w00, w01, w10, w11, sel, wt):
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def _render_crop(rec, vis, vsel, vwt, ambient, ambient_bound, x0, y0, sx, sy, light, exposure, table, out):
+def _render_crop(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, y0, sx, sy, light, exposure, table,
+                 out):
     """One frame in one pass: for every output pixel, the records rec (_pack_records) sampled bilinearly at
     x0 + sx*j, y0 + sy*i (black outside the image), relit by the far light (Eq. 3, as relight_kernel, times the
     visibility of the light's nearest fitted lamps, vsel and vwt as _level takes them, when vis is not empty, and at
     least the ambient level, when ambient is not empty) and tone mapped to 8-bit sRGB through `table`.
     ambient_bound (H, W): the largest ambient channel over each pixel's 2x2 taps (FrameRenderer), so the ambient
-    is interpolated only where it can be above the light (one read instead of twelve elsewhere)."""
+    is interpolated only where it can be above the light (one read instead of twelve elsewhere). nearest_vis: the
+    visibility of the source pixel nearest the sample instead of the four around it (FrameRenderer.render: where
+    the frame is not magnified)."""
     H, W = rec.shape[0], rec.shape[1]
     h, w = out.shape[0], out.shape[1]
     lx, ly, lz = light[0], light[1], light[2]
@@ -195,7 +198,10 @@ def _render_crop(rec, vis, vsel, vwt, ambient, ambient_bound, x0, y0, sx, sy, li
                     f1 = p[R_PA] / (1.0 + t * t) + p[R_FA] * wd + p[R_FS1]
                 e = ln * exposure
                 if shadows:
-                    e *= _tap_visibility(vis, iy, ix, w00, w01, w10, w11, vsel, vwt)
+                    if nearest_vis:
+                        e *= _level(vis, iy + (fy >= 0.5), ix + (fx >= 0.5), vsel, vwt)
+                    else:
+                        e *= _tap_visibility(vis, iy, ix, w00, w01, w10, w11, vsel, vwt)
                 v0 = e * (p[R_ALBEDO] + f1 * p[R_EXCESS])
                 v1 = e * (p[R_ALBEDO + 1] + f1 * p[R_EXCESS + 1])
                 v2 = e * (p[R_ALBEDO + 2] + f1 * p[R_EXCESS + 2])
@@ -257,8 +263,12 @@ class FrameRenderer:
         vwt = np.zeros(4, dtype=np.float32)
         for i, (k, wk) in enumerate(zip(vidx[0], vw[0])):
             vsel[0, i], vsel[1, i], vwt[i] = k // VIS_PER_BYTE, VIS_BITS * (k % VIS_PER_BYTE), wk / VIS_TOP
-        _render_crop(self.records, vis, vsel, vwt, self.ambient, self.ambient_bound, x, y, cw / self.w, ch / self.h,
-                     light, self.exposure, SRGB8, out)
+        sx, sy = cw / self.w, ch / self.h
+        # Not magnified, an output pixel spans a source pixel or more, and the visibility of the nearest one is
+        # as good as four interpolated (a shadow's edge stays within the pixel), at a quarter of the reads: the
+        # bench's 1080p frames of the whole 10 MP fit in 61-77 instead of 72-99 ms (12 alternated runs).
+        _render_crop(self.records, vis, vsel, vwt, sx >= 1.0 and sy >= 1.0, self.ambient, self.ambient_bound, x, y,
+                     sx, sy, light, self.exposure, SRGB8, out)
         return out
 
 
