@@ -534,6 +534,21 @@ def test_flyover_writes_an_h264_mp4_with_one_frame_per_step(fits, tmp_path):
     assert 30 < rendered.mean() < 225
     assert np.abs(shown.mean(axis=(0, 1)) - rendered.mean(axis=(0, 1))).max() < 2.5
     assert np.median(np.abs(shown - rendered)) <= 3, np.median(np.abs(shown - rendered))
+    # The encoder's frames are render()'s in BT.709 limited-range Y'CbCr 4:2:0 (rendered straight to it), for a
+    # crop that is magnified, reaches past the image and is not pixel aligned, too.
+    r = FrameRenderer(maps, 320, 180)
+    for light, crop in (frames[0], (frames[-1][0], (-20.5, 10.25, 100.0, 56.25))):
+        rgb = r.render(light, crop).astype(np.float64)
+        yuv = r.render_yuv420(light, crop).astype(int)
+        assert yuv.shape == (270, 320)
+        y = 16 + (0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]) * 219 / 255
+        blocks = rgb.reshape(90, 2, 160, 2, 3).mean(axis=(1, 3))
+        luma = 0.2126 * blocks[..., 0] + 0.7152 * blocks[..., 1] + 0.0722 * blocks[..., 2]
+        cb = 128 + (blocks[..., 2] - luma) / 1.8556 * 224 / 255
+        cr = 128 + (blocks[..., 0] - luma) / 1.5748 * 224 / 255
+        want = np.concatenate([y.ravel(), cb.ravel(), cr.ravel()]).reshape(270, 320)
+        assert np.abs(yuv - want).max() <= 1, np.abs(yuv - want).max()
+        assert rgb[..., 0].min() == 0 and rgb.mean() > 20    # (black past the image, something lit inside)
     with pytest.raises(FitError):
         parse_keys("0,30")
     with pytest.raises(FitError, match="even"):

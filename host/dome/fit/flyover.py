@@ -153,6 +153,57 @@ def _tap_visibility(vis, iy, ix, w00, w01, w10, w11, sel, wt):
             + w10 * _level(vis, iy + 1, ix, sel, wt) + w11 * _level(vis, iy + 1, ix + 1, sel, wt))
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _render_row(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, sx, y, light, exposure, table, p,
+                orow):
+    """One output row orow (w, 3) of _render_crop at source row y; p: a scratch record (R_LEN float32)."""
+    H, W = rec.shape[0], rec.shape[1]
+    lx, ly, lz = light[0], light[1], light[2]
+    top = table.shape[0] - 1
+    shadows = vis.shape[0] > 0
+    floor = ambient.shape[0] > 0
+    for j in range(orow.shape[0]):
+        x = x0 + sx * (j + 0.5) - 0.5
+        orow[j, 0] = orow[j, 1] = orow[j, 2] = 0
+        if x < 0 or y < 0 or x > W - 1 or y > H - 1:
+            continue
+        ix, iy = min(int(x), W - 2), min(int(y), H - 2)
+        # (float32 throughout, so the 16-wide loop converts nothing)
+        fx, fy = np.float32(x - ix), np.float32(y - iy)
+        gx, gy = np.float32(1.0) - fx, np.float32(1.0) - fy
+        w00, w01, w10, w11 = gx * gy, fx * gy, gx * fy, fx * fy
+        for k in range(R_LEN):
+            p[k] = (w00 * rec[iy, ix, k] + w01 * rec[iy, ix + 1, k] + w10 * rec[iy + 1, ix, k]
+                    + w11 * rec[iy + 1, ix + 1, k])
+        bound = ambient_bound[iy, ix] * exposure if floor else 0.0
+        ln = lx * p[R_NORMAL] + ly * p[R_NORMAL + 1] + lz * p[R_NORMAL + 2]
+        v0 = v1 = v2 = 0.0     # (a surface facing away from the light gets no direct light)
+        if ln > 0.0:
+            f1 = 0.0
+            if p[R_IPS] > 0.0:
+                d = lx * p[R_AXIS] + ly * p[R_AXIS + 1] + lz * p[R_AXIS + 2]
+                wd = _acos_deg(d)
+                t = wd * p[R_IPS]
+                f1 = p[R_PA] / (1.0 + t * t) + p[R_FA] * wd + p[R_FS1]
+            e = ln * exposure
+            if shadows:
+                if nearest_vis:
+                    e *= _level(vis, iy + (fy >= 0.5), ix + (fx >= 0.5), vsel, vwt)
+                else:
+                    e *= _tap_visibility(vis, iy, ix, w00, w01, w10, w11, vsel, vwt)
+            v0 = e * (p[R_ALBEDO] + f1 * p[R_EXCESS])
+            v1 = e * (p[R_ALBEDO + 1] + f1 * p[R_EXCESS + 1])
+            v2 = e * (p[R_ALBEDO + 2] + f1 * p[R_EXCESS + 2])
+        if min(v0, v1, v2) < bound:
+            v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
+            v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)
+            v2 = max(v2, _tap(ambient, iy, ix, fy, fx, 2) * exposure)
+        v0, v1, v2 = min(max(v0, 0.0), 1.0), min(max(v1, 0.0), 1.0), min(max(v2, 0.0), 1.0)
+        orow[j, 0] = table[int(v0 * top + 0.5)]
+        orow[j, 1] = table[int(v1 * top + 0.5)]
+        orow[j, 2] = table[int(v2 * top + 0.5)]
+
+
 @njit(parallel=True, cache=True, nogil=True, fastmath=True)
 def _render_crop(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, y0, sx, sy, light, exposure, table,
                  out):
@@ -164,55 +215,27 @@ def _render_crop(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, y
     is interpolated only where it can be above the light (one read instead of twelve elsewhere). nearest_vis: the
     visibility of the source pixel nearest the sample instead of the four around it (FrameRenderer.render: where
     the frame is not magnified)."""
-    H, W = rec.shape[0], rec.shape[1]
-    h, w = out.shape[0], out.shape[1]
-    lx, ly, lz = light[0], light[1], light[2]
-    top = table.shape[0] - 1
-    shadows = vis.shape[0] > 0
-    floor = ambient.shape[0] > 0
-    for i in prange(h):
+    for i in prange(out.shape[0]):
         p = np.empty(R_LEN, dtype=np.float32)
-        y = y0 + sy * (i + 0.5) - 0.5
-        for j in range(w):
-            x = x0 + sx * (j + 0.5) - 0.5
-            out[i, j, 0] = out[i, j, 1] = out[i, j, 2] = 0
-            if x < 0 or y < 0 or x > W - 1 or y > H - 1:
-                continue
-            ix, iy = min(int(x), W - 2), min(int(y), H - 2)
-            # (float32 throughout, so the 16-wide loop converts nothing)
-            fx, fy = np.float32(x - ix), np.float32(y - iy)
-            gx, gy = np.float32(1.0) - fx, np.float32(1.0) - fy
-            w00, w01, w10, w11 = gx * gy, fx * gy, gx * fy, fx * fy
-            for k in range(R_LEN):
-                p[k] = (w00 * rec[iy, ix, k] + w01 * rec[iy, ix + 1, k] + w10 * rec[iy + 1, ix, k]
-                        + w11 * rec[iy + 1, ix + 1, k])
-            bound = ambient_bound[iy, ix] * exposure if floor else 0.0
-            ln = lx * p[R_NORMAL] + ly * p[R_NORMAL + 1] + lz * p[R_NORMAL + 2]
-            v0 = v1 = v2 = 0.0     # (a surface facing away from the light gets no direct light)
-            if ln > 0.0:
-                f1 = 0.0
-                if p[R_IPS] > 0.0:
-                    d = lx * p[R_AXIS] + ly * p[R_AXIS + 1] + lz * p[R_AXIS + 2]
-                    wd = _acos_deg(d)
-                    t = wd * p[R_IPS]
-                    f1 = p[R_PA] / (1.0 + t * t) + p[R_FA] * wd + p[R_FS1]
-                e = ln * exposure
-                if shadows:
-                    if nearest_vis:
-                        e *= _level(vis, iy + (fy >= 0.5), ix + (fx >= 0.5), vsel, vwt)
-                    else:
-                        e *= _tap_visibility(vis, iy, ix, w00, w01, w10, w11, vsel, vwt)
-                v0 = e * (p[R_ALBEDO] + f1 * p[R_EXCESS])
-                v1 = e * (p[R_ALBEDO + 1] + f1 * p[R_EXCESS + 1])
-                v2 = e * (p[R_ALBEDO + 2] + f1 * p[R_EXCESS + 2])
-            if min(v0, v1, v2) < bound:
-                v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
-                v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)
-                v2 = max(v2, _tap(ambient, iy, ix, fy, fx, 2) * exposure)
-            v0, v1, v2 = min(max(v0, 0.0), 1.0), min(max(v1, 0.0), 1.0), min(max(v2, 0.0), 1.0)
-            out[i, j, 0] = table[int(v0 * top + 0.5)]
-            out[i, j, 1] = table[int(v1 * top + 0.5)]
-            out[i, j, 2] = table[int(v2 * top + 0.5)]
+        _render_row(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, sx, y0 + sy * (i + 0.5) - 0.5,
+                    light, exposure, table, p, out[i])
+
+
+@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+def _render_crop_yuv420(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, y0, sx, sy, light, exposure,
+                        table, out):
+    """_render_crop's frame (h, w) straight to planar Y'CbCr 4:2:0 in out (h * 3 // 2, w) (_yuv420_pair): two
+    rows rendered at a time into a scratch pair and converted while they are in the cache, no frame of R'G'B'
+    written and read back. h and w even."""
+    h, w = out.shape[0] * 2 // 3, out.shape[1]
+    flat = out.reshape(-1)
+    for i in prange(h // 2):
+        p = np.empty(R_LEN, dtype=np.float32)
+        pair = np.empty((2, w, 3), dtype=np.uint8)
+        for r in range(2):
+            _render_row(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, sx,
+                        y0 + sy * (2 * i + r + 0.5) - 0.5, light, exposure, table, p, pair[r])
+        _yuv420_pair(pair, i, h, w, flat)
 
 
 def _srgb8_table(n: int = 1 << 16) -> np.ndarray:
@@ -251,12 +274,23 @@ class FrameRenderer:
         self.exposure = exposure
 
     def render(self, light: np.ndarray, crop) -> np.ndarray:
-        """A new (h, w, 3) uint8 frame."""
-        x, y, cw, ch = crop
+        """A new (h, w, 3) uint8 frame, 8-bit sRGB."""
         out = np.empty((self.h, self.w, 3), dtype=np.uint8)
-        m = self.maps
+        _render_crop(*self._arguments(light, crop), out)
+        return out
+
+    def render_yuv420(self, light: np.ndarray, crop) -> np.ndarray:
+        """The same frame as render's, for the encoder: a new (h * 3 // 2, w) uint8 planar BT.709 limited-range
+        Y'CbCr 4:2:0 frame (_yuv420_pair; h and w even)."""
+        out = np.empty((self.h * 3 // 2, self.w), dtype=np.uint8)
+        _render_crop_yuv420(*self._arguments(light, crop), out)
+        return out
+
+    def _arguments(self, light, crop) -> tuple:
+        """The render kernels' arguments for one frame, all but the output."""
+        x, y, cw, ch = crop
         light = np.asarray(light, dtype=np.float64)
-        vis, vidx, vw = m.visibility_for(light[None, :], False, self.shadows)
+        vis, vidx, vw = self.maps.visibility_for(light[None, :], False, self.shadows)
         if vidx.shape[1] > 4:
             raise ValueError("the flyover weighs a light's visibility over its four nearest lamps at most")
         vsel = np.zeros((2, 4), dtype=np.int64)         # (byte, bit) of each lamp's level, and its weight: _level
@@ -267,50 +301,42 @@ class FrameRenderer:
         # Not magnified, an output pixel spans a source pixel or more, and the visibility of the nearest one is
         # as good as four interpolated (a shadow's edge stays within the pixel), at a quarter of the reads: the
         # bench's 1080p frames of the whole 10 MP fit in 61-77 instead of 72-99 ms (12 alternated runs).
-        _render_crop(self.records, vis, vsel, vwt, sx >= 1.0 and sy >= 1.0, self.ambient, self.ambient_bound, x, y,
-                     sx, sy, light, self.exposure, SRGB8, out)
-        return out
+        return (self.records, vis, vsel, vwt, sx >= 1.0 and sy >= 1.0, self.ambient, self.ambient_bound, x, y, sx,
+                sy, light, self.exposure, SRGB8)
 
 
-@njit(parallel=True, cache=True, nogil=True, fastmath=True)
-def rgb_to_yuv420(rgb, out):
-    """8-bit R'G'B' (h, w, 3) -> planar Y'CbCr 4:2:0 in out (h * 3 // 2, w) uint8, FFmpeg's yuv420p layout (the
-    Y' plane, then Cb and Cr at half size each): BT.709, limited range (Y' 16-235, Cb, Cr 16-240), chroma from
-    the mean of each 2x2 block. h and w even. (Done here rather than by FFmpeg in the encoder's thread, whose
-    default is BT.601 and untagged: 8-9 against 11-12 ms of CPU a 1080p frame.)"""
-    h, w = rgb.shape[0], rgb.shape[1]
-    flat = out.reshape(-1)
+@njit(cache=True, inline="always")
+def _yuv420_pair(pair, i, h, w, flat):
+    """Rows 2i and 2i + 1 of an (h, w) frame, pair (2, w, 3) 8-bit R'G'B', into flat, the frame's planar Y'CbCr
+    4:2:0 (FFmpeg's yuv420p layout: the Y' plane, then Cb and Cr at half size each): BT.709, limited range (Y'
+    16-235, Cb, Cr 16-240), chroma from the mean of each 2x2 block; their Y' rows and row i of Cb and Cr. (Done
+    here rather than by FFmpeg in the encoder's thread, whose default is BT.601 and untagged.)"""
     cb0 = h * w
     cr0 = cb0 + (h // 2) * (w // 2)
-    for i in prange(h // 2):
-        for r in range(2 * i, 2 * i + 2):
-            for j in range(w):
-                y = (np.float32(16.5) + np.float32(0.1826) * rgb[r, j, 0] + np.float32(0.6142) * rgb[r, j, 1]
-                     + np.float32(0.0620) * rgb[r, j, 2])
-                flat[r * w + j] = np.uint8(y)
-        for j in range(w // 2):
-            # the block's sums of R', G', B' (0..1020): a quarter of the coefficients
-            sr = np.float32(rgb[2 * i, 2 * j, 0] + rgb[2 * i, 2 * j + 1, 0] + rgb[2 * i + 1, 2 * j, 0]
-                            + rgb[2 * i + 1, 2 * j + 1, 0])
-            sg = np.float32(rgb[2 * i, 2 * j, 1] + rgb[2 * i, 2 * j + 1, 1] + rgb[2 * i + 1, 2 * j, 1]
-                            + rgb[2 * i + 1, 2 * j + 1, 1])
-            sb = np.float32(rgb[2 * i, 2 * j, 2] + rgb[2 * i, 2 * j + 1, 2] + rgb[2 * i + 1, 2 * j, 2]
-                            + rgb[2 * i + 1, 2 * j + 1, 2])
-            flat[cb0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) - np.float32(0.1006 / 4) * sr
-                                                    - np.float32(0.3386 / 4) * sg + np.float32(0.4392 / 4) * sb)
-            flat[cr0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) + np.float32(0.4392 / 4) * sr
-                                                    - np.float32(0.3989 / 4) * sg - np.float32(0.0403 / 4) * sb)
+    for r in range(2):
+        for j in range(w):
+            y = (np.float32(16.5) + np.float32(0.1826) * pair[r, j, 0] + np.float32(0.6142) * pair[r, j, 1]
+                 + np.float32(0.0620) * pair[r, j, 2])
+            flat[(2 * i + r) * w + j] = np.uint8(y)
+    for j in range(w // 2):
+        # the block's sums of R', G', B' (0..1020): a quarter of the coefficients
+        sr = np.float32(pair[0, 2 * j, 0] + pair[0, 2 * j + 1, 0] + pair[1, 2 * j, 0] + pair[1, 2 * j + 1, 0])
+        sg = np.float32(pair[0, 2 * j, 1] + pair[0, 2 * j + 1, 1] + pair[1, 2 * j, 1] + pair[1, 2 * j + 1, 1])
+        sb = np.float32(pair[0, 2 * j, 2] + pair[0, 2 * j + 1, 2] + pair[1, 2 * j, 2] + pair[1, 2 * j + 1, 2])
+        flat[cb0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) - np.float32(0.1006 / 4) * sr
+                                                - np.float32(0.3386 / 4) * sg + np.float32(0.4392 / 4) * sb)
+        flat[cr0 + i * (w // 2) + j] = np.uint8(np.float32(128.5) + np.float32(0.4392 / 4) * sr
+                                                - np.float32(0.3989 / 4) * sg - np.float32(0.0403 / 4) * sb)
 
 
 BT709 = 1           # FFmpeg's AVCOL_PRI_BT709 = AVCOL_TRC_BT709 = AVCOL_SPC_BT709
 LIMITED_RANGE = 1   # AVCOL_RANGE_MPEG
 
 
-def av_frame(img: np.ndarray):
-    """An (h, w, 3) uint8 sRGB frame as a PyAV yuv420p frame (rgb_to_yuv420), tagged BT.709 limited range."""
+def av_frame(yuv: np.ndarray):
+    """A planar BT.709 limited-range Y'CbCr 4:2:0 frame (h * 3 // 2, w) uint8 (FrameRenderer.render_yuv420) as a
+    PyAV yuv420p frame, tagged so."""
     import av
-    yuv = np.empty((img.shape[0] * 3 // 2, img.shape[1]), dtype=np.uint8)
-    rgb_to_yuv420(img, yuv)
     frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
     frame.colorspace, frame.color_range = BT709, LIMITED_RANGE
     frame.color_primaries, frame.color_trc = BT709, BT709
@@ -348,7 +374,7 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
             with ThreadPoolExecutor(1) as encoder:
                 pending = None
                 for i, (light, crop) in enumerate(frames):
-                    frame = av_frame(renderer.render(light, crop))
+                    frame = av_frame(renderer.render_yuv420(light, crop))
                     if pending is not None:
                         pending.result()
                     pending = encoder.submit(_encode, container, stream, frame)
