@@ -12,12 +12,13 @@ import numpy as np
 
 from .. import stack as st
 from ..atomic import atomic_write_bytes, atomic_write_json, read_versioned_json
+from ..colour import REC709_LUMA
 from .highlights import highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
 
 SCHEMA = "dome-calibration/1"
-MONO = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+MONO = np.array(REC709_LUMA, dtype=np.float32)
 
 
 @dataclass

@@ -11,6 +11,8 @@ import json
 
 import numpy as np
 
+from ..colour import REC709_LUMA
+
 
 def lp_text(entries: list[tuple[str, list]]) -> str:
     """entries: (file or lamp name, (x, y, z) unit direction)."""
@@ -35,7 +37,7 @@ def dome_json(positions_mm: list, *, diameter_mm: float, image_width_mm: float |
                 cal.append({"whiteBalance": {"r": 1.0, "g": 1.0, "b": 1.0}, "intensity": 1.0})
                 continue
             g = np.asarray(g, dtype=float)
-            lum = float(g @ np.array([0.2126, 0.7152, 0.0722]))
+            lum = float(g @ np.array(REC709_LUMA))
             wb = lum / g
             cal.append({"whiteBalance": {"r": round(wb[0], 6), "g": round(wb[1], 6), "b": round(wb[2], 6)},
                         "intensity": round(1.0 / lum, 6)})

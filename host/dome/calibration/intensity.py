@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..colour import REC709_LUMA
 from .camera import pixel_rays
 
-LUMA = np.array([0.2126, 0.7152, 0.0722])
+LUMA = np.array(REC709_LUMA)
 
 
 class IntensityError(ValueError):

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
+from ..colour import REC709_LUMA
 from .geometry import light_from_azel
 from .kernels import VIS_BITS, VIS_PER_BYTE, VIS_TOP, _acos_deg, _excess_colour
 from .relight import FittedMaps
@@ -264,7 +265,7 @@ class FrameRenderer:
             self.ambient = np.zeros((0, 0, 3), dtype=np.float32)
             self.ambient_bound = np.zeros((0, 0), dtype=np.float32)
         self.maps = maps
-        wmono = np.array([0.2126, 0.7152, 0.0722])     # (the excess colour's monochrome, as relight()'s default)
+        wmono = np.array(REC709_LUMA)     # (the excess colour's monochrome, as relight()'s default)
         self.records = np.empty(maps.shape + (R_LEN,), dtype=np.float32)
         _pack_records(maps.normal, maps.albedo, maps.specular_colour, maps.lobe, maps.axis, wmono, self.records)
         if exposure is None:        # (the 99th percentile of the finite pixels' mean albedo at half the range)

@@ -12,6 +12,7 @@ from scipy.special import lpmv
 from skimage.metrics import structural_similarity
 
 from .. import stack as st
+from ..colour import REC709_LUMA
 from .params import FitParams
 from .pipeline import fit_stack
 from .relight import load_maps, relight
@@ -50,7 +51,7 @@ def psnr_ssim(pred_lin: np.ndarray, ref_lin: np.ndarray, mask: np.ndarray | None
     sel = mask if mask is not None else np.ones(a.shape[:2], bool)
     mse = float(((a - b) ** 2)[sel].mean())
     psnr = 10 * np.log10(1.0 / max(mse, 1e-12))
-    w = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    w = np.array(REC709_LUMA, dtype=np.float32)
     ssim = structural_similarity((a * w).sum(-1), (b * w).sum(-1), data_range=1.0)
     return psnr, float(ssim)
 

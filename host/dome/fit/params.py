@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from ..colour import REC709_LUMA
+
 SELECTIONS = ("adaptive", "cumulative", "all")
 MAP_COMPRESSIONS = ("none", "zip", "zips", "piz", "pxr24")
 
@@ -17,7 +19,7 @@ class FitParams:
     band_lo: float = 0.1            # cumulative band: keep samples whose normalised cumulative sum lies in [lo, hi]
     band_hi: float = 0.2
     pool: int = 1                   # 1: per pixel; 3: pool the 3x3 neighbourhood's samples into one regression
-    mono_weights: tuple = (0.2126, 0.7152, 0.0722)   # monochrome = weighted sum of linear R, G, B (Rec. 709)
+    mono_weights: tuple = REC709_LUMA   # monochrome = weighted sum of linear R, G, B (Rec. 709)
     # adaptive selection: start from a rank band of the lit samples, then iterate on the current normal's
     # predictions: drop lamps in attached shadow (l.n < min_cos), inside the specular cone around the mirror
     # direction, and samples whose quotient (measured / predicted) says cast shadow (< q_lo) or highlight (> q_hi).

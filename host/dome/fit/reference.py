@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..colour import REC709_LUMA
+
 
 def light_vectors(shape, geom, row0: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel unit light vectors (H, W, K, 3) and falloff factors (H, W, K) for a LightGeometry, for the rows
@@ -24,7 +26,7 @@ def light_vectors(shape, geom, row0: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def bounded_regression(pix: np.ndarray, L: np.ndarray, fall: np.ndarray, lo: float = 0.1, hi: float = 0.2,
-                       weights=(0.2126, 0.7152, 0.0722), pool: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                       weights=REC709_LUMA, pool: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Normals (H, W, 3) and monochrome albedo (H, W) by the fixed cumulative band.
 
     pix: (H, W, K, 3) linear RGB; L: (H, W, K, 3) unit light vectors; fall: (H, W, K) falloff factors.

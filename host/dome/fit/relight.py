@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..colour import REC709_LUMA
 from .geometry import LightGeometry, light_from_azel
 from .kernels import relight_kernel
 from .pipeline import NO_POINTS, read_map, read_visibility
@@ -153,7 +154,7 @@ def parse_lights(specs: list[str]) -> tuple[np.ndarray, bool]:
 
 
 def relight(maps: FittedMaps, lights: np.ndarray, near: bool = False, gains: np.ndarray | None = None,
-            weights=(0.2126, 0.7152, 0.0722), shadows: bool = True, ambient: bool = True) -> np.ndarray:
+            weights=REC709_LUMA, shadows: bool = True, ambient: bool = True) -> np.ndarray:
     """(H, W, 3) linear RGB under the lights (J, 3), each with optional (J, 3) colour/intensity gains; with the
     cast shadows the fit measured (shadows=True, when it has a visibility map) or without; with each light's
     contribution floored at the ambient level the fit measured (ambient=True, when it has the map) or not."""
