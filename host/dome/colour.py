@@ -1,4 +1,4 @@
-"""Colour constants shared by the fit, the calibration and the verifier: how linear R, G, B make one monochrome
+"""Colour constants shared by the fit and the calibration: how linear R, G, B make one monochrome
 value."""
 
 # Rec. 709 (sRGB primaries) luminance weights of linear R, G, B: the monochrome the method's regressions fit, the
