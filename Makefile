@@ -17,11 +17,11 @@ bench-session: $(STAMPS)/venv firmware sim
 	$(PY) bench/session.py
 
 .PHONY: bench-fit
-bench-fit: $(STAMPS)/venv
+bench-fit: $(STAMPS)/kernels
 	$(PY) bench/fit.py --megapixels $(or $(MEGAPIXELS),10) --pool $(or $(POOL),1)
 
 .PHONY: bench-relight
-bench-relight: $(STAMPS)/venv
+bench-relight: $(STAMPS)/kernels
 	$(PY) bench/relight.py
 
 .PHONY: bench-calibration
@@ -62,7 +62,14 @@ $(STAMPS)/venv: $(STAMPS)/apt requirements.lock pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $@
 
-setup: $(STAMPS)/venv
+# The fit's and the renderers' kernels compiled once into numba's disk cache (host/dome/fit/__pycache__), so that
+# every fit loads them: one compiled in the fitting process gives slightly different maps (docs/fitting.md).
+# Again whenever the fit's code changes.
+$(STAMPS)/kernels: $(STAMPS)/venv $(wildcard host/dome/fit/*.py)
+	$(PY) -m dome.fit.warmup
+	@touch $@
+
+setup: $(STAMPS)/venv $(STAMPS)/kernels
 
 firmware: $(STAMPS)/apt
 	$(MAKE) -C firmware avr
@@ -75,7 +82,7 @@ test-firmware: $(STAMPS)/apt
 	$(MAKE) -C firmware test
 	$(MAKE) -C firmware fuzz-smoke
 
-test-python: $(STAMPS)/venv firmware sim
+test-python: $(STAMPS)/kernels firmware sim
 	$(PY) protocol/gen.py --check
 	$(PY) -m pytest -q
 
@@ -84,7 +91,7 @@ test: firmware test-firmware test-python
 fuzz: $(STAMPS)/apt
 	$(MAKE) -C firmware fuzz
 
-demo: $(STAMPS)/venv firmware sim
+demo: $(STAMPS)/kernels firmware sim
 	$(VENV)/bin/dome demo
 
 clean:

@@ -664,3 +664,41 @@ def test_a_camera_model_with_distortion_and_rotation_goes_through_its_own_rays(s
     rows, cols = np.mgrid[10:14, 0:160]
     assert np.abs(uv[..., 0] - cols).max() < 1e-3 and np.abs(uv[..., 1] - rows).max() < 1e-3
     assert np.allclose(pts[..., 2], 0.0)
+
+
+_WARM_UP_COVERS = """
+import sys
+from pathlib import Path
+import numpy as np
+from dome import stack as st
+from dome.fit import fit_stack
+from dome.fit.flyover import parse_keys, write_flyover
+from dome.fit.relight import load_maps, relight
+from dome.fit.warmup import dispatchers, warm_up
+warm_up()
+before = {n: set(d.signatures) for n, d in dispatchers().items()}
+out = Path(sys.argv[1])
+fit_stack(sys.argv[2], out / "session")                 # a rendered stack of another size, 16-bit linear TIFF
+fit_stack(st.open_stack(Path(sys.argv[3])), out / "lp")  # a real capture: an .lp folder of JPEGs
+for name in ("session", "lp"):
+    maps = load_maps(out / name)
+    relight(maps, np.array([[0.3, 0.2, 0.93], [0.0, -0.5, 0.87]]))
+    write_flyover(maps, parse_keys("0,30;2,40,10,10,100,60"), out / f"{name}.mp4", width=64, height=36)
+maps = load_maps(out / "session")
+relight(maps, np.array([[80.0, -40.0, 320.0]]), near=True)
+new = {n: sorted(str(s) for s in set(d.signatures) - before[n]) for n, d in dispatchers().items()}
+print({n: s for n, s in new.items() if s})
+"""
+
+
+def test_the_warm_up_compiles_every_kernel_a_fit_a_relighting_and_a_flyover_use(stacks, tmp_path):
+    """`make setup` runs dome.fit.warmup so that fits load every kernel from numba's cache (one compiled in the
+    fitting process gives slightly different maps): after the warm-up, fitting a session-like stack and a real
+    .lp capture, relighting them by direction and position and writing flyovers needs no kernel compiled for
+    another argument type (every call's signature was one the warm-up made)."""
+    r = subprocess.run([sys.executable, "-c", _WARM_UP_COVERS, str(tmp_path), str(stacks["ggx"].root),
+                        str(REAL / "item9")], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().splitlines()[-1] == "{}", r.stdout[-3000:]
+    from dome.fit.warmup import dispatchers
+    assert {"kernels.fit_strip", "kernels.relight_kernel", "flyover._render_crop_yuv420"} <= set(dispatchers())

@@ -289,7 +289,7 @@ class FrameRenderer:
 
     def _arguments(self, light, crop) -> tuple:
         """The render kernels' arguments for one frame, all but the output."""
-        x, y, cw, ch = crop
+        x, y, cw, ch = (float(v) for v in crop)     # (whole pixels or not: one compiled kernel)
         light = np.asarray(light, dtype=np.float64)
         vis, vidx, vw = self.maps.visibility_for(light[None, :], False, self.shadows)
         if vidx.shape[1] > 4:
