@@ -25,6 +25,7 @@ from pathlib import Path
 import serial
 
 from dome.capture import CaptureEngine, CapturePolicy
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim, synth
@@ -39,7 +40,7 @@ def run(profile: str, stack, workdir: Path, **policy):
     session = Session.create(workdir / profile, object_name=f"bench-{profile}", lamps=stack.lamp_indices,
                              light_dirs=dirs)
     with DomeSim(camera=profile) as sim:
-        with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+        with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
             engine = CaptureEngine(link, cam, session, CapturePolicy(**policy))
             t0 = time.monotonic()
             state = engine.run()
@@ -77,7 +78,7 @@ def _link_path(trace: list[dict]) -> str:
     """The gap between the camera being ready again and the next release, from the simulator's trace (simulated
     time, medians over the frames): camera ready -> the host's NEXT reaching the controller's UART (the simulated
     camera's delivery of the file to the host, the host's decision, the pty), then NEXT in -> release (the 8 bytes
-    of the frame at 250 kbaud, 0.32 ms, and the firmware's reaction)."""
+    of the frame at 500 kbaud, 0.16 ms, and the firmware's reaction)."""
     ready_to_next, next_to_release, ready, next_in = [], [], None, None
     for e in trace:
         if e["ev"] == "camera_ready":

@@ -11,6 +11,7 @@ import sys
 import serial
 
 from dome.controller import Controller
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.sim import DomeSim
 
@@ -26,7 +27,7 @@ def main():
     ap.add_argument("--frames", type=int, default=1024)
     args = ap.parse_args()
     with DomeSim(time_scale=0) as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
         link = Link(port)
         link.open()
         # Flat out, simulated time runs ~6x faster than ours: give the host-silence watchdog room, and let the

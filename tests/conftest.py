@@ -6,13 +6,14 @@ import pytest
 import serial
 
 from dome.protocol import Link
+from dome.ports import BAUD
 from dome.sim import DomeSim
 
 
 @contextlib.contextmanager
 def running_dome(**options):
     with DomeSim(**options) as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
         link = Link(port)
         try:
             link.open()

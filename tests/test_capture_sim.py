@@ -13,6 +13,7 @@ import serial
 
 from dome import stack as st
 from dome.capture import CaptureEngine, CapturePolicy
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim, synth
@@ -36,7 +37,7 @@ def capture(tmp_path, stack, faults=(), session=None, file_format="tiff", **poli
     session = session or new_session(tmp_path, stack)
     events = []
     with DomeSim(faults=faults) as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
         with Link(port) as link, sim.simulated_camera(stack, seed=7, file_format=file_format) as cam:
             state = CaptureEngine(link, cam, session, CapturePolicy(**policy), on_event=events.append).run()
         port.close()
@@ -65,7 +66,7 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
 def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
     session = new_session(tmp_path, relief)
     with DomeSim() as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
         with Link(port) as link, sim.simulated_camera(relief, seed=7, file_format="tiff") as cam:
             cam.trigger()                   # an exposure before the run, without a flash: its file is queued
             sim.wait_camera_ready(1)
@@ -293,12 +294,13 @@ WORKER = """
 import sys, serial
 from dome import stack as st
 from dome.capture import CaptureEngine
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1]); session = Session.open(sys.argv[2])
 with DomeSim() as sim:
-    with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+    with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
         CaptureEngine(link, cam, session).run()
 """
 
@@ -311,6 +313,7 @@ def test_daemon_killed_mid_session_resumes_with_every_frame_intact(tmp_path, rel
         frames = [e for e in s.read_journal() if e["ev"] == "frame"]
         if len(frames) >= 25:
             break
+        assert proc.poll() is None, "the capture process ended before it was killed (its error is above)"
         time.sleep(0.02)
     os.killpg(os.getpgid(proc.pid), 0)
     proc.send_signal(signal.SIGKILL)  # no clean-up of any kind
@@ -342,6 +345,7 @@ DISK_WORKER = """
 import json, shutil, sys, serial
 from dome import stack as st
 from dome.capture import CaptureEngine
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim
@@ -349,7 +353,7 @@ stack = st.open_stack(sys.argv[1])
 dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
 session = Session.create(sys.argv[2], object_name="full disk", lamps=stack.lamp_indices, light_dirs=dirs)
 with DomeSim() as sim:
-    with Link(serial.Serial(sim.port, 250000, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+    with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
         state = CaptureEngine(link, cam, session).run()
 print(json.dumps({"state": state, "reason": session.manifest["reason"]}))
 shutil.copytree(session.root, sys.argv[3])  # out of the tmpfs before it vanishes with the namespace
@@ -412,7 +416,7 @@ def test_a_file_lost_in_its_download_after_next_is_shot_again_and_nothing_shifts
 
     session, events = new_session(tmp_path, relief), []
     with DomeSim() as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.05)
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
         cam = FlakyDownload(sim.trace_path, lambda: sim.command("trigger"), relief, seed=7)
         with Link(port) as link, cam:
             engine = CaptureEngine(link, cam, session, CapturePolicy(), on_event=events.append)

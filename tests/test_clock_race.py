@@ -8,6 +8,7 @@ import pytest
 import serial
 
 from dome import paths
+from dome.ports import BAUD
 from dome.sim import DomeSim
 
 
@@ -16,7 +17,7 @@ def report() -> str:
     """What the clock-race program says over its UART: three confirmation delays, then the clock-read check."""
     elf = paths.domesim_bin().parent / "clock_race.elf"
     with DomeSim(elf=elf) as sim:
-        port = serial.Serial(sim.port, 250000, timeout=0.1)
+        port = serial.Serial(sim.port, BAUD, timeout=0.1)
         text, deadline = "", time.monotonic() + 10
         while text.count("\n") < 4 and time.monotonic() < deadline:
             text += port.read(64).decode("ascii", "replace")

@@ -4,6 +4,7 @@ import time
 import pytest
 
 from dome.protocol import ControllerError, LinkTimeout, RangeError
+from dome.ports import BAUD
 
 
 def wait_event(link, name, timeout=3.0, **match):
@@ -121,7 +122,7 @@ def test_busy_caller_cannot_starve_event_acknowledgements():
     from dome.sim import DomeSim
 
     with DomeSim() as sim:
-        link = Link(serial.Serial(sim.port, 250000, timeout=0.05), keepalive=0)
+        link = Link(serial.Serial(sim.port, BAUD, timeout=0.05), keepalive=0)
         link._threads = link._threads[:1]  # the reader only: no housekeeping thread
         link.open()
         for lamp in range(20):

@@ -11,6 +11,7 @@ import serial
 from dome import paths
 from dome.camera.simulated import attach
 from dome.controller import Controller
+from dome.ports import BAUD
 from dome.protocol import Link
 from dome.stack import open_stack, read_image
 
@@ -30,7 +31,7 @@ def test_dome_sim_process_serves_controller_and_camera(tmp_path):
         port = lines["controller"].split()[0]
         endpoint = lines["camera"].split()[0].removeprefix("sim:")
         stack = open_stack(ITEM9)
-        ser = serial.Serial(port, 250000, timeout=0.05)
+        ser = serial.Serial(port, BAUD, timeout=0.05)
         with Link(ser) as link, attach(endpoint, read_noise=0, full_well_e=0) as cam:
             ctl = Controller(link)
             seq = ctl.load(ctl.plan([7, 8, 9]), trigger="HOST")

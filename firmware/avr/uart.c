@@ -55,7 +55,7 @@ void port_serial_write(const uint8_t *buf, uint8_t len)
 {
     for (uint8_t i = 0; i < len; i++) {
         while ((uint8_t)(tx_head + 1) == tx_tail)
-            port_watchdog_kick(); /* the UART drains at 25 kB/s; waiting here is bounded */
+            port_watchdog_kick(); /* the UART drains at 50 kB/s; waiting here is bounded */
         tx_buf[tx_head] = buf[i];
         ATOMIC_BLOCK(ATOMIC_FORCEON) {
             tx_head = (uint8_t)(tx_head + 1);

@@ -3,7 +3,7 @@
 #ifndef WIRING_H
 #define WIRING_H
 
-#define HOST_BAUD 250000UL       /* UART0, PE0/PE1 (D0/D1); exact at 16 MHz with U2X (UBRR = 7) */
+#define HOST_BAUD 500000UL       /* UART0, PE0/PE1 (D0/D1); exact at 16 MHz with U2X (UBRR = 3) */
 #define BOARD_F_CPU 16000000UL
 
 /* Lamp chain: 8 x TPIC6B595 on SPI (SCK PB1/D52, MOSI PB2/D51). Register 0 (nearest the MCU) = lamps 0-7. */

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .ports import BAUD
 from .protocol import ControllerError, LinkError, RangeError, messages
 
 
@@ -106,7 +107,7 @@ def cmd_sim(args):
         raise SystemExit(f"dome sim: {exc}") from None
     signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
     with sim:
-        print(f"controller: {sim.port} (250000 baud; use it like /dev/ttyACM0)")
+        print(f"controller: {sim.port} ({BAUD} baud; use it like /dev/ttyACM0)")
         print(f"camera: sim:{sim.endpoint}" + ("" if args.stack else "  (no --stack: exposures only, no images)"))
         print(f"trace: {sim.trace_path}")
         print("Ctrl-C to stop.", flush=True)
@@ -323,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("controller", help="talk to the dome controller directly over its serial port")
     ctl.add_argument("--port", default="/dev/dome", help="serial device (default /dev/dome), or usb, usb:VID:PID[:SERIAL] to find it (docs/hardware.md)")
-    ctl.add_argument("--baud", type=int, default=250000)
+    ctl.add_argument("--baud", type=int, default=BAUD)
     ctl_sub = ctl.add_subparsers(dest="action", required=True)
     c = ctl_sub.add_parser("identify", help="firmware and protocol version, board id, reset cause")
     c.add_argument("--json", action="store_true")

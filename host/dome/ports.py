@@ -10,7 +10,7 @@ from .protocol import Link, LinkError
 
 log = logging.getLogger(__name__)
 
-BAUD = 250000
+BAUD = 500000
 # USB serial bridges of ATmega2560 boards (the controller's class of board), tried by "usb" without an id.
 KNOWN_BOARDS = {(0x2341, 0x0042): "Arduino Mega 2560", (0x2341, 0x0010): "Arduino Mega 2560 (first revision)",
                 (0x2A03, 0x0042): "Arduino Mega 2560 (arduino.org)", (0x1A86, 0x7523): "CH340 (Mega 2560 clones)",

@@ -26,7 +26,7 @@ static void host_frame(const uint8_t *f, uint8_t len)
     } else if (f[1] == MSG_SEQ_START) {
         start_pending = 1;
     } else if (f[1] == MSG_NEXT) {
-        /* When the host's NEXT reached the controller's UART (its bytes then take 40 us each to come in): the
+        /* When the host's NEXT reached the controller's UART (its bytes then take 20 us each to come in, at 500 kbaud): the
          * benchmark measures from here to the release it leads to. */
         trace_event("\"ev\":\"next_in\",\"frame\":%d", len > FRAME_MIN ? f[2] : -1);
     }
