@@ -197,11 +197,13 @@ def test_camera_drift_at_frame_40_detected(tmp_path, relief):
 
 
 def test_a_move_only_the_last_check_shot_sees_leaves_no_exports_until_resumed(tmp_path, relief):
-    """The exports are written while the last check shot is compared: when it fails they go again."""
+    """The exports are written as soon as the last frame is verified, before the last check shot is compared: when
+    it fails they go again."""
     shots = exposures(relief.lamp_indices)
     s, state, events = capture(tmp_path, relief, faults=[f"drift:frame={len(shots) - 4},dx=0.6,dy=0"])
     assert state == "needs_attention" and [c["status"] for c in s.check_shots] == ["ok", "ok", "ok", "moved"]
-    assert any(e["ev"] == "state" and e["state"] == "verifying" for e in events)  # they were written meanwhile
+    journal = [(e["ev"], e.get("state") or e.get("status")) for e in s.read_journal()]
+    assert journal.index(("state", "verifying")) < journal.index(("check_shot", "moved"))  # written before it
     assert not any((s.root / name).exists() for name in Session.EXPORTS)
     assert s.remaining() == relief.lamp_indices[48:]          # shot since the last good check: again
     again, state, _ = capture(tmp_path, relief, session=Session.open(s.root))

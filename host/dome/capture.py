@@ -81,7 +81,8 @@ class CaptureEngine:
             self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0))
         self._stop_reason: str | None = None
         self._abort_requested = False
-        self._state_writer: threading.Thread | None = None
+        self._writer: threading.Thread | None = None  # journal writes going on beside the link (_write_beside)
+        self._exports: bool | OSError | None = None  # the worker's _write_exports_if_complete(), once it has
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
         self._work: queue.Queue = queue.Queue()
         self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)
@@ -118,10 +119,9 @@ class CaptureEngine:
         # early waits for its own late files: see below.)
         self._quiet_since = time.monotonic()
         self._seed_verifier()
-        # The state's journal line and manifest (three fsyncs, 3-5 ms) are written while the sequence loads over
-        # the link; _run_sequence waits for them before it journals the sequence.
-        self._state_writer = threading.Thread(target=s.set_state, args=("capturing",), name="state", daemon=True)
-        self._state_writer.start()
+        # The state's journal line and manifest (three fsyncs, 3-5 ms, more on a busy disk) are written while the
+        # sequence loads over the link.
+        self._write_beside(lambda: s.set_state("capturing"))
         self._emit("state", state="capturing")
         resets = 0
         # A resume checks the register before it shoots anything: a camera not put back would spoil every frame.
@@ -160,10 +160,10 @@ class CaptureEngine:
                                         "check its power supply, then `dome resume`"
                     break
                 self.link.identify()  # re-sync, then shoot what is left
-        self._state_written()
-        exports = self._exports_beside_the_last_check()
+        self._writes_done()
         self._work.put(None)
         self._worker.join()
+        exports = self._exports if self._exports is not None else self._write_exports_if_complete()
         if exports is True and (self._abort_requested or self._stop_reason):
             s.remove_exports()    # the last check shot failed: the session is not done
         if self._abort_requested or self._stop_reason:
@@ -186,10 +186,14 @@ class CaptureEngine:
         self._emit("state", state="done")
         return s.state
 
-    def _exports_beside_the_last_check(self) -> bool | OSError | None:
-        """Every frame shot and verified: the state and the exports are written while the worker still compares
-        the last check shot (its 30-50 ms and their 10-20 ms of disk were one after the other at the end of every
-        session). True once written, the OSError that stopped them, None when the session is not complete."""
+    def _write_exports_if_complete(self) -> bool | OSError | None:
+        """Every frame shot and verified: the state "verifying" and the exports are written. True once written,
+        the OSError that stopped them, None when the session is not complete.
+
+        The worker calls this as soon as it has verified the session's last frame (_verify_worker), which is while
+        the camera exposes and delivers the last check shot: their 10-20 ms of disk were otherwise one of the
+        costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
+        exports away again (run())."""
         s = self.session
         if self._abort_requested or self._stop_reason or s.remaining():
             return None
@@ -201,12 +205,27 @@ class CaptureEngine:
             return exc
         return True
 
-    def _state_written(self):
-        """Wait for the run's "capturing" state to be on disk (written beside the first load: run())."""
-        writer = self._state_writer
+    def _write_beside(self, write: Callable[[], None]):
+        """Run `write` (the run's state, a sequence's journal line: fsyncs, 3-20 ms) in a thread, after the one
+        started before it, while this thread goes on over the link. Every other journal write of the run waits for
+        them first (_writes_done: _note, _store_pending), so the journal keeps its order, and nothing stored is
+        journalled before the state and sequence it belongs to."""
+        before = self._writer
+
+        def in_turn():
+            if before is not None:
+                before.join()
+            write()
+
+        self._writer = threading.Thread(target=in_turn, name="journal", daemon=True)
+        self._writer.start()
+
+    def _writes_done(self):
+        """Wait for the journal writes started beside the link (_write_beside)."""
+        writer = self._writer
         if writer is not None:
             writer.join()
-            self._state_writer = None
+            self._writer = None
 
     def _frames_verified(self):
         """Wait until the worker has verified every frame handed to it (a check shot after them may still be
@@ -275,8 +294,9 @@ class CaptureEngine:
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
-        self._state_written()
-        self._note("sequence", seq_id=seq, lamps=lamps, shots=shots)
+        # Journalled beside the start and the first exposure (a busy disk's fsync took up to 20 ms before the
+        # start): its first frame's file is stored only after it (_store_pending).
+        self._write_beside(lambda: self._journal("sequence", seq_id=seq, lamps=lamps, shots=shots))
         try:
             out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
                                       on_armed=(lambda f: self.camera.trigger()) if p.trigger == "HOST" else None,
@@ -340,6 +360,7 @@ class CaptureEngine:
         (Controller.run's after_next passes the frame reported; the pending record already holds it.)"""
         if self._pending is None:
             return
+        self._writes_done()
         kind, r, ev, extra = self._pending
         self._pending = None
         s = self.session
@@ -444,6 +465,8 @@ class CaptureEngine:
                 else:
                     try:
                         self._verify_one(*item)
+                        if self._exports is None:   # (before the count: run() waits for it, then reads _exports)
+                            self._exports = self._write_exports_if_complete()
                     finally:
                         with self._frames_done:
                             self._frames_queued -= 1
@@ -503,7 +526,11 @@ class CaptureEngine:
         """Journal what happened (a fault, a failed frame, a discarded file). A full or failing disk stops the
         session, saying so, rather than crashing it: what is journalled already stands, and a frame whose failure
         could not be written down is simply missing on resume, and shot again."""
-        self._state_written()  # (after the run's state line)
+        self._writes_done()  # (after the run's state line and its sequence's)
+        self._journal(ev, **fields)
+
+    def _journal(self, ev: str, **fields):
+        """_note's write, alone (a full or failing disk stops the session)."""
         try:
             self.session.journal(ev, **fields)
         except OSError as exc:
