@@ -78,8 +78,9 @@ def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
 def gradient_of_log(log_img: np.ndarray) -> np.ndarray:
     """(H, W) gradient magnitude of a log image, normalised to mean 1."""
     gy, gx = np.gradient(log_img)
-    g = np.hypot(gx, gy)
-    return g / max(float(g.mean()), 1e-12)
+    g = np.sqrt(gx * gx + gy * gy)  # (not np.hypot, which guards against overflow: 4x as long, 1.2 ms for 320x240)
+    g /= max(float(g.mean()), 1e-12)
+    return g
 
 
 def _cubic_bspline(t: np.ndarray) -> np.ndarray:
@@ -218,20 +219,32 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
     # The robust sigma from every k-th residual: a median of 16k samples or more is within a percent of the whole
     # one's (the weights hardly move), at a quarter of the cost for 320x240 (np.median partitions a copy).
     every = max(1, target.size // 16384)
+    # The design matrix's rows (k, N), filled in place each iteration (a list of whole images stacked cost a
+    # millisecond an iteration for 320x240): the warped reference, ones (the offset), its negated gradients, the
+    # extra images warped.
+    a = np.empty((4 + len(extra), target.size))
+    a[1] = 1.0
+    rows = a.reshape(len(a), h - 2 * b, w - 2 * b)
+    aw = np.empty_like(a)
     for it in range(iterations):
         warped = shifted(d)
         gy, gx = np.gradient(warped)
-        cols = [warped, np.ones_like(warped), -gy, -gx]
-        cols += [ndimage.shift(x, d, order=1, mode="nearest") for x in extra]
-        a = np.stack([c[inner].ravel() for c in cols])             # (k, N)
-        aw = a * weights
+        rows[0] = warped[inner]
+        np.negative(gy[inner], out=rows[2])
+        np.negative(gx[inner], out=rows[3])
+        for k, x in enumerate(extra):
+            rows[4 + k] = ndimage.shift(x, d, order=1, mode="nearest")[inner]
+        np.multiply(a, weights, out=aw)
         try:
             sol = np.linalg.solve(aw @ a.T, aw @ target)
         except np.linalg.LinAlgError:
             break
         resid = target - sol @ a
         sigma = 1.4826 * float(np.median(np.abs(resid[::every]))) + 1e-12
-        weights = 1.0 / (1.0 + (resid / (robust_scale * sigma)) ** 2)
+        resid *= 1.0 / (robust_scale * sigma)
+        resid *= resid
+        resid += 1.0
+        weights = np.reciprocal(resid, out=resid)
         if abs(sol[0]) < 1e-9:
             break
         step = np.clip(sol[2:4] / sol[0], -max_step_px, max_step_px)
@@ -286,20 +299,21 @@ def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray
     alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
     its worse axis): large where the scene has too little texture to register (a white card)."""
     prepared = RepeatReference.of(reference)
-    ref = prepared.mono
-    back = CubicShifter(frame)((dy, -dx))  # rows down, cols right
+    # The reference moved onto the frame (its spline coefficients are made once per session), rather than the
+    # frame moved back (its own coefficients, on every check shot): the same comparison for 1.4 ms less.
+    ref = prepared.shifter((-dy, dx))  # rows down, cols right
     b = 2 + int(np.ceil(max(abs(dx), abs(dy))))
     inner = (slice(b, -b), slice(b, -b))
-    a, c = ref[inner].ravel(), back[inner].ravel()
-    change = lighting_change(block_means(ref[inner]), block_means(back[inner]))
+    a, c = ref[inner].ravel(), np.asarray(frame, dtype=np.float64)[inner].ravel()
+    change = lighting_change(block_means(ref[inner]), block_means(frame[inner]))
     if a.std() == 0 or c.std() == 0:
         return 0.0, float("inf"), change
     corr = float(np.corrcoef(a, c)[0, 1])
     ma, mc = a.mean(), c.mean()
     gain = float(((a - ma) @ (c - mc)) / ((a - ma) @ (a - ma)))  # least squares c = gain a + offset
     offset = mc - gain * ma
-    resid = c - (gain * a + offset)
-    sigma = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))
+    resid = (c - (gain * a + offset))[::max(1, c.size // 16384)]  # (the robust sigma from 16k samples or more:
+    sigma = 1.4826 * float(np.median(np.abs(resid - np.median(resid))))  # as refine_shift's, within a percent)
     gx, gy = gain * prepared.gx[inner].ravel(), gain * prepared.gy[inner].ravel()
     info = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]]) / max(sigma, 1e-12) ** 2
     smallest = float(np.linalg.eigvalsh(info)[0])
