@@ -238,6 +238,7 @@ class SimulatedCamera(Camera):
 
     def _run(self):
         restarts = 0
+        exposed = writing = None  # when the last exposure record was seen; how long its camera took to write it
         while not self._stop.is_set():
             try:
                 events = self._tail.new_events()
@@ -257,6 +258,8 @@ class SimulatedCamera(Camera):
                     # the camera has written the file: now it exists for the host
                     self._events.put(self._pending.pop(0))
                     self._delivered = time.monotonic()
+                    if exposed is not None:
+                        writing = self._delivered - exposed
                     continue
                 if e["ev"] != "exposure":
                     continue
@@ -271,11 +274,17 @@ class SimulatedCamera(Camera):
                 self._card[name] = data
                 self.records.append(dict(e, file=name))
                 self._pending.append(CameraEvent("file_added", "/sim", name))
-            if not events and not self._pending and time.monotonic() - self._delivered > 0.003:
+                exposed = time.monotonic()
+            now = time.monotonic()
+            if not events and not self._pending and now - self._delivered > 0.003:
                 self._prefetch()
             # A file waiting for its camera_ready is looked for often: the host's wait for it is the camera's
-            # delivery time (at 2 ms, a millisecond a frame on average that a real camera does not take).
-            time.sleep(0.0005 if self._pending else 0.002)
+            # delivery time (at 2 ms, a millisecond a frame on average that a real camera does not take; at
+            # 0.5 ms, a quarter). From a millisecond before it is due (as long after its exposure as the last
+            # file came after its own), every 0.1 ms; before that, every 0.5 ms, which costs the host's threads
+            # less of the GIL while they verify.
+            due = writing is not None and exposed is not None and now > exposed + writing - 0.001
+            time.sleep((0.0001 if due else 0.0005) if self._pending else 0.002)
 
     def _prefetch(self):
         """Decode one more of the stack's images while the camera is idle (not between a file's delivery and the
