@@ -82,7 +82,7 @@ class CaptureEngine:
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._writer: threading.Thread | None = None  # journal writes going on beside the link (_write_beside)
-        self._exports: bool | OSError | None = None  # the worker's _write_exports_if_complete(), once it has
+        self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
         self._work: queue.Queue = queue.Queue()
         self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)

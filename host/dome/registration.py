@@ -290,12 +290,12 @@ def repeat_shift(reference: np.ndarray | RepeatReference, frame: np.ndarray) -> 
 def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray, dx: float, dy: float
                       ) -> tuple[float, float, float]:
     """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy) on the same two
-    monochrome images; the lighting change (see lighting_change) once the frame is moved back, so motion does not
+    monochrome images; the lighting change (see lighting_change) once the two are aligned, so motion does not
     count.
 
-    correlation: of the monochrome images once `frame` is moved back by (dx, dy): close to 1 for two shots of the
-    same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for another
-    lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
+    correlation: of the monochrome images once aligned (the reference moved by (dx, dy)): close to 1 for two shots
+    of the same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for
+    another lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
     alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
     its worse axis): large where the scene has too little texture to register (a white card)."""
     prepared = RepeatReference.of(reference)
