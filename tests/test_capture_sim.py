@@ -63,6 +63,37 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
     assert sum(e["ev"] == "frame_verified" for e in events) == 64
 
 
+def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path, relief, monkeypatch):
+    """Lamp 3's store (an fsync on a busy disk) is held until lamp 6's file has been announced: the capture goes on
+    meanwhile, and every frame is still stored, journalled in order and verified."""
+    import threading
+
+    later = threading.Event()
+    held = {}
+    store = Session.store_original
+
+    def slow(self, lamp, data, suffix):
+        if lamp == 3:
+            held["released"] = later.wait(timeout=10)
+        return store(self, lamp, data, suffix)
+
+    def on_event(e):
+        if e["ev"] == "frame_captured" and e["lamp"] == 6:
+            later.set()
+
+    monkeypatch.setattr(Session, "store_original", slow)
+    session = new_session(tmp_path, relief)
+    with DomeSim() as sim:
+        port = serial.Serial(sim.port, BAUD, timeout=0.05)
+        with Link(port) as link, sim.simulated_camera(relief, seed=7) as cam:
+            state = CaptureEngine(link, cam, session, CapturePolicy(), on_event=on_event).run()
+        port.close()
+    assert held["released"], "lamp 6 was not shot while lamp 3's store was held"
+    assert state == "done" and [r["status"] for r in session.verification_report()] == ["ok"] * 64
+    stored = [e["lamp"] for e in session.read_journal() if e["ev"] == "stored" and e["file"].startswith("original/")]
+    assert stored == relief.lamp_indices
+
+
 def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
     session = new_session(tmp_path, relief)
     with DomeSim() as sim:

@@ -89,6 +89,11 @@ class CaptureEngine:
         self._frames_done = threading.Condition()
         self._worker = threading.Thread(target=self._verify_worker, name="verify", daemon=True)
         self._worker.start()
+        # Files downloaded, to be stored (atomic write, fsyncs, journal) in a thread of their own: on a busy disk a
+        # store took up to 100 ms, and in this thread it held the next frame's NEXT back by as long.
+        self._stores: queue.Queue = queue.Queue()
+        self._storer = threading.Thread(target=self._store_worker, name="store", daemon=True)
+        self._storer.start()
         # Per frame, monotonic seconds: frame event in, camera file announced, decision made (NEXT), frame stored.
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
@@ -128,6 +133,7 @@ class CaptureEngine:
         check = self._check_lamp()
         confirm_first = check is not None and check in s.frames and s.frames[check].ok and bool(s.remaining())
         while s.remaining() and self._stop_reason is None and not self._abort_requested:
+            self._stores.join()
             self._work.join()  # the last pass's check shot may still be compared: its verdict before shooting more
             if self._stop_reason is not None:
                 break
@@ -161,6 +167,8 @@ class CaptureEngine:
                     break
                 self.link.identify()  # re-sync, then shoot what is left
         self._writes_done()
+        self._stores.put(None)
+        self._storer.join()
         self._work.put(None)
         self._worker.join()
         exports = self._exports if self._exports is not None else self._write_exports_if_complete()
@@ -208,7 +216,7 @@ class CaptureEngine:
     def _write_beside(self, write: Callable[[], None]):
         """Run `write` (the run's state, a sequence's journal line: fsyncs, 3-20 ms) in a thread, after the one
         started before it, while this thread goes on over the link. Every other journal write of the run waits for
-        them first (_writes_done: _note, _store_pending), so the journal keeps its order, and nothing stored is
+        them first (_writes_done: _note, _store_one), so the journal keeps its order, and nothing stored is
         journalled before the state and sequence it belongs to."""
         before = self._writer
 
@@ -295,7 +303,7 @@ class CaptureEngine:
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
         # Journalled beside the start and the first exposure (a busy disk's fsync took up to 20 ms before the
-        # start): its first frame's file is stored only after it (_store_pending).
+        # start): its first frame's file is stored only after it (_store_one).
         self._write_beside(lambda: self._journal("sequence", seq_id=seq, lamps=lamps, shots=shots))
         try:
             out = self.controller.run(seq, on_frame=self._on_frame, after_next=self._store_pending,
@@ -356,14 +364,14 @@ class CaptureEngine:
         return "advance"
 
     def _store_pending(self, _reported: FrameResult | None = None):
-        """Download and store the frame (or check shot) whose file came in; then decode and verify it in the worker.
-        (Controller.run's after_next passes the frame reported; the pending record already holds it.)"""
+        """Download the frame (or check shot) whose file came in, and hand it to the store thread (_store_one),
+        which stores it and then has the worker decode and verify it. (Controller.run's after_next passes the frame
+        reported; the pending record already holds it.) The download stays in this thread: a camera is not to be
+        called from two threads at once, and this one waits for its events."""
         if self._pending is None:
             return
-        self._writes_done()
         kind, r, ev, extra = self._pending
         self._pending = None
-        s = self.session
         try:
             data = self.camera.download(ev.folder, ev.name)
         except CameraError as exc:
@@ -375,6 +383,28 @@ class CaptureEngine:
                 self._failed(r.lamp, extra, f"lamp {r.lamp}: its file could not be downloaded from the camera "
                                             f"({exc}) — check its USB cable")
             return
+        if kind == "frame":
+            with self._frames_done:     # (counted from here: _frames_verified waits for the store too)
+                self._frames_queued += 1
+        self._stores.put((kind, r, ev, extra, data))
+
+    def _store_worker(self):
+        while True:
+            item = self._stores.get()
+            try:
+                if item is None:
+                    return
+                self._store_one(*item)
+            except Exception as exc:  # a bug here must not hang the session
+                self._stop_reason = self._stop_reason or f"storing a frame failed unexpectedly: {exc}"
+            finally:
+                self._stores.task_done()
+
+    def _store_one(self, kind: str, r: FrameResult, ev, extra, data: bytes):
+        """Store a downloaded file and journal it (a frame counts as taken only from then on), then queue it for
+        the worker."""
+        self._writes_done()   # (the run's state and its sequence journalled first)
+        s = self.session
         suffix = Path(ev.name).suffix or ".jpg"
         try:
             if kind == "frame":
@@ -383,14 +413,17 @@ class CaptureEngine:
                 stored = s.store_check_shot(r.lamp, data, suffix)
         except OSError as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
+            if kind == "frame":
+                with self._frames_done:
+                    self._frames_queued -= 1
+                    self._frames_done.notify_all()
             return
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        if kind == "frame":
-            with self._frames_done:
-                self._frames_queued += 1
         self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
-        if kind == "frame" and self.timings and self.timings[-1]["lamp"] == r.lamp:
-            self.timings[-1]["stored"] = time.monotonic()
+        if kind == "frame":
+            timing = next((t for t in reversed(self.timings) if t["lamp"] == r.lamp), None)
+            if timing is not None:
+                timing["stored"] = time.monotonic()
 
     def _on_check_shot(self, r: FrameResult) -> str:
         """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
