@@ -397,8 +397,16 @@ class CaptureEngine:
                 self._store_one(*item)
             except Exception as exc:  # a bug here must not hang the session
                 self._stop_reason = self._stop_reason or f"storing a frame failed unexpectedly: {exc}"
+                if item[0] == "frame":
+                    self._frame_dropped()   # (_store_one hands a frame to the worker only as its last step)
             finally:
                 self._stores.task_done()
+
+    def _frame_dropped(self):
+        """A frame counted for verification (_store_pending) that will not reach the worker."""
+        with self._frames_done:
+            self._frames_queued -= 1
+            self._frames_done.notify_all()
 
     def _store_one(self, kind: str, r: FrameResult, ev, extra, data: bytes):
         """Store a downloaded file and journal it (a frame counts as taken only from then on), then queue it for
@@ -414,16 +422,14 @@ class CaptureEngine:
         except OSError as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             if kind == "frame":
-                with self._frames_done:
-                    self._frames_queued -= 1
-                    self._frames_done.notify_all()
+                self._frame_dropped()
             return
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
         if kind == "frame":
             timing = next((t for t in reversed(self.timings) if t["lamp"] == r.lamp), None)
             if timing is not None:
                 timing["stored"] = time.monotonic()
+        self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
 
     def _on_check_shot(self, r: FrameResult) -> str:
         """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
