@@ -94,6 +94,21 @@ def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path
     assert stored == relief.lamp_indices
 
 
+def test_a_store_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(tmp_path, relief,
+                                                                                                   monkeypatch):
+    store = Session.store_original
+
+    def broken(self, lamp, data, suffix):
+        if lamp == 5:
+            raise RuntimeError("simulated bug")
+        return store(self, lamp, data, suffix)
+
+    monkeypatch.setattr(Session, "store_original", broken)
+    s, state, _ = capture(tmp_path, relief)
+    assert state == "needs_attention" and "storing a frame failed unexpectedly: simulated bug" in s.manifest["reason"]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:5]) and 5 not in s.frames
+
+
 def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
     session = new_session(tmp_path, relief)
     with DomeSim() as sim:
