@@ -9,9 +9,10 @@ is shot. A frame lit exactly as the one before it (verify: same_as) means the ca
 step with the lamps: the session stops too.
 
 The hot path per frame is short: as soon as the camera announces the frame's file the controller is told NEXT;
-the file is then downloaded and stored (temp, fsync, rename) and journalled while the next frame is released and
-exposed. Decoding, verification and the linear 16-bit copy run meanwhile in a worker thread; a frame that fails
-verification, or whose file is lost before it is stored, is shot again in the next pass over the remaining lamps.
+the file is then downloaded, and stored (temp, fsync, rename) and journalled in a store thread, while the next frame
+is released and exposed (a busy disk's fsync does not hold the next NEXT back). Decoding, verification and the
+linear 16-bit copy run meanwhile in a worker thread; a frame that fails verification, or whose file is lost before
+it is stored, is shot again in the next pass over the remaining lamps.
 
 Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
 Session, so it runs the same against the simulated dome and a real one.
