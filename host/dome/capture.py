@@ -88,12 +88,14 @@ class CaptureEngine:
         self._work: queue.Queue = queue.Queue()
         self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)
         self._frames_done = threading.Condition()
-        self._worker = threading.Thread(target=self._verify_worker, name="verify", daemon=True)
+        self._worker = threading.Thread(target=self._serve, args=(self._work, self._verify_item), name="verify",
+                                        daemon=True)
         self._worker.start()
         # Files downloaded, to be stored (atomic write, fsyncs, journal) in a thread of their own: on a busy disk a
         # store took up to 100 ms, and in this thread it held the next frame's NEXT back by as long.
         self._stores: queue.Queue = queue.Queue()
-        self._storer = threading.Thread(target=self._store_worker, name="store", daemon=True)
+        self._storer = threading.Thread(target=self._serve, args=(self._stores, self._store_item), name="store",
+                                        daemon=True)
         self._storer.start()
         # Per frame, monotonic seconds: frame event in, camera file announced, decision made (NEXT), frame stored.
         self.timings: list[dict] = []
@@ -199,7 +201,7 @@ class CaptureEngine:
         """Every frame shot and verified: the state "verifying" and the exports are written. True once written,
         the OSError that stopped them, None when the session is not complete.
 
-        The worker calls this as soon as it has verified the session's last frame (_verify_worker), which is while
+        The worker calls this as soon as it has verified the session's last frame (_verify_item), which is while
         the camera exposes and delivers the last check shot: their 10-20 ms of disk were otherwise one of the
         costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
         exports away again (run())."""
@@ -389,22 +391,27 @@ class CaptureEngine:
                 self._frames_queued += 1
         self._stores.put((kind, r, ev, extra, data))
 
-    def _store_worker(self):
-        while True:
-            item = self._stores.get()
+    @staticmethod
+    def _serve(items: queue.Queue, handle: Callable[[tuple], None]):
+        """A thread's loop: handle(item) for every item put on `items`, until None (task_done for each, so that
+        items.join() waits for them)."""
+        while (item := items.get()) is not None:
             try:
-                if item is None:
-                    return
-                self._store_one(*item)
-            except Exception as exc:  # a bug here must not hang the session
-                self._stop_reason = self._stop_reason or f"storing a frame failed unexpectedly: {exc}"
-                if item[0] == "frame":
-                    self._frame_dropped()   # (_store_one hands a frame to the worker only as its last step)
+                handle(item)
             finally:
-                self._stores.task_done()
+                items.task_done()
+        items.task_done()
 
-    def _frame_dropped(self):
-        """A frame counted for verification (_store_pending) that will not reach the worker."""
+    def _store_item(self, item: tuple):
+        try:
+            self._store_one(*item)
+        except Exception as exc:  # a bug here must not hang the session
+            self._stop_reason = self._stop_reason or f"storing a frame failed unexpectedly: {exc}"
+            if item[0] == "frame":
+                self._frame_done()   # (_store_one hands a frame to the worker only as its last step)
+
+    def _frame_done(self):
+        """A frame counted for verification (_store_pending) is no longer awaited: verified, or lost on the way."""
         with self._frames_done:
             self._frames_queued -= 1
             self._frames_done.notify_all()
@@ -423,7 +430,7 @@ class CaptureEngine:
         except OSError as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             if kind == "frame":
-                self._frame_dropped()
+                self._frame_done()
             return
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
         if kind == "frame":
@@ -494,29 +501,21 @@ class CaptureEngine:
                   if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
         self._stop_reason = self._stop_reason or f"{check.reason}{since}: {advice}"
 
-    def _verify_worker(self):
-        while True:
-            item = self._work.get()
-            try:
-                if item is None:
-                    return
-                if item[0] == "check":
-                    self._check_one(*item[1:])
-                else:
-                    try:
-                        self._verify_one(*item)
-                        if self._exports is None:   # (before the count: run() waits for it, then reads _exports)
-                            self._exports = self._write_exports_if_complete()
-                    finally:
-                        with self._frames_done:
-                            self._frames_queued -= 1
-                            self._frames_done.notify_all()
-            except OSError as exc:    # a full or failing disk (a check shot's record, an invalidated frame)
-                self._stop_reason = self._stop_reason or self._disk_reason("write the session's journal", exc)
-            except Exception as exc:  # a bug here must not hang the session
-                self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
-            finally:
-                self._work.task_done()
+    def _verify_item(self, item: tuple):
+        try:
+            if item[0] == "check":
+                self._check_one(*item[1:])
+            else:
+                try:
+                    self._verify_one(*item)
+                    if self._exports is None:   # (before the count: run() waits for it, then reads _exports)
+                        self._exports = self._write_exports_if_complete()
+                finally:
+                    self._frame_done()
+        except OSError as exc:    # a full or failing disk (a check shot's record, an invalidated frame)
+            self._stop_reason = self._stop_reason or self._disk_reason("write the session's journal", exc)
+        except Exception as exc:  # a bug here must not hang the session
+            self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
 
     def _verify_one(self, r: FrameResult, shots: int, stored: str, ts: dict):
         s = self.session
