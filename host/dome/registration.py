@@ -254,6 +254,9 @@ def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarra
     return float(d[1]), float(-d[0])
 
 
+TEXTURE_SMOOTHING_PX = 1.0  # alignment_quality's standard error: on the reference smoothed by this much
+
+
 class RepeatReference:
     """The frame check shots are compared with (a monochrome linear image (H, W), e.g. binned_mono's), with what
     every comparison needs of it made once: its log-gradient image (the coarse step), its spline coefficients (the
@@ -263,7 +266,9 @@ class RepeatReference:
         self.mono = np.asarray(mono, dtype=np.float64)
         self.log_gradient = gradient_of_log(log_of(self.mono))
         self.shifter = CubicShifter(self.mono)
-        self.gy, self.gx = np.gradient(self.mono)
+        # (for the standard error, of the reference smoothed by a pixel: its own noise's gradients are no texture
+        # to register on, and on a white card they alone read as a few thousandths of a pixel)
+        self.gy, self.gx = np.gradient(ndimage.gaussian_filter(self.mono, TEXTURE_SMOOTHING_PX))
 
     @classmethod
     def of(cls, reference) -> "RepeatReference":
@@ -287,6 +292,34 @@ def repeat_shift(reference: np.ndarray | RepeatReference, frame: np.ndarray) -> 
     return dx, dy
 
 
+# A reading refined from no motion is taken as it is when the two shots correlate this well once aligned: the same
+# scene under the same lamp gives >= 0.992 (the real captures with fresh noise and JPEG coding), another lamp's
+# picture <= 0.925, and an alignment a pixel or more off the true one falls well below.
+TRUSTED_CORRELATION = 0.98
+
+
+def register_repeat(reference: np.ndarray | RepeatReference, frame: np.ndarray
+                    ) -> tuple[float, float, float, float, float]:
+    """(dx, dy, correlation, standard error px, lighting change) of `frame` against `reference`, two monochrome
+    linear images (H, W) shot under the same lamp (repeat_shift's reading, with alignment_quality's figures).
+
+    First refined from no motion at all, a check shot's usual case: when the two then correlate as two shots of the
+    same scene do (TRUSTED_CORRELATION), that is the reading, without the coarse phase correlation (6-7 ms of a
+    16 ms comparison, 320x240). Otherwise the coarse step as well (repeat_shift), and of the two readings the one
+    the images agree with better: a motion of pixels, which Lucas-Kanade from zero can miss, is still read."""
+    ref = RepeatReference.of(reference)
+    dx, dy = refine_shift(frame, ref.mono, [], (0.0, 0.0), shifter=ref.shifter)
+    if np.isfinite(dx) and np.isfinite(dy) and max(abs(dx), abs(dy)) < CubicShifter.PAD - 2:
+        quality = alignment_quality(ref, frame, dx, dy)
+        if quality[0] >= TRUSTED_CORRELATION:
+            return (dx, dy, *quality)
+    else:
+        quality = (-np.inf, np.inf, np.inf)
+    cdx, cdy = repeat_shift(ref, frame)
+    coarse = alignment_quality(ref, frame, cdx, cdy)
+    return (cdx, cdy, *coarse) if coarse[0] >= quality[0] else (dx, dy, *quality)
+
+
 def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray, dx: float, dy: float
                       ) -> tuple[float, float, float]:
     """(correlation, standard error in px, lighting change) of a repeat_shift reading (dx, dy) on the same two
@@ -296,8 +329,10 @@ def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray
     correlation: of the monochrome images once aligned (the reference moved by (dx, dy)): close to 1 for two shots
     of the same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for
     another lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
-    alignment (gain and offset fitted) and the reference's gradients (the Cramér-Rao bound of a translation,
-    its worse axis): large where the scene has too little texture to register (a white card)."""
+    alignment (gain and offset fitted) and the reference's gradients once smoothed by TEXTURE_SMOOTHING_PX (the
+    Cramér-Rao bound of a translation, its worse axis): large where the scene has too little texture to register
+    (a white card: 0.04 px, where the unsmoothed gradients, the reference's noise in them, gave 0.008; the real
+    captures 0.001-0.002 px)."""
     prepared = RepeatReference.of(reference)
     # The reference moved onto the frame (its spline coefficients are made once per session), rather than the
     # frame moved back (its own coefficients, on every check shot): the same comparison for 1.4 ms less.

@@ -60,9 +60,9 @@ from typing import NamedTuple
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from .registration import (RepeatReference, alignment_quality, apodisation, binned_mono, block_means,
-                           channel_max, channel_mean, estimate_shift, gradient_of_log, lighting_change,
-                           local_lighting_model, log_of, phase_correlation, refine_shift, repeat_shift)
+from .registration import (RepeatReference, apodisation, binned_mono, block_means, channel_max, channel_mean,
+                           estimate_shift, gradient_of_log, lighting_change, local_lighting_model, log_of,
+                           phase_correlation, refine_shift, register_repeat)
 
 
 @dataclass
@@ -204,8 +204,7 @@ def check_repeat(lamp: int, reference: np.ndarray | CheckReference, img: np.ndar
                            f"frame's {ref_mean:.4f}): the flash did not light it; registration not measured")
     ref_mono, factor = reference.repeat, reference.factor
     mono, _ = binned_mono(img, config.registration_size)
-    bdx, bdy = repeat_shift(ref_mono, mono)
-    corr, se, change = alignment_quality(ref_mono, mono, bdx, bdy)
+    bdx, bdy, corr, se, change = register_repeat(ref_mono, mono)
     dx, dy, se = bdx * factor, bdy * factor, se * factor              # binned pixels -> the frame's
     shift = float(np.hypot(dx, dy))
     if change > config.check_shot_max_change:

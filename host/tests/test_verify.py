@@ -328,6 +328,20 @@ def test_check_shots_read_the_real_captures_to_a_hundredth_of_a_pixel(which):
             assert "camera moved" in c.reason
 
 
+@pytest.mark.parametrize("which", ["item9", "item12"])
+def test_check_shots_read_a_knock_of_several_pixels(which):
+    """A check shot is first registered from no motion at all; a knock of several pixels, which that misses, is
+    still read (by the coarse step it then falls back on)."""
+    from dome.verify import check_repeat
+
+    s = st.open_stack(paths.realrti_stacks() / which)
+    frame = _reshoot(s.read(0), 1)
+    for k, (dx, dy) in enumerate([(1.5, -0.5), (6.5, 1.0), (-8.0, 4.0)]):
+        c = check_repeat(0, frame, _reshoot(s.read(0), 30 + k, dx, dy), VerifyConfig())
+        assert c.status == "moved" and abs(c.dx - dx) < 0.02 and abs(c.dy - dy) < 0.02, (which, dx, dy, c)
+        assert c.correlation > 0.98
+
+
 def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item12):
     from dome.verify import check_repeat
 
