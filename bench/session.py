@@ -40,7 +40,10 @@ def run(profile: str, stack, workdir: Path, **policy):
     session = Session.create(workdir / profile, object_name=f"bench-{profile}", lamps=stack.lamp_indices,
                              light_dirs=dirs)
     with DomeSim(camera=profile) as sim:
-        with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
+        # (the stack decoded before the start: the simulated camera runs in this process, and decoding it during
+        # the session took the GIL from the host's threads)
+        with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, \
+                sim.simulated_camera(stack, preload=True) as cam:
             engine = CaptureEngine(link, cam, session, CapturePolicy(**policy))
             t0 = time.monotonic()
             state = engine.run()

@@ -56,3 +56,15 @@ def test_sensor_noise_follows_its_model_and_saturates(tmp_path):
     assert bright.max() == 1.0 and (bright == 1.0).mean() > 0.99
     dark = cam.render({"shot": 4, "lamps": {}})
     assert dark.min() == 0.0 and dark.std() > 0             # read noise, clipped at black
+
+
+def test_preload_decodes_the_whole_stack_when_the_camera_opens(tmp_path):
+    stack = one_lamp_stack(tmp_path, 0.2, 4, 5)
+    reads = []
+    read = stack.read
+    stack.read = lambda i: reads.append(i) or read(i)
+    with SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, stack, preload=True) as cam:
+        assert reads == [0]                  # by the time open() returns (without: while idle, in the session)
+        assert cam._lamp_image(0).shape == (4, 5, 3)
+        time.sleep(0.05)
+        assert reads == [0]                  # served from what open() decoded, and not decoded again

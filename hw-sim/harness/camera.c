@@ -2,6 +2,7 @@
  * transfer (busy, releases ignored) -> ready. Records, for every exposure, the flash energy of each lamp that
  * fell inside the shutter-open window. */
 #include <string.h>
+#include <unistd.h>
 #include "sim.h"
 #include "sim_time.h"
 
@@ -9,11 +10,22 @@ enum { CAM_READY, CAM_LAG, CAM_OPEN, CAM_TRANSFER };
 
 static avr_cycle_count_t xsync_late(avr_t *avr, avr_cycle_count_t when, void *param);
 
+/* The simulated camera (host/dome/camera/simulated.py) reads the trace when woken by this, rather than polling
+ * it: polled every 0.1 ms, it saw a camera_ready 0.24 ms after it was written, on every frame. (A full FIFO
+ * means a wake-up is already waiting: the byte is not needed.) */
+static void notify_camera(void)
+{
+    if (sim.camera_notify_fd >= 0 && write(sim.camera_notify_fd, "\n", 1) < 0) {
+        /* EAGAIN: full */
+    }
+}
+
 static avr_cycle_count_t ready_again(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr; (void)when; (void)param;
     sim.cam_state = CAM_READY;
     trace_event("\"ev\":\"camera_ready\"");
+    notify_camera();
     return 0;
 }
 
@@ -31,6 +43,7 @@ static avr_cycle_count_t shutter_close(avr_t *avr, avr_cycle_count_t when, void 
                                   sim.exposure_energy[k] / sim.flash_us);
     trace_event("\"ev\":\"exposure\",\"shot\":%u,\"t_open_us\":%.3f,\"open_us\":%.3f,\"lamps\":{%s}", sim.shot,
                 (double)avr_cycles_to_usec(avr, sim.shutter_open_at), open_us, lamps);
+    notify_camera();
     sim.shot++;
     sim.cam_state = CAM_TRANSFER;
     avr_cycle_timer_register_usec(avr, sim.cam.transfer_us, ready_again, NULL);

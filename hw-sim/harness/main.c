@@ -33,7 +33,7 @@ static void usage(void)
             "usage: domesim --elf FILE [--pty-link PATH] [--trace FILE] [--time-scale X] [--camera fast|dslr]\n"
             "               [--noise RATE] [--seed N] [--dead-lamp K]... [--interlock-open] [--flash-us US] [--flash-delay-us US]\n"
             "               [--min-refire-ms MS] [--max-seconds S] [--fault NAME[:key=value,...]]...\n"
-            "               [--control FIFO]\n"
+            "               [--control FIFO] [--camera-notify FIFO]\n"
             "faults (frame = camera trigger index from 0): misfire:lamp=K[,frame=F] double-flash:lamp=K|frame=F\n"
             "  late-xsync:[frame=F,]us=N no-xsync:frame=F camera-busy:frame=F brownout:frame=F\n"
             "  interlock:frame=F[,close_ms=T] serial-noise:rate=R[,seed=S] miswired:lamp=K,to=J\n"
@@ -100,7 +100,7 @@ static void poll_commands(struct line_input *in)
 
 int main(int argc, char **argv)
 {
-    const char *elf = NULL, *link = NULL, *trace = NULL, *control = NULL;
+    const char *elf = NULL, *link = NULL, *trace = NULL, *control = NULL, *notify = NULL;
     double max_seconds = 0;
     sim.time_scale = 1.0;
     sim.cam = profiles[0];
@@ -110,11 +110,13 @@ int main(int argc, char **argv)
     sim.flash_us = 1000;
     sim.max_pulse_us = 10000;
     sim.min_refire_ms = 100;
+    sim.camera_notify_fd = -1;
     static struct option opts[] = {
         {"elf", 1, 0, 'e'}, {"pty-link", 1, 0, 'p'}, {"trace", 1, 0, 't'}, {"time-scale", 1, 0, 's'},
         {"camera", 1, 0, 'c'}, {"noise", 1, 0, 'n'}, {"seed", 1, 0, 'S'}, {"dead-lamp", 1, 0, 'd'},
         {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"flash-delay-us", 1, 0, 'D'}, {"min-refire-ms", 1, 0, 'r'},
-        {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"control", 1, 0, 'C'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
+        {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"control", 1, 0, 'C'},
+        {"camera-notify", 1, 0, 'N'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
     int o;
     faults_init();
     while ((o = getopt_long(argc, argv, "", opts, NULL)) != -1) {
@@ -138,6 +140,7 @@ int main(int argc, char **argv)
         case 'm': max_seconds = atof(optarg); break;
         case 'F': if (faults_parse(optarg)) return 2; break;
         case 'C': control = optarg; break;
+        case 'N': notify = optarg; break;
         default: usage(); return o == 'h' ? 0 : 2;
         }
     }
@@ -177,6 +180,11 @@ int main(int argc, char **argv)
         perror(control);
         return 1;
     }
+    /* Read-write, so that opening it waits for no reader, and a write with nobody reading is no error. */
+    if (notify && (sim.camera_notify_fd = open(notify, O_RDWR | O_NONBLOCK)) < 0) {
+        perror(notify);
+        return 1;
+    }
     printf("ready\n");
     fflush(stdout);
 
@@ -205,7 +213,10 @@ int main(int argc, char **argv)
             break;
         if (sim.time_scale > 0) {
             double ahead = sim_s / sim.time_scale - (wall_s() - t0);
-            if (ahead > 0.0005) {
+            /* At most 0.1 ms ahead of the wall clock (plus a check's 0.1 ms): the host's bytes go in at the
+             * simulated time reached when they arrive, so a lead is latency on every command. Allowed 0.5 ms,
+             * it added 0.15 ms to every frame of a session (camera ready -> release), 10 ms in 67 frames. */
+            if (ahead > 0.0001) {
                 /* Sleep until simulated time is due, or until the host writes: its bytes go in at once rather
                  * than after the sleep (which added a quarter of a millisecond to every command on average). */
                 struct timespec ts = {0, (long)(ahead * 1e9)};

@@ -36,6 +36,7 @@ struct sim {
     int cam_enabled, cam_busy_forced, cam_state; /* 0 ready, 1 lag, 2 open, 3 transfer */
     avr_cycle_count_t shutter_open_at;
     uint32_t shot;
+    int camera_notify_fd;     /* --camera-notify FIFO: a byte after each exposure and camera_ready trace line */
     double exposure_energy[LAMPS]; /* us of flash light inside the current exposure */
     /* interlock */
     int interlock_closed;

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import select
 import tempfile
 import threading
 import time
@@ -82,18 +83,26 @@ class SimulatedCamera(Camera):
     trace_path: the simulator's trace (exposure records arrive there); trigger: a callable that releases the
     shutter (host-triggered mode); profile: the camera profile name, for the record. Options: file_format "tiff",
     "jpeg" or "dng" (raw: a Bayer mosaic, decoded by LibRaw like a real camera's raw files); gain (linear scale of the stack's images), read_noise and full_well_e (sensor noise; 0 turns it
-    off), seed; drift and unplug faults. `attach(endpoint)` builds one from another process."""
+    off), seed; drift and unplug faults; notify_path: the simulator's --camera-notify FIFO, which wakes this
+    camera when an exposure or a camera_ready is in the trace (without it the trace is polled); preload: decode the whole stack in open(), not image by image while the
+    camera is idle during the session (for measurements of the host: this camera runs in the host's process, and
+    its decoding took the GIL from the host's threads, most at a session's start, when the sequence loads).
+    `attach(endpoint)` builds one from another process."""
 
     name = "simulated"
 
     def __init__(self, trace_path, trigger, stack: Stack, *, profile: str = "fast", file_format: str = "tiff",
                  gain: float = 1.0, read_noise: float = 0.002, full_well_e: float = 20000.0, seed: int = 0,
-                 drift: Drift | None = None, unplug: Unplug | None = None, late_file: int | None = None):
+                 drift: Drift | None = None, unplug: Unplug | None = None, late_file: int | None = None,
+                 notify_path: str | Path | None = None, preload: bool = False):
         self.trace_path, self._trigger, self.profile = Path(trace_path), trigger, profile
         self.stack = stack
         self.file_format, self.gain = file_format, gain
         self.read_noise, self.full_well_e = read_noise, full_well_e
         self.seed, self.drift, self.unplug = seed, drift, unplug
+        self.preload = preload
+        self.notify_path = Path(notify_path) if notify_path else None
+        self._notify: int | None = None       # the FIFO's descriptor, while open
         # late_file: the file of this shot is announced one shot late, and so is every file after it (a camera
         # whose files fall one behind its exposures: what a file held across a restart did to the host)
         self.late_file, self._skip_ready = late_file, False
@@ -116,7 +125,14 @@ class SimulatedCamera(Camera):
         if self._thread is None:
             # compiled (or loaded from numba's cache) now, not at the first exposure: that took 0.3-1 s
             _add_noise(np.zeros((1, 1, 3), np.float32), np.zeros((1, 1, 3), np.float32), np.float32(0), np.float32(0))
+            if self.preload:
+                for lamp in self.stack.lamp_indices:
+                    self._lamp_image(lamp)
             self._tail = TraceTail(self.trace_path)
+            if self.notify_path is not None:
+                # Read-write: a reader alone would see end-of-file, over and over, while the simulator is down
+                # (a replugged controller), and opening it waits for no writer.
+                self._notify = os.open(self.notify_path, os.O_RDWR | os.O_NONBLOCK)
             self._thread = threading.Thread(target=self._run, name="simcam", daemon=True)
             self._thread.start()
 
@@ -124,6 +140,11 @@ class SimulatedCamera(Camera):
         self._stop.set()
         if self._thread:
             self._thread.join(timeout=5)
+        if self._notify is not None:
+            os.close(self._notify)
+            self._notify = None
+        if self._thread:
+            self._tail.close()
 
     def _check_plugged(self):
         if self._unplugged_until is not None:
@@ -278,13 +299,27 @@ class SimulatedCamera(Camera):
             now = time.monotonic()
             if not events and not self._pending and now - self._delivered > 0.003:
                 self._prefetch()
-            # A file waiting for its camera_ready is looked for often: the host's wait for it is the camera's
-            # delivery time (at 2 ms, a millisecond a frame on average that a real camera does not take; at
-            # 0.5 ms, a quarter). From a millisecond before it is due (as long after its exposure as the last
-            # file came after its own), every 0.1 ms; before that, every 0.5 ms, which costs the host's threads
-            # less of the GIL while they verify.
+            if self._notify is not None:
+                self._wait_notified(0.002)
+                continue
+            # Without the simulator's wake-ups, a file waiting for its camera_ready is looked for often: the
+            # host's wait for it is the camera's delivery time (at 2 ms, a millisecond a frame on average that a
+            # real camera does not take; at 0.5 ms, a quarter). From a millisecond before it is due (as long after
+            # its exposure as the last file came after its own), every 0.1 ms; before that, every 0.5 ms, which
+            # costs the host's threads less of the GIL while they verify.
             due = writing is not None and exposed is not None and now > exposed + writing - 0.001
             time.sleep((0.0001 if due else 0.0005) if self._pending else 0.002)
+
+    def _wait_notified(self, timeout: float):
+        """Until the simulator writes to the notify FIFO (an exposure or camera_ready in the trace), at most
+        `timeout` s (the trace is read then anyway: a restarted simulator, the idle prefetch); its bytes drained."""
+        ready, _, _ = select.select([self._notify], [], [], timeout)
+        if ready:
+            try:
+                while os.read(self._notify, 4096):
+                    pass
+            except BlockingIOError:
+                pass
 
     def _prefetch(self):
         """Decode one more of the stack's images while the camera is idle (not between a file's delivery and the
@@ -313,4 +348,4 @@ def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> Simul
     drift = Drift(**desc["drift"]) if desc.get("drift") else None
     unplug = Unplug(**desc["unplug"]) if desc.get("unplug") else None
     return SimulatedCamera(desc["trace"], trigger, stack, profile=desc["camera"], drift=drift, unplug=unplug,
-                           late_file=desc.get("late_file"), **options)
+                           late_file=desc.get("late_file"), notify_path=desc.get("camera_notify"), **options)

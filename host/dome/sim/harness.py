@@ -39,6 +39,7 @@ class DomeSim:
         self.trace_path = self.workdir / "trace.jsonl"
         self.link_path = self.workdir / "controller.pty"
         self.control_path = self.workdir / "control"
+        self.camera_notify_path = self.workdir / "camera-notify"  # domesim wakes the simulated camera through it
         self.stack = str(Path(stack).resolve()) if stack else None
         elf = Path(elf or paths.firmware_elf())
         binary = paths.domesim_bin()
@@ -48,7 +49,8 @@ class DomeSim:
         self.argv = [str(binary), "--elf", str(elf), "--pty-link", str(self.link_path), "--trace",
                      str(self.trace_path), "--time-scale", str(time_scale), "--camera", camera,
                      "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms),
-                     "--control", str(self.control_path), "--flash-delay-us", str(flash_delay_us),
+                     "--control", str(self.control_path), "--camera-notify", str(self.camera_notify_path),
+                     "--flash-delay-us", str(flash_delay_us),
                      "--flash-us", str(flash_us)]
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
         self.camera = camera
@@ -74,8 +76,9 @@ class DomeSim:
         return self.start()
 
     def start(self) -> "DomeSim":
-        if not self.control_path.exists():
-            os.mkfifo(self.control_path)
+        for fifo in (self.control_path, self.camera_notify_path):
+            if not fifo.exists():
+                os.mkfifo(fifo)
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=open(self.workdir / "domesim.log", "w"), text=True)
         deadline = time.monotonic() + 10
@@ -98,6 +101,7 @@ class DomeSim:
 
     def _write_endpoint(self):
         desc = {"pty": str(self.link_path), "trace": str(self.trace_path), "control": str(self.control_path),
+                "camera_notify": str(self.camera_notify_path),
                 "camera": self.camera, "stack": self.stack,
                 "drift": vars(self.drift) if self.drift else None,
                 "unplug": vars(self.unplug) if self.unplug else None, "late_file": self.late_file,
@@ -111,7 +115,8 @@ class DomeSim:
         from ..camera.simulated import SimulatedCamera
 
         return SimulatedCamera(self.trace_path, lambda: self.command("trigger"), stack, profile=self.camera,
-                               drift=self.drift, unplug=self.unplug, late_file=self.late_file, **options)
+                               drift=self.drift, unplug=self.unplug, late_file=self.late_file,
+                               notify_path=self.camera_notify_path, **options)
 
     def command(self, text: str, timeout: float = 5.0):
         """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.
