@@ -418,26 +418,32 @@ class CaptureEngine:
 
     def _store_one(self, kind: str, r: FrameResult, ev, extra, data: bytes):
         """Store a downloaded file and journal it (a frame counts as taken only from then on), then queue it for
-        the worker."""
+        the worker. A check shot goes to the worker first, with its bytes: it is compared while it is stored (the
+        last one's store was 4-7 ms of the session's end), and recorded once stored (_check_one)."""
         self._writes_done()   # (the run's state and its sequence journalled first)
         s = self.session
         suffix = Path(ev.name).suffix or ".jpg"
+        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        if kind == "check":
+            stored = _StoredName()
+            self._work.put(("check", r, data, suffix, stored, ts, extra))
+            try:
+                stored.name = s.store_check_shot(r.lamp, data, suffix)
+            except OSError as exc:
+                self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
+            finally:
+                stored.set()         # (None: not stored, not to be recorded; any other failure too)
+            return
         try:
-            if kind == "frame":
-                stored = s.store_original(r.lamp, data, suffix)
-            else:
-                stored = s.store_check_shot(r.lamp, data, suffix)
+            name = s.store_original(r.lamp, data, suffix)
         except OSError as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
-            if kind == "frame":
-                self._frame_done()
+            self._frame_done()
             return
-        ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
-        if kind == "frame":
-            timing = next((t for t in reversed(self.timings) if t["lamp"] == r.lamp), None)
-            if timing is not None:
-                timing["stored"] = time.monotonic()
-        self._work.put((r, extra, stored, ts) if kind == "frame" else ("check", r, stored, ts, extra))
+        timing = next((t for t in reversed(self.timings) if t["lamp"] == r.lamp), None)
+        if timing is not None:
+            timing["stored"] = time.monotonic()
+        self._work.put((r, extra, name, ts))
 
     def _on_check_shot(self, r: FrameResult) -> str:
         """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
@@ -464,7 +470,9 @@ class CaptureEngine:
         self._pending = ("check", r, ev, after)  # stored after NEXT, as a frame is
         return "advance"
 
-    def _check_one(self, r: FrameResult, stored: str, ts: dict, after: int):
+    def _check_one(self, r: FrameResult, data: bytes, suffix: str, stored: "_StoredName", ts: dict, after: int):
+        """Compare a check shot (its file's bytes, as downloaded) with its lamp's frame, while the store thread
+        stores it; record the result once it is stored (stored.name; None: it was not, and is not recorded)."""
         s = self.session
         rec = s.frames.get(r.lamp)
         if rec is None or not rec.ok:
@@ -473,12 +481,17 @@ class CaptureEngine:
             self._check_reference = (rec.linear_sha256, prepare_check_reference(st.read_image(s.root / rec.linear),
                                                                                 self.verifier.config))
         try:
-            img = st.read_image(s.root / stored)
+            img = st.read_image_bytes(data, suffix)
         except st.StackError as exc:
-            self._note("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
+            stored.wait()
+            if stored.name is not None:
+                self._note("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
             return
         check = check_repeat(r.lamp, self._check_reference[1], img, self.verifier.config)
-        s.add_check_shot(file=stored, after_frames=after, timestamps_us=ts, check=check.as_dict())
+        stored.wait()
+        if stored.name is None:
+            return   # (the store's failure stops the session, with its reason)
+        s.add_check_shot(file=stored.name, after_frames=after, timestamps_us=ts, check=check.as_dict())
         self._emit("check_shot_verified", lamp=r.lamp, status=check.status,
                    shift_px=None if check.shift_px is None else round(check.shift_px, 3), reason=check.reason)
         if not check.failed:
@@ -660,6 +673,13 @@ class CaptureEngine:
                         self._emit("fault", what="camera_usb_reset", device=what)
                 time.sleep(0.2)
         return False
+
+
+class _StoredName(threading.Event):
+    """A check shot's store, awaited by its comparison: set once the store is over, `name` the file stored (None:
+    it was not)."""
+
+    name: str | None = None
 
 
 def _lamp_ranges(lamps: list[int]) -> str:

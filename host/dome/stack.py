@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -148,6 +149,20 @@ def read_image(path: Path, encoding: str = "auto") -> np.ndarray:
     if encoding == "auto":
         encoding = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
     return srgb_to_linear(arr) if encoding == "srgb" else arr
+
+
+# Where read_image_bytes puts a file for its decoder: memory where the machine has it
+_SCRATCH = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+
+
+def read_image_bytes(data: bytes, suffix: str, encoding: str = "auto") -> np.ndarray:
+    """read_image of a file held in memory (as downloaded from a camera), `suffix` its type (".jpg", ".tif",
+    ".nef", ...): decoded from a scratch copy in memory (/dev/shm), since OpenImageIO's Python binding reads files
+    only."""
+    with tempfile.NamedTemporaryFile(dir=_SCRATCH, prefix="dome-", suffix=suffix.lower()) as f:
+        f.write(data)
+        f.flush()
+        return read_image(Path(f.name), encoding)
 
 
 def read_raw(path: Path) -> np.ndarray:

@@ -52,6 +52,17 @@ def test_image_write_read_round_trip(tmp_path, name, dtype, tol):
     assert [p.name for p in tmp_path.iterdir()] == [name]  # no temporary file left behind
 
 
+@pytest.mark.parametrize("name, dtype, attributes", [("a.tif", "uint16", None), ("a.jpg", "uint8", {"Compression": "jpeg:95"})])
+def test_an_image_in_memory_decodes_as_its_file_does(tmp_path, name, dtype, attributes):
+    """As a check shot is compared: from the bytes downloaded, JPEG taken as sRGB by its suffix as a file is."""
+    img = np.random.default_rng(2).random((17, 23, 3), dtype=np.float32)
+    st.write_image(tmp_path / name, img, dtype, attributes)
+    data = (tmp_path / name).read_bytes()
+    assert np.array_equal(st.read_image_bytes(data, name[1:]), st.read_image(tmp_path / name))
+    with pytest.raises(st.StackError, match="cannot read"):
+        st.read_image_bytes(data[:40], name[1:])
+
+
 def test_manifest_round_trip_and_checksums(tmp_path):
     (tmp_path / "images").mkdir()
     lamps, images = [], []
