@@ -94,6 +94,32 @@ def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path
     assert stored == relief.lamp_indices
 
 
+def test_a_check_shot_is_recorded_only_once_stored_and_not_at_all_when_its_store_fails(tmp_path, relief,
+                                                                                       monkeypatch):
+    """Check shots are compared while they are stored: the first one's store is slowed past its comparison, and its
+    record must still follow its "stored" line; the second one's store fails (a full disk): no record, and the
+    session stops with the disk's reason rather than waiting for it."""
+    store = Session.store_check_shot
+    calls = []
+
+    def flaky(self, lamp, data, suffix):
+        calls.append(lamp)
+        if len(calls) == 1:
+            time.sleep(0.3)
+        elif len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return store(self, lamp, data, suffix)
+
+    monkeypatch.setattr(Session, "store_check_shot", flaky)
+    s, state, _ = capture(tmp_path, relief)
+    assert state == "needs_attention" and "No space left on device" in s.manifest["reason"]
+    journal = s.read_journal()
+    checks = [i for i, j in enumerate(journal) if j["ev"] == "check_shot"]
+    first = next(i for i, j in enumerate(journal) if j["ev"] == "stored" and j["file"].startswith("check/"))
+    assert len(checks) == 1 and checks[0] > first and journal[checks[0]]["file"] == journal[first]["file"]
+    assert journal[checks[0]]["status"] == "ok" and (s.root / journal[first]["file"]).exists()
+
+
 def test_a_store_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(tmp_path, relief,
                                                                                                    monkeypatch):
     store = Session.store_original
