@@ -15,7 +15,9 @@ Registration, two methods (VerifyConfig.registration_method; registration.py has
 Check shots (the capture's `check_shot_every`, on by default): every so many frames the session's first lamp is
 fired again and the shot compared with its first frame (check_repeat). The lighting is the same, so nothing but
 the camera's motion is left between them: read to about 0.01 px on the real captures, flagged from
-check_shot_limit_px (0.1). That catches slow drift and a knock to the camera at the 0.1 px goal, on any object,
+check_shot_limit_px (0.1). (Lucas-Kanade from no motion, the usual case; the coarse phase correlation too when that
+reading does not correlate as two shots of one scene do, as after a knock of several pixels:
+registration.register_repeat.) That catches slow drift and a knock to the camera at the 0.1 px goal, on any object,
 at the cost of the extra shots and of knowing only which stretch of frames moved, not which frame. A check shot
 not lit as its frame was is another lamp's picture, and a frame lit exactly as the frame before it (another lamp)
 is that picture again: either way the camera's files are out of step with the lamps.
