@@ -292,10 +292,14 @@ def repeat_shift(reference: np.ndarray | RepeatReference, frame: np.ndarray) -> 
     return dx, dy
 
 
-# A reading refined from no motion is taken as it is when the two shots correlate this well once aligned: the same
-# scene under the same lamp gives >= 0.992 (the real captures with fresh noise and JPEG coding), another lamp's
-# picture <= 0.925, and an alignment a pixel or more off the true one falls well below.
+# A reading refined from no motion is taken as it is when it is under TRUSTED_SHIFT_PX and the two shots correlate
+# this well once aligned by it. The same scene under the same lamp gives >= 0.992 (the real captures with fresh noise
+# and JPEG coding), another lamp's picture <= 0.925. An alignment off the true one by a pixel correlates 0.94
+# (item9), 0.73 (the synthetic relief), but 0.983 on item12 (a smooth face): the correlation alone does not tell
+# a reading a pixel out. Within a pixel of no motion, Lucas-Kanade from zero reads the true shift on all three (and
+# up to 3 px); a reading beyond it is checked against the coarse step's.
 TRUSTED_CORRELATION = 0.98
+TRUSTED_SHIFT_PX = 1.0
 
 
 def register_repeat(reference: np.ndarray | RepeatReference, frame: np.ndarray
@@ -303,15 +307,16 @@ def register_repeat(reference: np.ndarray | RepeatReference, frame: np.ndarray
     """(dx, dy, correlation, standard error px, lighting change) of `frame` against `reference`, two monochrome
     linear images (H, W) shot under the same lamp (repeat_shift's reading, with alignment_quality's figures).
 
-    First refined from no motion at all, a check shot's usual case: when the two then correlate as two shots of the
-    same scene do (TRUSTED_CORRELATION), that is the reading, without the coarse phase correlation (6-7 ms of a
-    16 ms comparison, 320x240). Otherwise the coarse step as well (repeat_shift), and of the two readings the one
-    the images agree with better: a motion of pixels, which Lucas-Kanade from zero can miss, is still read."""
+    First refined from no motion at all, a check shot's usual case: a reading under TRUSTED_SHIFT_PX by which the
+    two correlate as two shots of the same scene do (TRUSTED_CORRELATION) is taken, without the coarse phase
+    correlation (6-7 ms of a 16 ms comparison, 320x240). Otherwise the coarse step as well (repeat_shift), and of
+    the two readings the one the images agree with better: a motion of pixels, which Lucas-Kanade from zero can
+    miss, is still read."""
     ref = RepeatReference.of(reference)
     dx, dy = refine_shift(frame, ref.mono, [], (0.0, 0.0), shifter=ref.shifter)
     if np.isfinite(dx) and np.isfinite(dy) and max(abs(dx), abs(dy)) < CubicShifter.PAD - 2:
         quality = alignment_quality(ref, frame, dx, dy)
-        if quality[0] >= TRUSTED_CORRELATION:
+        if quality[0] >= TRUSTED_CORRELATION and np.hypot(dx, dy) < TRUSTED_SHIFT_PX:
             return (dx, dy, *quality)
     else:
         quality = (-np.inf, np.inf, np.inf)
