@@ -288,6 +288,8 @@ def cmd_verify(args):
     from .session import Session, SessionError
 
     path = Path(args.session)
+    if args.drift:
+        return _verify_drift(args, path)
     if not (path / "session.json").exists():
         with _client(args) as c:
             path = Path(c.call("session.get", session_id=args.session)["folder"])
@@ -308,6 +310,43 @@ def cmd_verify(args):
                   f"shift {shift:>6}  {c.get('reason', '')}")
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
+
+
+def _verify_drift(args, path: Path) -> int:
+    """dome verify --drift: the camera's drift over a session or a stack folder, from every pair of nearby lamps."""
+    from . import drift
+    from .stack import StackError, open_stack
+
+    if not path.is_dir():
+        if os.sep in args.session or path.exists():   # a path, not a session id for the daemon
+            raise SystemExit(f"dome verify --drift: {path} is not a folder: give a session id, or a session, "
+                             "stack or .lp folder")
+        with _client(args) as c:
+            path = Path(c.call("session.get", session_id=args.session)["folder"])
+    try:
+        stack = open_stack(path)
+        def progress(done, total):
+            print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr,
+                  flush=True)
+
+        report = drift.stack_drift(stack, progress=None if args.json else progress)
+    except (StackError, ValueError, OSError) as exc:
+        raise SystemExit(f"dome verify --drift: {exc}") from None
+    if args.plot:
+        drift.plot_drift(report, args.plot)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        verdict = ("the camera moved during the capture: check its mount, then shoot the session again"
+                   if report["moved"] else "in register")
+        print(f"drift over the capture {report['drift_px']:.2f} px (x {report['dx']:+.2f}, y {report['dy']:+.2f}; "
+              f"limit {report['limit_px']:.2f}): {verdict}")
+        print(f"  {report['frames']} frames in the order shot, {report['pairs']} lamp pairs within "
+              f"{report['max_deg']:g} deg; positions scatter {report['scatter_px']:.2f} px about the line, pair "
+              f"readings {report['residual_px']:.2f} px rms about the positions")
+        if args.plot:
+            print(f"  plot: {args.plot}")
+    return 1 if report["moved"] else 0
 
 
 def _setting_pair(text: str):
@@ -360,8 +399,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true")
     daemon_cmd("abort", "stop the running session now (lamps off) and drop the queue", cmd_abort)
     c = daemon_cmd("verify", "the per-frame verification report of a session", cmd_verify)
-    c.add_argument("session", help="session id, or the session folder")
+    c.add_argument("session", help="session id, or the session folder (with --drift, any stack or .lp folder)")
     c.add_argument("--json", action="store_true")
+    c.add_argument("--drift", action="store_true",
+                   help="the camera's drift over the whole capture, from every pair of nearby lamps (see README)")
+    c.add_argument("--plot", metavar="PNG", help="with --drift: the frames' positions against the capture's order")
     c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
     c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")

@@ -140,6 +140,14 @@ def phase_correlation(reference: np.ndarray, moving: np.ndarray, upsample: int =
     wherever the correlation peak is single within a tenth of a pixel, as it is for images that register at all."""
     product, other = sp_fft.fft2(reference), sp_fft.fft2(moving)
     product *= np.conj(other, out=other)        # (in place: the temporaries cost as much as the FFTs)
+    return cross_power_peak(product, upsample, normalization)
+
+
+def cross_power_peak(product: np.ndarray, upsample: int = 100, normalization: str | None = "phase"
+                     ) -> tuple[float, float]:
+    """phase_correlation's reading from the cross-power spectrum (H, W) complex: fft2(reference) times the
+    conjugate of fft2(moving), which it overwrites (for many pairs of the same frames, whose spectra are made
+    once)."""
     if normalization == "phase":
         magnitude = np.abs(product)
         product /= np.maximum(magnitude, 100 * np.finfo(product.real.dtype).eps, out=magnitude)

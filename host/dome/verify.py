@@ -52,6 +52,9 @@ correlation against the prediction, before the Lucas-Kanade refinement, reads cl
 289x279) and 0.14 px (item12, 500x500), the refinement up to 0.75 and 0.64 px; but a true 0.25 px shift of those
 frames reads 0.04-0.45 px (median 0.20) by the phase correlation, 0.05-0.86 px refined. An estimator spread of
 about 0.2 px on images this small and 8-bit leaves no threshold that flags 0.25 px without false alarms.
+Nor are those two captures in register: read over every pair of nearby lamps (drift.py, `dome verify --drift`), the
+camera creeps 0.70 px in y over item12's capture and 0.79 px over item9's, steadily and alike from the odd and the
+even frames, so readings of several tenths of a pixel there may be true, and false alarms cannot be counted on them.
 """
 from __future__ import annotations
 
