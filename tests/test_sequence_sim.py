@@ -100,18 +100,27 @@ def test_every_lamp_lights_within_a_microsecond_of_its_x_sync_edge(dome_factory)
         link.call("SET_SETTING", key="HOST_TIMEOUT_MS", value=60000)
         link.call("SET_SETTING", key="DUTY_REFILL_MS", value=20)
         ctl = Controller(link)
+        records = []
         for start in (0, 64, 128):
             sim.wait_camera_idle()
             seq = ctl.load(ctl.plan([(start + k) % 64 for k in range(64)], pulse_us=300, xsync_timeout_ms=500,
                                     confirm_us=2000), pacing="FREE_RUN", release_ms=10, interval_ms=60)
             out = ctl.run(seq, timeout_s=60)
             assert out.state == "DONE" and all(r.ok for r in out.frames)
-        latencies, edge = [], None
+            records += out.frames
+        latencies, edge, edges, lamps_on = [], None, [], []
         for e in sim.trace():
             if e["ev"] == "xsync" and e["closed"] == 1:
                 edge = e["cycle"]
             elif e["ev"] == "lamp_on" and edge is not None:
                 latencies.append((e["cycle"] - edge) / 16.0)  # cycles at 16 MHz -> us
+                edges.append(edge / 16.0)
+                lamps_on.append(e["cycle"] / 16.0)
                 edge = None
     assert len(latencies) == 192
     assert max(latencies) <= 1.0, sorted(latencies)[-5:]
+    # The firmware's own times of those edges and lamps, over 12 s of simulated time (some 360 overflows of its
+    # 32.768 ms timer, whose interrupt lets the X-sync one cut into it): one clock with the trace's, to the tick.
+    for ours, theirs in (([r.t_xsync for r in records], edges), ([r.t_fire for r in records], lamps_on)):
+        offsets = [t - c for t, c in zip(ours, theirs)]
+        assert max(offsets) - min(offsets) <= 1.5, (min(offsets), max(offsets))

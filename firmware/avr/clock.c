@@ -23,11 +23,13 @@ static inline uint32_t to_us(uint32_t ovf, uint16_t ticks)
     return (uint32_t)(uint16_t)(ovf >> 1) << 16 | (uint16_t)(((uint16_t)ovf & 1u) << 15 | ticks >> 1);
 }
 
-/* The overflow count that belongs to a tick value of TCNT4 just read, interrupts off. */
+/* The overflow count that belongs to a tick value of TCNT4 just read, interrupts off. An overflow is pending while
+ * its flag is up, and also while its interrupt, which has cleared the flag, has not yet stored the count (an
+ * interrupt that cut into it is reading). */
 static inline uint32_t ovf_for(uint16_t ticks)
 {
     uint32_t ovf = overflows;
-    if ((TIFR4 & _BV(TOV4)) && ticks < 0x8000)
+    if (((TIFR4 & _BV(TOV4)) || (ARMED_GPIOR & _BV(OVF_PENDING_BIT))) && ticks < 0x8000)
         ovf++;
     return ovf;
 }
@@ -67,7 +69,28 @@ void clock_init(void)
     TIMSK5 = _BV(ICIE5);
 }
 
-ISR(TIMER4_OVF_vect) { overflows++; }
+/* The overflow count. Its interrupt lets every other one in at once: run through with them held off, its 57
+ * cycles (the registers a 32-bit add needs, saved and restored) held an X-sync edge that met it 3.6 us longer.
+ * The first instruction marks the overflow pending, for ovf_for, before interrupts are turned on; only the
+ * count's store and the mark's clearing are done with them off (10 cycles). */
+void __vector_overflow_body(void) __attribute__((signal, used));
+ISR(TIMER4_OVF_vect, ISR_NAKED)
+{
+    __asm__ __volatile__(
+        "sbi %[gpior], %[pending]\n\t"
+        "sei\n\t"
+        "jmp __vector_overflow_body\n\t"
+        :: [gpior] "I"(_SFR_IO_ADDR(ARMED_GPIOR)), [pending] "I"(OVF_PENDING_BIT));
+}
+
+void __vector_overflow_body(void)
+{
+    uint32_t next = overflows + 1;
+    cli();
+    overflows = next;
+    ARMED_GPIOR &= (uint8_t)~_BV(OVF_PENDING_BIT);
+    sei(); /* (the registers are restored with interrupts on; reti sets the flag again, as it is) */
+}
 
 uint32_t port_time_us(void)
 {

@@ -41,9 +41,13 @@
 #define LED_DDR DDR_OF(LED_ID)
 #define LED_BIT LED_NUM
 
-/* GPIOR0 bit 0 = "armed": tested by the X-sync interrupt without touching SREG. */
+/* GPIOR0 bit 0 = "armed": tested by the X-sync interrupt without touching SREG. Bit 1 = a Timer 4 overflow taken
+ * but not yet counted: set by its interrupt's first instruction, before it lets the X-sync interrupt in (clock.c). */
 #define ARMED_GPIOR GPIOR0
 #define ARMED_BIT 0
+#define OVF_PENDING_BIT 1
+/* GPIOR1: the byte the UART receive interrupt has just taken from UDR0 (uart.c). */
+#define RX_BYTE_GPIOR GPIOR1
 
 #if BOARD_F_CPU != F_CPU
 #error "F_CPU must match the board clock in wiring.h"

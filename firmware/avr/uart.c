@@ -22,9 +22,26 @@ void uart_init(void)
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 }
 
-ISR(USART0_RX_vect)
+/* A received byte. The vector takes it out of UDR0 (which clears the interrupt's cause) into GPIOR1, touching no
+ * flags, and lets every other interrupt in before the ring's bookkeeping: run through with them held off, its 70
+ * cycles held an X-sync edge that met it 4.4 us longer. The next byte is 20 us away, so the body has read GPIOR1
+ * long before another could overwrite it, and cannot be entered twice. */
+void __vector_rx_body(void) __attribute__((signal, used));
+ISR(USART0_RX_vect, ISR_NAKED)
 {
-    uint8_t b = UDR0;
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "lds r24, %[udr]\n\t"
+        "out %[byte], r24\n\t"
+        "pop r24\n\t"
+        "sei\n\t"
+        "jmp __vector_rx_body\n\t"
+        :: [udr] "i"(_SFR_MEM_ADDR(UDR0)), [byte] "I"(_SFR_IO_ADDR(RX_BYTE_GPIOR)));
+}
+
+void __vector_rx_body(void)
+{
+    uint8_t b = RX_BYTE_GPIOR;
     uint8_t next = (uint8_t)((rx_head + 1) & (RX_SIZE - 1));
     if (next != rx_tail) { /* on overflow the byte is lost; the frame CRC will catch it */
         rx_buf[rx_head] = b;
