@@ -21,11 +21,15 @@ per-frame registration's false alarms (verify.py).
 What it cannot see: a motion that comes back (a knock and return) leaves little trend; a motion that follows the
 lamps' order exactly (each ring lit in turn while the camera sags) is partly taken for shading. Check shots, the first
 lamp fired again during the capture, read the camera against the same light to 0.01 px and see both.
-Its readings fall short of the truth under half a pixel: the phase correlation locks toward whole pixels (a frame
-against a spline-shifted copy of itself reads 0.1 px as 0.05 and 0.25 as 0.16), so the real captures have likely
-drifted more than they read, and the limit below is set from that gain. Moving every frame back by its position and
-reading the pairs again does not converge (on a synthetic relief the positions changed by up to 0.28 px from round
-to round, a 0.25 px drift reading 0.19 and 0.26 in turn), so it is not done.
+Its readings fall short of the truth under half a pixel: the phase correlation locks toward whole pixels. A frame
+against a spline-shifted copy of itself reads 0.1 px as 0.05 and 0.25 as 0.16, and against a camera motion rendered
+as a sensor takes it (synth.render_moved: aliasing and all) 0.25 as 0.11-0.18; only a Fourier (alias-free) shift
+reads true. So the real captures have likely drifted more than they read, and the limit below is set from that gain.
+Two ways round it were tried and are not done: moving every frame back by its position and reading the pairs again
+does not converge (on a synthetic relief the positions changed by up to 0.28 px from round to round, a 0.25 px drift
+reading 0.19 and 0.26 in turn); refining each pair's reading by Lucas-Kanade on the gradient images reads synthetic
+drifts at 1.0-1.15x, but on the real captures its odd and even frames disagree (item12 0.37 against 1.44 px).
+Check shots (the same lamp, registered by Lucas-Kanade on the images themselves) read the rendered motion to 0.005 px.
 Plain functions over arrays; shifts in pixels of the frames given, x toward image right, y toward image top.
 """
 from __future__ import annotations

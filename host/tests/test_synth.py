@@ -112,3 +112,21 @@ def test_spheres_show_glints_and_are_not_object(tmp_path):
     assert s.truth["spheres"][0]["radius_mm"] == 12.7
     brightest = [np.unravel_index(np.argmax(s.read(k).mean(axis=-1) * ~mask), mask.shape) for k in (10, 40, 62)]
     assert len(set(brightest)) == 3  # the glint moves with the lamp
+
+
+def test_a_moved_camera_renders_the_still_frame_displaced(tmp_path):
+    """render_moved at no motion and one sample a pixel is generate's frame; a whole pixel right and one down is
+    that frame displaced (x right, y down: the scene stands further right and lower in the image); and the
+    pixel-integrated rendering of half a pixel lies between the two whole-pixel positions."""
+    sc = small(seed=3, noise=False, lamp_jitter_mm=2.0, intensity_spread=0.1)
+    s = synth.generate(tmp_path / "s", sc)
+    k = 37
+    still = synth.render_moved(sc, k, 0.0, 0.0, supersample=1)
+    assert np.abs(still - s.read(s.lamp_indices.index(k))).max() < 2 / 65535
+    moved = synth.render_moved(sc, k, 1.0, 1.0, supersample=1)
+    assert np.abs(moved[5:-5, 5:-5] - still[4:-6, 4:-6]).max() < 1e-5
+    assert np.abs(moved[5:-5, 5:-5] - still[5:-5, 5:-5]).max() > 0.01
+    dense = synth.render_moved(sc, k, 0.0, 0.0, supersample=4)
+    half = synth.render_moved(sc, k, 0.5, 0.0, supersample=4)
+    plain = np.abs(half - dense)[8:-8, 8:-8].mean()
+    assert 0 < plain < np.abs(np.roll(dense, 1, axis=1) - dense)[8:-8, 8:-8].mean()

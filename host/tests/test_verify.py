@@ -1,5 +1,6 @@
 """Per-frame checks: size, dark, saturated, lit from the wrong side, camera motion."""
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -326,6 +327,23 @@ def test_check_shots_read_the_real_captures_to_a_hundredth_of_a_pixel(which):
             c = check_repeat(0, frame, _reshoot(s.read(i), 20 + k, dx, dy), cfg)
             assert c.status == "moved" and abs(c.dx - dx) < 0.02 and abs(c.dy - dy) < 0.02, (which, i, dx, dy, c)
             assert "camera moved" in c.reason
+
+
+def test_check_shots_read_a_camera_motion_rendered_as_a_sensor_takes_it():
+    """The shifts above are cubic-spline interpolations, the very warp the registration refines with. Here the
+    camera itself moves: the relief rendered three times denser with the principal point moved and averaged over
+    each pixel (synth.render_moved), so the motion carries the sensor's aliasing as a real one does."""
+    from dome.sim import synth
+    from dome.verify import check_repeat
+
+    scene = synth.Scene(seed=4, camera=synth.CameraModel(width=240, height=180, field_mm=64.0))
+    lamp = 20
+    frame = synth.render_moved(scene, lamp, 0.0, 0.0)
+    again = check_repeat(0, frame, synth.render_moved(replace(scene, seed=5), lamp, 0.0, 0.0), VerifyConfig())
+    assert again.status == "ok" and again.shift_px < 0.02
+    for dx, dy in [(0.1, 0.05), (-0.07, -0.12), (0.25, -0.25)]:            # (image right, image top)
+        c = check_repeat(0, frame, synth.render_moved(scene, lamp, dx, -dy), VerifyConfig())
+        assert c.status == "moved" and abs(c.dx - dx) < 0.02 and abs(c.dy - dy) < 0.02, (dx, dy, c)
 
 
 @pytest.mark.parametrize("which", ["item9", "item12"])

@@ -17,7 +17,7 @@ exactly f(w)), or a heavy-tailed GGX microfacet lobe (``lobe="ggx"``) that the f
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ class CameraModel:
     height: int = 240
     height_mm: float = 560.0        # projection centre above the baseplate (the dome's pole, plus the lens)
     field_mm: float = 80.0          # width of the field of view at the baseplate
+    shift_px: tuple = (0.0, 0.0)    # the principal point moved by (right, down) px: the image of a camera moved
 
     @property
     def fx(self) -> float:
@@ -40,11 +41,11 @@ class CameraModel:
 
     @property
     def cx(self) -> float:
-        return (self.width - 1) / 2
+        return (self.width - 1) / 2 + self.shift_px[0]
 
     @property
     def cy(self) -> float:
-        return (self.height - 1) / 2
+        return (self.height - 1) / 2 + self.shift_px[1]
 
     def as_manifest(self) -> dict:
         return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fx, "cx": self.cx,
@@ -280,9 +281,43 @@ def render_lamp(scene: Scene, surf, lamp_pos: np.ndarray, energy: float, rng, gr
         shadow = _cast_shadow(scene, grid or HeightGrid(scene.relief), pts, lamp_pos) & ~on_sphere
         img = np.where(shadow[..., None], 0.0, img)
     img *= scene.exposure
-    if scene.noise:
-        img = rng.poisson(img * scene.full_well_e) / scene.full_well_e + rng.normal(0, scene.read_noise, img.shape)
+    return sensor_noise(scene, img, rng) if scene.noise else np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def sensor_noise(scene: Scene, img: np.ndarray, rng) -> np.ndarray:
+    """img (H, W, 3), linear and exposed, with the scene's shot and read noise, clipped to [0, 1] (float32)."""
+    img = rng.poisson(img * scene.full_well_e) / scene.full_well_e + rng.normal(0, scene.read_noise, img.shape)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def true_lamps(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(nominal positions (K, 3) mm, true positions (K, 3) mm, energies (K,)) of the scene's lamps, as generate
+    renders them."""
+    rng = np.random.default_rng(scene.seed)
+    nominal = scene.dome.nominal_positions()
+    true_pos = nominal + rng.uniform(-scene.lamp_jitter_mm, scene.lamp_jitter_mm, nominal.shape)
+    if scene.lamp_positions_mm is not None:
+        true_pos = np.asarray(scene.lamp_positions_mm, dtype=float)
+    energies = 1.0 + rng.uniform(-scene.intensity_spread, scene.intensity_spread, len(nominal))
+    return nominal, true_pos, energies
+
+
+def render_moved(scene: Scene, lamp: int, dx_px: float, dy_px: float, supersample: int = 3) -> np.ndarray:
+    """Lamp `lamp`'s image (H, W, 3, float32 in [0, 1]) as generate renders it, but with the camera moved so that
+    the scene stands (dx_px right, dy_px down) in the image: rendered `supersample` times denser each way with the
+    principal point moved, and averaged over each pixel as a sensor integrates, then the scene's noise added. A
+    motion's image as a camera takes it, not an interpolation of the still one: ground truth for registration."""
+    cam = scene.camera
+    ss = int(supersample)
+    dense = CameraModel(width=cam.width * ss, height=cam.height * ss, height_mm=cam.height_mm,
+                        field_mm=cam.field_mm, shift_px=((cam.shift_px[0] + dx_px) * ss, (cam.shift_px[1] + dy_px) * ss))
+    quiet = replace(scene, camera=dense, noise=False)
+    _, true_pos, energies = true_lamps(scene)
+    grid = HeightGrid(scene.relief) if scene.cast_shadows else None
+    img = render_lamp(quiet, _surface(quiet), true_pos[lamp], energies[lamp], None, grid)
+    img = img.reshape(cam.height, ss, cam.width, ss, 3).mean(axis=(1, 3))
+    rng = np.random.default_rng([scene.seed, lamp, 1 + int(abs(dx_px) * 1e6), 1 + int(abs(dy_px) * 1e6)])
+    return sensor_noise(scene, img, rng) if scene.noise else img.astype(np.float32)
 
 
 # Byte-identical output for the same seed: OpenImageIO would otherwise stamp the time of writing.
@@ -304,12 +339,7 @@ def generate(out: str | Path, scene: Scene | None = None, *, name: str = "synthe
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(exist_ok=True)
-    rng = np.random.default_rng(scene.seed)
-    nominal = scene.dome.nominal_positions()
-    true_pos = nominal + rng.uniform(-scene.lamp_jitter_mm, scene.lamp_jitter_mm, nominal.shape)
-    if scene.lamp_positions_mm is not None:
-        true_pos = np.asarray(scene.lamp_positions_mm, dtype=float)
-    energies = 1.0 + rng.uniform(-scene.intensity_spread, scene.intensity_spread, len(nominal))
+    nominal, true_pos, energies = true_lamps(scene)
     surf = _surface(scene)
     grid = HeightGrid(scene.relief) if scene.cast_shadows else None
     lamps, images = [], []
