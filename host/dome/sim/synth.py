@@ -309,8 +309,9 @@ def render_moved(scene: Scene, lamp: int, dx_px: float, dy_px: float, supersampl
     motion's image as a camera takes it, not an interpolation of the still one: ground truth for registration."""
     cam = scene.camera
     ss = int(supersample)
-    dense = CameraModel(width=cam.width * ss, height=cam.height * ss, height_mm=cam.height_mm,
-                        field_mm=cam.field_mm, shift_px=((cam.shift_px[0] + dx_px) * ss, (cam.shift_px[1] + dy_px) * ss))
+    shift = ((cam.shift_px[0] + dx_px) * ss, (cam.shift_px[1] + dy_px) * ss)
+    dense = CameraModel(width=cam.width * ss, height=cam.height * ss, height_mm=cam.height_mm, field_mm=cam.field_mm,
+                        shift_px=shift)
     quiet = replace(scene, camera=dense, noise=False)
     _, true_pos, energies = true_lamps(scene)
     grid = HeightGrid(scene.relief) if scene.cast_shadows else None
