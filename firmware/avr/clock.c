@@ -120,7 +120,14 @@ static void pulse_started(uint16_t now_ticks)
     cap.fired = 1;
     cap.t_fire = to_us(ovf_for(now_ticks), now_ticks);
     OCR4A = (uint16_t)(now_ticks + pulse_ticks);
+    /* Writing a one to OCF4A clears that flag alone on the chip. simavr before 1.7 (Debian 12 has 1.6; its issue
+     * 414) clears a pending TOV4 with it too, and the overflow was never counted: the controller's clock fell
+     * 32.768 ms behind for good, in one to three of 40 runs of 192 frames. So an overflow pending here and gone after
+     * the write is counted here, as its interrupt would have (interrupts are off: it cannot be halfway through). */
+    uint8_t overflow_pending = TIFR4 & _BV(TOV4);
     TIFR4 = _BV(OCF4A);
+    if (overflow_pending && !(TIFR4 & _BV(TOV4)))
+        overflows++;
     TIMSK4 |= _BV(OCIE4A);
 }
 
