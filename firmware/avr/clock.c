@@ -29,7 +29,7 @@ static inline uint32_t to_us(uint32_t ovf, uint16_t ticks)
 static inline uint32_t ovf_for(uint16_t ticks)
 {
     uint32_t ovf = overflows;
-    if (((TIFR4 & _BV(TOV4)) || (ARMED_GPIOR & _BV(OVF_PENDING_BIT))) && ticks < 0x8000)
+    if (((TIFR4 & _BV(TOV4)) || (FLAGS_GPIOR & _BV(OVF_PENDING_BIT))) && ticks < 0x8000)
         ovf++;
     return ovf;
 }
@@ -80,7 +80,7 @@ ISR(TIMER4_OVF_vect, ISR_NAKED)
         "sbi %[gpior], %[pending]\n\t"
         "sei\n\t"
         "jmp __vector_overflow_body\n\t"
-        :: [gpior] "I"(_SFR_IO_ADDR(ARMED_GPIOR)), [pending] "I"(OVF_PENDING_BIT));
+        :: [gpior] "I"(_SFR_IO_ADDR(FLAGS_GPIOR)), [pending] "I"(OVF_PENDING_BIT));
 }
 
 void __vector_overflow_body(void)
@@ -88,7 +88,7 @@ void __vector_overflow_body(void)
     uint32_t next = overflows + 1;
     cli();
     overflows = next;
-    ARMED_GPIOR &= (uint8_t)~_BV(OVF_PENDING_BIT);
+    FLAGS_GPIOR &= (uint8_t)~_BV(OVF_PENDING_BIT);
     sei(); /* (the registers are restored with interrupts on; reti sets the flag again, as it is) */
 }
 
@@ -151,7 +151,7 @@ ISR(TIMER4_CAPT_vect, ISR_NAKED)
         "sts fire_ticks+1, r24\n\t"
         "pop r24\n\t"
         "jmp __vector_xsync_body\n\t"
-        :: [gpior] "I"(_SFR_IO_ADDR(ARMED_GPIOR)), [armed] "I"(ARMED_BIT),
+        :: [gpior] "I"(_SFR_IO_ADDR(FLAGS_GPIOR)), [armed] "I"(ARMED_BIT),
            [oe_port] "I"(_SFR_IO_ADDR(OE_PORT)), [oe_bit] "I"(OE_BIT),
            [tcnt_l] "i"(_SFR_MEM_ADDR(TCNT4L)), [tcnt_h] "i"(_SFR_MEM_ADDR(TCNT4H)));
 }
@@ -161,8 +161,8 @@ void __vector_xsync_body(void)
     uint16_t icr = ICR4;
     if (cap.xsync_count++ == 0)
         cap.t_xsync = to_us(ovf_for_past(icr), icr);
-    if (ARMED_GPIOR & _BV(ARMED_BIT)) {
-        ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
+    if (FLAGS_GPIOR & _BV(ARMED_BIT)) {
+        FLAGS_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
         pulse_started(fire_ticks);
     }
     cap_gen++;
@@ -193,7 +193,7 @@ void port_fire_arm(uint16_t pulse_us)
 {
     ATOMIC_BLOCK(ATOMIC_FORCEON) {
         pulse_ticks = (uint16_t)(pulse_us * 2u);
-        ARMED_GPIOR |= _BV(ARMED_BIT);
+        FLAGS_GPIOR |= _BV(ARMED_BIT);
     }
 }
 
@@ -210,7 +210,7 @@ void port_lamps_off(void)
 {
     ATOMIC_BLOCK(ATOMIC_FORCEON) {
         OE_PORT |= _BV(OE_BIT);
-        ARMED_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
+        FLAGS_GPIOR &= (uint8_t)~_BV(ARMED_BIT);
         TIMSK4 &= (uint8_t)~_BV(OCIE4A);
         if (cap.fired && !cap.ended) {
             uint16_t ticks = TCNT4;

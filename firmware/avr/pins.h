@@ -43,7 +43,7 @@
 
 /* GPIOR0 bit 0 = "armed": tested by the X-sync interrupt without touching SREG. Bit 1 = a Timer 4 overflow taken
  * but not yet counted: set by its interrupt's first instruction, before it lets the X-sync interrupt in (clock.c). */
-#define ARMED_GPIOR GPIOR0
+#define FLAGS_GPIOR GPIOR0
 #define ARMED_BIT 0
 #define OVF_PENDING_BIT 1
 /* GPIOR1: the byte the UART receive interrupt has just taken from UDR0 (uart.c). */
