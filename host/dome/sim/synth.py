@@ -317,7 +317,9 @@ def render_moved(scene: Scene, lamp: int, dx_px: float, dy_px: float, supersampl
     grid = HeightGrid(scene.relief) if scene.cast_shadows else None
     img = render_lamp(quiet, _surface(quiet), true_pos[lamp], energies[lamp], None, grid)
     img = img.reshape(cam.height, ss, cam.width, ss, 3).mean(axis=(1, 3))
-    rng = np.random.default_rng([scene.seed, lamp, 1 + int(abs(dx_px) * 1e6), 1 + int(abs(dy_px) * 1e6)])
+    # (the noise's seed tells every motion from every other, its sign too: a seed sequence takes no negative ints)
+    zigzag = lambda d: 2 * abs(int(round(d * 1e6))) + (d < 0)  # noqa: E731
+    rng = np.random.default_rng([scene.seed, lamp, 1 + zigzag(dx_px), 1 + zigzag(dy_px)])
     return sensor_noise(scene, img, rng) if scene.noise else img.astype(np.float32)
 
 
