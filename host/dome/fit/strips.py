@@ -11,6 +11,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from ..stack import LINEAR_SUFFIXES, Stack, StackError, srgb_to_linear
+from .exr import ScanlineWriter
 
 
 class FitError(ValueError):
@@ -151,6 +152,20 @@ class MapWriter:
                  attributes: dict | None = None, compression: str = "zip"):
         self.path = Path(path)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}{self.path.suffix}")
+        self.dtype = dtype
+        self.row = 0
+        self.failure: str | None = None
+        self.raw = None
+        if self.path.suffix == ".exr" and dtype == "float" and compression == "none":
+            # (the default maps: written by exr.py, a quarter of OpenEXR's CPU time; see there)
+            try:
+                self.raw = open(self.tmp, "wb")
+                self.exr = ScanlineWriter(self.raw, width, height, channels, attributes)
+            except OSError as exc:
+                self._close_raw()
+                raise FitError(f"cannot write {self.path}: {exc}") from exc
+            self.out = None
+            return
         fmt = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16, "uint8": oiio.UINT8}[dtype]
         spec = oiio.ImageSpec(width, height, len(channels), fmt)
         spec.channelnames = tuple(channels)
@@ -161,9 +176,6 @@ class MapWriter:
         self.out = oiio.ImageOutput.create(str(self.tmp))
         if self.out is None or not self.out.open(str(self.tmp), spec):
             raise FitError(f"cannot write {self.path}: {oiio.geterror()}")
-        self.dtype = dtype
-        self.row = 0
-        self.failure: str | None = None
 
     def write(self, rows: np.ndarray):
         # After one failed write the file is lost, and OpenEXR blocks for ever in the next: none is attempted.
@@ -175,7 +187,12 @@ class MapWriter:
             rows = np.ascontiguousarray(rows, dtype=np.float32)
             if self.dtype in ("uint16", "uint8"):
                 rows = np.clip(rows, 0, 1)
-        if not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
+        if self.raw is not None:
+            try:
+                self.exr.write(rows)
+            except OSError as exc:
+                self._fail(str(exc))
+        elif not self.out.write_scanlines(self.row, self.row + rows.shape[0], 0, rows):
             self._fail(self.out.geterror())
         self.row += rows.shape[0]
 
@@ -187,14 +204,33 @@ class MapWriter:
     def commit(self):
         if self.failure:
             raise FitError(self.failure)
-        if not self.out.close():
-            self._fail(oiio.geterror())
-        self.out = None
-        with open(self.tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if self.raw is not None:
+            if not self.exr.complete():
+                self._fail(f"{self.exr.row} of {self.exr.height} rows written")
+            try:
+                self.raw.flush()
+                os.fsync(self.raw.fileno())
+            except OSError as exc:
+                self._fail(str(exc))
+            self._close_raw()
+        else:
+            if not self.out.close():
+                self._fail(oiio.geterror())
+            self.out = None
+            with open(self.tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(self.tmp, self.path)
 
+    def _close_raw(self):
+        raw, self.raw = self.raw, None
+        if raw is not None:
+            try:
+                raw.close()
+            except OSError:
+                pass            # (a discarded file's last buffered bytes: it is removed anyway)
+
     def discard(self):
+        self._close_raw()
         if self.out is not None:
             self.out.close()
             self.out = None
