@@ -436,21 +436,24 @@ def _pinhole_point(r, c, G):
 def _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v):
     """Unit light vectors L (3, K) (a column per lamp: the sample loops read contiguous rows, which vectorises
     where (K, 3) rows did not), falloff factors (d/d_ref)^2 and the unit view vector at surface point (px, py, pz)
-    for near light (G[0] > 0.5: the camera's projection centre G[5:8]); the lamps' directions for far light."""
+    for near light (G[0] > 0.5: the camera's projection centre G[5:8]); the lamps' directions for far light.
+    lamps: (3, K), a row per coordinate (for the same reason)."""
     if G[0] > 0.5:
         ox, oy, oz, dref = G[5], G[6], G[7], G[9]
         vx, vy, vz = ox - px, oy - py, oz - pz
         vn = math.sqrt(vx * vx + vy * vy + vz * vz)
         v[0], v[1], v[2] = vx / vn, vy / vn, vz / vn
+        idref2 = 1.0 / (dref * dref)
         for k in range(K):
-            dx, dy, dz = lamps[k, 0] - px, lamps[k, 1] - py, lamps[k, 2] - pz
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            L[0, k], L[1, k], L[2, k] = dx / d, dy / d, dz / d
-            fall[k] = (d / dref) ** 2
+            dx, dy, dz = lamps[0, k] - px, lamps[1, k] - py, lamps[2, k] - pz
+            d2 = dx * dx + dy * dy + dz * dz
+            inv = 1.0 / math.sqrt(d2)
+            L[0, k], L[1, k], L[2, k] = dx * inv, dy * inv, dz * inv
+            fall[k] = d2 * idref2
     else:
         v[0], v[1], v[2] = 0.0, 0.0, 1.0
         for k in range(K):
-            L[0, k], L[1, k], L[2, k] = lamps[k, 0], lamps[k, 1], lamps[k, 2]
+            L[0, k], L[1, k], L[2, k] = lamps[0, k], lamps[1, k], lamps[2, k]
             fall[k] = 1.0
 
 
@@ -922,6 +925,7 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
     axis_mirror = prm[I_LOBE_AXIS] > 0.5
     minsamp = int(prm[I_MIN_SAMPLES])
     refine = int(prm[I_LOBE_REFINE])
+    lamp_rows = np.ascontiguousarray(lamps.T)     # (3, K): _pixel_geometry's layout
     for ro in prange(nout):
         r = first + ro
         rimg = row0 + r
@@ -976,7 +980,7 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
                 px, py, pz = pts[ro, c, 0], pts[ro, c, 1], pts[ro, c, 2]
             else:
                 px, py, pz = _pinhole_point(rimg, c, G)
-            _pixel_geometry(px, py, pz, G, lamps, K, L, fall, v)
+            _pixel_geometry(px, py, pz, G, lamp_rows, K, L, fall, v)
             for k in range(K):
                 for ch in range(3):
                     scale[k, ch] = fall[k] * igain[k, ch]
@@ -1265,6 +1269,7 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
     near = G[0] > 0.5
     shadows = vis.shape[0] > 0
     floor = ambient.shape[0] > 0
+    light_rows = np.ascontiguousarray(lights.T)   # (3, J): _pixel_geometry's layout
     for r in prange(H):
         L = np.empty((3, J))
         fall = np.ones(J)
@@ -1278,7 +1283,7 @@ def relight_kernel(normal, albedo, spec_vec, spec_colour, lobe, G, pts, lights, 
                     px, py, pz = pts[r, c, 0], pts[r, c, 1], pts[r, c, 2]
                 else:
                     px, py, pz = _pinhole_point(r, c, G)
-                _pixel_geometry(px, py, pz, G, lights, J, L, fall, v)
+                _pixel_geometry(px, py, pz, G, light_rows, J, L, fall, v)
             nx, ny, nz = normal[r, c, 0], normal[r, c, 1], normal[r, c, 2]
             a0, a1, a2 = albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2]
             s0, s1, s2 = spec_colour[r, c, 0], spec_colour[r, c, 1], spec_colour[r, c, 2]
