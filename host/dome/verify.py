@@ -55,6 +55,12 @@ about 0.2 px on images this small and 8-bit leaves no threshold that flags 0.25 
 Nor are those two captures in register: read over every pair of nearby lamps (drift.py, `dome verify --drift`), the
 camera creeps 0.70 px in y over item12's capture and 0.79 px over item9's, steadily and alike from the odd and the
 even frames, so readings of several tenths of a pixel there may be true, and false alarms cannot be counted on them.
+Some of them are: with each frame moved back by the position drift.py solves for it (cubic spline), the
+lighting-model readings fall, item9 from a median of 0.17 px (max 0.75) to 0.11 (max 0.36), and they rise again
+when the positions are undone 1.5 or 2 times over, or added instead (0.27); on item12 they fall from 0.23 (max
+0.64) to 0.19 (0.55) and go on falling to 0.12 (0.47) at 2.5 times the positions, as drift.py reading sub-pixel
+motion short would have it (measured 2026-12-21, 27-28 frames registered by the model). What is left, up to
+0.36-0.47 px, is still over the model's 0.12 px limit.
 """
 from __future__ import annotations
 
