@@ -56,7 +56,7 @@ def test_a_map_writer_takes_the_fast_path_only_for_uncompressed_float_exr(tmp_pa
     img = np.linspace(0, 1, 6 * 5 * 3, dtype=np.float32).reshape(6, 5, 3)
     for comp in ("none", "zip"):
         w = MapWriter(tmp_path / f"{comp}.exr", 5, 6, ["R", "G", "B"], "float", {"dome:frame": "f"}, comp)
-        assert (w.raw is not None) == (comp == "none")
+        assert (w.exr_file is not None) == (comp == "none")
         w.write(img[:4])
         w.write(img[4:])
         w.commit()

@@ -155,14 +155,14 @@ class MapWriter:
         self.dtype = dtype
         self.row = 0
         self.failure: str | None = None
-        self.raw = None
+        self.exr_file = None
         if self.path.suffix == ".exr" and dtype == "float" and compression == "none":
             # (the default maps: written by exr.py, a quarter of OpenEXR's CPU time; see there)
             try:
-                self.raw = open(self.tmp, "wb")
-                self.exr = ScanlineWriter(self.raw, width, height, channels, attributes)
+                self.exr_file = open(self.tmp, "wb")
+                self.exr = ScanlineWriter(self.exr_file, width, height, channels, attributes)
             except OSError as exc:
-                self._close_raw()
+                self._close_exr_file()
                 raise FitError(f"cannot write {self.path}: {exc}") from exc
             self.out = None
             return
@@ -187,7 +187,7 @@ class MapWriter:
             rows = np.ascontiguousarray(rows, dtype=np.float32)
             if self.dtype in ("uint16", "uint8"):
                 rows = np.clip(rows, 0, 1)
-        if self.raw is not None:
+        if self.exr_file is not None:
             try:
                 self.exr.write(rows)
             except OSError as exc:
@@ -204,15 +204,15 @@ class MapWriter:
     def commit(self):
         if self.failure:
             raise FitError(self.failure)
-        if self.raw is not None:
+        if self.exr_file is not None:
             if not self.exr.complete():
                 self._fail(f"{self.exr.row} of {self.exr.height} rows written")
             try:
-                self.raw.flush()
-                os.fsync(self.raw.fileno())
+                self.exr_file.flush()
+                os.fsync(self.exr_file.fileno())
             except OSError as exc:
                 self._fail(str(exc))
-            self._close_raw()
+            self._close_exr_file()
         else:
             if not self.out.close():
                 self._fail(oiio.geterror())
@@ -221,16 +221,16 @@ class MapWriter:
                 os.fsync(f.fileno())
         os.replace(self.tmp, self.path)
 
-    def _close_raw(self):
-        raw, self.raw = self.raw, None
-        if raw is not None:
+    def _close_exr_file(self):
+        f, self.exr_file = self.exr_file, None
+        if f is not None:
             try:
-                raw.close()
+                f.close()
             except OSError:
                 pass            # (a discarded file's last buffered bytes: it is removed anyway)
 
     def discard(self):
-        self._close_raw()
+        self._close_exr_file()
         if self.out is not None:
             self.out.close()
             self.out = None
