@@ -29,9 +29,9 @@ def _attribute(name: str, kind: str, value: bytes) -> bytes:
 
 
 def header(width: int, height: int, channels: list[str], attributes: dict[str, str] | None = None) -> bytes:
-    """The file up to the offset table: magic, version and the header attributes (channels sorted by name, as
-    the format requires). attributes: extra string attributes (name -> text)."""
-    chlist = b"".join(c.encode() + b"\0" + struct.pack("<iB3xii", _FLOAT, 0, 1, 1) for c in sorted(channels)) + b"\0"
+    """The file up to the offset table: magic, version and the header attributes. channels: in the file's order,
+    which the format requires to be sorted by name. attributes: extra string attributes (name -> text)."""
+    chlist = b"".join(c.encode() + b"\0" + struct.pack("<iB3xii", _FLOAT, 0, 1, 1) for c in channels) + b"\0"
     box = struct.pack("<iiii", 0, 0, width - 1, height - 1)
     attrs = [_attribute("channels", "chlist", chlist),
              _attribute("compression", "compression", bytes([_NO_COMPRESSION])),
@@ -56,7 +56,7 @@ class ScanlineWriter:
         self.f, self.width, self.height = f, width, height
         self.order = np.argsort(np.array(channels))             # the file's channel order (by name)
         self.line = 8 + 4 * width * len(channels)                # y, size, then the line's channels
-        head = header(width, height, channels, attributes)
+        head = header(width, height, [channels[j] for j in self.order], attributes)
         start = len(head) + 8 * height
         offsets = start + self.line * np.arange(height, dtype="<u8")
         f.write(head)
@@ -65,7 +65,7 @@ class ScanlineWriter:
 
     def write(self, rows: np.ndarray):
         n, C = rows.shape[0], rows.shape[2]
-        if rows.shape[1] != self.width or self.row + n > self.height:
+        if rows.shape[1] != self.width or C != len(self.order) or self.row + n > self.height:
             raise ValueError(f"rows {rows.shape} do not fit a {self.width}x{self.height} image at row {self.row}")
         buf = np.empty((n, self.line), dtype=np.uint8)
         ints = buf[:, :8].view("<i4")
