@@ -39,6 +39,20 @@ way. So when the capture fires check shots, a reading under knock_limit_px (1.5)
 note on the frame (defer_to_check_shots); a frame over the limit is not shot again (the camera moved for the next
 shot too): the session stops.
 
+Frames wider than registration_size (a 24 MP camera's 6000 px are binned by 12) are registered binned, and the
+lighting's pull on a reading is a share of the binned image's pixels, not of the frame's. Measured on the relief
+rendered clean (lamps jittered 1 mm, energies +-5 %) at three sizes and binned to 512 px wide, nearest-lamp read
+(median, p95, max, binned pixels, check shots on): 0.11, 0.51, 0.59 at 512x384; 0.14, 0.47, 0.65 at 1536x1152
+(binned by 3); 0.13, 0.47, 0.66 at 3072x2304 (by 6). So the per-frame limits (shift, model, knock) are in the
+binned image's pixels, and a frame binned by f is flagged from f times them. Taken as the frame's own pixels they
+flagged 20 of the 64 clean frames at 3072 px, and with check shots on the session stopped at its second frame.
+The check shots' and the fiducial's limits stay in the frame's pixels: a check shot of the relief at 3072 px read
+clean at 0.0024 px, and motions of (0.1, 0.05), (-0.07, -0.12) and (0.25, -0.25) px to within 0.006 px. With a
+camera of many megapixels the check shots therefore carry the sub-pixel goal, and each frame on its own is
+flagged from 0.5 f of its pixels. Registering finer does not simply help: the relief at 1536 px registered
+unbinned read a median 0.04 px but one frame at 3.0 px, binned by 2 a median 0.29 px, and a full-resolution
+512x384 crop of its centre (the smooth boss) failed outright (median 2.8 px).
+
 NOT FINISHED (issue 4), per frame: the 0.25 px goal holds on synthetic renders only. Measured on perfectly
 registered synthetic stacks (64 lamps, 320x240, Lorentzian, GGX and jittered-lamp scenes): nearest-lamp reads
 0.23 px p95, 0.36 px max (shading moves it, and phase normalisation pulls sub-pixel estimates toward whole
@@ -82,6 +96,11 @@ class VerifyConfig:
     dark_fraction: float = 0.05              # dark if the mean is below this share of the verified frames' median
     dark_floor: float = 0.002                # ... or below this absolute level (linear, full scale 1)
     saturated_max: float = 0.10              # largest share of pixels at full scale
+    # The per-frame limits below (shift_limit_px, model_shift_limit_px, knock_limit_px) are in pixels of the image
+    # registered, the frame binned to at most registration_size wide: a frame binned by f is flagged from f times
+    # the limit in its own pixels. What limits those readings is the change of lighting, whose pull lives in the
+    # binned image (module docstring: "Frames wider than registration_size"). The check shots' and the fiducial's
+    # limits are the frame's own pixels.
     shift_limit_px: float = 0.5              # flag a shift at or above this (0.25 is the goal: see above)
     # "nearest-lamp": phase correlation against the nearest verified lamp (the default, see above);
     # "lighting-model": against the image predicted from the verified lamps around this one (registration.py),
@@ -254,6 +273,7 @@ class FrameCheck:
     same_as: int | None = None               # lit exactly as this lamp's frame was: the same picture again
     unreliable: bool = False                 # the readings below disagree, far past any shading pull: the
                                              # estimator failed on this frame (not a motion; see check())
+    limit_px: float | None = None            # the shift this frame was flagged from, its own pixels (registered)
     readings: tuple = ()                     # ((reference lamp, shift px), ...): a shift at the limit, measured
                                              # against the next nearest lamps too
     note: str = ""                           # for an ok frame: what was seen and left to a later check
@@ -265,7 +285,7 @@ class FrameCheck:
                 "dx": round(self.dx, 4), "dy": round(self.dy, 4), "reason": self.reason,
                 "mean": round(self.mean, 6), "saturated": round(self.saturated, 6),
                 "side_score": round(self.side_score, 4), "side_method": self.side_method or None,
-                "reference_lamp": self.reference_lamp,
+                "reference_lamp": self.reference_lamp, "limit_px": self.limit_px,
                 "registration": self.registration or None, "model_lamps": list(self.model_lamps),
                 "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note}
 
@@ -417,15 +437,17 @@ class Verifier:
                 r.dx, r.dy = estimate_shift(nearest.compared, grad)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
+            limit, knock = limit * factor, cfg.knock_limit_px * factor   # (binned pixels -> the frame's)
+            r.limit_px = limit
             deferred, agreeing = False, True
             if r.shift_px >= limit and not r.model_lamps:
                 agreeing = self._confirm(r, grad, factor, angles)
-                deferred = cfg.defer_to_check_shots and r.shift_px < cfg.knock_limit_px
+                deferred = cfg.defer_to_check_shots and r.shift_px < knock
             # A motion reads the same against every reference. Readings past the knock limit of which none
             # agrees with the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp
             # 10, a quarter of its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator,
             # 0.55 px without its noise); a motion there shows on the frames that follow, and at the check shots.
-            r.unreliable = not agreeing and r.shift_px >= cfg.knock_limit_px
+            r.unreliable = not agreeing and r.shift_px >= knock
             against = (f"the lighting predicted from lamps {', '.join(map(str, r.model_lamps))}" if r.model_lamps
                        else "lamp " + ", ".join(f"{ref} ({px:.2f} px)" for ref, px in r.readings)
                        if r.readings else f"lamp {r.reference_lamp}")
@@ -433,7 +455,7 @@ class Verifier:
                 r.note = (f"registration unreliable on this frame ({against} disagree): not a camera motion, which "
                           "reads the same against every frame; a motion shows on the following frames and check shots")
             elif deferred:
-                r.note = (f"{r.shift_px:.2f} px against {against}: under the {cfg.knock_limit_px} px knock limit, "
+                r.note = (f"{r.shift_px:.2f} px against {against}: under the {knock:g} px knock limit, "
                           "left to the next check shot")
             elif r.shift_px >= limit:
                 r.ok, r.reshoot = False, False     # (a camera that moved moves every shot after it too)
@@ -462,7 +484,7 @@ class Verifier:
         r.readings = tuple((ref, round(px, 4)) for ref, px, _, _ in readings)
         r.reference_lamp, r.shift_px, r.dx, r.dy = min(readings, key=lambda x: x[1])
         # Does another reading agree with the one that stands (to half its length, or the limit)? True with no other.
-        tol = max(0.5 * r.shift_px, cfg.shift_limit_px)
+        tol = max(0.5 * r.shift_px, cfg.shift_limit_px * factor)
         others = [(dx, dy) for ref, _, dx, dy in readings if ref != r.reference_lamp]
         return not others or any(np.hypot(dx - r.dx, dy - r.dy) <= tol for dx, dy in others)
 
@@ -492,7 +514,7 @@ class Verifier:
             rows, cols = phase_correlation(ref * win, crop * win, 100, normalization=None)
             r.dx, r.dy = -cols, rows
             r.shift_px, r.reference_lamp = float(np.hypot(r.dx, r.dy)), ref_lamp
-            r.registration = "fiducial"
+            r.registration, r.limit_px = "fiducial", self.config.fiducial_shift_limit_px
             if r.shift_px >= self.config.fiducial_shift_limit_px:
                 r.ok, r.reason = False, (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, "
                                          f"dy {r.dy:+.2f}, on the fiducial): check the camera mount")

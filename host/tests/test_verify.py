@@ -111,6 +111,32 @@ def test_camera_motion_of_a_pixel_is_caught(item12):
     assert "check the camera mount" in first.reason
 
 
+def twice_as_fine(img):
+    """Each pixel as a 2x2 block: the frame of a camera with twice the resolution, which binning by 2 (what
+    verification does to frames wider than registration_size) returns exactly."""
+    return np.repeat(np.repeat(img, 2, axis=0), 2, axis=1)
+
+
+def test_per_frame_limits_are_in_the_registered_images_pixels(item12):
+    """A frame wider than registration_size is binned before it is registered, and the lighting's pull on the reading
+    is a share of the binned image's pixels: twice as many of a camera's twice as fine. Flagged at the limits in the
+    frame's own pixels, a clean capture would fail from a camera of 24 MP; scaled with the binning it passes as at
+    its own size, and a motion still reads in the frame's pixels."""
+    s, imgs = item12
+    assert VerifyConfig().registration_size < 2 * imgs[0].shape[1] <= 2 * VerifyConfig().registration_size
+    small = run(s, imgs)
+    big = run(s, imgs, lambda i, img: twice_as_fine(img))
+    assert [r.reason for r in big if not r.ok] == []
+    pairs = [(a, b) for a, b in zip(small, big) if a.reference_lamp is not None]
+    assert len(pairs) >= 40
+    for a, b in pairs:
+        assert b.shift_px == pytest.approx(2 * a.shift_px, abs=1e-6) and b.limit_px == 2 * a.limit_px
+    assert max(b.shift_px for _, b in pairs) >= VerifyConfig().shift_limit_px   # (unscaled, this capture would fail)
+    moved = run(s, imgs, lambda i, img: shift_image(twice_as_fine(img), 2.0, 0.0) if i >= 30 else twice_as_fine(img))
+    first = next(x for x in moved[30:] if not x.ok and "camera moved" in x.reason)
+    assert first.lamp == s.images[30].lamp and 1.4 < first.dx < 2.6
+
+
 @pytest.fixture(scope="module")
 def item9():
     s = st.open_stack(paths.realrti_stacks() / "item9")
