@@ -43,7 +43,9 @@ Frames wider than registration_size (a 24 MP camera's 6000 px are binned by 12) 
 lighting's pull on a reading is a share of the binned image's pixels, not of the frame's. Measured on the relief
 rendered clean (lamps jittered 1 mm, energies +-5 %) at three sizes and binned to 512 px wide, nearest-lamp read
 (median, p95, max, binned pixels, check shots on): 0.11, 0.51, 0.59 at 512x384; 0.14, 0.47, 0.65 at 1536x1152
-(binned by 3); 0.13, 0.47, 0.66 at 3072x2304 (by 6). So the per-frame limits (shift, model, knock) are in the
+(binned by 3); 0.13, 0.47, 0.66 at 3072x2304 (by 6). The lighting model read at most 0.072 binned px on its
+35-37 frames at both of those sizes (0.22 and 0.43 of the frames' pixels), 0.071 of the 1536 px frame's pixels
+registered unbinned (1.0 s a frame against 0.14). So the per-frame limits (shift, model, knock) are in the
 binned image's pixels, and a frame binned by f is flagged from f times them. Taken as the frame's own pixels they
 flagged 20 of the 64 clean frames at 3072 px, and with check shots on the session stopped at its second frame.
 The check shots' and the fiducial's limits stay in the frame's pixels: a check shot of the relief at 3072 px read
