@@ -13,7 +13,8 @@ The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of th
 64 frames alone, and a session without check shots, are printed too.
 Also the verifier's own cost per frame (it runs in a worker thread beside the capture, so it limits the session
 only when it is slower than the camera), for both registration methods, on frames of the largest size registration
-works at (512 wide; larger frames are binned down to it first).
+works at (512 wide; larger frames are binned down to it first); and the verification worker's steps for a frame
+of a 24 MP camera (store, decode, verify, linear copy).
 Last line: session frames=64 wall_s=W min_s=M ratio=R overhead_ms_median=O (the DSLR profile).
 """
 import statistics
@@ -22,8 +23,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import serial
 
+from dome import stack as st
 from dome.capture import CaptureEngine, CapturePolicy
 from dome.ports import BAUD
 from dome.protocol import Link
@@ -111,6 +114,38 @@ def verify_cost(stack, method: str) -> tuple[float, float]:
     return statistics.median(costs), max(costs)
 
 
+def large_frame_cost(stack, workdir: Path, frames: int = 8, shape: tuple[int, int] = (4000, 6000)) -> dict:
+    """Median wall milliseconds of the verification worker's steps for a frame of a 24 MP camera (a frame of
+    `stack` with each pixel repeated to `shape`, stored as an 8-bit JPEG as a camera delivers it): store the
+    original, decode it, verify it, write its linear copy and journal it (Session.add_frame)."""
+    dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
+    session = Session.create(workdir / "large", object_name="bench-large", lamps=stack.lamp_indices,
+                             light_dirs=dirs)
+    verifier = Verifier(config=VerifyConfig())
+    steps = {"store": [], "decode": [], "verify": [], "linear copy": []}
+    for i, im in enumerate(stack.images[:frames]):
+        img = stack.read(i)
+        f = -(-shape[1] // img.shape[1])
+        big = np.repeat(np.repeat(img, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
+        jpeg = workdir / "large.jpg"
+        st.write_image(jpeg, st.linear_to_srgb(big), "uint8", {"Compression": "jpeg:95"})
+        data = jpeg.read_bytes()
+        del big
+        t0 = time.perf_counter()
+        stored = session.store_original(im.lamp, data, ".jpg")
+        t1 = time.perf_counter()
+        frame = st.read_image(session.root / stored)
+        t2 = time.perf_counter()
+        check = verifier.check(im.lamp, stack.lamp(im.lamp).direction, frame)
+        t3 = time.perf_counter()
+        session.add_frame(lamp=im.lamp, stored=stored, linear=frame, status="ok", attempt=0, timestamps_us={},
+                          verification=check.as_dict())
+        t4 = time.perf_counter()
+        for name, a, b in zip(steps, (t0, t1, t2, t3), (t1, t2, t3, t4)):
+            steps[name].append(1000 * (b - a))
+    return {name: statistics.median(v) for name, v in steps.items()}
+
+
 def main():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -119,6 +154,10 @@ def main():
         for method in ("nearest-lamp", "lighting-model"):
             med, worst = verify_cost(wide, method)
             print(f"verify {method}: {med:.0f} ms per frame median, {worst:.0f} ms max (512x384 frames)", flush=True)
+        cost = large_frame_cost(wide, tmp)
+        print("verification worker per frame at 6000x4000 (24 MP JPEG), median ms: "
+              + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()) + f"; total {sum(cost.values()):.0f} "
+              f"(the dslr profile's frame is {1000 * PROFILES['dslr']:.0f} ms)", flush=True)
         lines = []
         n, exposures, wall, minimum, med, worst, _ = run("dslr", stack, tmp / "plain", check_shot_every=0)
         print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "

@@ -47,15 +47,20 @@ def channel_max(img: np.ndarray) -> np.ndarray:
 
 def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
     """(monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size` wide."""
-    mono = np.asarray(img, dtype=np.float64)
-    if mono.ndim == 3:
-        mono = channel_mean(mono)
-    f = 1
-    if size and mono.shape[1] > size:
-        f = int(np.ceil(mono.shape[1] / size))
-        h, w = mono.shape[0] // f * f, mono.shape[1] // f * f
-        mono = mono[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
-    return mono, f
+    img = np.asarray(img)
+    if not size or img.shape[1] <= size:
+        return (channel_mean(img) if img.ndim == 3 else img.astype(np.float64)), 1
+    f = int(np.ceil(img.shape[1] / size))
+    h, w = img.shape[0] // f * f, img.shape[1] // f * f
+    planes = img[:h, :w].reshape(h // f, f, w, -1)
+    # The f rows of each bin added in float32 (float64 for a float64 image; a few ULP), then each bin's f columns and
+    # the channels at once in float64: a 24 MP float32 frame takes 0.03 s, against 0.23 s for a float64 copy of it
+    # reduced over the axes.
+    rows = planes[:, 0].astype(np.float64 if img.dtype == np.float64 else np.float32)   # (integers would wrap)
+    for k in range(1, f):
+        rows += planes[:, k]
+    per_bin = rows.shape[-1] * f * f
+    return rows.reshape(h // f, w // f, -1).sum(axis=2, dtype=np.float64) / per_bin, f
 
 
 def log_of(mono: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ right, y to image top, millimetres.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -131,24 +132,38 @@ def read_image(path: Path, encoding: str = "auto") -> np.ndarray:
     path = Path(path)
     if path.suffix.lower() in RAW_SUFFIXES:
         return read_raw(path)
+    if encoding == "auto":
+        encoding = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise StackError(f"cannot read {path}: {oiio.geterror() or 'not an image OpenImageIO knows'}")
     try:
         spec = inp.spec()
-        arr = inp.read_image(0, 0, 0, min(spec.nchannels, 3), "float")
+        # sRGB 8- or 16-bit (a camera's JPEG): its own integers through a table of srgb_to_linear, the very values
+        # of decoding to float first (OpenImageIO scales by the float 1/255), at 0.31 s for 24 MP against 0.81.
+        native = str(spec.format) if encoding == "srgb" and str(spec.format) in _SRGB_TABLE_BITS else "float"
+        arr = inp.read_image(0, 0, 0, min(spec.nchannels, 3), native)
     finally:
         inp.close()
     if arr is None:
         raise StackError(f"cannot decode {path}: {oiio.geterror()}")
-    arr = np.asarray(arr, dtype=np.float32)
+    arr = _srgb_table(native)[arr] if native != "float" else np.asarray(arr, dtype=np.float32)
     if arr.ndim == 2:
         arr = arr[..., None]
     if arr.shape[2] == 1:
         arr = np.repeat(arr, 3, axis=2)
-    if encoding == "auto":
-        encoding = "linear" if path.suffix.lower() in LINEAR_SUFFIXES else "srgb"
-    return srgb_to_linear(arr) if encoding == "srgb" else arr
+    return srgb_to_linear(arr) if encoding == "srgb" and native == "float" else arr
+
+
+_SRGB_TABLE_BITS = {"uint8": 8, "uint16": 16}
+
+
+@functools.cache
+def _srgb_table(fmt: str) -> np.ndarray:
+    """srgb_to_linear of every value of an integer type, as OpenImageIO converts them to float (times the float
+    reciprocal of the largest)."""
+    top = (1 << _SRGB_TABLE_BITS[fmt]) - 1
+    return srgb_to_linear(np.arange(top + 1, dtype=np.float32) * np.float32(1.0 / top))
 
 
 # Where read_image_bytes puts a file for its decoder: memory where the machine has it

@@ -401,7 +401,7 @@ class Verifier:
             r.side_score, r.side_method = shading, "shading"
             wrong_side = r.side_score < 0
         else:
-            r.side_score, r.side_method = lit_side_score(img, light), "centroid"
+            r.side_score, r.side_method = lit_side_score(mono, light), "centroid"   # (binned: the same centroid)
             wrong_side = r.side_score < (-cfg.side_centroid_margin if cfg.registration else 0.0)
         if elevation < cfg.side_max_elevation_deg and wrong_side:
             how = ("its shading matches the lamp across the dome better than this one" if shading is not None

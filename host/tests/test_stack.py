@@ -41,6 +41,27 @@ def test_srgb_round_trip():
     assert st.srgb_to_linear(np.float32(0.5)) == pytest.approx(0.21404, abs=1e-5)
 
 
+@pytest.mark.parametrize("name, dtype, channels", [("a.jpg", "uint8", 3), ("a.png", "uint16", 3), ("a.png", "uint8", 1)])
+def test_srgb_integers_decode_as_their_floats_do(tmp_path, name, dtype, channels):
+    """read_image takes an 8- or 16-bit sRGB image's integers through a table: every value as OpenImageIO's float
+    decoding followed by srgb_to_linear gives it, bit for bit."""
+    import OpenImageIO as oiio
+    top = 255 if dtype == "uint8" else 65535
+    ints = np.random.default_rng(3).integers(0, top + 1, (19, 29, channels)).astype(dtype)
+    ints.flat[:2] = (0, top)
+    buf = oiio.ImageBuf(oiio.ImageSpec(29, 19, channels, dtype))
+    buf.set_pixels(oiio.ROI(), ints)
+    assert buf.write(str(tmp_path / name))
+    inp = oiio.ImageInput.open(str(tmp_path / name))
+    floats = np.asarray(inp.read_image(0, 0, 0, channels, "float"), dtype=np.float32).reshape(19, 29, channels)
+    inp.close()
+    expected = np.repeat(st.srgb_to_linear(floats), 3 // channels, axis=2)
+    back = st.read_image(tmp_path / name, "srgb")
+    assert back.dtype == np.float32 and back.shape == (19, 29, 3)
+    assert np.array_equal(back, expected)
+    assert back.max() == 1.0 and back.min() == 0.0
+
+
 @pytest.mark.parametrize("name, dtype, tol", [("a.tif", "uint16", 1 / 65535), ("a.exr", "float", 0), ("a.png", "uint16", 1 / 65535)])
 def test_image_write_read_round_trip(tmp_path, name, dtype, tol):
     rng = np.random.default_rng(1)
