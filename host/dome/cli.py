@@ -288,8 +288,12 @@ def cmd_verify(args):
     from .session import Session, SessionError
 
     path = Path(args.session)
+    if args.drift and args.against_fiducial:
+        raise SystemExit("dome verify: --drift and --against-fiducial are two studies: give one")
     if args.drift:
         return _verify_drift(args, path)
+    if args.against_fiducial:
+        return _verify_against_fiducial(args, path)
     if not (path / "session.json").exists():
         with _client(args) as c:
             path = Path(c.call("session.get", session_id=args.session)["folder"])
@@ -312,17 +316,79 @@ def cmd_verify(args):
                                                                      for c in checks) else 1
 
 
+def _stack_folder(args, path: Path, option: str) -> Path:
+    """The folder of a session id (asked of the daemon), or `path` itself when it is a folder."""
+    if not path.is_dir():
+        if os.sep in args.session or path.exists():   # a path, not a session id for the daemon
+            raise SystemExit(f"dome verify {option}: {path} is not a folder: give a session id, or a session, "
+                             "stack or .lp folder")
+        with _client(args) as c:
+            path = Path(c.call("session.get", session_id=args.session)["folder"])
+    return path
+
+
+def _fiducial_box(text: str) -> tuple[int, int, int, int]:
+    try:
+        x0, y0, x1, y1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected X0,Y0,X1,Y1 in pixels") from None
+    if x1 - x0 < 16 or y1 - y0 < 16 or x0 < 0 or y0 < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: the box must lie in the image and be 16 px or more each way")
+    return x0, y0, x1, y1
+
+
+def _verify_against_fiducial(args, path: Path) -> int:
+    """dome verify --against-fiducial: each per-frame registration method against the motion a fiducial shows."""
+    import numpy as np
+
+    from . import regstudy
+    from .stack import StackError, open_stack
+
+    path = _stack_folder(args, path, "--against-fiducial")
+    try:
+        stack = open_stack(path)
+        x0, y0, x1, y1 = box = args.against_fiducial
+        h, w = stack.read(0).shape[:2]
+        if x1 > w or y1 > h:
+            raise ValueError(f"the box {x0},{y0},{x1},{y1} reaches outside the {w}x{h} frames")
+
+        def progress(done, total):
+            print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr,
+                  flush=True)
+
+        report = regstudy.registration_study(stack, box, progress=None if args.json else progress)
+    except (StackError, ValueError, OSError) as exc:
+        raise SystemExit(f"dome verify --against-fiducial: {exc}") from None
+    if args.plot:
+        regstudy.plot_study(report, args.plot)
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    pos = np.array([[p["dx"], p["dy"]] for p in report["positions"]])
+    span = np.ptp(pos, axis=0)
+    print(f"fiducial: the camera moved over {span[0]:.2f} px in x and {span[1]:.2f} px in y across "
+          f"{report['frames']} frames")
+    for method, m in report["methods"].items():
+        s = m["summary"]
+        print(f"  {method:<15} {s['registered']} frames registered; error median {s['error_median_px']} px, "
+              f"p95 {s['error_p95_px']}, max {s['error_max_px']}; {s['flagged']} flagged, "
+              f"{s['moved']} moved past the limit; false alarms: {_lamps(s['false_alarms'])}; "
+              f"misses: {_lamps(s['misses'])}")
+    if args.plot:
+        print(f"  plot: {args.plot}")
+    return 0
+
+
+def _lamps(lamps: list[int]) -> str:
+    return ", ".join(f"lamp {k}" for k in lamps) if lamps else "none"
+
+
 def _verify_drift(args, path: Path) -> int:
     """dome verify --drift: the camera's drift over a session or a stack folder, from every pair of nearby lamps."""
     from . import drift
     from .stack import StackError, open_stack
 
-    if not path.is_dir():
-        if os.sep in args.session or path.exists():   # a path, not a session id for the daemon
-            raise SystemExit(f"dome verify --drift: {path} is not a folder: give a session id, or a session, "
-                             "stack or .lp folder")
-        with _client(args) as c:
-            path = Path(c.call("session.get", session_id=args.session)["folder"])
+    path = _stack_folder(args, path, "--drift")
     try:
         stack = open_stack(path)
         def progress(done, total):
@@ -403,7 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true")
     c.add_argument("--drift", action="store_true",
                    help="the camera's drift over the whole capture, from every pair of nearby lamps (see README)")
-    c.add_argument("--plot", metavar="PNG", help="with --drift: the frames' positions against the capture's order")
+    c.add_argument("--against-fiducial", type=_fiducial_box, metavar="X0,Y0,X1,Y1",
+                   help="a capture with a matte target in view (the box, in pixels): how each per-frame "
+                        "registration method reads it against the motion the target shows (see README)")
+    c.add_argument("--plot", metavar="PNG", help="with --drift or --against-fiducial: the study as a picture")
     c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
     c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")

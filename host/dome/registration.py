@@ -203,12 +203,22 @@ def local_lighting_model(directions: np.ndarray, log_images: np.ndarray, light: 
     Returns (prediction a (H, W), [b_u, b_v] (H, W) each, extrapolation): extrapolation is the sum of the absolute
     weights the prediction gives the M frames — 1 when the lamp lies among its neighbours, larger the further the
     prediction reaches beyond them (its error grows with it)."""
+    pinv = _lighting_model_pinv(directions, light)                 # (3, M)
+    coeffs = np.tensordot(pinv, log_images, axes=1)                 # (3, H, W)
+    return coeffs[0], [coeffs[1], coeffs[2]], float(np.abs(pinv[0]).sum())
+
+
+def lighting_model_weights(directions: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """(M,) the weights local_lighting_model's prediction gives each of the M frames (they sum to 1): a camera
+    motion p_j of each frame moves the prediction by about sum_j w_j p_j."""
+    return _lighting_model_pinv(directions, light)[0]
+
+
+def _lighting_model_pinv(directions: np.ndarray, light: np.ndarray) -> np.ndarray:
     u, v = _tangent_axes(light)
     rel = directions - light
     design = np.stack([np.ones(len(directions)), rel @ u, rel @ v], axis=1)
-    pinv = np.linalg.pinv(design)                                   # (3, M)
-    coeffs = np.tensordot(pinv, log_images, axes=1)                 # (3, H, W)
-    return coeffs[0], [coeffs[1], coeffs[2]], float(np.abs(pinv[0]).sum())
+    return np.linalg.pinv(design)
 
 
 def refine_shift(frame: np.ndarray, reference: np.ndarray, extra: list[np.ndarray] = (),

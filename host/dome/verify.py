@@ -76,7 +76,9 @@ lighting-model readings fall, item9 from a median of 0.17 px (max 0.75) to 0.11 
 when the positions are undone 1.5 or 2 times over, or added instead (0.27); on item12 they fall from 0.23 (max
 0.64) to 0.19 (0.55) and go on falling to 0.12 (0.47) at 2.5 times the positions, as drift.py reading sub-pixel
 motion short would have it (measured 2026-12-21, 27-28 frames registered by the model). What is left, up to
-0.36-0.47 px, is still over the model's 0.12 px limit.
+0.36-0.47 px, is still over the model's 0.12 px limit. A capture with a matte target in view settles it:
+regstudy.py (`dome verify --against-fiducial`) reads each frame's true position on the target and counts each
+method's false alarms and misses against it.
 """
 from __future__ import annotations
 
