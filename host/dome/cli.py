@@ -351,12 +351,7 @@ def _verify_against_fiducial(args, path: Path) -> int:
         h, w = stack.read(0).shape[:2]
         if x1 > w or y1 > h:
             raise ValueError(f"the box {x0},{y0},{x1},{y1} reaches outside the {w}x{h} frames")
-
-        def progress(done, total):
-            print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr,
-                  flush=True)
-
-        report = regstudy.registration_study(stack, box, progress=None if args.json else progress)
+        report = regstudy.registration_study(stack, box, progress=None if args.json else _frames_read)
     except (StackError, ValueError, OSError) as exc:
         raise SystemExit(f"dome verify --against-fiducial: {exc}") from None
     if args.plot:
@@ -379,6 +374,11 @@ def _verify_against_fiducial(args, path: Path) -> int:
     return 0
 
 
+def _frames_read(done: int, total: int) -> None:
+    """A progress bar on stderr, for the studies that read every frame of a stack."""
+    print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+
 def _lamps(lamps: list[int]) -> str:
     return ", ".join(f"lamp {k}" for k in lamps) if lamps else "none"
 
@@ -391,11 +391,7 @@ def _verify_drift(args, path: Path) -> int:
     path = _stack_folder(args, path, "--drift")
     try:
         stack = open_stack(path)
-        def progress(done, total):
-            print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr,
-                  flush=True)
-
-        report = drift.stack_drift(stack, progress=None if args.json else progress)
+        report = drift.stack_drift(stack, progress=None if args.json else _frames_read)
     except (StackError, ValueError, OSError) as exc:
         raise SystemExit(f"dome verify --drift: {exc}") from None
     if args.plot:
