@@ -3,6 +3,7 @@ import errno
 import json
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -61,6 +62,8 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
         err = [np.abs(got - relief.read(j)).mean() for j in range(64)]
         assert int(np.argmin(err)) == k
     assert sum(e["ev"] == "frame_verified" for e in events) == 64
+    if shutil.disk_usage(tmp_path).free > 4 << 30:                     # room for it: no warning
+        assert not [e for e in events if e["ev"] == "warning"]
 
 
 def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path, relief, monkeypatch):
@@ -428,8 +431,12 @@ dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
 session = Session.create(sys.argv[2], object_name="full disk", lamps=stack.lamp_indices, light_dirs=dirs)
 with DomeSim() as sim:
     with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
-        state = CaptureEngine(link, cam, session).run()
-print(json.dumps({"state": state, "reason": session.manifest["reason"]}))
+        events = []
+        state = CaptureEngine(link, cam, session, on_event=events.append).run()
+warnings = [e for e in events if e["ev"] == "warning"]
+frames_before = len([e for e in events[:events.index(warnings[0])] if e["ev"] == "frame_verified"]) if warnings else None
+print(json.dumps({"state": state, "reason": session.manifest["reason"], "warnings": warnings,
+                  "frames_before_warning": frames_before}))
 shutil.copytree(session.root, sys.argv[3])  # out of the tmpfs before it vanishes with the namespace
 """
 
@@ -451,6 +458,10 @@ def test_full_disk_stops_with_a_clear_message_and_keeps_completed_frames(tmp_pat
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["state"] == "needs_attention"
     assert "No space left on device" in out["reason"] and "free space" in out["reason"]
+    # warned at the first frame stored, with the figures: about 63 more frames cannot fit in 2 MiB
+    [warning] = out["warnings"]
+    assert warning["what"] == "disk_space_low" and out["frames_before_warning"] == 0
+    assert warning["free_bytes"] < 2 << 20 < warning["needed_bytes"] and "dome resume" in warning["reason"]
     s = Session.open(kept)
     assert 3 <= len(s.frames) < 64  # what fitted is there, and intact (open() checked every checksum)
     assert not [p for p in (kept / "original").iterdir() if p.name.startswith(".")]  # no partial file

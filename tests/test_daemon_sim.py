@@ -251,6 +251,18 @@ def test_config_file_with_a_bad_camera_cycle_is_refused_and_a_good_one_taken(tmp
     assert DaemonConfig.load(bad).policy.camera_cycle_s == 0.7
 
 
+@pytest.mark.parametrize("value", ["-1", "1.5e9", '"2G"', "true"])
+def test_config_file_with_a_bad_disk_reserve_is_refused_and_a_good_one_taken(tmp_path, value):
+    from dome.daemon import DaemonConfig
+
+    bad = tmp_path / "domed.toml"
+    bad.write_text(f"[capture]\nreserve_bytes = {value}\n")
+    with pytest.raises(ValueError, match=r"reserve_bytes.*bytes to keep free beyond what a session needs"):
+        DaemonConfig.load(bad)
+    bad.write_text("[capture]\nreserve_bytes = 0\n")
+    assert DaemonConfig.load(bad).policy.reserve_bytes == 0
+
+
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
     port = _free_port()
     token = tmp_path / "token"

@@ -23,6 +23,7 @@ import dataclasses
 import math
 
 import queue
+import shutil
 import tempfile
 import threading
 import time
@@ -62,7 +63,18 @@ class CapturePolicy:
     check_shot_every: int = 16           # fire the first lamp again after this many frames (0: no check shots)
     camera_cycle_s: float | None = None  # the camera's release-to-ready time, when known: check shots are then
                                          # spaced so their lamp has recovered (the controller's MIN_REFIRE_MS)
+    # Once the first frame is stored its size is known: when the disk holds less than the rest of the session
+    # needs (frames, their linear copies, check shots) plus this much, the operator is warned (event "warning",
+    # disk_space_low) while there is time to free space. The session goes on: a full disk stops it, resumably.
+    reserve_bytes: int = 2 << 30         # (the fit's maps, the system's own needs)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+
+def space_needed(frame_bytes: int, original_bytes: int, frames_left: int, check_shot_every: int) -> int:
+    """Bytes the rest of a session stores: frames_left frames of frame_bytes each (the original and its linear
+    copy) and the check shots among them (an original each, every check_shot_every frames; 0: none)."""
+    checks = frames_left // check_shot_every if check_shot_every > 0 else 0
+    return frames_left * frame_bytes + checks * original_bytes
 
 
 class CaptureEngine:
@@ -82,6 +94,7 @@ class CaptureEngine:
             self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0))
         self._stop_reason: str | None = None
         self._abort_requested = False
+        self._space_checked = False          # (the free space is weighed once, at the first frame stored)
         self._writer: threading.Thread | None = None  # journal writes going on beside the link (_write_beside)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
@@ -543,11 +556,14 @@ class CaptureEngine:
             check.reshoot = False           # (shot again on `dome resume`, once the camera is put right)
         verification = check.as_dict()
         try:
-            s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
-                        timestamps_us=ts, verification=verification)
+            rec = s.add_frame(lamp=r.lamp, stored=stored, linear=img, status=r.status, attempt=shots - 1,
+                              timestamps_us=ts, verification=verification)
         except (OSError, st.StackError) as exc:
             self._stop_reason = self._stop_reason or self._disk_reason(f"store lamp {r.lamp}", exc)
             return
+        if not self._space_checked:
+            self._space_checked = True
+            self._warn_if_space_short(rec)
         self._emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=None if verification["shift_px"] is None else round(verification["shift_px"], 3),
                    reason=check.reason, note=check.note,
@@ -567,6 +583,25 @@ class CaptureEngine:
             self._failed(r.lamp, shots, check.reason, reshoot=check.reshoot)
         else:
             self._since_check.append(r.lamp)
+
+    def _warn_if_space_short(self, rec) -> None:
+        """Warn (event "warning", what disk_space_low) when the session's disk holds less than the rest of the
+        session will store, from its first frame's size, plus CapturePolicy.reserve_bytes."""
+        s = self.session
+        try:
+            original = (s.root / rec.file).stat().st_size
+            frame = original + (s.root / rec.linear).stat().st_size
+            free = shutil.disk_usage(s.root).free
+        except OSError:
+            return
+        needed = space_needed(frame, original, len(s.remaining()), self.policy.check_shot_every)
+        if free >= needed + self.policy.reserve_bytes:
+            return
+        reason = (f"{free / 1e9:.2f} GB free on the disk of {s.root}; the rest of this session needs about "
+                  f"{needed / 1e9:.2f} GB ({frame / 1e6:.0f} MB a frame with its linear copy), and "
+                  f"{self.policy.reserve_bytes / 1e9:.2f} GB should stay free for the fit: free space now, or the "
+                  "session stops when the disk is full (every frame stored is kept; `dome resume` continues it)")
+        self._emit("warning", what="disk_space_low", free_bytes=free, needed_bytes=needed, reason=reason)
 
     def _disk_reason(self, what: str, exc: Exception) -> str:
         """The operator's reason for a session stopped by a write that failed (`what`: "store lamp 12", ...)."""

@@ -186,6 +186,8 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
             print(f"\n  check shot (lamp {ev['lamp']} again): {shift}, {mark}", file=out, flush=True)
         elif ev["ev"] == "retry":
             print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
+        elif ev["ev"] == "warning":
+            print(f"\n  WARNING, {ev['what'].replace('_', ' ')}: {ev['reason']}", file=out, flush=True)
         elif ev["ev"] == "fault":
             print(f"\n  {ev['what'].replace('_', ' ')}" + (f": {ev.get('cause')}" if ev.get("cause") else ""), file=out)
         elif ev["ev"] == "state" and ev.get("state") == "fitting":

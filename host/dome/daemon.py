@@ -89,6 +89,10 @@ class DaemonConfig:
         if not isinstance(cfg.policy.check_shot_every, int) or cfg.policy.check_shot_every < 0:
             raise ValueError(f"{path}: [capture] check_shot_every = {cfg.policy.check_shot_every!r}: a whole number "
                              "of frames, 0 for no check shots")
+        reserve = cfg.policy.reserve_bytes
+        if isinstance(reserve, bool) or not isinstance(reserve, int) or reserve < 0:
+            raise ValueError(f"{path}: [capture] reserve_bytes = {reserve!r}: bytes to keep free beyond what a "
+                             "session needs (a whole number, 0 or more)")
         cycle = cfg.policy.camera_cycle_s
         if cycle is not None and (isinstance(cycle, bool) or not isinstance(cycle, (int, float)) or cycle <= 0):
             raise ValueError(f"{path}: [capture] camera_cycle_s = {cycle!r}: the camera's release-to-ready time in "
