@@ -10,7 +10,8 @@ a free gain, offset and brightness ramp, from a phase correlation's reading: syn
 0.01 px). The per-frame methods then run as a capture runs them, frame by frame with only the earlier frames as
 references, on each frame with the target blanked out; a reading against reference frames j should equal the
 frame's position less the references' (the nearest lamp's; the lighting model's prediction moves by sum_j w_j p_j,
-registration.lighting_model_weights).
+registration.lighting_model_weights). A frame flagged is not taken as a reference for the frames after it, as
+in a capture; unlike a capture, the study goes on to the end.
 
 Plain functions: positions and readings in pixels of the frames given, x toward image right, y toward image top.
 """
@@ -56,8 +57,11 @@ def blank_box(img: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
     x0, y0, x1, y1 = box
     out = np.array(img, copy=True)
     h, w = out.shape[:2]
-    ring = out[max(y0 - 2, 0):min(y1 + 2, h), max(x0 - 2, 0):min(x1 + 2, w)].reshape(-1, out.shape[-1])
-    out[y0:y1, x0:x1] = np.median(ring, axis=0)
+    around = np.zeros((h, w), dtype=bool)
+    around[max(y0 - 2, 0):min(y1 + 2, h), max(x0 - 2, 0):min(x1 + 2, w)] = True
+    around[y0:y1, x0:x1] = False
+    if around.any():
+        out[y0:y1, x0:x1] = np.median(out[around], axis=0)
     return out
 
 

@@ -52,9 +52,12 @@ def test_the_fiducial_reads_each_frames_position(target):
 
 def test_the_box_is_blanked_flat():
     img = np.random.default_rng(0).random((40, 50, 3)).astype(np.float32)
+    img[5:25, 10:30] = 7.0                                         # the target: bright, and not in the fill
+    before = img.copy()
     out = blank_box(img, (10, 5, 30, 25))
-    assert np.ptp(out[5:25, 10:30], axis=(0, 1)).max() == 0 and np.array_equal(out[:5], img[:5])
-    assert np.array_equal(img, np.random.default_rng(0).random((40, 50, 3)).astype(np.float32))  # a copy
+    assert np.ptp(out[5:25, 10:30], axis=(0, 1)).max() == 0 and out[5:25, 10:30].max() < 1
+    assert np.array_equal(out[:5], img[:5]) and np.array_equal(out[25:], img[25:])
+    assert np.array_equal(img, before)                              # a copy: the frame itself is left alone
 
 
 def test_a_knock_is_read_as_a_motion_and_each_reading_against_the_motion_it_should_show(target):
