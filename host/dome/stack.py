@@ -214,9 +214,8 @@ def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: 
     out = oiio.ImageOutput.create(str(tmp))
     if out is None or not out.open(str(tmp), spec):
         raise StackError(f"cannot write {path}: {oiio.geterror()}")
-    data = np.clip(arr, 0, 1) if dtype in ("uint16", "uint8") else arr
     try:
-        ok = out.write_image(data)
+        ok = out.write_image(arr)   # (to integers OpenImageIO clamps to [0, 1], NaN to 0: no copy clipped first)
         ok = out.close() and ok
         if not ok:
             _raise_if_disk_full(path, arr.nbytes)

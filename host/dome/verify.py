@@ -89,7 +89,7 @@ from typing import NamedTuple
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from .registration import (RepeatReference, apodisation, binned_mono, block_means, channel_max, channel_mean,
+from .registration import (RepeatReference, apodisation, binned_mono, block_means, channel_mean,
                            estimate_shift, gradient_of_log, lighting_change, local_lighting_model, log_of,
                            phase_correlation, refine_shift, register_repeat)
 
@@ -294,6 +294,18 @@ class FrameCheck:
                 "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note}
 
 
+def saturated_share(img: np.ndarray, level: float = 0.999) -> float:
+    """The share of an (H, W, C) linear image's pixels with a channel at `level` or over (full scale 1): each plane
+    compared in turn, then the planes' flags or-ed (a third of the time of their maximum first, 0.14 s for 24 MP)."""
+    over = np.asarray(img) >= np.float32(level)
+    if over.ndim == 2:
+        return float(over.mean())
+    any_over = over[..., 0].copy()
+    for c in range(1, over.shape[-1]):
+        any_over |= over[..., c]
+    return float(np.count_nonzero(any_over)) / any_over.size
+
+
 def lit_side_score(img: np.ndarray, light: np.ndarray) -> float:
     """How far the image's brightness centroid lies toward the lamp's side, in [-1, 1]-ish units.
 
@@ -367,7 +379,7 @@ class Verifier:
             return FrameCheck(lamp, False, f"lamp {lamp}: the image is {img.shape[1]}x{img.shape[0]}, the session's "
                               f"are {cfg.shape[1]}x{cfg.shape[0]}: were camera settings changed?")
         mean = float(img.mean())
-        sat = float((channel_max(img) >= 0.999).mean())
+        sat = saturated_share(img)
         r = FrameCheck(lamp, True, mean=mean, saturated=sat)
         # (binned once: the same-picture check and registration both work on it)
         mono, factor = binned_mono(img, cfg.registration_size)

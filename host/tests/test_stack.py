@@ -73,6 +73,15 @@ def test_image_write_read_round_trip(tmp_path, name, dtype, tol):
     assert [p.name for p in tmp_path.iterdir()] == [name]  # no temporary file left behind
 
 
+@pytest.mark.parametrize("name, dtype", [("a.tif", "uint16"), ("a.png", "uint8")])
+def test_values_out_of_range_are_written_clamped(tmp_path, name, dtype):
+    img = np.full((4, 5, 3), 0.5, dtype=np.float32)
+    img[0, :4, 0] = [-0.3, 1.7, np.nan, np.inf]
+    st.write_image(tmp_path / name, img, dtype)
+    back = st.read_image(tmp_path / name, "linear")
+    assert back[0, :4, 0].tolist() == [0.0, 1.0, 0.0, 1.0] and np.allclose(back[1:], 0.5, atol=1 / 255)
+
+
 @pytest.mark.parametrize("name, dtype, attributes", [("a.tif", "uint16", None), ("a.jpg", "uint8", {"Compression": "jpeg:95"})])
 def test_an_image_in_memory_decodes_as_its_file_does(tmp_path, name, dtype, attributes):
     """As a check shot is compared: from the bytes downloaded, JPEG taken as sRGB by its suffix as a file is."""

@@ -269,6 +269,18 @@ def test_channel_mean_and_max_are_numpys():
     assert np.array_equal(channel_max(img), img.max(axis=-1))
 
 
+def test_the_saturated_share_counts_a_pixel_once_whichever_channels_are_full():
+    from dome.verify import saturated_share
+
+    img = np.random.default_rng(6).random((50, 60, 3)).astype(np.float32) * 0.9
+    img[3, 4] = 1.0                        # every channel full
+    img[5, 6, 2] = 1.0                     # one channel
+    img[7, 8, :2] = 0.9995                 # two, just over the level
+    img[9, 10, 1] = 0.9989                 # just under it
+    assert saturated_share(img) == 3 / img[..., 0].size == float((img.max(axis=-1) >= 0.999).mean())
+    assert saturated_share(img[..., 1]) == 2 / img[..., 0].size
+
+
 def test_lighting_model_predicts_between_lamps_and_says_when_it_extrapolates():
     rng = np.random.default_rng(1)
     a, bx, by = rng.random((3, 20, 30))
