@@ -5,9 +5,8 @@ should have read.
 Why: verify.py leaves one question open. On the two real captures at hand the per-frame readings reach several
 tenths of a pixel, and those captures drifted, so nobody can say which readings are false alarms. A capture with
 a matte target in view (a checkerboard on the baseplate, beside the object) answers it: the target looks the same
-under every lamp but for its brightness, so its position is each frame's own (Lucas-Kanade on the log crop, with
-a free gain, offset and brightness ramp, from a phase correlation's reading: synthetic shifts are read to about
-0.01 px). The per-frame methods then run as a capture runs them, frame by frame with only the earlier frames as
+under every lamp but for its brightness, so its position is each frame's own (fiducial_positions: spline shifts
+of a rendered capture are read to 0.02 px). The per-frame methods then run as a capture runs them, frame by frame with only the earlier frames as
 references, on each frame with the target blanked out; a reading against reference frames j should equal the
 frame's position less the references' (the nearest lamp's; the lighting model's prediction moves by sum_j w_j p_j,
 registration.lighting_model_weights). A frame flagged is not taken as a reference for the frames after it, as
@@ -69,50 +68,52 @@ def registration_study(stack, box: tuple[int, int, int, int], methods=REGISTRATI
                        config: VerifyConfig | None = None, progress=None) -> dict:
     """Every frame of stack.Stack `stack` (in its order, taken as the capture's), registered by each of `methods`
     with the fiducial box blanked out, against the motion the fiducial shows. config: the verification settings
-    (the registration method, fiducial box and check-shot deferral are set here). progress(done, total).
+    (the registration method, fiducial box and check-shot deferral are set here). progress(done, total): as the
+    frames are read, once each.
 
-    Returns {"box", "positions": [{lamp, dx, dy}], "methods": {method: {"frames": [{lamp, registration,
+    Returns {"box", "frames", "positions": [{lamp, dx, dy}], "methods": {method: {"frames": [{lamp, registration,
     reference_lamps, dx, dy, expected_dx, expected_dy, error_px, limit_px, flagged}], "summary": {...}}}}: a frame
     is flagged when its reading is at or over its limit; a false alarm is a flagged frame whose expected motion is
     under the limit, a miss an unflagged one whose expected motion is at or over it."""
     base = config or VerifyConfig()
-    n = len(stack.images)
-    total = n * (1 + len(methods))
-    positions = fiducial_positions((_read(stack, i, progress, i, total) for i in range(n)), box)
+    verifiers = {m: Verifier(config=VerifyConfig(**{**vars(base), "registration_method": m, "fiducial_box": None,
+                                                      "defer_to_check_shots": False})) for m in methods}
+    x0, y0, x1, y1 = box
+    n, crops, checks = len(stack.images), [], {m: [] for m in methods}
+    for i, im in enumerate(stack.images):
+        img = stack.read(i)
+        crops.append(img[y0:y1, x0:x1].copy())
+        blanked = blank_box(img, box)
+        for m, verifier in verifiers.items():
+            checks[m].append(verifier.check(im.lamp, stack.lamp(im.lamp).direction, blanked))
+        if progress:
+            progress(i + 1, n)
+    positions = fiducial_positions(crops, (0, 0, x1 - x0, y1 - y0))
     where = {im.lamp: i for i, im in enumerate(stack.images)}
     report = {"box": list(box), "frames": n,
               "positions": [{"lamp": im.lamp, "dx": round(float(x), 4), "dy": round(float(y), 4)}
                             for im, (x, y) in zip(stack.images, positions)], "methods": {}}
-    for m, method in enumerate(methods):
-        cfg = VerifyConfig(**{**vars(base), "registration_method": method, "fiducial_box": None,
-                              "defer_to_check_shots": False})
-        verifier, frames = Verifier(config=cfg), []
-        for i, im in enumerate(stack.images):
-            img = blank_box(_read(stack, i, progress, n * (m + 1) + i, total), box)
-            light = stack.lamp(im.lamp).direction
-            r = verifier.check(im.lamp, light, img)
-            if r.reference_lamp is None or r.unreliable:
-                continue
-            if r.model_lamps:
-                refs = list(r.model_lamps)
-                w = lighting_model_weights(np.array([stack.lamp(k).direction for k in refs]), light)
-            else:
-                refs, w = [r.reference_lamp], np.ones(1)
-            expected = positions[i] - w @ positions[[where[k] for k in refs]]
-            frames.append({"lamp": im.lamp, "registration": r.registration, "reference_lamps": refs,
-                           "dx": round(r.dx, 4), "dy": round(r.dy, 4),
-                           "expected_dx": round(float(expected[0]), 4), "expected_dy": round(float(expected[1]), 4),
-                           "error_px": round(float(np.hypot(r.dx - expected[0], r.dy - expected[1])), 4),
-                           "limit_px": r.limit_px, "flagged": bool(r.shift_px >= r.limit_px)})
-        report["methods"][method] = {"frames": frames, "summary": _summary(frames)}
+    for m in methods:
+        frames = [_against(r, i, stack, positions, where) for i, r in enumerate(checks[m])
+                  if r.reference_lamp is not None and not r.unreliable]
+        report["methods"][m] = {"frames": frames, "summary": _summary(frames)}
     return report
 
 
-def _read(stack, i, progress, done, total):
-    img = stack.read(i)
-    if progress:
-        progress(done + 1, total)
-    return img
+def _against(r, i: int, stack, positions: np.ndarray, where: dict) -> dict:
+    """Frame i's verification `r` beside the reading its references' positions call for."""
+    light = stack.lamp(r.lamp).direction
+    if r.model_lamps:
+        refs = list(r.model_lamps)
+        w = lighting_model_weights(np.array([stack.lamp(k).direction for k in refs]), light)
+    else:
+        refs, w = [r.reference_lamp], np.ones(1)
+    expected = positions[i] - w @ positions[[where[k] for k in refs]]
+    return {"lamp": r.lamp, "registration": r.registration, "reference_lamps": refs,
+            "dx": round(r.dx, 4), "dy": round(r.dy, 4),
+            "expected_dx": round(float(expected[0]), 4), "expected_dy": round(float(expected[1]), 4),
+            "error_px": round(float(np.hypot(r.dx - expected[0], r.dy - expected[1])), 4),
+            "limit_px": r.limit_px, "flagged": bool(r.shift_px >= r.limit_px)}
 
 
 def _summary(frames: list[dict]) -> dict:
