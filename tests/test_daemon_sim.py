@@ -239,28 +239,20 @@ def test_config_file_with_a_bad_check_shot_interval_is_refused(tmp_path, value):
         DaemonConfig.load(bad)
 
 
-@pytest.mark.parametrize("value", ["0", "-0.05", '"fast"', "true"])
-def test_config_file_with_a_bad_camera_cycle_is_refused_and_a_good_one_taken(tmp_path, value):
+@pytest.mark.parametrize("key, value, message, good", [
+    *[("camera_cycle_s", v, r"camera_cycle_s.*release-to-ready time in seconds", 0.7)
+      for v in ["0", "-0.05", '"fast"', "true"]],
+    *[("reserve_bytes", v, r"reserve_bytes.*bytes to keep free beyond what a session needs", 0)
+      for v in ["-1", "1.5e9", '"2G"', "true"]]])
+def test_config_file_with_a_bad_capture_number_is_refused_and_a_good_one_taken(tmp_path, key, value, message, good):
     from dome.daemon import DaemonConfig
 
     bad = tmp_path / "domed.toml"
-    bad.write_text(f"[capture]\ncamera_cycle_s = {value}\n")
-    with pytest.raises(ValueError, match=r"camera_cycle_s.*release-to-ready time in seconds"):
+    bad.write_text(f"[capture]\n{key} = {value}\n")
+    with pytest.raises(ValueError, match=message):
         DaemonConfig.load(bad)
-    bad.write_text("[capture]\ncamera_cycle_s = 0.7\n")
-    assert DaemonConfig.load(bad).policy.camera_cycle_s == 0.7
-
-
-@pytest.mark.parametrize("value", ["-1", "1.5e9", '"2G"', "true"])
-def test_config_file_with_a_bad_disk_reserve_is_refused_and_a_good_one_taken(tmp_path, value):
-    from dome.daemon import DaemonConfig
-
-    bad = tmp_path / "domed.toml"
-    bad.write_text(f"[capture]\nreserve_bytes = {value}\n")
-    with pytest.raises(ValueError, match=r"reserve_bytes.*bytes to keep free beyond what a session needs"):
-        DaemonConfig.load(bad)
-    bad.write_text("[capture]\nreserve_bytes = 0\n")
-    assert DaemonConfig.load(bad).policy.reserve_bytes == 0
+    bad.write_text(f"[capture]\n{key} = {good}\n")
+    assert getattr(DaemonConfig.load(bad).policy, key) == good
 
 
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):

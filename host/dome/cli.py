@@ -350,7 +350,7 @@ def _verify_against_fiducial(args, path: Path) -> int:
     try:
         stack = open_stack(path)
         x0, y0, x1, y1 = box = args.against_fiducial
-        h, w = stack.read(0).shape[:2]
+        h, w = stack.shape()
         if x1 > w or y1 > h:
             raise ValueError(f"the box {x0},{y0},{x1},{y1} reaches outside the {w}x{h} frames")
         report = regstudy.registration_study(stack, box, progress=None if args.json else _frames_read)
