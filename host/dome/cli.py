@@ -341,8 +341,6 @@ def _fiducial_box(text: str) -> tuple[int, int, int, int]:
 
 def _verify_against_fiducial(args, path: Path) -> int:
     """dome verify --against-fiducial: each per-frame registration method against the motion a fiducial shows."""
-    import numpy as np
-
     from . import regstudy
     from .stack import StackError, open_stack
 
@@ -361,8 +359,7 @@ def _verify_against_fiducial(args, path: Path) -> int:
     if args.json:
         print(json.dumps(report, indent=1))
         return 0
-    pos = np.array([[p["dx"], p["dy"]] for p in report["positions"]])
-    span = np.ptp(pos, axis=0)
+    span = report["span_px"]
     print(f"fiducial: the camera moved over {span[0]:.2f} px in x and {span[1]:.2f} px in y across "
           f"{report['frames']} frames")
     for method, m in report["methods"].items():

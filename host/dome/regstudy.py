@@ -71,7 +71,7 @@ def registration_study(stack, box: tuple[int, int, int, int], methods=REGISTRATI
     (the registration method, fiducial box and check-shot deferral are set here). progress(done, total): as the
     frames are read, once each.
 
-    Returns {"box", "frames", "positions": [{lamp, dx, dy}], "methods": {method: {"frames": [{lamp, registration,
+    Returns {"box", "frames", "span_px" (x, y: the positions' range), "positions": [{lamp, dx, dy}], "methods": {method: {"frames": [{lamp, registration,
     reference_lamps, dx, dy, expected_dx, expected_dy, error_px, limit_px, flagged}], "summary": {...}}}}: a frame
     is flagged when its reading is at or over its limit; a false alarm is a flagged frame whose expected motion is
     under the limit, a miss an unflagged one whose expected motion is at or over it."""
@@ -90,7 +90,7 @@ def registration_study(stack, box: tuple[int, int, int, int], methods=REGISTRATI
             progress(i + 1, n)
     positions = fiducial_positions(crops, (0, 0, x1 - x0, y1 - y0))
     where = {im.lamp: i for i, im in enumerate(stack.images)}
-    report = {"box": list(box), "frames": n,
+    report = {"box": list(box), "frames": n, "span_px": [round(float(v), 4) for v in np.ptp(positions, axis=0)],
               "positions": [{"lamp": im.lamp, "dx": round(float(x), 4), "dy": round(float(y), 4)}
                             for im, (x, y) in zip(stack.images, positions)], "methods": {}}
     for m in methods:
