@@ -138,6 +138,56 @@ def test_a_store_that_fails_unexpectedly_stops_the_session_with_a_reason_and_kee
     assert all(s.frames[k].ok for k in relief.lamp_indices[:5]) and 5 not in s.frames
 
 
+def test_a_frame_that_cannot_be_decoded_is_shot_again_and_the_frames_stay_in_order_when_records_lag(
+        tmp_path, relief, monkeypatch):
+    """The worker decodes and checks a frame in one thread ("verify") and records it in the next ("record"). Lamp
+    5's first file will not decode: it is failed and shot again. Recording is slowed for lamps 20 and 21 (a disk
+    that holds the linear copies back), so "verify" runs ahead: the records and their verdicts still come in the
+    order shot, each for its own lamp."""
+    read, add = st.read_image, Session.add_frame
+    spoiled = []
+
+    def read_image(path, *args, **kw):
+        if str(path).endswith("original/lamp05.tif") and not spoiled:
+            spoiled.append(path)
+            raise st.StackError(f"cannot read {path}: simulated broken file")
+        return read(path, *args, **kw)
+
+    def slow_add(self, **kw):
+        if kw["lamp"] in (20, 21):
+            time.sleep(0.4)
+        return add(self, **kw)
+
+    monkeypatch.setattr(st, "read_image", read_image)
+    monkeypatch.setattr(Session, "add_frame", slow_add)
+    s, state, events = capture(tmp_path, relief)
+    assert state == "done" and spoiled and s.frames[5].ok and s.frames[5].attempt == 1
+    failed = [j for j in s.read_journal() if j["ev"] == "frame_failed"]
+    assert [j["lamp"] for j in failed] == [5] and "could not be decoded" in failed[0]["reason"]
+    stored = [j["lamp"] for j in s.read_journal() if j["ev"] == "stored" and j["file"].startswith("original/")]
+    recorded = [j["lamp"] for j in s.read_journal() if j["ev"] == "frame"]
+    assert [k for k in stored if k != 5] + [5] == recorded
+    verdicts = [e["lamp"] for e in events if e["ev"] == "frame_verified"]
+    assert verdicts == recorded and [r["status"] for r in s.verification_report()] == ["ok"] * 64
+
+
+def test_a_check_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(
+        tmp_path, relief, monkeypatch):
+    from dome.verify import Verifier
+
+    check = Verifier.check
+
+    def broken(self, lamp, light, img):
+        if lamp == 7:
+            raise RuntimeError("simulated bug")
+        return check(self, lamp, light, img)
+
+    monkeypatch.setattr(Verifier, "check", broken)
+    s, state, _ = capture(tmp_path, relief)
+    assert state == "needs_attention" and "verification failed unexpectedly: simulated bug" in s.manifest["reason"]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:7]) and 7 not in s.frames
+
+
 def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
     session = new_session(tmp_path, relief)
     with DomeSim() as sim:

@@ -10,9 +10,10 @@ step with the lamps: the session stops too.
 
 The hot path per frame is short: as soon as the camera announces the frame's file the controller is told NEXT;
 the file is then downloaded, and stored (temp, fsync, rename) and journalled in a store thread, while the next frame
-is released and exposed (a busy disk's fsync does not hold the next NEXT back). Decoding, verification and the
-linear 16-bit copy run meanwhile in a worker thread; a frame that fails verification, or whose file is lost before
-it is stored, is shot again in the next pass over the remaining lamps.
+is released and exposed (a busy disk's fsync does not hold the next NEXT back). Decoding and verification, then
+the linear 16-bit copy and the frame's record, run meanwhile in two worker threads one after the other ("verify"
+and "record"); a frame that fails verification, or whose file is lost before it is stored, is shot again in the
+next pass over the remaining lamps.
 
 Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
 Session, so it runs the same against the simulated dome and a real one.
@@ -38,7 +39,7 @@ from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
 from .protocol import LinkError, PortLost
 from .session import Session
-from .verify import Verifier, VerifyConfig, check_repeat, prepare_check_reference
+from .verify import FrameCheck, Verifier, VerifyConfig, check_repeat, one_blas_thread, prepare_check_reference
 
 STATUS_ADVICE = {
     "NO_FLASH": "did not fire — check the flash unit and its trigger cable",
@@ -98,12 +99,24 @@ class CaptureEngine:
         self._writer: threading.Thread | None = None  # journal writes going on beside the link (_write_beside)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
+        # The worker is two threads in a row: "verify" decodes a stored frame and checks it (Verifier.check), and
+        # hands it on to "record", which writes its linear copy, journals it and acts on the verdict. For a 24 MP
+        # frame those took 0.39 and 0.29 s, one after the other 0.66-0.70 s, beside a camera cycle of 0.67 s;
+        # side by side, the next frame decoded while this one is written, 0.43-0.49 s between verdicts on this
+        # two-core machine, busy on both, 0.62-0.81 s while its disk still wrote back the run before
+        # (bench/session.py). The verdicts keep their order: everything that reads
+        # or changes the session's records is in "record". One decoded frame at most waits between them (a 24 MP
+        # frame decoded is 0.29 GB).
         self._work: queue.Queue = queue.Queue()
-        self._frames_queued = 0              # frames handed to the worker and not yet verified (not check shots)
+        self._checked: queue.Queue = queue.Queue(maxsize=1)
+        self._frames_queued = 0              # frames handed to the worker and not yet recorded (not check shots)
         self._frames_done = threading.Condition()
         self._worker = threading.Thread(target=self._serve, args=(self._work, self._verify_item), name="verify",
                                         daemon=True)
         self._worker.start()
+        self._recorder = threading.Thread(target=self._serve, args=(self._checked, self._record_item),
+                                          name="record", daemon=True)
+        self._recorder.start()
         # Files downloaded, to be stored (atomic write, fsyncs, journal) in a thread of their own: on a busy disk a
         # store took up to 100 ms, and in this thread it held the next frame's NEXT back by as long.
         self._stores: queue.Queue = queue.Queue()
@@ -133,6 +146,12 @@ class CaptureEngine:
 
     # ------------------------------------------------------------------ the run
     def run(self) -> str:
+        # BLAS on one thread for the run: the worker's two threads check frames and check shots at the same time
+        # (verify.one_blas_thread says why this is held here, and not check by check).
+        with one_blas_thread():
+            return self._run()
+
+    def _run(self) -> str:
         s = self.session
         # A file from an exposure before this run may still be queued: taken for this run's first, it would put
         # every file one lamp out. It is taken off when the first frame event comes (see _on_frame): the camera's
@@ -151,6 +170,7 @@ class CaptureEngine:
         while s.remaining() and self._stop_reason is None and not self._abort_requested:
             self._stores.join()
             self._work.join()  # the last pass's check shot may still be compared: its verdict before shooting more
+            self._checked.join()
             if self._stop_reason is not None:
                 break
             lamps = [] if confirm_first else s.remaining()
@@ -187,6 +207,8 @@ class CaptureEngine:
         self._storer.join()
         self._work.put(None)
         self._worker.join()
+        self._checked.put(None)
+        self._recorder.join()
         exports = self._exports if self._exports is not None else self._write_exports_if_complete()
         if exports is True and (self._abort_requested or self._stop_reason):
             s.remove_exports()    # the last check shot failed: the session is not done
@@ -214,7 +236,7 @@ class CaptureEngine:
         """Every frame shot and verified: the state "verifying" and the exports are written. True once written,
         the OSError that stopped them, None when the session is not complete.
 
-        The worker calls this as soon as it has verified the session's last frame (_verify_item), which is while
+        The worker calls this as soon as it has recorded the session's last frame (_record_item), which is while
         the camera exposes and delivers the last check shot: their 10-20 ms of disk were otherwise one of the
         costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
         exports away again (run())."""
@@ -252,8 +274,8 @@ class CaptureEngine:
             self._writer = None
 
     def _frames_verified(self):
-        """Wait until the worker has verified every frame handed to it (a check shot after them may still be
-        compared)."""
+        """Wait until the worker has verified and recorded every frame handed to it (a check shot after them may
+        still be compared)."""
         with self._frames_done:
             self._frames_done.wait_for(lambda: self._frames_queued == 0)
 
@@ -528,12 +550,31 @@ class CaptureEngine:
         self._stop_reason = self._stop_reason or f"{check.reason}{since}: {advice}"
 
     def _verify_item(self, item: tuple):
+        """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record".
+        A check shot passes through untouched: it is compared with its lamp's frame once that is recorded."""
+        if item[0] == "check":
+            self._checked.put(item)
+            return
+        r, shots, stored, ts = item
+        outcome: tuple | str | Exception = RuntimeError("not verified")
+        try:
+            img = st.read_image(self.session.root / stored)
+            outcome = (img, self.verifier.check(r.lamp, self.session.light_direction(r.lamp), img))
+        except st.StackError as exc:
+            outcome = f"lamp {r.lamp}: the image could not be decoded ({exc})"
+        except Exception as exc:  # (raised again in "record", which stops the session with it)
+            outcome = exc
+        finally:
+            self._checked.put(("frame", r, shots, stored, ts, outcome))
+
+    def _record_item(self, item: tuple):
+        """The "record" thread: compare a check shot, or record a checked frame (_record_one)."""
         try:
             if item[0] == "check":
                 self._check_one(*item[1:])
             else:
                 try:
-                    self._verify_one(*item)
+                    self._record_one(*item[1:])
                     if self._exports is None:   # (before the count: run() waits for it, then reads _exports)
                         self._exports = self._write_exports_if_complete()
                 finally:
@@ -543,14 +584,17 @@ class CaptureEngine:
         except Exception as exc:  # a bug here must not hang the session
             self._stop_reason = self._stop_reason or f"verification failed unexpectedly: {exc}"
 
-    def _verify_one(self, r: FrameResult, shots: int, stored: str, ts: dict):
+    def _record_one(self, r: FrameResult, shots: int, stored: str, ts: dict,
+                    outcome: tuple[np.ndarray, FrameCheck] | str | Exception):
+        """Record a frame as "verify" found it (outcome: the decoded image and its check, why it could not be
+        decoded, or the error that stopped its check), and act on the verdict."""
         s = self.session
-        try:
-            img = st.read_image(s.root / stored)
-        except st.StackError as exc:
-            self._failed(r.lamp, shots, f"lamp {r.lamp}: the image could not be decoded ({exc})")
+        if isinstance(outcome, Exception):
+            raise outcome
+        if isinstance(outcome, str):
+            self._failed(r.lamp, shots, outcome)
             return
-        check = self.verifier.check(r.lamp, s.light_direction(r.lamp), img)
+        img, check = outcome
         if self._distrust and check.ok:  # shot after the camera moved or its files fell out of step
             check.ok, check.reason = False, self._distrust
             check.reshoot = False           # (shot again on `dome resume`, once the camera is put right)

@@ -196,13 +196,24 @@ def _blas() -> ThreadpoolController:
     return ThreadpoolController()
 
 
+def one_blas_thread():
+    """A context: BLAS on one thread within it (threadpoolctl). Its matrices here are small (the upsampled DFT's,
+    least squares over a few dozen lamps): OpenBLAS's second thread only spun, and doubled a check's CPU time
+    (47 -> 96 ms per 512x384 frame) beside a capture that needs that core for the camera's files.
+
+    OpenBLAS (without OpenMP) has one thread pool for the process, and threadpoolctl lets only one thread at a time
+    set its size: the first to set it, until it leaves its last limit; the others' limits do nothing. Two threads
+    checking at once (a capture's "verify" and "record") would each come and go, and the first to leave would lift
+    the limit from under the other. So a capture holds the limit for its whole run, from its own thread
+    (CaptureEngine.run), and the limits of the checks within do nothing."""
+    return _blas().limit(limits=1, user_api="blas")
+
+
 def _one_blas_thread(fn):
-    """Run fn with BLAS on one thread. Its matrices here are small (the upsampled DFT's, least squares over a few
-    dozen lamps): OpenBLAS's second thread only spun, and doubled a check's CPU time (47 -> 96 ms per 512x384
-    frame) beside a capture that needs that core for the camera's files."""
+    """Run fn with BLAS on one thread (one_blas_thread)."""
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        with _blas().limit(limits=1, user_api="blas"):
+        with one_blas_thread():
             return fn(*args, **kwargs)
     return run
 

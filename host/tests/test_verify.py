@@ -413,3 +413,59 @@ def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item1
     card = np.repeat((0.3 + 0.2 * xs / 300 + 0.1 * ys / 200)[..., None], 3, axis=2).astype(np.float32)
     blank = check_repeat(0, _reshoot(card, 5), _reshoot(card, 6, 0.3, 0.0), VerifyConfig())
     assert blank.status == "inconclusive" and "too little texture" in blank.reason
+
+
+
+def test_blas_is_held_to_one_thread_while_checks_overlap_under_a_capture_and_given_back_after():
+    """A capture holds BLAS to one thread for its run (CaptureEngine.run), while its "verify" and "record" threads
+    check frames at the same time: it stays on one thread however their checks overlap, and has its threads back
+    after; a check after that, in a thread of its own, holds it to one thread again."""
+    import threading
+
+    from threadpoolctl import threadpool_info
+
+    from dome.verify import _one_blas_thread, one_blas_thread
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = {}
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+
+    @_one_blas_thread
+    def first():
+        a_in.set()
+        b_in.wait(5)
+        seen["a"] = blas_threads()
+
+    @_one_blas_thread
+    def second():
+        b_in.set()
+        a_out.wait(5)
+        seen["b after a left"] = blas_threads()
+
+    @_one_blas_thread
+    def later():
+        seen["later"] = blas_threads()
+
+    if min(blas_threads()) < 2:
+        pytest.skip("BLAS runs on one thread here already")
+    threads = blas_threads()
+
+    def run():
+        with one_blas_thread():
+            ta = threading.Thread(target=lambda: (first(), a_out.set()))
+            tb = threading.Thread(target=second)
+            ta.start()
+            a_in.wait(5)
+            tb.start()
+            ta.join(5), tb.join(5)
+            seen["run"] = blas_threads()
+        seen["after"] = blas_threads()
+
+    capture = threading.Thread(target=run)     # (the daemon runs a capture in a thread of its own)
+    capture.start(), capture.join(5)
+    t = threading.Thread(target=later)
+    t.start(), t.join(5)
+    assert seen == {"a": {1}, "b after a left": {1}, "run": {1}, "after": threads, "later": {1}}
+    assert blas_threads() == threads
