@@ -14,7 +14,8 @@ The camera-bound minimum = exposures x (shutter lag + exposure + transfer) of th
 Also the verifier's own cost per frame (it runs in a worker thread beside the capture, so it limits the session
 only when it is slower than the camera), for both registration methods, on frames of the largest size registration
 works at (512 wide; larger frames are binned down to it first); and the verification worker's steps for a frame
-of a 24 MP camera (store, decode, verify, linear copy).
+of a 24 MP camera (store, decode, verify, linear copy), one after the other, then the rate at which the capture
+engine's own threads get through such frames, their stages side by side.
 Last line: session frames=64 wall_s=W min_s=M ratio=R overhead_ms_median=O (the DSLR profile).
 """
 import statistics
@@ -27,12 +28,14 @@ import numpy as np
 import serial
 
 from dome import stack as st
+from dome.camera import CameraEvent
 from dome.capture import CaptureEngine, CapturePolicy
+from dome.controller import FrameResult
 from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim, synth
-from dome.verify import Verifier, VerifyConfig
+from dome.verify import Verifier, VerifyConfig, one_blas_thread
 
 PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000) / 1e6}  # s per frame
 
@@ -114,23 +117,32 @@ def verify_cost(stack, method: str) -> tuple[float, float]:
     return statistics.median(costs), max(costs)
 
 
-def large_frame_cost(stack, workdir: Path, frames: int = 8, shape: tuple[int, int] = (4000, 6000)) -> dict:
-    """Median wall milliseconds of the verification worker's steps for a frame of a 24 MP camera (a frame of
-    `stack` with each pixel repeated to `shape`, stored as an 8-bit JPEG as a camera delivers it): store the
-    original, decode it, verify it, write its linear copy and journal it (Session.add_frame)."""
-    dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
-    session = Session.create(workdir / "large", object_name="bench-large", lamps=stack.lamp_indices,
-                             light_dirs=dirs)
-    verifier = Verifier(config=VerifyConfig())
-    steps = {"store": [], "decode": [], "verify": [], "linear copy": []}
-    for i, im in enumerate(stack.images[:frames]):
+def large_frames(stack, workdir: Path, frames: int = 12, shape: tuple[int, int] = (4000, 6000)) -> list[bytes]:
+    """The first `frames` frames of `stack` as a 24 MP camera delivers them: each pixel repeated to `shape`,
+    encoded as 8-bit JPEG (the files' bytes)."""
+    files = []
+    for i in range(frames):
         img = stack.read(i)
         f = -(-shape[1] // img.shape[1])
         big = np.repeat(np.repeat(img, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         jpeg = workdir / "large.jpg"
         st.write_image(jpeg, st.linear_to_srgb(big), "uint8", {"Compression": "jpeg:95"})
-        data = jpeg.read_bytes()
-        del big
+        files.append(jpeg.read_bytes())
+    return files
+
+
+def _large_session(stack, workdir: Path, name: str) -> Session:
+    dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
+    return Session.create(workdir / name, object_name=f"bench-{name}", lamps=stack.lamp_indices, light_dirs=dirs)
+
+
+def large_frame_cost(stack, files: list[bytes], workdir: Path) -> dict:
+    """Median wall milliseconds of the verification worker's steps for each of `files` (large_frames), one after
+    the other: store the original, decode it, verify it, write its linear copy and journal it (Session.add_frame)."""
+    session = _large_session(stack, workdir, "large")
+    verifier = Verifier(config=VerifyConfig())
+    steps = {"store": [], "decode": [], "verify": [], "linear copy": []}
+    for im, data in zip(stack.images, files):
         t0 = time.perf_counter()
         stored = session.store_original(im.lamp, data, ".jpg")
         t1 = time.perf_counter()
@@ -143,7 +155,44 @@ def large_frame_cost(stack, workdir: Path, frames: int = 8, shape: tuple[int, in
         t4 = time.perf_counter()
         for name, a, b in zip(steps, (t0, t1, t2, t3), (t1, t2, t3, t4)):
             steps[name].append(1000 * (b - a))
+        del frame
     return {name: statistics.median(v) for name, v in steps.items()}
+
+
+class _FilesInMemory:
+    """What the capture engine downloads from: the camera's files, already in memory (download is all it calls
+    once a file is announced)."""
+
+    def __init__(self, files: dict[str, bytes]):
+        self.files = files
+
+    def download(self, folder: str, name: str) -> bytes:
+        return self.files[name]
+
+
+def large_frame_pipeline(stack, files: list[bytes], workdir: Path) -> tuple[float, float]:
+    """The capture engine's own store and worker threads (store, then "verify", then "record") on `files` handed
+    to them all at once, as a camera announces them: wall milliseconds per frame from the first hand-over to the
+    last frame recorded, and between one frame's verdict and the next's once the stages all have work (the rate
+    the worker keeps up with, its stages side by side)."""
+    session = _large_session(stack, workdir, "pipeline")
+    names = {f"IMG_{i:04d}.JPG": data for i, data in enumerate(files)}
+    verdicts = []
+    engine = CaptureEngine(None, _FilesInMemory(names), session, CapturePolicy(),
+                           on_event=lambda e: verdicts.append(time.perf_counter()) if e["ev"] == "frame_verified"
+                           else None)
+    with one_blas_thread():     # (as CaptureEngine.run holds it)
+        t0 = time.perf_counter()
+        for i, (im, name) in enumerate(zip(stack.images, names)):
+            r = FrameResult(frame=i, lamp=im.lamp, status="OK", attempt=0, t_release=0, t_xsync=0, t_fire=0,
+                            t_confirm=0, pulse_us=0, xsync_count=1)
+            engine._pending = ("frame", r, CameraEvent("file_added", "/DCIM", name), 1)
+            engine._store_pending()
+        engine._frames_verified()
+        wall = time.perf_counter() - t0
+    if len(session.frames) != len(files) or engine._stop_reason:
+        sys.exit(f"the worker recorded {len(session.frames)} of {len(files)} large frames: {engine._stop_reason}")
+    return 1000 * wall / len(files), 1000 * statistics.median(np.diff(verdicts[1:]))
 
 
 def main():
@@ -154,10 +203,15 @@ def main():
         for method in ("nearest-lamp", "lighting-model"):
             med, worst = verify_cost(wide, method)
             print(f"verify {method}: {med:.0f} ms per frame median, {worst:.0f} ms max (512x384 frames)", flush=True)
-        cost = large_frame_cost(wide, tmp)
+        files = large_frames(wide, tmp)
+        cost = large_frame_cost(wide, files, tmp)
+        overall, rate = large_frame_pipeline(wide, files, tmp)
         print("verification worker per frame at 6000x4000 (24 MP JPEG), median ms: "
               + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()) + f"; total {sum(cost.values()):.0f} "
+              f"one after the other; the capture engine's threads, stages side by side: {overall:.0f} a frame "
+              f"over {len(files)} frames, {rate:.0f} between verdicts (median) "
               f"(the dslr profile's frame is {1000 * PROFILES['dslr']:.0f} ms)", flush=True)
+        del files
         lines = []
         n, exposures, wall, minimum, med, worst, _ = run("dslr", stack, tmp / "plain", check_shot_every=0)
         print(f"dslr without check shots: {n} frames in {wall:.2f} s, camera-bound minimum {minimum:.2f} s, "
