@@ -123,19 +123,25 @@ def test_a_check_shot_is_recorded_only_once_stored_and_not_at_all_when_its_store
     assert journal[checks[0]]["status"] == "ok" and (s.root / journal[first]["file"]).exists()
 
 
-def test_a_store_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(tmp_path, relief,
-                                                                                                   monkeypatch):
-    store = Session.store_original
+@pytest.mark.parametrize("step,lamp,reason", [("store", 5, "storing a frame failed unexpectedly"),
+                                              ("check", 7, "verification failed unexpectedly")])
+def test_a_step_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(
+        tmp_path, relief, monkeypatch, step, lamp, reason):
+    """A bug in the store thread, or in the worker's check ("verify": the session stops from "record")."""
+    from dome.verify import Verifier
 
-    def broken(self, lamp, data, suffix):
-        if lamp == 5:
+    cls, name = {"store": (Session, "store_original"), "check": (Verifier, "check")}[step]
+    real = getattr(cls, name)
+
+    def broken(self, k, *args):
+        if k == lamp:
             raise RuntimeError("simulated bug")
-        return store(self, lamp, data, suffix)
+        return real(self, k, *args)
 
-    monkeypatch.setattr(Session, "store_original", broken)
+    monkeypatch.setattr(cls, name, broken)
     s, state, _ = capture(tmp_path, relief)
-    assert state == "needs_attention" and "storing a frame failed unexpectedly: simulated bug" in s.manifest["reason"]
-    assert all(s.frames[k].ok for k in relief.lamp_indices[:5]) and 5 not in s.frames
+    assert state == "needs_attention" and f"{reason}: simulated bug" in s.manifest["reason"]
+    assert all(s.frames[k].ok for k in relief.lamp_indices[:lamp]) and lamp not in s.frames
 
 
 def test_a_frame_that_cannot_be_decoded_is_shot_again_and_the_frames_stay_in_order_when_records_lag(
@@ -169,23 +175,6 @@ def test_a_frame_that_cannot_be_decoded_is_shot_again_and_the_frames_stay_in_ord
     assert [k for k in stored if k != 5] + [5] == recorded
     verdicts = [e["lamp"] for e in events if e["ev"] == "frame_verified"]
     assert verdicts == recorded and [r["status"] for r in s.verification_report()] == ["ok"] * 64
-
-
-def test_a_check_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keeps_what_came_before(
-        tmp_path, relief, monkeypatch):
-    from dome.verify import Verifier
-
-    check = Verifier.check
-
-    def broken(self, lamp, light, img):
-        if lamp == 7:
-            raise RuntimeError("simulated bug")
-        return check(self, lamp, light, img)
-
-    monkeypatch.setattr(Verifier, "check", broken)
-    s, state, _ = capture(tmp_path, relief)
-    assert state == "needs_attention" and "verification failed unexpectedly: simulated bug" in s.manifest["reason"]
-    assert all(s.frames[k].ok for k in relief.lamp_indices[:7]) and 7 not in s.frames
 
 
 def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the_first_lamp(tmp_path, relief):
