@@ -11,9 +11,9 @@ step with the lamps: the session stops too.
 The hot path per frame is short: as soon as the camera announces the frame's file the controller is told NEXT;
 the file is then downloaded, and stored (temp, fsync, rename) and journalled in a store thread, while the next frame
 is released and exposed (a busy disk's fsync does not hold the next NEXT back). Decoding and verification, then
-the linear 16-bit copy and the frame's record, run meanwhile in two worker threads one after the other ("verify"
-and "record"); a frame that fails verification, or whose file is lost before it is stored, is shot again in the
-next pass over the remaining lamps.
+the linear 16-bit copy and the frame's record, run meanwhile in a worker thread ("verify"; a large frame's record
+in a second one, "record", beside the next frame's decoding); a frame that fails verification, or whose file is
+lost before it is stored, is shot again in the next pass over the remaining lamps.
 
 Used by the daemon (in its worker thread) and by tests; it only needs an open protocol Link, a Camera and a
 Session, so it runs the same against the simulated dome and a real one.
@@ -79,6 +79,13 @@ def space_needed(frame_bytes: int, original_bytes: int, frames_left: int, check_
 
 
 class CaptureEngine:
+    # Frames larger than this (pixels) are recorded in the worker's second thread, beside the next one's decoding;
+    # smaller ones in its first, as soon as they are checked. A 512x384 frame takes 20-50 ms to check and record,
+    # well inside any camera's cycle, and with every frame handed over the fast camera's session (55 ms a frame,
+    # 320x240) read 1.029-1.030x the minimum against 1.027-1.028x before the split (medians of five runs,
+    # interleaved); with small frames kept in one thread, 1.026-1.029x against 1.026-1.035x.
+    pipeline_from_px = 4_000_000
+
     def __init__(self, link, camera: Camera, session: Session, policy: CapturePolicy | None = None,
                  on_event: Callable[[dict], None] | None = None, reconnect: Callable[[], object] | None = None):
         """reconnect(): opens the controller again after its port went away and returns the new Link (raises
@@ -104,9 +111,9 @@ class CaptureEngine:
         # frame those took 0.39 and 0.29 s, one after the other 0.66-0.70 s, beside a camera cycle of 0.67 s;
         # side by side, the next frame decoded while this one is written, 0.43-0.49 s between verdicts on this
         # two-core machine, busy on both, 0.62-0.81 s while its disk still wrote back the run before
-        # (bench/session.py). The verdicts keep their order: everything that reads
-        # or changes the session's records is in "record". One decoded frame at most waits between them (a 24 MP
-        # frame decoded is 0.29 GB).
+        # (bench/session.py). The verdicts keep their order: everything that reads or changes the session's records
+        # is in "record". One decoded frame at most waits between them (a 24 MP frame decoded is 0.29 GB).
+        # A frame of at most pipeline_from_px pixels is recorded by "verify" itself (_verify_item).
         self._work: queue.Queue = queue.Queue()
         self._checked: queue.Queue = queue.Queue(maxsize=1)
         self._frames_queued = 0              # frames handed to the worker and not yet recorded (not check shots)
@@ -550,25 +557,34 @@ class CaptureEngine:
         self._stop_reason = self._stop_reason or f"{check.reason}{since}: {advice}"
 
     def _verify_item(self, item: tuple):
-        """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record".
-        A check shot passes through untouched: it is compared with its lamp's frame once that is recorded."""
+        """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record"
+        (a frame of at most pipeline_from_px pixels is recorded here, once "record" has nothing left). A check shot
+        passes through untouched: it is compared with its lamp's frame once that is recorded."""
         if item[0] == "check":
             self._checked.put(item)
             return
         r, shots, stored, ts = item
         outcome: tuple | str | Exception = RuntimeError("not verified")
+        small = False
         try:
             img = st.read_image(self.session.root / stored)
+            small = img.shape[0] * img.shape[1] <= self.pipeline_from_px
             outcome = (img, self.verifier.check(r.lamp, self.session.light_direction(r.lamp), img))
         except st.StackError as exc:
             outcome = f"lamp {r.lamp}: the image could not be decoded ({exc})"
         except Exception as exc:  # (raised again in "record", which stops the session with it)
             outcome = exc
         finally:
-            self._checked.put(("frame", r, shots, stored, ts, outcome))
+            checked = ("frame", r, shots, stored, ts, outcome)
+            if small:
+                self._checked.join()     # (what "record" holds comes first: a check shot, an earlier frame)
+                self._record_item(checked)
+            else:
+                self._checked.put(checked)
 
     def _record_item(self, item: tuple):
-        """The "record" thread: compare a check shot, or record a checked frame (_record_one)."""
+        """The "record" thread (or "verify", for a small frame): compare a check shot, or record a checked frame
+        (_record_one)."""
         try:
             if item[0] == "check":
                 self._check_one(*item[1:])
