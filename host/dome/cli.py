@@ -339,25 +339,36 @@ def _fiducial_box(text: str) -> tuple[int, int, int, int]:
     return x0, y0, x1, y1
 
 
+def _stack_study(args, path: Path, option: str, run, plot) -> dict:
+    """A `dome verify` study over a session's or a stack folder's frames: report = run(stack, progress), its plot
+    drawn by plot(report, file) for --plot, and printed as JSON for --json (the caller prints it otherwise)."""
+    from .stack import StackError, open_stack
+
+    path = _stack_folder(args, path, option)
+    try:
+        report = run(open_stack(path), None if args.json else _frames_read)
+    except (StackError, ValueError, OSError) as exc:
+        raise SystemExit(f"dome verify {option}: {exc}") from None
+    if args.plot:
+        plot(report, args.plot)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    return report
+
+
 def _verify_against_fiducial(args, path: Path) -> int:
     """dome verify --against-fiducial: each per-frame registration method against the motion a fiducial shows."""
     from . import regstudy
-    from .stack import StackError, open_stack
 
-    path = _stack_folder(args, path, "--against-fiducial")
-    try:
-        stack = open_stack(path)
+    def study(stack, progress):
         x0, y0, x1, y1 = box = args.against_fiducial
         h, w = stack.shape()
         if x1 > w or y1 > h:
             raise ValueError(f"the box {x0},{y0},{x1},{y1} reaches outside the {w}x{h} frames")
-        report = regstudy.registration_study(stack, box, progress=None if args.json else _frames_read)
-    except (StackError, ValueError, OSError) as exc:
-        raise SystemExit(f"dome verify --against-fiducial: {exc}") from None
-    if args.plot:
-        regstudy.plot_study(report, args.plot)
+        return regstudy.registration_study(stack, box, progress=progress)
+
+    report = _stack_study(args, path, "--against-fiducial", study, regstudy.plot_study)
     if args.json:
-        print(json.dumps(report, indent=1))
         return 0
     span = report["span_px"]
     print(f"fiducial: the camera moved over {span[0]:.2f} px in x and {span[1]:.2f} px in y across "
@@ -385,19 +396,10 @@ def _lamps(lamps: list[int]) -> str:
 def _verify_drift(args, path: Path) -> int:
     """dome verify --drift: the camera's drift over a session or a stack folder, from every pair of nearby lamps."""
     from . import drift
-    from .stack import StackError, open_stack
 
-    path = _stack_folder(args, path, "--drift")
-    try:
-        stack = open_stack(path)
-        report = drift.stack_drift(stack, progress=None if args.json else _frames_read)
-    except (StackError, ValueError, OSError) as exc:
-        raise SystemExit(f"dome verify --drift: {exc}") from None
-    if args.plot:
-        drift.plot_drift(report, args.plot)
-    if args.json:
-        print(json.dumps(report, indent=1))
-    else:
+    report = _stack_study(args, path, "--drift", lambda stack, progress: drift.stack_drift(stack, progress=progress),
+                          drift.plot_drift)
+    if not args.json:
         verdict = ("the camera moved during the capture: check its mount, then shoot the session again"
                    if report["moved"] else "in register")
         print(f"drift over the capture {report['drift_px']:.2f} px (x {report['dx']:+.2f}, y {report['dy']:+.2f}; "
