@@ -564,14 +564,18 @@ def test_a_file_lost_in_its_download_after_next_is_shot_again_and_nothing_shifts
 
 def test_check_shots_are_spaced_for_their_lamp_to_recover_when_the_camera_is_quick(tmp_path, relief):
     """The fast camera (55 ms a frame) shoots 16 frames in under the lamps' 1 s re-fire interval: told its cycle,
-    the engine spreads 3 check shots instead of 4 (after 21, 43 and 64 frames), and none waits for its lamp."""
+    the engine spreads 3 check shots instead of 4 (after 21, 43 and 64 frames), and the controller holds none for its lamp."""
     s, state, _ = capture(tmp_path, relief, camera_cycle_s=0.055)
     assert state == "done"
     checks = s.check_shots
     assert [c["after_frames"] for c in checks] == [21, 43, 64] and all(c["status"] == "ok" for c in checks)
     order = relief.lamp_indices
+    # The controller holds a release only while its lamp is within MIN_REFIRE_MS (1 s) of its last flash. Each check
+    # lamp had recovered before the frame ahead of its check shot was even released, so none was held. (In the
+    # firmware's clock, so it holds on a loaded machine too; every 16 frames, 880 ms apart, it would not.)
+    last_flash = s.frames[order[0]].timestamps_us["t_release"]  # the check lamp is the session's first
     for c in checks:
         before = s.frames[order[c["after_frames"] - 1]].timestamps_us["t_release"]
-        assert c["timestamps_us"]["t_release"] - before < 80_000  # one camera cycle, no re-fire wait (~100 ms)
-    first = s.frames[order[0]].timestamps_us["t_release"]
-    assert checks[0]["timestamps_us"]["t_release"] - first >= 1_000_000  # its lamp had recovered
+        assert before - last_flash >= 1_000_000, c
+        assert c["timestamps_us"]["t_release"] > before
+        last_flash = c["timestamps_us"]["t_release"]
