@@ -236,14 +236,16 @@ def test_a_miswired_lamp_is_caught_by_the_shading_and_stops_the_session(tmp_path
     assert all(s.frames[j].ok for j in relief.lamp_indices[:k])       # what came before is kept
 
 
-def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_again(tmp_path):
-    # The real item9 capture replayed: its lamps are 20-25 deg apart, and two frames read 0.5-0.73 px against their
-    # one verified neighbour (the shading's pull): left to the check shots, which read the camera in register.
-    # Lamp 46 (overhead, on a polished coin) is 14 % saturated: the session stops there at once.
+@pytest.mark.parametrize("every", [16, 0])
+def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_again(tmp_path, every):
+    # The real item9 capture replayed: its lamps are 20-25 deg apart, and a few frames read 0.5-0.73 px against
+    # their one verified neighbour (the shading's pull), or against two that disagree: left to the check shots,
+    # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 14 % saturated: the session
+    # stops there at once, before the one check shot that would come at the end without periodic ones.
     from dome import paths
 
     coin = st.open_stack(paths.realrti_stacks() / "item9")
-    s, state, events = capture(tmp_path, coin)
+    s, state, events = capture(tmp_path, coin, check_shot_every=every)
     assert state == "needs_attention"
     assert "lamp 46" in s.manifest["reason"] and "saturated" in s.manifest["reason"]
     assert "not shot again" in s.manifest["reason"]
@@ -255,7 +257,7 @@ def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_agai
     noted = [e for e in events if e["ev"] == "frame_verified" and e.get("note")]
     assert noted and all("check shot" in e["note"] for e in noted)
     checks = [e for e in events if e["ev"] == "check_shot_verified"]
-    assert checks and all(e["status"] == "ok" for e in checks)
+    assert all(e["status"] == "ok" for e in checks) and bool(checks) == bool(every)
     report = {r["lamp"]: r for r in s.verification_report()}
     assert all("check shot" in report[e["lamp"]]["reason"] for e in noted)
 
@@ -371,6 +373,57 @@ def test_quarter_pixel_drift_at_frame_40_detected_by_the_lighting_model(tmp_path
     assert all(s.frames[k].ok for k in relief.lamp_indices[:40])
     model = [v["shift_px"] for v in before if v["registration"] == "lighting-model"]
     assert model and max(model) < 0.12                                   # and nothing before it, at that limit
+
+
+@pytest.fixture(scope="module")
+def fine_relief(tmp_path_factory):
+    """The relief at 512x384 (registered unbinned), its lamps 1 mm off nominal and their energies within 5 %.
+    Clean, lamps 6, 10 and 16 read 0.51-0.59 px against the one verified lamp within 35 deg of each (the ring
+    neighbour before it): over the 0.5 px per-frame limit, with nothing to confirm or refute it."""
+    return synth.generate(tmp_path_factory.mktemp("fine"), synth.Scene(
+        camera=synth.CameraModel(512, 384), lamp_jitter_mm=1.0, intensity_spread=0.05))
+
+
+def test_without_periodic_check_shots_a_reading_in_doubt_is_settled_by_one_check_shot_at_the_end_even_on_resume(
+        tmp_path, fine_relief):
+    # The last lamp never fires: the session stops before its end, the readings in doubt still unsettled.
+    order = fine_relief.lamp_indices
+    s, state, _ = capture(tmp_path, fine_relief, faults=[f"misfire:lamp={order[-1]}"], check_shot_every=0)
+    assert state == "needs_attention" and s.remaining() == [order[-1]] and s.check_shots == []
+    doubted = [k for k in order[:-1] if s.frames[k].verification["deferred"]]
+    assert doubted and all(s.frames[k].ok and "left to a check shot at the end" in s.frames[k].verification["note"]
+                           for k in doubted)
+    assert all(s.frames[k].verification["shift_px"] >= s.frames[k].verification["limit_px"] for k in doubted)
+    # Resumed: the last frame, then the check shot the readings were left to, which finds the camera in register.
+    s, state, _ = capture(tmp_path, fine_relief, session=Session.open(s.root), check_shot_every=0)
+    assert state == "done", s.manifest.get("reason")
+    journal = s.read_journal()
+    assert [e["frames"] for e in journal if e["ev"] == "check_shot_owed"] == [doubted]
+    [check] = s.check_shots
+    assert check["status"] == "ok" and check["shift_px"] < 0.05 and check["lamp"] == order[0]
+    last_frame = max(i for i, e in enumerate(journal) if e["ev"] == "frame")
+    assert next(i for i, e in enumerate(journal) if e["ev"] == "check_shot") > last_frame
+    assert [r["status"] for r in s.verification_report()] == ["ok"] * 64
+
+
+def test_without_periodic_check_shots_a_knock_left_in_doubt_fails_every_frame_since_once_a_later_frame_confirms_it(
+        tmp_path, relief):
+    # Lamp 6 has one verified lamp within 35 deg (lamp 5): its 0.7 px reading could be the change of light, and is
+    # left to a check shot. The second ring's first lamps register against lamps 0-2 too, shot before the knock:
+    # all three read it, and the session stops there, with every frame from lamp 6 on marked failed.
+    order = relief.lamp_indices
+    s, state, _ = capture(tmp_path, relief, faults=["drift:frame=6,dx=0.7,dy=0"], check_shot_every=0)
+    assert state == "needs_attention" and s.check_shots == []
+    v = s.frames[order[6]].verification
+    assert len(v["readings"]) == 1 and 0.5 < v["shift_px"] < 1.5 and "left to a check shot at the end" in v["note"]
+    found = next(e for e in s.read_journal() if e["ev"] == "frame_failed")
+    assert found["lamp"] in order[16:] and "camera moved 0." in found["reason"]
+    at = order.index(found["lamp"])
+    moved = next(e for e in s.read_journal() if e["ev"] == "camera_moved")
+    assert moved["frames"] == order[6:at] and abs(moved["dx"] - 0.7) < 0.3
+    assert all(s.frames[k].ok for k in order[:6]) and not any(s.frames[k].ok for k in order[6:at + 1])
+    assert f"shot since lamp {order[6]}'s reading was left in doubt, are marked failed" in s.manifest["reason"]
+    assert s.remaining()[:at - 6] == order[6:at]
 
 
 def test_serial_corruption_loses_duplicates_and_mixes_nothing(tmp_path, relief):

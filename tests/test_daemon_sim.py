@@ -235,7 +235,7 @@ def test_config_file_with_a_bad_check_shot_interval_is_refused(tmp_path, value):
 
     bad = tmp_path / "domed.toml"
     bad.write_text(f"[capture]\ncheck_shot_every = {value}\n")
-    with pytest.raises(ValueError, match=r"check_shot_every.*whole number of frames, 0 for no check shots"):
+    with pytest.raises(ValueError, match=r"check_shot_every.*whole number of frames, 0 for none but one"):
         DaemonConfig.load(bad)
 
 

@@ -6,7 +6,8 @@ a resume), the session's first lamp is fired again and compared with its frame (
 found to have moved stops the session: the frames shot since the last good check shot are marked failed (they may
 be out of register), and `dome resume` begins with a check shot, so a camera not put back is caught before anything
 is shot. A frame lit exactly as the one before it (verify: same_as) means the camera's files have fallen out of
-step with the lamps: the session stops too.
+step with the lamps: the session stops too. With check_shot_every 0 a check shot is fired only at the end, and
+only when no other lamp confirmed a frame's reading (verify.py: defer_unconfirmed).
 
 The hot path per frame is short: as soon as the camera announces the frame's file the controller is told NEXT;
 the file is then downloaded, and stored (temp, fsync, rename) and journalled in a store thread, while the next frame
@@ -61,7 +62,8 @@ class CapturePolicy:
     stray_file_s: float = 1.0            # after a failed frame, how long a stray file may still arrive
     replug_wait_s: float = 30.0          # how long an unplugged camera may take to come back
     max_controller_resets: int = 2
-    check_shot_every: int = 16           # fire the first lamp again after this many frames (0: no check shots)
+    check_shot_every: int = 16           # fire the first lamp again after this many frames (0: only once at the
+                                         # end, when a frame's reading was left to it: _check_owed)
     camera_cycle_s: float | None = None  # the camera's release-to-ready time, when known: check shots are then
                                          # spaced so their lamp has recovered (the controller's MIN_REFIRE_MS)
     # Once the first frame is stored its size is known: when the disk holds less than the rest of the session
@@ -97,9 +99,10 @@ class CaptureEngine:
         self.controller = Controller(link)
         # A copy: the verifier learns the frame size from the session's first frame; the next session (another
         # camera mode, another object) starts afresh.
-        # With check shots a per-frame reading under the knock limit is left to the next one (verify.py).
+        # With check shots a per-frame reading under the knock limit is left to the next one (verify.py); without,
+        # only one that no other lamp can confirm, and a check shot is fired for it at the end (_check_owed).
         self.verifier = Verifier(config=dataclasses.replace(
-            self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0))
+            self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0, defer_unconfirmed=True))
         self._stop_reason: str | None = None
         self._abort_requested = False
         self._space_checked = False          # (the free space is weighed once, at the first frame stored)
@@ -134,6 +137,7 @@ class CaptureEngine:
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
         self._since_check: list[int] = []    # lamps verified since the last good check shot (worker's order)
+        self._check_owed: list[int] = []     # without periodic check shots: lamps whose reading was left to one
         self._distrust: str | None = None    # why frames from now on cannot be trusted (camera moved, files out
                                              # of step): they are stored, and marked failed with this reason
         self._check_reference = None         # (sha256, prepared linear image) of the frame check shots are
@@ -174,16 +178,24 @@ class CaptureEngine:
         # A resume checks the register before it shoots anything: a camera not put back would spoil every frame.
         check = self._check_lamp()
         confirm_first = check is not None and check in s.frames and s.frames[check].ok and bool(s.remaining())
-        while s.remaining() and self._stop_reason is None and not self._abort_requested:
+        while (s.remaining() or self._check_owed) and self._stop_reason is None and not self._abort_requested:
             self._stores.join()
             self._work.join()  # the last pass's check shot may still be compared: its verdict before shooting more
             self._checked.join()
             if self._stop_reason is not None:
                 break
-            lamps = [] if confirm_first else s.remaining()
+            # Without periodic check shots, a frame whose reading no other lamp could confirm (verify.py:
+            # defer_unconfirmed) is settled by one check shot once every frame is in: a camera that moved is
+            # still moved then.
+            owed = list(self._check_owed) if not s.remaining() else []
+            lamps = [] if confirm_first or owed else s.remaining()
+            if owed:
+                self._note("check_shot_owed", frames=owed)
             try:
-                self._run_sequence(lamps)
+                self._run_sequence(lamps, check_only=bool(owed))
                 confirm_first = False
+                if owed:
+                    self._check_owed = []
             except PortLost as exc:
                 resets += 1
                 self._note("controller_lost", reason=str(exc))
@@ -287,11 +299,17 @@ class CaptureEngine:
             self._frames_done.wait_for(lambda: self._frames_queued == 0)
 
     def _seed_verifier(self):
-        """On resume, the frames already verified are the registration references again."""
+        """On resume, the frames already verified are the registration references again. Without periodic check
+        shots they are also the frames shot since the last (_since_check), and those whose reading was left to a
+        check shot are still owed one (_check_owed)."""
         for k in self.session.manifest["lamps"]:
             rec = self.session.frames.get(k)
             if rec and rec.ok:
                 self.verifier.check(k, self.session.light_direction(k), st.read_image(self.session.root / rec.linear))
+                if self.policy.check_shot_every <= 0:
+                    self._since_check.append(k)
+                    if rec.verification.get("deferred"):
+                        self._check_owed.append(k)
 
     def _check_lamp(self) -> int | None:
         p = self.policy
@@ -300,14 +318,16 @@ class CaptureEngine:
             return None
         return self.session.manifest["lamps"][0]
 
-    def _shot_list(self, lamps: list[int]) -> tuple[list[int], list[str]]:
+    def _shot_list(self, lamps: list[int], check_only: bool = False) -> tuple[list[int], list[str]]:
         """The sequence to run: the lamps, with a check shot after every check_shot_every frames and at the end;
-        no lamps: a check shot alone.
+        no lamps: a check shot alone (check_only: one owed, with periodic check shots off).
 
         A camera quicker than the lamps (policy.camera_cycle_s x check_shot_every under the controller's re-fire
         interval) would make the controller hold each check shot until its lamp has recovered (a 55 ms camera:
         about 100 ms a check shot). Then the check shots are spread evenly, as many as fit with that many frames
         between them, the last still at the end."""
+        if check_only:
+            return [self.session.manifest["lamps"][0]], ["check"]
         check = self._check_lamp()
         if check is None:
             return list(lamps), ["frame"] * len(lamps)
@@ -338,12 +358,12 @@ class CaptureEngine:
                 return 0     # (the controller waits, as it always does: only the speed is lost)
         return math.ceil(self._refire_ms / 1000 / cycle)
 
-    def _run_sequence(self, lamps: list[int]):
+    def _run_sequence(self, lamps: list[int], check_only: bool = False):
         p = self.policy
         if self._stray_possible:  # a file that timed out may arrive now, before this sequence's first
             self._stray_possible = False
             self._drain_stray_files()
-        shots, self._kinds = self._shot_list(lamps)
+        shots, self._kinds = self._shot_list(lamps, check_only)
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                     confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
@@ -640,9 +660,29 @@ class CaptureEngine:
                 f"{check.reason}; lamps {check.same_as} and {r.lamp} will be shot again: check the camera's USB "
                 "connection, then `dome resume`")
         if not check.ok:
-            self._failed(r.lamp, shots, check.reason, reshoot=check.reshoot)
+            reason = check.reason
+            if check.moved and self._check_owed:
+                reason += self._distrust_since_doubt(r.lamp, check)
+            self._failed(r.lamp, shots, reason, reshoot=check.reshoot)
         else:
             self._since_check.append(r.lamp)
+            if check.deferred and self.policy.check_shot_every <= 0:
+                self._check_owed.append(r.lamp)
+
+    def _distrust_since_doubt(self, lamp: int, check: FrameCheck) -> str:
+        """A frame found the camera moved (confirmed against several lamps) after a reading was left in doubt
+        (_check_owed): the motion may have come there. The frames shot since are marked failed; returns the words
+        that say so, for the session's reason."""
+        first = self._check_owed[0]
+        suspect = self._since_check[self._since_check.index(first):]
+        why = (f"the camera moved by lamp {lamp} ({check.shift_px:.2f} px), and this frame was shot after lamp "
+               f"{first}'s reading was left in doubt: it may be out of register")
+        for k in suspect:
+            self.session.invalidate(k, why)
+        self._note("camera_moved", shift_px=check.shift_px, dx=check.dx, dy=check.dy, frames=suspect)
+        self._emit("fault", what="camera_moved", shift_px=round(check.shift_px, 3), frames=suspect)
+        self._check_owed = []
+        return f"; lamps {_lamp_ranges(suspect)}, shot since lamp {first}'s reading was left in doubt, are marked failed"
 
     def _warn_if_space_short(self, rec) -> None:
         """Warn (event "warning", what disk_space_low) when the session's disk holds less than the rest of the

@@ -88,7 +88,7 @@ class DaemonConfig:
             setattr(cfg.policy, k, v)
         if not isinstance(cfg.policy.check_shot_every, int) or cfg.policy.check_shot_every < 0:
             raise ValueError(f"{path}: [capture] check_shot_every = {cfg.policy.check_shot_every!r}: a whole number "
-                             "of frames, 0 for no check shots")
+                             "of frames, 0 for none but one at the end when a frame's reading is in doubt")
         reserve = cfg.policy.reserve_bytes
         if isinstance(reserve, bool) or not isinstance(reserve, int) or reserve < 0:
             raise ValueError(f"{path}: [capture] reserve_bytes = {reserve!r}: bytes to keep free beyond what a "

@@ -37,7 +37,9 @@ the estimate differently against each. On item9 (lamps 20-25 deg apart) real fra
 them (0.38 px RMS left over): that is bias, not motion. Even so, two references on the same side pull the same
 way. So when the capture fires check shots, a reading under knock_limit_px (1.5) is left to the next one, with a
 note on the frame (defer_to_check_shots); a frame over the limit is not shot again (the camera moved for the next
-shot too): the session stops.
+shot too): the session stops. Without periodic check shots only a reading with no second verified lamp to measure
+against, or whose readings against the next lamps disagree, is left that way (defer_unconfirmed), to one check
+shot at the end of the capture.
 
 Frames wider than registration_size (a 24 MP camera's 6000 px are binned by 12) are registered binned, and the
 lighting's pull on a reading is a share of the binned image's pixels, not of the frame's. Measured on the relief
@@ -132,6 +134,13 @@ class VerifyConfig:
     # comes back before the next check shot.
     defer_to_check_shots: bool = False
     knock_limit_px: float = 1.5
+    # Without periodic check shots (defer_to_check_shots off), only a reading that no other lamp confirms is left,
+    # under the knock limit, to a check shot the capture then fires at its end (CaptureEngine: check_shot_owed):
+    # one verified lamp within reference_max_deg (a first ring's lamp has only the one before it), or readings
+    # against the next lamps that disagree with it (Verifier._confirm). On the relief rendered clean at 512x384,
+    # lamps 6, 10 and 16 read 0.51-0.59 px against their one lamp; item9 replayed, lamp 2 read 0.53 and 1.25 px
+    # against lamps 1 and 0: each stopped the session. A reading that another lamp confirms still stops it there.
+    defer_unconfirmed: bool = False
     # A matte fiducial target in view (x0, y0, x1, y1 in pixels): registration uses only that box, whose look does
     # not change with the light but for its brightness, against the first verified frame. Measured on synthetic
     # stacks: clean frames read <= 0.01 px, true shifts are read to within 0.11 px; hence the lower limit.
@@ -292,7 +301,13 @@ class FrameCheck:
     readings: tuple = ()                     # ((reference lamp, shift px), ...): a shift at the limit, measured
                                              # against the next nearest lamps too
     note: str = ""                           # for an ok frame: what was seen and left to a later check
+    deferred: bool = False                   # a shift at the limit, left to a check shot (note says which)
     reshoot: bool = True                     # False: another shot under the same settings would fail the same way
+
+    @property
+    def moved(self) -> bool:
+        """Failed as a camera motion: a registration reading at or over its limit."""
+        return not self.ok and self.limit_px is not None and not self.unreliable and self.shift_px >= self.limit_px
 
     def as_dict(self) -> dict:
         shift = round(self.shift_px, 4) if self.reference_lamp is not None and not self.unreliable else None
@@ -302,7 +317,8 @@ class FrameCheck:
                 "side_score": round(self.side_score, 4), "side_method": self.side_method or None,
                 "reference_lamp": self.reference_lamp, "limit_px": self.limit_px,
                 "registration": self.registration or None, "model_lamps": list(self.model_lamps),
-                "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note}
+                "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note,
+                "deferred": self.deferred}
 
 
 def saturated_share(img: np.ndarray, level: float = 0.999) -> float:
@@ -469,7 +485,8 @@ class Verifier:
             deferred, agreeing = False, True
             if r.shift_px >= limit and not r.model_lamps:
                 agreeing = self._confirm(r, grad, factor, angles)
-                deferred = cfg.defer_to_check_shots and r.shift_px < knock
+                unconfirmed = len(r.readings) == 1 or not agreeing
+                deferred = r.shift_px < knock and (cfg.defer_to_check_shots or cfg.defer_unconfirmed and unconfirmed)
             # A motion reads the same against every reference. Readings past the knock limit of which none
             # agrees with the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp
             # 10, a quarter of its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator,
@@ -482,8 +499,12 @@ class Verifier:
                 r.note = (f"registration unreliable on this frame ({against} disagree): not a camera motion, which "
                           "reads the same against every frame; a motion shows on the following frames and check shots")
             elif deferred:
+                r.deferred = True
                 r.note = (f"{r.shift_px:.2f} px against {against}: under the {knock:g} px knock limit, "
-                          "left to the next check shot")
+                          + ("left to the next check shot" if cfg.defer_to_check_shots else
+                             f"with no other lamp within {cfg.reference_max_deg:g} deg to confirm it: left to a "
+                             "check shot at the end" if len(r.readings) == 1 else
+                             "no other lamp's reading confirms it: left to a check shot at the end"))
             elif r.shift_px >= limit:
                 r.ok, r.reshoot = False, False     # (a camera that moved moves every shot after it too)
                 r.reason = (f"camera moved {r.shift_px:.2f} px at lamp {lamp} (dx {r.dx:+.2f}, dy {r.dy:+.2f} "
