@@ -37,11 +37,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy import fft as sp_fft
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .registration import apodisation, binned_mono, cross_power_peak, gradient_of_log, log_of
+from .registration import binned_mono, gradient_of_log, log_of, shift_between, shift_spectrum
 
 CAUCHY_SCALE_PX = 0.25  # pair readings this far from the solution count half (an estimator failure reads whole pixels)
 # A drift is flagged from this reading. The phase correlation pulls sub-pixel readings toward whole pixels: measured
@@ -98,10 +97,10 @@ def capture_drift(gradients: list[np.ndarray], directions: np.ndarray, max_deg: 
     if not pairs or connected_components(links, directed=False)[0] > 1:
         raise ValueError(f"the lamps within {max_deg:g} deg of one another do not link every frame: no common "
                          "position for them all (a wider max_deg, or more lamps)")
-    # (each frame's windowed spectrum once: estimate_shift's reading of every pair, for half its FFTs)
-    win = apodisation("hann", gradients[0].shape)
-    spectra = [sp_fft.fft2(g * win) for g in gradients]
-    readings = np.array([_pair_reading(spectra, a, b) for a, b in pairs])   # (P, 2): position b - position a
+    # (each frame's windowed spectrum once: estimate_shift's reading of every pair, for a third of its FFTs)
+    shape = gradients[0].shape
+    spectra = [shift_spectrum(g) for g in gradients]
+    readings = np.array([shift_between(spectra[a], spectra[b], shape) for a, b in pairs])  # (P, 2): b - a
     design = np.zeros((len(pairs) + 1, n))
     design[np.arange(len(pairs)), j] = 1.0
     design[np.arange(len(pairs)), i] = -1.0
@@ -118,12 +117,6 @@ def capture_drift(gradients: list[np.ndarray], directions: np.ndarray, max_deg: 
     return CaptureDrift(offsets=offsets, drift=line[1] * (n - 1),
                         scatter_px=float(np.sqrt(np.mean(np.sum((offsets - fitted) ** 2, axis=1)))),
                         residual_px=float(np.sqrt(np.mean(resid ** 2))), pairs=len(pairs))
-
-
-def _pair_reading(spectra: list[np.ndarray], a: int, b: int) -> tuple[float, float]:
-    """estimate_shift(gradients[a], gradients[b]) from the frames' windowed spectra: (dx, dy) of b from a."""
-    rows, cols = cross_power_peak(spectra[a] * np.conj(spectra[b]))
-    return -cols, rows
 
 
 def stack_drift(stack, max_deg: float = 35.0, size: int = 512, progress=None) -> dict:

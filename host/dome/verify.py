@@ -91,9 +91,9 @@ from typing import NamedTuple
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from .registration import (RepeatReference, apodisation, binned_mono, block_means, channel_mean,
-                           estimate_shift, gradient_of_log, lighting_change, local_lighting_model, log_of,
-                           phase_correlation, refine_shift, register_repeat)
+from .registration import (RepeatReference, apodisation, binned_mono, block_means, channel_mean, gradient_of_log,
+                           lighting_change, local_lighting_model, log_of, phase_correlation, refine_shift,
+                           register_repeat, shift_between, shift_spectrum)
 
 
 @dataclass
@@ -380,7 +380,9 @@ class _Reference(NamedTuple):
     """A verified frame, kept for registering the frames that follow."""
     lamp: int
     direction: np.ndarray          # (3,) unit
-    compared: np.ndarray           # what later frames are compared with: the gradient image, or the fiducial crop
+    compared: np.ndarray           # what later frames are compared with: the gradient image's shift_spectrum
+                                   # (made once: a frame is compared with up to three references), or the
+                                   # fiducial crop
     log_image: np.ndarray | None   # the binned log frame, float32 (lighting-model only)
 
 
@@ -460,6 +462,7 @@ class Verifier:
             return self._check_fiducial(r, lamp, direction, img)
         log_img = log_of(mono)
         grad = gradient_of_log(log_img)
+        spectrum = shift_spectrum(grad)
         angles = np.degrees(np.arccos(np.clip(np.array([ref.direction for ref in self._refs]).reshape(-1, 3)
                                               @ direction, -1, 1)))
         if len(angles) and angles.min() <= cfg.reference_max_deg:
@@ -469,7 +472,7 @@ class Verifier:
             fine = None
             if model is not None:
                 predicted, derivatives, lamps = model
-                coarse = estimate_shift(gradient_of_log(predicted), grad)
+                coarse = shift_between(shift_spectrum(gradient_of_log(predicted)), spectrum, grad.shape)
                 fine = refine_shift(log_img, predicted, derivatives, coarse)
                 if np.hypot(fine[0] - coarse[0], fine[1] - coarse[1]) > 1.0:  # the refinement diverged
                     fine = None
@@ -477,14 +480,14 @@ class Verifier:
                 r.dx, r.dy = fine
                 r.registration, r.model_lamps, limit = "lighting-model", lamps, cfg.model_shift_limit_px
             else:
-                r.dx, r.dy = estimate_shift(nearest.compared, grad)
+                r.dx, r.dy = shift_between(nearest.compared, spectrum, grad.shape)
             r.dx, r.dy = r.dx * factor, r.dy * factor
             r.shift_px = float(np.hypot(r.dx, r.dy))
             limit, knock = limit * factor, cfg.knock_limit_px * factor   # (binned pixels -> the frame's)
             r.limit_px = limit
             deferred, agreeing = False, True
             if r.shift_px >= limit and not r.model_lamps:
-                agreeing = self._confirm(r, grad, factor, angles)
+                agreeing = self._confirm(r, spectrum, grad.shape, factor, angles)
                 unconfirmed = len(r.readings) == 1 or not agreeing
                 deferred = r.shift_px < knock and (cfg.defer_to_check_shots or cfg.defer_unconfirmed and unconfirmed)
             # A motion reads the same against every reference. Readings past the knock limit of which none
@@ -512,13 +515,14 @@ class Verifier:
                 return r
         keep = log_img.astype(np.float32) if cfg.registration_method == "lighting-model" else None
         if not r.unreliable:   # (a frame the estimator failed on would mislead the frames registered against it)
-            self._refs.append(_Reference(lamp, direction, grad, keep))
+            self._refs.append(_Reference(lamp, direction, spectrum, keep))
         self._means.append(mean)
         return r
 
-    def _confirm(self, r: FrameCheck, grad: np.ndarray, factor: float, angles: np.ndarray) -> bool:
+    def _confirm(self, r: FrameCheck, spectrum: np.ndarray, shape: tuple, factor: float, angles: np.ndarray) -> bool:
         """A shift at the limit against the nearest lamp, measured again against the next nearest verified lamps
-        (up to confirm_references, within reference_max_deg); the smallest reading stands. A camera motion shows
+        (up to confirm_references, within reference_max_deg; spectrum: the frame's shift_spectrum, of an image of
+        `shape`); the smallest reading stands. A camera motion shows
         against every earlier frame; the shading's pull on the estimate differs from one reference to the next.
         Returns whether another reading agrees with the one that stands (True when there is no other)."""
         cfg = self.config
@@ -526,7 +530,7 @@ class Verifier:
         for i in np.argsort(angles)[1:1 + cfg.confirm_references]:
             if angles[i] > cfg.reference_max_deg:
                 break
-            dx, dy = estimate_shift(self._refs[int(i)].compared, grad)
+            dx, dy = shift_between(self._refs[int(i)].compared, spectrum, shape)
             dx, dy = dx * factor, dy * factor
             readings.append((self._refs[int(i)].lamp, float(np.hypot(dx, dy)), dx, dy))
         r.readings = tuple((ref, round(px, 4)) for ref, px, _, _ in readings)

@@ -252,9 +252,10 @@ def test_staged_phase_correlation_reads_as_scikit_image_does(upsample, normaliza
     from skimage.registration import phase_cross_correlation
 
     rng = np.random.default_rng(4)
-    win = apodisation("hann", (96, 128))
-    for _ in range(12):
-        base = ndimage.gaussian_filter(rng.standard_normal((96, 128)), 2.0)
+    for i in range(12):
+        shape = (96, 128) if i % 2 else (95, 127)         # (odd sizes: the half spectra's mirrored columns)
+        win = apodisation("hann", shape)
+        base = ndimage.gaussian_filter(rng.standard_normal(shape), 2.0)
         d = rng.uniform(-3, 3, 2)
         moving = ndimage.shift(base, d, order=3, mode="nearest") + 0.05 * rng.standard_normal(base.shape)
         want = phase_cross_correlation(base * win, moving * win, upsample_factor=upsample,
