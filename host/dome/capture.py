@@ -563,12 +563,9 @@ class CaptureEngine:
         suspect = list(self._since_check)
         why = "out of register" if check.status == "moved" else "not its lamp's picture"
         self._distrust = f"{check.reason}: this frame may be {why}"
-        for lamp in suspect:
-            s.invalidate(lamp, self._distrust)
         what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
-        self._note(what, shift_px=check.shift_px, dx=check.dx, dy=check.dy, correlation=check.correlation,
-                  frames=suspect)
-        self._emit("fault", what=what, shift_px=round(check.shift_px, 3), frames=suspect)
+        self._fail_after_the_fact(suspect, self._distrust, what, check.shift_px, dx=check.dx, dy=check.dy,
+                                  correlation=check.correlation)
         since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
                  f"{_lamp_ranges(suspect)}) are marked failed" if suspect else "")
         advice = (f"check the camera mount; `dome resume` checks the register first and goes on only if the camera "
@@ -669,6 +666,14 @@ class CaptureEngine:
             if check.deferred and self.policy.check_shot_every <= 0:
                 self._check_owed.append(r.lamp)
 
+    def _fail_after_the_fact(self, frames: list[int], why: str, what: str, shift_px: float, **reading):
+        """Frames verified before, now found suspect (out of register, or not their lamp's picture): marked failed
+        with `why`, journalled and reported as the fault `what`, with the reading that found it."""
+        for k in frames:
+            self.session.invalidate(k, why)
+        self._note(what, shift_px=shift_px, frames=frames, **reading)
+        self._emit("fault", what=what, shift_px=round(shift_px, 3), frames=frames)
+
     def _distrust_since_doubt(self, lamp: int, check: FrameCheck) -> str:
         """A frame found the camera moved (confirmed against several lamps) after a reading was left in doubt
         (_check_owed): the motion may have come there. The frames shot since are marked failed; returns the words
@@ -677,10 +682,7 @@ class CaptureEngine:
         suspect = self._since_check[self._since_check.index(first):]
         why = (f"the camera moved by lamp {lamp} ({check.shift_px:.2f} px), and this frame was shot after lamp "
                f"{first}'s reading was left in doubt: it may be out of register")
-        for k in suspect:
-            self.session.invalidate(k, why)
-        self._note("camera_moved", shift_px=check.shift_px, dx=check.dx, dy=check.dy, frames=suspect)
-        self._emit("fault", what="camera_moved", shift_px=round(check.shift_px, 3), frames=suspect)
+        self._fail_after_the_fact(suspect, why, "camera_moved", check.shift_px, dx=check.dx, dy=check.dy)
         self._check_owed = []
         return f"; lamps {_lamp_ranges(suspect)}, shot since lamp {first}'s reading was left in doubt, are marked failed"
 

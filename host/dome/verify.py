@@ -485,11 +485,11 @@ class Verifier:
             r.shift_px = float(np.hypot(r.dx, r.dy))
             limit, knock = limit * factor, cfg.knock_limit_px * factor   # (binned pixels -> the frame's)
             r.limit_px = limit
-            deferred, agreeing = False, True
+            agreeing = True
             if r.shift_px >= limit and not r.model_lamps:
                 agreeing = self._confirm(r, spectrum, grad.shape, factor, angles)
                 unconfirmed = len(r.readings) == 1 or not agreeing
-                deferred = r.shift_px < knock and (cfg.defer_to_check_shots or cfg.defer_unconfirmed and unconfirmed)
+                r.deferred = r.shift_px < knock and (cfg.defer_to_check_shots or cfg.defer_unconfirmed and unconfirmed)
             # A motion reads the same against every reference. Readings past the knock limit of which none
             # agrees with the smallest are the estimator failing on this frame (a dim, noisy frame: item12's lamp
             # 10, a quarter of its neighbours' light, read 47 and 78 px against lamps 9 and 8 in the simulator,
@@ -501,8 +501,7 @@ class Verifier:
             if r.unreliable:
                 r.note = (f"registration unreliable on this frame ({against} disagree): not a camera motion, which "
                           "reads the same against every frame; a motion shows on the following frames and check shots")
-            elif deferred:
-                r.deferred = True
+            elif r.deferred:
                 r.note = (f"{r.shift_px:.2f} px against {against}: under the {knock:g} px knock limit, "
                           + ("left to the next check shot" if cfg.defer_to_check_shots else
                              f"with no other lamp within {cfg.reference_max_deg:g} deg to confirm it: left to a "
