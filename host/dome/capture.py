@@ -311,10 +311,12 @@ class CaptureEngine:
                     if rec.verification.get("deferred"):
                         self._check_owed.append(k)
 
-    def _check_lamp(self) -> int | None:
+    def _check_lamp(self, owed: bool = False) -> int | None:
+        """The lamp check shots fire (the session's first); None when there are none to fire (owed: one owed
+        without periodic check shots, _check_owed)."""
         p = self.policy
         # (Also for calibration targets, whose per-frame registration is off: a glint is the same in both shots.)
-        if p.check_shot_every <= 0 or not self.session.manifest["lamps"]:
+        if (p.check_shot_every <= 0 and not owed) or not self.session.manifest["lamps"]:
             return None
         return self.session.manifest["lamps"][0]
 
@@ -327,7 +329,7 @@ class CaptureEngine:
         about 100 ms a check shot). Then the check shots are spread evenly, as many as fit with that many frames
         between them, the last still at the end."""
         if check_only:
-            return [self.session.manifest["lamps"][0]], ["check"]
+            return [self._check_lamp(owed=True)], ["check"]
         check = self._check_lamp()
         if check is None:
             return list(lamps), ["frame"] * len(lamps)

@@ -133,18 +133,13 @@ def apodisation(name, shape: tuple[int, int]) -> np.ndarray:
     return win
 
 
-def half_spectrum(image: np.ndarray) -> np.ndarray:
-    """(H, W // 2 + 1) complex: the spectrum of a real (H, W) image at its non-negative column frequencies (the
-    others mirror them), at half a full FFT's time and memory."""
-    return sp_fft.rfft2(image)
-
-
 def _full_spectrum(half: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The (H, W) spectrum a half spectrum (H, W // 2 + 1) of a real image stands for: F[-k] = conj(F[k])."""
+    """The (H, W) spectrum that the half spectrum (H, W // 2 + 1, rfft2's) of a real image stands for:
+    F[-k] = conj(F[k])."""
     h, w = shape
     full = np.empty((h, w), dtype=half.dtype)
     full[:, :half.shape[1]] = half
-    rest = w - half.shape[1]                      # columns W//2+1 .. W-1 mirror columns W//2 - (W+1)%2 .. 1
+    rest = w - half.shape[1]                      # the columns after those mirror columns rest .. 1
     if rest:
         full[:, half.shape[1]:] = np.conj(half[(-np.arange(h)) % h, 1:rest + 1][:, ::-1])
     return full
@@ -160,28 +155,29 @@ def phase_correlation(reference: np.ndarray, moving: np.ndarray, upsample: int =
     stages: at 1/100 px it samples 150x150 points over 1.5 px at once, 8 ms for 320x240 beside every frame's
     capture; here 15x15 at 1/10 px, then 31x31 at 1/100 px around that peak (under 2 ms for both). The two agree
     wherever the correlation peak is single within a tenth of a pixel, as it is for images that register at all."""
-    return half_cross_power_peak(half_spectrum(reference), half_spectrum(moving), reference.shape, upsample,
+    return half_cross_power_peak(sp_fft.rfft2(reference), sp_fft.rfft2(moving), reference.shape, upsample,
                                  normalization)
 
 
 def half_cross_power_peak(reference: np.ndarray, moving: np.ndarray, shape: tuple[int, int], upsample: int = 100,
                           normalization: str | None = "phase") -> tuple[float, float]:
-    """phase_correlation's reading from the half spectra (half_spectrum) of two real images of `shape`, for
-    images compared many times, whose spectra are made once. Real images: the whole-pixel correlation is one
-    inverse real FFT, a third of the three full FFTs from the images."""
+    """phase_correlation's reading from the half spectra (rfft2) of two real images of `shape`, for images
+    compared many times, whose spectra are made once: a reading is then one inverse real FFT (the whole pixels)
+    and the matrix DFTs, against three complex FFTs from the images."""
     product = reference * np.conj(moving)
     if normalization == "phase":
         magnitude = np.abs(product)
         product /= np.maximum(magnitude, 100 * np.finfo(product.real.dtype).eps, out=magnitude)
     elif normalization is not None:
         raise ValueError("normalization must be 'phase' or None")
-    shape = np.array(shape)
-    correlation = np.abs(sp_fft.irfft2(product, s=tuple(shape)))
-    peak = np.array(np.unravel_index(np.argmax(correlation), correlation.shape), dtype=np.float64)
-    peak[peak > shape // 2] -= shape[peak > shape // 2]
+    shape = tuple(shape)
+    correlation = np.abs(sp_fft.irfft2(product, s=shape))
+    peak = np.array(np.unravel_index(np.argmax(correlation), shape), dtype=np.float64)
+    dims = np.array(shape)
+    peak[peak > dims // 2] -= dims[peak > dims // 2]
     if upsample <= 1:
         return float(peak[0]), float(peak[1])
-    product = _full_spectrum(product, tuple(shape))
+    product = _full_spectrum(product, shape)
     stages = [(10, 15), (upsample, 31)] if upsample > 10 and upsample % 10 == 0 else \
         [(upsample, int(np.ceil(1.5 * upsample)))]
     freq_rows, freq_cols = sp_fft.fftfreq(product.shape[0]), sp_fft.fftfreq(product.shape[1])
@@ -197,7 +193,7 @@ def half_cross_power_peak(reference: np.ndarray, moving: np.ndarray, shape: tupl
 def shift_spectrum(gradient: np.ndarray) -> np.ndarray:
     """What estimate_shift compares a gradient image (H, W) by: its Hann-windowed half spectrum (shift_between),
     made once for an image compared with many."""
-    return half_spectrum(gradient * apodisation("hann", gradient.shape))
+    return sp_fft.rfft2(gradient * apodisation("hann", gradient.shape))
 
 
 def estimate_shift(reference: np.ndarray, moving: np.ndarray, upsample: int = 100) -> tuple[float, float]:
