@@ -16,7 +16,7 @@ from dome import stack as st
 from dome.capture import CaptureEngine, CapturePolicy
 from dome.ports import BAUD
 from dome.protocol import Link
-from dome.session import Session
+from dome.session import Session, lamp_ranges
 from dome.sim import DomeSim, synth
 
 
@@ -342,7 +342,10 @@ def test_small_drift_is_caught_by_the_check_shots_and_resume_checks_the_register
     assert sorted(s.remaining())[:1] == [relief.lamp_indices[32]]
     assert all(s.frames[k].ok for k in relief.lamp_indices[:32])
     shown = subprocess.run([sys.executable, "-m", "dome.cli", "verify", str(s.root)], capture_output=True, text=True)
-    assert shown.returncode == 1 and "check shot after 48 frames (lamp 0 again) moved" in shown.stdout
+    stretch = relief.lamp_indices[32:48]                      # what the moved check shot vouched for
+    assert moved["after_frames"] == 48 and moved["covers"] == stretch and ok[1]["covers"] == relief.lamp_indices[16:32]
+    [line] = [ln for ln in shown.stdout.splitlines() if ln.startswith("check shot") and " moved " in ln]
+    assert shown.returncode == 1 and f"check shot (lamp 0 again) for lamps {lamp_ranges(stretch)} " in line
     # resumed with the camera still displaced: the first shot is a check, it fails, nothing else is shot
     again = Session.open(s.root)
     assert again.remaining() == s.remaining() and len(again.check_shots) == 3  # all of it journalled
@@ -401,6 +404,7 @@ def test_without_periodic_check_shots_a_reading_in_doubt_is_settled_by_one_check
     assert [e["frames"] for e in journal if e["ev"] == "check_shot_owed"] == [doubted]
     [check] = s.check_shots
     assert check["status"] == "ok" and check["shift_px"] < 0.05 and check["lamp"] == order[0]
+    assert sorted(check["covers"]) == sorted(order)              # every frame, those from before the resume too
     last_frame = max(i for i, e in enumerate(journal) if e["ev"] == "frame")
     assert next(i for i, e in enumerate(journal) if e["ev"] == "check_shot") > last_frame
     assert [r["status"] for r in s.verification_report()] == ["ok"] * 64
@@ -467,7 +471,7 @@ from dome import stack as st
 from dome.capture import CaptureEngine
 from dome.ports import BAUD
 from dome.protocol import Link
-from dome.session import Session
+from dome.session import Session, lamp_ranges
 from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1]); session = Session.open(sys.argv[2])
 with DomeSim() as sim:
@@ -518,7 +522,7 @@ from dome import stack as st
 from dome.capture import CaptureEngine
 from dome.ports import BAUD
 from dome.protocol import Link
-from dome.session import Session
+from dome.session import Session, lamp_ranges
 from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1])
 dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}

@@ -39,7 +39,7 @@ from . import stack as st
 from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
 from .protocol import LinkError, PortLost
-from .session import Session
+from .session import Session, lamp_ranges
 from .verify import FrameCheck, Verifier, VerifyConfig, check_repeat, one_blas_thread, prepare_check_reference
 
 STATUS_ADVICE = {
@@ -243,7 +243,7 @@ class CaptureEngine:
             return s.state
         if exports is not True:
             reason = (self._disk_reason("write the session's exports", exports) if exports is not None else
-                      f"lamps {_lamp_ranges(s.remaining())} are still to be shot: `dome resume {s.id}`")
+                      f"lamps {lamp_ranges(s.remaining())} are still to be shot: `dome resume {s.id}`")
             s.set_state("needs_attention", reason)
             self._emit("state", state="needs_attention", reason=reason)
             return s.state
@@ -555,7 +555,8 @@ class CaptureEngine:
         stored.wait()
         if stored.name is None:
             return   # (the store's failure stops the session, with its reason)
-        s.add_check_shot(file=stored.name, after_frames=after, timestamps_us=ts, check=check.as_dict())
+        s.add_check_shot(file=stored.name, after_frames=after, covers=list(self._since_check), timestamps_us=ts,
+                         check=check.as_dict())
         self._emit("check_shot_verified", lamp=r.lamp, status=check.status,
                    shift_px=None if check.shift_px is None else round(check.shift_px, 3), reason=check.reason)
         if not check.failed:
@@ -569,7 +570,7 @@ class CaptureEngine:
         self._fail_after_the_fact(suspect, self._distrust, what, check.shift_px, dx=check.dx, dy=check.dy,
                                   correlation=check.correlation)
         since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
-                 f"{_lamp_ranges(suspect)}) are marked failed" if suspect else "")
+                 f"{lamp_ranges(suspect)}) are marked failed" if suspect else "")
         advice = (f"check the camera mount; `dome resume` checks the register first and goes on only if the camera "
                   f"is back within {self.verifier.config.check_shot_limit_px} px, otherwise capture the object again"
                   if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
@@ -686,7 +687,7 @@ class CaptureEngine:
                f"{first}'s reading was left in doubt: it may be out of register")
         self._fail_after_the_fact(suspect, why, "camera_moved", check.shift_px, dx=check.dx, dy=check.dy)
         self._check_owed = []
-        return f"; lamps {_lamp_ranges(suspect)}, shot since lamp {first}'s reading was left in doubt, are marked failed"
+        return f"; lamps {lamp_ranges(suspect)}, shot since lamp {first}'s reading was left in doubt, are marked failed"
 
     def _warn_if_space_short(self, rec) -> None:
         """Warn (event "warning", what disk_space_low) when the session's disk holds less than the rest of the
@@ -819,15 +820,3 @@ class _StoredName(threading.Event):
     it was not)."""
 
     name: str | None = None
-
-
-def _lamp_ranges(lamps: list[int]) -> str:
-    """"3, 5-9, 12": a list of lamps for a message."""
-    out, run = [], []
-    for k in sorted(lamps):
-        if run and k != run[-1] + 1:
-            out.append(run)
-            run = []
-        run.append(k)
-    out += [run] if run else []
-    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in out)

@@ -312,10 +312,21 @@ def cmd_verify(args):
                   f"  {r['reason']}")
         for c in checks:
             shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
-            print(f"check shot after {c['after_frames']:2d} frames (lamp {c['lamp']} again) {c['status']:<8} "
+            print(f"check shot (lamp {c['lamp']} again) {_check_covers(c):<28} {c['status']:<8} "
                   f"shift {shift:>6}  {c.get('reason', '')}")
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
+
+
+def _check_covers(check: dict) -> str:
+    """What a check shot vouches for, for `dome verify`: the lamps shot since the last good check shot."""
+    from .session import lamp_ranges
+
+    if "covers" not in check:          # (sessions from before the field)
+        return f"after {check['after_frames']} frames"
+    if not check["covers"]:
+        return "against the earlier frames"     # (a resumed session's first, before any new frame)
+    return f"for lamps {lamp_ranges(check['covers'])}"
 
 
 def _stack_folder(args, path: Path, option: str) -> Path:

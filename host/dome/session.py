@@ -210,11 +210,13 @@ class Session:
         self.journal("stored", lamp=lamp, file=name)
         return name
 
-    def add_check_shot(self, *, file: str, after_frames: int, timestamps_us: dict, check: dict) -> dict:
+    def add_check_shot(self, *, file: str, after_frames: int, covers: list[int], timestamps_us: dict,
+                       check: dict) -> dict:
         """Journal a check shot's result (verify.RepeatCheck.as_dict()); after_frames: the frames its sequence shot
-        before it."""
+        before it; covers: the lamps verified since the last good check shot, whose register it vouches for (none:
+        the first of a resumed session, which reads the camera against the frames from before)."""
         rec = {"file": file, "sha256": st.sha256_file(self.root / file), "after_frames": after_frames,
-               "timestamps_us": timestamps_us, **check}
+               "covers": covers, "timestamps_us": timestamps_us, **check}
         self.journal("check_shot", **rec)
         self.check_shots.append(rec)
         return rec
@@ -286,3 +288,15 @@ class Session:
                              gains=[gains.get(str(r.lamp)) for r in good] if gains else None,
                              label=f"{self.id} (calibration {self.manifest.get('calibration_id') or 'none'})")
             atomic_write_bytes(self.root / self.LIGHTS_DOME, text.encode())
+
+
+def lamp_ranges(lamps: list[int]) -> str:
+    """"3, 5-9, 12": a list of lamps for a message."""
+    out, run = [], []
+    for k in sorted(lamps):
+        if run and k != run[-1] + 1:
+            out.append(run)
+            run = []
+        run.append(k)
+    out += [run] if run else []
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in out)
