@@ -186,6 +186,7 @@ def test_cli_capture_and_verify_json(domed):
     assert r.returncode == 0, r.stderr
     folder = r.stdout.strip().splitlines()[-1]
     assert folder.endswith("cli-coin")
+    assert "check shot (lamp 3 again) for lamps 3-5: " in r.stdout and ", in register" in r.stdout
     v = subprocess.run([sys.executable, "-m", "dome.cli", "verify", folder, "--json"], capture_output=True,
                        text=True, timeout=60)
     report = json.loads(v.stdout)

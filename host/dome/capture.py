@@ -555,9 +555,9 @@ class CaptureEngine:
         stored.wait()
         if stored.name is None:
             return   # (the store's failure stops the session, with its reason)
-        s.add_check_shot(file=stored.name, after_frames=after, covers=list(self._since_check), timestamps_us=ts,
-                         check=check.as_dict())
-        self._emit("check_shot_verified", lamp=r.lamp, status=check.status,
+        covers = list(self._since_check)
+        s.add_check_shot(file=stored.name, after_frames=after, covers=covers, timestamps_us=ts, check=check.as_dict())
+        self._emit("check_shot_verified", lamp=r.lamp, status=check.status, covers=covers,
                    shift_px=None if check.shift_px is None else round(check.shift_px, 3), reason=check.reason)
         if not check.failed:
             if check.status == "ok":

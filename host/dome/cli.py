@@ -183,7 +183,8 @@ def _follow(client, job: int, out=sys.stdout) -> dict:
         elif ev["ev"] == "check_shot_verified":
             shift = f"{ev['shift_px']:.3f} px" if ev["shift_px"] is not None else "not measured"
             mark = "in register" if ev["status"] == "ok" else f"{ev['status'].upper()}: {ev['reason']}"
-            print(f"\n  check shot (lamp {ev['lamp']} again): {shift}, {mark}", file=out, flush=True)
+            print(f"\n  check shot (lamp {ev['lamp']} again) {_check_covers(ev)}: {shift}, {mark}", file=out,
+                  flush=True)
         elif ev["ev"] == "retry":
             print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
         elif ev["ev"] == "warning":
