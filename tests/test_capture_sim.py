@@ -2,6 +2,7 @@
 import errno
 import json
 import os
+import re
 import signal
 import shutil
 import subprocess
@@ -344,6 +345,8 @@ def test_small_drift_is_caught_by_the_check_shots_and_resume_checks_the_register
     shown = subprocess.run([sys.executable, "-m", "dome.cli", "verify", str(s.root)], capture_output=True, text=True)
     stretch = relief.lamp_indices[32:48]                      # what the moved check shot vouched for
     assert moved["after_frames"] == 48 and moved["covers"] == stretch and ok[1]["covers"] == relief.lamp_indices[16:32]
+    frames = [ln for ln in shown.stdout.splitlines() if ln.startswith("lamp ")]
+    assert len(frames) == 64 and all(re.match(r"lamp +\d+ \w+ +shift +(\d+\.\d{3}|-)  ", ln) for ln in frames)
     [line] = [ln for ln in shown.stdout.splitlines() if ln.startswith("check shot") and " moved " in ln]
     assert shown.returncode == 1 and f"check shot (lamp 0 again) for lamps {lamp_ranges(stretch)} " in line
     # resumed with the camera still displaced: the first shot is a check, it fails, nothing else is shot

@@ -309,11 +309,11 @@ def cmd_verify(args):
         print(json.dumps(report, indent=1))
     else:
         for r in report:
-            print(f"lamp {r['lamp']:2d} {r['status']:<8} shift {r['shift_px'] if r['shift_px'] is not None else '-':>6}"
-                  f"  {r['reason']}")
+            shift = f"{r['shift_px']:.3f}" if r["shift_px"] is not None else "-"
+            print(f"lamp {r['lamp']:2d} {r['status']:<8} shift {shift:>6}  {r['reason']}")
         for c in checks:
             shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
-            print(f"check shot (lamp {c['lamp']} again) {_check_covers(c):<28} {c['status']:<8} "
+            print(f"check shot (lamp {c['lamp']} again) {_check_covers(c):<22} {c['status']:<8} "
                   f"shift {shift:>6}  {c.get('reason', '')}")
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
