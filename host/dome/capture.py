@@ -563,7 +563,7 @@ class CaptureEngine:
             if check.status == "ok":
                 self._since_check = []
             return
-        suspect = list(self._since_check)
+        suspect = covers
         why = "out of register" if check.status == "moved" else "not its lamp's picture"
         self._distrust = f"{check.reason}: this frame may be {why}"
         what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
