@@ -474,7 +474,7 @@ from dome import stack as st
 from dome.capture import CaptureEngine
 from dome.ports import BAUD
 from dome.protocol import Link
-from dome.session import Session, lamp_ranges
+from dome.session import Session
 from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1]); session = Session.open(sys.argv[2])
 with DomeSim() as sim:
@@ -525,7 +525,7 @@ from dome import stack as st
 from dome.capture import CaptureEngine
 from dome.ports import BAUD
 from dome.protocol import Link
-from dome.session import Session, lamp_ranges
+from dome.session import Session
 from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1])
 dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}

@@ -563,14 +563,13 @@ class CaptureEngine:
             if check.status == "ok":
                 self._since_check = []
             return
-        suspect = covers
         why = "out of register" if check.status == "moved" else "not its lamp's picture"
         self._distrust = f"{check.reason}: this frame may be {why}"
         what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
-        self._fail_after_the_fact(suspect, self._distrust, what, check.shift_px, dx=check.dx, dy=check.dy,
+        self._fail_after_the_fact(covers, self._distrust, what, check.shift_px, dx=check.dx, dy=check.dy,
                                   correlation=check.correlation)
-        since = (f"; the {len(suspect)} frames shot since the last good check (lamps "
-                 f"{lamp_ranges(suspect)}) are marked failed" if suspect else "")
+        since = (f"; the {len(covers)} frames shot since the last good check (lamps "
+                 f"{lamp_ranges(covers)}) are marked failed" if covers else "")
         advice = (f"check the camera mount; `dome resume` checks the register first and goes on only if the camera "
                   f"is back within {self.verifier.config.check_shot_limit_px} px, otherwise capture the object again"
                   if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
