@@ -14,6 +14,7 @@ from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.session import Session
 from dome.sim import synth
+from domed_proc import start_domed
 
 
 @pytest.fixture(scope="module")
@@ -28,15 +29,7 @@ def _free_port() -> int:
 
 
 def _start_domed(tmp_path, stack, *extra):
-    sock = tmp_path / "domed.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket", str(sock),
-                             "--sessions", str(tmp_path / "sessions"), "--calibrations", str(tmp_path / "cal"),
-                             *extra], stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
-    while not sock.exists():
-        assert proc.poll() is None and time.monotonic() < deadline, "domed did not start"
-        time.sleep(0.05)
-    return sock, tmp_path / "sessions", proc
+    return start_domed(tmp_path, stack.root, *extra)
 
 
 @pytest.fixture
@@ -260,6 +253,13 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
     port = _free_port()
     token = tmp_path / "token"
     token.write_text("a-token-of-twenty-chars\n")
+    token.chmod(0o644)             # readable by any local user: refused, before any device is opened
+    loose = subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket",
+                            str(tmp_path / "y.sock"), "--sessions", str(tmp_path / "s2"), "--tcp",
+                            f"127.0.0.1:{port}", "--token-file", str(token)], capture_output=True, text=True, timeout=60)
+    assert loose.returncode != 0 and "can be read by other users (mode 644)" in loose.stderr
+    assert "chmod 600" in loose.stderr and "Traceback" not in loose.stderr
+    token.chmod(0o600)
     sock, _, proc = _start_domed(tmp_path, stack, "--no-fit", "--tcp", f"127.0.0.1:{port}", "--token-file",
                                  str(token))
     try:
@@ -292,6 +292,10 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
                           str(tmp_path / "x.sock"), "--tcp", "0.0.0.0:7623", "--token-file", str(token)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "localhost only" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket",
+                          str(tmp_path / "x.sock"), "--tcp", "127.0.0.1:99999", "--token-file", str(token)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "port 1..65535" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_controller_unplugged_mid_session_is_found_again_and_the_session_completes(domed, stack):

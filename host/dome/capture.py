@@ -26,7 +26,6 @@ import math
 
 import queue
 import shutil
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -108,7 +107,6 @@ class CaptureEngine:
         self._space_checked = False          # (the free space is weighed once, at the first frame stored)
         self._writer: threading.Thread | None = None  # journal writes going on beside the link (_write_beside)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
-        self._incoming = Path(tempfile.mkdtemp(prefix=".incoming-", dir=session.root))
         # The worker is two threads in a row: "verify" decodes a stored frame and checks it (Verifier.check), and
         # hands it on to "record", which writes its linear copy, journals it and acts on the verdict. For a 24 MP
         # frame those took 0.39 and 0.29 s, one after the other 0.66-0.70 s, beside a camera cycle of 0.67 s;
@@ -159,7 +157,7 @@ class CaptureEngine:
     def run(self) -> str:
         # BLAS on one thread for the run: the worker's two threads check frames and check shots at the same time
         # (verify.one_blas_thread says why this is held here, and not check by check).
-        with one_blas_thread():
+        with one_blas_thread(), self.session.claimed():   # (SessionBusy when another process owns it)
             return self._run()
 
     def _run(self) -> str:
@@ -176,9 +174,13 @@ class CaptureEngine:
         self._emit("state", state="capturing")
         resets = 0
         # A resume checks the register before it shoots anything: a camera not put back would spoil every frame.
+        # So does one whose frames since the last good check shot were never checked (its daemon was killed before
+        # the sequence's last check shot): the check shot vouches for them (_seed_verifier puts them in its covers).
         check = self._check_lamp()
-        confirm_first = check is not None and check in s.frames and s.frames[check].ok and bool(s.remaining())
-        while (s.remaining() or self._check_owed) and self._stop_reason is None and not self._abort_requested:
+        confirm_first = (check is not None and check in s.frames and s.frames[check].ok
+                         and bool(s.remaining() or self._since_check))
+        while ((s.remaining() or self._check_owed or confirm_first) and self._stop_reason is None
+               and not self._abort_requested):
             self._stores.join()
             self._work.join()  # the last pass's check shot may still be compared: its verdict before shooting more
             self._checked.join()
@@ -310,6 +312,8 @@ class CaptureEngine:
                     self._since_check.append(k)
                     if rec.verification.get("deferred"):
                         self._check_owed.append(k)
+        if self.policy.check_shot_every > 0:   # verified since the last good check shot, which a resume's vouches for
+            self._since_check = [k for k in self.session.unchecked if k in self.session.frames]
 
     def _check_lamp(self, owed: bool = False) -> int | None:
         """The lamp check shots fire (the session's first); None when there are none to fire (owed: one owed

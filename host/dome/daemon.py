@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import hmac
-import json
 import logging
 import os
-import queue
+import socket as socketlib
+import stat
 import threading
 import time
 import tomllib
@@ -18,11 +17,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .capture import CaptureEngine, CapturePolicy
-from .session import Session, SessionError, slug
+from .jobqueue import Job, JobQueue
+from .ownership import OwnedElsewhere, OwnerLock
+from .protocol.table import TABLE
+from .session import Session, SessionBusy, SessionError, lamp_ranges, slug
+from .transport import Limits, RpcServer, error as _error, quiet_accept_errors
 
 log = logging.getLogger("domed")
 
-MAX_MESSAGE = 1 << 20          # bytes; a longer line is refused and the client disconnected
+LAMP_COUNT = TABLE["protocol"]["lamp_count"]     # lamps a controller drives (protocol/messages.toml)
+MAX_ID = 200                   # characters of a session id (a folder name: 15 of date, then the object's slug)
+ON_RESTART = ("hold", "resume")
+FOLDER_LOCK = ".domed.lock"    # in the sessions folder: held by the one daemon that works there
 PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL = -32700, -32600, -32601, -32602, -32603
 BUSY, NOT_FOUND, DEVICE, UNAUTHORIZED, NOT_AVAILABLE = -32000, -32001, -32002, -32003, -32004
 LOCAL_HOSTS = ("127.0.0.1", "::1", "localhost")
@@ -54,6 +60,10 @@ class DaemonConfig:
     modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
     gpio: dict | None = None              # [gpio]: host lines (dome.gpio.GpioConfig), on an SBC host
     fit_params: dict = field(default_factory=dict)
+    on_restart: str = "hold"              # a session interrupted by a crash: "hold" the queue for the operator,
+                                          # or "resume" it first thing
+    modbus_allow_remote: bool = False     # Modbus has no authentication: non-local addresses only if set
+    notify: dict = field(default_factory=dict)   # [notify] (dome.notify.NotifyConfig)
 
     @classmethod
     def load(cls, path: str | Path) -> "DaemonConfig":
@@ -64,6 +74,20 @@ class DaemonConfig:
         cfg.socket = t.get("daemon", {}).get("socket", cfg.socket)
         cfg.tcp = t.get("daemon", {}).get("tcp") or cfg.tcp
         cfg.modbus = t.get("modbus", {}).get("listen") or cfg.modbus
+        cfg.modbus_allow_remote = t.get("modbus", {}).get("allow_remote", False)
+        if not isinstance(cfg.modbus_allow_remote, bool):
+            raise ValueError(f"{path}: [modbus] allow_remote = {cfg.modbus_allow_remote!r}: true or false")
+        cfg.on_restart = t.get("daemon", {}).get("on_restart", cfg.on_restart)
+        if cfg.on_restart not in ON_RESTART:
+            raise ValueError(f"{path}: [daemon] on_restart = {cfg.on_restart!r}: \"hold\" (the queue waits for the "
+                             "operator after a crash) or \"resume\" (the interrupted session goes on first)")
+        if t.get("notify"):
+            from .notify import NotifyConfig
+            try:
+                NotifyConfig.from_dict(t["notify"])
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{path}: [notify]: {exc}") from None
+            cfg.notify = dict(t["notify"])
         if t.get("gpio"):
             from .gpio import GpioConfig
             try:
@@ -262,19 +286,29 @@ class Daemon:
     def __init__(self, cfg: DaemonConfig):
         self.cfg = cfg
         self.devices = Devices(cfg)
-        self.jobs: queue.Queue = queue.Queue()
-        self.pending: list[dict] = []          # what the queue holds, for status
+        Path(cfg.sessions_dir).mkdir(parents=True, exist_ok=True)
+        try:
+            self.queue = JobQueue(Path(cfg.sessions_dir))   # what was queued (and running) before a restart
+        except ValueError as exc:
+            raise SystemExit(f"domed: {exc}") from None
         self.current: dict | None = None       # {"session": id, "object": ..., "engine": ...}
+        self.interrupted: list[str] = []       # sessions a crash left, not resumed yet (held for the operator)
         self.subscribers: set[asyncio.Queue] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
         self._stop = threading.Event()
+        self._folder_lock = OwnerLock(Path(cfg.sessions_dir) / FOLDER_LOCK)
         self.modbus = None                     # the Modbus TCP view ([modbus] listen), when configured
-        self._job_ids = iter(range(1, 1 << 62))
-        Path(cfg.sessions_dir).mkdir(parents=True, exist_ok=True)
+        from .notify import Notifier, NotifyConfig
+
+        self.notifier = Notifier(NotifyConfig.from_dict(cfg.notify))
         from .calibration.store import CalibrationStore
 
         self.store = CalibrationStore(cfg.calibrations_dir)
         self.calibration, self.calibration_file = self._load_calibration()
+
+    @property
+    def pending(self) -> list[Job]:
+        return self.queue.pending()
 
     def _load_calibration(self) -> tuple[dict | None, str | None]:
         """The calibration in force: the configured file, else the calibrations folder's active one."""
@@ -295,7 +329,8 @@ class Daemon:
 
     # ------------------------------------------------------------------ events
     def publish(self, event: dict):
-        """Called from the worker thread; fans the event out to every subscriber."""
+        """Called from any thread; fans the event out to every subscriber, and to the notifications."""
+        self.notifier.event(event)
         if self.loop is None:
             return
         msg = {"jsonrpc": "2.0", "method": "event", "params": dict(event, time=round(time.time(), 3))}
@@ -305,53 +340,63 @@ class Daemon:
     # ------------------------------------------------------------------ worker
     def worker(self):
         while not self._stop.is_set():
-            try:
-                job = self.jobs.get(timeout=0.2)
-            except queue.Empty:
-                continue
+            job = self.queue.take(timeout=0.2)
             if job is None:
-                return
-            self.pending = [p for p in self.pending if p is not job]
+                continue
             try:
                 self._run_job(job)
             except Exception as exc:  # a device fault: report it, keep the daemon up
-                log.exception("job failed")
-                self.publish({"ev": "fault", "what": "job_failed", "job": job.get("job"), "reason": str(exc)})
+                if isinstance(exc, SessionBusy):
+                    log.warning("job %d: %s", job.job, exc)
+                else:
+                    log.exception("job failed")
+                self.publish({"ev": "fault", "what": "job_failed", "job": job.job, "session": job.session,
+                              "reason": str(exc)})
             finally:
                 self.current = None
+                self.queue.finish(job)
 
-    def _run_job(self, job: dict):
-        if job["kind"] == "calibration_solve":          # from sessions already captured: nothing to shoot
-            self.current = {"session": None, "object": job["object"], "engine": None}
-            roots = [Path(self.cfg.sessions_dir) / sid for sid in job["sessions"]]
-            self._calibrate(roots, job, job["calibration"])
+    def _run_job(self, job: Job):
+        if job.kind == "calibration_solve":          # from sessions already captured: nothing to shoot
+            self.current = {"session": None, "object": job.object, "engine": None}
+            roots = [Path(self.cfg.sessions_dir) / sid for sid in job.sessions]
+            self._calibrate(roots, job, job.calibration)
             return
         if self.devices.lines.dome_closed() is False:
             line = self.devices.lines.describe().get("interlock_line")
             raise RuntimeError(f"the dome is open (host interlock, GPIO line {line}): close it, then start the "
                                "session again")
-        if job["kind"] == "resume":
-            session = Session.open(Path(self.cfg.sessions_dir) / job["session"])
+        if job.kind == "resume":
+            session = Session.open(Path(self.cfg.sessions_dir) / job.session)
+            session.claim()                          # (SessionBusy: another process has it)
         else:
             gains = None
-            if job["kind"] == "calibration" and self.calibration is None:
+            if job.kind == "calibration" and self.calibration is None:
                 if self.devices.stack is not None:   # the simulator's dome: its stack knows the nominal lamps
                     lamps, dirs, pos, _ = self.devices.light_geometry(None)
                 else:
                     lamps, dirs, pos = self.devices.nominal_geometry()
             else:
                 lamps, dirs, pos, gains = self.devices.light_geometry(self.calibration)
-            if job.get("lamps") and job["kind"] != "calibration":   # (a calibration always shoots every lamp)
-                lamps = [k for k in job["lamps"] if k in dirs]
-            session = Session.create(self.cfg.sessions_dir, object_name=job["object"], lamps=lamps,
-                                     light_dirs=dirs, positions_mm=pos, gains=gains, operator=job.get("operator", ""),
-                                     notes=job.get("notes", ""), calibration_id=self.calibration_id,
+            if job.lamps and job.kind != "calibration":   # (a calibration always shoots every lamp)
+                lamps = [k for k in job.lamps if k in dirs]
+            session = Session.create(self.cfg.sessions_dir, object_name=job.object, lamps=lamps,
+                                     light_dirs=dirs, positions_mm=pos, gains=gains, operator=job.operator,
+                                     notes=job.notes, calibration_id=self.calibration_id,
                                      controller=self.devices.identity, camera=self.devices.camera.config(),
                                      camera_model=self.devices.camera_model(self.calibration),
-                                     settings={"calibration_run": job["calibration"]} if job["kind"] ==
-                                     "calibration" else None)
-        job["session"] = session.id
-        self.publish({"ev": "session_started", "job": job["job"], "session": session.id,
+                                     settings={"calibration_run": job.calibration} if job.kind ==
+                                     "calibration" else None, own=True)
+        try:
+            job.session = session.id
+            self.queue.started(job)
+            self._capture(job, session)
+        finally:
+            session.release()
+
+    def _capture(self, job: Job, session: Session):
+        """Shoot what the session still needs, then fit it or solve its calibration."""
+        self.publish({"ev": "session_started", "job": job.job, "session": session.id,
                       "object": session.manifest["object"],
                       "lamps": len(session.manifest["lamps"]), "remaining": len(session.remaining())})
         policy = self.cfg.policy
@@ -372,14 +417,15 @@ class Daemon:
             if state == "done":
                 self._calibrate([session.root], job, run, session)
             else:
-                self.publish({"ev": "calibration_failed", "job": job["job"], "session": session.id,
+                self.publish({"ev": "calibration_failed", "job": job.job, "session": session.id,
                               "reason": f"the capture did not complete ({state}: {session.manifest.get('reason')}); "
                                         "the calibration in force stays", "lamps": []})
         elif state == "done" and self.cfg.fit_after_capture:
             self._fit(session, job)
         self.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle
-        self.publish({"ev": "session_finished", "job": job["job"], "session": session.id, "state": state,
-                      "reason": session.manifest.get("reason", ""), "folder": str(session.root)})
+        self.publish({"ev": "session_finished", "job": job.job, "session": session.id, "state": session.state,
+                      "reason": session.manifest.get("reason", ""), "folder": str(session.root),
+                      "object": session.manifest["object"]})
 
     def _fit(self, session, job):
         """The photometric fit of a completed session into SESSION/fit. A failed fit leaves the capture done
@@ -396,18 +442,18 @@ class Daemon:
             pct = 100 * done // total
             if pct // 10 != last[0] // 10:
                 last[0] = pct
-                self.publish({"ev": "fit_progress", "job": job["job"], "session": session.id, "percent": pct})
+                self.publish({"ev": "fit_progress", "job": job.job, "session": session.id, "percent": pct})
         try:
             res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(self.cfg.fit_params),
                             progress=progress)
             write_report(session.root / "fit")
             session.set_state("done")
-            self.publish({"ev": "fit_finished", "job": job["job"], "session": session.id,
+            self.publish({"ev": "fit_finished", "job": job.job, "session": session.id,
                           "folder": str(session.root / "fit"), "seconds": round(res.seconds, 2)})
         except Exception as exc:                    # the capture stands; say what failed and how to retry
             log.exception("fit of %s failed", session.id)
             session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
-            self.publish({"ev": "fit_failed", "job": job["job"], "session": session.id, "reason": str(exc)})
+            self.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
 
     def _calibrate(self, roots: list, job, run: dict, session=None):
         """Solve the calibration from the captured target(s) (session folders); store it (and activate it) only if
@@ -419,7 +465,7 @@ class Daemon:
         if session is not None:
             session.set_state("calibrating")
             self.publish({"ev": "state", "session": session.id, "state": "calibrating"})
-        base = {"job": job["job"], "session": session.id if session else None}
+        base = {"job": job.job, "session": session.id if session else None}
 
         def finish(reason=""):
             if session is not None:
@@ -475,8 +521,9 @@ class Daemon:
 
     # ------------------------------------------------------------------ methods
     def _session_dir(self, sid) -> Path:
-        if not isinstance(sid, str) or "/" in sid or sid.startswith("."):
-            raise RpcError(INVALID_PARAMS, "session_id must be a session folder name")
+        if not isinstance(sid, str) or not sid or len(sid) > MAX_ID or "/" in sid or sid.startswith("."):
+            raise RpcError(INVALID_PARAMS, f"session_id must be a session folder's name (at most {MAX_ID} "
+                                           "characters, no '/')")
         path = Path(self.cfg.sessions_dir) / sid
         if not (path / "session.json").exists():
             raise RpcError(NOT_FOUND, f"no session {sid!r}")
@@ -486,75 +533,115 @@ class Daemon:
         cur = self.current
         return {"state": "capturing" if cur else "idle",
                 "session": cur and {"id": cur["session"], "object": cur["object"]},
-                "queue": [{"kind": j["kind"], "object": j.get("object"), "session": j.get("session")}
+                "queue": [{"kind": j.kind, "object": j.object, "session": j.session, "job": j.job}
                           for j in self.pending],
+                "queue_held": self.queue.held, "interrupted": list(self.interrupted),
                 "controller": self.devices.identity, "calibration_id": self.calibration_id,
                 "host_lines": dict(self.devices.lines.describe(), dome_closed=self.devices.lines.dome_closed()),
                 "calibration": self._calibration_summary(),
                 "camera": self.devices.camera.config() if self.devices.camera else None,
                 "sessions_dir": str(Path(self.cfg.sessions_dir).resolve())}
 
-    def _job(self, params: dict) -> dict:
+    def _lamps(self, value, available: list[int], where: str) -> list[int]:
+        """A request's list of lamps, checked: whole numbers on the dome, each once, all among `available` (the
+        lamps of `where`: the calibration in force, or the simulated stack). RpcError naming the problem."""
+        n = LAMP_COUNT
+        if not isinstance(value, list) or not value:
+            raise RpcError(INVALID_PARAMS, f"lamps must be a non-empty list of lamp numbers 0..{n - 1}")
+        if len(value) > n:
+            raise RpcError(INVALID_PARAMS, f"lamps: {len(value)} entries, but the dome has {n} lamps (each may be "
+                                           "listed once)")
+        bad = [k for k in value if isinstance(k, bool) or not isinstance(k, int)]
+        if bad:
+            bad = bad[0]
+            raise RpcError(INVALID_PARAMS, f"lamps: {repr(bad)[:40]} is not a lamp number (whole numbers "
+                                           f"0..{n - 1})")
+        off = sorted({k for k in value if not 0 <= k < n})
+        if off:
+            raise RpcError(INVALID_PARAMS, f"lamps: {', '.join(map(str, off[:8]))} not on the dome (lamps 0..{n - 1})")
+        twice = sorted({k for k in value if value.count(k) > 1})
+        if twice:
+            raise RpcError(INVALID_PARAMS, f"lamps: {lamp_ranges(twice)} listed more than once (each lamp is shot "
+                                           "once a session)")
+        missing = sorted(set(value) - set(available))
+        if missing:
+            raise RpcError(INVALID_PARAMS, f"lamps: {lamp_ranges(missing)} not among the {len(available)} lamps of "
+                                           f"{where}")
+        return value
+
+    def _job(self, params: dict) -> Job:
         obj = params.get("object")
         if not isinstance(obj, str) or not obj.strip() or len(obj) > 200:
             raise RpcError(INVALID_PARAMS, "object must be a non-empty name (at most 200 characters)")
-        job = {"kind": "capture", "object": obj}
+        unknown = set(params) - {"object", "operator", "notes", "lamps"}
+        if unknown:
+            raise RpcError(INVALID_PARAMS, f"unknown parameters: {sorted(unknown)[:10]}")
+        job = Job(kind="capture", object=obj)
         for key in ("operator", "notes"):
             if key in params:
                 if not isinstance(params[key], str) or len(params[key]) > 10000:
-                    raise RpcError(INVALID_PARAMS, f"{key} must be text")
-                job[key] = params[key]
+                    raise RpcError(INVALID_PARAMS, f"{key} must be text (at most 10000 characters)")
+                setattr(job, key, params[key])
+        # The lamps the session will have, now: no calibration on a real dome is refused here, not in the queue.
+        available, _, _, _ = self.devices.light_geometry(self.calibration)
         if "lamps" in params:
-            lamps = params["lamps"]
-            if not isinstance(lamps, list) or not lamps or not all(isinstance(k, int) and 0 <= k < 64 for k in lamps):
-                raise RpcError(INVALID_PARAMS, "lamps must be a non-empty list of lamp numbers 0..63")
-            job["lamps"] = lamps
-        unknown = set(params) - {"object", "operator", "notes", "lamps"}
-        if unknown:
-            raise RpcError(INVALID_PARAMS, f"unknown parameters: {sorted(unknown)}")
+            where = "the calibration in force" if self.calibration else "the simulated dome's stack"
+            job.lamps = self._lamps(params["lamps"], available, where)
         return job
 
-    def _enqueue(self, job: dict) -> dict:
-        job["job"] = next(self._job_ids)
-        self.pending.append(job)
-        self.jobs.put(job)
-        return job
+    def _queued(self, job: Job) -> dict:
+        """What a queued job's reply says of the queue."""
+        out = {"queued": True, "job": job.job, "position": len(self.pending)}
+        if self.queue.held:
+            out["held"] = self.queue.held
+        return out
 
     def m_session_start(self, **params):
-        job = self._enqueue(self._job(params))
-        return {"queued": True, "job": job["job"], "position": len(self.pending), "object": job["object"],
-                "slug": slug(job["object"])}
+        job, = self.queue.add([self._job(params)])
+        return dict(self._queued(job), object=job.object, slug=slug(job.object))
 
     def m_queue_add(self, jobs=None):
         if not isinstance(jobs, list) or not jobs or len(jobs) > 1000:
             raise RpcError(INVALID_PARAMS, "jobs must be a list of {object, …} (at most 1000)")
-        checked = [self._job(j) if isinstance(j, dict) else None for j in jobs]
-        if None in checked:
+        if not all(isinstance(j, dict) for j in jobs):
             raise RpcError(INVALID_PARAMS, "every job must be an object")
-        for j in checked:
-            self._enqueue(j)
-        return {"queued": len(checked), "queue_length": len(self.pending)}
+        checked = [self._job(j) for j in jobs]
+        self.queue.add(checked)
+        return {"queued": len(checked), "queue_length": len(self.pending), "held": self.queue.held}
+
+    def m_queue_release(self):
+        """Let a held queue (after a crash, [daemon] on_restart = "hold") go on, leaving the interrupted
+        sessions as they are (`session.resume` each, when wanted)."""
+        was = self.queue.held
+        self.queue.release()
+        return {"released": was is not None, "queue_length": len(self.pending)}
 
     def m_session_abort(self):
         cur = self.current
-        cleared = len(self.pending)
-        while True:  # the queue behind is dropped too: abort means stop
-            try:
-                self.jobs.get_nowait()
-            except queue.Empty:
-                break
-        self.pending.clear()
+        cleared = self.queue.clear()    # the queue behind is dropped too: abort means stop
+        self.queue.release()
         if cur and cur["engine"]:
             cur["engine"].request_abort()
         return {"aborting": cur["session"] if cur else None, "dropped_jobs": cleared}
 
     def m_session_resume(self, session_id=None):
         path = self._session_dir(session_id)
+        if self.queue.holds(session_id):
+            raise RpcError(BUSY, f"session {session_id} is running or queued already")
         s = Session.open(path)
-        if not s.remaining():
-            raise RpcError(INVALID_PARAMS, f"session {session_id} has nothing left to capture")
-        job = self._enqueue({"kind": "resume", "session": s.id, "object": s.manifest["object"]})
-        return {"queued": True, "job": job["job"], "session": s.id, "remaining": s.remaining()}
+        owner = s.owner()
+        if owner is not None:
+            raise RpcError(BUSY, f"session {session_id} is being captured or processed by {owner}: wait for it, or "
+                                 "stop that daemon first")
+        if s.state == "done" and not s.remaining():
+            raise RpcError(INVALID_PARAMS, f"session {session_id} is done: it has nothing left to capture")
+        job, = self.queue.add([Job(kind="resume", session=s.id, object=s.manifest["object"])], front=True)
+        if s.id in self.interrupted:           # the operator has chosen: the held queue goes on behind it
+            self.interrupted.remove(s.id)
+            if not self.interrupted:
+                self.queue.release()
+        return {"queued": True, "job": job.job, "session": s.id, "remaining": s.remaining(),
+                "state": s.shown_state()[0]}
 
     def m_sessions_list(self):
         out = []
@@ -564,14 +651,17 @@ class Daemon:
                     s = Session.open(p, check_files=False)  # a listing: the journal is enough
                 except SessionError:
                     continue
-                out.append({"id": s.id, "object": s.manifest["object"], "state": s.state, "reason": s.manifest["reason"],
+                state, reason = s.shown_state()
+                out.append({"id": s.id, "object": s.manifest["object"], "state": state, "reason": reason,
                             "frames": len([r for r in s.frames.values() if r.ok]), "lamps": len(s.manifest["lamps"]),
                             "created": s.manifest["created"]})
         return out
 
     def m_session_get(self, session_id=None):
         s = Session.open(self._session_dir(session_id))
-        return {"manifest": {k: v for k, v in s.manifest.items() if k != "frames"}, "folder": str(s.root.resolve()),
+        state, reason = s.shown_state()
+        manifest = {k: v for k, v in s.manifest.items() if k != "frames"}
+        return {"manifest": dict(manifest, state=state, reason=reason), "folder": str(s.root.resolve()),
                 "verification": s.verification_report(), "check_shots": s.check_shots, "remaining": s.remaining()}
 
     def _calibration_summary(self) -> dict | None:
@@ -597,14 +687,15 @@ class Daemon:
             v = run[key]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
                 raise RpcError(INVALID_PARAMS, f"{key} must be a number in {lo}..{hi}")
-        if run["spheres"] is not None and (not isinstance(run["spheres"], int) or not 1 <= run["spheres"] <= 20):
+        spheres = run["spheres"]
+        if spheres is not None and (isinstance(spheres, bool) or not isinstance(spheres, int) or
+                                    not 1 <= spheres <= 20):
             raise RpcError(INVALID_PARAMS, "spheres must be a count 1..20")
-        lamps = run["lamps"]
-        if lamps is not None:
-            if not isinstance(lamps, list) or not lamps or not all(isinstance(k, int) and 0 <= k < 64 for k in lamps):
-                raise RpcError(INVALID_PARAMS, "lamps must be a non-empty list of lamp numbers 0..63")
+        if run["lamps"] is not None:
             if self.calibration is None:
                 raise RpcError(INVALID_PARAMS, "re-measuring some lamps needs a calibration in force for the others")
+            run["lamps"] = self._lamps(run["lamps"], [r["lamp"] for r in self.calibration["lamps"]],
+                                       "the calibration in force")
         grid = run["grid"]
         if grid is not None and (not isinstance(grid, list) or len(grid) != 2 or
                                  not all(isinstance(v, int) and 1 <= v <= 64 for v in grid)):
@@ -628,12 +719,12 @@ class Daemon:
                 if s.state != "done" or not (s.root / "stack.json").exists():
                     raise RpcError(INVALID_PARAMS, f"session {sid} is {s.state}: only completed captures can be "
                                                    "calibrated from")
-            job = self._enqueue({"kind": "calibration_solve", "object": f"calibration: {obj}", "calibration": run,
-                                 "sessions": list(sessions)})
+            job = Job(kind="calibration_solve", object=f"calibration: {obj}", calibration=run,
+                      sessions=list(sessions))
         else:
-            job = self._enqueue({"kind": "calibration", "object": f"calibration: {obj}", "calibration": run})
-        return {"queued": True, "job": job["job"], "position": len(self.pending), "target": run["target"],
-                "capture": sessions is None}
+            job = Job(kind="calibration", object=f"calibration: {obj}", calibration=run)
+        self.queue.add([job])
+        return dict(self._queued(job), target=run["target"], capture=sessions is None)
 
     def m_calibration_get(self, id=None):
         if id is None:
@@ -693,7 +784,7 @@ class Daemon:
 
     METHODS = {"status": m_status, "session.start": m_session_start, "queue.add": m_queue_add,
                "session.abort": m_session_abort, "session.resume": m_session_resume, "sessions.list": m_sessions_list,
-               "session.get": m_session_get, "calibration.run": m_calibration_run,
+               "session.get": m_session_get, "queue.release": m_queue_release, "calibration.run": m_calibration_run,
                "calibration.get": m_calibration_get, "calibration.list": m_calibration_list,
                "calibration.activate": m_calibration_activate, "sim.place": m_sim_place,
                "sim.replug": m_sim_replug}
@@ -725,77 +816,19 @@ class Daemon:
             return None if "id" not in msg else _error(rid, INTERNAL, f"{method} failed: {exc}")
         return None if "id" not in msg else {"jsonrpc": "2.0", "id": rid, "result": result}
 
-    async def client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, token: str | None = None):
-        """One connection. token: TCP connections must first send {"method": "auth", "params": {"token": …}};
-        until then every request is refused (-32003), and a wrong token closes the connection."""
-        events: asyncio.Queue | None = None
-        pump = None
-        authed = token is None
-        try:
-            while True:
-                try:
-                    line = await reader.readuntil(b"\n")
-                except asyncio.LimitOverrunError:
-                    writer.write(_line(_error(None, INVALID_REQUEST, f"message longer than {MAX_MESSAGE} bytes")))
-                    await writer.drain()
-                    return  # a clean disconnect
-                except asyncio.IncompleteReadError:
-                    return  # the client went away
-                try:
-                    msg = json.loads(line)
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    writer.write(_line(_error(None, PARSE_ERROR, f"not JSON: {exc}")))
-                    await writer.drain()
-                    continue
-                if not authed:
-                    rid = msg.get("id") if isinstance(msg, dict) else None
-                    if isinstance(msg, dict) and msg.get("method") == "auth":
-                        given = (msg.get("params") or {}).get("token") if isinstance(msg.get("params"), dict) else None
-                        if isinstance(given, str) and hmac.compare_digest(given.encode(), token.encode()):
-                            authed = True
-                            writer.write(_line({"jsonrpc": "2.0", "id": rid, "result": {"authenticated": True}}))
-                            await writer.drain()
-                            continue
-                        writer.write(_line(_error(rid, UNAUTHORIZED, "wrong token")))
-                        await writer.drain()
-                        return                                     # a clean disconnect
-                    writer.write(_line(_error(rid, UNAUTHORIZED, 'authenticate first: {"jsonrpc": "2.0", "method": '
-                                                               '"auth", "params": {"token": "…"}, "id": 1}')))
-                    await writer.drain()
-                    continue
-                if isinstance(msg, dict) and msg.get("method") == "subscribe":
-                    if events is None:
-                        events = asyncio.Queue(maxsize=10000)
-                        self.subscribers.add(events)
-                        pump = asyncio.create_task(_pump(events, writer))
-                    if "id" in msg:
-                        writer.write(_line({"jsonrpc": "2.0", "id": msg["id"], "result": {"subscribed": True}}))
-                    continue
-                reply = await asyncio.get_running_loop().run_in_executor(None, self.dispatch, msg)
-                if reply is not None:
-                    writer.write(_line(reply))
-                    await writer.drain()
-        except (ConnectionResetError, BrokenPipeError):
-            return
-        finally:
-            if events is not None:
-                self.subscribers.discard(events)
-            if pump:
-                pump.cancel()
-            writer.close()
-
     async def serve(self):
         self.loop = asyncio.get_running_loop()
+        quiet_accept_errors(self.loop)
+        rpc = RpcServer(self.dispatch, self.subscribers, Limits())
         sock = Path(self.cfg.socket)
         sock.parent.mkdir(parents=True, exist_ok=True)
-        if sock.exists():
-            sock.unlink()
-        server = await asyncio.start_unix_server(self.client, path=str(sock), limit=MAX_MESSAGE)
+        sock.unlink(missing_ok=True)           # (stale: run() made sure no live daemon answers there)
+        server = await rpc.serve_unix(str(sock))
         os.chmod(sock, 0o660)  # access by file permission: the owner and the group (e.g. "dome")
         log.info("listening on %s", sock)
         if self.cfg.tcp:
             host, port, token = self._tcp_settings()
-            await asyncio.start_server(lambda r, w: self.client(r, w, token=token), host, port, limit=MAX_MESSAGE)
+            await rpc.serve_tcp(host, port, token)
             log.info("listening on tcp %s:%d (token required)", host, port)
         if self.cfg.modbus:
             from .modbus import ModbusView
@@ -803,68 +836,131 @@ class Daemon:
             host, port = self._modbus_address()
             self.modbus = ModbusView(self, refused=RpcError)
             self._modbus_task = asyncio.create_task(self.modbus.serve(host, port))
+        if self.interrupted:
+            self.publish(self._interrupted_warning())
         async with server:
             while not self._stop.is_set():
                 await asyncio.sleep(0.2)
 
     def _modbus_address(self) -> tuple[str, int]:
         host, _, port = self.cfg.modbus.rpartition(":")
+        host = host.strip("[]")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise SystemExit(f"domed: [modbus] listen = {self.cfg.modbus!r}: give HOST:PORT, e.g. 127.0.0.1:5020 "
                              "(Modbus has no authentication: listen only on a network you trust)")
-        return host.strip("[]"), int(port)
+        if host not in LOCAL_HOSTS and not self.cfg.modbus_allow_remote:
+            raise SystemExit(f"domed: [modbus] listen = {self.cfg.modbus!r}: Modbus has no authentication, so it "
+                             "listens on this computer only (127.0.0.1) unless [modbus] allow_remote = true "
+                             "(docs/modbus.md)")
+        return host, int(port)
 
     def _tcp_settings(self) -> tuple[str, int, str]:
         host, _, port = self.cfg.tcp.rpartition(":")
         host = host.strip("[]")
-        if host not in LOCAL_HOSTS or not port.isdigit():
-            raise SystemExit(f"domed: [daemon] tcp = {self.cfg.tcp!r}: give 127.0.0.1:PORT (localhost only; reach "
-                             "it from elsewhere through an SSH tunnel)")
+        if host not in LOCAL_HOSTS or not port.isdigit() or not 0 < int(port) < 65536:
+            raise SystemExit(f"domed: [daemon] tcp = {self.cfg.tcp!r}: give 127.0.0.1:PORT with a port 1..65535 "
+                             "(localhost only; reach it from elsewhere through an SSH tunnel)")
+        path = Path(self.cfg.token_file or "")
         try:
-            token = Path(self.cfg.token_file or "").read_text().strip() if self.cfg.token_file else ""
+            mode = path.stat().st_mode if self.cfg.token_file else 0
+            token = path.read_text().strip() if self.cfg.token_file else ""
         except OSError as exc:
             raise SystemExit(f"domed: cannot read the token file {self.cfg.token_file}: {exc}") from None
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise SystemExit(f"domed: the token file {path} can be read by other users (mode "
+                             f"{stat.S_IMODE(mode):o}): anyone could log in over TCP. `chmod 600 {path}`")
         if len(token) < 16:
             raise SystemExit("domed: TCP needs a token of 16 characters or more in [daemon] token_file: e.g. "
                              "`head -c 24 /dev/urandom | base64 > /etc/dome/token; chmod 600 /etc/dome/token`")
         return host, int(port), token
+
+    def _claim_folder(self):
+        """Be the one daemon on this sessions folder (a second would shoot the first one's sessions)."""
+        try:
+            self._folder_lock.acquire(f"the sessions folder {Path(self.cfg.sessions_dir).resolve()}")
+        except OwnedElsewhere as exc:
+            raise SystemExit(f"domed: {exc}: another domed works there. Stop it first, or give this one a "
+                             "sessions folder of its own (--sessions, [sessions] dir)") from None
+
+    def _check_socket_free(self):
+        """Refuse a socket path on which a live daemon answers (only a stale socket file is replaced)."""
+        sock = Path(self.cfg.socket)
+        if not sock.exists() and not sock.is_symlink():
+            return
+        probe = socketlib.socket(socketlib.AF_UNIX, socketlib.SOCK_STREAM)
+        probe.settimeout(2)
+        try:
+            probe.connect(str(sock))
+        except (ConnectionRefusedError, FileNotFoundError):
+            return                                        # stale: nobody listens (serve replaces it)
+        except OSError as exc:
+            raise SystemExit(f"domed: cannot check the socket {sock}: {exc}") from None
+        finally:
+            probe.close()
+        raise SystemExit(f"domed: another domed is running on {sock}: stop it first (`systemctl stop domed`), or "
+                         "give this one another --socket")
+
+    def _recover(self):
+        """After a restart: the job that was running when the daemon died, and every session left running with no
+        owner, are put back ([daemon] on_restart) — nothing is shot again without being asked to."""
+        job = self.queue.interrupted
+        if job is not None and job.session is None:     # it had not begun shooting: first in the queue again
+            self.queue.add([job], front=True)
+        found = []
+        for p in sorted(Path(self.cfg.sessions_dir).iterdir()):
+            if (p / "session.json").exists():
+                try:
+                    s = Session.open(p, check_files=False)
+                except SessionError:
+                    continue
+                if s.shown_state()[0] == "interrupted":
+                    found.append(s)
+        if not found:
+            return
+        if self.cfg.on_restart == "resume":
+            self.queue.add([Job(kind="resume", session=s.id, object=s.manifest["object"]) for s in found], front=True)
+            log.warning("resuming %d interrupted session(s): %s", len(found), ", ".join(s.id for s in found))
+            return
+        self.interrupted = [s.id for s in found]
+        self.queue.hold(f"{len(found)} session(s) were interrupted ({', '.join(self.interrupted)}): `dome resume "
+                        "SESSION` goes on with one, `dome queue release` starts the queue without them")
+        log.warning("queue held: %s", self.queue.held)
+
+    def _interrupted_warning(self) -> dict:
+        return {"ev": "warning", "what": "sessions_interrupted", "sessions": list(self.interrupted),
+                "reason": self.queue.held}
 
     def run(self):
         if self.cfg.tcp:
             self._tcp_settings()              # refuse a bad TCP setup before opening any device
         if self.cfg.modbus:
             self._modbus_address()
+        self._claim_folder()
+        self._check_socket_free()
+        _raise_open_file_limit()
+        self._recover()
         self.devices.open()
         threading.Thread(target=self.worker, name="domed-worker", daemon=True).start()
         try:
             asyncio.run(self.serve())
         finally:
+            self.queue.close()
             self.devices.close()
+            self.notifier.close()
+            self._folder_lock.release()
 
     def stop(self):
         self._stop.set()
-        self.jobs.put(None)
+        self.queue.close()
 
 
-def _error(rid, code, message, data=None) -> dict:
-    err = {"code": code, "message": message}
-    if data is not None:
-        err["data"] = data
-    return {"jsonrpc": "2.0", "id": rid, "error": err}
+def _raise_open_file_limit():
+    """The soft limit on open files up to the hard one: connection caps, not the kernel, bound the clients."""
+    import resource
 
-
-def _line(obj) -> bytes:
-    return (json.dumps(obj) + "\n").encode()
-
-
-async def _pump(events: asyncio.Queue, writer: asyncio.StreamWriter):
-    try:
-        while True:
-            msg = await events.get()
-            writer.write(_line(msg))
-            await writer.drain()
-    except (ConnectionResetError, BrokenPipeError, asyncio.CancelledError):
-        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < hard:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
 
 
 def main(argv=None):

@@ -19,6 +19,7 @@ checks each file's sha256, and knows where to resume.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -30,13 +31,21 @@ import numpy as np
 
 from . import stack as st
 from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, json_default
+from .ownership import OwnedElsewhere, OwnerLock, held_by
 
 SCHEMA = "dome-session/1"
 STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating", "done", "failed", "aborted", "needs_attention")
+ACTIVE_STATES = ("preparing", "capturing", "verifying", "fitting", "calibrating")  # only while a process owns it
+LOCK_FILE = ".lock"        # held (flock) by the process that captures, fits or calibrates the session
+LEFTOVERS = (".*.part*", ".*.tmp*")   # atomic writes' temp files (atomic.py, stack.write_image) a crash left
 
 
 class SessionError(RuntimeError):
     pass
+
+
+class SessionBusy(SessionError):
+    """The session is owned by another process (it is capturing, fitting or calibrating it)."""
 
 
 def slug(text: str) -> str:
@@ -68,6 +77,9 @@ class Session:
     frames: dict[int, FrameRecord] = field(default_factory=dict)   # lamp -> latest record
     attempts: dict[int, int] = field(default_factory=dict)          # lamp -> shots taken (all attempts)
     check_shots: list[dict] = field(default_factory=list)           # journalled check shots, in order
+    unchecked: list[int] = field(default_factory=list)              # lamps verified since the last good check shot
+    _lock: OwnerLock | None = field(default=None, repr=False)
+    _claims: int = field(default=0, repr=False)
 
     # ------------------------------------------------------------------ creation and opening
     @classmethod
@@ -75,7 +87,8 @@ class Session:
                operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
                calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
                settings: dict | None = None, camera_model: dict | None = None,
-               gains: dict[int, list] | None = None) -> "Session":
+               gains: dict[int, list] | None = None, own: bool = False) -> "Session":
+        """A new session folder; own: claimed by this process from the start (release() when done with it)."""
         sessions_dir = Path(sessions_dir)
         sessions_dir.mkdir(parents=True, exist_ok=True)
         sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
@@ -86,6 +99,9 @@ class Session:
             root = sessions_dir / f"{sid}-{n}"
         for sub in ("original", "linear", "export", "check"):
             (root / sub).mkdir(parents=True)
+        s = cls(root=root, manifest={"id": root.name})
+        if own:
+            s.claim()        # (before the manifest: no reader sees it unowned and "interrupted")
         manifest = {"schema": SCHEMA, "id": root.name, "object": object_name, "operator": operator, "notes": notes,
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "state": "preparing", "reason": "",
                     "lamps": list(lamps), "light_directions": {str(k): list(map(float, v)) for k, v in light_dirs.items()},
@@ -94,7 +110,7 @@ class Session:
                     "lamp_gains": ({str(k): list(map(float, v)) for k, v in gains.items()} if gains else None),
                     "calibration_id": calibration_id, "controller": controller or {}, "camera": camera or {},
                     "settings": settings or {}, "camera_model": camera_model}
-        s = cls(root=root, manifest=manifest)
+        s.manifest = manifest
         atomic_write_json(root / "session.json", manifest)
         s.journal("created", object=object_name, lamps=list(lamps))
         return s
@@ -112,16 +128,16 @@ class Session:
         if manifest.get("schema") != SCHEMA:
             raise SessionError(f"{root}: schema {manifest.get('schema')!r}, this software reads {SCHEMA!r}")
         s = cls(root=root, manifest=manifest)
-        for sub in ("original", "linear", "check"):  # temp files a crash left behind were never a frame: sweep them
-            for stray in (root / sub).glob(".*.part*"):
-                stray.unlink(missing_ok=True)
         for entry in s.read_journal():
             if entry.get("ev") == "frame":
                 rec = FrameRecord(**{k: entry[k] for k in FrameRecord.__dataclass_fields__})
                 s.frames[rec.lamp] = rec
                 s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
+                s.unchecked = [k for k in s.unchecked if k != rec.lamp] + ([rec.lamp] if rec.ok else [])
             elif entry.get("ev") == "check_shot":
                 s.check_shots.append({k: v for k, v in entry.items() if k not in ("t", "ev")})
+                if entry.get("status") == "ok":
+                    s.unchecked = []
             elif entry.get("ev") == "state":
                 s.manifest["state"], s.manifest["reason"] = entry["state"], entry.get("reason", "")
         for lamp, rec in list(s.frames.items()) if check_files else ():
@@ -143,6 +159,62 @@ class Session:
             except json.JSONDecodeError:
                 break  # a line cut off by a crash: everything before it stands
         return out
+
+    # ------------------------------------------------------------------ ownership
+    def claim(self):
+        """Own the session (an exclusive lock, kept until release(); claims nest): only its owner captures, fits or
+        calibrates it, and only the owner clears the temp files a crashed run left. Raises SessionBusy when another
+        process owns it."""
+        if self._claims == 0:
+            lock = OwnerLock(self.root / LOCK_FILE)
+            try:
+                lock.acquire(f"session {self.id}")
+            except OwnedElsewhere as exc:
+                raise SessionBusy(f"{exc}: it is being captured or processed there; wait for it to finish (`dome "
+                                  "sessions`), or stop that daemon first") from None
+            self._lock = lock
+            self._clear_leftovers()
+        self._claims += 1
+
+    def release(self):
+        self._claims -= 1
+        if self._claims == 0 and self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    @contextlib.contextmanager
+    def claimed(self):
+        self.claim()
+        try:
+            yield self
+        finally:
+            self.release()
+
+    def owner(self) -> str | None:
+        """Who owns the session now (another process, or this one), or None. Only looks."""
+        return held_by(self.root / LOCK_FILE)
+
+    def _clear_leftovers(self):
+        """Temp files of atomic writes a killed run left (never a frame: a frame's files are renamed into place
+        before it is journalled). Called by the owner only, before it writes anything."""
+        for sub in ("", "original", "linear", "check", "export"):
+            for pattern in LEFTOVERS:
+                for stray in (self.root / sub).glob(pattern):
+                    stray.unlink(missing_ok=True)
+        for old in self.root.glob(".incoming-*"):   # (empty folders earlier versions made)
+            try:
+                old.rmdir()
+            except OSError:
+                pass
+
+    def shown_state(self) -> tuple[str, str]:
+        """(state, reason) as a reader should see them: a session journalled as running whose owner has gone
+        (its daemon was killed, or the machine went down) is "interrupted", and says how to go on."""
+        state, reason = self.manifest["state"], self.manifest.get("reason", "")
+        if state in ACTIVE_STATES and self._lock is None and self.owner() is None:
+            return "interrupted", (f"stopped while {state} (its daemon was killed or the computer went down): "
+                                   f"`dome resume {self.id}` finishes it; every frame stored is intact")
+        return state, reason
 
     # ------------------------------------------------------------------ writing
     @property

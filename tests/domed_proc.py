@@ -1,0 +1,36 @@
+"""domed as a real process on the simulated dome, for the daemon's end-to-end tests."""
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def start_domed(tmp_path: Path, stack_root, *extra, sessions: Path | None = None, sock: Path | None = None,
+                preexec_fn=None) -> tuple[Path, Path, subprocess.Popen]:
+    """Start domed --sim STACK; returns (socket, sessions folder, process) once the socket is there."""
+    sock = sock or tmp_path / "domed.sock"
+    sessions = sessions or tmp_path / "sessions"
+    proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack_root), "--socket", str(sock),
+                             "--sessions", str(sessions), "--calibrations", str(tmp_path / "cal"), *extra],
+                            stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn)
+    deadline = time.monotonic() + 30
+    while True:                 # (answering: a stale socket file from a killed daemon may be there before)
+        assert proc.poll() is None and time.monotonic() < deadline, f"domed did not start: {proc.stderr.read()}"
+        try:
+            with socket.socket(socket.AF_UNIX) as s:
+                s.settimeout(5)
+                s.connect(str(sock))
+                s.sendall(b'{"jsonrpc": "2.0", "id": 0, "method": "status"}\n')
+                if s.makefile("rb").readline():
+                    return sock, sessions, proc
+        except OSError:
+            pass
+        time.sleep(0.05)
+
+
+def refused(tmp_path: Path, stack_root, *args, timeout=60) -> subprocess.CompletedProcess:
+    """Run a domed that is expected to refuse to start; returns its finished process."""
+    return subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack_root),
+                           "--calibrations", str(tmp_path / "cal"), *args],
+                          capture_output=True, text=True, timeout=timeout)
