@@ -28,6 +28,10 @@ bench-relight: $(STAMPS)/kernels
 bench-calibration: $(STAMPS)/venv
 	$(PY) bench/calibration.py
 
+.PHONY: bench-soak
+bench-soak: $(STAMPS)/venv firmware sim
+	$(PY) bench/soak.py --sessions $(or $(SESSIONS),30)
+
 .PHONY: bench-sync
 bench-sync: $(STAMPS)/venv firmware sim
 	$(PY) bench/sync_latency.py
@@ -45,6 +49,7 @@ help:
 	@echo "make bench-relight  leave-one-out relighting (PSNR, SSIM) on the real captures and synthetic reliefs, against PTM and HSH"
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"
+	@echo "make bench-soak  SESSIONS (30) sessions through domed under kill -9, serial noise, unplugs: nothing lost or doubled"
 
 $(STAMPS)/apt: Makefile
 	@mkdir -p $(STAMPS)

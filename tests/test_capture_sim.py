@@ -639,3 +639,33 @@ def test_check_shots_are_spaced_for_their_lamp_to_recover_when_the_camera_is_qui
         assert before - last_flash >= 1_000_000, c
         assert c["timestamps_us"]["t_release"] > before
         last_flash = c["timestamps_us"]["t_release"]
+
+
+@pytest.mark.parametrize("killed_after", ["frame", "state"])
+def test_a_session_killed_at_its_end_is_finished_by_resume(tmp_path, relief, killed_after):
+    """A kill -9 leaves the journal up to some line and the files written before it. Cut after the last frame's
+    line (before the sequence's last check shot), or after the "verifying" state (its exports not yet written):
+    the session shows as interrupted with nothing left to shoot, and resume fires the check shot it still owes for
+    the frames since the last one, writes the stack manifest and exports, and is done, nothing shot again."""
+    s, state, _ = capture(tmp_path, relief)
+    assert state == "done"
+    path = s.root / "journal.jsonl"
+    lines = path.read_text().splitlines()
+    entries = [json.loads(x) for x in lines]
+    cut = max(i for i, e in enumerate(entries) if e["ev"] == killed_after and
+              (killed_after == "frame" or e["state"] == "verifying")) + 1
+    path.write_text("\n".join(lines[:cut]) + "\n")
+    for name in Session.EXPORTS:
+        (s.root / name).unlink(missing_ok=True)
+    killed = Session.open(s.root)
+    owed = list(killed.unchecked)
+    assert killed.shown_state()[0] == "interrupted" and killed.remaining() == [] and owed
+    assert set(owed) <= set(relief.lamp_indices[48:])
+    hashes = {k: r.sha256 for k, r in killed.frames.items()}
+    resumed, state, events = capture(tmp_path, relief, session=killed)
+    assert state == "done" and not [e for e in events if e["ev"] == "frame_captured"]
+    checks = [e for e in events if e["ev"] == "check_shot_verified"]
+    assert len(checks) == 1 and checks[0]["covers"] == owed and checks[0]["status"] == "ok"
+    assert {k: r.sha256 for k, r in resumed.frames.items()} == hashes
+    assert st.open_stack(s.root).verify_checksums() == [] and (s.root / Session.DIRS_LP).exists()
+    assert Session.open(s.root).shown_state() == ("done", "")

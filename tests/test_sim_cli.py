@@ -68,3 +68,20 @@ def test_dome_synth_writes_a_stack(tmp_path):
     assert r.returncode == 0, r.stderr
     s = open_stack(tmp_path / "s")
     assert len(s.images) == 64 and s.shape() == (36, 48) and "normals" in s.truth
+
+
+def test_every_subcommand_has_help_and_the_controller_ones_answer_on_the_simulator(dome):
+    """`dome controller status` once ran the daemon's status (a second cmd_status shadowed the first)."""
+    from dome.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name in sub.choices:
+        r = subprocess.run([sys.executable, "-m", "dome.cli", name, "--help"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0 and "usage: dome " + name in r.stdout, (name, r.stderr)
+    sim, link = dome
+    link.close()             # (the CLI opens the controller itself)
+    for action, expect in (("identify", "fw_major"), ("status", "state"), ("settings", "MIN_REFIRE_MS")):
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "controller", "--port", sim.port, action, *(
+            ["--json"] if action != "settings" else [])], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and expect in r.stdout, (action, r.stdout, r.stderr)

@@ -39,7 +39,7 @@ def cmd_identify(args):
         link.close()
 
 
-def cmd_status(args):
+def cmd_controller_status(args):
     link, _ = _open_link(args)
     try:
         st = link.call("STATUS")
@@ -259,6 +259,10 @@ def cmd_status(args):
     print(f"daemon: {st['state']}" + (f", session {st['session']['id']} ({st['session']['object']})"
                                       if st["session"] else ""))
     print(f"queue: {len(st['queue'])} job(s)" + "".join(f"\n  {j['kind']} {j['object']}" for j in st["queue"]))
+    if st.get("queue_held"):
+        print(f"queue held: {st['queue_held']}")
+    for sid in st.get("interrupted") or []:
+        print(f"interrupted: {sid} (`dome resume {sid}` finishes it)")
     print(f"controller: firmware {ctl.get('fw_major')}.{ctl.get('fw_minor')}.{ctl.get('fw_patch')}, "
           f"board {ctl.get('board_id')}, boot {ctl.get('boot_id')}")
     print(f"camera: {(st['camera'] or {}).get('model', 'none')}")
@@ -276,6 +280,23 @@ def cmd_sessions(args):
     rows = _query(args, "sessions.list")
     for r in rows or []:
         print(f"{r['id']:<48} {r['state']:<16} {r['frames']:>2}/{r['lamps']}  {r['reason']}")
+    return 0
+
+
+def cmd_queue(args):
+    """dome queue: the jobs waiting; dome queue release: let a queue held after a crash go on."""
+    with _client(args) as c:
+        if args.action == "release":
+            r = c.call("queue.release")
+            print("queue released" if r["released"] else "the queue was not held", f"({r['queue_length']} job(s))")
+            return 0
+        st = c.call("status")
+    if st.get("queue_held"):
+        print(f"held: {st['queue_held']}")
+    for j in st["queue"]:
+        print(f"job {j.get('job')}: {j['kind']} {j['object']}" + (f" (session {j['session']})" if j["session"] else ""))
+    if not st["queue"]:
+        print("the queue is empty")
     return 0
 
 
@@ -445,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_identify)
     c = ctl_sub.add_parser("status", help="state, alarm, current frame")
     c.add_argument("--json", action="store_true")
-    c.set_defaults(func=cmd_status)
+    c.set_defaults(func=cmd_controller_status)
     c = ctl_sub.add_parser("test-fire", help="fire one lamp and report whether the photodiode saw it")
     c.add_argument("lamp", type=int)
     c.add_argument("--pulse-us", type=int, default=500)
@@ -473,6 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = daemon_cmd("sessions", "list sessions", cmd_sessions)
     c.add_argument("--json", action="store_true")
     daemon_cmd("abort", "stop the running session now (lamps off) and drop the queue", cmd_abort)
+    c = daemon_cmd("queue", "the jobs waiting; `release` lets a queue held after a crash go on", cmd_queue)
+    c.add_argument("action", nargs="?", choices=["release"])
     c = daemon_cmd("verify", "the per-frame verification report of a session", cmd_verify)
     c.add_argument("session", help="session id, or the session folder (with --drift, any stack or .lp folder)")
     c.add_argument("--json", action="store_true")

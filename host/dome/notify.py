@@ -39,7 +39,7 @@ class NotifyConfig:
     command: list[str] | None = None      # argv of a hook, run once per notification
     urls: list[str] = field(default_factory=list)   # apprise URLs
     on: tuple[str, ...] = KINDS           # the kinds to send
-    timeout_s: float = 30.0               # for the hook, and for each URL's delivery
+    timeout_s: float = 30.0               # for the command hook (apprise has its own per service)
 
     @classmethod
     def from_dict(cls, d: dict) -> "NotifyConfig":
