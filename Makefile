@@ -41,7 +41,7 @@ all: firmware
 
 help:
 	@echo "make demo      run the simulated dome end to end (installs what it needs)"
-	@echo "make test      every test: firmware unit tests, fuzzer (bounded), AVR build, Python tests"
+	@echo "make test      every test: firmware unit tests, fuzzer (bounded), AVR build, ruff, Python tests"
 	@echo "make firmware  build firmware/build/dome.elf and dome.hex (fails over the size budget)"
 	@echo "make fuzz      run the firmware fuzzer for 30 minutes"
 	@echo "make bench-sync  X-sync -> lamp latency of the firmware over 1024 simulated frames"
@@ -89,6 +89,7 @@ test-firmware: $(STAMPS)/apt
 
 test-python: $(STAMPS)/kernels firmware sim
 	$(PY) protocol/gen.py --check
+	$(VENV)/bin/ruff check host tests bench protocol examples
 	$(PY) -m pytest -q
 
 test: firmware test-firmware test-python

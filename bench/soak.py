@@ -152,18 +152,22 @@ def main(argv=None):
                 status = c.call("status")
         except (DaemonError, OSError):
             status = None
-        if status and status["state"] == "idle" and not status["queue"]:
-            done = _list(sock)
-            if len(done) >= args.sessions and all(r["state"] == "done" for r in done):
-                break
+        if status and status["state"] == "idle" and not status["queue"] and all_done(sock, args.sessions):
+            break
         # a kill: at a session's end (one kill in three), or at a random moment
         wait = rng.expovariate(1 / args.kill_every_s)
         until = time.monotonic() + wait
         aim_end = rng.random() < 1 / 3
+        finished = False
         while time.monotonic() < until and proc.poll() is None:
             if aim_end and at_a_session_end(sessions):
                 break
+            if int(time.monotonic() * 5) % 10 == 0 and all_done(sock, args.sessions):
+                finished = True
+                break
             time.sleep(0.01 if aim_end else 0.2)
+        if finished:
+            break
         if time.monotonic() >= deadline:
             break
         before = {r["id"]: r["state"] for r in _list(sock)}
@@ -185,6 +189,11 @@ def main(argv=None):
     print(f"soak sessions={r['sessions']} frames={r['frames']} lost={r['lost']} duplicated={r['duplicated']} "
           f"wrong_lamp={r['wrong_lamp']} stuck={r['stuck']} kills={kills} resumed={resumed}")
     return 0 if not (r["lost"] or r["duplicated"] or r["wrong_lamp"] or r["stuck"]) else 1
+
+
+def all_done(sock: Path, expected: int) -> bool:
+    rows = _list(sock)
+    return len(rows) >= expected and all(r["state"] == "done" for r in rows)
 
 
 def _list(sock: Path) -> list[dict]:

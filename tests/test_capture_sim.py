@@ -371,7 +371,7 @@ def test_quarter_pixel_drift_at_frame_40_detected_by_the_lighting_model(tmp_path
     s, state, _ = capture(tmp_path, relief, faults=["drift:frame=40,dx=0.25,dy=0"], check_shot_every=0,
                           verify=VerifyConfig(registration_method="lighting-model"))
     assert state == "needs_attention"
-    assert f"camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
+    assert "camera moved" in s.manifest["reason"] and f"at lamp {relief.lamp_indices[40]}" in s.manifest["reason"]
     first = next(e for e in s.read_journal() if e["ev"] == "frame_failed")
     assert first["lamp"] == relief.lamp_indices[40] and first["shots"] == 1
     assert "camera moved 0.2" in first["reason"] and "lighting predicted from lamps" in first["reason"]  # 0.25 px

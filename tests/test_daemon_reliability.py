@@ -2,7 +2,6 @@
 daemon, kill -9 at the end of a session and mid-queue, lamps lists, hostile JSON, too many connections, a loose
 token file, a remote Modbus."""
 import json
-import os
 import resource
 import signal
 import socket
@@ -358,3 +357,31 @@ def test_modbus_on_a_remote_address_needs_allow_remote(tmp_path, stack):
     r = refused(tmp_path, stack.root, "--socket", str(tmp_path / "m.sock"), "--sessions", str(tmp_path / "s"),
                 "--modbus", "0.0.0.0:5020")
     assert r.returncode != 0 and "allow_remote = true" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_session_killed_while_fitting_is_fitted_by_resume(tmp_path, stack):
+    """Defect 4: the fit is owed too. A session captured, then journalled as fitting when its daemon died (as the
+    journal of one killed during its fit reads), is resumed by a daemon that fits: nothing is shot, the fit runs."""
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    with DomeClient(str(sock)) as c:
+        c.subscribe()
+        c.call("session.start", object="to fit", lamps=list(range(0, 64, 4)))
+        ev, = _until_finished(c)
+    _stop(proc)
+    s = Session.open(Path(ev["folder"]))
+    s.set_state("fitting")                  # what the journal says when the daemon dies during the fit
+    assert Session.open(s.root).shown_state()[0] == "interrupted"
+    sock, sessions, proc = start_domed(tmp_path, stack.root)
+    try:
+        with DomeClient(str(sock)) as c:
+            c.subscribe()
+            c.call("session.resume", session_id=s.id)
+            seen = []
+            for e in c.events(timeout=300):
+                seen.append(e["ev"])
+                if e["ev"] == "session_finished":
+                    break
+        assert e["state"] == "done" and "fit_finished" in seen and "frame_captured" not in seen
+        assert (s.root / "fit" / "normals.exr").exists()
+    finally:
+        _stop(proc)

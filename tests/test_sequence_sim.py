@@ -1,5 +1,4 @@
 """Whole sequences on the real firmware in the simulated dome: every exposure holds exactly its lamp."""
-import time
 
 from dome.controller import Controller
 

@@ -1,9 +1,7 @@
 """`dome sim` as a separate process: another process attaches to its controller pty and its camera endpoint."""
-import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import serial

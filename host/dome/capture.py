@@ -515,7 +515,6 @@ class CaptureEngine:
 
     def _on_check_shot(self, r: FrameResult) -> str:
         """A check shot: stored and compared in the worker; one that did not fire is only noted (the next tells)."""
-        s = self.session
         after = sum(1 for kind in self._kinds[:r.frame] if kind == "frame")
         self._emit("check_shot_captured", lamp=r.lamp, frame=r.frame, status=r.status)
         if r.status != "OK":

@@ -120,3 +120,28 @@ def test_a_kill_between_writes_leaves_the_queue_file_whole(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         JobQueue(tmp_path)                    # (raises on a partial file)
+
+
+def test_every_kind_of_notification_comes_from_its_event():
+    from dome.notify import KINDS, notification_for
+
+    events = {
+        "session_done": {"ev": "session_finished", "state": "done", "session": "s1", "object": "coin", "folder": "/f"},
+        "session_needs_attention": {"ev": "session_finished", "state": "needs_attention", "session": "s1",
+                                    "object": "coin", "reason": "lamp 12 did not fire"},
+        "calibration_failed": {"ev": "calibration_failed", "reason": "2 lamp(s) could not be calibrated",
+                               "problems": ["lamp 3: no highlight"]},
+        "disk_low": {"ev": "warning", "what": "disk_space_low", "reason": "1.2 GB free"},
+        "controller_lost": {"ev": "fault", "what": "controller_lost", "session": "s1", "reason": "port gone"},
+        "sessions_interrupted": {"ev": "warning", "what": "sessions_interrupted", "reason": "1 session(s)"},
+    }
+    assert set(events) == set(KINDS)
+    for kind, ev in events.items():
+        n = notification_for(ev)
+        assert n.kind == kind and n.title.startswith("dome: ")
+    assert "lamp 12 did not fire" in notification_for(events["session_needs_attention"]).body
+    assert "lamp 3: no highlight" in notification_for(events["calibration_failed"]).body
+    job = notification_for({"ev": "fault", "what": "job_failed", "job": 4, "reason": "the dome is open"})
+    assert job.kind == "session_needs_attention" and job.body == "the dome is open"
+    assert notification_for({"ev": "frame_verified", "lamp": 3}) is None
+    assert notification_for({"ev": "fault", "what": "camera_replugged"}) is None

@@ -1,8 +1,6 @@
 """The synthetic-stack generator: deterministic, its ground truth consistent with its images."""
-import json
 
 import numpy as np
-import pytest
 
 from dome import stack as st
 from dome.sim import synth

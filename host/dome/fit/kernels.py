@@ -622,7 +622,6 @@ def _joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z, keep):
     tx, ty, tz = tx / tn, ty / tn, tz / tn
     ux, uy, uz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
     nv = nx * v[0] + ny * v[1] + nz * v[2]
-    mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
     tv, uv = tx * v[0] + ty * v[1] + tz * v[2], ux * v[0] + uy * v[1] + uz * v[2]
     # d mirror / d a = 2 (t.v) n + 2 (n.v) t, likewise for u
     dmax, dmay, dmaz = 2 * tv * nx + 2 * nv * tx, 2 * tv * ny + 2 * nv * ty, 2 * tv * nz + 2 * nv * tz
@@ -916,7 +915,6 @@ def fit_strip(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, 
     want_v = vis.shape[0] > 0
     K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
-    half = 1 if pool == 3 else 0
     mode = int(prm[I_SELECTION])
     nb = int(prm[I_HISTOGRAM_BINS])
     cos_spec = math.cos(prm[I_CONE_DEG] / _DEG)
