@@ -3,6 +3,7 @@ daemon, kill -9 at the end of a session and mid-queue, lamps lists, hostile JSON
 token file, a remote Modbus."""
 import json
 import resource
+import select
 import signal
 import socket
 import subprocess
@@ -281,11 +282,11 @@ def test_lamps_the_stack_does_not_have_are_refused(tmp_path):
 
 
 def test_a_session_without_a_calibration_on_a_real_dome_is_refused_at_once(tmp_path):
-    from dome.daemon import NOT_AVAILABLE, Daemon, DaemonConfig, RpcError
+    from dome.daemon import NOT_AVAILABLE, Daemon, DaemonConfig, RpcError, api
 
     d = Daemon(DaemonConfig(sessions_dir=str(tmp_path / "s"), calibrations_dir=str(tmp_path / "c")))
     with pytest.raises(RpcError, match="no lamp calibration is in force") as e:
-        d.m_session_start(object="coin")
+        api.call(d, "session.start", object="coin")
     assert e.value.code == NOT_AVAILABLE and d.pending == []
 
 
@@ -328,16 +329,14 @@ def test_too_many_connections_are_refused_without_a_log_flood(tmp_path, stack):
                 except BlockingIOError:        # (the listen backlog is full for a moment)
                     time.sleep(0.01)
             conns.append(s)
-        time.sleep(1.0)
-        refused_ = 0
-        for s in conns:
-            s.setblocking(False)
-            try:
-                data = s.recv(4096)
-            except BlockingIOError:
-                continue
-            refused_ += b"too many connections" in data
-        assert refused_ >= 300 - 64
+        replies: dict[socket.socket, bytes] = {}
+        deadline = time.monotonic() + 30
+        while len(replies) < 300 - 64 and time.monotonic() < deadline:
+            ready, _, _ = select.select([s for s in conns if s not in replies], [], [], 0.5)
+            for s in ready:
+                replies[s] = s.recv(4096)
+        assert len(replies) == 300 - 64                  # the cap, and every one over it answered
+        assert all(b"too many connections" in data for data in replies.values())
         for s in conns:
             s.close()
         conns = []

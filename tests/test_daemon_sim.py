@@ -337,7 +337,7 @@ def test_controller_unplugged_mid_session_is_found_again_and_the_session_complet
 def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
     from pymodbus.client import ModbusTcpClient
 
-    from dome import modbus as mb
+    from dome.daemon import modbus as mb
 
     port = _free_port()
     sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit", "--modbus", f"127.0.0.1:{port}")

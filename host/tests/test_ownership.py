@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from dome.jobqueue import Job, JobQueue
+from dome.daemon.jobqueue import Job, JobQueue
 from dome.ownership import OwnedElsewhere, OwnerLock, held_by
 from dome.session import Session, SessionBusy
 
@@ -112,7 +112,7 @@ def test_a_damaged_queue_file_is_refused_with_what_to_do(tmp_path):
 
 def test_a_kill_between_writes_leaves_the_queue_file_whole(tmp_path):
     """Many writers killed at random moments: every file left is a whole queue (atomic writes)."""
-    script = ("import sys\nfrom dome.jobqueue import Job, JobQueue\nq = JobQueue(sys.argv[1])\n"
+    script = ("import sys\nfrom dome.daemon.jobqueue import Job, JobQueue\nq = JobQueue(sys.argv[1])\n"
               "while True:\n    q.add([Job(kind='capture', object='x' * 5000)])\n    q.take(0)\n")
     for i in range(5):
         proc = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)])
@@ -123,7 +123,7 @@ def test_a_kill_between_writes_leaves_the_queue_file_whole(tmp_path):
 
 
 def test_every_kind_of_notification_comes_from_its_event():
-    from dome.notify import KINDS, notification_for
+    from dome.daemon.notify import KINDS, notification_for
 
     events = {
         "session_done": {"ev": "session_finished", "state": "done", "session": "s1", "object": "coin", "folder": "/f"},

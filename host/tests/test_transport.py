@@ -1,4 +1,4 @@
-"""The JSON-RPC transports' bounds (dome.transport), on real sockets in this process: parse limits, connection
+"""The JSON-RPC transports' bounds (dome.daemon.transport), on real sockets in this process: parse limits, connection
 caps, login and partial-line time-outs, throttled failed logins."""
 import asyncio
 import json
@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from dome.transport import Limits, RequestError, RpcServer, nesting_depth, parse_request
+from dome.daemon.transport import Limits, RequestError, RpcServer, nesting_depth, parse_request
 
 
 def test_deep_nesting_and_huge_integers_are_refused_before_they_cost_anything():

@@ -11,6 +11,8 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from . import api
+
 log = logging.getLogger("domed.modbus")
 
 # Input registers (function 4), read-only.
@@ -125,10 +127,10 @@ class ModbusView:
                 if not name:
                     log.warning("modbus: start coil written with no object name in holding registers 0-31")
                     return ExcCodes.ILLEGAL_VALUE
-                r = self.daemon.m_session_start(object=name)
+                r = api.call(self.daemon, "session.start", object=name)
                 log.info("modbus: session for %r queued (job %s)", name, r["job"])
             elif coil == COIL_ABORT:
-                self.daemon.m_session_abort()
+                api.call(self.daemon, "session.abort")
                 log.info("modbus: abort")
         except self.refused as exc:
             log.warning("modbus: coil %d refused: %s", coil, exc)

@@ -13,7 +13,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .atomic import atomic_write_json
+from ..atomic import atomic_write_json
 
 SCHEMA = "dome-queue/1"
 FILE = ".domed-queue.json"

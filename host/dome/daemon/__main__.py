@@ -1,0 +1,4 @@
+"""`python -m dome.daemon`: domed."""
+from .main import main
+
+raise SystemExit(main())

@@ -1,0 +1,156 @@
+"""The daemon's worker: takes one job at a time from the queue and carries it out — a capture (or its resume) on the
+devices, then the fit of a completed session or the solve of a calibration target."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+from ..capture import CaptureEngine
+from ..session import Session, SessionBusy
+from .jobqueue import Job
+
+log = logging.getLogger("domed")
+
+
+def work(d):
+    """The worker thread's loop, until the daemon stops."""
+    while not d.stopping.is_set():
+        job = d.queue.take(timeout=0.2)
+        if job is None:
+            continue
+        try:
+            run_job(d, job)
+        except Exception as exc:  # a device fault: report it, keep the daemon up
+            if isinstance(exc, SessionBusy):
+                log.warning("job %d: %s", job.job, exc)
+            else:
+                log.exception("job failed")
+            d.publish({"ev": "fault", "what": "job_failed", "job": job.job, "session": job.session,
+                       "reason": str(exc)})
+        finally:
+            d.current = None
+            d.queue.finish(job)
+
+
+def run_job(d, job: Job):
+    if job.kind == "calibration_solve":          # from sessions already captured: nothing to shoot
+        d.current = {"session": None, "object": job.object, "engine": None}
+        calibrate(d, [Path(d.cfg.sessions_dir) / sid for sid in job.sessions], job, job.calibration)
+        return
+    if d.devices.lines.dome_closed() is False:
+        line = d.devices.lines.describe().get("interlock_line")
+        raise RuntimeError(f"the dome is open (host interlock, GPIO line {line}): close it, then start the "
+                           "session again")
+    if job.kind == "resume":
+        session = Session.open(Path(d.cfg.sessions_dir) / job.session)
+        session.claim()                          # (SessionBusy: another process has it)
+    else:
+        session = new_session(d, job)
+    try:
+        job.session = session.id
+        d.queue.started(job)
+        capture(d, job, session)
+    finally:
+        session.release()
+
+
+def new_session(d, job: Job) -> Session:
+    """The session folder of a capture or calibration job, owned by this process from the start."""
+    gains = None
+    if job.kind == "calibration" and d.calibration is None:
+        if d.devices.stack is not None:   # the simulator's dome: its stack knows the nominal lamps
+            lamps, dirs, pos, _ = d.devices.light_geometry(None)
+        else:
+            lamps, dirs, pos = d.devices.nominal_geometry()
+    else:
+        lamps, dirs, pos, gains = d.devices.light_geometry(d.calibration)
+    if job.lamps and job.kind != "calibration":   # (a calibration always shoots every lamp)
+        lamps = [k for k in job.lamps if k in dirs]
+    return Session.create(d.cfg.sessions_dir, object_name=job.object, lamps=lamps, light_dirs=dirs,
+                          positions_mm=pos, gains=gains, operator=job.operator, notes=job.notes,
+                          calibration_id=d.calibration_id, controller=d.devices.identity,
+                          camera=d.devices.camera.config(), camera_model=d.devices.camera_model(d.calibration),
+                          settings={"calibration_run": job.calibration} if job.kind == "calibration" else None,
+                          own=True)
+
+
+def capture(d, job: Job, session: Session):
+    """Shoot what the session still needs, then fit it or solve its calibration."""
+    d.publish({"ev": "session_started", "job": job.job, "session": session.id, "object": session.manifest["object"],
+               "lamps": len(session.manifest["lamps"]), "remaining": len(session.remaining())})
+    policy = d.cfg.policy
+    run = (session.manifest.get("settings") or {}).get("calibration_run")
+    if run:
+        policy = dataclasses.replace(policy, verify=dataclasses.replace(policy.verify, registration=False))
+    if d.devices.link.closed:           # lost since the last session: open it again before shooting
+        d.devices.reconnect(d.cfg.reconnect_s)
+    engine = CaptureEngine(d.devices.link, d.devices.camera, session, policy, on_event=d.publish,
+                           reconnect=lambda: d.devices.reconnect(d.cfg.reconnect_s))
+    d.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
+    state = engine.run()
+    if run and run.get("capture_only"):
+        pass                                        # solved later, with other captures (calibration.run sessions)
+    elif run:
+        if state == "done":
+            calibrate(d, [session.root], job, run, session)
+        else:
+            d.publish({"ev": "calibration_failed", "job": job.job, "session": session.id,
+                       "reason": f"the capture did not complete ({state}: {session.manifest.get('reason')}); "
+                                 "the calibration in force stays", "lamps": []})
+    elif state == "done" and d.cfg.fit_after_capture:
+        fit(d, session, job)
+    d.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle
+    d.publish({"ev": "session_finished", "job": job.job, "session": session.id, "state": session.state,
+               "reason": session.manifest.get("reason", ""), "folder": str(session.root),
+               "object": session.manifest["object"]})
+
+
+def fit(d, session: Session, job: Job):
+    """The photometric fit of a completed session into SESSION/fit. A failed fit leaves the capture done (every
+    frame is safe) with the reason and the command to retry."""
+    from ..fit import fit_stack
+    from ..fit.params import FitParams
+    from ..fit.report import write_report
+
+    session.set_state("fitting")
+    d.publish({"ev": "state", "session": session.id, "state": "fitting"})
+    last = [-1]
+
+    def progress(done, total):
+        pct = 100 * done // total
+        if pct // 10 != last[0] // 10:
+            last[0] = pct
+            d.publish({"ev": "fit_progress", "job": job.job, "session": session.id, "percent": pct})
+    try:
+        res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params), progress=progress)
+        write_report(session.root / "fit")
+        session.set_state("done")
+        d.publish({"ev": "fit_finished", "job": job.job, "session": session.id, "folder": str(session.root / "fit"),
+                   "seconds": round(res.seconds, 2)})
+    except Exception as exc:                    # the capture stands; say what failed and how to retry
+        log.exception("fit of %s failed", session.id)
+        session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
+        d.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
+
+
+def calibrate(d, roots: list, job: Job, run: dict, session: Session | None = None):
+    """Solve a calibration run (calibration/runs.py) with the daemon's calibration in force, store and devices."""
+    from ..calibration.runs import solve_run
+
+    if session is not None:
+        session.set_state("calibrating")
+        d.publish({"ev": "state", "session": session.id, "state": "calibrating"})
+
+    def finish(reason: str):
+        if session is not None:
+            session.set_state("done", reason)
+        else:       # a solve-only job ends with its calibration event: the dome is idle for whoever acts on it
+            d.current = None
+
+    def activated(cal: dict, path: str):
+        d.calibration, d.calibration_file = cal, path
+
+    solve_run(roots, run, in_force=d.calibration, store=d.store, camera=d.devices.camera_file,
+              identity=d.devices.identity, publish=d.publish, base={"job": job.job, "session": session and session.id},
+              finish=finish, activated=activated, session=session)
