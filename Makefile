@@ -89,6 +89,7 @@ test-firmware: $(STAMPS)/apt
 
 test-python: $(STAMPS)/kernels firmware sim
 	$(PY) protocol/gen.py --check
+	$(PY) -m dome.events --check docs/api.md
 	$(VENV)/bin/ruff check host tests bench protocol examples
 	$(PY) -m pytest -q
 

@@ -1,6 +1,8 @@
 """Fixtures for end-to-end tests through the simulated dome (hw-sim/): the real firmware in simavr, a real pty,
-pyserial. Every run is checked by the simulator's safety monitor: a violation fails the test."""
+pyserial. Every run is checked by the simulator's safety monitor: a violation fails the test. Every event published
+must be declared in host/dome/events.toml (DOME_STRICT_EVENTS, inherited by the daemons the tests start)."""
 import contextlib
+import os
 
 import pytest
 import serial
@@ -8,6 +10,8 @@ import serial
 from dome.protocol import Link
 from dome.ports import BAUD
 from dome.sim import DomeSim
+
+os.environ["DOME_STRICT_EVENTS"] = "1"
 
 
 @contextlib.contextmanager

@@ -384,3 +384,40 @@ def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
         c.close()
         proc.terminate()
         assert proc.wait(timeout=20) == 0
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[deamon]\nsocket = \"/x\"\n", r"unknown section \[deamon\] \(sections: daemon, sessions"),
+    ("[daemon]\nsokcet = \"/x\"\n", r"unknown \[daemon\] key 'sokcet' \(keys: socket, tcp"),
+    ("[controller]\nreconnect_s = \"soon\"\n", r"\[controller\] reconnect_s = 'soon': a number"),
+    ("[controller]\nboard_id = true\n", r"\[controller\] board_id = True: a whole number"),
+    ("[sim]\nfaults = [1]\n", r"\[sim\] faults: a list of strings"),
+    ("[daemon]\non_restart = \"later\"\n", r"on_restart = 'later': one of 'hold', 'resume'"),
+    ("[capture]\npulse_us = \"long\"\n", r"\[capture\] pulse_us = 'long': int expected"),
+    ("[capture]\nverify = 3\n", r"unknown \[capture\] key 'verify'"),
+    ("[verify]\nshift_limit_px = \"big\"\n", r"\[verify\] shift_limit_px = 'big': float expected"),
+    ("[modbus]\nallow_remote = \"yes\"\n", r"\[modbus\] allow_remote = 'yes': true or false"),
+    ("[fit]\nafter_capture = 1\n", r"\[fit\] after_capture = 1: true or false"),
+    ("daemon = 3\n", r"daemon must be a section"),
+])
+def test_the_config_schema_refuses_unknown_keys_and_wrong_types_by_name(tmp_path, text, message):
+    from dome.daemon import DaemonConfig
+
+    bad = tmp_path / "domed.toml"
+    bad.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        DaemonConfig.load(bad)
+
+
+def test_the_config_schema_takes_every_documented_kind_of_value(tmp_path):
+    from dome.daemon import DaemonConfig
+
+    good = tmp_path / "domed.toml"
+    good.write_text('[daemon]\ntcp = ""\non_restart = "resume"\n[controller]\nreconnect_s = 5\nboard_id = 3\n'
+                    '[capture]\nrelease_ms = 30\ncamera_cycle_s = 0.7\n[verify]\nfiducial_box = [1, 2, 30, 40]\n'
+                    'shift_limit_px = 1\n[sim]\nfaults = ["misfire:lamp=3"]\n')
+    cfg = DaemonConfig.load(good)
+    assert cfg.tcp is None and cfg.on_restart == "resume" and cfg.reconnect_s == 5.0 and cfg.controller_board_id == 3
+    assert cfg.policy.release_ms == 30 and cfg.policy.camera_cycle_s == 0.7
+    assert cfg.policy.verify.fiducial_box == (1, 2, 30, 40) and cfg.policy.verify.shift_limit_px == 1.0
+    assert cfg.sim_faults == ["misfire:lamp=3"]

@@ -34,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import events
 from . import stack as st
 from .camera import Camera, CameraError, CameraUnplugged
 from .controller import Controller, ControllerReset, FrameResult
@@ -151,7 +152,10 @@ class CaptureEngine:
 
     # ------------------------------------------------------------------ events
     def _emit(self, ev: str, **fields):
-        self.on_event({"ev": ev, "session": self.session.id, **fields})
+        event = {"ev": ev, "session": self.session.id, **fields}
+        if events.strict():
+            events.check(event)          # (every event is declared in events.toml)
+        self.on_event(event)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> str:

@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+from .. import events
 from ..ownership import OwnedElsewhere, OwnerLock
 from ..session import Session, SessionError
 from . import api
@@ -74,6 +75,8 @@ class Daemon:
 
     def publish(self, event: dict):
         """Called from any thread; fans the event out to every subscriber, and to the notifications."""
+        if events.strict():
+            events.check(event)
         self.notifier.event(event)
         if self.loop is None:
             return
