@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .console import DEFAULT_SOCKET, bar, check_covers, client_for, follow
 from .ports import BAUD
 from .protocol import ControllerError, LinkError, RangeError, messages
 
@@ -130,16 +131,11 @@ def cmd_synth(args):
                         lamp_jitter_mm=args.lamp_jitter_mm, seed=args.seed, noise=not args.no_noise)
 
     def progress(done, total):
-        print(f"\r{_bar(done, total)} lamp {done - 1}", end="" if done < total else "\n", flush=True)
+        print(f"\r{bar(done, total)} lamp {done - 1}", end="" if done < total else "\n", flush=True)
 
     s = synth.generate(args.out, scene, name=args.name or f"synthetic-seed{args.seed}", progress=progress)
     print(f"{len(s.images)} images and ground truth in {s.root}")
     return 0
-
-
-def _bar(done: int, total: int, width: int = 32) -> str:
-    filled = int(width * done / total)
-    return "[" + "#" * filled + "-" * (width - filled) + f"] {done}/{total}"
 
 
 def cmd_demo(args):
@@ -149,81 +145,13 @@ def cmd_demo(args):
                     calibrate=not args.no_calibrate)
 
 
-DEFAULT_SOCKET = os.environ.get("DOME_SOCKET", "/run/dome/domed.sock")
-
-
-def _client(args):
-    from .client import DomeClient
-
-    return DomeClient(args.socket)
-
-
-def _follow(client, job: int, out=sys.stdout) -> dict:
-    """Print one job's progress from the event stream until it finishes; returns the finishing event."""
-    session, total, tty = None, 0, out.isatty()
-    calibration = None
-    for ev in client.events():
-        if ev.get("ev") == "fault" and ev.get("what") == "job_failed" and ev.get("job") == job:
-            print(f"job {job} failed: {ev.get('reason')}", file=out)      # (before or during its session)
-            return {"state": "failed", "reason": ev.get("reason", "")}
-        if ev.get("ev") == "session_started" and ev.get("job") == job:
-            session, total = ev["session"], ev["lamps"]
-            print(f"session {session}: {ev['object']}, {ev['remaining']} of {total} lamps to capture", file=out)
-        elif session is None or ev.get("session") != session:
-            continue
-        elif ev["ev"] == "frame_verified":
-            mark = "ok" if ev["ok"] else "FAILED: " + ev["reason"]
-            if ev["ok"] and ev.get("note"):
-                mark = f"ok ({ev['note']})"
-            shift = f"{ev['shift_px']:.2f} px" if ev["shift_px"] is not None else "  — px"
-            line = f"{_bar(ev['done'], total)} lamp {ev['lamp']:2d} shift {shift}  {mark}"
-            quiet = tty and ev["ok"] and not ev.get("note")
-            print(("\r" + line) if quiet else line, end="" if quiet else "\n",
-                  file=out, flush=True)
-        elif ev["ev"] == "check_shot_verified":
-            shift = f"{ev['shift_px']:.3f} px" if ev["shift_px"] is not None else "not measured"
-            mark = "in register" if ev["status"] == "ok" else f"{ev['status'].upper()}: {ev['reason']}"
-            print(f"\n  check shot (lamp {ev['lamp']} again) {_check_covers(ev)}: {shift}, {mark}", file=out,
-                  flush=True)
-        elif ev["ev"] == "retry":
-            print(f"\n  re-shooting lamp {ev['lamp']}: {ev['reason']}", file=out)
-        elif ev["ev"] == "warning":
-            print(f"\n  WARNING, {ev['what'].replace('_', ' ')}: {ev['reason']}", file=out, flush=True)
-        elif ev["ev"] == "fault":
-            print(f"\n  {ev['what'].replace('_', ' ')}" + (f": {ev.get('cause')}" if ev.get("cause") else ""), file=out)
-        elif ev["ev"] == "state" and ev.get("state") == "fitting":
-            print(("\n" if tty else "") + "fitting: normals, albedo, gloss and lobe maps ...", file=out, flush=True)
-        elif ev["ev"] == "fit_progress":
-            print(f"\r  fit {ev['percent']:3d} %", end="" if tty else "\n", file=out, flush=True)
-        elif ev["ev"] == "fit_finished":
-            print(("\n" if tty else "") + f"  fitted in {ev['seconds']} s: {ev['folder']}", file=out)
-        elif ev["ev"] == "fit_failed":
-            print(f"\n  the fit failed: {ev['reason']}", file=out)
-        elif ev["ev"] == "state" and ev.get("state") == "calibrating":
-            print(("\n" if tty else "") + "calibrating ...", file=out, flush=True)
-        elif ev["ev"] in ("calibration_finished", "calibration_failed"):
-            calibration = ev
-            for line in ev.get("problems") or []:
-                print(f"  {line}", file=out)
-            if ev["ev"] == "calibration_finished":
-                print(f"calibration {ev['id']}: {ev['lamps']} lamps" + (", now in force" if ev["active"] else
-                      " (not activated)") + f"\n  report: {ev['report']}", file=out)
-            else:
-                print(f"the calibration failed: {ev['reason']}", file=out)
-        elif ev["ev"] == "session_finished" and ev.get("job") == job:
-            print(("\n" if tty else "") + f"session {session}: {ev['state']}"
-                  + (f" — {ev['reason']}" if ev.get("reason") else ""), file=out)
-            return dict(ev, calibration=calibration) if calibration else ev
-    return {}
-
-
 def _run_job(args, method: str, describe, **params) -> int:
     """Start a job, follow it to the end; the last line printed is the session folder."""
-    with _client(args) as c:
+    with client_for(args) as c:
         c.subscribe()
         job = c.call(method, **params)
         print(describe(job))
-        ev = _follow(c, job["job"])
+        ev = follow(c, job["job"])
     print(ev.get("folder", ""))
     return 0 if ev.get("state") == "done" else 1
 
@@ -243,7 +171,7 @@ def cmd_resume(args):
 
 def _query(args, method: str):
     """Call one method; with --json print the raw answer and return None, else return it for formatting."""
-    with _client(args) as c:
+    with client_for(args) as c:
         result = c.call(method)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -285,7 +213,7 @@ def cmd_sessions(args):
 
 def cmd_queue(args):
     """dome queue: the jobs waiting; dome queue release: let a queue held after a crash go on."""
-    with _client(args) as c:
+    with client_for(args) as c:
         if args.action == "release":
             r = c.call("queue.release")
             print("queue released" if r["released"] else "the queue was not held", f"({r['queue_length']} job(s))")
@@ -301,7 +229,7 @@ def cmd_queue(args):
 
 
 def cmd_abort(args):
-    with _client(args) as c:
+    with client_for(args) as c:
         r = c.call("session.abort")
     print(f"aborting {r['aborting']}" if r["aborting"] else "nothing was running",
           f"(dropped {r['dropped_jobs']} queued job(s))" if r["dropped_jobs"] else "")
@@ -319,7 +247,7 @@ def cmd_verify(args):
     if args.against_fiducial:
         return _verify_against_fiducial(args, path)
     if not (path / "session.json").exists():
-        with _client(args) as c:
+        with client_for(args) as c:
             path = Path(c.call("session.get", session_id=args.session)["folder"])
     try:
         report = Session.open(path).verification_report()
@@ -334,21 +262,10 @@ def cmd_verify(args):
             print(f"lamp {r['lamp']:2d} {r['status']:<8} shift {shift:>6}  {r['reason']}")
         for c in checks:
             shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
-            print(f"check shot (lamp {c['lamp']} again) {_check_covers(c):<22} {c['status']:<8} "
+            print(f"check shot (lamp {c['lamp']} again) {check_covers(c):<22} {c['status']:<8} "
                   f"shift {shift:>6}  {c.get('reason', '')}")
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
-
-
-def _check_covers(check: dict) -> str:
-    """What a check shot vouches for, for `dome verify`: the lamps shot since the last good check shot."""
-    from .session import lamp_ranges
-
-    if "covers" not in check:          # (sessions from before the field)
-        return f"after {check['after_frames']} frames"
-    if not check["covers"]:
-        return "against the earlier frames"     # (a resumed session's first, before any new frame)
-    return f"for lamps {lamp_ranges(check['covers'])}"
 
 
 def _stack_folder(args, path: Path, option: str) -> Path:
@@ -357,7 +274,7 @@ def _stack_folder(args, path: Path, option: str) -> Path:
         if os.sep in args.session or path.exists():   # a path, not a session id for the daemon
             raise SystemExit(f"dome verify {option}: {path} is not a folder: give a session id, or a session, "
                              "stack or .lp folder")
-        with _client(args) as c:
+        with client_for(args) as c:
             path = Path(c.call("session.get", session_id=args.session)["folder"])
     return path
 
@@ -419,7 +336,7 @@ def _verify_against_fiducial(args, path: Path) -> int:
 
 def _frames_read(done: int, total: int) -> None:
     """A progress bar on stderr, for the studies that read every frame of a stack."""
-    print(f"\r{_bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr, flush=True)
+    print(f"\r{bar(done, total)} frames read", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
 
 def _lamps(lamps: list[int]) -> str:

@@ -24,7 +24,7 @@ from .session import Session
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),
         out=sys.stdout, calibrate: bool = True) -> int:
-    from .cli import _follow
+    from .console import follow
     from .sim import synth
     from .sim.calibscene import CalibrationScene, generate
     from .stack import open_stack
@@ -86,7 +86,7 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
             else:
                 name, what = "demo relief", "synthetic metallic relief"
             job = c.call("session.start", object=name, operator="dome demo", notes=f"{what}, simulated dome")
-            ev = _follow(c, job["job"], out=out)
+            ev = follow(c, job["job"], out=out)
     finally:
         daemon.terminate()
         daemon.wait(timeout=30)
@@ -111,11 +111,11 @@ def _calibrate(c, true_lamps, out) -> bool:
     """Calibrate the lamps from the sphere target now in the dome; check them against the truth."""
     import numpy as np
 
-    from .cli import _follow
+    from .console import follow
 
     job = c.call("calibration.run", target="spheres", sphere_diameter_mm=50.8)
     print(f"calibrating the lamps from the sphere target (job {job['job']}) ...", file=out, flush=True)
-    ev = _follow(c, job["job"], out=out)
+    ev = follow(c, job["job"], out=out)
     cal_ev = ev.get("calibration") or {}
     if cal_ev.get("ev") != "calibration_finished":
         return False

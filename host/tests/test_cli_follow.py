@@ -1,7 +1,7 @@
-"""dome capture's progress printer (cli._follow) over an event stream as the daemon sends it."""
+"""dome capture's progress printer (console.follow) over an event stream as the daemon sends it."""
 import io
 
-from dome.cli import _follow
+from dome.console import follow as _follow
 
 
 class Events:

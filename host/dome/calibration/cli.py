@@ -8,15 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _grid(text):
-    try:
-        r, c = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--grid {text!r}: give ROWSxCOLS, e.g. 6x8") from None
-    if not (1 <= r <= 64 and 1 <= c <= 64):
-        raise ValueError("--grid: 1..64 rows and columns")
-    return r, c
+from ..console import grid_size
 
 
 def print_summary(cal, lamps=None, failed_outputs=()) -> tuple[list, list]:
@@ -79,7 +71,7 @@ def cmd_calibrate(args) -> int:
                              "too, or the calibration in force (--previous CAL.json)")
         if args.white_capture:
             failed_outputs = add_outputs(cal, args.white_capture, target_height_mm=args.target_height_mm,
-                                         grid=_grid(args.grid) if args.grid else None, camera=camera)
+                                         grid=grid_size(args.grid) if args.grid else None, camera=camera)
     except (StackError, SphereError, LampError, IntensityError, CameraCalibrationError, ValueError, OSError) as exc:
         print(f"dome calibrate: {exc} (no calibration file was written)", file=sys.stderr)
         return 2
@@ -135,9 +127,9 @@ def cmd_camera_calibrate(args) -> int:
 def cmd_calibrations(args) -> int:
     import json
 
-    from ..cli import _client
+    from ..console import client_for
 
-    with _client(args) as c:
+    with client_for(args) as c:
         if args.activate:
             s = c.call("calibration.activate", id=args.activate)
             print(f"calibration {s['id']} is now in force ({s['lamps']} lamps)")
@@ -182,7 +174,7 @@ def add_commands(sub) -> None:
                                       "instead of capturing")
     c.add_argument("--out", help="the new calibration file (.json; .lp, .dome and .html go beside it); through "
                                  "the daemon it is kept in the daemon's calibrations folder")
-    from ..cli import DEFAULT_SOCKET
+    from ..console import DEFAULT_SOCKET
     c.add_argument("--socket", default=DEFAULT_SOCKET, help=f"domed's socket (default {DEFAULT_SOCKET})")
     c.set_defaults(func=cmd_calibrate)
 

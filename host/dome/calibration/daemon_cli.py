@@ -6,7 +6,7 @@ import sys
 
 
 def calibrate_through_daemon(args) -> int:
-    from ..cli import _client, _follow
+    from ..console import client_for, follow, grid_size
 
     params = {"target": args.target, "sphere_diameter_mm": args.sphere_diameter_mm,
               "tolerance_mm": args.tolerance_mm, "target_height_mm": args.target_height_mm,
@@ -20,21 +20,19 @@ def calibrate_through_daemon(args) -> int:
     if args.sessions:
         params["sessions"] = [x.strip() for x in args.sessions.split(",") if x.strip()]
     if args.grid:
-        from .cli import _grid
-
-        params["grid"] = list(_grid(args.grid))
+        params["grid"] = list(grid_size(args.grid))
     if args.previous or args.out or args.camera:
         print("dome calibrate: --previous, --camera and --out are for capture folders; the daemon compares with "
               "the calibration in force, uses its configured camera and keeps every version (dome calibrate "
               "CAPTURE … --out CAL.json to calibrate a folder offline)", file=sys.stderr)
         return 2
-    with _client(args) as c:
+    with client_for(args) as c:
         c.subscribe()
         job = c.call("calibration.run", **params)
         print(f"calibration ({job['target']} target) queued as job {job['job']}"
               + ("" if job["capture"] else f", from sessions {', '.join(params['sessions'])}"))
         if job["capture"]:
-            ev = _follow(c, job["job"])
+            ev = follow(c, job["job"])
             if args.capture_only:
                 print("captured; move the target and capture again, then solve all of them with "
                       "`dome calibrate --sessions ID,ID,…`")

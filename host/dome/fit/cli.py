@@ -5,7 +5,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..cli import _bar
+from ..console import bar
 from ..stack import StackError
 
 
@@ -16,7 +16,7 @@ def _progress(label: str, quiet: bool):
         pct = 100 * done // max(total, 1)
         if not quiet and (pct != shown[0] or done == total):
             shown[0] = pct
-            print(f"\r{label} {_bar(done, total)}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+            print(f"\r{label} {bar(done, total)}", end="" if done < total else "\n", file=sys.stderr, flush=True)
     return progress
 
 
