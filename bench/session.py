@@ -28,8 +28,8 @@ import numpy as np
 import serial
 
 from dome import stack as st
-from dome.camera import CameraEvent
 from dome.capture import CaptureEngine, CapturePolicy
+from dome.capture.items import Pending
 from dome.controller import FrameResult
 from dome.ports import BAUD
 from dome.protocol import Link
@@ -186,12 +186,12 @@ def large_frame_pipeline(stack, files: list[bytes], workdir: Path) -> tuple[floa
         for i, (im, name) in enumerate(zip(stack.images, names)):
             r = FrameResult(frame=i, lamp=im.lamp, status="OK", attempt=0, t_release=0, t_xsync=0, t_fire=0,
                             t_confirm=0, pulse_us=0, xsync_count=1)
-            engine._pending = ("frame", r, CameraEvent("file_added", "/DCIM", name), 1)
+            engine._pending = Pending("frame", r, "/DCIM", name, shots=1)
             engine._store_pending()
         engine._frames_verified()
         wall = time.perf_counter() - t0
-    if len(session.frames) != len(files) or engine._stop_reason:
-        sys.exit(f"the worker recorded {len(session.frames)} of {len(files)} large frames: {engine._stop_reason}")
+    if len(session.frames) != len(files) or engine.trust.stop_reason:
+        sys.exit(f"the worker recorded {len(session.frames)} of {len(files)} large frames: {engine.trust.stop_reason}")
     return 1000 * wall / len(files), 1000 * statistics.median(np.diff(verdicts[1:]))
 
 

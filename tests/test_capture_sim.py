@@ -145,14 +145,12 @@ def test_a_step_that_fails_unexpectedly_stops_the_session_with_a_reason_and_keep
     assert all(s.frames[k].ok for k in relief.lamp_indices[:lamp]) and lamp not in s.frames
 
 
-@pytest.mark.parametrize("pipeline_from_px", [0, CaptureEngine.pipeline_from_px], ids=["pipelined", "one-thread"])
 def test_a_frame_that_cannot_be_decoded_is_shot_again_and_the_frames_stay_in_order_when_records_lag(
-        tmp_path, relief, monkeypatch, pipeline_from_px):
-    """The worker decodes and checks a frame in one thread ("verify") and records a large one in the next
-    ("record"; every frame here with pipeline_from_px 0). Lamp 5's first file will not decode: it is failed (in
-    "record") and shot again. Recording is slowed for lamps 20 and 21 (a disk that holds the linear copies back),
-    so "verify" runs ahead: the records and their verdicts still come in the order shot, each for its own lamp."""
-    monkeypatch.setattr(CaptureEngine, "pipeline_from_px", pipeline_from_px)
+        tmp_path, relief, monkeypatch):
+    """The worker decodes and checks a frame in one thread ("verify") and records it in the next ("record"). Lamp
+    5's first file will not decode: it is failed (in "record") and shot again. Recording is slowed for lamps 20 and
+    21 (a disk that holds the linear copies back), so "verify" runs ahead: the records and their verdicts still come
+    in the order shot, each for its own lamp."""
     read, add = st.read_image, Session.add_frame
     spoiled = []
 
