@@ -22,7 +22,6 @@ Session, so it runs the same against the simulated dome and a real one.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import threading
 import time
 from typing import Callable
@@ -32,11 +31,13 @@ from ..camera import Camera, CameraError, CameraUnplugged
 from ..controller import Controller, ControllerReset, FrameResult
 from ..protocol import LinkError, PortLost
 from ..session import Session, lamp_ranges
-from ..verify import FrameCheck, Verifier, check_repeat, one_blas_thread, prepare_check_reference
+from ..verify import Verifier, one_blas_thread
 from . import plan
 from .items import CheckedFrame, CheckShot, Downloaded, Pending, StoredFrame, StoredName
 from .outbox import Outbox
+from .camera_watch import CameraWatch
 from .pipeline import Stage
+from .recorder import Recorder
 from .policy import STATUS_ADVICE, CapturePolicy
 from .trust import Trust
 
@@ -59,7 +60,8 @@ class CaptureEngine:
         self.verifier = Verifier(config=dataclasses.replace(
             self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0, defer_unconfirmed=True))
         self._abort_requested = False
-        self._space_checked = False          # (the free space is weighed once, at the first frame stored)
+        self.recorder = Recorder(session, self.verifier, self.policy, self.trust, self.out)
+        self.watch = CameraWatch(camera, self.policy, self.out)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         # The threads after the camera (pipeline.py): "store" writes a downloaded file and journals it (on a busy
         # disk up to 100 ms: in the link's thread it held the next frame's NEXT back by as long); "verify" decodes
@@ -75,8 +77,6 @@ class CaptureEngine:
         # Per frame, monotonic seconds: frame event in, camera file announced, decision made (NEXT), frame stored.
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
-        self._check_reference = None         # (sha256, prepared linear image) of the frame check shots are
-                                             # compared with (verify.prepare_check_reference)
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
         self._quiet_since: float | None = None  # run(): since when the camera's queued events wait to be drained
         self._refire_ms: int | None = None   # the controller's MIN_REFIRE_MS, read when check shots need it
@@ -154,6 +154,12 @@ class CaptureEngine:
                                     "check its power supply, then `dome resume`")
                     break
                 self.link.identify()  # re-sync, then shoot what is left
+        return self._finish()
+
+    def _finish(self) -> str:
+        """The run is over: the threads drained, the exports kept only for a session that is done, the end state
+        recorded with its reason."""
+        s = self.session
         self.out.writes_done()
         for stage in (self._store, self._verify, self._record):
             stage.stop()
@@ -161,7 +167,7 @@ class CaptureEngine:
         if exports is True and (self._abort_requested or self.trust.stop_reason):
             s.remove_exports()    # the last check shot failed: the session is not done
         if self._abort_requested or self.trust.stop_reason:
-            self._drain_stray_files()  # the frame in flight when it stopped may still deliver its file
+            self.watch.drain_stray_files()  # the frame in flight when it stopped may still deliver its file
         if self._abort_requested:
             s.set_state("aborted", "aborted by request")
             self.out.emit("state", state="aborted")
@@ -245,7 +251,7 @@ class CaptureEngine:
         p = self.policy
         if self._stray_possible:  # a file that timed out may arrive now, before this sequence's first
             self._stray_possible = False
-            self._drain_stray_files()
+            self.watch.drain_stray_files()
         planned = self._shot_list(lamps, check_only)
         shots, self._kinds = planned.lamps, planned.kinds
         plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
@@ -276,7 +282,7 @@ class CaptureEngine:
             # camera's writing it). Waiting for that quiet here, during the first exposure, rather than before
             # SEQ_START, takes it off the session's time. (A camera that exposed and wrote the first frame within
             # 50 ms of the run's start would see it discarded, and shot again.)
-            self._drain_stray_files(quiet_s=0.05, since=self._quiet_since)
+            self.watch.drain_stray_files(quiet_s=0.05, since=self._quiet_since)
             self._quiet_since = None
         if self._abort_requested or self.trust.stop_reason:
             return "abort"
@@ -286,12 +292,12 @@ class CaptureEngine:
         s.attempts[r.lamp] = shots
         self.out.emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
         if r.status != "OK":
-            self._drain_stray_files()
+            self.watch.drain_stray_files()
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp} {STATUS_ADVICE.get(r.status, r.status)}")
         try:
-            ev = self._wait_file()
+            ev = self.watch.wait_file()
         except CameraError as exc:      # unplugged, or on the bus but not answering (wedged)
-            if not self._wait_replug(exc):
+            if not self.watch.wait_replug(exc):
                 how = "was disconnected" if isinstance(exc, CameraUnplugged) else "stopped answering"
                 self.trust.stop(f"the camera {how} at lamp {r.lamp} and did not come back: reconnect it, then "
                                 "`dome resume`")
@@ -300,7 +306,7 @@ class CaptureEngine:
         t_file = time.monotonic()
         if ev is None:
             # Its file may still come, late: taken for the next frame's it would put every file one lamp out.
-            self._drain_stray_files()
+            self.watch.drain_stray_files()
             self._stray_possible = True
             return self._retry_or_stop(r.lamp, shots, f"lamp {r.lamp}: the camera delivered no image within "
                                                       f"{p.camera_timeout_s:.0f} s — check its card and USB cable")
@@ -330,7 +336,7 @@ class CaptureEngine:
             self.out.note("download_failed", lamp=r.lamp, file=f"{p.folder}/{p.name}", reason=str(exc))
             self.out.emit("fault", what="download_failed", lamp=r.lamp, reason=str(exc))
             if p.kind == "frame":
-                self._failed(r.lamp, p.shots, f"lamp {r.lamp}: its file could not be downloaded from the camera "
+                self.recorder.failed(r.lamp, p.shots, f"lamp {r.lamp}: its file could not be downloaded from the camera "
                                               f"({exc}) — check its USB cable")
             return
         if p.kind == "frame":
@@ -385,66 +391,24 @@ class CaptureEngine:
         after = sum(1 for kind in self._kinds[:r.frame] if kind == "frame")
         self.out.emit("check_shot_captured", lamp=r.lamp, frame=r.frame, status=r.status)
         if r.status != "OK":
-            self._drain_stray_files()
+            self.watch.drain_stray_files()
             self.out.note("check_shot_missed", lamp=r.lamp, status=r.status)
             return "advance"
         try:
-            ev = self._wait_file()
+            ev = self.watch.wait_file()
         except CameraError as exc:
-            if not self._wait_replug(exc):
+            if not self.watch.wait_replug(exc):
                 self.trust.stop(f"the camera stopped answering at a check shot of lamp {r.lamp} and did not come "
                                 "back: reconnect it, then `dome resume`")
                 return "abort"
             return "repeat"
         if ev is None:
-            self._drain_stray_files()
+            self.watch.drain_stray_files()
             self._stray_possible = True
             self.out.note("check_shot_missed", lamp=r.lamp, status="NO_FILE")
             return "advance"
         self._pending = Pending("check", r, ev.folder, ev.name, after=after)  # stored after NEXT, as a frame is
         return "advance"
-
-    def _check_one(self, shot: CheckShot):
-        """Compare a check shot (its file's bytes, as downloaded) with its lamp's frame, while the store thread
-        stores it; record the result once it is stored (stored.name; None: it was not, and is not recorded)."""
-        s, r, stored = self.session, shot.result, shot.stored
-        rec = s.frames.get(r.lamp)
-        if rec is None or not rec.ok:
-            return  # its frame failed: nothing to compare with until it is shot again
-        if self._check_reference is None or self._check_reference[0] != rec.linear_sha256:
-            self._check_reference = (rec.linear_sha256, prepare_check_reference(st.read_image(s.root / rec.linear),
-                                                                                self.verifier.config))
-        try:
-            img = st.read_image_bytes(shot.data, shot.suffix)
-        except st.StackError as exc:
-            stored.wait()
-            if stored.name is not None:
-                self.out.note("check_shot_missed", lamp=r.lamp, status=f"undecodable: {exc}")
-            return
-        check = check_repeat(r.lamp, self._check_reference[1], img, self.verifier.config)
-        stored.wait()
-        if stored.name is None:
-            return   # (the store's failure stops the session, with its reason)
-        covers = list(self.trust.since_check)
-        s.add_check_shot(file=stored.name, after_frames=shot.after, covers=covers, timestamps_us=shot.timestamps_us,
-                         check=check.as_dict())
-        self.out.emit("check_shot_verified", lamp=r.lamp, status=check.status, covers=covers,
-                   shift_px=None if check.shift_px is None else round(check.shift_px, 3), reason=check.reason)
-        if not check.failed:
-            if check.status == "ok":
-                self.trust.check_passed()
-            return
-        why = "out of register" if check.status == "moved" else "not its lamp's picture"
-        self.trust.distrust = f"{check.reason}: this frame may be {why}"
-        what = "camera_moved" if check.status == "moved" else "check_shot_mismatch"
-        self._fail_after_the_fact(covers, self.trust.distrust, what, check.shift_px, dx=check.dx, dy=check.dy,
-                                  correlation=check.correlation)
-        since = (f"; the {len(covers)} frames shot since the last good check (lamps "
-                 f"{lamp_ranges(covers)}) are marked failed" if covers else "")
-        advice = (f"check the camera mount; `dome resume` checks the register first and goes on only if the camera "
-                  f"is back within {self.verifier.config.check_shot_limit_px} px, otherwise capture the object again"
-                  if check.status == "moved" else "check the object and the camera's files, then `dome resume`")
-        self.trust.stop(f"{check.reason}{since}: {advice}")
 
     def _verify_item(self, item: StoredFrame | CheckShot):
         """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record". A
@@ -468,10 +432,10 @@ class CaptureEngine:
         """The "record" thread: compare a check shot, or record a checked frame (_record_one)."""
         try:
             if isinstance(item, CheckShot):
-                self._check_one(item)
+                self.recorder.check_one(item)
             else:
                 try:
-                    self._record_one(item)
+                    self.recorder.record_one(item)
                     if self._exports is None:   # (before the count: run() waits for it, then reads _exports)
                         self._exports = self._write_exports_if_complete()
                 finally:
@@ -480,102 +444,6 @@ class CaptureEngine:
             self.trust.stop(self.out.disk_reason("write the session's journal", exc))
         except Exception as exc:  # a bug here must not hang the session
             self.trust.stop(f"verification failed unexpectedly: {exc}")
-
-    def _record_one(self, item: CheckedFrame):
-        """Record a frame as "verify" found it (its decoded image and check, why it could not be decoded, or the
-        error that stopped its check), and act on the verdict."""
-        s, r, shots = self.session, item.frame.result, item.frame.shots
-        if item.error is not None:
-            raise item.error
-        if item.failure is not None:
-            self._failed(r.lamp, shots, item.failure)
-            return
-        img, check = item.image, item.check
-        if self.trust.distrust and check.ok:  # shot after the camera moved or its files fell out of step
-            check.ok, check.reason = False, self.trust.distrust
-            check.reshoot = False           # (shot again on `dome resume`, once the camera is put right)
-        verification = check.as_dict()
-        try:
-            rec = s.add_frame(lamp=r.lamp, stored=item.frame.file, linear=img, status=r.status, attempt=shots - 1,
-                              timestamps_us=item.frame.timestamps_us, verification=verification)
-        except (OSError, st.StackError) as exc:
-            self.trust.stop(self.out.disk_reason(f"store lamp {r.lamp}", exc))
-            return
-        if not self._space_checked:
-            self._space_checked = True
-            self._warn_if_space_short(rec)
-        self.out.emit("frame_verified", lamp=r.lamp, ok=check.ok,
-                   shift_px=None if verification["shift_px"] is None else round(verification["shift_px"], 3),
-                   reason=check.reason, note=check.note,
-                   done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
-                   total=len(s.manifest["lamps"]))
-        if check.same_as is not None and not self.trust.distrust:
-            # Files out of step: this and every later file belongs to another exposure, and the one before may too.
-            self.trust.distrust = f"{check.reason}: this frame may hold another lamp's picture"
-            if check.same_as in s.frames and s.frames[check.same_as].ok:
-                s.invalidate(check.same_as, self.trust.distrust)
-            self.out.note("files_out_of_step", lamp=r.lamp, same_as=check.same_as)
-            self.out.emit("fault", what="files_out_of_step", lamp=r.lamp, same_as=check.same_as)
-            self.trust.stop(
-                f"{check.reason}; lamps {check.same_as} and {r.lamp} will be shot again: check the camera's USB "
-                "connection, then `dome resume`")
-        if not check.ok:
-            reason = check.reason
-            if check.moved and self.trust.owed:
-                reason += self._distrust_since_doubt(r.lamp, check)
-            self._failed(r.lamp, shots, reason, reshoot=check.reshoot)
-        else:
-            self.trust.verified(r.lamp, bool(check.deferred), self.policy.check_shot_every > 0)
-
-    def _fail_after_the_fact(self, frames: list[int], why: str, what: str, shift_px: float, **reading):
-        """Frames verified before, now found suspect (out of register, or not their lamp's picture): marked failed
-        with `why`, journalled and reported as the fault `what`, with the reading that found it."""
-        for k in frames:
-            self.session.invalidate(k, why)
-        self.out.note(what, shift_px=shift_px, frames=frames, **reading)
-        self.out.emit("fault", what=what, shift_px=round(shift_px, 3), frames=frames)
-
-    def _distrust_since_doubt(self, lamp: int, check: FrameCheck) -> str:
-        """A frame found the camera moved (confirmed against several lamps) after a reading was left in doubt
-        (trust.owed): the motion may have come there. The frames shot since are marked failed; returns the words
-        that say so, for the session's reason."""
-        first, suspect = self.trust.since_doubt()
-        why = (f"the camera moved by lamp {lamp} ({check.shift_px:.2f} px), and this frame was shot after lamp "
-               f"{first}'s reading was left in doubt: it may be out of register")
-        self._fail_after_the_fact(suspect, why, "camera_moved", check.shift_px, dx=check.dx, dy=check.dy)
-        return f"; lamps {lamp_ranges(suspect)}, shot since lamp {first}'s reading was left in doubt, are marked failed"
-
-    def _warn_if_space_short(self, rec) -> None:
-        """Warn (event "warning", what disk_space_low) when the session's disk holds less than the rest of the
-        session will store, from its first frame's size, plus CapturePolicy.reserve_bytes."""
-        s = self.session
-        try:
-            original = (s.root / rec.file).stat().st_size
-            frame = original + (s.root / rec.linear).stat().st_size
-            free = shutil.disk_usage(s.root).free
-        except OSError:
-            return
-        needed = plan.space_needed(frame, original, len(s.remaining()), self.policy.check_shot_every)
-        if free >= needed + self.policy.reserve_bytes:
-            return
-        reason = (f"{free / 1e9:.2f} GB free on the disk of {s.root}; the rest of this session needs about "
-                  f"{needed / 1e9:.2f} GB ({frame / 1e6:.0f} MB a frame with its linear copy), and "
-                  f"{self.policy.reserve_bytes / 1e9:.2f} GB should stay free for the fit: free space now, or the "
-                  "session stops when the disk is full (every frame stored is kept; `dome resume` continues it)")
-        self.out.emit("warning", what="disk_space_low", free_bytes=free, needed_bytes=needed, reason=reason)
-
-    def _failed(self, lamp: int, shots: int, reason: str, reshoot: bool = True):
-        """A stored frame that did not verify: shot again in the next pass, or the session stops (at once when
-        another shot under the same settings would fail the same way: each flash is light on the object)."""
-        self.out.note("frame_failed", lamp=lamp, shots=shots, reason=reason)
-        if not reshoot:
-            self.trust.stop(f"{reason}, then `dome resume` (not shot again: the same "
-                                                      "settings would give the same picture)")
-        elif shots < self.policy.max_shots_per_lamp:
-            self.out.emit("retry", lamp=lamp, reason=reason)
-        else:
-            times = {2: "twice", 3: "three times"}.get(shots, f"{shots} times")
-            self.trust.stop(f"{reason} ({times})")
 
     def _retry_or_stop(self, lamp: int, shots: int, reason: str) -> str:
         self.out.note("frame_failed", lamp=lamp, shots=shots, reason=reason)
@@ -586,66 +454,3 @@ class CaptureEngine:
         self.trust.stop(f"{reason} ({times})")
         return "abort"
 
-    def _wait_file(self):
-        deadline = time.monotonic() + self.policy.camera_timeout_s
-        while time.monotonic() < deadline:
-            ev = self.camera.wait_for_event(timeout=max(0.05, deadline - time.monotonic()))
-            if ev.kind == "file_added":
-                return ev
-        return None
-
-    def _drain_stray_files(self, quiet_s: float | None = None, since: float | None = None):
-        """Take off the camera, unused, every file that arrives until none has for quiet_s (default stray_file_s):
-        a failed frame may still have exposed (without flash), a timed-out file may come late.
-
-        since: the monotonic time from which the camera's events have been left queued. Then the files announced
-        until since + quiet_s are taken off, and no later one: this is the wait at a run's first frame event,
-        whose own file may come soon after (with a quiet counted afresh after each file, a file from before the
-        run found there would have pushed the wait past the first frame's own)."""
-        quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
-        until = None if since is None else since + quiet
-        stop_by = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
-        try:
-            while (now := time.monotonic()) < stop_by:
-                # the quiet is counted afresh after each event; with `since`, after `until` only what is queued
-                ev = self.camera.wait_for_event(timeout=quiet if until is None else max(0.0, until - now))
-                if ev.kind == "timeout":
-                    return
-                if ev.kind == "file_added":
-                    self.camera.delete(ev.folder, ev.name)
-                    self.out.note("stray_file_discarded", file=f"{ev.folder}/{ev.name}")
-        except CameraUnplugged:
-            self._wait_replug()
-        except CameraError:
-            return  # on the bus but not answering: the next frame's own wait deals with that
-
-    def _wait_replug(self, why: CameraError | None = None) -> bool:
-        what = "camera_unplugged" if why is None or isinstance(why, CameraUnplugged) else "camera_not_answering"
-        self.out.note(what, reason=str(why) if why else None)
-        self.out.emit("fault", what=what, reason=str(why) if why else None)
-        deadline = time.monotonic() + self.policy.replug_wait_s
-        failures, reset = 0, False
-        while time.monotonic() < deadline:
-            try:
-                self.camera.wait_for_event(timeout=0.2)
-                self.out.note("camera_replugged")
-                self.out.emit("fault", what="camera_replugged")
-                return True
-            except CameraUnplugged:
-                time.sleep(0.2)
-            except CameraError as exc:
-                # On the bus but not answering (wedged): reset its USB connection once, then keep trying.
-                failures += 1
-                if failures >= 2 and not reset:
-                    reset = True
-                    try:
-                        what = self.camera.reset_usb()
-                    except CameraError as err:
-                        what = None
-                        self.out.note("camera_reset_failed", reason=str(err))
-                        self.out.emit("fault", what="camera_reset_failed", reason=str(err))
-                    if what:
-                        self.out.note("camera_usb_reset", device=what, after=str(exc))
-                        self.out.emit("fault", what="camera_usb_reset", device=what)
-                time.sleep(0.2)
-        return False
