@@ -8,7 +8,8 @@ out. A client polls `sessions.list` and `session.get` throughout.
 
 At the end every session is read back and checked:
   lost        lamps of a session with no verified frame once it is done (or never done)
-  duplicated  lamps whose frame was accepted more than once (shot again although it was already good)
+  duplicated  lamps whose frame was accepted more than once (shot again although it was already good), and the
+              frames of every session beyond an object's first (the job shot again into a second session)
   wrong_lamp  frames whose picture is not their lamp's (the nearest frame of the rendered stack is another lamp's)
   stuck       sessions not done at the end
 Last line: soak sessions= frames= lost= duplicated= wrong_lamp= stuck= kills= resumed=
@@ -19,6 +20,7 @@ Last line: soak sessions= frames= lost= duplicated= wrong_lamp= stuck= kills= re
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import random
 import signal
@@ -122,7 +124,14 @@ def check(sessions: Path, stack: st.Stack, expected: int) -> dict:
             nearest = stack.images[int(np.argmin(np.abs(refs - img).mean(axis=(1, 2))))].lamp
             out["wrong_lamp"] += nearest != k
             out["frames"] += 1
-    out["stuck"] += max(0, expected - out["sessions"])     # (queued but never begun)
+    # One session per object: a second one shot the object again (its frames count as duplicated).
+    shots: dict[str, list[int]] = collections.defaultdict(list)
+    for p in sessions.iterdir():
+        if (p / "session.json").exists():
+            s = Session.open(p, check_files=False)
+            shots[s.manifest["object"]].append(len(s.frames))
+    out["duplicated"] += sum(sum(sorted(n)[:-1]) for n in shots.values())
+    out["stuck"] += max(0, expected - len(shots))           # (queued but never begun)
     return out
 
 

@@ -384,3 +384,32 @@ def test_a_session_killed_while_fitting_is_fitted_by_resume(tmp_path, stack):
         assert (s.root / "fit" / "normals.exr").exists()
     finally:
         _stop(proc)
+
+
+@pytest.mark.parametrize("begun", [False, True], ids=["no-folder", "folder-begun"])
+def test_a_job_killed_before_its_session_existed_is_shot_once_into_the_session_named_for_it(tmp_path, stack, begun):
+    """The soak found a job shot into two sessions: killed after its session's folder was made but before the queue
+    knew its name, the restarted daemon queued it again and made a second. Now the name is in the queue's file
+    first; a daemon killed before the folder (or before its manifest) shoots the job once, under that name."""
+    from dome.daemon.jobqueue import Job, JobQueue
+
+    sessions = tmp_path / "sessions"
+    sessions.mkdir()
+    q = JobQueue(sessions)
+    q.add([Job(kind="capture", object="once", lamps=[0, 1, 2, 3])])
+    job = q.take(timeout=1)
+    job.session = "20261223-000000-once"
+    q.started(job)                                       # (killed here: no finish)
+    if begun:
+        (sessions / job.session / "original").mkdir(parents=True)
+    sock, _, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    try:
+        deadline = time.monotonic() + 60
+        while not any(r["state"] == "done" for r in _rpc(sock, "sessions.list")):
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        rows = _rpc(sock, "sessions.list")
+        assert [(r["id"], r["object"], r["frames"]) for r in rows] == [(job.session, "once", 4)]
+        assert [p.name for p in sessions.iterdir() if p.is_dir()] == [job.session]
+    finally:
+        _stop(proc)

@@ -87,18 +87,13 @@ class Session:
                operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
                calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
                settings: dict | None = None, camera_model: dict | None = None,
-               gains: dict[int, list] | None = None, own: bool = False) -> "Session":
-        """A new session folder; own: claimed by this process from the start (release() when done with it)."""
+               gains: dict[int, list] | None = None, own: bool = False, sid: str | None = None) -> "Session":
+        """A new session folder (named by free_id unless `sid` is given: one chosen, and recorded, before);
+        own: claimed by this process from the start (release() when done with it)."""
         sessions_dir = Path(sessions_dir)
-        sessions_dir.mkdir(parents=True, exist_ok=True)
-        sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
-        root = sessions_dir / sid
-        n = 1
-        while root.exists():
-            n += 1
-            root = sessions_dir / f"{sid}-{n}"
-        for sub in ("original", "linear", "export", "check"):
-            (root / sub).mkdir(parents=True)
+        root = sessions_dir / (sid or cls.free_id(sessions_dir, object_name))
+        for sub in ("original", "linear", "export", "check"):   # (a chosen name's folder may be begun: a kill)
+            (root / sub).mkdir(parents=True, exist_ok=sid is not None)
         s = cls(root=root, manifest={"id": root.name})
         if own:
             s.claim()        # (before the manifest: no reader sees it unowned and "interrupted")
@@ -114,6 +109,18 @@ class Session:
         atomic_write_json(root / "session.json", manifest)
         s.journal("created", object=object_name, lamps=list(lamps))
         return s
+
+    @staticmethod
+    def free_id(sessions_dir: Path, object_name: str) -> str:
+        """A folder name for a new session of `object_name`: the time and the object, made unique."""
+        sessions_dir = Path(sessions_dir)
+        sessions_dir.mkdir(parents=True, exist_ok=True)
+        sid = time.strftime("%Y%m%d-%H%M%S") + "-" + slug(object_name)
+        name, n = sid, 1
+        while (sessions_dir / name).exists():
+            n += 1
+            name = f"{sid}-{n}"
+        return name
 
     @classmethod
     def open(cls, root: Path, check_files: bool = True) -> "Session":

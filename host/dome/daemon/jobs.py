@@ -46,10 +46,12 @@ def run_job(d, job: Job):
         session = Session.open(Path(d.cfg.sessions_dir) / job.session)
         session.claim()                          # (SessionBusy: another process has it)
     else:
+        # The session's name is in the queue's file before its folder exists: a daemon killed in between finds the
+        # job with a name and no folder, and shoots it once, not into a second session.
+        job.session = job.session or Session.free_id(d.cfg.sessions_dir, job.object)
+        d.queue.started(job)
         session = new_session(d, job)
     try:
-        job.session = session.id
-        d.queue.started(job)
         capture(d, job, session)
     finally:
         session.release()
@@ -72,7 +74,7 @@ def new_session(d, job: Job) -> Session:
                           calibration_id=d.calibration_id, controller=d.devices.identity,
                           camera=d.devices.camera.config(), camera_model=d.devices.camera_model(d.calibration),
                           settings={"calibration_run": job.calibration} if job.kind == "calibration" else None,
-                          own=True)
+                          own=True, sid=job.session)
 
 
 def capture(d, job: Job, session: Session):

@@ -150,8 +150,11 @@ class Daemon:
         """After a restart: the job that was running when the daemon died, and every session left running with no
         owner, are put back ([daemon] on_restart) — nothing is shot again without being asked to."""
         job = self.queue.interrupted
-        if job is not None and job.session is None:     # it had not begun shooting: first in the queue again
-            self.queue.add([job], front=True)
+        if job is not None and job.kind != "resume" and not (Path(self.cfg.sessions_dir) / str(job.session) /
+                                                             "session.json").exists():
+            self.queue.add([job], front=True)           # it had not begun shooting: first in the queue again,
+                                                        # into the session named for it
+
         found = []
         for p in sorted(Path(self.cfg.sessions_dir).iterdir()):
             if (p / "session.json").exists():
