@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -29,8 +30,6 @@ class Downloaded:
 
     @property
     def suffix(self) -> str:
-        from pathlib import Path
-
         return Path(self.pending.name).suffix or ".jpg"
 
 

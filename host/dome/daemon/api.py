@@ -89,7 +89,7 @@ def session_dir(d, sid: str) -> Path:
     return path
 
 
-def available_lamps(d, lamps: list[int], available: list[int], where: str) -> list[int]:
+def available_lamps(lamps: list[int], available: list[int], where: str) -> list[int]:
     missing = sorted(set(lamps) - set(available))
     if missing:
         raise RpcError(INVALID_PARAMS, f"lamps: {lamp_ranges(missing)} not among the {len(available)} lamps of "
@@ -117,7 +117,7 @@ def capture_job(d, object, operator, notes, lamps) -> Job:
     available, _, _, _ = d.devices.light_geometry(d.calibration)
     if lamps is not None:
         where = "the calibration in force" if d.calibration else "the simulated dome's stack"
-        available_lamps(d, lamps, available, where)
+        available_lamps(lamps, available, where)
     return Job(kind="capture", object=object, operator=operator, notes=notes, lamps=lamps)
 
 
@@ -247,7 +247,7 @@ def calibration_run(d, object, sessions, **run):
     if run["lamps"] is not None:
         if d.calibration is None:
             raise RpcError(INVALID_PARAMS, "re-measuring some lamps needs a calibration in force for the others")
-        available_lamps(d, run["lamps"], [r["lamp"] for r in d.calibration["lamps"]], "the calibration in force")
+        available_lamps(run["lamps"], [r["lamp"] for r in d.calibration["lamps"]], "the calibration in force")
     if run["target"] == "white" and d.calibration is None:
         raise RpcError(INVALID_PARAMS, "the lamps' output is measured at their calibrated positions: calibrate "
                                        "the positions first (target \"spheres\")")
