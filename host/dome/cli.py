@@ -31,7 +31,7 @@ def _enum_name(enum: str, value: int) -> str:
 def cmd_identify(args):
     link, ident = _open_link(args)
     try:
-        causes = [n for n, s in messages.TABLE["flags"]["reset_cause"].items() if ident["reset_cause"] & s["value"]]
+        causes = messages.flag_names("reset_cause", ident["reset_cause"])
         ident = dict(ident, reset_cause_names=causes, firmware=f"{ident['fw_major']}.{ident['fw_minor']}."
                      f"{ident['fw_patch']}", build_id=f"{ident['build_id']:08x}")
         print(json.dumps(ident, indent=2) if args.json else

@@ -9,7 +9,7 @@ from typing import Callable, Iterable
 
 from .protocol import ControllerError, Link, LinkError
 from .protocol.digest import sequence_digest
-from .protocol.messages import ENUMS, TABLE
+from .protocol.messages import ENUMS, TABLE, flag_names
 
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
 STATE = {v: k for k, v in ENUMS["state"].items()}
@@ -189,7 +189,7 @@ class Controller:
             deadline = time.monotonic() + timeout_s  # progress: the timeout is for silence
             f = ev.fields
             if ev.name == "BOOT" and f["boot_id"] != boot_id:
-                causes = [n for n, spec in TABLE["flags"]["reset_cause"].items() if f["reset_cause"] & spec["value"]]
+                causes = flag_names("reset_cause", f["reset_cause"])
                 raise ControllerReset(seq_id, causes, out.frames)
             if ev.name == "ARMED" and f["seq_id"] == seq_id and on_armed:
                 on_armed(f)

@@ -73,12 +73,6 @@ class Stack:
                 return lamp
         raise KeyError(f"stack {self.name} has no lamp {index}")
 
-    def image_for_lamp(self, index: int) -> StackImage:
-        for im in self.images:
-            if im.lamp == index:
-                return im
-        raise KeyError(f"stack {self.name} has no image for lamp {index}")
-
     def directions(self) -> np.ndarray:
         """(N, 3) unit light directions, in image order."""
         return np.array([self.lamp(im.lamp).direction for im in self.images], dtype=np.float64)

@@ -17,6 +17,11 @@ SETTINGS = {s["name"]: s for s in TABLE["setting"]}
 SETTING_KEYS = {s["key"]: s["name"] for s in TABLE["setting"]}
 
 
+def flag_names(flags: str, value: int) -> list[str]:
+    """The names of the bits set in `value` of a flags field (e.g. "reset_cause" → ["BROWN_OUT"])."""
+    return [n for n, s in TABLE["flags"][flags].items() if value & s["value"]]
+
+
 @dataclass(frozen=True)
 class MessageSpec:
     """One row of the message table."""
