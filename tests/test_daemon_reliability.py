@@ -348,7 +348,7 @@ def test_too_many_connections_are_refused_without_a_log_flood(tmp_path, stack):
         proc.terminate()
         err = proc.stderr.read()
         assert proc.wait(timeout=30) == 0
-    assert "Traceback" not in err and len(err) < 200_000
+    assert "Traceback" not in err and "Too many open files" not in err and err.count("refused") < 10
 
 
 def test_modbus_on_a_remote_address_needs_allow_remote(tmp_path, stack):

@@ -36,6 +36,9 @@ class Limits:
     failed_logins: int = 5            # per address in failed_login_window_s; then refused without a look
     failed_login_window_s: float = 60.0
     wrong_token_delay_s: float = 0.5  # before a wrong token's reply
+    accept_batch: int = 16            # connections accepted per turn of the event loop (the listen backlog): with
+                                      # the caps, what bounds the open files while a flood is refused
+    log_every_s: float = 10.0         # refusals of connections are logged at most this often, counted
 
 
 class RequestError(ValueError):
@@ -106,14 +109,16 @@ class RpcServer:
         self.connections = collections.Counter()       # transport -> open connections
         self.unauthenticated = 0
         self._failures: dict[str, collections.deque] = collections.defaultdict(collections.deque)
+        self._refused = 0                          # connections refused since the last line logged about it
+        self._refused_logged = -1e9
 
     async def serve_unix(self, path: str):
         return await asyncio.start_unix_server(lambda r, w: self._connection(r, w, "unix", None), path=path,
-                                               limit=self.limits.max_message)
+                                               limit=self.limits.max_message, backlog=self.limits.accept_batch)
 
     async def serve_tcp(self, host: str, port: int, token: str):
         return await asyncio.start_server(lambda r, w: self._connection(r, w, "tcp", token), host, port,
-                                          limit=self.limits.max_message)
+                                          limit=self.limits.max_message, backlog=self.limits.accept_batch)
 
     # ------------------------------------------------------------------ one connection
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, transport: str,
@@ -123,8 +128,11 @@ class RpcServer:
         peer = _peer(writer)
         authed = token is None
         if self.connections[transport] >= cap or (not authed and self.unauthenticated >= lim.unauthenticated):
-            log.warning("refused a %s connection from %s: %d open already", transport, peer,
-                        self.connections[transport])
+            self._refused += 1
+            if time.monotonic() - self._refused_logged >= lim.log_every_s:
+                log.warning("refused %d connection(s) (the last a %s one from %s): %d open already", self._refused,
+                            transport, peer, self.connections[transport])
+                self._refused, self._refused_logged = 0, time.monotonic()
             await _say_and_close(writer, error(None, BUSY, f"too many connections to domed ({cap} at most on "
                                                            f"{transport}): close some, then connect again"))
             return
