@@ -123,6 +123,17 @@ class Session:
         return name
 
     @classmethod
+    def every(cls, sessions_dir: Path):
+        """Every session in a folder, opened for reading (journal only, no re-hashing), in name order; a folder
+        that cannot be read as a session is passed over."""
+        for p in sorted(Path(sessions_dir).iterdir()):
+            if (p / "session.json").exists():
+                try:
+                    yield cls.open(p, check_files=False)
+                except SessionError:
+                    continue
+
+    @classmethod
     def open(cls, root: Path, check_files: bool = True) -> "Session":
         """Re-open a session folder: replay its journal and keep only frames whose files are intact.
 

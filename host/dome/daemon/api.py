@@ -197,16 +197,11 @@ def session_resume(d, session_id):
 @method("sessions.list")
 def sessions_list(d):
     out = []
-    for p in sorted(Path(d.cfg.sessions_dir).iterdir()):
-        if (p / "session.json").exists():
-            try:
-                s = Session.open(p, check_files=False)  # a listing: the journal is enough
-            except SessionError:
-                continue
-            state, reason = s.shown_state()
-            out.append({"id": s.id, "object": s.manifest["object"], "state": state, "reason": reason,
-                        "frames": len([r for r in s.frames.values() if r.ok]), "lamps": len(s.manifest["lamps"]),
-                        "created": s.manifest["created"]})
+    for s in Session.every(d.cfg.sessions_dir):       # (a listing: the journal is enough)
+        state, reason = s.shown_state()
+        out.append({"id": s.id, "object": s.manifest["object"], "state": state, "reason": reason,
+                    "frames": len([r for r in s.frames.values() if r.ok]), "lamps": len(s.manifest["lamps"]),
+                    "created": s.manifest["created"]})
     return out
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .. import events
 from ..ownership import OwnedElsewhere, OwnerLock
-from ..session import Session, SessionError
+from ..session import Session
 from . import api
 from .config import DaemonConfig
 from .devices import Devices
@@ -155,15 +155,7 @@ class Daemon:
             self.queue.add([job], front=True)           # it had not begun shooting: first in the queue again,
                                                         # into the session named for it
 
-        found = []
-        for p in sorted(Path(self.cfg.sessions_dir).iterdir()):
-            if (p / "session.json").exists():
-                try:
-                    s = Session.open(p, check_files=False)
-                except SessionError:
-                    continue
-                if s.shown_state()[0] == "interrupted":
-                    found.append(s)
+        found = [s for s in Session.every(self.cfg.sessions_dir) if s.shown_state()[0] == "interrupted"]
         if not found:
             return
         if self.cfg.on_restart == "resume":
@@ -187,7 +179,7 @@ class Daemon:
         os.chmod(sock, 0o660)  # access by file permission: the owner and the group (e.g. "dome")
         log.info("listening on %s", sock)
         if self.cfg.tcp:
-            host, port, token = self._tcp_settings()
+            host, port, token = self._tcp              # (checked by run(), before any device was opened)
             await rpc.serve_tcp(host, port, token)
             log.info("listening on tcp %s:%d (token required)", host, port)
         if self.cfg.modbus:
@@ -205,7 +197,7 @@ class Daemon:
 
     def run(self):
         if self.cfg.tcp:
-            self._tcp_settings()              # refuse a bad TCP setup before opening any device
+            self._tcp = self._tcp_settings()  # refuse a bad TCP setup before opening any device
         if self.cfg.modbus:
             self._modbus_address()
         self._claim_folder()
