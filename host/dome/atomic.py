@@ -1,8 +1,9 @@
-"""The project's JSON/file plumbing: atomic writes (a file under its final name is either the old one or complete,
-never partial: temp file in the same folder, fsync, rename, fsync of the folder) and reading a schema-versioned
+"""The project's one way to write a file atomically (a file under its final name is either the old one or complete,
+never partial: a temp file in the same folder, fsync, rename, fsync of the folder), and reading a schema-versioned
 JSON file with a plain error."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -18,20 +19,44 @@ def fsync_dir(path: Path):
         os.close(fd)
 
 
-def atomic_write_bytes(path: Path, data: bytes):
-    """Write data to path so that path is either absent/old or complete, never partial."""
+def temp_path(path: Path) -> Path:
+    """The temp file an atomic write of `path` goes through: hidden, beside it, named for the writing process and
+    keeping the suffix (writers that choose the format by extension, OpenImageIO's, pick the right one). A crash
+    leaves it behind; the session's owner clears such files (session.LEFTOVERS)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.part{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
+    return path.with_name(f".{path.name}.part{os.getpid()}{path.suffix}")
+
+
+def commit(tmp: Path, path: Path, durable: bool = True):
+    """Rename the written temp file into place; durable: fsync it first and the folder after (durable=False: for
+    scratch files read back at once, where an fsync can wait tens of ms on a busy disk)."""
+    if durable:
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+    os.replace(tmp, path)
+    if durable:
+        fsync_dir(Path(path).parent)
+
+
+@contextlib.contextmanager
+def replacing(path: Path, durable: bool = True):
+    """`with replacing(path) as tmp:` write the new file to tmp; on leaving it takes path's place (commit), and on
+    an exception it is removed and path is left as it was."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        yield tmp
+        commit(tmp, path, durable)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: Path, data: bytes, durable: bool = True):
+    """Write data to path so that path is either absent/old or complete, never partial."""
+    with replacing(path, durable) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
 
 
 def atomic_write_json(path: Path, obj):

@@ -32,12 +32,13 @@ import numpy as np
 from . import stack as st
 from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, json_default
 from .ownership import OwnedElsewhere, OwnerLock, held_by
+from .lightfiles import dome_json, image_width_mm, lp_text
 
 SCHEMA = "dome-session/1"
 STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating", "done", "failed", "aborted", "needs_attention")
 ACTIVE_STATES = ("preparing", "capturing", "verifying", "fitting", "calibrating")  # only while a process owns it
 LOCK_FILE = ".lock"        # held (flock) by the process that captures, fits or calibrates the session
-LEFTOVERS = (".*.part*", ".*.tmp*")   # atomic writes' temp files (atomic.py, stack.write_image) a crash left
+LEFTOVERS = (".*.part*", ".*.tmp*")   # temp files a crash left (atomic.temp_path; .tmp: older versions')
 
 
 class SessionError(RuntimeError):
@@ -366,12 +367,9 @@ class Session:
         images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) for r in good]
         st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,
                           encoding="linear", camera=self.manifest.get("camera_model"))
-        lines = [str(len(good))] + [f"../{r.linear} " + " ".join(f"{x:.6f}" for x in self.light_direction(r.lamp))
-                                    for r in good]
-        atomic_write_bytes(self.root / self.DIRS_LP, ("\n".join(lines) + "\n").encode())
+        atomic_write_bytes(self.root / self.DIRS_LP,
+                           lp_text([(f"../{r.linear}", self.light_direction(r.lamp)) for r in good]).encode())
         if good and all(str(r.lamp) in positions for r in good):
-            from .calibration.exports import dome_json, image_width_mm
-
             pos = [positions[str(r.lamp)] for r in good]
             text = dome_json(pos, diameter_mm=2 * float(np.median(np.linalg.norm(pos, axis=1))),
                              image_width_mm=image_width_mm(self.manifest.get("camera_model")),

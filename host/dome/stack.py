@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
-from .atomic import atomic_write_json
+from .atomic import atomic_write_json, replacing
 
 SCHEMA = "dome-stack/1"
 MANIFEST = "stack.json"
@@ -192,9 +192,9 @@ def read_raw(path: Path) -> np.ndarray:
 
 def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: dict | None = None,
                 durable: bool = True):
-    """Write float (H, W, C) data atomically (temp file, fsync, rename). dtype: "uint16" (TIFF/PNG, values in
-    [0, 1] scaled to 65535), "uint8" (JPEG: give sRGB-encoded values) or "float"/"half" (EXR). durable=False:
-    no fsync, for a scratch file read back at once (the fsync can wait tens of ms on a busy disk)."""
+    """Write float (H, W, C) data atomically (atomic.replacing). dtype: "uint16" (TIFF/PNG, values in [0, 1]
+    scaled to 65535), "uint8" (JPEG: give sRGB-encoded values) or "float"/"half" (EXR). durable=False: no fsync,
+    for a scratch file read back at once."""
     path = Path(path)
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     if arr.ndim == 2:
@@ -204,23 +204,15 @@ def write_image(path: Path, arr: np.ndarray, dtype: str = "uint16", attributes: 
     spec = oiio.ImageSpec(w, h, c, fmt)
     for k, v in (attributes or {}).items():
         spec.attribute(k, v)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
-    out = oiio.ImageOutput.create(str(tmp))
-    if out is None or not out.open(str(tmp), spec):
-        raise StackError(f"cannot write {path}: {oiio.geterror()}")
-    try:
+    with replacing(path, durable) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), spec):
+            raise StackError(f"cannot write {path}: {oiio.geterror()}")
         ok = out.write_image(arr)   # (to integers OpenImageIO clamps to [0, 1], NaN to 0: no copy clipped first)
         ok = out.close() and ok
         if not ok:
             _raise_if_disk_full(path, arr.nbytes)
             raise StackError(f"cannot write {path}: {oiio.geterror() or 'the write failed'}")
-        if durable:
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _raise_if_disk_full(path: Path, needed: int):

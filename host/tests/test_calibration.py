@@ -155,7 +155,8 @@ def test_dome_calibrate_white_offline_keeps_the_positions_and_refuses_a_dead_lam
 
 
 def test_camera_intrinsics_and_pose_from_rendered_checkerboards(tmp_path):
-    from dome.calibration.camera import load_camera_file, pixel_rays, project
+    from dome.calibration.camera import load_camera_file
+    from dome.optics import pixel_rays, project
     from dome.sim.boards import board_pose, render_board
 
     cam = {"width": 640, "height": 480, "fx": 820.0, "fy": 820.0, "cx": 322.0, "cy": 236.0,

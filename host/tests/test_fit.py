@@ -185,11 +185,11 @@ def test_clipping_is_judged_on_the_stored_values_not_after_the_exposure_is_divid
 def test_a_full_disk_while_writing_maps_is_an_error_and_leaves_no_map(stacks, tmp_path):
     # The maps are written by a thread of their own while the next strip is fitted: a write that fails there (a
     # full disk: this map's temporary file is /dev/full) must end the fit with the reason, and discard every map.
-    import os
+    from dome.atomic import temp_path
 
     out = tmp_path / "out"
     out.mkdir()
-    (out / f".normals.exr.tmp{os.getpid()}.exr").symlink_to("/dev/full")
+    temp_path(out / "normals.exr").symlink_to("/dev/full")
     with pytest.raises(FitError, match=r"normals\.exr.*(disk full|No space)"):
         fit_stack(stacks["ggx"], out, FitParams(strip_pixels=2048))
     assert sorted(p.name for p in out.iterdir()) == []
@@ -639,7 +639,7 @@ def test_per_lamp_quotients_on_request(stacks, tmp_path):
 def test_a_camera_model_with_distortion_and_rotation_goes_through_its_own_rays(stacks, tmp_path):
     import dataclasses
 
-    from dome.calibration.camera import project
+    from dome.optics import project
     from dome.fit.geometry import light_geometry
 
     s = stacks["lorentzian"]

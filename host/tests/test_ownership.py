@@ -34,7 +34,7 @@ def _hold(root):
 def test_reading_a_session_leaves_its_temp_files_and_only_its_owner_clears_them(tmp_path):
     s = _session(tmp_path)
     part = s.root / "original" / ".lamp01.jpg.part4242"          # a frame being written (atomic.py)
-    tmp = s.root / "linear" / ".lamp01.tif.tmp4242.tif"          # its linear copy (stack.write_image)
+    tmp = s.root / "linear" / ".lamp01.tif.tmp4242.tif"          # a linear copy (older versions' name)
     part.write_bytes(b"half a frame")
     tmp.write_bytes(b"half a copy")
     for _ in range(3):

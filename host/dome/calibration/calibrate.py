@@ -13,6 +13,7 @@ import numpy as np
 from .. import stack as st
 from ..atomic import atomic_write_bytes, atomic_write_json, read_versioned_json
 from ..colour import REC709_LUMA
+from ..lightfiles import dome_json, image_width_mm, lp_text
 from .highlights import highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
@@ -235,8 +236,6 @@ def write_calibration(cal: Calibration, path: Path, report: bool = True) -> Path
     """The calibration file and beside it its exports — `.lp` (directions), `.dome` (relight: positions, output)
     — and the HTML report (`.html`); each written atomically, the calibration file last, so a file under the
     calibration's name is always complete and its exports are already there."""
-    from .exports import dome_json, image_width_mm, lp_text
-
     path = Path(path)
     good = [r for r in cal.lamps if r.ok]
     atomic_write_bytes(path.with_suffix(".lp"), lp_text([(f"lamp{r.lamp:02d}", r.direction) for r in good]).encode())

@@ -1,12 +1,6 @@
-"""The camera model the calibration works in: pinhole intrinsics, Brown-Conrady distortion and the camera's pose in
-the dome frame; pixel rays and projection through it (OpenCV), camera files, and intrinsics from checkerboard
-images (OpenCV's chessboard detector and calibrateCamera).
-
-A camera model is the stack manifest's `camera` dict (docs/stack-format.md): `fx fy cx cy width height`,
-`distortion` (k1 k2 p1 p2 k3), `position_mm` (projection centre, dome frame) and optionally `rotation`, the 3x3
-matrix taking camera axes (OpenCV: x right, y down, z forward) to dome axes. Without it the camera looks straight
-down: diag(1, -1, -1).
-"""
+"""Camera calibration: camera files (a camera model, docs/stack-format.md, with how it was measured) and the
+model's intrinsics and pose from checkerboard images (OpenCV's chessboard detector, calibrateCamera, solvePnP).
+The model itself, its rays and projection, is dome.optics."""
 from __future__ import annotations
 
 import time
@@ -15,59 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_json, read_versioned_json
+from ..optics import intrinsic_matrix
 
 CAMERA_SCHEMA = "dome-camera/1"
-LOOKING_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 class CameraCalibrationError(ValueError):
     pass
-
-
-def _k(camera: dict) -> np.ndarray:
-    return np.array([[camera["fx"], 0.0, camera["cx"]], [0.0, camera.get("fy", camera["fx"]), camera["cy"]],
-                     [0.0, 0.0, 1.0]])
-
-
-def _dist(camera: dict) -> np.ndarray | None:
-    d = np.asarray(camera.get("distortion") or [0, 0, 0, 0, 0], dtype=float)
-    return d if np.any(d != 0) else None
-
-
-def rotation(camera: dict) -> np.ndarray:
-    return np.asarray(camera["rotation"], dtype=float) if camera.get("rotation") is not None else LOOKING_DOWN
-
-
-def pixel_rays(camera: dict, cols, rows) -> np.ndarray:
-    """(N, 3) unit rays in the dome frame through pixel positions (distortion removed)."""
-    cols = np.asarray(cols, dtype=float).ravel()
-    rows = np.asarray(rows, dtype=float).ravel()
-    dist = _dist(camera)
-    if dist is None:
-        xn = (cols - camera["cx"]) / camera["fx"]
-        yn = (rows - camera["cy"]) / camera.get("fy", camera["fx"])
-    else:
-        import cv2
-
-        pts = np.stack([cols, rows], axis=-1).reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-        n = cv2.undistortPoints(pts, _k(camera), dist, criteria=crit).reshape(-1, 2)
-        xn, yn = n[:, 0], n[:, 1]
-    d = np.stack([xn, yn, np.ones_like(xn)], axis=-1) @ rotation(camera).T
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def project(camera: dict, points_mm) -> np.ndarray:
-    """(N, 2) pixel (col, row) of dome-frame points, distortion applied."""
-    import cv2
-
-    P = np.asarray(points_mm, dtype=float).reshape(-1, 3)
-    R = rotation(camera).T                       # dome -> camera
-    t = -R @ np.asarray(camera["position_mm"], dtype=float)
-    rvec, _ = cv2.Rodrigues(R)
-    dist = _dist(camera)
-    uv, _ = cv2.projectPoints(P, rvec, t, _k(camera), np.zeros(5) if dist is None else dist)
-    return uv.reshape(-1, 2)
 
 
 # ---------------------------------------------------------------------------------------------- camera files
@@ -158,7 +106,7 @@ def pose_from_board(intrinsics: dict, image: np.ndarray, board: tuple, square_mm
         raise CameraCalibrationError("the board is not found in the baseplate image")
     if c[-1].sum() < c[0].sum():       # the detector may start from either end: first corner top left, as laid
         c = c[::-1].copy()
-    ok, rvec, tvec = cv2.solvePnP(board_corners(board, square_mm), c, _k(intrinsics),
+    ok, rvec, tvec = cv2.solvePnP(board_corners(board, square_mm), c, intrinsic_matrix(intrinsics),
                                   np.asarray(intrinsics.get("distortion") or np.zeros(5), float))
     if not ok:
         raise CameraCalibrationError("the camera pose could not be solved from the baseplate image")

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from .camera import pixel_rays, project
+from ..optics import pixel_rays, project
 from .spheres import Sphere
 
 MERGED_OFF_PX = 1.5   # a blob whose centre is this far from the predicted glint, and elongated, is a merger

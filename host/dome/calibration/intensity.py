@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..colour import REC709_LUMA
-from .camera import pixel_rays
+from ..optics import pixel_rays
 
 LUMA = np.array(REC709_LUMA)
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from skimage import measure
 
-from .camera import pixel_rays, project
+from ..optics import pixel_rays, project
 
 
 @dataclass

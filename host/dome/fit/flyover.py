@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
+from ..atomic import replacing
 from ..colour import REC709_LUMA
 from .geometry import light_from_azel
 from .kernels import VIS_BITS, VIS_PER_BYTE, VIS_TOP, _acos_deg, _excess_colour
@@ -361,9 +362,8 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
         raise FitError(f"video size {width}x{height}: H.264 in 4:2:0 needs an even width and height")
     frames = trajectory(keys, maps.shape, step_deg, width / height)
     renderer = FrameRenderer(maps, width, height, shadows=shadows, ambient=ambient)
-    tmp = out.with_name(f".{out.name}.tmp.mp4")
     t0 = time.perf_counter()
-    try:
+    with replacing(out, durable=False) as tmp:
         with av.open(str(tmp), "w") as container:
             stream = container.add_stream("libx264", rate=fps)
             stream.width, stream.height = width, height
@@ -385,10 +385,6 @@ def write_flyover(maps: FittedMaps, keys: list[Key], out: Path, *, width=1920, h
                     pending.result()
             for packet in stream.encode():
                 container.mux(packet)
-        tmp.replace(out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     seconds = time.perf_counter() - t0
     return {"frames": len(frames), "seconds": round(seconds, 3), "fps": round(len(frames) / seconds, 2),
             "file": str(out)}

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..calibration.camera import LOOKING_DOWN, pixel_rays
+from ..optics import LOOKING_DOWN, pixel_rays
 from ..stack import Stack
 
 
@@ -41,7 +41,7 @@ class LightGeometry:
 
     def surface_points(self, y0: int, y1: int, width: int) -> np.ndarray:
         """(y1 - y0, width, 3) points (mm, dome frame) where the rays of pixel rows y0..y1 meet the surface plane,
-        through the camera model (its distortion and rotation: calibration.camera.pixel_rays)."""
+        through the camera model (its distortion and rotation: optics.pixel_rays)."""
         cam = self.camera
         rows, cols = np.mgrid[y0:y1, 0:width]
         d = pixel_rays(cam, cols, rows)

@@ -13,8 +13,6 @@ Outputs (float EXR, dome-frame axes: x image right, y image top, z toward the ca
 """
 from __future__ import annotations
 
-import json
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -23,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
+from ..atomic import atomic_write_json
 from .geometry import LightGeometry, light_geometry
 from .kernels import HIST_HI, HIST_LO, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, fit_strip, group_views
 from .params import FitParams
@@ -141,7 +140,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                 "truth": _truth_paths(stack)}
     if workers_note:
         manifest["worker"] = workers_note
-    _write_json(out / "fit.json", manifest)
+    atomic_write_json(out / "fit.json", manifest)
     if result.scatter is not None:
         np.save(out / ".scatter.npy", result.scatter)     # the report's specular-vs-normal plot
     return result
@@ -259,15 +258,6 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             stats[f"{k}_p95"] = round(float(np.percentile(v, 95)), 6)
     return FitResult(out=out, width=W, height=H, lamps=K, seconds=seconds, stats=stats,
                      histogram=hist_total, scatter=np.concatenate(scatter) if scatter else np.zeros((0, 3)))
-
-
-def _write_json(path: Path, obj):
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=float)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_map(out: Path, name: str) -> np.ndarray:

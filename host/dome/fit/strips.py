@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from ..atomic import commit, temp_path
 from ..stack import LINEAR_SUFFIXES, Stack, StackError, srgb_to_linear
 from .exr import ScanlineWriter
 
@@ -151,7 +152,7 @@ class MapWriter:
     def __init__(self, path: Path, width: int, height: int, channels: list[str], dtype: str = "float",
                  attributes: dict | None = None, compression: str = "zip"):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}{self.path.suffix}")
+        self.tmp = temp_path(self.path)
         self.dtype = dtype
         self.row = 0
         self.failure: str | None = None
@@ -209,7 +210,6 @@ class MapWriter:
                 self._fail(f"{self.exr.row} of {self.exr.height} rows written")
             try:
                 self.exr_file.flush()
-                os.fsync(self.exr_file.fileno())
             except OSError as exc:
                 self._fail(str(exc))
             self._close_exr_file()
@@ -217,9 +217,10 @@ class MapWriter:
             if not self.out.close():
                 self._fail(oiio.geterror())
             self.out = None
-            with open(self.tmp, "rb+") as f:
-                os.fsync(f.fileno())
-        os.replace(self.tmp, self.path)
+        try:
+            commit(self.tmp, self.path)
+        except OSError as exc:
+            self._fail(str(exc))
 
     def _close_exr_file(self):
         f, self.exr_file = self.exr_file, None

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
+from ..lightfiles import lp_text
 
 
 def dispatchers() -> dict:
@@ -39,13 +40,12 @@ def compiled_here() -> list[str]:
 def write_lp(stack: st.Stack, folder: Path) -> Path:
     """The stack's images as 8-bit sRGB JPEGs in an RTIBuilder/relight `.lp` folder (directions only)."""
     folder.mkdir(parents=True, exist_ok=True)
-    lines = [str(len(stack.images))]
+    entries = []
     for i, im in enumerate(stack.images):
         name = f"{im.lamp:02d}.jpg"
         st.write_image(folder / name, st.linear_to_srgb(np.clip(stack.read(i), 0, 1)), "uint8", durable=False)
-        d = stack.lamp(im.lamp).direction
-        lines.append(f"{name} {d[0]:.6f} {d[1]:.6f} {d[2]:.6f}")
-    (folder / "dirs.lp").write_text("\n".join(lines) + "\n")
+        entries.append((name, stack.lamp(im.lamp).direction))
+    (folder / "dirs.lp").write_text(lp_text(entries))
     return folder
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from ..calibration.camera import _dist, _k
+from ..optics import undistort
 
 
 def board_pose(tilt_x_deg: float, tilt_y_deg: float, centre_mm, board=(9, 6), square_mm=25.0):
@@ -24,15 +24,10 @@ def render_board(camera: dict, R: np.ndarray, t: np.ndarray, board=(9, 6), squar
                  blur_px=0.5, noise=0.004, seed=0) -> np.ndarray:
     """(H, W) image in [0, 1] of the board (inner corners `board`, one square of margin all round) at pose R, t
     (board -> camera) seen by `camera` (with its distortion)."""
-    import cv2
 
     h, w, s = camera["height"], camera["width"], supersample
     rows, cols = np.mgrid[0:h * s, 0:w * s].astype(np.float64)
-    pts = np.stack([(cols + 0.5) / s - 0.5, (rows + 0.5) / s - 0.5], axis=-1).reshape(-1, 1, 2)
-    dist = _dist(camera)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    n = cv2.undistortPoints(pts, _k(camera), np.zeros(5) if dist is None else dist,
-                            criteria=crit).reshape(-1, 2)
+    n = undistort(camera, (cols + 0.5) / s - 0.5, (rows + 0.5) / s - 0.5)
     rays = np.hstack([n, np.ones((len(n), 1))])
     normal = R[:, 2]
     depth = (normal @ t) / (rays @ normal)

@@ -1,7 +1,6 @@
 """Start and steer domesim, the simulated dome: the unmodified firmware .elf in simavr behind a real pty."""
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import tempfile
@@ -9,6 +8,7 @@ import time
 from pathlib import Path
 
 from .. import paths
+from ..atomic import atomic_write_json
 from . import faults as fault_specs
 from ..simtrace import TraceTail
 
@@ -106,9 +106,7 @@ class DomeSim:
                 "drift": vars(self.drift) if self.drift else None,
                 "unplug": vars(self.unplug) if self.unplug else None, "late_file": self.late_file,
                 "pid": self.proc.pid}
-        tmp = self.workdir / "sim.json.tmp"
-        tmp.write_text(json.dumps(desc, indent=1))
-        os.replace(tmp, self.workdir / "sim.json")
+        atomic_write_json(self.workdir / "sim.json", desc)
 
     def simulated_camera(self, stack, **options):
         """A SimulatedCamera on this dome replaying `stack`, with this dome's drift, unplug and late-file faults."""

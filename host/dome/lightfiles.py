@@ -1,5 +1,6 @@
-"""Lamp geometry for other software: the RTIBuilder/relight `.lp` (unit directions) and relight's `.dome` (JSON;
-lamp positions in cm, the dome's diameter and the imaged width, per-lamp white balance and intensity).
+"""The light-geometry files other RTI software reads, written here and nowhere else: the RTIBuilder/relight `.lp`
+(a count, then one image or lamp name and unit direction per line) and relight's `.dome` (JSON; lamp positions in
+cm, the dome's diameter and the imaged width, per-lamp white balance and intensity). stack.py reads `.lp` folders.
 
 relight's frame matches ours (origin at the centre, z up, x image right, y image top) but counts in centimetres;
 its `lightsCalibration` entries are *correction* factors (it multiplies pixel values by them), so a lamp that
@@ -11,11 +12,11 @@ import json
 
 import numpy as np
 
-from ..colour import REC709_LUMA
+from .colour import REC709_LUMA
 
 
 def lp_text(entries: list[tuple[str, list]]) -> str:
-    """entries: (file or lamp name, (x, y, z) unit direction)."""
+    """The `.lp` document. entries: (file or lamp name, (x, y, z) unit direction in the dome frame)."""
     return f"{len(entries)}\n" + "".join(f"{name} {d[0]:.6f} {d[1]:.6f} {d[2]:.6f}\n" for name, d in entries)
 
 
