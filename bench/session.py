@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 import serial
-
 from dome import stack as st
+from dome.blas import one_blas_thread
 from dome.capture import CaptureEngine, CapturePolicy
 from dome.capture.items import Pending
 from dome.controller import FrameResult
@@ -35,7 +35,7 @@ from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
 from dome.sim import DomeSim, synth
-from dome.verify import Verifier, VerifyConfig, one_blas_thread
+from dome.verify import Verifier, VerifyConfig
 
 PROFILES = {"fast": (5000 + 20000 + 30000) / 1e6, "dslr": (60000 + 8000 + 600000) / 1e6}  # s per frame
 

@@ -7,8 +7,7 @@ unit 3-vectors in the dome frame. Shifts are returned as (dx, dy) in pixels, x t
 top: how far the moving frame's content is displaced from the reference's.
 
 Why a predicted reference: between two lamps the shading of a relief changes, and any registration of one frame
-directly onto another reads part of that change as motion (measured: 0.23 px p95 between neighbouring lamps on
-perfectly registered synthetic stacks). Locally the log-image is close to linear in the light direction, so the
+directly onto another reads part of that change as motion (docs/verification.md has the figures). Locally the log-image is close to linear in the light direction, so the
 frames of the verified lamps around the new lamp predict its image, and what is left between the prediction and the
 frame is mostly the camera's motion. The refinement is Lucas-Kanade (Gauss-Newton on the warp) with a free gain and
 offset and the model's two direction-derivative images as free terms (they absorb a lamp slightly off its nominal
@@ -327,12 +326,11 @@ class RepeatReference:
 def repeat_shift(reference: np.ndarray | RepeatReference, frame: np.ndarray) -> tuple[float, float]:
     """(dx, dy) in pixels that `frame` is displaced from `reference`, two monochrome linear images (H, W) (e.g.
     binned_mono's) shot under the same lamp: with the lighting the same, nothing but the camera's motion (and noise) is
-    left between them, so the coarse phase correlation refined by Lucas-Kanade reads it to about 0.01 px
-    (measured on the real captures replayed with fresh noise and JPEG coding: clean <= 0.004 px, 0.07-0.35 px
-    shifts read to within 0.01 px). The refinement works on linear intensity, where a motion of the scene is a
+    left between them, so the coarse phase correlation refined by Lucas-Kanade reads it to about 0.01 px. The
+    refinement works on linear intensity, where a motion of the scene is a
     shift of the image (on log images sharp edges read about 10 % short); gain and offset absorb a flash's
     energy varying from shot to shot; the coarse step is on log gradients, as between lamps."""
-    # (the coarse reading to 1/10 px: it only starts the refinement; 1/100 px took 6 ms more for 320x240)
+    # (the coarse reading to 1/10 px: it only starts the refinement)
     ref = RepeatReference.of(reference)
     coarse = estimate_shift(ref.log_gradient, gradient_of_log(log_of(frame)), upsample=10)
     dx, dy = refine_shift(frame, ref.mono, [], coarse, shifter=ref.shifter)
@@ -381,12 +379,10 @@ def alignment_quality(reference: np.ndarray | RepeatReference, frame: np.ndarray
     count.
 
     correlation: of the monochrome images once aligned (the reference moved by (dx, dy)): close to 1 for two shots
-    of the same scene under the same lamp (measured >= 0.992 on the real captures with fresh noise), lower for
-    another lamp's image (nearest lamps <= 0.925). standard error: of the shift, from the residual noise left after
+    of the same scene under the same lamp, lower for another lamp's image. standard error: of the shift, from the residual noise left after
     alignment (gain and offset fitted) and the reference's gradients once smoothed by TEXTURE_SMOOTHING_PX (the
     Cramér-Rao bound of a translation, its worse axis): large where the scene has too little texture to register
-    (a white card: 0.04 px, where the unsmoothed gradients, the reference's noise in them, gave 0.008; the real
-    captures 0.001-0.002 px)."""
+    (a white card; unsmoothed, the reference's noise in the gradients made it look better than it is)."""
     prepared = RepeatReference.of(reference)
     # The reference moved onto the frame (its spline coefficients are made once per session), rather than the
     # frame moved back (its own coefficients, on every check shot): the same comparison for 1.4 ms less.
@@ -424,10 +420,8 @@ def lighting_change(reference: np.ndarray, frame: np.ndarray, floor: float = 0.0
     """How differently two images are lit, from their block_means (two arrays of one shape): the spread (standard
     deviation) of the log ratio of the block means, over blocks where both exceed `floor` (linear) and a quarter of
     their image's median block. Large blocks average the noise away and ignore sub-pixel motion; a constant ratio
-    (another flash energy) drops out.
-    Measured: two shots under the same lamp <= 0.007 (the real captures, a synthetic relief, a white card); the
-    nearest other lamp >= 0.03 (synthetic relief), >= 0.09 (white card, where only the falloff differs), >= 0.11
-    (real captures). NaN with fewer than 16 usable blocks."""
+    (another flash energy) drops out. NaN with fewer than 16 usable blocks. (What two shots under one lamp and
+    under neighbouring lamps measure: docs/verification.md.)"""
     a, b = reference, frame
     if a.shape != b.shape or a.size == 0:
         return float("nan")

@@ -7,7 +7,7 @@ Layout of a session folder:
     original/           images exactly as the camera delivered them (lampNN.<ext>)
     linear/             16-bit linear TIFF copies for processing (lampNN.tif, uncompressed: see add_frame)
     check/              check shots: the first lamp fired again every so many frames (checkNN-lampKK.<ext>),
-                        compared with its frame to catch camera motion (verify.check_repeat)
+                        compared with its frame to catch camera motion (checkshot.check_repeat)
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
     export/dirs.lp      RTIBuilder/relight light directions
     export/lights.dome  relight's dome file: lamp positions (cm) and, when calibrated, their output
@@ -303,7 +303,7 @@ class Session:
 
     def add_check_shot(self, *, file: str, after_frames: int, covers: list[int], timestamps_us: dict,
                        check: dict) -> dict:
-        """Journal a check shot's result (verify.RepeatCheck.as_dict()); after_frames: the frames its sequence shot
+        """Journal a check shot's result (checkshot.RepeatCheck.as_dict()); after_frames: the frames its sequence shot
         before it; covers: the lamps verified since the last good check shot, whose register it vouches for (none:
         the first of a resumed session, which reads the camera against the frames from before)."""
         rec = {"file": file, "sha256": st.sha256_file(self.root / file), "after_frames": after_frames,

@@ -353,7 +353,7 @@ def _reshoot(img: np.ndarray, seed: int, dx: float = 0.0, dy: float = 0.0, gain:
 
 @pytest.mark.parametrize("which", ["item9", "item12"])
 def test_check_shots_read_the_real_captures_to_a_hundredth_of_a_pixel(which):
-    from dome.verify import check_repeat
+    from dome.checkshot import check_repeat
 
     s = st.open_stack(paths.realrti_stacks() / which)
     cfg = VerifyConfig()
@@ -373,7 +373,7 @@ def test_check_shots_read_a_camera_motion_rendered_as_a_sensor_takes_it():
     camera itself moves: the relief rendered three times denser with the principal point moved and averaged over
     each pixel (synth.render_moved), so the motion carries the sensor's aliasing as a real one does."""
     from dome.sim import synth
-    from dome.verify import check_repeat
+    from dome.checkshot import check_repeat
 
     scene = synth.Scene(seed=4, camera=synth.CameraModel(width=240, height=180, field_mm=64.0))
     lamp = 20
@@ -389,7 +389,7 @@ def test_check_shots_read_a_camera_motion_rendered_as_a_sensor_takes_it():
 def test_check_shots_read_a_knock_of_several_pixels(which):
     """A check shot is first registered from no motion at all; a knock of several pixels, which that misses, is
     still read (by the coarse step it then falls back on)."""
-    from dome.verify import check_repeat
+    from dome.checkshot import check_repeat
 
     s = st.open_stack(paths.realrti_stacks() / which)
     frame = _reshoot(s.read(0), 1)
@@ -400,7 +400,7 @@ def test_check_shots_read_a_knock_of_several_pixels(which):
 
 
 def test_check_shot_of_another_lamp_or_of_no_flash_is_not_taken_for_motion(item12):
-    from dome.verify import check_repeat
+    from dome.checkshot import check_repeat
 
     s, imgs = item12
     d = np.array([s.lamp(im.lamp).direction for im in s.images])
@@ -425,7 +425,7 @@ def test_blas_is_held_to_one_thread_while_checks_overlap_under_a_capture_and_giv
 
     from threadpoolctl import threadpool_info
 
-    from dome.verify import _one_blas_thread, one_blas_thread
+    from dome.blas import on_one_blas_thread, one_blas_thread
 
     def blas_threads():
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
@@ -433,19 +433,19 @@ def test_blas_is_held_to_one_thread_while_checks_overlap_under_a_capture_and_giv
     seen = {}
     a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
 
-    @_one_blas_thread
+    @on_one_blas_thread
     def first():
         a_in.set()
         b_in.wait(5)
         seen["a"] = blas_threads()
 
-    @_one_blas_thread
+    @on_one_blas_thread
     def second():
         b_in.set()
         a_out.wait(5)
         seen["b after a left"] = blas_threads()
 
-    @_one_blas_thread
+    @on_one_blas_thread
     def later():
         seen["later"] = blas_threads()
 

@@ -2,7 +2,7 @@
 verified as it arrives, failed frames are re-shot (bounded), and the session ends done or with a plain reason.
 
 Check shots: every `check_shot_every` frames and at the end of each sequence (and alone, before anything else, on
-a resume), the session's first lamp is fired again and compared with its frame (verify.check_repeat). A camera
+a resume), the session's first lamp is fired again and compared with its frame (checkshot.check_repeat). A camera
 found to have moved stops the session: the frames shot since the last good check shot are marked failed (they may
 be out of register), and `dome resume` begins with a check shot, so a camera not put back is caught before anything
 is shot. A frame lit exactly as the one before it (verify: same_as) means the camera's files have fallen out of
@@ -27,18 +27,19 @@ import time
 from typing import Callable
 
 from .. import stack as st
+from ..blas import one_blas_thread
 from ..camera import Camera, CameraError, CameraUnplugged
 from ..controller import Controller, ControllerReset, FrameResult
 from ..protocol import LinkError, PortLost
 from ..session import Session, lamp_ranges
-from ..verify import Verifier, one_blas_thread
+from ..verify import Verifier
 from . import plan
+from .camera_watch import CameraWatch
 from .items import CheckedFrame, CheckShot, Downloaded, Pending, StoredFrame, StoredName
 from .outbox import Outbox
-from .camera_watch import CameraWatch
 from .pipeline import Stage
-from .recorder import Recorder
 from .policy import STATUS_ADVICE, CapturePolicy
+from .recorder import Recorder
 from .trust import Trust
 
 
@@ -88,7 +89,7 @@ class CaptureEngine:
     # ------------------------------------------------------------------ events
     def run(self) -> str:
         # BLAS on one thread for the run: the worker's two threads check frames and check shots at the same time
-        # (verify.one_blas_thread says why this is held here, and not check by check).
+        # (blas.one_blas_thread says why this is held here, and not check by check).
         with one_blas_thread(), self.session.claimed():   # (SessionBusy when another process owns it)
             return self._run()
 

@@ -7,8 +7,9 @@ from __future__ import annotations
 import shutil
 
 from .. import stack as st
+from ..checkshot import check_repeat, prepare_check_reference
 from ..session import Session, lamp_ranges
-from ..verify import FrameCheck, Verifier, check_repeat, prepare_check_reference
+from ..verify import FrameCheck, Verifier
 from . import plan
 from .items import CheckedFrame, CheckShot
 from .outbox import Outbox
@@ -21,7 +22,7 @@ class Recorder:
         self.session, self.verifier, self.policy, self.trust, self.out = session, verifier, policy, trust, out
         self.space_checked = False           # (the free space is weighed once, at the first frame stored)
         self.check_reference = None          # (sha256, prepared linear image) of the frame check shots are
-                                             # compared with (verify.prepare_check_reference)
+                                             # compared with (checkshot.prepare_check_reference)
 
     def check_one(self, shot: CheckShot):
         """Compare a check shot (its file's bytes, as downloaded) with its lamp's frame, while the store thread
