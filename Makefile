@@ -70,7 +70,7 @@ $(STAMPS)/venv: $(STAMPS)/apt requirements.lock pyproject.toml
 # The fit's and the renderers' kernels compiled once into numba's disk cache (host/dome/fit/__pycache__), so that
 # every fit loads them: one compiled in the fitting process gives slightly different maps (docs/fitting.md).
 # Again whenever the fit's code changes.
-$(STAMPS)/kernels: $(STAMPS)/venv $(wildcard host/dome/fit/*.py)
+$(STAMPS)/kernels: $(STAMPS)/venv $(wildcard host/dome/fit/*.py host/dome/fit/kernels/*.py)
 	$(PY) -m dome.fit.warmup
 	@touch $@
 

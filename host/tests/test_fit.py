@@ -110,7 +110,7 @@ def test_kernel_cumulative_band_matches_the_numpy_reference(stacks, tmp_path):
 
 
 def test_the_rank_bands_walk_from_a_guess_finds_the_exact_order_statistic():
-    from dome.fit.kernels import _order_statistic
+    from dome.fit.kernels.selection import order_statistic
 
     rng = np.random.default_rng(7)
     for trial in range(3000):
@@ -123,7 +123,7 @@ def test_the_rank_bands_walk_from_a_guess_finds_the_exact_order_statistic():
             continue
         r = int(rng.integers(0, finite.size))
         guess = abs(rng.choice(finite) + rng.normal() * (0.05 if trial % 3 else 5.0))
-        got = _order_statistic(a.view(np.int64), n, r, np.array([guess]).view(np.int64)[0])
+        got = order_statistic(a.view(np.int64), n, r, np.array([guess]).view(np.int64)[0])
         assert np.array([got]).view(np.float64)[0] == finite[r], (a, r, guess)
 
 
@@ -319,7 +319,7 @@ def test_relight_from_a_position_goes_through_the_camera_models_rays(fits):
     import copy
 
     from dome.fit.geometry import LightGeometry
-    from dome.fit.kernels import SPECULAR_COLOUR_MIN
+    from dome.fit.kernels.relighting import SPECULAR_COLOUR_MIN
     from dome.fit.relight import load_maps, relight
 
     base = load_maps(fits["lorentzian"])
@@ -701,4 +701,33 @@ def test_the_warm_up_compiles_every_kernel_a_fit_a_relighting_and_a_flyover_use(
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.strip().splitlines()[-1] == "{}", r.stdout[-3000:]
     from dome.fit.warmup import dispatchers
-    assert {"kernels.fit_strip", "kernels.relight_kernel", "flyover._render_crop_yuv420"} <= set(dispatchers())
+    assert {"strip.fit_strip_kernel", "relighting.relight_kernel", "flyover._render_crop_yuv420"} <= set(dispatchers())
+
+
+def test_a_change_to_any_kernel_file_clears_the_cache_of_all_of_them(tmp_path):
+    """numba checks a cached kernel against its own file only: a callee changed in another file must not leave the
+    caller's stale copy in the cache. The warm-up clears every kernel file's cache when any source changed."""
+    from dome.fit.warmup import clear_stale_cache, write_stamp
+
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text("x = 1\n")
+    b.write_text("y = 2\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    files = [cache / "a.f-3.py311.nbi", cache / "a.f-3.py311.1.nbc", cache / "b.g-1.py311.nbi"]
+    other = cache / "c.h-1.py311.nbi"                  # not one of the sources: left alone
+    stamp = cache / "sources.sha256"
+
+    def fill():
+        for f in files + [other]:
+            f.write_bytes(b"compiled")
+
+    fill()
+    assert sorted(clear_stale_cache([a, b], stamp)) == sorted(files)      # no stamp yet: all cleared
+    assert other.exists() and not any(f.exists() for f in files)
+    fill()
+    write_stamp([a, b], stamp)
+    assert clear_stale_cache([a, b], stamp) == [] and all(f.exists() for f in files)
+    b.write_text("y = 3\n")                                              # only b changed: a's cache goes too
+    assert sorted(clear_stale_cache([a, b], stamp)) == sorted(files)
+    assert not any(f.exists() for f in files)

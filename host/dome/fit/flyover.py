@@ -14,7 +14,9 @@ from numba import njit, prange
 from ..atomic import replacing
 from ..colour import REC709_LUMA
 from .geometry import light_from_azel
-from .kernels import VIS_BITS, VIS_PER_BYTE, VIS_TOP, _acos_deg, _excess_colour
+from .kernels.layout import VIS_BITS, VIS_PER_BYTE, VIS_TOP
+from .kernels.linalg import acos_deg
+from .kernels.relighting import excess_colour
 from .relight import FittedMaps
 from .strips import FitError
 
@@ -99,7 +101,7 @@ def _pack_records(normal, albedo, spec_colour, lobe, axis, wmono, rec):
                 o[c, R_NORMAL + j] = normal[r, c, j]
                 o[c, R_ALBEDO + j] = albedo[r, c, j]
                 o[c, R_AXIS + j] = axis[r, c, j]
-            s0, s1, s2 = _excess_colour(albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2], spec_colour[r, c, 0],
+            s0, s1, s2 = excess_colour(albedo[r, c, 0], albedo[r, c, 1], albedo[r, c, 2], spec_colour[r, c, 0],
                                         spec_colour[r, c, 1], spec_colour[r, c, 2], wmono)
             o[c, R_EXCESS], o[c, R_EXCESS + 1], o[c, R_EXCESS + 2] = s0, s1, s2
             pa, ps, fa, fs = lobe[r, c, 0], lobe[r, c, 1], lobe[r, c, 2], lobe[r, c, 3]
@@ -184,7 +186,7 @@ def _render_row(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, sx
             f1 = 0.0
             if p[R_IPS] > 0.0:
                 d = lx * p[R_AXIS] + ly * p[R_AXIS + 1] + lz * p[R_AXIS + 2]
-                wd = _acos_deg(d)
+                wd = acos_deg(d)
                 t = wd * p[R_IPS]
                 f1 = p[R_PA] / (1.0 + t * t) + p[R_FA] * wd + p[R_FS1]
             e = ln * exposure

@@ -23,7 +23,8 @@ import numpy as np
 from .. import stack as st
 from ..atomic import atomic_write_json
 from .geometry import LightGeometry, light_geometry
-from .kernels import HIST_HI, HIST_LO, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, fit_strip, group_views
+from .kernels.layout import HIST_HI, HIST_LO, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, group_views
+from .kernels.strip import FitSetup, Strip, StripMaps, fit_strip
 from .params import FitParams
 from .strips import FitError, MapWriter, StripReader, read_mask
 
@@ -151,25 +152,57 @@ def _truth_paths(stack: st.Stack) -> dict:
     return {k: str(stack.root / t[k]) for k in ("normals", "albedo", "specular", "mask") if k in t}
 
 
+class _Summary:
+    """What fit.json reports of the maps, gathered strip by strip: the quotient histogram, the fitted pixels, a
+    subsample's medians and p95s, and the normal/specular scatter of the report."""
+    MEDIANS = ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms", "quotient_max")
+
+    def __init__(self, H: int, W: int, bins: int):
+        self.hist = np.zeros(bins, dtype=np.int64)
+        self.stride = max(1, int(np.sqrt(H * W / 20000)))
+        self.valid = 0
+        self.scatter = []
+        self.samples = {k: [] for k in self.MEDIANS}
+
+    def add(self, maps: dict, hist: np.ndarray):
+        self.hist += hist.sum(axis=0)
+        self.valid += int((maps["valid"][:, :, 0] > 0).sum())
+        sub = {g: v[::self.stride, ::self.stride] for g, v in maps.items()}
+        oks = sub["valid"][:, :, 0] > 0
+        if oks.any():
+            nz = np.degrees(np.arccos(np.clip(sub["normal"][oks][:, 2], -1, 1)))
+            sz = np.degrees(np.arccos(np.clip(sub["specular_normal"][oks][:, 2], -1, 1)))
+            self.scatter.append(np.stack([nz, sz, sub["specular_angle"][oks][:, 0]], axis=1))
+            for k in self.samples:
+                self.samples[k].append(sub[k][oks][:, 0])
+
+    def stats(self) -> dict:
+        out = {}
+        for k, parts in self.samples.items():
+            v = np.concatenate(parts) if parts else np.array([np.nan])
+            v = v[np.isfinite(v)]
+            if v.size:
+                out[f"{k}_median"] = round(float(np.median(v)), 6)
+                out[f"{k}_p95"] = round(float(np.percentile(v, 95)), 6)
+        return out
+
+
+def _fit_setup(reader: StripReader, geom: LightGeometry, gains, params: FitParams) -> FitSetup:
+    # (the saturation level is of the values as stored: an image with a longer exposure divided out clips lower)
+    return FitSetup(G=geom.vector(), lamps=np.ascontiguousarray(geom.lamps, dtype=np.float64),
+                    gain=np.ascontiguousarray(gains, dtype=np.float64),
+                    wmono=np.asarray(params.mono_weights, dtype=np.float64), prm=params.vector(),
+                    pscale=np.ascontiguousarray(reader.pixel_scale, dtype=np.float64),
+                    psat=params.saturation * np.asarray(reader.scale, dtype=np.float64))
+
+
 def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress,
          out: Path):
     H, W, K = reader.height, reader.width, len(stack.images)
     halo = 1 if params.pool == 3 else 0
     rows = max(1, params.strip_pixels // W)
-    prm = params.vector()
-    G = geom.vector()
-    lamps = np.ascontiguousarray(geom.lamps, dtype=np.float64)
-    gains = np.ascontiguousarray(gains, dtype=np.float64)
-    wmono = np.asarray(params.mono_weights, dtype=np.float64)
-    pscale = np.ascontiguousarray(reader.pixel_scale, dtype=np.float64)
-    # (the saturation level is of the values as stored: an image with a longer exposure divided out clips lower)
-    psat = params.saturation * np.asarray(reader.scale, dtype=np.float64)
-    hist_total = np.zeros(params.histogram_bins, dtype=np.int64)
-    stride = max(1, int(np.sqrt(H * W / 20000)))
-    scatter = []
-    n_valid = 0
-    med_samples = {k: [] for k in ("residual", "used", "specular_angle", "pa", "ps", "fa", "fs", "lobe_rms",
-                                   "quotient_max")}
+    setup = _fit_setup(reader, geom, gains, params)
+    summary = _Summary(H, W, params.histogram_bins)
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
     # Two map buffers in turn: one strip's maps are written to their files (a thread of its own) while the next
     # strip is fitted. Copying and writing ~1.2 GB of maps at 10 MP cost a tenth of the fit's wall time in line.
@@ -185,15 +218,15 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
         a, b = max(0, y0 - halo), min(H, y1 + halo)
         return a, reader.read(a, b)
 
-    def write(maps, qout, vis):
+    def write(maps, result: StripMaps):
         for w, (_, group, _) in zip(writers, MAPS):
             w.write(maps[group])
         writers[len(MAPS)].write(maps["valid"])
         extra = writers[len(MAPS) + 1:]
         if params.write_quotients:
-            extra.pop(0).write(qout)
+            extra.pop(0).write(result.quotients)
         if params.write_visibility:
-            extra.pop(0).write(vis)
+            extra.pop(0).write(result.visibility)
 
     with ThreadPoolExecutor(1) as pool, ThreadPoolExecutor(1) as writer:
         nxt = pool.submit(load, 0)
@@ -208,31 +241,21 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
             if i + 1 < len(strips):
                 nxt = pool.submit(load, i + 1)
             nout = y1 - y0
-            # (the kernel writes every channel of every output pixel and every histogram row: no zeroing)
-            out = out_bufs[i % 2][:nout * W * NCH]
-            hist = hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins)
             m = mask[y0:y1] if mask is not None else np.ones((nout, W), dtype=np.uint8)
-            qout = np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32)
-            vis = vis_bufs[i % 2][:nout * W * nv].reshape((nout, W, nv) if nv else (0, 0, 0))
-            pts = geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS
-            fit_strip(pix, pscale, psat, a, y0 - a, nout, G, pts, lamps, gains, wmono, prm, np.ascontiguousarray(m),
-                      out, hist, qout, vis)
-            del pix
+            strip = Strip(pix=pix, row0=a, first=y0 - a, nout=nout, mask=np.ascontiguousarray(m),
+                          points=geom.surface_points(y0, y1, W) if geom.rays else NO_POINTS)
+            result = StripMaps(
+                out=out_bufs[i % 2][:nout * W * NCH],
+                hist=hist_buf[:nout * params.histogram_bins].reshape(nout, params.histogram_bins),
+                quotients=np.empty((nout, W, K) if params.write_quotients else (0, 0, 0), dtype=np.float32),
+                visibility=vis_bufs[i % 2][:nout * W * nv].reshape((nout, W, nv) if nv else (0, 0, 0)))
+            fit_strip(strip, setup, result)
+            del pix, strip
             tc = time.perf_counter()
-            maps = group_views(out, nout, W)
-            pending[i % 2] = writer.submit(write, maps, qout, vis)
+            maps = group_views(result.out, nout, W)
+            pending[i % 2] = writer.submit(write, maps, result)
             t_wait, t_kernel = t_wait + tb - ta, t_kernel + tc - tb
-            hist_total += hist.sum(axis=0)
-            ok = maps["valid"][:, :, 0] > 0
-            n_valid += int(ok.sum())
-            sub = {g: v[::stride, ::stride] for g, v in maps.items()}
-            oks = sub["valid"][:, :, 0] > 0
-            if oks.any():
-                nz = np.degrees(np.arccos(np.clip(sub["normal"][oks][:, 2], -1, 1)))
-                sz = np.degrees(np.arccos(np.clip(sub["specular_normal"][oks][:, 2], -1, 1)))
-                scatter.append(np.stack([nz, sz, sub["specular_angle"][oks][:, 0]], axis=1))
-                for k in med_samples:
-                    med_samples[k].append(sub[k][oks][:, 0])
+            summary.add(maps, result.hist)
             if progress:
                 progress(y1, H)
         td = time.perf_counter()
@@ -241,23 +264,18 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
                 p.result()
         t_write = time.perf_counter() - td
     seconds = time.perf_counter() - t0
-    if n_valid == 0:
+    if summary.valid == 0:
         raise FitError(f"{stack.name}: no pixel could be fitted (all dark, all invalid, or masked out) — check the "
                        "exposure and that the images are of a lit object")
-    stats = {"valid_pixels": n_valid, "valid_fraction": round(n_valid / (H * W if mask is None else int(mask.sum())), 6),
+    stats = {"valid_pixels": summary.valid,
+             "valid_fraction": round(summary.valid / (H * W if mask is None else int(mask.sum())), 6),
              "seconds": round(seconds, 3), "megapixels_per_second": round(H * W / 1e6 / seconds, 3),
              # wall seconds spent waiting for strips to be read (and for a map buffer to be written out), in the
              # kernels, and waiting at the end for the last maps to be written
              "read_wait_seconds": round(t_wait, 3), "kernel_seconds": round(t_kernel, 3),
-             "write_seconds": round(t_write, 3)}
-    for k, parts in med_samples.items():
-        v = np.concatenate(parts) if parts else np.array([np.nan])
-        v = v[np.isfinite(v)]
-        if v.size:
-            stats[f"{k}_median"] = round(float(np.median(v)), 6)
-            stats[f"{k}_p95"] = round(float(np.percentile(v, 95)), 6)
-    return FitResult(out=out, width=W, height=H, lamps=K, seconds=seconds, stats=stats,
-                     histogram=hist_total, scatter=np.concatenate(scatter) if scatter else np.zeros((0, 3)))
+             "write_seconds": round(t_write, 3), **summary.stats()}
+    return FitResult(out=out, width=W, height=H, lamps=K, seconds=seconds, stats=stats, histogram=summary.hist,
+                     scatter=np.concatenate(summary.scatter) if summary.scatter else np.zeros((0, 3)))
 
 
 def read_map(out: Path, name: str) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..colour import REC709_LUMA
 from .geometry import LightGeometry, light_from_azel
-from .kernels import relight_kernel
+from .kernels.relighting import relight_kernel
 from .pipeline import NO_POINTS, read_map, read_visibility
 from .strips import FitError
 

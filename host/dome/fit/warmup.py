@@ -7,9 +7,14 @@ that compiles came out different in the last bits, and in a few ill-conditioned 
 mean, a handful by up to 26 deg), from every fit that loads the cache. With the kernels compiled here, the first
 fit after an install is like every other one, and does not spend minutes compiling either.
 
+numba checks a cached kernel against its own file only, so a kernel calling one in another file that changed
+would load a stale copy (kernels/__init__.py). The warm-up therefore clears every cached kernel of the fit's files
+when any of those files changed since its last run (clear_stale_cache), and compiles them all again.
+
 Run: `python -m dome.fit.warmup` (prints what it compiled; nothing to compile when the cache is current)."""
 from __future__ import annotations
 
+import hashlib
 import sys
 import tempfile
 from pathlib import Path
@@ -20,16 +25,53 @@ from .. import stack as st
 from ..lightfiles import lp_text
 
 
+FIT = Path(__file__).parent
+KERNEL_SOURCES = sorted((FIT / "kernels").glob("*.py")) + [FIT / "flyover.py"]   # every file with numba kernels
+CACHE_STAMP = FIT / "kernels" / "__pycache__" / "sources.sha256"     # the sources the cache was compiled from
+
+
 def dispatchers() -> dict:
     """Every compiled kernel of the fit and the renderers that a fit, a relighting or a flyover calls from
-    Python, by name."""
-    from . import flyover, kernels
+    Python, by name ("strip.fit_strip_kernel")."""
+    import importlib
+
     found = {}
-    for module in (kernels, flyover):
+    for path in KERNEL_SOURCES:
+        if path.stem == "__init__":
+            continue
+        module = importlib.import_module(f"{__package__}{'.kernels' if path.parent.name == 'kernels' else ''}"
+                                         f".{path.stem}")
         for name, obj in vars(module).items():
             if hasattr(obj, "stats") and hasattr(obj, "overloads") and obj.__module__ == module.__name__:
-                found[f"{module.__name__.rsplit('.', 1)[1]}.{name}"] = obj
+                found[f"{path.stem}.{name}"] = obj
     return found
+
+
+def sources_digest(sources: list[Path]) -> str:
+    h = hashlib.sha256()
+    for path in sources:
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def clear_stale_cache(sources: list[Path], stamp: Path) -> list[Path]:
+    """When `sources` differ from those `stamp` records, remove numba's cache files (*.nbi, *.nbc) of every one of
+    them (each source's __pycache__ beside it) and return them; the caller records the new digest once it has
+    compiled (write_stamp). A missing stamp counts as changed."""
+    digest = sources_digest(sources)
+    if stamp.exists() and stamp.read_text().strip() == digest:
+        return []
+    removed = []
+    for path in sources:
+        for f in sorted((path.parent / "__pycache__").glob(f"{path.stem}.*.nb[ic]")):
+            f.unlink(missing_ok=True)
+            removed.append(f)
+    return removed
+
+
+def write_stamp(sources: list[Path], stamp: Path):
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(sources_digest(sources) + "\n")
 
 
 def compiled_here() -> list[str]:
@@ -77,7 +119,11 @@ def warm_up() -> list[str]:
 
 
 def main() -> int:
+    stale = clear_stale_cache(KERNEL_SOURCES, CACHE_STAMP)
+    if stale:
+        print(f"fit kernels: the sources changed, {len(stale)} cached files cleared")
     compiled = warm_up()
+    write_stamp(KERNEL_SOURCES, CACHE_STAMP)
     print(f"fit kernels compiled into numba's cache: {', '.join(compiled)}" if compiled
           else "fit kernels: numba's cache is current, nothing compiled")
     return 0

@@ -1,0 +1,437 @@
+"""fit_strip: steps 1-5 of the per-pixel fit for one strip of the stack (the package docstring has the arrays),
+parallel over rows; RGB albedo and residual, and the visibility levels kept for relighting. The kernel takes flat
+arrays (numba); fit_strip passes it the three named groups: the strip, what every strip of the fit shares, and
+where the maps go."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .layout import (C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_FA, C_FS, C_LOBE_AXIS, C_LOBE_RMS, C_NORMAL, C_NORMAL_LS,
+                     C_PA, C_PS, C_QUOTIENT_MAX, C_RESIDUAL, C_SPECULAR_ANGLE, C_SPECULAR_COLOUR, C_SPECULAR_NORMAL,
+                     C_SPECULAR_VECTOR, C_USED, C_VALID, CH_LO, CH_N, DEG, FAST, HIST_HI, HIST_LO, HIST_STRIDE,
+                     I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_HISTOGRAM_BINS, I_LOBE_AXIS, I_LOBE_MIN_Q,
+                     I_LOBE_REFINE, I_MIN_COS, I_MIN_SAMPLES, I_POOL, I_PS_MAX, I_PS_MIN, I_SELECTION, NCH,
+                     VIS_BITS, VIS_PER_BYTE, VIS_TOP)
+from .linalg import acos_deg, lambert_lsq
+from .lobe import fit_lobe, joint_fit
+from .pixel_light import pinhole_point, pixel_geometry
+from .selection import adaptive_select, select_cumulative
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o):
+    """RGB albedo (o's "albedo" channels) of I_c = A_c (l.n) over the selected samples, and the residual (in units
+    of l.n). (Selected by value, not by branch: the loop vectorises; an unselected sample may be NaN.)"""
+    saa = se = s0 = s1 = s2 = 0.0
+    for i in range(ns):
+        cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
+        x = cs if sel[i] else 0.0
+        saa += x * x
+        s0 += Is[0, i] * x if sel[i] else 0.0
+        s1 += Is[1, i] * x if sel[i] else 0.0
+        s2 += Is[2, i] * x if sel[i] else 0.0
+        e = ms[i] / rho - cs if sel[i] else 0.0
+        se += e * e
+    if saa > 0:
+        o[C_ALBEDO], o[C_ALBEDO + 1], o[C_ALBEDO + 2] = s0 / saa, s1 / saa, s2 / saa
+    o[C_RESIDUAL] = math.sqrt(se / max(cnt, 1))
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
+    """With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the specular
+    part may have its own colour (gold): A_c -> the "albedo" channels, and the residual. (mx, my, mz): the mirror
+    direction of the normal (nx, ny, nz); jc: the joint fit's (c0, c1, c2, ps)."""
+    saa = sab = sbb = se = 0.0
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    fa, pk, ips = jc[1] / jc[2] / 90.0, jc[0] / jc[2], 1.0 / jc[3]
+    for i in range(ns):
+        cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
+        w = acos_deg(Ls[0, i] * mx + Ls[1, i] * my + Ls[2, i] * mz)
+        t = w * ips
+        xa = cs * (1.0 + fa * w) if sel[i] else 0.0
+        xb = cs / (1.0 + t * t) if sel[i] else 0.0
+        i0 = Is[0, i] if sel[i] else 0.0
+        i1 = Is[1, i] if sel[i] else 0.0
+        i2 = Is[2, i] if sel[i] else 0.0
+        saa += xa * xa
+        sab += xa * xb
+        sbb += xb * xb
+        s0 += i0 * xa
+        s1 += i1 * xa
+        s2 += i2 * xa
+        t0 += i0 * xb
+        t1 += i1 * xb
+        t2 += i2 * xb
+        e = ms[i] / rho - xa - pk * xb if sel[i] else 0.0
+        se += e * e
+    det2 = saa * sbb - sab * sab
+    if det2 > 1e-9 * saa * sbb:
+        o[C_ALBEDO] = (sbb * s0 - sab * t0) / det2
+        o[C_ALBEDO + 1] = (sbb * s1 - sab * t1) / det2
+        o[C_ALBEDO + 2] = (sbb * s2 - sab * t2) / det2
+    elif saa > 0:
+        o[C_ALBEDO], o[C_ALBEDO + 1], o[C_ALBEDO + 2] = s0 / saa, s1 / saa, s2 / saa
+    o[C_RESIDUAL] = math.sqrt(se / max(cnt, 1))
+
+
+@njit(parallel=True, cache=True, nogil=True, fastmath=FAST, error_model="numpy")
+def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout,
+                     vis):
+    """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
+    pix * pscale[k]), pixels where mask (nout, W) is nonzero. Strip, FitSetup and StripMaps below name the arguments. psat (K,): a sample of image
+    k is clipped from this linear value (the saturation level as stored, times the exposure scaling: clipping
+    happens in the camera). pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
+    (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
+    an empty array when they are not wanted. vis: (nout, W, ceil(K / VIS_PER_BYTE)) uint8, each lamp's visibility
+    (see visibility_levels), or an empty array."""
+    want_q = qout.shape[0] > 0
+    want_v = vis.shape[0] > 0
+    K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
+    pool = int(prm[I_POOL])
+    mode = int(prm[I_SELECTION])
+    nb = int(prm[I_HISTOGRAM_BINS])
+    cos_spec = math.cos(prm[I_CONE_DEG] / DEG)
+    min_cos = prm[I_MIN_COS]
+    lobe_min_q = prm[I_LOBE_MIN_Q]
+    axis_mirror = prm[I_LOBE_AXIS] > 0.5
+    minsamp = int(prm[I_MIN_SAMPLES])
+    refine = int(prm[I_LOBE_REFINE])
+    lamp_rows = np.ascontiguousarray(lamps.T)     # (3, K): pixel_geometry's layout
+    for ro in prange(nout):
+        r = first + ro
+        rimg = row0 + r
+        NS = K * pool * pool
+        L = np.empty((3, K))
+        fall = np.empty(K)
+        scale = np.empty((K, 3))
+        v = np.empty(3)
+        Ls = np.empty((3, NS))
+        ms = np.empty(NS)
+        Is = np.empty((3, NS))
+        vs = np.empty(NS, dtype=np.bool_)
+        fin = np.empty(NS, dtype=np.bool_)
+        sel = np.empty(NS, dtype=np.bool_)
+        newsel = np.empty(NS, dtype=np.bool_)
+        prev = np.empty(NS, dtype=np.bool_)
+        igain = np.empty((K, 3))
+        for k in range(K):
+            for ch in range(3):
+                igain[k, ch] = 1.0 / gain[k, ch]
+        jc = np.zeros(4)
+        b = np.empty(3)
+        n0 = np.empty(3)
+        js = np.empty(NS, dtype=np.bool_)
+        q = np.empty(K)
+        wq = np.empty(K)
+        lw = np.empty(K)
+        lq = np.empty(K)
+        res = np.empty(5)
+        wk = np.empty((27, max(K, 6)))
+        warm = np.zeros(5)
+        band = np.full(2, np.nan)
+        prev1 = np.zeros(4)
+        prev2 = np.zeros(4)
+        col1 = col2 = -3
+        mo = np.empty(6)
+        aw = np.empty((3, NS))
+        bt = np.empty(3)
+        hrow = np.zeros(nb, dtype=np.int64)
+        hist_row = rimg % HIST_STRIDE == 0
+        orow = np.empty((W, NCH), dtype=np.float32)     # the row's maps, pixel-interleaved (scattered at the end)
+        for c in range(W):
+            o = orow[c]
+            for j in range(NCH):
+                o[j] = 0.0
+            if want_v:          # (a pixel not fitted is not shadowed: the model's own light stands)
+                for j in range(vis.shape[2]):
+                    vis[ro, c, j] = 255
+            if mask[ro, c] == 0:
+                continue
+            if G[0] > 1.5:      # the camera model's own rays (distortion, rotation): points given per pixel
+                px, py, pz = pts[ro, c, 0], pts[ro, c, 1], pts[ro, c, 2]
+            else:
+                px, py, pz = pinhole_point(rimg, c, G)
+            pixel_geometry(px, py, pz, G, lamp_rows, K, L, fall, v)
+            for k in range(K):
+                for ch in range(3):
+                    scale[k, ch] = fall[k] * igain[k, ch]
+            # Gather the samples (the centre pixel first, then its neighbours when pooling).
+            ns = 0
+            for nb_i in range(pool * pool):
+                # The centre first (its K samples are the first K), then the neighbours.
+                dr, dc = 0, 0
+                if nb_i > 0:
+                    j = nb_i - 1 if nb_i - 1 < 4 else nb_i
+                    dr, dc = j // 3 - 1, j % 3 - 1
+                rr = min(max(r + dr, 0), R - 1)
+                cc = min(max(c + dc, 0), W - 1)
+                for k in range(K):
+                    ok = True
+                    unsat = True
+                    mono = 0.0
+                    for ch in range(3):
+                        raw = pix[k, rr, cc, ch] * pscale[k]
+                        val = raw * scale[k, ch]
+                        if not math.isfinite(val):
+                            ok = False
+                        if raw >= psat[k]:
+                            unsat = False
+                        Is[ch, ns] = val
+                        mono += wmono[ch] * val
+                    Ls[0, ns], Ls[1, ns], Ls[2, ns] = L[0, k], L[1, k], L[2, k]
+                    ms[ns] = mono if ok else 0.0
+                    fin[ns] = ok
+                    vs[ns] = ok & unsat
+                    ns += 1
+            # Baseline: plain least squares over every sample (shadows and highlights included).
+            for i in range(K):
+                sel[i] = fin[i]
+            if lambert_lsq(Ls, ms, sel, K, b):
+                rl = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                if rl > 0:
+                    o[C_NORMAL_LS], o[C_NORMAL_LS + 1], o[C_NORMAL_LS + 2] = b[0] / rl, b[1] / rl, b[2] / rl
+                    o[C_ALBEDO_LS] = rl
+            # Step 1: the selected regression.
+            if mode == 0:
+                cnt = adaptive_select(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt, band)
+                ok = cnt >= 3
+            elif mode == 1:
+                # (the paper's band: over every sample, clipped ones included — they sit above the band)
+                cnt = select_cumulative(ms, fin, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
+                ok = cnt >= 3 and lambert_lsq(Ls, ms, sel, ns, b)
+            else:
+                cnt = 0
+                for i in range(ns):
+                    sel[i] = vs[i]
+                    cnt += 1 if vs[i] else 0
+                ok = lambert_lsq(Ls, ms, sel, ns, b)
+            if not ok:
+                continue
+            joint = False
+            # (a start from the pixel to the left only: the rows are fitted in parallel, each from left to right)
+            warm[4] = 0.0
+            if col1 == c - 1:
+                warm[0], warm[1], warm[2], warm[3], warm[4] = prev1[0], prev1[1], prev1[2], prev1[3], 1.0
+                if col2 == c - 2:
+                    # extrapolated from the two to the left (a smooth surface's normal turns steadily)
+                    ex, ey, ez = 2 * prev1[0] - prev2[0], 2 * prev1[1] - prev2[1], 2 * prev1[2] - prev2[2]
+                    en = math.sqrt(ex * ex + ey * ey + ez * ez)
+                    if en > 0.5:
+                        warm[0], warm[1], warm[2] = ex / en, ey / en, ez / en
+            if mode == 0 and refine > 0:
+                # Adaptive, second stage: a glossy lobe reaches far (a Lorentzian's tail falls only as 1/w^2), so
+                # no sample is purely diffuse and the bounded regression leans toward the mirror direction. Fit
+                # normal and lobe together, I = (l.b) * f(w(n)), from that start (variable projection: the lobe's
+                # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples.
+                rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                glossy = False
+                if rho > 0:
+                    for k in range(K):
+                        ck = (L[0, k] * b[0] + L[1, k] * b[1] + L[2, k] * b[2]) / rho
+                        if vs[k] and ck >= min_cos and ms[k] > prm[I_GLOSS_GATE] * rho * ck:
+                            glossy = True
+                            break
+                if glossy:
+                    n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
+                    # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
+                    if joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm) and jc[2] > 0:
+                        # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
+                        joint = True
+                        prev2[0], prev2[1], prev2[2], prev2[3] = prev1[0], prev1[1], prev1[2], prev1[3]
+                        prev1[0], prev1[1], prev1[2], prev1[3] = n0[0], n0[1], n0[2], jc[3]
+                        col2, col1 = col1, c
+                        b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
+                        cnt = 0
+                        for i in range(ns):
+                            sel[i] = js[i] if i < K else False
+                            cnt += 1 if sel[i] else 0
+            rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+            if not rho > 0.0:
+                continue
+            nx, ny, nz = b[0] / rho, b[1] / rho, b[2] / rho
+            o[C_NORMAL], o[C_NORMAL + 1], o[C_NORMAL + 2] = nx, ny, nz
+            o[C_USED] = cnt
+            o[C_VALID] = 1.0
+            # RGB albedo from the same subset, and the fit's residual (in units of l.n).
+            if joint:
+                nv = nx * v[0] + ny * v[1] + nz * v[2]
+                mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+                albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o)
+            else:
+                albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o)
+            # Step 2: the specular quotient of every lamp (centre pixel samples are the first K). And the ambient
+            # level: the mean light of the lamps behind the surface (l.n <= 0), which give it no direct light, so
+            # what they show is the light the room and the object itself send back (relighting's floor).
+            qmax = 0.0
+            e0 = e1 = e2 = 0.0
+            na = 0
+            for k in range(K):
+                ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
+                qk = ms[k] / (rho * max(ck, 1e-12)) if fin[k] & (ck >= min_cos) else np.nan
+                q[k] = qk
+                qmax = max(qmax, qk) if qk == qk else qmax
+                behind = vs[k] & (ck <= 0.0)
+                e0 += Is[0, k] if behind else 0.0
+                e1 += Is[1, k] if behind else 0.0
+                e2 += Is[2, k] if behind else 0.0
+                na += 1 if behind else 0
+            o[C_QUOTIENT_MAX] = qmax
+            if na > 0:
+                o[C_AMBIENT], o[C_AMBIENT + 1] = max(e0 / na, 0.0), max(e1 / na, 0.0)
+                o[C_AMBIENT + 2] = max(e2 / na, 0.0)
+            if want_q:
+                for k in range(K):
+                    qout[ro, c, k] = q[k]
+            # Step 3: the specular vector from the quotient-weighted lamps within the cone around the mirror.
+            nv = nx * v[0] + ny * v[1] + nz * v[2]
+            mx, my, mz = 2 * nv * nx - v[0], 2 * nv * ny - v[1], 2 * nv * nz - v[2]
+            sx = sy = sz = sw = 0.0
+            for k in range(K):          # (selected by value, not by branch: the loop vectorises)
+                inc = math.isfinite(q[k]) & (L[0, k] * mx + L[1, k] * my + L[2, k] * mz >= cos_spec)
+                qk = q[k] if inc else 0.0
+                # clipped samples point the right way but would wash the colour out toward white
+                wq[k] = qk if vs[k] else 0.0
+                sx += qk * L[0, k]
+                sy += qk * L[1, k]
+                sz += qk * L[2, k]
+                sw += qk
+            sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+            if sw > 0 and sn > 0:
+                sx, sy, sz = sx / sn, sy / sn, sz / sn
+            else:
+                sx, sy, sz = mx, my, mz
+            o[C_SPECULAR_VECTOR], o[C_SPECULAR_VECTOR + 1], o[C_SPECULAR_VECTOR + 2] = sx, sy, sz
+            hx, hy, hz = sx + v[0], sy + v[1], sz + v[2]
+            hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+            hx, hy, hz = hx / hn, hy / hn, hz / hn
+            o[C_SPECULAR_NORMAL], o[C_SPECULAR_NORMAL + 1], o[C_SPECULAR_NORMAL + 2] = hx, hy, hz
+            o[C_SPECULAR_ANGLE] = math.acos(min(1.0, max(-1.0, hx * nx + hy * ny + hz * nz))) * DEG
+            # Step 4: the specular colour: the same weights on what the R, G, B values exceed the diffuse part by.
+            swc = c0 = c1 = c2 = 0.0
+            a0, a1, a2 = o[C_ALBEDO], o[C_ALBEDO + 1], o[C_ALBEDO + 2]
+            for k in range(K):
+                swc += wq[k]
+                pos = wq[k] > 0         # (an unweighted sample's colour may be NaN: selected, not multiplied)
+                ck = L[0, k] * nx + L[1, k] * ny + L[2, k] * nz
+                c0 += wq[k] * max(Is[0, k] - a0 * ck, 0.0) if pos else 0.0
+                c1 += wq[k] * max(Is[1, k] - a1 * ck, 0.0) if pos else 0.0
+                c2 += wq[k] * max(Is[2, k] - a2 * ck, 0.0) if pos else 0.0
+            if swc > 0:
+                o[C_SPECULAR_COLOUR], o[C_SPECULAR_COLOUR + 1], o[C_SPECULAR_COLOUR + 2] = c0 / swc, c1 / swc, c2 / swc
+            # Step 5: the lobe, fitted to the quotients against the angle from the axis.
+            if axis_mirror:
+                ax, ay, az = mx, my, mz
+            else:
+                ax, ay, az = sx, sy, sz
+            o[C_LOBE_AXIS], o[C_LOBE_AXIS + 1], o[C_LOBE_AXIS + 2] = ax, ay, az
+            wall = aw[0]          # (free after step 1) every lamp's angle, in a loop that vectorises, then packed
+            for k in range(K):
+                wall[k] = acos_deg(L[0, k] * ax + L[1, k] * ay + L[2, k] * az)
+            nl = 0
+            for k in range(K):
+                # (packed without a branch; q is NaN or finite, and NaN >= x is false)
+                lw[nl] = wall[k]
+                lq[nl] = q[k]
+                nl += 1 if vs[k] & (q[k] >= lobe_min_q) else 0
+            if joint and axis_mirror and nl >= 4:
+                # The joint fit already fitted this lobe about this axis, to the same samples (in intensity, i.e.
+                # quotients weighted by (rho l.n)^2): report it rather than fit it again; fs = 1 by its albedo.
+                pa, fa, ps = jc[0] / jc[2], jc[1] / (90.0 * jc[2]), jc[3]
+                se = 0.0
+                for i in range(nl):
+                    t = lw[i] / ps
+                    e = lq[i] - (pa / (1.0 + t * t) + fa * lw[i] + 1.0)
+                    se += e * e
+                o[C_PA], o[C_PS], o[C_FA], o[C_FS], o[C_LOBE_RMS] = pa, ps, fa, 1.0, math.sqrt(se / nl)
+            elif fit_lobe(lw, lq, nl, prm[I_PS_MIN], prm[I_PS_MAX], res, bt, mo):
+                o[C_PA], o[C_PS], o[C_FA], o[C_FS], o[C_LOBE_RMS] = res[0], res[1], res[2], res[3], res[4]
+            else:
+                o[C_PA], o[C_PS], o[C_FA], o[C_FS], o[C_LOBE_RMS] = np.nan, np.nan, np.nan, np.nan, np.nan
+            if want_v:
+                visibility_levels(q, vs, wall, K, o[C_PA], o[C_PS], o[C_FA], o[C_FS], wq, vis[ro, c])
+            # The quotient histogram, on one pixel in HIST_STRIDE^2 (a logarithm per lamp and pixel cost as much
+            # as the rest of steps 2-4; the distribution of a subsample is the same), counted per row.
+            if hist_row and c % HIST_STRIDE == 0:
+                for k in range(K):
+                    if q[k] > 0:
+                        bi = int((math.log10(q[k]) - HIST_LO) / (HIST_HI - HIST_LO) * nb)
+                        hrow[min(max(bi, 0), nb - 1)] += 1
+        for j in range(nb):
+            hist[ro, j] = hrow[j]
+        plane = nout * W
+        for c in range(W):
+            p = ro * W + c
+            for j in range(NCH):
+                out[plane * CH_LO[j] + p * CH_N[j] + (j - CH_LO[j])] = orow[c, j]
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def visibility_levels(q, vs, w, K, pa, ps, fa, fs, ratio, dest):
+    """Each lamp's visibility at a pixel, packed VIS_BITS per lamp into dest (lamp k at bits VIS_BITS * (k %
+    VIS_PER_BYTE) of byte k // VIS_PER_BYTE): the light measured over the light the fitted model predicts, q_k /
+    f(w_k), clipped to [0, 1] and rounded to VIS_TOP + 1 levels. It is what the model cannot know — a cast shadow,
+    a penumbra, a highlight its one lobe overshoots — kept so that relighting can carry it between the lamps.
+    Undefined quotients (attached shadow, l.n below min_cos) and clipped samples count as fully visible.
+    ratio (K,): scratch."""
+    lobe = math.isfinite(pa) and math.isfinite(ps) and ps > 0.0
+    ips = 1.0 / ps if lobe else 0.0
+    if not lobe:
+        pa = fa = 0.0
+        fs = 1.0
+    for k in range(K):          # (no branch on the lamp: this loop vectorises)
+        u = w[k] * ips
+        f = pa / (1.0 + u * u) + fa * w[k] + fs
+        f = f if f > 0.05 else 1.0       # a lobe fit far off at this angle: judge against the diffuse level
+        r = q[k] / f
+        ratio[k] = r if vs[k] and r < 1.0 else 1.0     # (NaN < 1 is false: undefined counts as visible)
+    for j in range(dest.shape[0]):
+        acc = 0
+        for t in range(VIS_PER_BYTE):
+            k = j * VIS_PER_BYTE + t
+            lev = int(max(ratio[k], 0.0) * VIS_TOP + 0.5) if k < K else VIS_TOP
+            acc |= lev << (VIS_BITS * t)
+        dest[j] = acc
+
+
+@dataclass(frozen=True)
+class FitSetup:
+    """What every strip of one fit shares."""
+    G: np.ndarray          # (10,) float64 geometry vector (geometry.LightGeometry.vector)
+    lamps: np.ndarray      # (K, 3) float64 lamp positions in mm (near light) or unit directions (far light)
+    gain: np.ndarray       # (K, 3) float64 per-lamp, per-channel intensity factors divided out of every sample
+    wmono: np.ndarray      # (3,) float64 weights of R, G, B in the monochrome value
+    prm: np.ndarray        # float64 parameter vector (params.FitParams.vector, indices params.P)
+    pscale: np.ndarray     # (K,) float64: image k's linear value is its stored value times pscale[k]
+    psat: np.ndarray       # (K,) float64: image k's samples are clipped from this linear value
+
+
+@dataclass(frozen=True)
+class Strip:
+    """One strip of the stack: output rows [first, first + nout) of pix (image rows row0 + first ...)."""
+    pix: np.ndarray        # (K, R, W, 3) float32 linear, or uint16 (times pscale): the strip plus any pooling halo
+    row0: int              # image row of pix's first row
+    first: int             # pix's first output row
+    nout: int              # output rows
+    mask: np.ndarray       # (nout, W) uint8: fit where nonzero
+    points: np.ndarray     # (nout, W, 3) surface points in mm when G[0] = 2 (the camera model's rays), else empty
+
+
+@dataclass(frozen=True)
+class StripMaps:
+    """Where the kernel writes one strip's results (every element of each: none needs zeroing)."""
+    out: np.ndarray        # (nout * W * NCH,) float32, channel-group planar (layout.group_views)
+    hist: np.ndarray       # (nout, histogram_bins) int64 per-row quotient histogram
+    quotients: np.ndarray  # (nout, W, K) float32 per-lamp quotients, or an empty (0, 0, 0) array
+    visibility: np.ndarray  # (nout, W, ceil(K / VIS_PER_BYTE)) uint8 packed levels, or an empty (0, 0, 0) array
+
+
+def fit_strip(strip: Strip, setup: FitSetup, maps: StripMaps):
+    """Fit one strip (fit_strip_kernel) into `maps`."""
+    fit_strip_kernel(strip.pix, setup.pscale, setup.psat, strip.row0, strip.first, strip.nout, setup.G, strip.points,
+                     setup.lamps, setup.gain, setup.wmono, setup.prm, strip.mask, maps.out, maps.hist,
+                     maps.quotients, maps.visibility)
