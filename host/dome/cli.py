@@ -373,7 +373,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dome", description="Control a photometric-stereo illumination dome.")
     p.add_argument("--version", action="version", version=f"dome {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+    _add_controller_commands(sub)
+    _add_daemon_commands(sub)
+    _add_simulator_commands(sub)
+    from .calibration.cli import add_commands as add_calibration_commands
+    from .fit.cli import add_commands as add_fit_commands
+    add_fit_commands(sub)
+    add_calibration_commands(sub)
+    return p
 
+
+def _add_controller_commands(sub):
+    """dome controller …: the controller over its serial port, without the daemon."""
     ctl = sub.add_parser("controller", help="talk to the dome controller directly over its serial port")
     ctl.add_argument("--port", default="/dev/dome", help="serial device (default /dev/dome), or usb, usb:VID:PID[:SERIAL] to find it (docs/hardware.md)")
     ctl.add_argument("--baud", type=int, default=BAUD)
@@ -393,6 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--set", type=_setting_pair, action="append", metavar="NAME=VALUE")
     c.add_argument("--save", action="store_true", help="write the changed settings to EEPROM")
     c.set_defaults(func=cmd_settings)
+
+
+def _add_daemon_commands(sub):
+    """The commands that talk to domed through its socket."""
     def daemon_cmd(name, help_text, func):
         c = sub.add_parser(name, help=help_text)
         c.add_argument("--socket", default=DEFAULT_SOCKET, help=f"domed's socket (default {DEFAULT_SOCKET})")
@@ -422,6 +437,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a capture with a matte target in view (the box, in pixels): how each per-frame "
                         "registration method reads it against the motion the target shows (see README)")
     c.add_argument("--plot", metavar="PNG", help="with --drift or --against-fiducial: the study as a picture")
+
+
+def _add_simulator_commands(sub):
+    """The simulated dome, synthetic stacks and the demo."""
     c = sub.add_parser("sim", help="run the simulated dome (the real firmware in simavr) until Ctrl-C")
     c.add_argument("--stack", help="recorded stack (stack folder or .lp folder) for the camera to replay")
     c.add_argument("--camera", choices=["fast", "dslr"], default="fast", help="camera timing profile")
@@ -452,11 +471,6 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-calibrate", action="store_true", help="skip the lamp calibration (nominal positions); "
                                                                "also skipped with --stack or --fault")
     c.set_defaults(func=cmd_demo)
-    from .calibration.cli import add_commands as add_calibration_commands
-    from .fit.cli import add_commands as add_fit_commands
-    add_fit_commands(sub)
-    add_calibration_commands(sub)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

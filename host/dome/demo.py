@@ -24,11 +24,6 @@ from .session import Session
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),
         out=sys.stdout, calibrate: bool = True) -> int:
-    from .console import follow
-    from .sim import synth
-    from .sim.calibscene import CalibrationScene, generate
-    from .stack import open_stack
-
     t0 = time.monotonic()
     root = Path(out_root).resolve()
     root.mkdir(parents=True, exist_ok=True)
@@ -36,26 +31,57 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
     # stack's geometry without the calibration step.
     calibrate = calibrate and stack_dir is None and not faults
     target = root / "sphere-target"
-    true_lamps = None
-    if calibrate:
-        import shutil
-
-        shutil.rmtree(root / "calibrations", ignore_errors=True)     # a first calibration, against nominal
-        if not (target / "stack.json").exists():
-            print("rendering the calibration target (four 2-inch chrome balls) under 64 lamps ...", file=out,
-                  flush=True)
-            generate(target, CalibrationScene(camera=synth.CameraModel(width=1000, height=750, field_mm=440.0)),
-                     name="demo-sphere-target")
-        true_lamps = open_stack(target).truth["lamp_positions_mm"]
+    true_lamps = _render_target(root, target, out) if calibrate else None
     recorded = stack_dir is not None
     if stack_dir is None:
-        print("rendering a synthetic metallic relief under the same lamps, ground truth kept ...", file=out,
-              flush=True)
-        stack_dir = root / "synthetic-relief"
-        synth.generate(stack_dir, synth.Scene(camera=synth.CameraModel(width=320, height=240),
-                                              lamp_positions_mm=true_lamps), name="demo-relief")
+        stack_dir = _render_relief(root, true_lamps, out)
+    ev = _capture(root, target if calibrate else Path(stack_dir), Path(stack_dir), recorded, calibrate, true_lamps,
+                  faults, out)
+    ok = ev is not None and ev.get("state") == "done"
+    folder = Path(ev.get("folder", "")) if ev else Path()
+    if ok:
+        ok = _verification_checks(folder, out) and _fit_checks(folder, stack_dir, out)
+    print(f"wall time {time.monotonic() - t0:.1f} s", file=out)
+    print("demo " + ("PASSED" if ok else "FAILED"), file=out)
+    print(folder, file=out)
+    return 0 if ok else 1
+
+
+def _render_target(root: Path, target: Path, out) -> list:
+    """The calibration target rendered (once) under the simulated dome's true lamps; returns those lamps."""
+    import shutil
+
+    from .sim import synth
+    from .sim.calibscene import CalibrationScene, generate
+    from .stack import open_stack
+
+    shutil.rmtree(root / "calibrations", ignore_errors=True)     # a first calibration, against nominal
+    if not (target / "stack.json").exists():
+        print("rendering the calibration target (four 2-inch chrome balls) under 64 lamps ...", file=out, flush=True)
+        generate(target, CalibrationScene(camera=synth.CameraModel(width=1000, height=750, field_mm=440.0)),
+                 name="demo-sphere-target")
+    return open_stack(target).truth["lamp_positions_mm"]
+
+
+def _render_relief(root: Path, true_lamps, out) -> Path:
+    from .sim import synth
+
+    print("rendering a synthetic metallic relief under the same lamps, ground truth kept ...", file=out, flush=True)
+    stack_dir = root / "synthetic-relief"
+    synth.generate(stack_dir, synth.Scene(camera=synth.CameraModel(width=320, height=240),
+                                          lamp_positions_mm=true_lamps), name="demo-relief")
+    return stack_dir
+
+
+def _capture(root: Path, first: Path, stack_dir: Path, recorded: bool, calibrate: bool, true_lamps, faults,
+             out) -> dict | None:
+    """domed on a simulated dome showing `first`: the calibration (when asked), then the object placed and one
+    session captured through the socket API. Returns the job's last event, None when domed did not start or the
+    calibration failed."""
+    from .console import follow
+    from .stack import open_stack
+
     sock = Path(tempfile.mkdtemp(prefix="domed-")) / "domed.sock"
-    first = target if calibrate else Path(stack_dir)
     cmd = [sys.executable, "-m", "dome.daemon", "--sim", str(first), "--socket", str(sock),
            "--sessions", str(root / "sessions"), "--calibrations", str(root / "calibrations")] + [
         a for f in faults for a in ("--fault", f)]
@@ -66,45 +92,40 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
         while not sock.exists():
             if daemon.poll() is not None or time.monotonic() > deadline:
                 print("demo FAILED: domed did not start", file=out)
-                return 1
+                return None
             time.sleep(0.05)
         with DomeClient(str(sock)) as c:
-            st = c.call("status")
-            ctl = st["controller"]
+            ctl = c.call("status")["controller"]
             print(f"controller: firmware {ctl['fw_major']}.{ctl['fw_minor']}.{ctl['fw_patch']} "
                   f"(build {ctl['build_id']:08x}), protocol {ctl['proto']}, {ctl['lamp_count']} lamps", file=out)
             c.subscribe()
             if calibrate:
                 if not _calibrate(c, true_lamps, out):
                     print("demo FAILED: the lamp calibration", file=out)
-                    return 1
-                c.call("sim.place", stack=str(Path(stack_dir).resolve()))
+                    return None
+                c.call("sim.place", stack=str(stack_dir.resolve()))
                 print("the relief is in the dome", file=out)
             if recorded:
-                name = open_stack(Path(stack_dir)).name or Path(stack_dir).name
-                what = f"recorded stack {Path(stack_dir).resolve()} replayed"
+                name = open_stack(stack_dir).name or stack_dir.name
+                what = f"recorded stack {stack_dir.resolve()} replayed"
             else:
                 name, what = "demo relief", "synthetic metallic relief"
             job = c.call("session.start", object=name, operator="dome demo", notes=f"{what}, simulated dome")
-            ev = follow(c, job["job"], out=out)
+            return follow(c, job["job"], out=out)
     finally:
         daemon.terminate()
         daemon.wait(timeout=30)
-    folder = Path(ev.get("folder", ""))
-    ok = ev.get("state") == "done"
-    if ok:
-        s = Session.open(folder)
-        report = s.verification_report()
-        n = len(s.manifest["lamps"])
-        ok = len(report) == n and all(r["status"] == "ok" for r in report)
-        shifts = [r["shift_px"] for r in report if r["shift_px"] is not None]
-        print(f"verified: {sum(r['status'] == 'ok' for r in report)}/{n} frames; largest measured shift "
-              f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
-        ok = ok and _fit_checks(folder, stack_dir, out)
-    print(f"wall time {time.monotonic() - t0:.1f} s", file=out)
-    print("demo " + ("PASSED" if ok else "FAILED"), file=out)
-    print(folder, file=out)
-    return 0 if ok else 1
+
+
+def _verification_checks(folder: Path, out) -> bool:
+    """Every frame of the session verified."""
+    s = Session.open(folder)
+    report = s.verification_report()
+    n = len(s.manifest["lamps"])
+    shifts = [r["shift_px"] for r in report if r["shift_px"] is not None]
+    print(f"verified: {sum(r['status'] == 'ok' for r in report)}/{n} frames; largest measured shift "
+          f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
+    return len(report) == n and all(r["status"] == "ok" for r in report)
 
 
 def _calibrate(c, true_lamps, out) -> bool:

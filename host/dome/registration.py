@@ -36,14 +36,6 @@ def channel_mean(img: np.ndarray) -> np.ndarray:
     return out
 
 
-def channel_max(img: np.ndarray) -> np.ndarray:
-    """(H, W) maximum of an (H, W, C) image's channels (img.max(axis=-1), plane by plane: see channel_mean)."""
-    out = np.array(img[..., 0])
-    for c in range(1, img.shape[-1]):
-        np.maximum(out, img[..., c], out=out)
-    return out
-
-
 def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
     """(monochrome image (H', W') float64, binning factor): the channel mean, box-binned to at most `size` wide."""
     img = np.asarray(img)
@@ -65,18 +57,6 @@ def binned_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, i
 def log_of(mono: np.ndarray) -> np.ndarray:
     """log(x + LOG_FLOOR) of a linear image, negatives taken as 0."""
     return np.log(np.clip(mono, 0, None) + LOG_FLOOR)
-
-
-def binned_log_mono(img: np.ndarray, size: int | None = None) -> tuple[np.ndarray, int]:
-    """(log monochrome image (H', W') float64, binning factor): binned_mono, then log_of."""
-    mono, f = binned_mono(img, size)
-    return log_of(mono), f
-
-
-def gradient_magnitude(img: np.ndarray, size: int | None = None) -> np.ndarray:
-    """(H', W') gradient magnitude of the log monochrome image (log: shading scale drops out), binned to at most
-    `size` wide, normalised to mean 1."""
-    return gradient_of_log(binned_log_mono(img, size)[0])
 
 
 def gradient_of_log(log_img: np.ndarray) -> np.ndarray:

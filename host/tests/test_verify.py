@@ -8,11 +8,17 @@ import pytest
 from dome import paths
 from dome import stack as st
 from dome.camera.simulated import shift_image
-from dome.registration import (CubicShifter, apodisation, channel_max, channel_mean, estimate_shift,
-                               gradient_magnitude, local_lighting_model, phase_correlation, refine_shift)
+from dome.registration import (CubicShifter, apodisation, binned_mono, channel_mean, estimate_shift,
+                               gradient_of_log, local_lighting_model, log_of, phase_correlation,
+                               refine_shift)
 from dome.verify import Verifier, VerifyConfig
 
 ITEM12 = paths.realrti_stacks() / "item12"
+
+
+def gradient_magnitude(img):
+    """The log monochrome image's gradient magnitude, normalised to mean 1 (what the registration compares)."""
+    return gradient_of_log(log_of(binned_mono(img)[0]))
 
 
 @pytest.fixture(scope="module")
@@ -264,10 +270,9 @@ def test_staged_phase_correlation_reads_as_scikit_image_does(upsample, normaliza
         assert np.abs(np.array(got) - want).max() < 1e-9          # the same point of the same 1/upsample grid
 
 
-def test_channel_mean_and_max_are_numpys():
+def test_channel_mean_is_numpys():
     img = np.random.default_rng(5).random((7, 9, 3)).astype(np.float32)
     assert np.array_equal(channel_mean(img), img.astype(np.float64).mean(axis=-1))
-    assert np.array_equal(channel_max(img), img.max(axis=-1))
 
 
 def test_the_saturated_share_counts_a_pixel_once_whichever_channels_are_full():

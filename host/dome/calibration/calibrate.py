@@ -82,37 +82,13 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
     camera model (default: each capture's own, stack.json 'camera')."""
     sources = source if isinstance(source, (list, tuple)) else [source]
     stacks = [s if isinstance(s, st.Stack) else st.open_stack(s) for s in sources]
-    rays: dict[int, list] = {}          # lamp -> [(sphere index, point, direction)]
+    rays: dict[int, list] = {}          # lamp -> [(sphere index, (point, direction) or None)]
     lamp_seen: set[int] = set()
     found_all: list[tuple[Sphere, dict]] = []
+    reference = {} if reference is None else reference
     for stack in stacks:
-        cam = camera or stack.camera
-        if not cam or "fx" not in cam:
-            raise ValueError(f"{stack.root}: no camera model in the stack: calibration needs the camera's "
-                             "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
-                             "file: dome camera-calibrate)")
-        imgs = np.stack([(stack.read(i) * MONO).sum(axis=2) for i in range(len(stack.images))])
-        found = find_spheres(target_image(imgs), cam, sphere_radius_mm, expected=spheres)
-        base = len(found_all)
-        for s in found:
-            s.index += base
-            found_all.append((s, cam))
-        if reference is None:
-            reference = {}
-        for im in stack.images:
-            p = stack.lamp(im.lamp).position_mm
-            if p is not None:
-                reference.setdefault(im.lamp, p)
-        for i, lamp in enumerate(stack.lamp_indices):
-            if lamps is not None and lamp not in lamps:
-                continue
-            lamp_seen.add(lamp)
-            ref = reference.get(lamp)
-            for s in found:
-                h = highlight(imgs[i], s, expected=None if ref is None else predicted_glint(cam, s, ref))
-                ray = reflected_ray(cam, s, *h) if h else None
-                rays.setdefault(lamp, []).append((s.index, ray))
-        del imgs
+        _gather_rays(stack, camera or stack.camera, sphere_radius_mm, spheres, lamps, reference, rays, lamp_seen,
+                     found_all)
     if shell_radius_mm is None and reference:
         shell_radius_mm = float(np.median([np.linalg.norm(p) for p in reference.values()]))
     wanted = lamps if lamps is not None else sorted(lamp_seen)
@@ -121,31 +97,12 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
         if lamp not in lamp_seen:
             results.append(LampResult(lamp, False, message=f"lamp {lamp}: no image in the capture"))
             continue
-        P = [r[0] for _, r in rays[lamp] if r is not None]
-        D = [r[1] for _, r in rays[lamp] if r is not None]
-        missing = [i for i, r in rays[lamp] if r is None]
-        try:
-            sol = solve_lamp(np.array(P).reshape(-1, 3), np.array(D).reshape(-1, 3), shell_radius_mm, shell_sigma_mm,
-                             start=reference.get(lamp))
-        except LampError as exc:
-            why = ("no highlight on any sphere — did the lamp fire?" if not P else str(exc))
-            results.append(LampResult(lamp, False, message=f"lamp {lamp}: {why}"))
-            continue
-        pos = sol.position_mm
-        ref = reference.get(lamp)
-        change = float(np.linalg.norm(pos - ref)) if ref is not None else None
-        msg = ""
-        if missing:
-            msg = f"no highlight on sphere(s) {', '.join(map(str, missing))}"
-        if change is not None and change > tolerance_mm:
-            msg = (msg + "; " if msg else "") + f"moved {change:.1f} mm from the {reference_label} position"
-        results.append(LampResult(lamp, True, pos.round(4).tolist(), (pos / np.linalg.norm(pos)).round(6).tolist(),
-                                  round(sol.bound95_mm, 4), round(sol.residual_mm, 4), sol.rays_used,
-                                  None if change is None else round(change, 4), msg))
+        results.append(_solve_one(lamp, rays[lamp], reference.get(lamp), shell_radius_mm, shell_sigma_mm,
+                                  tolerance_mm, reference_label))
         if progress:
             progress(j + 1, len(wanted))
-    method = {"reference": reference_label, "spheres": len(found_all), "sphere_radius_mm": sphere_radius_mm, "shell_radius_mm": shell_radius_mm,
-              "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
+    method = {"reference": reference_label, "spheres": len(found_all), "sphere_radius_mm": sphere_radius_mm,
+              "shell_radius_mm": shell_radius_mm, "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
               "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
               "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check"}
     cal = Calibration(id="", date="", camera=found_all[0][1], method=method,
@@ -153,6 +110,60 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
                       controller=_controller_of(stacks[0]))
     cal.renew()
     return cal
+
+
+def _gather_rays(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: int | None, lamps: list[int] | None,
+                 reference: dict, rays: dict, lamp_seen: set, found_all: list):
+    """One capture's spheres (appended to found_all, numbered on from those before) and each wanted lamp's
+    reflected ray off every sphere (rays[lamp]); the capture's own lamp positions join `reference` where it has
+    none."""
+    if not cam or "fx" not in cam:
+        raise ValueError(f"{stack.root}: no camera model in the stack: calibration needs the camera's "
+                         "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
+                         "file: dome camera-calibrate)")
+    imgs = np.stack([(stack.read(i) * MONO).sum(axis=2) for i in range(len(stack.images))])
+    found = find_spheres(target_image(imgs), cam, sphere_radius_mm, expected=spheres)
+    base = len(found_all)
+    for s in found:
+        s.index += base
+        found_all.append((s, cam))
+    for im in stack.images:
+        p = stack.lamp(im.lamp).position_mm
+        if p is not None:
+            reference.setdefault(im.lamp, p)
+    for i, lamp in enumerate(stack.lamp_indices):
+        if lamps is not None and lamp not in lamps:
+            continue
+        lamp_seen.add(lamp)
+        ref = reference.get(lamp)
+        for s in found:
+            h = highlight(imgs[i], s, expected=None if ref is None else predicted_glint(cam, s, ref))
+            ray = reflected_ray(cam, s, *h) if h else None
+            rays.setdefault(lamp, []).append((s.index, ray))
+
+
+def _solve_one(lamp: int, lamp_rays: list, ref, shell_radius_mm, shell_sigma_mm: float, tolerance_mm: float,
+               reference_label: str) -> LampResult:
+    """One lamp's position from its reflected rays, compared with its reference position."""
+    P = [r[0] for _, r in lamp_rays if r is not None]
+    D = [r[1] for _, r in lamp_rays if r is not None]
+    missing = [i for i, r in lamp_rays if r is None]
+    try:
+        sol = solve_lamp(np.array(P).reshape(-1, 3), np.array(D).reshape(-1, 3), shell_radius_mm, shell_sigma_mm,
+                         start=ref)
+    except LampError as exc:
+        why = ("no highlight on any sphere — did the lamp fire?" if not P else str(exc))
+        return LampResult(lamp, False, message=f"lamp {lamp}: {why}")
+    pos = sol.position_mm
+    change = float(np.linalg.norm(pos - ref)) if ref is not None else None
+    msg = ""
+    if missing:
+        msg = f"no highlight on sphere(s) {', '.join(map(str, missing))}"
+    if change is not None and change > tolerance_mm:
+        msg = (msg + "; " if msg else "") + f"moved {change:.1f} mm from the {reference_label} position"
+    return LampResult(lamp, True, pos.round(4).tolist(), (pos / np.linalg.norm(pos)).round(6).tolist(),
+                      round(sol.bound95_mm, 4), round(sol.residual_mm, 4), sol.rays_used,
+                      None if change is None else round(change, 4), msg)
 
 
 def add_outputs(cal: Calibration, white, *, target_height_mm: float = 0.0, grid: tuple | None = None,

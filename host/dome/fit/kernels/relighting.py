@@ -10,12 +10,8 @@ from .layout import VIS_BITS, VIS_PER_BYTE, VIS_TOP
 from .linalg import acos_deg
 from .pixel_light import pinhole_point, pixel_geometry
 
-# Relighting: a specular colour below this fraction of the albedo (monochrome) is no colour at all — none was
-# measured (no unclipped lamp inside the cone, or none brighter than the diffuse part), or its chromaticity is
-# noise — and the lobe's excess or deficit takes the albedo's colour instead. Before, such a pixel lost its lobe
-# altogether (the excess was scaled by A_m / S_m with S = 0), and the paper beside the real coin relit as
-# coloured speckle: held-out PSNR item9 21.6 -> 23.8 dB, item12 23.4 -> 24.9, the synthetic reliefs 22.9 -> 31.7
-# (GGX) and 26.7 -> 33.1 (Lorentzian); 0.05 and 0.15 give the same within 0.1 dB.
+# A specular colour below this fraction of the albedo (monochrome) is no colour at all (none was measured, or its
+# chromaticity is noise): the lobe's excess or deficit takes the albedo's colour instead (docs/fitting.md, step 6).
 SPECULAR_COLOUR_MIN = 0.1
 
 
