@@ -23,7 +23,7 @@ def test_an_undeclared_event_or_field_is_refused():
 
 
 def test_every_event_name_in_the_code_is_declared():
-    patterns = [r'_emit\("(\w+)"', r'"ev": "(\w+)"', r'ev="(\w+)"', r'ev\["ev"\] == "(\w+)"',
+    patterns = [r'emit\("(\w+)"', r'"ev": "(\w+)"', r'ev="(\w+)"', r'ev\["ev"\] == "(\w+)"',
                 r'ev\.get\("ev"\) == "(\w+)"', r'e\["ev"\] == "(\w+)"']
     found = set()
     for path in (ROOT / "host" / "dome").rglob("*.py"):
