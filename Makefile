@@ -7,9 +7,11 @@ VENV         := .venv
 PY           := $(VENV)/bin/python
 # Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
 # libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
-# libclang-rt-14-dev), host (python3, python3-venv, python3-dev; libusb-1.0-0 for pyusb's camera reset).
+# libclang-rt-14-dev), host (python3, python3-venv, python3-dev; libusb-1.0-0 for pyusb's camera reset), the
+# relight tools the export tests run (../shared/tools/relight: Qt 6, exiv2, lcms2, libjpeg, libtiff, libpng, OpenMP).
 APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev \
-                libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev libusb-1.0-0
+                libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev libusb-1.0-0 \
+                libqt6core6 libqt6gui6 libexiv2-27 liblcms2-2 libjpeg62-turbo libtiff6 libpng16-16 libgomp1
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: bench-session

@@ -9,7 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from relight_tools import domeprobe
+
 from dome.client import DaemonError, DomeClient
+from dome.lightfiles import image_centre_mm
 from dome.sim import synth
 from dome.sim.calibscene import CalibrationScene, WhiteTargetScene, generate, generate_white
 
@@ -102,8 +105,10 @@ def test_calibration_through_the_daemon(tmp_path, targets):
             for x in cal2["lamps"]:
                 assert lamps[x["lamp"]]["position_mm"] == pytest.approx(x["position_mm"])
                 assert lamps[x["lamp"]]["gain"] == pytest.approx(x["gain"])
-            dome = json.loads((folder / "export" / "lights.dome").read_text())
-            assert len(dome["positions"]) == len(LAMPS) and len(dome["lightsCalibration"]) == len(LAMPS)
+            dome = domeprobe(folder / "export" / "lights.dome")          # as relight's Dome::load reads it
+            assert len(dome["used"]) == len(LAMPS) and dome["ledAdjust"] == len(LAMPS)
+            centre = image_centre_mm(manifest["camera_model"])
+            assert np.abs(dome["used"] - (np.array([x["position_mm"] for x in cal2["lamps"]]) - centre)).max() < 0.01
             # 4. Servicing: lamp 20's new flash unit sits 5 mm higher; only it is re-measured.
             c.call("sim.place", stack=str(targets["serviced"].root))
             seen = _run(c, "calibration.run", lamps=[20])

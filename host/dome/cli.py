@@ -377,8 +377,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_daemon_commands(sub)
     _add_simulator_commands(sub)
     from .calibration.cli import add_commands as add_calibration_commands
+    from .export.cli import add_commands as add_export_commands
     from .fit.cli import add_commands as add_fit_commands
     add_fit_commands(sub)
+    add_export_commands(sub)
     add_calibration_commands(sub)
     return p
 

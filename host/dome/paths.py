@@ -16,3 +16,9 @@ def domesim_bin() -> Path:
 def realrti_stacks() -> Path:
     """The two real dome captures (test data, read from ../shared beside the checkout, never copied here)."""
     return Path(os.environ.get("DOME_REALRTI", REPO.parent / "shared" / "stacks" / "realrti"))
+
+
+def relight_tools() -> Path:
+    """cnr-isti-vclab/relight's own tools (relight-cli, relight-normals, domeprobe), built from its source, beside the
+    checkout in ../shared: the consumers the exports are tested with."""
+    return Path(os.environ.get("DOME_RELIGHT_TOOLS", REPO.parent / "shared" / "tools" / "relight"))

@@ -10,7 +10,7 @@ Layout of a session folder:
                         compared with its frame to catch camera motion (checkshot.check_repeat)
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
     export/dirs.lp      RTIBuilder/relight light directions
-    export/lights.dome  relight's dome file: lamp positions (cm) and, when calibrated, their output
+    export/lights.dome  relight's dome file: lamp positions (mm, relight's frame), their output when measured
 
 A frame counts as done when its journal line is written, and that happens only after both of its files are in place
 under their final names (temp file, fsync, rename, fsync of the folder). So `kill -9` at any moment leaves every
@@ -32,7 +32,7 @@ import numpy as np
 from . import stack as st
 from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, json_default
 from .ownership import OwnedElsewhere, OwnerLock, held_by
-from .lightfiles import dome_json, image_width_mm, lp_text
+from .lightfiles import dome_json, lp_text
 
 SCHEMA = "dome-session/1"
 STATES = ("idle", "preparing", "capturing", "verifying", "fitting", "calibrating", "done", "failed", "aborted", "needs_attention")
@@ -371,10 +371,11 @@ class Session:
                            lp_text([(f"../{r.linear}", self.light_direction(r.lamp)) for r in good]).encode())
         if good and all(str(r.lamp) in positions for r in good):
             pos = [positions[str(r.lamp)] for r in good]
-            text = dome_json(pos, diameter_mm=2 * float(np.median(np.linalg.norm(pos, axis=1))),
-                             image_width_mm=image_width_mm(self.manifest.get("camera_model")),
+            text = dome_json(pos, camera=self.manifest.get("camera_model"),
                              gains=[gains.get(str(r.lamp)) for r in good] if gains else None,
-                             label=f"{self.id} (calibration {self.manifest.get('calibration_id') or 'none'})")
+                             label=f"{self.id} (calibration {self.manifest.get('calibration_id') or 'none'})",
+                             notes=f"{self.manifest['object']}: lamps {lamp_ranges([r.lamp for r in good])}, "
+                                   "in the order of export/dirs.lp")
             atomic_write_bytes(self.root / self.LIGHTS_DOME, text.encode())
 
 

@@ -207,12 +207,23 @@ def test_calibration_file_exports_and_report(capture, tmp_path):
         r.change_mm = change
     cal.lamps[2].gain, cal.lamps[2].intensity = [1.1, 1.1, 1.1], 1.1
     path = write_calibration(cal, tmp_path / "c.json")
-    dome = json.loads(path.with_suffix(".dome").read_text())
-    assert dome["lightConfiguration"] == "lights3d" and len(dome["positions"]) == 3
-    assert np.allclose(np.array(dome["positions"]) * 10, [r.position_mm for r in cal.lamps], atol=1e-3)
-    assert abs(dome["diameter"] * 10 - 2 * cal.method["shell_radius_mm"]) < 0.01
-    assert dome["lightsCalibration"][0]["intensity"] == 1.0          # not measured: no correction
-    assert abs(dome["lightsCalibration"][2]["intensity"] - 1 / 1.1) < 1e-5   # relight multiplies by it
+    # The .dome as relight itself loads it (its Dome::load, through domeprobe): the lamps in relight's frame, whose
+    # origin is the baseplate point at the image centre, to 0.01 mm.
+    from dome.lightfiles import image_centre_mm
+
+    from relight_tools import domeprobe
+
+    parsed = domeprobe(path.with_suffix(".dome"))
+    mine = np.array([r.position_mm for r in cal.lamps]) - image_centre_mm(cal.camera)
+    assert parsed["lightConfiguration"] == "lights3d" and parsed["ledAdjust"] == 3
+    assert np.abs(parsed["used"] - mine).max() < 0.01 and np.abs(parsed["positions3d"] - mine).max() < 0.01
+    assert np.allclose(parsed["directions"], mine / np.linalg.norm(mine, axis=1, keepdims=True), atol=1e-5)
+    width = cal.camera["width"] * cal.camera["position_mm"][2] / cal.camera["fx"]
+    assert abs(parsed["imageWidth"] - width) < 0.01
+    assert abs(parsed["domeDiameter"] - 2 * np.median(np.linalg.norm(mine, axis=1))) < 0.01
+    adjust = json.loads(path.with_suffix(".dome").read_text())["ledAdjust"]     # (domeprobe prints only the count)
+    assert adjust[0] == {"r": 1.0, "g": 1.0, "b": 1.0}                 # not measured: no correction
+    assert abs(adjust[2]["g"] - 1 / 1.1) < 1e-5                        # relight multiplies pixel values by it
     html = path.with_suffix(".html").read_text()
     assert html.count("data:image/png;base64,") >= 3
     bad = re.findall(r'<tr class="bad"><td>(\d+)</td>', html)

@@ -13,7 +13,7 @@ import numpy as np
 from .. import stack as st
 from ..atomic import atomic_write_bytes, atomic_write_json, read_versioned_json
 from ..colour import REC709_LUMA
-from ..lightfiles import dome_json, image_width_mm, lp_text
+from ..lightfiles import dome_json, lp_text
 from .highlights import highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
@@ -251,9 +251,9 @@ def write_calibration(cal: Calibration, path: Path, report: bool = True) -> Path
     good = [r for r in cal.lamps if r.ok]
     atomic_write_bytes(path.with_suffix(".lp"), lp_text([(f"lamp{r.lamp:02d}", r.direction) for r in good]).encode())
     atomic_write_bytes(path.with_suffix(".dome"), dome_json(
-        [r.position_mm for r in good], diameter_mm=2 * (cal.method.get("shell_radius_mm") or 520.0),
-        image_width_mm=image_width_mm(cal.camera),
-        gains=[r.gain for r in good] if any(r.gain for r in good) else None, label=cal.id).encode())
+        [r.position_mm for r in good], camera=cal.camera,
+        gains=[r.gain for r in good] if any(r.gain for r in good) else None, label=cal.id,
+        notes="lamps " + ", ".join(str(r.lamp) for r in good)).encode())
     if report:
         from .report import write_report
 

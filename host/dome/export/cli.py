@@ -1,0 +1,55 @@
+"""`dome export SOURCE --format F [--out DIR]` (added to the `dome` CLI's parser): docs/exports.md."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..console import bar
+
+FORMATS = {
+    "lp": "an RTIBuilder/relight image folder: lampNN.jpg (sRGB) with dirs.lp and lights.dome beside them",
+    "dome": "relight's dome file alone (lamp positions in mm, relight's frame; LED adjustment when measured)",
+}
+
+
+def cmd_export(args) -> int:
+    from ..atomic import atomic_write_bytes
+    from ..lightfiles import dome_json
+    from .lpfolder import write_lp_folder
+    from .sources import ExportError, open_source
+
+    try:
+        src = open_source(args.source)
+        out = Path(args.out) if args.out else Path(f"export-{Path(args.source).resolve().name}-{args.format}")
+        if args.format == "lp":
+            def progress(done, total):
+                if not args.quiet:
+                    print(f"\rexporting {bar(done, total)}", end="" if done < total else "\n", file=sys.stderr,
+                          flush=True)
+            write_lp_folder(src.stack, out, progress=progress)
+        elif args.format == "dome":
+            lamps = [src.stack.lamp(im.lamp) for im in sorted(src.stack.images, key=lambda im: im.lamp)]
+            if any(lamp.position_mm is None for lamp in lamps):
+                raise ExportError(f"{args.source}: the stack has light directions only, no lamp positions: a .dome "
+                                  "file needs positions (calibrate the lamps, or export --format lp)")
+            gains = [lamp.gain for lamp in lamps]
+            out = out if out.suffix == ".dome" else out / "lights.dome"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(out, dome_json([lamp.position_mm for lamp in lamps], camera=src.stack.camera,
+                                              gains=gains if any(g is not None for g in gains) else None,
+                                              label=src.name).encode())
+    except (ExportError, OSError) as exc:
+        print(f"dome export: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+def add_commands(sub):
+    c = sub.add_parser("export", help="a session, stack or fit in another RTI tool's format (docs/exports.md)")
+    c.add_argument("source", help="session folder, stack folder, .lp folder, or fit folder")
+    c.add_argument("--format", required=True, choices=sorted(FORMATS),
+                   help="; ".join(f"{k}: {v}" for k, v in FORMATS.items()))
+    c.add_argument("--out", help="where it goes (default ./export-SOURCE-FORMAT)")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_export)

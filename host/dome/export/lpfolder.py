@@ -1,0 +1,53 @@
+"""An RTIBuilder/relight image folder: the images as 8-bit sRGB JPEGs with the `.lp` and the relight `.dome` beside
+them, as relight-cli's folder mode and RelightLab open a capture.
+
+relight pairs lights with images by the images' sorted file names (not by the names the `.lp` gives), reads only
+`*.jpg` there, and takes an image without an ICC profile as sRGB: so the files are named lampNN.jpg (zero-padded,
+sorting as the lamps do), listed in that order, and encoded sRGB."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import stack as st
+from ..atomic import atomic_write_bytes
+from ..lightfiles import dome_json, image_centre_mm, lp_text
+
+LP_NAME, DOME_NAME = "dirs.lp", "lights.dome"
+
+
+def image_name(lamp: int, lamps: int) -> str:
+    return f"lamp{lamp:0{max(2, len(str(lamps - 1)))}d}.jpg"
+
+
+def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=None) -> Path:
+    """`out` holding the stack's images (lampNN.jpg), dirs.lp (unit directions from the image centre, relight's
+    origin) and, when the lamps have positions, lights.dome. Each file is written atomically; the .lp last."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    centre = image_centre_mm(stack.camera)
+    order = sorted(range(len(stack.images)), key=lambda i: stack.images[i].lamp)
+    count = max(im.lamp for im in stack.images) + 1
+    entries, positions, gains = [], [], []
+    for n, i in enumerate(order):
+        im = stack.images[i]
+        lamp = stack.lamp(im.lamp)
+        name = image_name(im.lamp, count)
+        st.write_image(out / name, st.linear_to_srgb(np.clip(stack.read(i), 0, 1)), "uint8",
+                       attributes={"Compression": f"jpeg:{quality}"})
+        if lamp.position_mm is not None:
+            d = np.asarray(lamp.position_mm, dtype=float) - centre
+            positions.append(lamp.position_mm)
+        else:
+            d = np.asarray(lamp.direction, dtype=float)
+        entries.append((name, d / np.linalg.norm(d)))
+        gains.append(lamp.gain)
+        if progress:
+            progress(n + 1, len(order))
+    if len(positions) == len(order):
+        atomic_write_bytes(out / DOME_NAME, dome_json(positions, camera=stack.camera,
+                                                      gains=gains if any(g is not None for g in gains) else None,
+                                                      label=stack.name or out.name).encode())
+    atomic_write_bytes(out / LP_NAME, lp_text(entries).encode())
+    return out

@@ -1,0 +1,44 @@
+"""What an export reads: a session folder, a stack folder (stack.json) or an .lp folder, or a fit folder (fit.json,
+which names its stack); one plain error for anything else."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .. import stack as st
+
+
+class ExportError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class ExportSource:
+    stack: st.Stack               # the images and lamps
+    fit: Path | None              # the fit folder, when the source is one (or a session with SESSION/fit)
+    name: str                     # what the object is called (for labels)
+
+
+def open_source(path: str | Path) -> ExportSource:
+    path = Path(path)
+    if not path.is_dir():
+        raise ExportError(f"{path}: no such folder (give a session, stack, .lp or fit folder)")
+    fit_json = path / "fit.json"
+    if fit_json.exists():
+        try:
+            stack_path = Path(json.loads(fit_json.read_text())["stack"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ExportError(f"{fit_json}: cannot read the fit's manifest ({exc}): fit the stack again") from None
+        stack = _open_stack(stack_path, f"the stack {path}/fit.json names")
+        return ExportSource(stack, path, stack.name or stack_path.name)
+    stack = _open_stack(path, str(path))
+    fit = path / "fit" if (path / "fit" / "fit.json").exists() else None
+    return ExportSource(stack, fit, stack.name or path.name)
+
+
+def _open_stack(path: Path, what: str) -> st.Stack:
+    try:
+        return st.open_stack(path)
+    except st.StackError as exc:
+        raise ExportError(f"{what}: {exc}") from None
