@@ -1,5 +1,6 @@
 """The real relight tools (../shared/tools/relight, built from cnr-isti-vclab/relight's source) run on our exports:
 what relight itself parses from them."""
+import signal
 import subprocess
 
 import numpy as np
@@ -7,10 +8,13 @@ import numpy as np
 from dome import paths
 
 
-def run(tool: str, *args, timeout: float = 600) -> subprocess.CompletedProcess:
+def run(tool: str, *args, timeout: float = 600, signals_ok: tuple = ()) -> subprocess.CompletedProcess:
+    """Run one of the tools; it must exit 0 (or die of one of `signals_ok`, a known fault of the tool)."""
     exe = paths.relight_tools() / tool
     assert exe.exists(), f"{exe} is missing: the relight tools are expected in {paths.relight_tools()}"
     r = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    if r.returncode < 0 and signal.Signals(-r.returncode).name in signals_ok:
+        return r
     assert r.returncode == 0, f"{tool} {' '.join(map(str, args))}: exit {r.returncode}\n{r.stdout[-2000:]}{r.stderr[-2000:]}"
     return r
 

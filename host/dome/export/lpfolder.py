@@ -21,13 +21,26 @@ def image_name(lamp: int, lamps: int) -> str:
     return f"lamp{lamp:0{max(2, len(str(lamps - 1)))}d}.jpg"
 
 
+def export_directions(stack: st.Stack) -> np.ndarray:
+    """(K, 3) unit light directions in image order, as the exports give them: from the image centre on the
+    baseplate (relight's origin) to each lamp, or the stack's own directions where it has no positions."""
+    centre = image_centre_mm(stack.camera)
+    out = []
+    for im in stack.images:
+        lamp = stack.lamp(im.lamp)
+        d = (np.asarray(lamp.position_mm, dtype=float) - centre if lamp.position_mm is not None
+             else np.asarray(lamp.direction, dtype=float))
+        out.append(d / np.linalg.norm(d))
+    return np.array(out)
+
+
 def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=None) -> Path:
     """`out` holding the stack's images (lampNN.jpg), dirs.lp (unit directions from the image centre, relight's
     origin) and, when the lamps have positions, lights.dome. Each file is written atomically; the .lp last."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    centre = image_centre_mm(stack.camera)
     order = sorted(range(len(stack.images)), key=lambda i: stack.images[i].lamp)
+    dirs = export_directions(stack)
     count = max(im.lamp for im in stack.images) + 1
     entries, positions, gains = [], [], []
     for n, i in enumerate(order):
@@ -37,11 +50,8 @@ def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=N
         st.write_image(out / name, st.linear_to_srgb(np.clip(stack.read(i), 0, 1)), "uint8",
                        attributes={"Compression": f"jpeg:{quality}"})
         if lamp.position_mm is not None:
-            d = np.asarray(lamp.position_mm, dtype=float) - centre
             positions.append(lamp.position_mm)
-        else:
-            d = np.asarray(lamp.direction, dtype=float)
-        entries.append((name, d / np.linalg.norm(d)))
+        entries.append((name, dirs[i]))
         gains.append(lamp.gain)
         if progress:
             progress(n + 1, len(order))

@@ -1,0 +1,157 @@
+"""Shape from the fitted normals: a height map by least-squares integration of the normals' gradient field, with
+its metric scale from the camera model, written as a float TIFF, a 16-bit PNG preview and a mesh (PLY with the
+albedo as vertex colour, and binary STL).
+
+The integration solves the Poisson equation lap(z) = div(p, q) with Neumann boundaries by the discrete cosine
+transform (Simchony, Chellappa & Shao 1990): the least-squares surface of the gradient field, with no assumption
+that the surface repeats across the image's edges (Frankot-Chellappa's FFT would). Gradients come from the normals
+as p = -nx / nz, q = -ny / nz, in mm per mm; pixels with no fit (valid = 0) or normals too grazing to trust
+(nz < min_nz) contribute no gradient, so the surface bridges them smoothly. The height is relative: it is set so
+that the median of the image's border pixels (the baseplate, for an object that does not fill the view) is 0.
+The pixel pitch is that of the baseplate seen by the camera (height above it over fx): an orthographic reading
+of a perspective view, off by the object's height over the camera's, a fraction of a percent in a 1 m dome.
+"""
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+from scipy import fft
+
+MIN_NZ = 0.1          # normals flatter than this (84 deg from the view) give no gradient
+
+
+def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | None = None,
+                      min_nz: float = MIN_NZ) -> np.ndarray:
+    """(H, W) float32 height in mm from (H, W, 3) unit normals (x image right, y image top, z up); pixel_mm: the
+    pixel pitch on the surface; valid (H, W): where the normals were fitted (default: everywhere finite)."""
+    n = np.asarray(normals, dtype=np.float32)
+    nz = n[..., 2]
+    ok = np.isfinite(n).all(axis=-1) & (nz > min_nz)
+    if valid is not None:
+        ok &= np.asarray(valid) > 0
+    safe = np.where(ok, nz, 1.0)
+    gx = np.where(ok, -n[..., 0] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)   # dz per column (x right)
+    gy = np.where(ok, n[..., 1] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)    # dz per row (rows go down)
+    # Forward differences z[:, j+1] - z[:, j] (z[i+1] - z[i]) read as the mean gradient of their two pixels; none
+    # across the last column (row): the Neumann boundary. Then their divergence, the Laplacian the DCT inverts.
+    p = np.zeros_like(gx)
+    p[:, :-1] = 0.5 * (gx[:, :-1] + gx[:, 1:])
+    q = np.zeros_like(gy)
+    q[:-1, :] = 0.5 * (gy[:-1, :] + gy[1:, :])
+    del gx, gy
+    div = p.copy()
+    div[:, 1:] -= p[:, :-1]
+    div += q
+    div[1:, :] -= q[:-1, :]
+    del p, q
+    H, W = div.shape
+    d = fft.dctn(div, type=2, norm="ortho", workers=-1)
+    del div
+    wy = 2.0 * np.cos(np.pi * np.arange(H, dtype=np.float32) / H) - 2.0
+    wx = 2.0 * np.cos(np.pi * np.arange(W, dtype=np.float32) / W) - 2.0
+    denom = wy[:, None] + wx[None, :]
+    denom[0, 0] = 1.0
+    d /= denom
+    d[0, 0] = 0.0
+    z = fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
+    border = np.concatenate([z[0], z[-1], z[:, 0], z[:, -1]])
+    return z - np.float32(np.median(border))
+
+
+def pixel_pitch_mm(camera: dict | None) -> float:
+    """mm per pixel on the baseplate (z = 0) for a camera looking down; 1 without a camera model."""
+    if not camera or "fx" not in camera or "position_mm" not in camera:
+        return 1.0
+    return float(camera["position_mm"][2] / camera["fx"])
+
+
+def write_ply(path: Path, height: np.ndarray, pixel_mm: float, colour: np.ndarray | None = None, step: int = 1):
+    """A binary little-endian PLY mesh of the height map, every `step`-th pixel a vertex (x right, y up, z the
+    height, mm; origin at the image's centre), two triangles per grid cell; colour (H, W, 3) in [0, 1] sRGB."""
+    z = height[::step, ::step]
+    h, w = z.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = (height.shape[1] - 1) / 2, (height.shape[0] - 1) / 2
+    verts = np.stack([(xs * step - cx) * pixel_mm, (cy - ys * step) * pixel_mm, z], axis=-1).reshape(-1, 3)
+    faces = _grid_faces(h, w)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colour is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    v = np.empty(len(verts), dtype=fields)
+    v["x"], v["y"], v["z"] = verts[:, 0], verts[:, 1], verts[:, 2]
+    if colour is not None:
+        c = np.clip(colour[::step, ::step].reshape(-1, 3) * 255 + 0.5, 0, 255).astype(np.uint8)
+        v["red"], v["green"], v["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    f = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    f["n"], f["i"] = 3, faces
+    header = ["ply", "format binary_little_endian 1.0", "comment dome height map (mm)", f"element vertex {len(v)}",
+              "property float x", "property float y", "property float z"]
+    if colour is not None:
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    with open(path, "wb") as out:
+        out.write(("\n".join(header) + "\n").encode())
+        out.write(v.tobytes())
+        out.write(f.tobytes())
+
+
+def write_stl(path: Path, height: np.ndarray, pixel_mm: float, step: int = 1):
+    """A binary STL of the same mesh (no colour: STL has none)."""
+    z = height[::step, ::step]
+    h, w = z.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = (height.shape[1] - 1) / 2, (height.shape[0] - 1) / 2
+    verts = np.stack([(xs * step - cx) * pixel_mm, (cy - ys * step) * pixel_mm, z], axis=-1).reshape(-1, 3)
+    tri = verts[_grid_faces(h, w)]                                     # (F, 3, 3)
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    rec = np.zeros(len(tri), dtype=[("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    rec["n"], rec["v"] = nrm, tri
+    with open(path, "wb") as out:
+        out.write(b"dome height map (mm)".ljust(80, b" "))
+        out.write(struct.pack("<I", len(rec)))
+        out.write(rec.tobytes())
+
+
+def _grid_faces(h: int, w: int) -> np.ndarray:
+    """(2 (h-1)(w-1), 3) vertex indices, counter-clockwise seen from above (+z)."""
+    i = np.arange(h * w, dtype=np.int32).reshape(h, w)
+    a, b, c, d = i[:-1, :-1], i[:-1, 1:], i[1:, :-1], i[1:, 1:]      # a b / c d, rows going down (y decreasing)
+    return np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+
+
+MESH_VERTICES = 1_000_000     # the mesh's vertex budget: every step-th pixel, step chosen to stay under it
+
+
+def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_VERTICES) -> dict:
+    """From a fit folder: out/height.tif (float32 mm), height_preview.png (16-bit, the height's range stretched),
+    height.ply (with the albedo as sRGB vertex colour) and height.stl; returns what was written and the scale."""
+    import json
+
+    from .. import stack as st
+    from ..atomic import replacing
+    from ..fit.pipeline import read_map
+
+    manifest = json.loads((Path(fit_dir) / "fit.json").read_text())
+    camera = (manifest.get("geometry") or {}).get("camera")
+    pitch = pixel_pitch_mm(camera)
+    normals = read_map(fit_dir, "normals.exr")
+    valid = read_map(fit_dir, "valid.png")[..., 0]
+    height = integrate_normals(normals, pitch, valid)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    st.write_image(out / "height.tif", height, "float", attributes={"dome:units": "mm", "dome:pixel_mm": pitch})
+    lo, hi = float(height.min()), float(height.max())
+    st.write_image(out / "height_preview.png", (height - lo) / max(hi - lo, 1e-9), "uint16")
+    albedo = read_map(fit_dir, "albedo.exr")
+    colour = st.linear_to_srgb(np.clip(albedo / max(float(np.percentile(albedo, 99.5)), 1e-9), 0, 1))
+    H, W = height.shape
+    step = max(1, int(np.ceil(np.sqrt(H * W / mesh_vertices))))
+    with replacing(out / "height.ply") as tmp:
+        write_ply(tmp, height, pitch, colour, step)
+    with replacing(out / "height.stl") as tmp:
+        write_stl(tmp, height, pitch, step)
+    return {"pixel_mm": pitch, "mesh_step": step, "height_range_mm": [lo, hi], "camera": camera is not None,
+            "files": ["height.tif", "height_preview.png", "height.ply", "height.stl"]}
