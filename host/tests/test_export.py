@@ -1,6 +1,7 @@
 """Exports read by their real consumers: relight's own tools (../shared/tools/relight) open the image folder and the
 dome file exactly as they would a lab's capture."""
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -221,3 +222,25 @@ def test_a_real_capture_as_a_ptm_file_renders_in_relight_as_our_fit_does(tmp_pat
         mine = ptm.render(dirs[k])
         assert _psnr(_decode_ptm(tmp_path / "item9.ptm", dirs[k]), mine) >= 35
         assert _psnr(_rendered(tmp_path / "converted", dirs[k], tmp_path / f"p{k}.png"), mine) >= 35, k
+
+
+def test_relight_s_web_format_renders_in_relight_as_our_fit_does(relief, tmp_path):
+    from dome.export.lpfolder import export_directions
+    from dome.export.ptm import fit_ptm
+    from dome.fit.pipeline import fit_stack
+
+    session = tmp_path / "relief"
+    shutil.copytree(relief.root, session)
+    fit_stack(session, session / "fit")                                 # (normals.jpg comes from the fit)
+    r = _dome("export", session, "--format", "relight", "--out", tmp_path / "web", "--quiet")
+    assert r.returncode == 0, r.stderr
+    web = tmp_path / "web"
+    info = json.loads((web / "info.json").read_text())
+    assert (info["type"], info["colorspace"], info["nplanes"]) == ("ptm", "lrgb", 9)
+    assert sorted(p.name for p in web.glob("*.jpg")) == ["normals.jpg", "plane_0.jpg", "plane_1.jpg", "plane_2.jpg"]
+    ptm, dirs = fit_ptm(relief), export_directions(relief)
+    for k in (3, 27, 44):
+        assert _psnr(_rendered(web, dirs[k], tmp_path / f"w{k}.png"), ptm.render(dirs[k])) >= 35, k
+    normals = st.read_image(web / "normals.jpg", encoding="linear") * 2 - 1
+    fitted = st.read_image(session / "fit" / "normals.exr", encoding="linear")
+    assert np.abs(normals - fitted).mean() < 0.02

@@ -9,6 +9,7 @@ from ..console import bar
 FORMATS = {
     "lp": "an RTIBuilder/relight image folder: lampNN.jpg (sRGB) with dirs.lp and lights.dome beside them",
     "dome": "relight's dome file alone (lamp positions in mm, relight's frame; LED adjustment when measured)",
+    "relight": "relight's web format (info.json, plane_N.jpg, normals.jpg) of the PTM fitted here: OpenLIME, relight",
     "ptm": "an LRGB polynomial texture map (.ptm, PTM_1.2) fitted here, for RTIViewer and relight",
     "height": "shape from the fitted normals: height.tif (float mm), a 16-bit PNG preview, PLY (albedo colours), STL",
 }
@@ -51,6 +52,18 @@ def cmd_export(args) -> int:
             out = out if out.suffix == ".ptm" else out / "object.ptm"
             out.parent.mkdir(parents=True, exist_ok=True)
             write_ptm(fit_ptm(src.stack, progress=_bar("fitting the PTM", args.quiet)), out)
+        elif args.format == "relight":
+            from .lpfolder import export_directions
+            from .ptm import fit_ptm
+            from .relightweb import write_relight_web
+
+            normals = None
+            if src.fit is not None:
+                from ..fit.pipeline import read_map
+
+                normals = read_map(src.fit, "normals.exr")
+            write_relight_web(fit_ptm(src.stack, progress=_bar("fitting the PTM", args.quiet)), out,
+                              lights=export_directions(src.stack), normals=normals)
         elif args.format == "height":
             from .height import write_height_export
 
