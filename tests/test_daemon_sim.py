@@ -52,6 +52,9 @@ def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
                 if ev["ev"] == "session_finished":
                     break
         assert ev["state"] == "done" and "fit_finished" in seen and "fit_progress" in seen
+        assert seen.index("fit_finished") < seen.index("export_finished")     # ([export] formats: lp by default)
+        lp = Path(ev["folder"]) / "export" / "lp"
+        assert len(list(lp.glob("lamp*.jpg"))) == 32 and (lp / "dirs.lp").exists() and (lp / "lights.dome").exists()
         fit = Path(ev["folder"]) / "fit"
         for f in ("normals.exr", "albedo.exr", "pa.exr", "index.html", "normals.png"):
             assert (fit / f).exists(), f
@@ -208,7 +211,7 @@ def test_config_file_documented_defaults_load():
 
     cfg = DaemonConfig.load(Path(__file__).resolve().parents[1] / "docs" / "domed.toml")
     assert cfg.controller_port == "/dev/dome" and cfg.policy.max_shots_per_lamp == 3
-    assert cfg.policy.trigger == "CONTROLLER"
+    assert cfg.policy.trigger == "CONTROLLER" and cfg.export_formats == ["lp"]
     assert cfg.policy.verify.shift_limit_px == 0.5 and cfg.policy.verify.fiducial_box is None
     assert cfg.policy.verify.registration_method == "nearest-lamp" and cfg.policy.verify.model_shift_limit_px == 0.12
     assert cfg.policy.check_shot_every == 16 and cfg.policy.verify.check_shot_limit_px == 0.1
@@ -398,6 +401,7 @@ def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
     ("[verify]\nshift_limit_px = \"big\"\n", r"\[verify\] shift_limit_px = 'big': float expected"),
     ("[modbus]\nallow_remote = \"yes\"\n", r"\[modbus\] allow_remote = 'yes': true or false"),
     ("[fit]\nafter_capture = 1\n", r"\[fit\] after_capture = 1: true or false"),
+    ("[export]\nformats = [\"lp\", \"gif\"]\n", r"\[export\] formats: 'gif' unknown"),
     ("daemon = 3\n", r"daemon must be a section"),
 ])
 def test_the_config_schema_refuses_unknown_keys_and_wrong_types_by_name(tmp_path, text, message):

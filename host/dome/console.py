@@ -63,6 +63,10 @@ def follow(client, job: int, out=sys.stdout) -> dict:
             print(("\n" if tty else "") + f"  fitted in {ev['seconds']} s: {ev['folder']}", file=out)
         elif ev["ev"] == "fit_failed":
             print(f"\n  the fit failed: {ev['reason']}", file=out)
+        elif ev["ev"] == "export_finished":
+            print(f"  export {ev['format']}: {ev['folder']}", file=out)
+        elif ev["ev"] == "export_failed":
+            print(f"  export {ev['format']} failed: {ev['reason']}", file=out)
         elif ev["ev"] == "state" and ev.get("state") == "calibrating":
             print(("\n" if tty else "") + "calibrating ...", file=out, flush=True)
         elif ev["ev"] in ("calibration_finished", "calibration_failed"):

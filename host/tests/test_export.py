@@ -84,6 +84,9 @@ def test_a_real_capture_exports_and_builds_in_relight(tmp_path):
     assert r.returncode == 0, r.stderr
     folder = Path(r.stdout.strip().splitlines()[-1])
     assert len(list(folder.glob("*.jpg"))) == len(stack.images) and not (folder / "lights.dome").exists()
+    made = json.loads((folder / "export.json").read_text())          # what it was made from, and by what
+    assert made["format"] == "lp" and made["stack"] == str(ITEM9.resolve()) and made["software"].startswith("dome ")
+    assert "dirs.lp" in made["files"] and len(made["files"]) == len(stack.images) + 1
     assert _held_out_psnr(folder, 10, tmp_path / "e10") > 25
 
 
@@ -91,6 +94,7 @@ def test_the_dome_file_is_read_by_relight_as_our_lamps(relief, tmp_path):
     r = _dome("export", relief.root, "--format", "dome", "--out", tmp_path / "relief.dome")
     assert r.returncode == 0, r.stderr
     parsed = domeprobe(tmp_path / "relief.dome")
+    assert json.loads((tmp_path / "relief.dome.export.json").read_text())["files"] == ["relief.dome"]
     order = sorted(relief.images, key=lambda im: im.lamp)
     mine = np.array([relief.lamp(im.lamp).position_mm for im in order]) - image_centre_mm(relief.camera)
     assert parsed["lightConfiguration"] == "lights3d"

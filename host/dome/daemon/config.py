@@ -38,6 +38,8 @@ class DaemonConfig:
     modbus_allow_remote: bool = False     # Modbus has no authentication: non-local addresses only if set
     gpio: dict | None = None              # [gpio]: host lines (dome.gpio.GpioConfig), on an SBC host
     notify: dict = field(default_factory=dict)                     # [notify] (dome.daemon.notify.NotifyConfig)
+    export_formats: list = field(default_factory=lambda: ["lp"])   # [export] formats: SESSION/export/FORMAT after
+                                                                   # the fit (dome.export.formats.FORMATS)
 
     @classmethod
     def load(cls, path: str | Path) -> "DaemonConfig":
@@ -203,7 +205,22 @@ def _notify(cfg: DaemonConfig, values: dict):
     cfg.notify = dict(values)
 
 
+def _export(cfg: DaemonConfig, values: dict):
+    from ..export.formats import FORMATS
+
+    for k, v in values.items():
+        if k != "formats":
+            raise ValueError(f"unknown [export] key {k!r} (keys: formats)")
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ValueError(f"[export] formats = {v!r}: a list of format names")
+        unknown = [x for x in v if x not in FORMATS]
+        if unknown:
+            raise ValueError(f"[export] formats: {', '.join(map(repr, unknown))} unknown (formats: "
+                             f"{', '.join(FORMATS)})")
+        cfg.export_formats = list(v)
+
+
 SECTIONS: dict[str, Callable[[DaemonConfig, dict], None]] = {
     **{name: _plain(name) for name in PLAIN}, "capture": _capture, "verify": _verify, "fit": _fit, "gpio": _gpio,
-    "notify": _notify}
+    "notify": _notify, "export": _export}
 

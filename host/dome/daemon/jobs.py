@@ -100,8 +100,10 @@ def capture(d, job: Job, session: Session):
             d.publish({"ev": "calibration_failed", "job": job.job, "session": session.id,
                        "reason": f"the capture did not complete ({state}: {session.manifest.get('reason')}); "
                                  "the calibration in force stays", "lamps": []})
-    elif state == "done" and d.cfg.fit_after_capture:
-        fit(d, session, job)
+    elif state == "done":
+        if d.cfg.fit_after_capture:
+            fit(d, session, job)
+        exports(d, session, job)
     d.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle
     d.publish({"ev": "session_finished", "job": job.job, "session": session.id, "state": session.state,
                "reason": session.manifest.get("reason", ""), "folder": str(session.root),
@@ -134,6 +136,26 @@ def fit(d, session: Session, job: Job):
         log.exception("fit of %s failed", session.id)
         session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
         d.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
+
+
+def exports(d, session: Session, job: Job):
+    """The session in the `[export] formats` (SESSION/export/FORMAT), after its fit. A format that fails, or needs
+    a fit the session has not, is reported and skipped: the session stays done."""
+    from ..export.formats import FORMATS, export
+
+    for fmt in d.cfg.export_formats:
+        if FORMATS[fmt].needs_fit and not (session.root / "fit" / "fit.json").exists():
+            d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
+                       "reason": "no fit (`[fit] after_capture` is off, or the fit failed): run `dome fit` first"})
+            continue
+        try:
+            written = export(session.root, fmt, session.root / "export" / fmt)
+            d.publish({"ev": "export_finished", "job": job.job, "session": session.id, "format": fmt,
+                       "folder": str(written)})
+        except Exception as exc:               # (an export is a convenience: the capture and the fit stand)
+            log.exception("export %s of %s failed", fmt, session.id)
+            d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
+                       "reason": f"{exc} — retry with `dome export {session.root} --format {fmt}`"})
 
 
 def calibrate(d, roots: list, job: Job, run: dict, session: Session | None = None):

@@ -42,3 +42,23 @@ def _open_stack(path: Path, what: str) -> st.Stack:
         return st.open_stack(path)
     except st.StackError as exc:
         raise ExportError(f"{what}: {exc}") from None
+
+
+def write_export_manifest(src: ExportSource, fmt: str, out: Path) -> Path:
+    """What an export was made from, beside it: `out/export.json` for a folder, `NAME.export.json` beside a file
+    (format, the stack and fit read, the project's version, the date, the files written)."""
+    import time
+
+    from .. import __version__
+    from ..atomic import atomic_write_json
+
+    out = Path(out)
+    files = sorted(p.name for p in out.iterdir() if p.is_file() and not p.name.startswith(".")) if out.is_dir() \
+        else [out.name]
+    doc = {"schema": "dome-export/1", "format": fmt, "stack": str(src.stack.root.resolve()),
+           "fit": str(src.fit.resolve()) if src.fit else None, "object": src.name,
+           "software": f"dome {__version__}", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+           "files": [f for f in files if f != "export.json"]}
+    path = out / "export.json" if out.is_dir() else out.with_name(out.name + ".export.json")
+    atomic_write_json(path, doc)
+    return path
