@@ -26,7 +26,7 @@ from ..atomic import replacing
 from ..fit.strips import StripReader
 from .lpfolder import export_directions
 
-STRIP_PIXELS = 1 << 20
+STRIP_PIXELS = 1 << 18
 
 
 def ptm_terms(directions: np.ndarray) -> np.ndarray:
@@ -49,24 +49,36 @@ class PTM:
 
 
 def fit_ptm(stack: st.Stack, directions: np.ndarray | None = None, progress=None) -> PTM:
-    """The stack's LRGB PTM, read strip by strip. directions (K, 3): the lights in image order (default: the
-    exports' directions, from the image centre: lpfolder.export_directions)."""
+    """The stack's LRGB PTM, read strip by strip (the strips' memory: about 1.6 KB a pixel-row of 64 images, as
+    the fit's reader holds them). directions (K, 3): the lights in image order (default: the exports' directions,
+    from the image centre: lpfolder.export_directions)."""
     dirs = np.asarray(directions if directions is not None else export_directions(stack), dtype=np.float64)
     pinv = np.linalg.pinv(ptm_terms(dirs)).astype(np.float32)            # (6, K)
-    reader = StripReader(stack)
+    reader = StripReader(stack, native=True)
     try:
-        H, W = reader.height, reader.width
+        H, W, K = reader.height, reader.width, len(stack.images)
+        # 16-bit linear images (a session's): each image's display values through a table of its 65536 codes
+        luts = ([st.linear_to_srgb(np.clip(np.arange(65536, dtype=np.float64) * s, 0, 1)).astype(np.float32)
+                 for s in reader.pixel_scale] if reader.native else None)
         coeffs = np.empty((H, W, 6), dtype=np.float32)
         colour = np.empty((H, W, 3), dtype=np.float32)
         rows = max(1, STRIP_PIXELS // W)
         for y0 in range(0, H, rows):
             y1 = min(H, y0 + rows)
-            pix = st.linear_to_srgb(np.clip(reader.read(y0, y1), 0, 1))   # (K, r, W, 3) display values
-            mean = pix.mean(axis=0)
-            c = mean / np.maximum(mean.max(axis=-1, keepdims=True), 1e-6)
-            lum = (pix * c).sum(axis=-1) / np.maximum((c * c).sum(axis=-1), 1e-6)     # (K, r, W)
-            coeffs[y0:y1] = np.tensordot(lum, pinv, axes=([0], [1]))
-            colour[y0:y1] = c
+            pix = reader.read(y0, y1)
+
+            def display(k):
+                return luts[k][pix[k]] if luts is not None else st.linear_to_srgb(np.clip(pix[k], 0, 1))
+            mean = np.zeros((y1 - y0, W, 3), dtype=np.float32)
+            for k in range(K):
+                mean += display(k)
+            c = mean / np.maximum(mean.max(axis=-1, keepdims=True), np.float32(1e-6))
+            cc = np.maximum((c * c).sum(axis=-1), np.float32(1e-6))
+            acc = np.zeros((y1 - y0, W, 6), dtype=np.float32)
+            for k in range(K):
+                lum = (display(k) * c).sum(axis=-1) / cc                    # (r, W): sample k's brightness
+                acc += lum[..., None] * pinv[:, k]
+            coeffs[y0:y1], colour[y0:y1] = acc, c
             if progress:
                 progress(y1, H)
     finally:
