@@ -160,6 +160,7 @@ def main():
         child_fit(a.child[0], a.child[1], a.pool)
         return
     path = make_stack(a.megapixels) if a.tiled else make_rendered_stack(a.megapixels)
+    base_stack()        # (rendered here, if not yet cached: in the child its memory would count as the fit's)
     out = ROOT / "build/bench/fit-out"
     r = subprocess.run([sys.executable, __file__, "--child", str(path), str(out), "--pool", str(a.pool)],
                        capture_output=True, text=True, check=True)
