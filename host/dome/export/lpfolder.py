@@ -34,6 +34,34 @@ def export_directions(stack: st.Stack) -> np.ndarray:
     return np.array(out)
 
 
+def display_image(stack: st.Stack, i: int, tables: dict | None = None) -> np.ndarray:
+    """Image i as (H, W, 3) float32 sRGB-encoded display values in [0, 1]. A 16-bit linear image (a session's) goes
+    through a table of its 65536 codes (kept in `tables` by exposure): the power law over every pixel took most of
+    an export's time."""
+    import OpenImageIO as oiio
+
+    im = stack.images[i]
+    path = stack.root / im.file
+    if stack.encoding == "linear":
+        inp = oiio.ImageInput.open(str(path))
+        if inp is not None:
+            try:
+                spec = inp.spec()
+                if spec.format == oiio.UINT16:
+                    codes = inp.read_image(0, 0, 0, min(spec.nchannels, 3), "uint16")
+                    if codes is not None:
+                        tables = {} if tables is None else tables
+                        table = tables.get(im.exposure)
+                        if table is None:
+                            table = tables[im.exposure] = st.linear_to_srgb(
+                                np.arange(65536, dtype=np.float32) / np.float32(65535.0 * im.exposure))
+                        out = table[np.asarray(codes).reshape(spec.height, spec.width, -1)]
+                        return out if out.shape[-1] == 3 else np.repeat(out[..., :1], 3, axis=-1)
+            finally:
+                inp.close()
+    return st.linear_to_srgb(np.clip(stack.read(i), 0, 1))
+
+
 def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=None) -> Path:
     """`out` holding the stack's images (lampNN.jpg), dirs.lp (unit directions from the image centre, relight's
     origin) and, when the lamps have positions, lights.dome. Each file is written atomically; the .lp last."""
@@ -42,12 +70,12 @@ def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=N
     order = sorted(range(len(stack.images)), key=lambda i: stack.images[i].lamp)
     dirs = export_directions(stack)
     count = max(im.lamp for im in stack.images) + 1
-    entries, positions, gains = [], [], []
+    entries, positions, gains, tables = [], [], [], {}
     for n, i in enumerate(order):
         im = stack.images[i]
         lamp = stack.lamp(im.lamp)
         name = image_name(im.lamp, count)
-        st.write_image(out / name, st.linear_to_srgb(np.clip(stack.read(i), 0, 1)), "uint8",
+        st.write_image(out / name, display_image(stack, i, tables), "uint8",
                        attributes={"Compression": f"jpeg:{quality}"})
         if lamp.position_mm is not None:
             positions.append(lamp.position_mm)
