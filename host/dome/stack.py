@@ -110,6 +110,12 @@ def linear_to_srgb(v: np.ndarray) -> np.ndarray:
     return np.where(v <= 0.0031308, v * 12.92, 1.055 * v ** (1 / 2.4) - 0.055).astype(np.float32)
 
 
+def display_table(scale: float) -> np.ndarray:
+    """(65536,) float32 sRGB-encoded display values of the 16-bit codes of a linear image whose linear value is
+    code * scale (1/65535 and its exposure): one gather instead of the power law over every pixel."""
+    return linear_to_srgb(np.arange(65536, dtype=np.float64) * scale)
+
+
 def image_spec(path: Path):
     inp = oiio.ImageInput.open(str(path))
     if inp is None:

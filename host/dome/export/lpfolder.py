@@ -53,8 +53,7 @@ def display_image(stack: st.Stack, i: int, tables: dict | None = None) -> np.nda
                         tables = {} if tables is None else tables
                         table = tables.get(im.exposure)
                         if table is None:
-                            table = tables[im.exposure] = st.linear_to_srgb(
-                                np.arange(65536, dtype=np.float32) / np.float32(65535.0 * im.exposure))
+                            table = tables[im.exposure] = st.display_table(1.0 / (65535.0 * im.exposure))
                         out = table[np.asarray(codes).reshape(spec.height, spec.width, -1)]
                         return out if out.shape[-1] == 3 else np.repeat(out[..., :1], 3, axis=-1)
             finally:

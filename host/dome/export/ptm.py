@@ -58,8 +58,7 @@ def fit_ptm(stack: st.Stack, directions: np.ndarray | None = None, progress=None
     try:
         H, W, K = reader.height, reader.width, len(stack.images)
         # 16-bit linear images (a session's): each image's display values through a table of its 65536 codes
-        luts = ([st.linear_to_srgb(np.clip(np.arange(65536, dtype=np.float64) * s, 0, 1)).astype(np.float32)
-                 for s in reader.pixel_scale] if reader.native else None)
+        luts = [st.display_table(s) for s in reader.pixel_scale] if reader.native else None
         coeffs = np.empty((H, W, 6), dtype=np.float32)
         colour = np.empty((H, W, 3), dtype=np.float32)
         rows = max(1, STRIP_PIXELS // W)
