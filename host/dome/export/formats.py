@@ -24,18 +24,15 @@ def _lp(src: ExportSource, out: Path, progress) -> Path:
 
 def _dome(src: ExportSource, out: Path, progress) -> Path:
     from ..atomic import atomic_write_bytes
-    from ..lightfiles import dome_json
+    from .lpfolder import stack_dome_json
 
-    lamps = [src.stack.lamp(im.lamp) for im in sorted(src.stack.images, key=lambda im: im.lamp)]
-    if any(lamp.position_mm is None for lamp in lamps):
+    text = stack_dome_json(src.stack, src.name)
+    if text is None:
         raise ExportError(f"{src.stack.root}: the stack has light directions only, no lamp positions: a .dome file "
                           "needs positions (calibrate the lamps, or export --format lp)")
-    gains = [lamp.gain for lamp in lamps]
     out = out if out.suffix == ".dome" else out / "lights.dome"
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out, dome_json([lamp.position_mm for lamp in lamps], camera=src.stack.camera,
-                                      gains=gains if any(g is not None for g in gains) else None,
-                                      label=src.name).encode())
+    atomic_write_bytes(out, text.encode())
     return out
 
 

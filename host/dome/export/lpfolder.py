@@ -61,6 +61,16 @@ def display_image(stack: st.Stack, i: int, tables: dict | None = None) -> np.nda
     return st.linear_to_srgb(np.clip(stack.read(i), 0, 1))
 
 
+def stack_dome_json(stack: st.Stack, label: str) -> str | None:
+    """relight's dome file of the stack's lamps (in lamp order), or None when a lamp has no position."""
+    lamps = [stack.lamp(im.lamp) for im in sorted(stack.images, key=lambda im: im.lamp)]
+    if any(lamp.position_mm is None for lamp in lamps):
+        return None
+    gains = [lamp.gain for lamp in lamps]
+    return dome_json([lamp.position_mm for lamp in lamps], camera=stack.camera,
+                     gains=gains if any(g is not None for g in gains) else None, label=label)
+
+
 def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=None) -> Path:
     """`out` holding the stack's images (lampNN.jpg), dirs.lp (unit directions from the image centre, relight's
     origin) and, when the lamps have positions, lights.dome. Each file is written atomically; the .lp last."""
@@ -69,22 +79,17 @@ def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=N
     order = sorted(range(len(stack.images)), key=lambda i: stack.images[i].lamp)
     dirs = export_directions(stack)
     count = max(im.lamp for im in stack.images) + 1
-    entries, positions, gains, tables = [], [], [], {}
+    entries, tables = [], {}
     for n, i in enumerate(order):
         im = stack.images[i]
-        lamp = stack.lamp(im.lamp)
         name = image_name(im.lamp, count)
         st.write_image(out / name, display_image(stack, i, tables), "uint8",
                        attributes={"Compression": f"jpeg:{quality}"})
-        if lamp.position_mm is not None:
-            positions.append(lamp.position_mm)
         entries.append((name, dirs[i]))
-        gains.append(lamp.gain)
         if progress:
             progress(n + 1, len(order))
-    if len(positions) == len(order):
-        atomic_write_bytes(out / DOME_NAME, dome_json(positions, camera=stack.camera,
-                                                      gains=gains if any(g is not None for g in gains) else None,
-                                                      label=stack.name or out.name).encode())
+    dome = stack_dome_json(stack, stack.name or out.name)
+    if dome is not None:
+        atomic_write_bytes(out / DOME_NAME, dome.encode())
     atomic_write_bytes(out / LP_NAME, lp_text(entries).encode())
     return out
