@@ -141,21 +141,36 @@ def fit(d, session: Session, job: Job):
 def exports(d, session: Session, job: Job):
     """The session in the `[export] formats` (SESSION/export/FORMAT), after its fit. A format that fails, or needs
     a fit the session has not, is reported and skipped: the session stays done."""
-    from ..export.formats import FORMATS, export
+    from ..export.formats import plan
+    from ..export.sources import open_source
 
-    for fmt in d.cfg.export_formats:
-        if FORMATS[fmt].needs_fit and not (session.root / "fit" / "fit.json").exists():
-            d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
-                       "reason": "no fit (`[fit] after_capture` is off, or the fit failed): run `dome fit` first"})
-            continue
-        try:
-            written = export(session.root, fmt, session.root / "export" / fmt)
-            d.publish({"ev": "export_finished", "job": job.job, "session": session.id, "format": fmt,
-                       "folder": str(written)})
-        except Exception as exc:               # (an export is a convenience: the capture and the fit stand)
-            log.exception("export %s of %s failed", fmt, session.id)
+    try:
+        src = plan(open_source(session.root), d.cfg.export_formats)
+    except Exception as exc:
+        for fmt in d.cfg.export_formats:
             d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
                        "reason": f"{exc} — retry with `dome export {session.root} --format {fmt}`"})
+        return
+    with src:                                   # (one RTI fit for every format that needs it)
+        for fmt in d.cfg.export_formats:
+            _export_one(d, session, job, src, fmt)
+
+
+def _export_one(d, session: Session, job: Job, src, fmt: str):
+    from ..export.formats import FORMATS, export
+
+    if FORMATS[fmt].needs_fit and src.fit is None:
+        d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
+                   "reason": "no fit (`[fit] after_capture` is off, or the fit failed): run `dome fit` first"})
+        return
+    try:
+        written = export(src, fmt, session.root / "export" / fmt)
+        d.publish({"ev": "export_finished", "job": job.job, "session": session.id, "format": fmt,
+                   "folder": str(written)})
+    except Exception as exc:               # (an export is a convenience: the capture and the fit stand)
+        log.exception("export %s of %s failed", fmt, session.id)
+        d.publish({"ev": "export_failed", "job": job.job, "session": session.id, "format": fmt,
+                   "reason": f"{exc} — retry with `dome export {session.root} --format {fmt}`"})
 
 
 def calibrate(d, roots: list, job: Job, run: dict, session: Session | None = None):

@@ -6,6 +6,7 @@ relight pairs lights with images by the images' sorted file names (not by the na
 sorting as the lamps do), listed in that order, and encoded sRGB."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -79,15 +80,18 @@ def write_lp_folder(stack: st.Stack, out: Path, *, quality: int = 95, progress=N
     order = sorted(range(len(stack.images)), key=lambda i: stack.images[i].lamp)
     dirs = export_directions(stack)
     count = max(im.lamp for im in stack.images) + 1
-    entries, tables = [], {}
-    for n, i in enumerate(order):
-        im = stack.images[i]
-        name = image_name(im.lamp, count)
-        st.write_image(out / name, display_image(stack, i, tables), "uint8",
+    tables: dict = {}
+    names = {i: image_name(stack.images[i].lamp, count) for i in order}
+
+    def write(i: int):
+        st.write_image(out / names[i], display_image(stack, i, tables), "uint8",
                        attributes={"Compression": f"jpeg:{quality}"})
-        entries.append((name, dirs[i]))
-        if progress:
-            progress(n + 1, len(order))
+    # (two images at a time: OpenImageIO decodes and encodes without the GIL)
+    with ThreadPoolExecutor(2) as pool:
+        for n, _ in enumerate(pool.map(write, order)):
+            if progress:
+                progress(n + 1, len(order))
+    entries = [(names[i], dirs[i]) for i in order]
     dome = stack_dome_json(stack, stack.name or out.name)
     if dome is not None:
         atomic_write_bytes(out / DOME_NAME, dome.encode())

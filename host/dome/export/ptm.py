@@ -1,13 +1,5 @@
-"""Polynomial texture maps for RTIViewer and relight: the project's own LRGB PTM fit of a stack, and the `.ptm`
-file (PTM_1.2, PTM_FORMAT_LRGB, uncompressed) as the PTM format description and relight's LRti reader
-(src/legacy_rti.cpp) lay it out.
-
-The fit (Malzbender et al. 2001) works on display values (sRGB-encoded, 0-1), as PTM viewers show them. Each pixel's
-colour is taken as fixed and its brightness as lit: I_k(rgb) = L_k * c(rgb), where c is the pixel's colour (the
-mean image's, its largest channel 1) and L_k the least-squares scalar that best matches sample k to c. L is fitted
-by the biquadratic in the light's projected direction (u, v) = (lx, ly):
-    L(u, v) = a0 u^2 + a1 v^2 + a2 u v + a3 u + a4 v + a5,
-with one least-squares solve per pixel through the pseudo-inverse of the (K, 6) basis (the same for every pixel).
+"""RTIViewer's polynomial texture map: an LRGB PTM fit (rtifit.py) as a `.ptm` file (PTM_1.2, PTM_FORMAT_LRGB,
+uncompressed), laid out as the PTM format description and relight's LRti reader (src/legacy_rti.cpp) read it.
 
 The file: six text lines (version, format, width, height, six scales, six integer biases), then width * height * 6
 bytes (each pixel's a0..a5 as c = a / scale + bias, rounded), then width * height * 3 bytes (the colour, c * 255);
@@ -16,91 +8,36 @@ coefficients are in 0-255 units of luminance, as RTIBuilder writes them (scales 
 takes them (it divides both the byte and the bias by 255)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .. import stack as st
 from ..atomic import replacing
-from ..fit.strips import StripReader
-from .lpfolder import export_directions
-
-STRIP_PIXELS = 1 << 18
+from .rtifit import RtiFit
 
 
-def ptm_terms(directions: np.ndarray) -> np.ndarray:
-    """(K, 6) u^2, v^2, uv, u, v, 1 of unit light directions (K, 3) (x image right, y image top)."""
-    u, v = directions[:, 0], directions[:, 1]
-    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=1)
-
-
-@dataclass
-class PTM:
-    """An LRGB PTM: luminance coefficients (H, W, 6) float32 and colour (H, W, 3) float32 in [0, 1] (display)."""
-    coefficients: np.ndarray
-    colour: np.ndarray
-
-    def render(self, direction) -> np.ndarray:
-        """(H, W, 3) display values in [0, 1] under a light direction (3,)."""
-        terms = ptm_terms(np.asarray(direction, dtype=np.float64).reshape(1, 3))[0].astype(np.float32)
-        lum = self.coefficients @ terms
-        return np.clip(lum[..., None] * self.colour, 0, 1)
-
-
-def fit_ptm(stack: st.Stack, directions: np.ndarray | None = None, progress=None) -> PTM:
-    """The stack's LRGB PTM, read strip by strip (the strips' memory: about 1.6 KB a pixel-row of 64 images, as
-    the fit's reader holds them). directions (K, 3): the lights in image order (default: the exports' directions,
-    from the image centre: lpfolder.export_directions)."""
-    dirs = np.asarray(directions if directions is not None else export_directions(stack), dtype=np.float64)
-    pinv = np.linalg.pinv(ptm_terms(dirs)).astype(np.float32)            # (6, K)
-    reader = StripReader(stack, native=True)
-    try:
-        H, W, K = reader.height, reader.width, len(stack.images)
-        # 16-bit linear images (a session's): each image's display values through a table of its 65536 codes
-        luts = [st.display_table(s) for s in reader.pixel_scale] if reader.native else None
-        coeffs = np.empty((H, W, 6), dtype=np.float32)
-        colour = np.empty((H, W, 3), dtype=np.float32)
-        rows = max(1, STRIP_PIXELS // W)
-        for y0 in range(0, H, rows):
-            y1 = min(H, y0 + rows)
-            pix = reader.read(y0, y1)
-
-            def display(k):
-                return luts[k][pix[k]] if luts is not None else st.linear_to_srgb(np.clip(pix[k], 0, 1))
-            mean = np.zeros((y1 - y0, W, 3), dtype=np.float32)
-            for k in range(K):
-                mean += display(k)
-            c = mean / np.maximum(mean.max(axis=-1, keepdims=True), np.float32(1e-6))
-            cc = np.maximum((c * c).sum(axis=-1), np.float32(1e-6))
-            acc = np.zeros((y1 - y0, W, 6), dtype=np.float32)
-            for k in range(K):
-                lum = (display(k) * c).sum(axis=-1) / cc                    # (r, W): sample k's brightness
-                acc += lum[..., None] * pinv[:, k]
-            coeffs[y0:y1], colour[y0:y1] = acc, c
-            if progress:
-                progress(y1, H)
-    finally:
-        reader.close()
-    return PTM(coeffs, colour)
-
-
-def write_ptm(ptm: PTM, path: Path) -> Path:
-    """The PTM as an uncompressed LRGB `.ptm` (PTM_1.2), written atomically."""
-    a = ptm.coefficients * np.float32(255.0)          # (luminance in 0-255 units)
-    H, W = a.shape[:2]
-    lo = a.reshape(-1, 6).min(axis=0).astype(np.float64)
-    hi = a.reshape(-1, 6).max(axis=0).astype(np.float64)
+def ptm_quantisation(fit: RtiFit) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, bias) (6,) of the coefficients in 0-255 luminance units: code = a / scale + bias."""
+    lo, hi = fit.lo[3:] * 255.0, fit.hi[3:] * 255.0
     scale = np.maximum(hi - lo, 1e-6) / 255.0
-    bias = np.round(-lo / scale)
-    head = (f"PTM_1.2\nPTM_FORMAT_LRGB\n{W}\n{H}\n" + " ".join(f"{s:.9g}" for s in scale) + "\n"
+    return scale, np.round(-lo / scale)
+
+
+def write_ptm(fit: RtiFit, path: Path) -> Path:
+    """The LRGB fit as an uncompressed `.ptm` (PTM_1.2), written atomically, strip by strip."""
+    if fit.basis.name != "ptm":
+        raise ValueError(f"a .ptm file holds a PTM, not a {fit.basis.name} fit")
+    scale, bias = ptm_quantisation(fit)
+    head = (f"PTM_1.2\nPTM_FORMAT_LRGB\n{fit.width}\n{fit.height}\n" + " ".join(f"{s:.9g}" for s in scale) + "\n"
             + " ".join(str(int(b)) for b in bias) + "\n").encode()
-    codes = np.clip(np.round(a[::-1] / scale.astype(np.float32) + bias.astype(np.float32)), 0, 255).astype(np.uint8)
-    rgb = np.clip(np.round(ptm.colour[::-1] * 255), 0, 255).astype(np.uint8)
+    s32, b32 = scale.astype(np.float32), bias.astype(np.float32)
     path = Path(path)
     with replacing(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(head)
-            f.write(codes.tobytes())
-            f.write(rgb.tobytes())
+            for _, _, a in fit.strips(bottom_up=True):
+                codes = np.round(a[::-1, :, 3:] * np.float32(255) / s32 + b32)
+                f.write(np.clip(codes, 0, 255).astype(np.uint8).tobytes())
+            for _, _, a in fit.strips(bottom_up=True):
+                f.write(np.clip(np.round(a[::-1, :, :3] * 255), 0, 255).astype(np.uint8).tobytes())
     return path

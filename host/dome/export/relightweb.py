@@ -1,11 +1,14 @@
 """relight's web format (what relight-cli builds and OpenLIME and the relight viewer open): `info.json` and
-`plane_N.jpg`, here for the project's own LRGB PTM (ptm.py), with `normals.jpg` from the fit when there is one.
+`plane_N.jpg`, here for the project's own RTI fits (rtifit.py: an LRGB PTM or an RGB HSH), with `normals.jpg` from
+the fit when there is one, and optionally a Deep Zoom pyramid of every image (dzi.py: `plane_N.dzi`).
 
-The layout (relight's src/rti.cpp, and its .ptm import in legacy_rti.cpp): type "ptm", colorspace "lrgb", nine
-planes in three RGB JPEGs: plane 0 the colour (r, g, b), plane 1 the luminance terms (1, x, y), plane 2 (x^2, xy,
-y^2), where x, y are the light direction's lx, ly. Each plane value v in [0, 1] (the byte / 255) stands for the
-coefficient (v - bias) * scale, with one scale and bias per plane in info.json's `materials`; the colour's are 1
-and 0. Relighting is L * rgb with L the terms' weighted sum. The JPEGs are top row first, as images are.
+The layout (relight's src/rti.cpp and src/material.h): each plane value v in [0, 1] (the byte / 255) stands for the
+coefficient (v - bias) * scale, one scale and bias per plane in info.json's `materials`, three planes to a JPEG.
+- type "ptm", colorspace "lrgb", nine planes: plane_0 the colour (r, g, b: scale 1, bias 0), plane_1 the luminance
+  terms (1, x, y), plane_2 (x^2, xy, y^2), with x, y the light direction's lx, ly; relit = L * rgb.
+- type "hsh", colorspace "rgb", 27 planes: plane_j the j-th HSH term of r, g and b; relit channel c = the terms'
+  weighted sum of planes c, c + 3, ...
+The JPEGs are top row first, as images are.
 
 relight writes its planes as JPEGs in the RGB colour space; OpenImageIO writes YCbCr, whose transform mixes the
 three coefficients of a plane and whose default 4:2:0 subsampling halves two of them: so the planes are written
@@ -16,40 +19,80 @@ import json
 from pathlib import Path
 
 import numpy as np
+import OpenImageIO as oiio
 
-from .. import stack as st
 from ..atomic import atomic_write_bytes
-from .ptm import PTM
+from ..fit.strips import MapWriter
+from .dzi import DziWriter
+from .rtifit import RtiFit
 
-# Our coefficients a0..a5 are u^2, v^2, uv, u, v, 1 (ptm.ptm_terms); relight's lrgb planes after the colour hold
-# 1, x, y, x^2, xy, y^2.
-RELIGHT_ORDER = (5, 3, 4, 0, 2, 1)
+# The spool's PTM terms are a0..a5 = u^2, v^2, uv, u, v, 1 (rtifit.ptm_weights); relight's lrgb planes after the
+# colour hold 1, x, y, x^2, xy, y^2.
+RELIGHT_PTM_ORDER = (5, 3, 4, 0, 2, 1)
 
 
-def write_relight_web(ptm: PTM, out: Path, *, lights: np.ndarray | None = None, normals: np.ndarray | None = None,
-                      quality: int = 98) -> Path:
-    """`out`/info.json, plane_0..2.jpg (and normals.jpg from (H, W, 3) unit normals, encoded (n + 1) / 2);
-    lights (K, 3): the directions the PTM was fitted from, recorded as relight records them."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    a = ptm.coefficients[..., list(RELIGHT_ORDER)]
-    lo = a.reshape(-1, 6).min(axis=0).astype(np.float64)
-    hi = a.reshape(-1, 6).max(axis=0).astype(np.float64)
+def plane_channels(fit: RtiFit) -> list[int]:
+    """The spool's channel behind each of relight's planes, in plane order."""
+    if fit.basis.colorspace == "lrgb":
+        return [0, 1, 2] + [3 + i for i in RELIGHT_PTM_ORDER]
+    return list(range(fit.basis.channels))
+
+
+def plane_quantisation(fit: RtiFit) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, bias) per plane: v = coefficient / scale + bias in [0, 1] (the colour's: 1 and 0)."""
+    order = plane_channels(fit)
+    lo, hi = fit.lo[order], fit.hi[order]
     scale = np.maximum(hi - lo, 1e-6)
     bias = -lo / scale
-    v = a / scale.astype(np.float32) + bias.astype(np.float32)
+    if fit.basis.colorspace == "lrgb":
+        scale[:3], bias[:3] = 1.0, 0.0
+    return scale, bias
+
+
+def write_relight_web(fit: RtiFit, out: Path, *, normals: Path | None = None, quality: int = 98,
+                      tiles: bool = False, progress=None) -> Path:
+    """`out`/info.json and plane_0..N.jpg (and normals.jpg from a fit's normals.exr, encoded (n + 1) / 2), strip by
+    strip; tiles: a Deep Zoom pyramid beside every image (plane_N.dzi, plane_N_files/)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    order = plane_channels(fit)
+    scale, bias = plane_quantisation(fit)
+    njpegs = (len(order) + 2) // 3
     jpeg = {"Compression": f"jpeg:{quality}", "jpeg:subsampling": "4:4:4"}
-    st.write_image(out / "plane_0.jpg", np.clip(ptm.colour, 0, 1), "uint8", jpeg)
-    st.write_image(out / "plane_1.jpg", v[..., 0:3], "uint8", jpeg)
-    st.write_image(out / "plane_2.jpg", v[..., 3:6], "uint8", jpeg)
-    if normals is not None:
-        st.write_image(out / "normals.jpg", np.clip((np.nan_to_num(normals) + 1) / 2, 0, 1), "uint8", jpeg)
-    H, W = a.shape[:2]
-    info = {"width": W, "height": H, "format": "jpg", "type": "ptm", "colorspace": "lrgb", "nplanes": 9,
-            "quality": quality,
-            "materials": [{"scale": [1.0, 1.0, 1.0] + [round(float(x), 7) for x in scale],
-                           "bias": [0.0, 0.0, 0.0] + [round(float(x), 7) for x in bias]}]}
-    if lights is not None:
-        info["lights"] = [round(float(x), 6) for x in np.asarray(lights, dtype=float).ravel()]
+    names = [f"plane_{i}" for i in range(njpegs)] + (["normals"] if normals is not None else [])
+    writers = [MapWriter(out / f"{n}.jpg", fit.width, fit.height, ["R", "G", "B"], "uint8", jpeg) for n in names]
+    pyramids = [DziWriter(out / n, fit.width, fit.height) for n in names] if tiles else []
+    normals_in = oiio.ImageInput.open(str(normals)) if normals is not None else None
+    try:
+        s32, b32 = scale.astype(np.float32), bias.astype(np.float32)
+        for y0, y1, a in fit.strips():
+            v = np.clip(a[..., order] / s32 + b32, 0, 1)
+            images = [v[..., 3 * i:3 * i + 3] for i in range(njpegs)]
+            if normals_in is not None:
+                n = normals_in.read_scanlines(0, 0, y0, y1, 0, 0, 3, "float")
+                images.append(np.clip((np.nan_to_num(np.asarray(n).reshape(y1 - y0, fit.width, 3)) + 1) / 2, 0, 1))
+            for w, img in zip(writers, images):
+                w.write(img)
+            for p, img in zip(pyramids, images):
+                p.write(img)
+            if progress:
+                progress(y1, fit.height)
+        for w in writers:
+            w.commit()
+        for p in pyramids:
+            p.close()
+    except BaseException:
+        for w in writers:
+            w.discard()
+        for p in pyramids:
+            p.abandon()
+        raise
+    finally:
+        if normals_in is not None:
+            normals_in.close()
+    info = {"width": fit.width, "height": fit.height, "format": "jpg", "type": fit.basis.name,
+            "colorspace": fit.basis.colorspace, "nplanes": len(order), "quality": quality,
+            "materials": [{"scale": [round(float(x), 7) for x in scale], "bias": [round(float(x), 7) for x in bias]}],
+            "lights": [round(float(x), 6) for x in fit.directions.ravel()]}
     atomic_write_bytes(out / "info.json", (json.dumps(info, indent=1) + "\n").encode())
     return out

@@ -3,7 +3,7 @@ which names its stack); one plain error for anything else."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import stack as st
@@ -18,6 +18,30 @@ class ExportSource:
     stack: st.Stack               # the images and lamps
     fit: Path | None              # the fit folder, when the source is one (or a session with SESSION/fit)
     name: str                     # what the object is called (for labels)
+    fits: dict = field(default_factory=dict, compare=False, repr=False)     # RTI fits made for its exports
+    bases: set = field(default_factory=set, compare=False, repr=False)      # those its exports will want
+
+    def rti_fit(self, basis: str, scratch: Path, progress=None):
+        """The stack's RTI fit in `basis` (rtifit.BASES), fitted once for every format that needs it, together
+        with the other bases in `bases` not fitted yet (one reading of the stack); the spools in `scratch`,
+        removed by close()."""
+        from .rtifit import fit_rtis
+
+        if basis not in self.fits:
+            todo = sorted(({basis} | self.bases) - set(self.fits))
+            self.fits.update(fit_rtis(self.stack, todo, scratch, progress=progress))
+        return self.fits[basis]
+
+    def close(self):
+        for fit in self.fits.values():
+            fit.remove()
+        self.fits.clear()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def open_source(path: str | Path) -> ExportSource:
