@@ -10,6 +10,13 @@ as p = -nx / nz, q = -ny / nz, in mm per mm; pixels with no fit (valid = 0) or n
 that the median of the image's border pixels (the baseplate, for an object that does not fill the view) is 0.
 The pixel pitch is that of the baseplate seen by the camera (height above it over fx): an orthographic reading
 of a perspective view, off by the object's height over the camera's, a fraction of a percent in a 1 m dome.
+
+method "robust" (for reliefs with steps): the same least squares with a weight per pixel pair, reweighted
+(iteratively reweighted least squares, a Cauchy M-estimator as in Agrawal, Raskar & Chellappa 2006 and Durou et
+al. 2009): where the normals' gradient disagrees with the surface found so far by more than `tau` (a wall the
+normals barely see, a cast shadow's wrong normals), that pair's weight falls as 1 / (1 + (r / tau)^2), so the
+error stays at the step instead of bending the flats around it. Solved by conjugate gradients (scipy.sparse) from
+the Poisson surface; slower (minutes at 10 MP) and still unable to see a wall no normal points at.
 """
 from __future__ import annotations
 
@@ -17,15 +24,18 @@ import struct
 from pathlib import Path
 
 import numpy as np
-from scipy import fft
 
 MIN_NZ = 0.1          # normals flatter than this (84 deg from the view) give no gradient
 
 
-def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | None = None,
-                      min_nz: float = MIN_NZ) -> np.ndarray:
-    """(H, W) float32 height in mm from (H, W, 3) unit normals (x image right, y image top, z up); pixel_mm: the
-    pixel pitch on the surface; valid (H, W): where the normals were fitted (default: everywhere finite)."""
+METHODS = ("poisson", "robust")
+ROBUST_ITERATIONS = 4
+ROBUST_TAU = 0.05     # the reweighting's scale, in pixel pitches of height per pixel (a 3 deg slope error)
+
+
+def _pair_gradients(normals: np.ndarray, pixel_mm: float, valid, min_nz: float):
+    """(p, q, wp, wq): the height step from each pixel to the next one right (p, (H, W), last column 0) and down
+    (q, last row 0), in mm, read as the mean gradient of the two pixels; w: 1 where both pixels give a gradient."""
     n = np.asarray(normals, dtype=np.float32)
     nz = n[..., 2]
     ok = np.isfinite(n).all(axis=-1) & (nz > min_nz)
@@ -34,13 +44,35 @@ def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | 
     safe = np.where(ok, nz, 1.0)
     gx = np.where(ok, -n[..., 0] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)   # dz per column (x right)
     gy = np.where(ok, n[..., 1] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)    # dz per row (rows go down)
-    # Forward differences z[:, j+1] - z[:, j] (z[i+1] - z[i]) read as the mean gradient of their two pixels; none
-    # across the last column (row): the Neumann boundary. Then their divergence, the Laplacian the DCT inverts.
-    p = np.zeros_like(gx)
+    p, q = np.zeros_like(gx), np.zeros_like(gy)
     p[:, :-1] = 0.5 * (gx[:, :-1] + gx[:, 1:])
-    q = np.zeros_like(gy)
     q[:-1, :] = 0.5 * (gy[:-1, :] + gy[1:, :])
-    del gx, gy
+    wp, wq = np.zeros_like(p), np.zeros_like(q)
+    wp[:, :-1] = ok[:, :-1] & ok[:, 1:]
+    wq[:-1, :] = ok[:-1, :] & ok[1:, :]
+    return p, q, wp, wq
+
+
+def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | None = None,
+                      min_nz: float = MIN_NZ, method: str = "poisson") -> np.ndarray:
+    """(H, W) float32 height in mm from (H, W, 3) unit normals (x image right, y image top, z up); pixel_mm: the
+    pixel pitch on the surface; valid (H, W): where the normals were fitted (default: everywhere finite);
+    method: "poisson" or "robust" (see the module's docstring)."""
+    if method not in METHODS:
+        raise ValueError(f"height method {method!r}: one of {', '.join(METHODS)}")
+    p, q, wp, wq = _pair_gradients(normals, pixel_mm, valid, min_nz)
+    z = _poisson(p, q)
+    if method == "robust":
+        z = _robust(z, p, q, wp, wq, ROBUST_TAU * pixel_mm)
+    border = np.concatenate([z[0], z[-1], z[:, 0], z[:, -1]])
+    return z - np.float32(np.median(border))
+
+
+def _poisson(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The least-squares surface of the pair steps p, q (none across the last column and row: the Neumann
+    boundary): their divergence, the Laplacian the DCT inverts."""
+    from scipy import fft
+
     div = p.copy()
     div[:, 1:] -= p[:, :-1]
     div += q
@@ -55,9 +87,35 @@ def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | 
     denom[0, 0] = 1.0
     d /= denom
     d[0, 0] = 0.0
-    z = fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
-    border = np.concatenate([z[0], z[-1], z[:, 0], z[:, -1]])
-    return z - np.float32(np.median(border))
+    return fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
+
+
+def _robust(z: np.ndarray, p: np.ndarray, q: np.ndarray, wp: np.ndarray, wq: np.ndarray, tau: float) -> np.ndarray:
+    """Iteratively reweighted least squares from z: each pair's weight (wp, wq: 1 or 0 to begin with) times
+    1 / (1 + (r / tau)^2) of its residual r, then the weighted normal equations solved by conjugate gradients."""
+    from scipy import sparse
+    from scipy.sparse.linalg import cg
+
+    H, W = z.shape
+    idx = np.arange(H * W).reshape(H, W)
+    # the pair operator D: one row per right pair and per down pair, z[j] - z[i]
+    ri = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    rj = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    g = np.concatenate([p[:, :-1].ravel(), q[:-1, :].ravel()]).astype(np.float64)
+    w0 = np.concatenate([wp[:, :-1].ravel(), wq[:-1, :].ravel()]).astype(np.float64)
+    m = len(g)
+    D = sparse.csr_matrix((np.concatenate([-np.ones(m), np.ones(m)]),
+                           (np.concatenate([np.arange(m), np.arange(m)]), np.concatenate([ri, rj]))),
+                          shape=(m, H * W))
+    x = z.ravel().astype(np.float64)
+    for _ in range(ROBUST_ITERATIONS):
+        r = D @ x - g
+        w = w0 / (1 + (r / tau) ** 2) + 1e-6              # (a little weight everywhere: one connected surface)
+        A = (D.T @ sparse.diags(w) @ D).tocsr()
+        b = D.T @ (w * g)
+        M = sparse.diags(1 / np.maximum(A.diagonal(), 1e-12))
+        x, _ = cg(A, b, x0=x, M=M, rtol=1e-6, maxiter=2000)
+    return x.reshape(H, W).astype(np.float32)
 
 
 def pixel_pitch_mm(camera: dict | None) -> float:
@@ -125,13 +183,14 @@ def _grid_faces(h: int, w: int) -> np.ndarray:
 MESH_VERTICES = 1_000_000     # the mesh's vertex budget: every step-th pixel, step chosen to stay under it
 
 
-def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_VERTICES) -> dict:
+def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_VERTICES,
+                        method: str = "poisson") -> dict:
     """From a fit folder: out/height.tif (float32 mm), height_preview.png (16-bit, the height's range stretched),
     height.ply (with the albedo as sRGB vertex colour) and height.stl; returns what was written and the scale."""
     import json
 
     from .. import stack as st
-    from ..atomic import replacing
+    from ..atomic import atomic_write_json, replacing
     from ..fit.pipeline import read_map
 
     manifest = json.loads((Path(fit_dir) / "fit.json").read_text())
@@ -139,7 +198,7 @@ def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_V
     pitch = pixel_pitch_mm(camera)
     normals = read_map(fit_dir, "normals.exr")
     valid = read_map(fit_dir, "valid.png")[..., 0]
-    height = integrate_normals(normals, pitch, valid)
+    height = integrate_normals(normals, pitch, valid, method=method)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     st.write_image(out / "height.tif", height, "float", attributes={"dome:units": "mm", "dome:pixel_mm": pitch})
@@ -153,5 +212,7 @@ def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_V
         write_ply(tmp, height, pitch, colour, step)
     with replacing(out / "height.stl") as tmp:
         write_stl(tmp, height, pitch, step)
-    return {"pixel_mm": pitch, "mesh_step": step, "height_range_mm": [lo, hi], "camera": camera is not None,
-            "files": ["height.tif", "height_preview.png", "height.ply", "height.stl"]}
+    info = {"pixel_mm": pitch, "method": method, "mesh_step": step, "height_range_mm": [lo, hi],
+            "camera": camera is not None, "files": ["height.tif", "height_preview.png", "height.ply", "height.stl"]}
+    atomic_write_json(out / "height.json", info)
+    return info

@@ -101,6 +101,30 @@ class Relief:
         return albedo, spec, r < self.radius_mm
 
 
+@dataclass
+class SteppedRelief(Relief):
+    """Terraces with steep walls, for what smooth integration cannot hold: the disc (base_mm high), a square
+    plateau step_mm above it and a square well sunk step_mm / 2 into that, each wall wall_mm wide per mm of step
+    (0.3: about 73 degrees, seen by the normals across a pixel or two). No engraving, rim or boss."""
+    step_mm: float = 1.0
+    wall_mm: float = 0.3
+    plateau_mm: float = 9.0          # the plateau's half side; centred at (3, -2) mm
+    well_mm: float = 3.5             # the well's half side
+    rim_mm: float = 0.0
+    boss_mm: float = 1.0             # (only the cast-shadow march's ceiling: base + rim + boss + 0.3)
+    engraving_mm: float = 0.0
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        r = np.hypot(x, y)
+        w = self.wall_mm
+        h = self.base_mm * _smoothstep(self.radius_mm + w * self.base_mm / 2, self.radius_mm - w * self.base_mm / 2, r)
+        sq = np.maximum(np.abs(x - 3.0), np.abs(y + 2.0))
+        h = h + self.step_mm * _smoothstep(self.plateau_mm + w * self.step_mm / 2,
+                                           self.plateau_mm - w * self.step_mm / 2, sq)
+        half = self.step_mm / 2
+        return h - half * _smoothstep(self.well_mm + w * half / 2, self.well_mm - w * half / 2, sq)
+
+
 def _smoothstep(e0, e1, x):
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3 - 2 * t)
