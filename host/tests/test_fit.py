@@ -282,6 +282,11 @@ def test_dome_fit_on_a_real_lp_folder_writes_the_maps(tmp_path):
         assert (out / f).exists(), f
     m = json.loads((out / "fit.json").read_text())
     assert m["geometry"]["near"] is False and m["encoding"] == "srgb"
+    # and its default exports: the image folder beside the fit; no dome file, the .lp having directions only
+    lp = out / "export" / "lp"
+    assert str(lp) in r.stdout.splitlines() and len(list(lp.glob("*.jpg"))) == 48 and (lp / "dirs.lp").exists()
+    assert "export dome skipped" in r.stderr and "directions only" in r.stderr
+    assert not (out / "export" / "dome").exists()
 
 
 def test_dome_fit_error_is_plain(tmp_path):

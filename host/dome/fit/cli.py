@@ -61,6 +61,42 @@ def cmd_fit(args) -> int:
     print(f"fitted {res.width}x{res.height} x {res.lamps} lamps in {res.seconds:.1f} s "
           f"({s['megapixels_per_second']:.2f} MP/s); {100 * s['valid_fraction']:.1f} % of pixels fitted")
     print(out)
+    return _exports(out, args.export, args.quiet)
+
+
+DEFAULT_EXPORTS = "lp,dome"
+
+
+def export_folder(fit: Path) -> Path:
+    """Where `dome fit` puts its exports: SESSION/export beside a session's fit (as domed does), else FIT/export."""
+    return fit.parent / "export" if (fit.parent / "journal.jsonl").exists() else fit / "export"
+
+
+def _exports(fit: Path, formats: str, quiet: bool) -> int:
+    """The fit's default exports (`--export`), each in export_folder/FORMAT; a format the stack cannot give (a dome
+    file without lamp positions) is skipped with a note; any other failure exits 2, the fit standing."""
+    from ..export.formats import FORMATS, export, plan
+    from ..export.sources import ExportError, open_source
+
+    names = [f.strip() for f in formats.split(",") if f.strip() and f.strip() != "none"]
+    unknown = [f for f in names if f not in FORMATS]
+    if unknown:
+        print(f"dome fit: --export {', '.join(unknown)} unknown (formats: {', '.join(FORMATS)}); the fit is in {fit}",
+              file=sys.stderr)
+        return 2
+    if not names:
+        return 0
+    try:
+        with plan(open_source(fit), names) as src:
+            for fmt in names:
+                try:
+                    print(export(src, fmt, export_folder(fit) / fmt, _progress(f"export {fmt}", quiet)))
+                except ExportError as exc:
+                    print(f"dome fit: export {fmt} skipped: {exc}", file=sys.stderr)
+    except (OSError, ValueError) as exc:
+        print(f"dome fit: the fit is in {fit}, but its exports failed: {exc} — `dome export {fit} --format "
+              f"{','.join(names)}`", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -132,6 +168,9 @@ def add_commands(sub) -> None:
     c.add_argument("--quotients", action="store_true",
                    help="also write quotients.exr: every lamp's specular quotient per pixel (one channel per lamp)")
     c.add_argument("--no-report", action="store_true", help="maps only: no previews, plots or index.html")
+    c.add_argument("--export", default=DEFAULT_EXPORTS, metavar="F[,F...]",
+                   help=f"exports written after the fit into SESSION/export/F or OUT/export/F (default "
+                        f"{DEFAULT_EXPORTS}; `none`: none; formats: docs/exports.md)")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_fit)
     c = sub.add_parser("relight", help="render the fitted object under new lights")
