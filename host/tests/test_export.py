@@ -12,6 +12,7 @@ from relight_tools import domeprobe, run
 
 from dome import stack as st
 from dome.export.lpfolder import write_lp_folder
+from dome.export.rtifit import fit_rti
 from dome.lightfiles import image_centre_mm
 from dome.paths import realrti_stacks
 from dome.sim import synth
@@ -195,9 +196,9 @@ def _decode_ptm(path: Path, light) -> np.ndarray:
 
 def test_the_ptm_file_renders_in_relight_and_in_a_decoder_from_the_format_as_our_fit_does(relief, tmp_path):
     from dome.export.lpfolder import export_directions
-    from dome.export.ptm import fit_ptm, write_ptm
+    from dome.export.ptm import write_ptm
 
-    ptm = fit_ptm(relief)
+    ptm = fit_rti(relief, "ptm", tmp_path)
     path = write_ptm(ptm, tmp_path / "relief.ptm")
     dirs = export_directions(relief)
     # relight's LRti reads it into its own format. (This relight build then dies of SIGFPE after writing that
@@ -215,12 +216,11 @@ def test_the_ptm_file_renders_in_relight_and_in_a_decoder_from_the_format_as_our
 
 def test_a_real_capture_as_a_ptm_file_renders_in_relight_as_our_fit_does(tmp_path):
     from dome.export.lpfolder import export_directions
-    from dome.export.ptm import fit_ptm
 
     r = _dome("export", ITEM9, "--format", "ptm", "--out", tmp_path / "item9.ptm", "--quiet")
     assert r.returncode == 0, r.stderr
     stack = st.open_stack(ITEM9)
-    ptm, dirs = fit_ptm(stack), export_directions(stack)
+    ptm, dirs = fit_rti(stack, "ptm", tmp_path), export_directions(stack)
     run("relight-cli", tmp_path / "item9.ptm", tmp_path / "converted", signals_ok=("SIGFPE",))
     for k in (0, 20, 40):
         mine = ptm.render(dirs[k])
@@ -228,23 +228,283 @@ def test_a_real_capture_as_a_ptm_file_renders_in_relight_as_our_fit_does(tmp_pat
         assert _psnr(_rendered(tmp_path / "converted", dirs[k], tmp_path / f"p{k}.png"), mine) >= 35, k
 
 
-def test_relight_s_web_format_renders_in_relight_as_our_fit_does(relief, tmp_path):
-    from dome.export.lpfolder import export_directions
-    from dome.export.ptm import fit_ptm
+
+
+@pytest.fixture(scope="module")
+def fitted(relief, tmp_path_factory):
+    """The relief as a session with its fit (normals.jpg and the BRDF maps come from the fit)."""
     from dome.fit.pipeline import fit_stack
 
-    session = tmp_path / "relief"
+    session = tmp_path_factory.mktemp("fitted") / "relief"
     shutil.copytree(relief.root, session)
-    fit_stack(session, session / "fit")                                 # (normals.jpg comes from the fit)
-    r = _dome("export", session, "--format", "relight", "--out", tmp_path / "web", "--quiet")
+    fit_stack(session, session / "fit")
+    return session
+
+
+def _openlime_rti(web: Path, light) -> np.ndarray:
+    """relight's web format relit as OpenLIME's ShaderRTI does it (src/ShaderRTI.js), written from its source: the
+    JPEG planes' values c in [0, 1], (c - bias) * scale per plane (scale and bias read as vec3s, three planes to a
+    JPEG), PTM weights [1, x, y, x^2, xy, y^2] in "lrgb" (the luminance times plane 0's colour), HSH weights (its
+    own formula: PI = 3.1415, elevation held 0.15 rad above the horizon) per channel in "rgb"."""
+    info = json.loads((web / "info.json").read_text())
+    n = info["nplanes"]
+    scale = np.array(info["materials"][0]["scale"], dtype=float).reshape(-1, 3)
+    bias = np.array(info["materials"][0]["bias"], dtype=float).reshape(-1, 3)
+    planes = [(st.read_image(web / f"plane_{j}.jpg", encoding="linear")[..., :3] - bias[j]) * scale[j]
+              for j in range((n + 2) // 3)]
+    x, y, z = np.asarray(light, dtype=float) / np.linalg.norm(light)
+    if info["type"] == "ptm":
+        base = [1.0, x, y, x * x, x * y, y * y]
+    else:
+        pi = 3.1415
+        phi = np.arctan2(y, x) % (2 * pi)
+        t = min(np.arccos(z), pi / 2 - 0.15)
+        cp, ct = np.cos(phi), np.cos(t)
+        r = np.sqrt(ct - ct * ct)
+        base = [1 / np.sqrt(2 * pi), np.sqrt(6 / pi) * cp * r, np.sqrt(3 / (2 * pi)) * (2 * ct - 1),
+                np.sqrt(6 / pi) * r * np.sin(phi), np.sqrt(30 / pi) * np.cos(2 * phi) * (ct * ct - ct),
+                np.sqrt(30 / pi) * cp * (2 * ct - 1) * r, np.sqrt(5 / (2 * pi)) * (1 - 6 * ct + 6 * ct * ct),
+                np.sqrt(30 / pi) * (2 * ct - 1) * r * np.sin(phi), np.sqrt(30 / pi) * (ct * ct - ct) * np.sin(2 * phi)]
+    if info["colorspace"] == "lrgb":
+        lum = sum(base[3 * (j - 1) + c] * planes[j][..., c] for j in range(1, len(planes)) for c in range(3))
+        return np.clip(lum[..., None] * planes[0], 0, 1)
+    return np.clip(sum(base[j] * planes[j] for j in range(len(planes))), 0, 1)
+
+
+@pytest.mark.parametrize("fmt, basis", [("relight", "hsh"), ("relight-ptm", "ptm")])
+def test_relight_s_web_format_relights_in_relight_and_openlime_as_our_fit_does(fitted, tmp_path, fmt, basis):
+    from dome.export.lpfolder import export_directions
+
+    r = _dome("export", fitted, "--format", fmt, "--out", tmp_path / "web", "--quiet")
     assert r.returncode == 0, r.stderr
     web = tmp_path / "web"
     info = json.loads((web / "info.json").read_text())
-    assert (info["type"], info["colorspace"], info["nplanes"]) == ("ptm", "lrgb", 9)
-    assert sorted(p.name for p in web.glob("*.jpg")) == ["normals.jpg", "plane_0.jpg", "plane_1.jpg", "plane_2.jpg"]
-    ptm, dirs = fit_ptm(relief), export_directions(relief)
+    assert (info["type"], info["nplanes"]) == ((basis, 27) if basis == "hsh" else (basis, 9))
+    assert (web / "normals.jpg").exists() and not list(web.glob(".*"))       # (no spool or temp file left)
+    stack = st.open_stack(fitted)
+    fit, dirs = fit_rti(stack, basis, tmp_path), export_directions(stack)
     for k in (3, 27, 44):
-        assert _psnr(_rendered(web, dirs[k], tmp_path / f"w{k}.png"), ptm.render(dirs[k])) >= 35, k
+        mine = fit.render(dirs[k])
+        assert _psnr(_rendered(web, dirs[k], tmp_path / f"w{k}.png"), mine) >= 35, k
+        assert _psnr(_openlime_rti(web, dirs[k]), mine) >= 35, k
+    # the fit is worth relighting: nearer the photograph it was fitted from than the photograph 7 lamps on
+    photo = st.linear_to_srgb(np.clip(stack.read(27), 0, 1))
+    other = st.linear_to_srgb(np.clip(stack.read(34), 0, 1))
+    assert _psnr(fit.render(dirs[27]), photo) > _psnr(fit.render(dirs[27]), other) + 3
     normals = st.read_image(web / "normals.jpg", encoding="linear") * 2 - 1
-    fitted = st.read_image(session / "fit" / "normals.exr", encoding="linear")
-    assert np.abs(normals - fitted).mean() < 0.02
+    assert np.abs(normals - st.read_image(fitted / "fit" / "normals.exr", encoding="linear")).mean() < 0.02
+
+
+def test_a_real_capture_in_relight_s_web_format_and_as_an_rti_file_relights_as_our_hsh_does(tmp_path):
+    from dome.export.lpfolder import export_directions
+
+    r = _dome("export", ITEM9, "--format", "relight,rti", "--out", tmp_path / "item9", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [str(tmp_path / "item9" / "relight"), str(tmp_path / "item9" / "rti" / "object.rti")]
+    stack = st.open_stack(ITEM9)
+    fit, dirs = fit_rti(stack, "hsh", tmp_path), export_directions(stack)
+    run("relight-cli", tmp_path / "item9" / "rti" / "object.rti", tmp_path / "converted", signals_ok=("SIGFPE",))
+    for k in (0, 20, 40):
+        mine = fit.render(dirs[k])
+        assert _psnr(_rendered(tmp_path / "item9" / "relight", dirs[k], tmp_path / f"w{k}.png"), mine) >= 35, k
+        assert _psnr(_openlime_rti(tmp_path / "item9" / "relight", dirs[k]), mine) >= 35, k
+        assert _psnr(_decode_rti(tmp_path / "item9" / "rti" / "object.rti", dirs[k]), mine) >= 35, k
+        assert _psnr(_rendered(tmp_path / "converted", dirs[k], tmp_path / f"c{k}.png"), mine) >= 35, k
+
+
+def _decode_rti(path: Path, light) -> np.ndarray:
+    """An HSH `.rti` relit, decoded from the layout relight's LRti::loadHSH reads (src/legacy_rti.cpp): '#' comment
+    lines; the RTI type (3); width height components; terms basis-type size; float32 scales then biases; a byte per
+    coefficient (byte / 255 * scale + bias), rows top first (loadHSH flips them into its bottom-up order), per pixel
+    the red terms, the green, the blue. The HSH weights as relight's Rti::lightWeightsHsh computes them."""
+    data = path.read_bytes()
+    pos = 0
+    while data[pos:pos + 1] == b"#":
+        pos = data.index(b"\n", pos) + 1
+    fields = []
+    for _ in range(3):
+        end = data.index(b"\n", pos)
+        fields.append([int(v) for v in data[pos:end].split()])
+        pos = end + 1
+    assert fields[0] == [3] and fields[1][2] == 3
+    w, h, terms = fields[1][0], fields[1][1], fields[2][0]
+    scale = np.frombuffer(data, "<f4", terms, pos)
+    bias = np.frombuffer(data, "<f4", terms, pos + 4 * terms)
+    pos += 8 * terms
+    assert len(data) == pos + w * h * 3 * terms
+    coeff = np.frombuffer(data, np.uint8, w * h * 3 * terms, pos).reshape(h, w, 3, terms) / 255.0 * scale + bias
+    x, y, z = np.asarray(light, dtype=float) / np.linalg.norm(light)
+    phi = np.arctan2(y, x) % (2 * np.pi)
+    t = min(np.arccos(z), np.pi / 2 - 0.01)
+    cp, ct = np.cos(phi), np.cos(t)
+    r = np.sqrt(ct - ct * ct)
+    wts = np.array([1 / np.sqrt(2 * np.pi), np.sqrt(6 / np.pi) * cp * r, np.sqrt(3 / (2 * np.pi)) * (2 * ct - 1),
+                    np.sqrt(6 / np.pi) * r * np.sin(phi), np.sqrt(30 / np.pi) * np.cos(2 * phi) * (ct * ct - ct),
+                    np.sqrt(30 / np.pi) * cp * (2 * ct - 1) * r, np.sqrt(5 / (2 * np.pi)) * (1 - 6 * ct + 6 * ct * ct),
+                    np.sqrt(30 / np.pi) * (2 * ct - 1) * r * np.sin(phi),
+                    np.sqrt(30 / np.pi) * (ct * ct - ct) * np.sin(2 * phi)])
+    return np.clip(coeff @ wts, 0, 1)
+
+
+def test_the_rti_file_of_the_relief_relights_in_a_decoder_from_its_layout_and_in_relight(relief, tmp_path):
+    from dome.export.lpfolder import export_directions
+    from dome.export.rtifile import write_hsh_rti
+
+    fit = fit_rti(relief, "hsh", tmp_path)
+    path = write_hsh_rti(fit, tmp_path / "relief.rti")
+    run("relight-cli", path, tmp_path / "converted", signals_ok=("SIGFPE",))
+    assert json.loads((tmp_path / "converted" / "info.json").read_text())["type"] == "hsh"
+    dirs = export_directions(relief)
+    for k in (3, 27, 44):
+        mine = fit.render(dirs[k])
+        assert _psnr(_decode_rti(path, dirs[k]), mine) >= 35, k
+        # (relight reads the rows top first: upside down, its rendering would be far from ours)
+        theirs = _rendered(tmp_path / "converted", dirs[k], tmp_path / f"c{k}.png")
+        assert _psnr(theirs, mine) >= 35 > _psnr(theirs[::-1], mine), k
+
+
+def _openlime_deepzoom(dzi: Path, level_from_top: int = 0) -> np.ndarray:
+    """One level of a Deep Zoom pyramid assembled as OpenLIME's `deepzoom1px` layout reads it (src/LayoutTiles.js,
+    written from its source): TileSize, Overlap, Format and Size from the .dzi; nlevels = ceil(log2(max(w, h) /
+    tilesize)) + 1 of its own, the file level being its level + ceil(log2(tilesize)); a level's width halves (down)
+    from the finest; tile (x, y) is NAME_files/LEVEL/x_y.FORMAT, its overlap cropped on every side with a
+    neighbour. level_from_top 0: the finest level."""
+    import math
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(dzi).getroot()
+    ns = {"d": "http://schemas.microsoft.com/deepzoom/2008"}
+    tile, over, fmt = int(root.get("TileSize")), int(root.get("Overlap")), root.get("Format")
+    size = root.find("d:Size", ns)
+    W, H = int(size.get("Width")), int(size.get("Height"))
+    nlevels = math.ceil(math.log2(max(W, H) / tile)) + 1
+    level = nlevels - 1 - level_from_top
+    w, h = W >> level_from_top, H >> level_from_top
+    files = dzi.with_name(dzi.stem + "_files") / str(level + math.ceil(math.log2(tile)))
+    rows = []
+    for ty in range(math.ceil(h / tile)):
+        row = []
+        for tx in range(math.ceil(w / tile)):
+            t = st.read_image(files / f"{tx}_{ty}.{fmt}", encoding="linear")
+            t = t[(over if ty else 0):, (over if tx else 0):]
+            row.append(t[:tile, :tile])
+        rows.append(np.concatenate(row, axis=1))
+    return np.concatenate(rows, axis=0)[:h, :w]
+
+
+def test_deep_zoom_pyramids_open_as_openlime_tiles_them(relief, tmp_path):
+    from dome.export.dzi import DziWriter
+
+    # 600 x 520: three tile columns and rows, odd sizes on the way down
+    img = np.random.default_rng(3).random((520, 600, 3)).astype(np.float32)
+    img = (img + np.roll(img, 1, 0) + np.roll(img, 1, 1)) / 3          # (some smoothness: JPEG keeps it better)
+    writer = DziWriter(tmp_path / "plane_0", 600, 520)
+    for y0 in range(0, 520, 37):                                       # (rows in strips of any height)
+        writer.write(img[y0:y0 + 37])
+    dzi = writer.close()
+    assert dzi == tmp_path / "plane_0.dzi"
+    full = _openlime_deepzoom(dzi)
+    assert full.shape == img.shape and _psnr(full, img) > 35
+    half = _openlime_deepzoom(dzi, 1)
+    mean = img.reshape(260, 2, 300, 2, 3).mean(axis=(1, 3))
+    assert half.shape == (260, 300, 3) and _psnr(half, mean) > 35
+    levels = sorted(int(p.name) for p in (tmp_path / "plane_0_files").iterdir())
+    assert levels == list(range(11)) and st.read_image(tmp_path / "plane_0_files" / "0" / "0_0.jpg").shape[:2] == (1, 1)
+    # and the web format carries one per plane
+    r = _dome("export", relief.root, "--format", "relight", "--tiles", "--out", tmp_path / "web", "--quiet")
+    assert r.returncode == 0, r.stderr
+    for j in range(9):
+        plane = st.read_image(tmp_path / "web" / f"plane_{j}.jpg", encoding="linear")
+        assert _psnr(_openlime_deepzoom(tmp_path / "web" / f"plane_{j}.dzi"), plane) > 35, j
+
+
+def test_the_brdf_maps_decode_in_openlime_s_shader_as_the_fit(fitted, tmp_path):
+    """kd, ks, normals and gloss decoded as OpenLIME's ShaderBRDF decodes them (src/ShaderBRDF.js: sRGB to linear
+    for the colorspaces "srgb", n = 2 c - 1, alpha = (1 - gloss (maxG - minG) - minG)^4) are the fit's albedo and
+    normals, and the Ward lobe the export matched to each pixel's Lorentzian; our own lobe.png holds pa..fs."""
+    from dome.export.brdf import ward_match
+    from dome.fit.pipeline import read_map
+
+    r = _dome("export", fitted, "--format", "brdf", "--out", tmp_path / "brdf", "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "brdf"
+    manifest = json.loads((out / "brdf.json").read_text())
+    ol = manifest["openlime"]
+    assert ol["type"] == "brdf" and ol["colorspaces"] == {"kd": "srgb", "ks": "srgb"}
+
+    def linear(name):
+        c = st.read_image(out / ol["channels"][name], encoding="linear")
+        return np.where(c < 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    fit = fitted / "fit"
+    valid = read_map(fit, "valid.png")[..., 0] > 0
+    albedo = read_map(fit, "albedo.exr")
+    kd = linear("kd")
+    assert np.abs(kd - np.clip(albedo, 0, 1))[valid].mean() < 0.01
+    n = st.read_image(out / ol["channels"]["normals"], encoding="linear") * 2 - 1
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((n * read_map(fit, "normals.exr")).sum(-1), -1, 1)))[valid].mean() < 2
+    gloss = st.read_image(out / ol["channels"]["gloss"], encoding="linear")[..., 0]
+    lo, hi = ol["alphaLimits"]
+    min_g, max_g = 1 - hi ** 0.25, 1 - lo ** 0.25
+    alpha = (1 - gloss * (max_g - min_g) - min_g) ** 4
+    ps, pa = read_map(fit, "ps.exr")[..., 0], read_map(fit, "pa.exr")[..., 0]
+    lobe = valid & (ps > 0)
+    want_alpha, gain = ward_match(ps)
+    assert np.median(np.abs(alpha / want_alpha - 1)[lobe]) < 0.05
+    # where the fit measured no colour of its own for the highlight, the lobe is painted in the albedo's
+    ks = linear("ks")[..., 1]
+    plain = lobe & (gain * pa * albedo[..., 1] < 0.9) & (gain * pa * albedo[..., 1] > 0.05)
+    assert plain.sum() > 100
+    assert np.median(np.abs(ks[plain] / (gain * pa * albedo[..., 1])[plain] - 1)) < 0.1
+    # our own lobe: the parameters back from their bytes and ranges
+    import OpenImageIO as oiio
+
+    packed = oiio.ImageBuf(str(out / manifest["lobe"]["file"])).get_pixels(oiio.FLOAT)      # (RGBA)
+    lmin, lmax = np.array(manifest["lobe"]["min"]), np.array(manifest["lobe"]["max"])
+    t = packed * (lmax - lmin) + lmin
+    inside = lobe & (np.log10(ps) > lmin[1]) & (np.log10(ps) < lmax[1])
+    assert np.median(np.abs(10 ** t[..., 1] / ps - 1)[inside]) < 0.02
+
+
+def test_a_stepped_relief_integrates_with_its_flats_held_flat_by_the_robust_method(tmp_path, capsys):
+    """Terraces with walls of about 73 degrees (synth.SteppedRelief): the Poisson surface bends the flats around
+    the steps its normals get wrong; the robust integration keeps more of the error at the walls. Reported: each
+    method's bending (RMS height error within each flat terrace, its own offset removed), the terraces' offsets
+    (the steps' height errors) and the RMS error over the whole image, in mm and % of the depth."""
+    from scipy import ndimage
+
+    from dome.export.height import integrate_normals, pixel_pitch_mm
+    from dome.fit.pipeline import fit_stack, read_map
+
+    scene = synth.Scene(camera=synth.CameraModel(width=320, height=240), relief=synth.SteppedRelief())
+    stack = synth.generate(tmp_path / "steps", scene, name="stepped relief")
+    fit_stack(stack, tmp_path / "steps" / "fit")
+    fit = tmp_path / "steps" / "fit"
+    truth = st.read_image(stack.root / stack.truth["height_mm"], encoding="linear")[..., 0]
+    pitch = pixel_pitch_mm(stack.camera)
+    gy, gx = np.gradient(truth)
+    terraces, n = ndimage.label(ndimage.binary_erosion(np.hypot(gx, gy) / pitch < 0.05, iterations=2))
+    assert n == 4                                    # baseplate, disc, plateau, well
+    depth = float(truth.max() - truth.min())
+    normals, valid = read_map(fit, "normals.exr"), read_map(fit, "valid.png")[..., 0]
+
+    def figures(z):
+        e = z - truth
+        offsets = np.array([e[terraces == i].mean() for i in range(1, n + 1)])
+        bend = np.sqrt(np.mean(np.concatenate([(e[terraces == i] - offsets[i - 1]) ** 2 for i in range(1, n + 1)])))
+        return float(bend), offsets - offsets[0], float(np.sqrt(((e - e.mean()) ** 2).mean()))
+    res = {m: integrate_normals(normals, pitch, valid, method=m) for m in ("poisson", "robust")}
+    with capsys.disabled():
+        for m, z in res.items():
+            bend, offsets, whole = figures(z)
+            print(f"\nstepped relief ({depth:.2f} mm deep), {m}: flats bend {bend:.3f} mm ({100 * bend / depth:.1f} %), "
+                  f"terrace offsets {np.round(offsets, 3).tolist()} mm, whole image {whole:.3f} mm "
+                  f"({100 * whole / depth:.1f} %)")
+    assert figures(res["robust"])[0] < 0.85 * figures(res["poisson"])[0]
+    # and through the CLI, the method recorded
+    r = _dome("export", tmp_path / "steps", "--format", "height", "--height-method", "robust",
+              "--out", tmp_path / "h", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "h" / "height.json").read_text())["method"] == "robust"
+    assert np.allclose(st.read_image(tmp_path / "h" / "height.tif", encoding="linear")[..., 0], res["robust"],
+                       atol=1e-3)
