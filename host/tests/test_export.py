@@ -498,7 +498,7 @@ def test_a_stepped_relief_integrates_with_its_flats_held_flat_by_the_robust_meth
         for m, z in res.items():
             bend, offsets, whole = figures(z)
             print(f"\nstepped relief ({depth:.2f} mm deep), {m}: flats bend {bend:.3f} mm ({100 * bend / depth:.1f} %), "
-                  f"terrace offsets {np.round(offsets, 3).tolist()} mm, whole image {whole:.3f} mm "
+                  f"terrace offsets {', '.join(f'{o:+.3f}' for o in offsets)} mm, whole image {whole:.3f} mm "
                   f"({100 * whole / depth:.1f} %)")
     assert figures(res["robust"])[0] < 0.85 * figures(res["poisson"])[0]
     # and through the CLI, the method recorded

@@ -21,20 +21,19 @@ from __future__ import annotations
 
 import json
 import math
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
-
 from .. import stack as st
 from ..atomic import atomic_write_bytes
 from ..colour import REC709_LUMA
 from ..fit.kernels.relighting import SPECULAR_COLOUR_MIN
 from ..fit.strips import MapWriter
 from .dzi import DziWriter
+from .sources import FitMaps
 
 ALPHA_LIMITS = (0.01, 0.5)          # OpenLIME's default alphaLimits, which the gloss map is scaled for
-STRIP_ROWS_PIXELS = 1 << 18
 _MAPS = ("normals", "albedo", "specular_colour", "pa", "ps", "fa", "fs", "valid")
 LOBE = ("pa", "ps", "fa", "fs")
 LOBE_ENCODING = ("log10(1 + pa)", "log10(ps)", "fa", "fs")
@@ -89,44 +88,11 @@ def excess_colour(albedo: np.ndarray, spec: np.ndarray) -> np.ndarray:
     return np.where(measured[..., None], spec * k, albedo)
 
 
-class _FitRows:
-    """The fit folder's maps, read rows [y0, y1) at a time (each (rows, W, C) float32)."""
-
-    def __init__(self, fit: Path):
-        self.inputs = {}
-        for name in _MAPS:
-            path = fit / (f"{name}.png" if name == "valid" else f"{name}.exr")
-            inp = oiio.ImageInput.open(str(path))
-            if inp is None:
-                self.close()
-                raise ValueError(f"{path}: cannot read the fit's map ({oiio.geterror()}): fit the stack again")
-            self.inputs[name] = inp
-        spec = self.inputs["normals"].spec()
-        self.width, self.height = spec.width, spec.height
-
-    def read(self, y0: int, y1: int) -> dict[str, np.ndarray]:
-        out = {}
-        for name, inp in self.inputs.items():
-            n = inp.spec().nchannels
-            a = inp.read_scanlines(0, 0, y0, y1, 0, 0, n, "float")
-            out[name] = np.nan_to_num(np.asarray(a, dtype=np.float32).reshape(y1 - y0, self.width, n))
-        return out
-
-    def strips(self):
-        rows = max(1, STRIP_ROWS_PIXELS // self.width)
-        for y0 in range(0, self.height, rows):
-            yield y0, min(self.height, y0 + rows), self.read(y0, min(self.height, y0 + rows))
-
-    def close(self):
-        for inp in self.inputs.values():
-            inp.close()
-
-
 def write_brdf(fit: Path, out: Path, *, quality: int = 95, tiles: bool = False, progress=None) -> Path:
     """`out`/kd.jpg, ks.jpg, normals.jpg, gloss.jpg (OpenLIME's BRDF layer), lobe.png (ours) and brdf.json."""
     fit, out = Path(fit), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = _FitRows(fit)
+    rows = FitMaps(fit, _MAPS)
     try:
         W, H = rows.width, rows.height
         samples = []
@@ -143,13 +109,17 @@ def write_brdf(fit: Path, out: Path, *, quality: int = 95, tiles: bool = False, 
                                 jpeg if f.endswith(".jpg") else None) for k, (f, c) in files.items()}
         pyramids = {k: DziWriter(out / Path(f).stem, W, H) for k, (f, _) in files.items() if k != "lobe"} \
             if tiles else {}
+        pool = ThreadPoolExecutor(2)
         try:
             for y0, y1, m in rows.strips():
                 images = _brdf_rows(m, lo, span)
-                for k, img in images.items():
-                    writers[k].write(img)
+
+                def write(k):
+                    writers[k].write(images[k])
                     if k in pyramids:
-                        pyramids[k].write(img)
+                        pyramids[k].write(images[k])
+                # (two images at a time: OpenImageIO encodes without the GIL; each image's rows stay in order)
+                list(pool.map(write, images))
                 if progress:
                     progress(y1, H)
             for w in writers.values():
@@ -162,6 +132,8 @@ def write_brdf(fit: Path, out: Path, *, quality: int = 95, tiles: bool = False, 
             for p in pyramids.values():
                 p.abandon()
             raise
+        finally:
+            pool.shutdown()
     finally:
         rows.close()
     manifest = {

@@ -33,9 +33,9 @@ ROBUST_ITERATIONS = 4
 ROBUST_TAU = 0.05     # the reweighting's scale, in pixel pitches of height per pixel (a 3 deg slope error)
 
 
-def _pair_gradients(normals: np.ndarray, pixel_mm: float, valid, min_nz: float):
-    """(p, q, wp, wq): the height step from each pixel to the next one right (p, (H, W), last column 0) and down
-    (q, last row 0), in mm, read as the mean gradient of the two pixels; w: 1 where both pixels give a gradient."""
+def _gradients(normals: np.ndarray, pixel_mm: float, valid, min_nz: float):
+    """(gx, gy, ok): the height's change per pixel right and down (mm) of (.., 3) normals, and where they give one
+    (fitted, finite, nz > min_nz); 0 elsewhere."""
     n = np.asarray(normals, dtype=np.float32)
     nz = n[..., 2]
     ok = np.isfinite(n).all(axis=-1) & (nz > min_nz)
@@ -44,13 +44,27 @@ def _pair_gradients(normals: np.ndarray, pixel_mm: float, valid, min_nz: float):
     safe = np.where(ok, nz, 1.0)
     gx = np.where(ok, -n[..., 0] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)   # dz per column (x right)
     gy = np.where(ok, n[..., 1] / safe, 0.0).astype(np.float32) * np.float32(pixel_mm)    # dz per row (rows go down)
-    p, q = np.zeros_like(gx), np.zeros_like(gy)
-    p[:, :-1] = 0.5 * (gx[:, :-1] + gx[:, 1:])
-    q[:-1, :] = 0.5 * (gy[:-1, :] + gy[1:, :])
-    wp, wq = np.zeros_like(p), np.zeros_like(q)
+    return gx, gy, ok
+
+
+def _pair_steps(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p, q), in place of (gx, gy): the height step from each pixel to the next one right (p, last column 0) and
+    down (q, last row 0), read as the mean gradient of the two pixels."""
+    gx[:, :-1] += gx[:, 1:]
+    gx[:, :-1] *= np.float32(0.5)
+    gx[:, -1] = 0
+    gy[:-1] += gy[1:]
+    gy[:-1] *= np.float32(0.5)
+    gy[-1] = 0
+    return gx, gy
+
+
+def _pair_weights(ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wp, wq): 1 where both pixels of a right (down) pair give a gradient."""
+    wp, wq = np.zeros(ok.shape, np.float32), np.zeros(ok.shape, np.float32)
     wp[:, :-1] = ok[:, :-1] & ok[:, 1:]
     wq[:-1, :] = ok[:-1, :] & ok[1:, :]
-    return p, q, wp, wq
+    return wp, wq
 
 
 def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | None = None,
@@ -60,12 +74,19 @@ def integrate_normals(normals: np.ndarray, pixel_mm: float, valid: np.ndarray | 
     method: "poisson" or "robust" (see the module's docstring)."""
     if method not in METHODS:
         raise ValueError(f"height method {method!r}: one of {', '.join(METHODS)}")
-    p, q, wp, wq = _pair_gradients(normals, pixel_mm, valid, min_nz)
+    return integrate_gradients(*_gradients(normals, pixel_mm, valid, min_nz), pixel_mm, method)
+
+
+def integrate_gradients(gx: np.ndarray, gy: np.ndarray, ok: np.ndarray, pixel_mm: float,
+                        method: str = "poisson") -> np.ndarray:
+    """integrate_normals from the gradients (_gradients; gx and gy are overwritten): (H, W) float32 mm."""
+    p, q = _pair_steps(gx, gy)
     z = _poisson(p, q)
     if method == "robust":
-        z = _robust(z, p, q, wp, wq, ROBUST_TAU * pixel_mm)
+        z = _robust(z, p, q, *_pair_weights(ok), ROBUST_TAU * pixel_mm)
     border = np.concatenate([z[0], z[-1], z[:, 0], z[:, -1]])
-    return z - np.float32(np.median(border))
+    z -= np.float32(np.median(border))
+    return z
 
 
 def _poisson(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -77,17 +98,18 @@ def _poisson(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     div[:, 1:] -= p[:, :-1]
     div += q
     div[1:, :] -= q[:-1, :]
-    del p, q
     H, W = div.shape
-    d = fft.dctn(div, type=2, norm="ortho", workers=-1)
+    d = fft.dctn(div, type=2, norm="ortho", workers=-1, overwrite_x=True)
     del div
     wy = 2.0 * np.cos(np.pi * np.arange(H, dtype=np.float32) / H) - 2.0
     wx = 2.0 * np.cos(np.pi * np.arange(W, dtype=np.float32) / W) - 2.0
-    denom = wy[:, None] + wx[None, :]
-    denom[0, 0] = 1.0
-    d /= denom
+    for y0 in range(0, H, 256):                   # (in row blocks: no (H, W) array of denominators)
+        den = wy[y0:y0 + 256, None] + wx[None, :]
+        if y0 == 0:
+            den[0, 0] = 1.0                        # (the constant term, set to 0: the height's gauge)
+        d[y0:y0 + 256] /= den
     d[0, 0] = 0.0
-    return fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
+    return fft.idctn(d, type=2, norm="ortho", workers=-1, overwrite_x=True).astype(np.float32, copy=False)
 
 
 def _robust(z: np.ndarray, p: np.ndarray, q: np.ndarray, wp: np.ndarray, wq: np.ndarray, tau: float) -> np.ndarray:
@@ -125,9 +147,11 @@ def pixel_pitch_mm(camera: dict | None) -> float:
     return float(camera["position_mm"][2] / camera["fx"])
 
 
-def write_ply(path: Path, height: np.ndarray, pixel_mm: float, colour: np.ndarray | None = None, step: int = 1):
+def write_ply(path: Path, height: np.ndarray, pixel_mm: float, colour: np.ndarray | None = None, step: int = 1,
+              colour_step: int | None = None):
     """A binary little-endian PLY mesh of the height map, every `step`-th pixel a vertex (x right, y up, z the
-    height, mm; origin at the image's centre), two triangles per grid cell; colour (H, W, 3) in [0, 1] sRGB."""
+    height, mm; origin at the image's centre), two triangles per grid cell; colour (H, W, 3) in [0, 1] sRGB, or
+    already taken every step-th pixel (colour_step=1)."""
     z = height[::step, ::step]
     h, w = z.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -140,7 +164,8 @@ def write_ply(path: Path, height: np.ndarray, pixel_mm: float, colour: np.ndarra
     v = np.empty(len(verts), dtype=fields)
     v["x"], v["y"], v["z"] = verts[:, 0], verts[:, 1], verts[:, 2]
     if colour is not None:
-        c = np.clip(colour[::step, ::step].reshape(-1, 3) * 255 + 0.5, 0, 255).astype(np.uint8)
+        cs = step if colour_step is None else colour_step
+        c = np.clip(colour[::cs, ::cs].reshape(-1, 3) * 255 + 0.5, 0, 255).astype(np.uint8)
         v["red"], v["green"], v["blue"] = c[:, 0], c[:, 1], c[:, 2]
     f = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     f["n"], f["i"] = 3, faces
@@ -191,25 +216,37 @@ def write_height_export(fit_dir: Path, out: Path, *, mesh_vertices: int = MESH_V
 
     from .. import stack as st
     from ..atomic import atomic_write_json, replacing
-    from ..fit.pipeline import read_map
+    from .sources import FitMaps
 
+    if method not in METHODS:
+        raise ValueError(f"height method {method!r}: one of {', '.join(METHODS)}")
     manifest = json.loads((Path(fit_dir) / "fit.json").read_text())
     camera = (manifest.get("geometry") or {}).get("camera")
     pitch = pixel_pitch_mm(camera)
-    normals = read_map(fit_dir, "normals.exr")
-    valid = read_map(fit_dir, "valid.png")[..., 0]
-    height = integrate_normals(normals, pitch, valid, method=method)
+    maps = FitMaps(fit_dir, ("normals", "valid", "albedo"))
+    try:
+        H, W = maps.height, maps.width
+        step = max(1, int(np.ceil(np.sqrt(H * W / mesh_vertices))))
+        gx, gy = np.empty((H, W), np.float32), np.empty((H, W), np.float32)
+        ok = np.empty((H, W), bool)
+        albedo = []                                             # (the mesh's pixels only)
+        for y0, y1, m in maps.strips():                         # (the maps strip by strip: no whole normal map)
+            gx[y0:y1], gy[y0:y1], ok[y0:y1] = _gradients(m["normals"], pitch, m["valid"][..., 0], MIN_NZ)
+            first = -y0 % step
+            albedo.append(m["albedo"][first::step, ::step])
+    finally:
+        maps.close()
+    height = integrate_gradients(gx, gy, ok, pitch, method)
+    del gx, gy, ok
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     st.write_image(out / "height.tif", height, "float", attributes={"dome:units": "mm", "dome:pixel_mm": pitch})
     lo, hi = float(height.min()), float(height.max())
     st.write_image(out / "height_preview.png", (height - lo) / max(hi - lo, 1e-9), "uint16")
-    albedo = read_map(fit_dir, "albedo.exr")
+    albedo = np.concatenate(albedo)
     colour = st.linear_to_srgb(np.clip(albedo / max(float(np.percentile(albedo, 99.5)), 1e-9), 0, 1))
-    H, W = height.shape
-    step = max(1, int(np.ceil(np.sqrt(H * W / mesh_vertices))))
     with replacing(out / "height.ply") as tmp:
-        write_ply(tmp, height, pitch, colour, step)
+        write_ply(tmp, height, pitch, colour, step, colour_step=1)
     with replacing(out / "height.stl") as tmp:
         write_stl(tmp, height, pitch, step)
     info = {"pixel_mm": pitch, "method": method, "mesh_step": step, "height_range_mm": [lo, hi],

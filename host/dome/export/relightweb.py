@@ -16,6 +16,7 @@ three coefficients of a plane and whose default 4:2:0 subsampling halves two of 
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,7 @@ def write_relight_web(fit: RtiFit, out: Path, *, normals: Path | None = None, qu
     writers = [MapWriter(out / f"{n}.jpg", fit.width, fit.height, ["R", "G", "B"], "uint8", jpeg) for n in names]
     pyramids = [DziWriter(out / n, fit.width, fit.height) for n in names] if tiles else []
     normals_in = oiio.ImageInput.open(str(normals)) if normals is not None else None
+    pool = ThreadPoolExecutor(2)
     try:
         s32, b32 = scale.astype(np.float32), bias.astype(np.float32)
         for y0, y1, a in fit.strips():
@@ -71,10 +73,12 @@ def write_relight_web(fit: RtiFit, out: Path, *, normals: Path | None = None, qu
             if normals_in is not None:
                 n = normals_in.read_scanlines(0, 0, y0, y1, 0, 0, 3, "float")
                 images.append(np.clip((np.nan_to_num(np.asarray(n).reshape(y1 - y0, fit.width, 3)) + 1) / 2, 0, 1))
-            for w, img in zip(writers, images):
-                w.write(img)
-            for p, img in zip(pyramids, images):
-                p.write(img)
+            def write(i):
+                writers[i].write(images[i])
+                if pyramids:
+                    pyramids[i].write(images[i])
+            # (two images at a time: OpenImageIO encodes without the GIL; each image's rows stay in order)
+            list(pool.map(write, range(len(images))))
             if progress:
                 progress(y1, fit.height)
         for w in writers:
@@ -88,6 +92,7 @@ def write_relight_web(fit: RtiFit, out: Path, *, normals: Path | None = None, qu
             p.abandon()
         raise
     finally:
+        pool.shutdown()
         if normals_in is not None:
             normals_in.close()
     info = {"width": fit.width, "height": fit.height, "format": "jpg", "type": fit.basis.name,

@@ -178,11 +178,13 @@ def _fit_strip(basis: Basis, samples: np.ndarray, pinv: np.ndarray) -> np.ndarra
     product of the (terms, K) pseudo-inverse with the samples."""
     K, P = samples.shape[:2]
     if basis.colorspace == "lrgb":
-        # The pixel's colour is fixed and its brightness lit: sample k = L_k * c, L_k the least-squares scalar.
+        # The pixel's colour c is fixed and its brightness lit: sample k = L_k * c, L_k = (s_k . c) / (c . c) the
+        # least-squares scalar; and pinv @ L = sum over channels of c_ch (pinv @ s_ch) / (c . c): one product.
         mean = samples.sum(axis=0)
         c = mean / np.maximum(mean.max(axis=-1, keepdims=True), np.float32(1e-6))
         cc = np.maximum((c * c).sum(axis=-1), np.float32(1e-6))
-        lum = np.einsum("kpc,pc->kp", samples, c) / cc                      # (K, P)
-        return np.concatenate([c, (pinv @ lum).T], axis=-1)
+        a = (pinv @ samples.reshape(K, P * 3)).reshape(basis.terms, P, 3)
+        lum = (a[..., 0] * c[:, 0] + a[..., 1] * c[:, 1] + a[..., 2] * c[:, 2]) / cc      # (terms, P)
+        return np.concatenate([c, lum.T], axis=-1)
     coeffs = pinv @ samples.reshape(K, P * 3)                               # (terms, P * 3)
     return coeffs.reshape(basis.terms, P, 3).transpose(1, 0, 2).reshape(P, basis.channels)

@@ -86,3 +86,45 @@ def write_export_manifest(src: ExportSource, fmt: str, out: Path) -> Path:
     path = out / "export.json" if out.is_dir() else out.with_name(out.name + ".export.json")
     atomic_write_json(path, doc)
     return path
+
+
+class FitMaps:
+    """A fit folder's maps (names: "normals", "albedo", ... for NAME.exr, "valid" for valid.png), read rows
+    [y0, y1) at a time, each (rows, W, C) float32 with NaN as 0: exports of any size in bounded memory."""
+
+    STRIP_PIXELS = 1 << 18
+
+    def __init__(self, fit: Path, names):
+        import OpenImageIO as oiio
+
+        self.inputs = {}
+        for name in names:
+            path = Path(fit) / (f"{name}.png" if name == "valid" else f"{name}.exr")
+            inp = oiio.ImageInput.open(str(path))
+            if inp is None:
+                self.close()
+                raise ExportError(f"{path}: cannot read the fit's map ({oiio.geterror()}): fit the stack again")
+            self.inputs[name] = inp
+        spec = next(iter(self.inputs.values())).spec()
+        self.width, self.height = spec.width, spec.height
+
+    def read(self, y0: int, y1: int) -> dict:
+        import numpy as np
+
+        out = {}
+        for name, inp in self.inputs.items():
+            n = inp.spec().nchannels
+            a = inp.read_scanlines(0, 0, y0, y1, 0, 0, n, "float")
+            out[name] = np.nan_to_num(np.asarray(a, dtype=np.float32).reshape(y1 - y0, self.width, n))
+        return out
+
+    def strips(self):
+        """(y0, y1, maps) top down, about STRIP_PIXELS pixels each."""
+        rows = max(1, self.STRIP_PIXELS // self.width)
+        for y0 in range(0, self.height, rows):
+            y1 = min(self.height, y0 + rows)
+            yield y0, y1, self.read(y0, y1)
+
+    def close(self):
+        for inp in self.inputs.values():
+            inp.close()
