@@ -295,14 +295,20 @@ def test_relight_s_web_format_relights_in_relight_and_openlime_as_our_fit_does(f
     assert np.abs(normals - st.read_image(fitted / "fit" / "normals.exr", encoding="linear")).mean() < 0.02
 
 
-def test_a_real_capture_in_relight_s_web_format_and_as_an_rti_file_relights_as_our_hsh_does(tmp_path):
+def test_a_real_capture_in_relight_s_web_format_and_as_an_rti_file_relights_as_our_fits_do(tmp_path):
     from dome.export.lpfolder import export_directions
 
-    r = _dome("export", ITEM9, "--format", "relight,rti", "--out", tmp_path / "item9", "--quiet")
+    r = _dome("export", ITEM9, "--format", "relight,rti,relight-ptm", "--out", tmp_path / "item9", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [str(tmp_path / "item9" / "relight"), str(tmp_path / "item9" / "rti" / "object.rti")]
+    assert r.stdout.split() == [str(tmp_path / "item9" / "relight"), str(tmp_path / "item9" / "rti" / "object.rti"),
+                                str(tmp_path / "item9" / "relight-ptm")]
     stack = st.open_stack(ITEM9)
     fit, dirs = fit_rti(stack, "hsh", tmp_path), export_directions(stack)
+    ptm = fit_rti(stack, "ptm", tmp_path)
+    for k in (5, 30):
+        mine = ptm.render(dirs[k])
+        assert _psnr(_rendered(tmp_path / "item9" / "relight-ptm", dirs[k], tmp_path / f"p{k}.png"), mine) >= 35
+        assert _psnr(_openlime_rti(tmp_path / "item9" / "relight-ptm", dirs[k]), mine) >= 35
     run("relight-cli", tmp_path / "item9" / "rti" / "object.rti", tmp_path / "converted", signals_ok=("SIGFPE",))
     for k in (0, 20, 40):
         mine = fit.render(dirs[k])
@@ -508,3 +514,29 @@ def test_a_stepped_relief_integrates_with_its_flats_held_flat_by_the_robust_meth
     assert json.loads((tmp_path / "h" / "height.json").read_text())["method"] == "robust"
     assert np.allclose(st.read_image(tmp_path / "h" / "height.tif", encoding="linear")[..., 0], res["robust"],
                        atol=1e-3)
+
+
+def test_a_real_capture_s_fit_exports_its_brdf_maps_and_height(tmp_path):
+    """item9 fitted (far light, no camera model: the height in pixels), then its BRDF maps decoded as OpenLIME's
+    shader decodes them and its height map read back: the coin lies flat, its relief a few pixel pitches high."""
+    from dome.fit.pipeline import read_map
+
+    r = _dome("fit", ITEM9, "--out", tmp_path / "fit9", "--quiet", "--no-report", "--export", "brdf,height")
+    assert r.returncode == 0, r.stderr
+    fit, out = tmp_path / "fit9", tmp_path / "fit9" / "export"
+    ol = json.loads((out / "brdf" / "brdf.json").read_text())["openlime"]
+    c = st.read_image(out / "brdf" / ol["channels"]["kd"], encoding="linear")
+    kd = np.where(c < 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    valid = read_map(fit, "valid.png")[..., 0] > 0
+    assert np.abs(kd - np.clip(read_map(fit, "albedo.exr"), 0, 1))[valid].mean() < 0.01
+    n = st.read_image(out / "brdf" / ol["channels"]["normals"], encoding="linear") * 2 - 1
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((n * read_map(fit, "normals.exr")).sum(-1), -1, 1)))[valid].mean() < 2
+    height = st.read_image(out / "height" / "height.tif", encoding="linear")[..., 0]
+    info = json.loads((out / "height" / "height.json").read_text())
+    assert info["camera"] is False and info["pixel_mm"] == 1.0 and np.isfinite(height).all()
+    gy, gx = np.gradient(height)
+    slope = np.degrees(np.arctan(np.hypot(gx, gy)))
+    assert np.median(slope[valid]) < 15 and np.ptp(height) < 0.5 * max(height.shape)
+    verts, faces = _read_ply(out / "height" / "height.ply")
+    assert len(verts) == height.size and np.allclose(verts[:, 2], height.ravel(), atol=1e-5)
