@@ -61,6 +61,6 @@ def add_commands(sub):
                         ", ".join(k for k, f in FORMATS.items() if f.tiles) + ")")
     c.add_argument("--height-method", choices=METHODS, default="poisson",
                    help="the height map's integration: poisson (smooth reliefs) or robust (reliefs with steps; "
-                        "slower)")
+                        "slow: about a minute a megapixel)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_export)
