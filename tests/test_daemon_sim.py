@@ -425,3 +425,44 @@ def test_the_config_schema_takes_every_documented_kind_of_value(tmp_path):
     assert cfg.policy.release_ms == 30 and cfg.policy.camera_cycle_s == 0.7
     assert cfg.policy.verify.fiducial_box == (1, 2, 30, 40) and cfg.policy.verify.shift_limit_px == 1.0
     assert cfg.sim_faults == ["misfire:lamp=3"]
+
+
+def test_live_view_and_focus_figure_through_the_daemon_and_none_while_capturing(domed, tmp_path):
+    """camera.preview on the simulated dome: a JPEG of the object and the focus figure of its centre (or a box
+    given), the best so far kept until a reset; a box outside the frame is refused by name; while a session
+    captures the live view is refused (it stops when one starts), and comes back after."""
+    import base64
+
+    sock, _, _ = domed
+    with DomeClient(str(sock)) as c:
+        first = c.call("camera.preview", reset=True)
+        img = st.read_image_bytes(base64.b64decode(first["jpeg"]), ".jpg")
+        assert img.shape == (first["height"], first["width"], 3) == (120, 160, 3)
+        assert first["sharpness"] > 0 and first["best"] == first["sharpness"]
+        assert first["box"] == [60, 45, 100, 75]                              # the centre quarter
+        boxed = c.call("camera.preview", box=[0, 0, 80, 60])
+        assert boxed["box"] == [0, 0, 80, 60] and boxed["best"] >= max(first["sharpness"], boxed["sharpness"])
+        with pytest.raises(DaemonError, match="inside the 160x120 frame") as e:
+            c.call("camera.preview", box=[100, 100, 400, 300])
+        assert e.value.code == -32602
+        c.subscribe()
+        c.call("session.start", object="coin", lamps=list(range(0, 64, 4)))
+        refused = False
+        for ev in c.events():
+            if ev["ev"] == "frame_verified" and not refused:
+                with pytest.raises(DaemonError, match="is capturing: no live view") as e:
+                    c.call("camera.preview")
+                assert e.value.code == -32000                                  # (busy)
+                refused = True
+            if ev["ev"] == "session_finished":
+                break
+        assert refused and ev["state"] == "done"
+        assert c.call("camera.preview")["sharpness"] > 0
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "preview", "--socket", str(sock), "--out",
+                        str(tmp_path / "p.jpg")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert st.read_image(tmp_path / "p.jpg").shape == (120, 160, 3) and "sharpness" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "focus", "--socket", str(sock), "--frames", "3",
+                        "--interval", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert len(r.stdout.splitlines()) == 3 and all("best so far" in ln for ln in r.stdout.splitlines())

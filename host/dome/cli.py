@@ -379,6 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
     from .calibration.cli import add_commands as add_calibration_commands
     from .export.cli import add_commands as add_export_commands
     from .fit.cli import add_commands as add_fit_commands
+    from .shotcli import add_commands as add_shot_commands
+    add_shot_commands(sub)
     add_fit_commands(sub)
     add_export_commands(sub)
     add_calibration_commands(sub)

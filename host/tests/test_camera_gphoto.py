@@ -113,3 +113,11 @@ def test_a_camera_that_goes_away_is_reported_unplugged_then_reopened_when_back(v
         assert ev.kind != "timeout", "no FILE_ADDED after the camera came back"
         ev = cam.wait_for_event(timeout=5)
     assert _decoded(cam.download(ev.folder, ev.name), tmp_path).shape == (289, 279, 3)
+
+
+def test_live_view_on_a_camera_without_one_is_a_plain_camera_error(vcam):
+    """libgphoto2's virtual camera has no capture_preview ("Unsupported operation"): the backend says the camera
+    has no live view, for the daemon to pass on."""
+    cam, _ = vcam
+    with pytest.raises(CameraError, match="no live view"):
+        cam.preview()

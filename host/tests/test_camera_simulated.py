@@ -68,3 +68,34 @@ def test_preload_decodes_the_whole_stack_when_the_camera_opens(tmp_path):
         assert cam._lamp_image(0).shape == (4, 5, 3)
         time.sleep(0.05)
         assert reads == [0]                  # served from what open() decoded, and not decoded again
+
+
+def test_the_focus_figure_of_the_live_view_peaks_at_the_sharp_setting_and_falls_on_both_sides(tmp_path):
+    """The simulated camera's live view blurred as by the focus ring (defocus_px, the test's own setting): the
+    normalised gradient energy of the centre peaks at 0 and falls monotonically either way of it, on an object of
+    either contrast (the coin's centre at half its albedo peaks at the same setting, with figures of the same
+    size: the figure does not scale with the scene's brightness)."""
+    from dome.focus import FocusTracker, sharpness
+    from dome.sim import synth
+
+    def figures(albedo_scale):
+        relief = synth.Relief(silver_albedo=tuple(albedo_scale * a for a in synth.Relief().silver_albedo))
+        stack = synth.generate(tmp_path / f"s{albedo_scale}", synth.Scene(camera=synth.CameraModel(320, 240),
+                                                                         relief=relief, noise=False))
+        cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, stack, read_noise=0.0005)
+        out = []
+        for ring in (-4, -2, -1, 0, 1, 2, 4):            # the ring's positions either side of sharp focus
+            cam.defocus_px = abs(ring)
+            out.append(sharpness(st.read_image_bytes(cam.preview(), ".jpg")))
+        return np.array(out)
+    f = figures(1.0)
+    assert f.argmax() == 3 and (np.diff(f[:4]) > 0).all() and (np.diff(f[3:]) < 0).all(), f
+    g = figures(0.5)
+    assert g.argmax() == 3 and (np.diff(g[:4]) > 0).all() and (np.diff(g[3:]) < 0).all(), g
+    assert np.allclose(f, g, rtol=0.35), (f, g)
+    tracker = FocusTracker()
+    for v in f:
+        tracker.update(v)
+    assert tracker.best == f.max() and tracker.last == f[-1] and tracker.frames == 7
+    with pytest.raises(ValueError, match="inside"):
+        sharpness(np.zeros((10, 10)), (5, 5, 20, 20))

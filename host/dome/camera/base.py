@@ -49,6 +49,10 @@ class Camera(ABC):
         """The camera's full configuration, for the session record."""
         return {}
 
+    def preview(self) -> bytes:
+        """One live-view frame, as the camera's JPEG. Raises CameraError when the camera has no live view."""
+        raise CameraError(f"the {self.name} camera has no live view")
+
     def reset_usb(self) -> str | None:
         """Reset the camera's USB connection (a wedged camera: on the bus, not answering); returns what was reset,
         None when this camera cannot be reset. Raises CameraError when the reset fails."""

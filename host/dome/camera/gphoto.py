@@ -130,6 +130,17 @@ class GPhotoCamera(Camera):
         f = self._retry(f"download of {name}", self.camera.file_get, folder, name, self.gp.GP_FILE_TYPE_NORMAL)
         return bytes(f.get_data_and_size())
 
+    def preview(self) -> bytes:
+        """A live-view frame (libgphoto2's capture_preview), JPEG as the camera sends it."""
+        self._ensure()
+        try:
+            f = self.camera.capture_preview()
+        except self.gp.GPhoto2Error as exc:
+            if exc.code == self.gp.GP_ERROR_NOT_SUPPORTED:
+                raise CameraError(f"this camera (or its libgphoto2 driver) has no live view: {exc}") from None
+            raise CameraError(f"live view failed: {exc}") from None
+        return bytes(f.get_data_and_size())
+
     def delete(self, folder: str, name: str):
         self._ensure()
         self._retry(f"deletion of {name}", self.camera.file_delete, folder, name)

@@ -109,6 +109,7 @@ class SimulatedCamera(Camera):
         self._events: queue.Queue[CameraEvent] = queue.Queue()
         self._card: dict[str, bytes] = {}
         self._cache: dict[int, np.ndarray] = {}
+        self._preview_base: tuple[np.ndarray, int] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._unplugged_until: float | None = None
@@ -202,7 +203,48 @@ class SimulatedCamera(Camera):
         """Another object in the dome: replay `stack` from the next exposure on."""
         shape = stack.shape()
         self._cache = {}
+        self._preview_base = None
         self.stack, self._shape = stack, shape
+
+    # -------------------------------------------------------------- live view
+    PREVIEW_WIDTH = 1024          # live view's width at most, as a camera's is smaller than its photographs
+    PREVIEW_LAMPS = 8             # lamps whose mean stands for the light to frame by
+
+    defocus_px = 0.0              # the live view's blur (Gaussian sigma, pixels of the full frame): the focus ring
+
+    def preview(self) -> bytes:
+        """A live-view frame: the object under the mean light of a few lamps spread over the dome (the modelling
+        light is not built yet), at most PREVIEW_WIDTH wide, blurred by defocus_px, with sensor noise; JPEG."""
+        from scipy import ndimage
+
+        self._check_plugged()
+        base, factor = self._preview_image()
+        img = base
+        if self.defocus_px > 0:
+            sigma = self.defocus_px / factor
+            img = ndimage.gaussian_filter(base, (sigma, sigma, 0), mode="nearest")
+        rng = np.random.default_rng()
+        img = np.clip(img + rng.normal(0, self.read_noise, img.shape).astype(np.float32), 0, 1)
+        fd, path = tempfile.mkstemp(suffix=".jpg", dir=_SCRATCH)
+        os.close(fd)
+        try:
+            write_image(Path(path), linear_to_srgb(img), "uint8", {"Compression": "jpeg:90"}, durable=False)
+            return Path(path).read_bytes()
+        finally:
+            Path(path).unlink(missing_ok=True)
+
+    def _preview_image(self) -> tuple[np.ndarray, int]:
+        """(the sharp live-view image, the factor it is reduced by), made once per object."""
+        if self._preview_base is None:
+            lamps = self.stack.lamp_indices
+            pick = lamps[::max(1, len(lamps) // self.PREVIEW_LAMPS)][:self.PREVIEW_LAMPS]
+            img = np.mean([self._lamp_image(lamp) for lamp in pick], axis=0).astype(np.float32)
+            img *= np.float32(0.5 / max(float(np.percentile(img, 99)), 1e-6))      # (exposed for the live view)
+            factor = max(1, -(-img.shape[1] // self.PREVIEW_WIDTH))
+            h, w = img.shape[0] // factor * factor, img.shape[1] // factor * factor
+            img = img[:h, :w].reshape(h // factor, factor, w // factor, factor, 3).mean(axis=(1, 3))
+            self._preview_base = (np.ascontiguousarray(img, dtype=np.float32), factor)
+        return self._preview_base
 
     # -------------------------------------------------------------- rendering
     def _lamp_image(self, lamp: int) -> np.ndarray | None:

@@ -298,6 +298,41 @@ def calibration_activate(d, id):
     return calibration_summary(d)
 
 
+# ---------------------------------------------------------------------------------------------- shot set-up
+@method("camera.preview",
+        box=Param(list_of(whole(0, 1 << 16), 4, 4, "box must be [x0, y0, x1, y1], pixels of the live view"), None),
+        reset=Param(boolean, False))
+def camera_preview(d, box, reset):
+    """One live-view frame (JPEG, base64) and the focus figure of its box (default: the centre), with the best
+    since the last reset. Refused while a session captures (the live view stops when one starts)."""
+    import base64
+
+    from ..camera import CameraError
+    from ..focus import centre_box, sharpness
+    from ..stack import read_image_bytes
+
+    if d.current:
+        raise RpcError(BUSY, f"session {d.current['session']} is capturing: no live view until it ends")
+    cam = d.devices.camera
+    if cam is None:
+        raise RpcError(NOT_AVAILABLE, "no camera is open")
+    try:
+        data = cam.preview()
+    except CameraError as exc:
+        raise RpcError(NOT_AVAILABLE, str(exc)) from None
+    img = read_image_bytes(data, ".jpg")
+    H, W = img.shape[:2]
+    region = tuple(box) if box else centre_box(W, H)
+    try:
+        figure = sharpness(img, region)
+    except ValueError as exc:
+        raise RpcError(INVALID_PARAMS, str(exc)) from None
+    if reset:
+        d.focus.reset()
+    return {"jpeg": base64.b64encode(data).decode(), "width": W, "height": H, "box": list(region),
+            "sharpness": round(figure, 6), "best": round(d.focus.update(figure), 6)}
+
+
 # ---------------------------------------------------------------------------------------------- the simulator
 @method("sim.place", stack=Param(text(4096, non_empty=True, rule="stack must be the path of a stack folder")))
 def sim_place(d, stack):

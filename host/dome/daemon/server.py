@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from .. import events
+from ..focus import FocusTracker
 from ..ownership import OwnedElsewhere, OwnerLock
 from ..session import Session
 from . import api
@@ -47,6 +48,7 @@ class Daemon:
         self._folder_lock = OwnerLock(Path(cfg.sessions_dir) / FOLDER_LOCK)
         self.modbus = None                     # the Modbus TCP view ([modbus] listen), when configured
         self.notifier = Notifier(NotifyConfig.from_dict(cfg.notify))
+        self.focus = FocusTracker()            # the focus aid's best figure since the operator's last reset
         from ..calibration.store import CalibrationStore
 
         self.store = CalibrationStore(cfg.calibrations_dir)

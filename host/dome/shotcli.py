@@ -1,0 +1,79 @@
+"""`dome preview` and `dome focus`: the camera's live view and the focus aid through domed (added to the `dome` CLI's
+parser)."""
+from __future__ import annotations
+
+import base64
+import sys
+import time
+from pathlib import Path
+
+from .console import DEFAULT_SOCKET, client_for
+
+
+def _box(text: str | None) -> dict:
+    """The `box` parameter of camera.preview, or none (the daemon's default: the centre)."""
+    if text is None:
+        return {}
+    try:
+        box = [int(v) for v in text.split(",")]
+    except ValueError:
+        box = []
+    if len(box) != 4:
+        raise SystemExit(f"dome: --box {text!r}: give X0,Y0,X1,Y1 in pixels of the live view")
+    return {"box": box}
+
+
+def cmd_preview(args) -> int:
+    from .client import DaemonError
+
+    try:
+        with client_for(args) as c:
+            frame = c.call("camera.preview", **_box(args.box))
+    except DaemonError as exc:
+        print(f"dome preview: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.write_bytes(base64.b64decode(frame["jpeg"]))
+    print(f"{out} ({frame['width']}x{frame['height']}); sharpness {frame['sharpness']:.4g} in box "
+          f"{','.join(map(str, frame['box']))}")
+    return 0
+
+
+def cmd_focus(args) -> int:
+    """The focus figure live as a bar against the best so far, until Ctrl-C (or --frames)."""
+    from .client import DaemonError
+
+    tty = sys.stdout.isatty()
+    n = 0
+    try:
+        with client_for(args) as c:
+            while args.frames is None or n < args.frames:
+                frame = c.call("camera.preview", reset=n == 0, **_box(args.box))
+                n += 1
+                s, best = frame["sharpness"], frame["best"]
+                filled = int(round(32 * min(1.0, s / best))) if best > 0 else 0
+                line = f"focus [{'#' * filled}{'-' * (32 - filled)}] {s:.4g} (best so far {best:.4g})"
+                print(f"\r{line}" if tty else line, end="" if tty else "\n", flush=True)
+                time.sleep(args.interval)
+    except DaemonError as exc:
+        print(f"\ndome focus: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        pass
+    if tty:
+        print()
+    return 0
+
+
+def add_commands(sub):
+    c = sub.add_parser("preview", help="one frame of the camera's live view, with its focus figure")
+    c.add_argument("--out", default="preview.jpg")
+    c.add_argument("--box", help="X0,Y0,X1,Y1: the focus figure's region (default: the centre)")
+    c.add_argument("--socket", default=DEFAULT_SOCKET)
+    c.set_defaults(func=cmd_preview)
+    c = sub.add_parser("focus", help="the focus aid: the live view's sharpness as a bar, with the best so far")
+    c.add_argument("--box", help="X0,Y0,X1,Y1: the region to focus on (default: the centre)")
+    c.add_argument("--frames", type=int, help="stop after N frames (default: until Ctrl-C)")
+    c.add_argument("--interval", type=float, default=0.1, help="seconds between frames (default 0.1)")
+    c.add_argument("--socket", default=DEFAULT_SOCKET)
+    c.set_defaults(func=cmd_focus)
