@@ -376,14 +376,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_controller_commands(sub)
     _add_daemon_commands(sub)
     _add_simulator_commands(sub)
-    from .calibration.cli import add_commands as add_calibration_commands
-    from .export.cli import add_commands as add_export_commands
-    from .fit.cli import add_commands as add_fit_commands
-    from .shotcli import add_commands as add_shot_commands
-    add_shot_commands(sub)
-    add_fit_commands(sub)
-    add_export_commands(sub)
-    add_calibration_commands(sub)
+    from . import shotcli
+    from .calibration import cli as calibration_cli
+    from .export import cli as export_cli
+    from .fit import cli as fit_cli
+    for commands in (shotcli, fit_cli, export_cli, calibration_cli):     # (each module adds its subcommands)
+        commands.add_commands(sub)
     return p
 
 
