@@ -466,3 +466,50 @@ def test_live_view_and_focus_figure_through_the_daemon_and_none_while_capturing(
                         "--interval", "0"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert len(r.stdout.splitlines()) == 3 and all("best so far" in ln for ln in r.stdout.splitlines())
+
+
+def test_camera_settings_and_presets_through_the_daemon(tmp_path, stack):
+    """camera.config.get lists the simulated camera's settings; camera.config.set takes names or paths, refuses a
+    value the setting does not offer (naming the setting and its choices) and then changes nothing; presets come
+    from [camera.presets.NAME] and from camera.preset.save, and apply as they were; all refused while capturing."""
+    conf = tmp_path / "domed.toml"
+    conf.write_text('[camera.presets.coins]\niso = "400"\naperture = "f/11"\n')
+    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit", "--config", str(conf))
+    try:
+        with DomeClient(str(sock)) as c:
+            settings = {s["name"]: s for s in c.call("camera.config.get")}
+            assert settings["imgsettings/iso"]["value"] == "100" and "6400" in settings["imgsettings/iso"]["choices"]
+            assert c.call("camera.config.set", values={"iso": "800", "capturesettings/aperture": "f/5.6"})["set"] == \
+                {"imgsettings/iso": "800", "capturesettings/aperture": "f/5.6"}
+            with pytest.raises(DaemonError, match=r"imgsettings/whitebalance = 'Sunny': one of Auto, Daylight") as e:
+                c.call("camera.config.set", values={"iso": "200", "whitebalance": "Sunny"})
+            assert e.value.code == -32602
+            with pytest.raises(DaemonError, match="values must be an object of settings"):
+                c.call("camera.config.set", values=[1, 2])
+            now = {s["name"]: s["value"] for s in c.call("camera.config.get")}
+            assert now["imgsettings/iso"] == "800"                               # the bad request changed nothing
+            assert c.call("camera.preset.save", preset="bright")["saved"] == "bright"
+            presets = c.call("camera.presets")
+            assert presets["coins"] == {"settings": {"iso": "400", "aperture": "f/11"}, "source": "config"}
+            assert presets["bright"]["source"] == "saved" and presets["bright"]["settings"]["imgsettings/iso"] == "800"
+            applied = c.call("camera.preset.apply", preset="coins")
+            assert applied["set"] == {"imgsettings/iso": "400", "capturesettings/aperture": "f/11"}
+            c.call("camera.preset.apply", preset="bright")
+            assert {s["name"]: s["value"] for s in c.call("camera.config.get")}["imgsettings/iso"] == "800"
+            with pytest.raises(DaemonError, match="no preset 'nope'; presets: bright, coins"):
+                c.call("camera.preset.apply", preset="nope")
+            c.subscribe()
+            c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
+            for ev in c.events():
+                if ev["ev"] == "frame_verified":
+                    with pytest.raises(DaemonError, match="is capturing") as e:
+                        c.call("camera.config.set", values={"iso": "100"})
+                    assert e.value.code == -32000
+                    break
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "camera", "get", "iso", "--socket", str(sock)],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and r.stdout.split()[:2] == ["imgsettings/iso", "800"], r.stdout + r.stderr
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    assert json.loads((sessions / "camera-presets.json").read_text())["bright"]["imgsettings/iso"] == "800"

@@ -1,5 +1,5 @@
-"""`dome preview` and `dome focus`: the camera's live view and the focus aid through domed (added to the `dome` CLI's
-parser)."""
+"""`dome preview`, `dome focus` and `dome camera`: the camera's live view, the focus aid and the camera's settings
+and presets, through domed (added to the `dome` CLI's parser)."""
 from __future__ import annotations
 
 import base64
@@ -65,7 +65,52 @@ def cmd_focus(args) -> int:
     return 0
 
 
+def _setting_line(s: dict) -> str:
+    allowed = (", ".join(map(str, s["choices"])) if s["choices"] else
+               f"{s['range'][0]:g}..{s['range'][1]:g}" if s["range"] else s["kind"])
+    return f"{s['name']:40s} {str(s['value']):16s} {'(read-only) ' if s['readonly'] else ''}[{allowed}]"
+
+
+def cmd_camera(args) -> int:
+    from .client import DaemonError
+
+    try:
+        with client_for(args) as c:
+            if args.action == "get":
+                for s in c.call("camera.config.get"):
+                    if not args.names or any(s["name"] == n or s["name"].endswith("/" + n) for n in args.names):
+                        print(_setting_line(s))
+            elif args.action == "set":
+                values = {}
+                for item in args.names:
+                    k, eq, v = item.partition("=")
+                    if not eq:
+                        raise SystemExit(f"dome camera set: {item!r}: give NAME=VALUE")
+                    values[k] = v
+                for k, v in c.call("camera.config.set", values=values)["set"].items():
+                    print(f"{k} = {v}")
+            elif args.action == "presets":
+                for name, p in c.call("camera.presets").items():
+                    print(f"{name} ({p['source']}): " + ", ".join(f"{k}={v}" for k, v in p["settings"].items()))
+            else:
+                if len(args.names) != 1:
+                    raise SystemExit(f"dome camera {args.action}: give one preset name")
+                r = c.call(f"camera.preset.{args.action}", preset=args.names[0])
+                print(f"saved {r['saved']} ({r['settings']} settings)" if args.action == "save" else
+                      f"applied {r['preset']}: " + ", ".join(f"{k}={v}" for k, v in r["set"].items()))
+    except DaemonError as exc:
+        print(f"dome camera: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def add_commands(sub):
+    c = sub.add_parser("camera", help="the camera's settings and named presets, through domed")
+    c.add_argument("action", choices=["get", "set", "presets", "save", "apply"],
+                   help="get [NAME…]: settings with their choices; set NAME=VALUE…; presets; save NAME; apply NAME")
+    c.add_argument("names", nargs="*", metavar="ARG")
+    c.add_argument("--socket", default=DEFAULT_SOCKET)
+    c.set_defaults(func=cmd_camera)
     c = sub.add_parser("preview", help="one frame of the camera's live view, with its focus figure")
     c.add_argument("--out", default="preview.jpg")
     c.add_argument("--box", help="X0,Y0,X1,Y1: the focus figure's region (default: the centre)")

@@ -121,3 +121,22 @@ def test_live_view_on_a_camera_without_one_is_a_plain_camera_error(vcam):
     cam, _ = vcam
     with pytest.raises(CameraError, match="no live view"):
         cam.preview()
+
+
+def test_the_camera_s_settings_as_its_widgets_have_them_checked_before_they_are_set(vcam):
+    """The virtual camera's widget tree: its f-number is a choice, set and read back; a value it does not offer,
+    a read-only setting and an unknown name are refused by name, with what is allowed."""
+    cam, _ = vcam
+    settings = {s.name: s for s in cam.settings()}
+    f = settings["capturesettings/f-number"]
+    assert f.kind == "choice" and "f/5.6" in f.choices and not f.readonly
+    assert settings["status/cameramodel"].readonly and settings["status/cameramodel"].value == "VC"
+    after = {s.name: s.value for s in cam.apply_settings({"f-number": "f/5.6"})}
+    assert after["capturesettings/f-number"] == "f/5.6"
+    with pytest.raises(CameraError, match=r"f-number = 'f/99': one of f/2.8, f/3.5"):
+        cam.apply_settings({"f-number": "f/99"})
+    with pytest.raises(CameraError, match="imagesize is read-only"):
+        cam.apply_settings({"imagesize": "1024x768"})
+    with pytest.raises(CameraError, match="no setting 'iso'"):
+        cam.apply_settings({"iso": "100"})
+    assert {s.name: s.value for s in cam.settings()}["capturesettings/f-number"] == "f/5.6"

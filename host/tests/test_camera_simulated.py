@@ -99,3 +99,28 @@ def test_the_focus_figure_of_the_live_view_peaks_at_the_sharp_setting_and_falls_
     assert tracker.best == f.max() and tracker.last == f[-1] and tracker.frames == 7
     with pytest.raises(ValueError, match="inside"):
         sharpness(np.zeros((10, 10)), (5, 5, 20, 20))
+
+
+def test_the_simulated_camera_s_settings_are_checked_and_its_flash_exposure_follows_iso_and_aperture(tmp_path):
+    from dome.camera import CameraError
+
+    cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, one_lamp_stack(tmp_path, 0.1, 4, 5),
+                          read_noise=0.0, full_well_e=0.0)
+    names = {s.name: s for s in cam.settings()}
+    assert {"imgsettings/iso", "capturesettings/shutterspeed", "capturesettings/aperture", "imgsettings/whitebalance",
+            "imgsettings/imageformat", "capturesettings/focusmode"} <= set(names)
+    record = {"lamps": {"0": 1.0}, "shot": 0}
+    base = cam.render(record).mean()
+    cam.apply_settings({"iso": "200"})
+    assert np.isclose(cam.render(record).mean(), 2 * base, rtol=1e-5)
+    cam.apply_settings({"shutterspeed": "1/30"})                       # (the flash is shorter than the shutter)
+    assert np.isclose(cam.render(record).mean(), 2 * base, rtol=1e-5)
+    cam.apply_settings({"capturesettings/aperture": "f/11", "iso": "100"})
+    assert np.isclose(cam.render(record).mean(), base * (8 / 11) ** 2, rtol=1e-5)
+    with pytest.raises(CameraError, match=r"imgsettings/iso = '250': one of 100, 200, 400"):
+        cam.apply_settings({"whitebalance": "Daylight", "iso": "250"})
+    assert {s.name: s.value for s in cam.settings()}["imgsettings/whitebalance"] == "Flash"   # nothing changed
+    with pytest.raises(CameraError, match="no setting 'zoom'"):
+        cam.apply_settings({"zoom": "2x"})
+    cam.apply_settings({"imageformat": "JPEG"})
+    assert cam._encode(cam.render(record), 1)[0].endswith(".jpg")

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 
 class CameraError(RuntimeError):
@@ -18,6 +18,64 @@ class CameraEvent:
     kind: str          # "file_added", "capture_complete" or "timeout" (wait_for_event raises on unplug)
     folder: str = ""
     name: str = ""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One of the camera's settings, as its own widget tree has it (gphoto2's, or the simulated camera's)."""
+    name: str                       # its path, "section/name" (gphoto2's config path)
+    label: str
+    kind: str                       # "text", "range", "toggle", "choice" or "date"
+    value: object
+    choices: tuple = ()             # "choice": the values it takes
+    range: tuple | None = None      # "range": (min, max, step)
+    readonly: bool = False
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["choices"] = list(self.choices)
+        return d
+
+    def check(self, value) -> object:
+        """The value as the camera takes it, or CameraError naming the setting and what it allows."""
+        if self.readonly:
+            raise CameraError(f"{self.name} is read-only on this camera")
+        if self.kind == "choice":
+            for c in self.choices:
+                if str(value) == str(c):
+                    return c
+            raise CameraError(f"{self.name} = {value!r}: one of {', '.join(map(str, self.choices))}")
+        if self.kind in ("range", "toggle", "date"):
+            lo, hi, _ = self.range if self.kind == "range" else (0, 1, 1) if self.kind == "toggle" else (0, 2**31, 1)
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                v = float("nan")
+            if not lo <= v <= hi:
+                raise CameraError(f"{self.name} = {value!r}: a number from {lo:g} to {hi:g}")
+            return int(v) if self.kind != "range" else v
+        return str(value)
+
+
+def resolve(settings: list[Setting], values: dict) -> dict[str, object]:
+    """{path: checked value} for {name or path: value}: a name may be a setting's path or its last part when only
+    one setting has it. Every value is checked before any is applied: a bad one changes nothing."""
+    by_path = {s.name: s for s in settings}
+    by_leaf: dict[str, list[Setting]] = {}
+    for s in settings:
+        by_leaf.setdefault(s.name.rsplit("/", 1)[-1], []).append(s)
+    out = {}
+    for key, value in values.items():
+        s = by_path.get(key)
+        if s is None:
+            found = by_leaf.get(key, [])
+            if len(found) > 1:
+                raise CameraError(f"{key!r} is ambiguous: {', '.join(x.name for x in found)}")
+            if not found:
+                raise CameraError(f"no setting {key!r} on this camera (`dome camera get` lists them)")
+            s = found[0]
+        out[s.name] = s.check(value)
+    return out
 
 
 class Camera(ABC):
@@ -48,6 +106,14 @@ class Camera(ABC):
     def config(self) -> dict:
         """The camera's full configuration, for the session record."""
         return {}
+
+    def settings(self) -> list[Setting]:
+        """Every setting the camera has, with its value, choices or range."""
+        raise CameraError(f"the {self.name} camera has no settings the host can read")
+
+    def apply_settings(self, values: dict) -> list[Setting]:
+        """Set {name or path: value} (resolve(): all checked first); returns the settings after."""
+        raise CameraError(f"the {self.name} camera has no settings the host can set")
 
     def preview(self) -> bytes:
         """One live-view frame, as the camera's JPEG. Raises CameraError when the camera has no live view."""

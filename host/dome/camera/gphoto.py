@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 
-from .base import Camera, CameraError, CameraEvent, CameraUnplugged
+from .base import Camera, CameraError, CameraEvent, CameraUnplugged, Setting, resolve
 
 # libgphoto2 error codes that mean "the camera is not there any more"
 _GONE = {-52, -7, -53, -105, -1}   # USB find failed, I/O, USB claim, unknown model (re-enumerated), generic
@@ -144,6 +144,58 @@ class GPhotoCamera(Camera):
     def delete(self, folder: str, name: str):
         self._ensure()
         self._retry(f"deletion of {name}", self.camera.file_delete, folder, name)
+
+    def _widgets(self, cfg) -> list:
+        """[(path, widget)] of every leaf of the configuration tree cfg."""
+        out = []
+
+        def walk(widget, prefix=""):
+            for i in range(widget.count_children()):
+                child = widget.get_child(i)
+                path = f"{prefix}{child.get_name()}"
+                if child.count_children():
+                    walk(child, path + "/")
+                else:
+                    out.append((path, child))
+        walk(cfg)
+        return out
+
+    def _setting(self, path: str, w) -> Setting | None:
+        gp = self.gp
+        kind = {gp.GP_WIDGET_TEXT: "text", gp.GP_WIDGET_RANGE: "range", gp.GP_WIDGET_TOGGLE: "toggle",
+                gp.GP_WIDGET_RADIO: "choice", gp.GP_WIDGET_MENU: "choice", gp.GP_WIDGET_DATE: "date"}.get(w.get_type())
+        if kind is None:                                # (buttons, windows: nothing to read or set)
+            return None
+        try:
+            value = w.get_value()
+        except gp.GPhoto2Error:
+            return None
+        choices = tuple(w.get_choice(i) for i in range(w.count_choices())) if kind == "choice" else ()
+        return Setting(path, w.get_label(), kind, value, choices, tuple(w.get_range()) if kind == "range" else None,
+                       bool(w.get_readonly()))
+
+    def settings(self) -> list[Setting]:
+        self._ensure()
+        cfg = self._retry("reading its configuration", self.camera.get_config)
+        return [s for s in (self._setting(p, w) for p, w in self._widgets(cfg)) if s is not None]
+
+    def apply_settings(self, values: dict) -> list[Setting]:
+        """Every value checked against its widget first (resolve), then all set in one set_config, then read back:
+        a value the camera did not take is an error naming it."""
+        self._ensure()
+        cfg = self._retry("reading its configuration", self.camera.get_config)
+        widgets = dict(self._widgets(cfg))
+        settings = [s for s in (self._setting(p, w) for p, w in widgets.items()) if s is not None]
+        wanted = resolve(settings, values)
+        for path, value in wanted.items():
+            widgets[path].set_value(value)
+        self._retry("setting " + ", ".join(wanted), self.camera.set_config, cfg)
+        after = self.settings()
+        now = {s.name: s.value for s in after}
+        for path, value in wanted.items():
+            if str(now.get(path)) != str(value):
+                raise CameraError(f"the camera did not take {path} = {value!r} (it reports {now.get(path)!r})")
+        return after
 
     def config(self) -> dict:
         """Every setting the camera reports, as {"section/name": value}, plus its summary."""

@@ -23,7 +23,20 @@ from numba import njit
 
 from ..stack import Stack, linear_to_srgb, write_image
 from ..simtrace import TraceTail
-from .base import Camera, CameraError, CameraEvent, CameraUnplugged
+from .base import Camera, CameraError, CameraEvent, CameraUnplugged, Setting, resolve
+
+# The simulated camera's settings, as a DSLR's widget tree has them: (path, label, choices, default). The flash
+# frame's brightness follows ISO and aperture (the flash is shorter than any shutter time); imageformat is the
+# file format it writes.
+FORMATS = {"TIFF": "tiff", "JPEG": "jpeg", "RAW": "dng"}
+SIM_SETTINGS = (
+    ("imgsettings/iso", "ISO Speed", ("100", "200", "400", "800", "1600", "3200", "6400"), "100"),
+    ("capturesettings/shutterspeed", "Shutter Speed", ("1/30", "1/60", "1/125", "1/250"), "1/125"),
+    ("capturesettings/aperture", "Aperture", ("f/4", "f/5.6", "f/8", "f/11", "f/16"), "f/8"),
+    ("imgsettings/whitebalance", "WhiteBalance", ("Auto", "Daylight", "Flash", "Tungsten"), "Flash"),
+    ("imgsettings/imageformat", "Image Format", ("TIFF", "JPEG", "RAW"), None),
+    ("capturesettings/focusmode", "Focus Mode", ("Manual", "AF-S"), "Manual"),
+)
 
 
 # The camera's scratch folder for encoding its files: memory where the machine has it
@@ -110,6 +123,8 @@ class SimulatedCamera(Camera):
         self._card: dict[str, bytes] = {}
         self._cache: dict[int, np.ndarray] = {}
         self._preview_base: tuple[np.ndarray, int] | None = None
+        fmt = {v: k for k, v in FORMATS.items()}.get(file_format, "TIFF")
+        self._settings = {path: default if default is not None else fmt for path, _, _, default in SIM_SETTINGS}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._unplugged_until: float | None = None
@@ -199,6 +214,22 @@ class SimulatedCamera(Camera):
         return {"model": "domesim simulated camera", "profile": self.profile, "format": self.file_format,
                 "stack": str(self.stack.root), "gain": self.gain, "read_noise": self.read_noise}
 
+    def settings(self) -> list[Setting]:
+        return [Setting(path, label, "choice", self._settings[path], choices)
+                for path, label, choices, _ in SIM_SETTINGS]
+
+    def apply_settings(self, values: dict) -> list[Setting]:
+        self._check_plugged()
+        self._settings.update(resolve(self.settings(), values))
+        self.file_format = FORMATS[self._settings["imgsettings/imageformat"]]
+        return self.settings()
+
+    @property
+    def exposure_gain(self) -> float:
+        """A flash frame's brightness against ISO 100 at f/8: ISO / 100 times (8 / N)^2."""
+        n = float(self._settings["capturesettings/aperture"][2:])
+        return float(self._settings["imgsettings/iso"]) / 100.0 * (8.0 / n) ** 2
+
     def place(self, stack: Stack):
         """Another object in the dome: replay `stack` from the next exposure on."""
         shape = stack.shape()
@@ -263,7 +294,7 @@ class SimulatedCamera(Camera):
         for lamp, fraction in record["lamps"].items():
             src = self._lamp_image(int(lamp))
             if src is not None:
-                img += np.float32(fraction * self.gain) * src
+                img += np.float32(fraction * self.gain * self.exposure_gain) * src
         shot = record["shot"]
         if self.drift and shot >= self.drift.frame:
             img = shift_image(img, self.drift.dx, -self.drift.dy)  # dy is toward image top (dome frame)

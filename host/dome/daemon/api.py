@@ -333,6 +333,100 @@ def camera_preview(d, box, reset):
             "sharpness": round(figure, 6), "best": round(d.focus.update(figure), 6)}
 
 
+def _camera(d, action: str):
+    """The open camera, for `action`; refused while a session captures (the camera is the session's then)."""
+    if d.current:
+        raise RpcError(BUSY, f"session {d.current['session']} is capturing: {action} when it has ended")
+    if d.devices.camera is None:
+        raise RpcError(NOT_AVAILABLE, "no camera is open")
+    return d.devices.camera
+
+
+def _camera_call(fn, *args):
+    from ..camera import CameraError
+
+    try:
+        return fn(*args)
+    except CameraError as exc:
+        raise RpcError(INVALID_PARAMS, str(exc)) from None
+
+
+def _setting_values(name, v):
+    if not isinstance(v, dict) or not v or len(v) > 200 or not all(
+            isinstance(k, str) and isinstance(x, (str, int, float)) and not isinstance(x, bool) for k, x in v.items()):
+        raise ParamError(f"{name} must be an object of settings, {{name: value}} (text or numbers, 1 to 200)")
+    return v
+
+
+PRESETS_FILE = "camera-presets.json"        # in the sessions folder: the presets saved through the API
+
+
+def _saved_presets(d) -> dict:
+    import json
+
+    path = Path(d.cfg.sessions_dir) / PRESETS_FILE
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        raise RpcError(INTERNAL, f"{path}: cannot read the saved presets ({exc}): remove or fix it") from None
+
+
+@method("camera.config.get")
+def camera_config_get(d):
+    """Every setting of the camera: [{name, label, kind, value, choices, range, readonly}]."""
+    cam = _camera(d, "read the camera's settings")
+    return [s.as_dict() for s in _camera_call(cam.settings)]
+
+
+@method("camera.config.set", values=Param(_setting_values, REQUIRED))
+def camera_config_set(d, values):
+    """Set {name or path: value}; every value checked against the camera's own widget first: a bad one is refused
+    by name with what it allows, and nothing changes."""
+    from ..camera.base import resolve
+
+    cam = _camera(d, "change the camera's settings")
+    names = _camera_call(resolve, _camera_call(cam.settings), values)
+    after = {s.name: s.value for s in _camera_call(cam.apply_settings, values)}
+    return {"set": {k: after[k] for k in names}}
+
+
+@method("camera.presets")
+def camera_presets(d):
+    """The named presets: [camera.presets.NAME] of domed.toml, and those saved through the API."""
+    saved = _saved_presets(d)
+    return {**{k: {"settings": v, "source": "config"} for k, v in d.cfg.camera_presets.items()},
+            **{k: {"settings": v, "source": "saved"} for k, v in saved.items()}}
+
+
+PRESET = Param(text(64, non_empty=True, rule="preset must be a name of 1 to 64 characters"), REQUIRED)
+
+
+@method("camera.preset.save", preset=PRESET)
+def camera_preset_save(d, preset):
+    """The camera's current choice and range settings (those it lets the host set) saved as preset `name`."""
+    from ..atomic import atomic_write_json
+
+    cam = _camera(d, "save a preset")
+    if preset in d.cfg.camera_presets:
+        raise RpcError(INVALID_PARAMS, f"preset {preset!r} is defined in domed.toml: save under another name")
+    settings = {s.name: s.value for s in _camera_call(cam.settings)
+                if s.kind in ("choice", "range") and not s.readonly}
+    saved = _saved_presets(d)
+    saved[preset] = settings
+    atomic_write_json(Path(d.cfg.sessions_dir) / PRESETS_FILE, saved)
+    return {"saved": preset, "settings": len(settings)}
+
+
+@method("camera.preset.apply", preset=PRESET)
+def camera_preset_apply(d, preset):
+    presets = {**_saved_presets(d), **d.cfg.camera_presets}
+    if preset not in presets:
+        raise RpcError(NOT_FOUND, f"no preset {preset!r}; presets: {', '.join(sorted(presets)) or 'none'}")
+    return dict(camera_config_set(d, presets[preset]), preset=preset)
+
+
 # ---------------------------------------------------------------------------------------------- the simulator
 @method("sim.place", stack=Param(text(4096, non_empty=True, rule="stack must be the path of a stack folder")))
 def sim_place(d, stack):

@@ -27,6 +27,7 @@ class DaemonConfig:
     reconnect_s: float = 30.0             # how long to wait for a controller whose port went away to come back
     camera: str = "gphoto2"               # or "sim:ENDPOINT" (a simulated dome's camera)
     camera_model_file: str | None = None  # camera intrinsics and pose (dome camera-calibrate)
+    camera_presets: dict = field(default_factory=dict)   # [camera.presets.NAME]: {setting: value} each
     sim_stack: str | None = None          # with controller_port = "sim": start a simulated dome replaying this
     sim_faults: list = field(default_factory=list)
     calibration_file: str | None = None   # the lamp calibration in force (default: the calibrations folder's)
@@ -205,6 +206,20 @@ def _notify(cfg: DaemonConfig, values: dict):
     cfg.notify = dict(values)
 
 
+def _camera(cfg: DaemonConfig, values: dict):
+    """[camera]: the plain keys, and [camera.presets.NAME] tables of settings (name = value)."""
+    values = dict(values)
+    presets = values.pop("presets", {})
+    if not isinstance(presets, dict) or not all(isinstance(p, dict) for p in presets.values()):
+        raise ValueError("[camera.presets.NAME] must be tables of settings (iso = \"200\", ...)")
+    for name, table in presets.items():
+        bad = [k for k, v in table.items() if not isinstance(v, (str, int, float)) or isinstance(v, bool)]
+        if bad:
+            raise ValueError(f"[camera.presets.{name}] {bad[0]}: a setting's value is text or a number")
+    _plain("camera")(cfg, values)
+    cfg.camera_presets = {name: dict(table) for name, table in presets.items()}
+
+
 def _export(cfg: DaemonConfig, values: dict):
     from ..export.formats import FORMATS
 
@@ -221,6 +236,6 @@ def _export(cfg: DaemonConfig, values: dict):
 
 
 SECTIONS: dict[str, Callable[[DaemonConfig, dict], None]] = {
-    **{name: _plain(name) for name in PLAIN}, "capture": _capture, "verify": _verify, "fit": _fit, "gpio": _gpio,
+    **{name: _plain(name) for name in PLAIN}, "camera": _camera, "capture": _capture, "verify": _verify, "fit": _fit, "gpio": _gpio,
     "notify": _notify, "export": _export}
 
