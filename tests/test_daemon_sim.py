@@ -500,12 +500,18 @@ def test_camera_settings_and_presets_through_the_daemon(tmp_path, stack):
                 c.call("camera.preset.apply", preset="nope")
             c.subscribe()
             c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
+            refused = False
             for ev in c.events():
-                if ev["ev"] == "frame_verified":
+                if ev["ev"] == "frame_verified" and not refused:
                     with pytest.raises(DaemonError, match="is capturing") as e:
                         c.call("camera.config.set", values={"iso": "100"})
                     assert e.value.code == -32000
+                    refused = True
+                if ev["ev"] == "session_finished":
                     break
+            sid = ev["session"]
+            manifest = json.loads((sessions / sid / "session.json").read_text())
+            assert manifest["camera"]["settings"]["imgsettings/iso"] == "800"     # the settings it was shot with
         r = subprocess.run([sys.executable, "-m", "dome.cli", "camera", "get", "iso", "--socket", str(sock)],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout.split()[:2] == ["imgsettings/iso", "800"], r.stdout + r.stderr

@@ -72,9 +72,41 @@ def new_session(d, job: Job) -> Session:
     return Session.create(d.cfg.sessions_dir, object_name=job.object, lamps=lamps, light_dirs=dirs,
                           positions_mm=pos, gains=gains, operator=job.operator, notes=job.notes,
                           calibration_id=d.calibration_id, controller=d.devices.identity,
-                          camera=d.devices.camera.config(), camera_model=d.devices.camera_model(d.calibration),
+                          camera=dict(d.devices.camera.config(), settings=camera_settings(d)),
+                          camera_model=d.devices.camera_model(d.calibration),
                           settings={"calibration_run": job.calibration} if job.kind == "calibration" else None,
                           own=True, sid=job.session)
+
+
+# Settings that change what a frame measures: a change mid-session leaves frames that are no longer comparable.
+COMPARABLE = ("iso", "aperture", "f-number", "fnumber", "whitebalance", "focusmode", "focus")
+
+
+def camera_settings(d) -> dict:
+    """{path: value} of every setting the camera reports (empty when it cannot say)."""
+    from ..camera import CameraError
+
+    try:
+        return {s.name: s.value for s in d.devices.camera.settings()}
+    except CameraError:
+        return {}
+
+
+def check_camera_settings(d, session: Session, job: Job):
+    """Read the camera's settings again after the capture: if ISO, aperture, white balance or focus changed, the
+    session says so (manifest `camera_changed`, a warning): its frames are no longer comparable."""
+    before = (session.manifest.get("camera") or {}).get("settings") or {}
+    after = camera_settings(d)
+    changed = {k: [before[k], after[k]] for k in sorted(before) if k in after and before[k] != after[k]
+               and k.rsplit("/", 1)[-1].lower() in COMPARABLE}
+    if not changed:
+        return
+    session.manifest["camera_changed"] = changed
+    session.save_manifest()
+    what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+    d.publish({"ev": "warning", "what": "camera_settings_changed", "session": session.id, "changed": changed,
+               "reason": f"the camera's {what} changed during the capture: its frames are not comparable; "
+                         "capture the object again with the settings held"})
 
 
 def capture(d, job: Job, session: Session):
@@ -91,6 +123,7 @@ def capture(d, job: Job, session: Session):
                            reconnect=lambda: d.devices.reconnect(d.cfg.reconnect_s))
     d.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
     state = engine.run()
+    check_camera_settings(d, session, job)
     if run and run.get("capture_only"):
         pass                                        # solved later, with other captures (calibration.run sessions)
     elif run:
