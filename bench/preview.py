@@ -64,10 +64,10 @@ def main():
                       f"(sharpness {first['sharpness']:.3g})")
                 try:
                     t = time.perf_counter()
-                    c.call("camera.config.set", values={"iso": 200})
+                    c.call("camera.config.set", values={"iso": "200"})
                     values = {s["name"]: s["value"] for s in c.call("camera.config.get")}
                     set_ms = 1000 * (time.perf_counter() - t)
-                    assert str(values.get("iso")) == "200", values.get("iso")
+                    assert values.get("imgsettings/iso") == "200", values.get("imgsettings/iso")
                     print(f"camera.config.set iso 200, read back: {set_ms:.1f} ms")
                     ms = f"{set_ms:.1f}"
                 except DaemonError as exc:

@@ -39,6 +39,10 @@ SIM_SETTINGS = (
 )
 
 
+# The live view's sRGB encoding, a table of 12-bit linear codes
+_PREVIEW_CODES = 4096
+_PREVIEW_SRGB = linear_to_srgb(np.arange(_PREVIEW_CODES, dtype=np.float32) / np.float32(_PREVIEW_CODES - 1))
+
 # The camera's scratch folder for encoding its files: memory where the machine has it
 _SCRATCH = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
 
@@ -123,6 +127,7 @@ class SimulatedCamera(Camera):
         self._card: dict[str, bytes] = {}
         self._cache: dict[int, np.ndarray] = {}
         self._preview_base: tuple[np.ndarray, int] | None = None
+        self._preview_noise: np.ndarray | None = None
         fmt = {v: k for k, v in FORMATS.items()}.get(file_format, "TIFF")
         self._settings = {path: default if default is not None else fmt for path, _, _, default in SIM_SETTINGS}
         self._stop = threading.Event()
@@ -254,12 +259,21 @@ class SimulatedCamera(Camera):
         if self.defocus_px > 0:
             sigma = self.defocus_px / factor
             img = ndimage.gaussian_filter(base, (sigma, sigma, 0), mode="nearest")
+        # read noise: one field drawn per object, moved by a random offset each frame (fresh draws took half a
+        # frame's time at 1024 x 680)
         rng = np.random.default_rng()
-        img = np.clip(img + rng.normal(0, self.read_noise, img.shape).astype(np.float32), 0, 1)
+        if self._preview_noise is None or self._preview_noise.shape != img.shape:
+            self._preview_noise = rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.read_noise)
+        dy, dx = rng.integers(0, img.shape[0]), rng.integers(0, img.shape[1])
+        noisy = np.roll(self._preview_noise, (dy, dx), axis=(0, 1))
+        noisy += img
+        np.clip(noisy, 0, 1, out=noisy)
+        noisy *= np.float32(_PREVIEW_CODES - 1)
+        srgb = _PREVIEW_SRGB[noisy.astype(np.uint16)]          # (sRGB through a 12-bit table: 5x the power law)
         fd, path = tempfile.mkstemp(suffix=".jpg", dir=_SCRATCH)
         os.close(fd)
         try:
-            write_image(Path(path), linear_to_srgb(img), "uint8", {"Compression": "jpeg:90"}, durable=False)
+            write_image(Path(path), srgb, "uint8", {"Compression": "jpeg:90"}, durable=False)
             return Path(path).read_bytes()
         finally:
             Path(path).unlink(missing_ok=True)
