@@ -427,6 +427,23 @@ def test_the_config_schema_takes_every_documented_kind_of_value(tmp_path):
     assert cfg.sim_faults == ["misfire:lamp=3"]
 
 
+def _refused_while_capturing(c, message: str, method: str, **params) -> dict:
+    """Start a session; at its first verified frame `method` must be refused busy (-32000) with `message`; returns
+    the session's finishing event."""
+    c.subscribe()
+    c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
+    refused = False
+    for ev in c.events():
+        if ev["ev"] == "frame_verified" and not refused:
+            with pytest.raises(DaemonError, match=message) as e:
+                c.call(method, **params)
+            assert e.value.code == -32000
+            refused = True
+        if ev["ev"] == "session_finished":
+            assert refused
+            return ev
+
+
 def test_live_view_and_focus_figure_through_the_daemon_and_none_while_capturing(domed, tmp_path):
     """camera.preview on the simulated dome: a JPEG of the object and the focus figure of its centre (or a box
     given), the best so far kept until a reset; a box outside the frame is refused by name; while a session
@@ -445,18 +462,8 @@ def test_live_view_and_focus_figure_through_the_daemon_and_none_while_capturing(
         with pytest.raises(DaemonError, match="inside the 160x120 frame") as e:
             c.call("camera.preview", box=[100, 100, 400, 300])
         assert e.value.code == -32602
-        c.subscribe()
-        c.call("session.start", object="coin", lamps=list(range(0, 64, 4)))
-        refused = False
-        for ev in c.events():
-            if ev["ev"] == "frame_verified" and not refused:
-                with pytest.raises(DaemonError, match="is capturing: no live view") as e:
-                    c.call("camera.preview")
-                assert e.value.code == -32000                                  # (busy)
-                refused = True
-            if ev["ev"] == "session_finished":
-                break
-        assert refused and ev["state"] == "done"
+        ev = _refused_while_capturing(c, "is capturing: no live view", "camera.preview")
+        assert ev["state"] == "done"
         assert c.call("camera.preview")["sharpness"] > 0
     r = subprocess.run([sys.executable, "-m", "dome.cli", "preview", "--socket", str(sock), "--out",
                         str(tmp_path / "p.jpg")], capture_output=True, text=True, timeout=60)
@@ -498,18 +505,7 @@ def test_camera_settings_and_presets_through_the_daemon(tmp_path, stack):
             assert {s["name"]: s["value"] for s in c.call("camera.config.get")}["imgsettings/iso"] == "800"
             with pytest.raises(DaemonError, match="no preset 'nope'; presets: bright, coins"):
                 c.call("camera.preset.apply", preset="nope")
-            c.subscribe()
-            c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
-            refused = False
-            for ev in c.events():
-                if ev["ev"] == "frame_verified" and not refused:
-                    with pytest.raises(DaemonError, match="is capturing") as e:
-                        c.call("camera.config.set", values={"iso": "100"})
-                    assert e.value.code == -32000
-                    refused = True
-                if ev["ev"] == "session_finished":
-                    break
-            sid = ev["session"]
+            sid = _refused_while_capturing(c, "is capturing", "camera.config.set", values={"iso": "100"})["session"]
             manifest = json.loads((sessions / sid / "session.json").read_text())
             assert manifest["camera"]["settings"]["imgsettings/iso"] == "800"     # the settings it was shot with
         r = subprocess.run([sys.executable, "-m", "dome.cli", "camera", "get", "iso", "--socket", str(sock)],

@@ -201,19 +201,10 @@ class GPhotoCamera(Camera):
         """Every setting the camera reports, as {"section/name": value}, plus its summary."""
         self._ensure()
         out = {}
-
-        def walk(widget, prefix=""):
-            for i in range(widget.count_children()):
-                child = widget.get_child(i)
-                path = f"{prefix}{child.get_name()}"
-                if child.count_children():
-                    walk(child, path + "/")
-                else:
-                    try:
-                        out[path] = child.get_value()
-                    except self.gp.GPhoto2Error:
-                        pass
-
-        walk(self._retry("reading its configuration", self.camera.get_config))
+        for path, widget in self._widgets(self._retry("reading its configuration", self.camera.get_config)):
+            try:
+                out[path] = widget.get_value()
+            except self.gp.GPhoto2Error:
+                pass
         out["summary"] = str(self._retry("reading its summary", self.camera.get_summary).text)
         return out
