@@ -216,7 +216,8 @@ class Session:
     def _clear_leftovers(self):
         """Temp files of atomic writes a killed run left (never a frame: a frame's files are renamed into place
         before it is journalled). Called by the owner only, before it writes anything."""
-        for sub in ("", "original", "linear", "check", "export"):
+        exports = sorted(p.relative_to(self.root) for p in (self.root / "export").glob("*") if p.is_dir())
+        for sub in ("", "original", "linear", "check", "export", *exports):      # (export/FORMAT: an RTI spool)
             for pattern in LEFTOVERS:
                 for stray in (self.root / sub).glob(pattern):
                     stray.unlink(missing_ok=True)

@@ -35,15 +35,18 @@ def test_reading_a_session_leaves_its_temp_files_and_only_its_owner_clears_them(
     s = _session(tmp_path)
     part = s.root / "original" / ".lamp01.jpg.part4242"          # a frame being written (atomic.py)
     tmp = s.root / "linear" / ".lamp01.tif.tmp4242.tif"          # a linear copy (older versions' name)
+    (s.root / "export" / "relight").mkdir(parents=True)
+    spool = s.root / "export" / "relight" / ".hsh.spool.part4242.spool"    # a killed export's RTI fit
     part.write_bytes(b"half a frame")
     tmp.write_bytes(b"half a copy")
+    spool.write_bytes(b"coefficients")
     for _ in range(3):
         again = Session.open(s.root)
         again.shown_state(), again.verification_report(), again.owner()
         Session.open(s.root, check_files=False)
-    assert part.exists() and tmp.exists()
+    assert part.exists() and tmp.exists() and spool.exists()
     with Session.open(s.root).claimed():                          # the owner, before it writes anything
-        assert not part.exists() and not tmp.exists()
+        assert not part.exists() and not tmp.exists() and not spool.exists()
 
 
 def test_a_session_owned_by_another_process_cannot_be_claimed_until_that_process_dies(tmp_path):

@@ -12,7 +12,6 @@ nine HSH terms of each channel, term-major (t0r t0g t0b t1r ...), the order of r
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
+from ..atomic import temp_path
 from ..fit.strips import StripReader
 
 STRIP_PIXELS = 1 << 17           # (a strip's samples: 64 images x 3 x 4 bytes a pixel, 96 MiB)
@@ -129,7 +129,7 @@ def fit_rtis(stack: st.Stack, bases: list, scratch: Path, directions: np.ndarray
     pinvs = [np.linalg.pinv(b.weights(dirs)).astype(np.float32) for b in bases]      # (terms, K) each
     scratch = Path(scratch)
     scratch.mkdir(parents=True, exist_ok=True)
-    spools = [scratch / f".{b.name}.spool{os.getpid()}" for b in bases]
+    spools = [temp_path(scratch / f"{b.name}.spool") for b in bases]   # (a killed export's: the owner's sweep)
     lo = [np.full(b.channels, np.inf, dtype=np.float64) for b in bases]
     hi = [np.full(b.channels, -np.inf, dtype=np.float64) for b in bases]
     reader = StripReader(stack, native=True)
