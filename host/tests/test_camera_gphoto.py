@@ -131,7 +131,7 @@ def test_the_camera_s_settings_as_its_widgets_have_them_checked_before_they_are_
     f = settings["capturesettings/f-number"]
     assert f.kind == "choice" and "f/5.6" in f.choices and not f.readonly
     assert settings["status/cameramodel"].readonly and settings["status/cameramodel"].value == "VC"
-    after = {s.name: s.value for s in cam.apply_settings({"f-number": "f/5.6"})}
+    after = cam.apply_settings({"f-number": "f/5.6"})
     assert after["capturesettings/f-number"] == "f/5.6"
     with pytest.raises(CameraError, match=r"f-number = 'f/99': one of f/2.8, f/3.5"):
         cam.apply_settings({"f-number": "f/99"})

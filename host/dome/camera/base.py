@@ -111,8 +111,9 @@ class Camera(ABC):
         """Every setting the camera has, with its value, choices or range."""
         raise CameraError(f"the {self.name} camera has no settings the host can read")
 
-    def apply_settings(self, values: dict) -> list[Setting]:
-        """Set {name or path: value} (resolve(): all checked first); returns the settings after."""
+    def apply_settings(self, values: dict) -> dict[str, object]:
+        """Set {name or path: value} (resolve(): all checked first); returns {path: value} of those set, as the
+        camera reports them after."""
         raise CameraError(f"the {self.name} camera has no settings the host can set")
 
     def preview(self) -> bytes:

@@ -179,7 +179,7 @@ class GPhotoCamera(Camera):
         cfg = self._retry("reading its configuration", self.camera.get_config)
         return [s for s in (self._setting(p, w) for p, w in self._widgets(cfg)) if s is not None]
 
-    def apply_settings(self, values: dict) -> list[Setting]:
+    def apply_settings(self, values: dict) -> dict[str, object]:
         """Every value checked against its widget first (resolve), then all set in one set_config, then read back:
         a value the camera did not take is an error naming it."""
         self._ensure()
@@ -190,12 +190,11 @@ class GPhotoCamera(Camera):
         for path, value in wanted.items():
             widgets[path].set_value(value)
         self._retry("setting " + ", ".join(wanted), self.camera.set_config, cfg)
-        after = self.settings()
-        now = {s.name: s.value for s in after}
+        now = {s.name: s.value for s in self.settings()}
         for path, value in wanted.items():
             if str(now.get(path)) != str(value):
                 raise CameraError(f"the camera did not take {path} = {value!r} (it reports {now.get(path)!r})")
-        return after
+        return {path: now[path] for path in wanted}
 
     def config(self) -> dict:
         """Every setting the camera reports, as {"section/name": value}, plus its summary."""

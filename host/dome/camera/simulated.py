@@ -223,11 +223,12 @@ class SimulatedCamera(Camera):
         return [Setting(path, label, "choice", self._settings[path], choices)
                 for path, label, choices, _ in SIM_SETTINGS]
 
-    def apply_settings(self, values: dict) -> list[Setting]:
+    def apply_settings(self, values: dict) -> dict[str, object]:
         self._check_plugged()
-        self._settings.update(resolve(self.settings(), values))
+        wanted = resolve(self.settings(), values)
+        self._settings.update(wanted)
         self.file_format = FORMATS[self._settings["imgsettings/imageformat"]]
-        return self.settings()
+        return {path: self._settings[path] for path in wanted}
 
     @property
     def exposure_gain(self) -> float:

@@ -311,11 +311,7 @@ def camera_preview(d, box, reset):
     from ..focus import centre_box, sharpness
     from ..stack import read_image_bytes
 
-    if d.current:
-        raise RpcError(BUSY, f"session {d.current['session']} is capturing: no live view until it ends")
-    cam = d.devices.camera
-    if cam is None:
-        raise RpcError(NOT_AVAILABLE, "no camera is open")
+    cam = _camera(d, "no live view until it has ended")
     try:
         data = cam.preview()
     except CameraError as exc:
@@ -334,9 +330,9 @@ def camera_preview(d, box, reset):
 
 
 def _camera(d, action: str):
-    """The open camera, for `action`; refused while a session captures (the camera is the session's then)."""
+    """The open camera; refused while a session captures (the camera is the session's then), saying `action`."""
     if d.current:
-        raise RpcError(BUSY, f"session {d.current['session']} is capturing: {action} when it has ended")
+        raise RpcError(BUSY, f"session {d.current['session']} is capturing: {action}")
     if d.devices.camera is None:
         raise RpcError(NOT_AVAILABLE, "no camera is open")
     return d.devices.camera
@@ -376,7 +372,7 @@ def _saved_presets(d) -> dict:
 @method("camera.config.get")
 def camera_config_get(d):
     """Every setting of the camera: [{name, label, kind, value, choices, range, readonly}]."""
-    cam = _camera(d, "read the camera's settings")
+    cam = _camera(d, "read the camera's settings when it has ended")
     return [s.as_dict() for s in _camera_call(cam.settings)]
 
 
@@ -384,12 +380,8 @@ def camera_config_get(d):
 def camera_config_set(d, values):
     """Set {name or path: value}; every value checked against the camera's own widget first: a bad one is refused
     by name with what it allows, and nothing changes."""
-    from ..camera.base import resolve
-
-    cam = _camera(d, "change the camera's settings")
-    names = _camera_call(resolve, _camera_call(cam.settings), values)
-    after = {s.name: s.value for s in _camera_call(cam.apply_settings, values)}
-    return {"set": {k: after[k] for k in names}}
+    cam = _camera(d, "change the camera's settings when it has ended")
+    return {"set": _camera_call(cam.apply_settings, values)}
 
 
 @method("camera.presets")
@@ -408,7 +400,7 @@ def camera_preset_save(d, preset):
     """The camera's current choice and range settings (those it lets the host set) saved as preset `name`."""
     from ..atomic import atomic_write_json
 
-    cam = _camera(d, "save a preset")
+    cam = _camera(d, "save a preset when it has ended")
     if preset in d.cfg.camera_presets:
         raise RpcError(INVALID_PARAMS, f"preset {preset!r} is defined in domed.toml: save under another name")
     settings = {s.name: s.value for s in _camera_call(cam.settings)

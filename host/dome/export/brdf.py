@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +28,7 @@ from .. import stack as st
 from ..atomic import atomic_write_bytes
 from ..colour import REC709_LUMA
 from ..fit.kernels.relighting import SPECULAR_COLOUR_MIN
-from ..fit.strips import MapWriter
-from .dzi import DziWriter
+from .images import Image, StripImages
 from .sources import FitMaps
 
 ALPHA_LIMITS = (0.01, 0.5)          # OpenLIME's default alphaLimits, which the gloss map is scaled for
@@ -103,42 +101,19 @@ def write_brdf(fit: Path, out: Path, *, quality: int = 95, tiles: bool = False, 
         lo, hi = (np.percentile(samples, [0.1, 99.9], axis=0) if len(samples) else (np.zeros(4), np.ones(4)))
         span = np.maximum(hi - lo, 1e-9)
         jpeg = {"Compression": f"jpeg:{quality}", "jpeg:subsampling": "4:4:4"}
-        files = {"kd": ("kd.jpg", 3), "ks": ("ks.jpg", 3), "normals": ("normals.jpg", 3), "gloss": ("gloss.jpg", 1),
-                 "lobe": ("lobe.png", 4)}
-        writers = {k: MapWriter(out / f, W, H, ["R", "G", "B", "A"][:c] if c > 1 else ["Y"], "uint8",
-                                jpeg if f.endswith(".jpg") else None) for k, (f, c) in files.items()}
-        pyramids = {k: DziWriter(out / Path(f).stem, W, H) for k, (f, _) in files.items() if k != "lobe"} \
-            if tiles else {}
-        pool = ThreadPoolExecutor(2)
-        try:
+        files = {"kd": Image("kd.jpg", 3, jpeg), "ks": Image("ks.jpg", 3, jpeg),
+                 "normals": Image("normals.jpg", 3, jpeg), "gloss": Image("gloss.jpg", 1, jpeg),
+                 "lobe": Image("lobe.png", 4, tiles=False)}
+        with StripImages(out, files, W, H, tiles) as images:
             for y0, y1, m in rows.strips():
-                images = _brdf_rows(m, lo, span)
-
-                def write(k):
-                    writers[k].write(images[k])
-                    if k in pyramids:
-                        pyramids[k].write(images[k])
-                # (two images at a time: OpenImageIO encodes without the GIL; each image's rows stay in order)
-                list(pool.map(write, images))
+                images.write(_brdf_rows(m, lo, span))
                 if progress:
                     progress(y1, H)
-            for w in writers.values():
-                w.commit()
-            for p in pyramids.values():
-                p.close()
-        except BaseException:
-            for w in writers.values():
-                w.discard()
-            for p in pyramids.values():
-                p.abandon()
-            raise
-        finally:
-            pool.shutdown()
     finally:
         rows.close()
     manifest = {
         "schema": "dome-brdf/1", "width": W, "height": H,
-        "openlime": {"type": "brdf", "channels": {k: files[k][0] for k in ("kd", "ks", "normals", "gloss")},
+        "openlime": {"type": "brdf", "channels": {k: files[k].file for k in ("kd", "ks", "normals", "gloss")},
                      "colorspaces": {"kd": "srgb", "ks": "srgb"}, "alphaLimits": list(ALPHA_LIMITS)},
         "relit_scale": "OpenLIME's image is the fit's divided by pi (kd is the albedo)",
         "lobe": {"file": "lobe.png", "channels": list(LOBE), "encoding": list(LOBE_ENCODING), "min": lo.tolist(),

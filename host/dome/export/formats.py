@@ -69,8 +69,7 @@ def _relight(basis: str):
     def write(src: ExportSource, out: Path, opt: Options) -> Path:
         from .relightweb import write_relight_web
 
-        normals = src.fit / "normals.exr" if src.fit is not None else None
-        return write_relight_web(src.rti_fit(basis, out, opt.progress), out, normals=normals, tiles=opt.tiles)
+        return write_relight_web(src.rti_fit(basis, out, opt.progress), out, fit_dir=src.fit, tiles=opt.tiles)
     return write
 
 

@@ -16,16 +16,14 @@ three coefficients of a plane and whose default 4:2:0 subsampling halves two of 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
 
 from ..atomic import atomic_write_bytes
-from ..fit.strips import MapWriter
-from .dzi import DziWriter
+from .images import Image, StripImages
 from .rtifit import RtiFit
+from .sources import FitMaps
 
 # The spool's PTM terms are a0..a5 = u^2, v^2, uv, u, v, 1 (rtifit.ptm_weights); relight's lrgb planes after the
 # colour hold 1, x, y, x^2, xy, y^2.
@@ -50,51 +48,34 @@ def plane_quantisation(fit: RtiFit) -> tuple[np.ndarray, np.ndarray]:
     return scale, bias
 
 
-def write_relight_web(fit: RtiFit, out: Path, *, normals: Path | None = None, quality: int = 98,
+def write_relight_web(fit: RtiFit, out: Path, *, fit_dir: Path | None = None, quality: int = 98,
                       tiles: bool = False, progress=None) -> Path:
-    """`out`/info.json and plane_0..N.jpg (and normals.jpg from a fit's normals.exr, encoded (n + 1) / 2), strip by
-    strip; tiles: a Deep Zoom pyramid beside every image (plane_N.dzi, plane_N_files/)."""
+    """`out`/info.json and plane_0..N.jpg (and normals.jpg from the fit folder's normals, encoded (n + 1) / 2),
+    strip by strip; tiles: a Deep Zoom pyramid beside every image (plane_N.dzi, plane_N_files/)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     order = plane_channels(fit)
     scale, bias = plane_quantisation(fit)
     njpegs = (len(order) + 2) // 3
     jpeg = {"Compression": f"jpeg:{quality}", "jpeg:subsampling": "4:4:4"}
-    names = [f"plane_{i}" for i in range(njpegs)] + (["normals"] if normals is not None else [])
-    writers = [MapWriter(out / f"{n}.jpg", fit.width, fit.height, ["R", "G", "B"], "uint8", jpeg) for n in names]
-    pyramids = [DziWriter(out / n, fit.width, fit.height) for n in names] if tiles else []
-    normals_in = oiio.ImageInput.open(str(normals)) if normals is not None else None
-    pool = ThreadPoolExecutor(2)
+    specs = {f"plane_{i}": Image(f"plane_{i}.jpg", 3, jpeg) for i in range(njpegs)}
+    if fit_dir is not None:
+        specs["normals"] = Image("normals.jpg", 3, jpeg)
+    maps = FitMaps(fit_dir, ("normals",)) if fit_dir is not None else None
     try:
-        s32, b32 = scale.astype(np.float32), bias.astype(np.float32)
-        for y0, y1, a in fit.strips():
-            v = np.clip(a[..., order] / s32 + b32, 0, 1)
-            images = [v[..., 3 * i:3 * i + 3] for i in range(njpegs)]
-            if normals_in is not None:
-                n = normals_in.read_scanlines(0, 0, y0, y1, 0, 0, 3, "float")
-                images.append(np.clip((np.nan_to_num(np.asarray(n).reshape(y1 - y0, fit.width, 3)) + 1) / 2, 0, 1))
-            def write(i):
-                writers[i].write(images[i])
-                if pyramids:
-                    pyramids[i].write(images[i])
-            # (two images at a time: OpenImageIO encodes without the GIL; each image's rows stay in order)
-            list(pool.map(write, range(len(images))))
-            if progress:
-                progress(y1, fit.height)
-        for w in writers:
-            w.commit()
-        for p in pyramids:
-            p.close()
-    except BaseException:
-        for w in writers:
-            w.discard()
-        for p in pyramids:
-            p.abandon()
-        raise
+        with StripImages(out, specs, fit.width, fit.height, tiles) as images:
+            s32, b32 = scale.astype(np.float32), bias.astype(np.float32)
+            for y0, y1, a in fit.strips():
+                v = np.clip(a[..., order] / s32 + b32, 0, 1)
+                rows = {f"plane_{i}": v[..., 3 * i:3 * i + 3] for i in range(njpegs)}
+                if maps is not None:
+                    rows["normals"] = np.clip((maps.read(y0, y1)["normals"] + 1) / 2, 0, 1)
+                images.write(rows)
+                if progress:
+                    progress(y1, fit.height)
     finally:
-        pool.shutdown()
-        if normals_in is not None:
-            normals_in.close()
+        if maps is not None:
+            maps.close()
     info = {"width": fit.width, "height": fit.height, "format": "jpg", "type": fit.basis.name,
             "colorspace": fit.basis.colorspace, "nplanes": len(order), "quality": quality,
             "materials": [{"scale": [round(float(x), 7) for x in scale], "bias": [round(float(x), 7) for x in bias]}],
