@@ -55,6 +55,7 @@ def main():
         sock, proc = start(Path(tmp), root)
         try:
             with DomeClient(str(sock)) as c:
+                c.call("modlight.set", level=100)                     # (the object lit to frame by)
                 first = c.call("camera.preview", reset=True)          # (the first frame builds the live view)
                 t = time.perf_counter()
                 for _ in range(args.frames):

@@ -128,6 +128,12 @@ def main():
     lamps = {f"lamp_{i}": (i * 29 + 5) % 64 if i < 3 else 0 for i in range(40)}
     v.append(frame_vector("seq_lamps", 27, "SEQ_LAMPS", reply=error_reply(27, 0x12, "NOT_LOADED"), index=61, count=3,
                           pulse_us=500, xsync_timeout_ms=2000, confirm_us=3000, **lamps))
+    v.append(frame_vector("modlight", 29, "MODLIGHT", level=40,
+                          reply=codec.encode(29, "MODLIGHT_STATE", level=40, remaining_s=300, cause="HOST")))
+    v.append(frame_vector("get_modlight", 33, "GET_MODLIGHT",
+                          reply=codec.encode(33, "MODLIGHT_STATE", level=0, remaining_s=0, cause="HOST")))
+    v.append(frame_vector("modlight_state", 34, "MODLIGHT_STATE", level=100, remaining_s=3600, cause="TIMEOUT"))
+    v.append(frame_vector("modlight_off_event", 35, "MODLIGHT_OFF", cause="SEQUENCE", level=55))
     v.append(frame_vector("seq_zero_in_payload", 0, "SEQ_CONFIG", seq_id=256, frame_count=1, trigger="HOST",
                           pacing="FREE_RUN", focus_lead_ms=0, release_ms=10, interval_ms=0))
     v.append(frame_vector("ok", 200, "OK", cmd=3))
@@ -155,6 +161,7 @@ def main():
     v.append(refused_vector("set_setting_below_floor", 12, 0x0B, struct.pack("<BI", 2, 50), "RANGE", 1))
     v.append(refused_vector("seq_lamps_count_zero", 28, 0x12, struct.pack("<BBHHH", 0, 0, 500, 100, 1000) + bytes(40),
                             "RANGE", 1))
+    v.append(refused_vector("modlight_over_100", 36, 0x13, bytes([101]), "RANGE", 0))
     v.append(refused_vector("seq_id_zero", 26, 0x05, struct.pack("<H", 0), "RANGE", 0))
     # Frames the receiver drops (answered with an uncached ERROR, seq 0, cmd 0: the host takes it as a NAK).
     good = codec.encode(30, "STATUS")

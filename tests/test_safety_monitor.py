@@ -19,6 +19,8 @@ def test_monitor_flags_every_kind_of_violation():
     assert "outside a sequence" in what       # with no sequence running and no test fire
     assert "2 lamps lit at once" in what
     assert "while the interlock is open" in what
+    assert "modelling light on (100 %) during exposure 0" in what
+    assert "modelling light on (100 %) while a lamp is lit" in what
 
 
 def test_monitor_takes_resent_events_as_history_not_news():

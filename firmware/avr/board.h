@@ -9,6 +9,7 @@ void lamps_init(void);
 void uart_init(void);
 int16_t uart_getc(void);         /* -1 when nothing was received */
 void lines_init(void);           /* release, interlock, LED */
+void modlight_pwm_init(void);    /* timer 2: the modelling light's PWM, output low */
 uint8_t watchdog_reset_cause(void);
 void watchdog_start(void);
 

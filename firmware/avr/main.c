@@ -8,6 +8,7 @@ int main(void)
     uint8_t cause = watchdog_reset_cause();
     lamps_init();
     lines_init();
+    modlight_pwm_init();
     clock_init();
     uart_init();
     watchdog_start();

@@ -28,6 +28,11 @@
 #define INTERLOCK_ID A
 #define INTERLOCK_NUM 2          /* D24 */
 
+/* Modelling light: the LED driver's PWM input (a MOSFET gate with a 10k pull-down on the board: off through reset).
+ * OC2B, Timer 2 fast PWM. */
+#define MODLIGHT_ID H
+#define MODLIGHT_NUM 6           /* PH6, D9 */
+
 /* Status LED (the board's L LED). */
 #define LED_ID B
 #define LED_NUM 7                /* D13 */

@@ -4,6 +4,7 @@
 #include "elapsed.h"
 #include "events.h"
 #include "frame.h"
+#include "modlight.h"
 #include "port.h"
 #include "proto.h"
 #include "safety.h"
@@ -90,6 +91,23 @@ static void reply_setting(uint8_t seq, uint8_t key)
     send_reply(seq, MSG_SETTING, v, 1);
 }
 
+/* Whether the modelling light may be turned on now: never in a sequence or an alarm, nor with the dome open when
+ * MODLIGHT_INTERLOCK says so. */
+static uint8_t modlight_allowed(uint16_t *detail)
+{
+    struct seq_view sv;
+    seq_view(&sv);
+    if (sv.state == STATE_RUNNING) {
+        *detail = sv.state;
+        return ERROR_BAD_STATE;
+    }
+    if (sv.state == STATE_ALARM)
+        return ERROR_ALARM_ACTIVE;
+    if (settings_get(SETTING_MODLIGHT_INTERLOCK) && !port_interlock_closed())
+        return ERROR_INTERLOCK_OPEN;
+    return ERROR_NONE;
+}
+
 static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
 {
     uint8_t err = ERROR_NONE, field = PROTO_NO_FIELD;
@@ -117,6 +135,7 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
             field = F_SEQ_LAMPS_COUNT;
         break;
     case MSG_SEQ_START:
+        modlight_off(MODLIGHT_CAUSE_SEQUENCE, now); /* before the first release, even if the start is refused */
         err = seq_start((uint16_t)v[F_SEQ_START_SEQ_ID], now, &detail);
         break;
     case MSG_NEXT:
@@ -126,6 +145,7 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
         seq_abort(now);
         break;
     case MSG_TEST_FIRE:
+        modlight_off(MODLIGHT_CAUSE_TEST_FIRE, now);
         err = seq_test_fire((uint8_t)v[F_TEST_FIRE_LAMP], (uint16_t)v[F_TEST_FIRE_PULSE_US],
                             (uint16_t)v[F_TEST_FIRE_CONFIRM_US], now, &detail);
         break;
@@ -169,6 +189,19 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
             return;
         }
         break;
+    case MSG_MODLIGHT:
+        if (v[F_MODLIGHT_LEVEL]) {
+            err = modlight_allowed(&detail);
+            if (err)
+                break;
+        }
+        modlight_set((uint8_t)v[F_MODLIGHT_LEVEL], now);
+        /* the reply is the state: */
+        /* fall through */
+    case MSG_GET_MODLIGHT:
+        modlight_state(now, reply);
+        send_reply(seq, MSG_MODLIGHT_STATE, reply, 1);
+        return;
     default:
         err = ERROR_UNKNOWN_MSG;
         break;
@@ -215,6 +248,7 @@ void controller_init(uint8_t cause)
     boot_id = settings_count_boot();
     safety_init(now);
     events_init(now);
+    modlight_init();
     seq_init(now);
     t_host = now;
     uint32_t v[NF_BOOT];
@@ -253,6 +287,17 @@ void controller_poll(void)
     else if (!closed && port_outputs_on())
         port_lamps_off();
     seq_view(&sv);
+    /* The modelling light never lights an exposure: off in any sequence (SEQ_START already turned it off), in an
+     * alarm, and with the dome open if so configured. */
+    if (modlight_level()) {
+        if (sv.state == STATE_RUNNING)
+            modlight_off(MODLIGHT_CAUSE_SEQUENCE, now);
+        else if (sv.state == STATE_ALARM)
+            modlight_off(MODLIGHT_CAUSE_ALARM, now);
+        else if (!closed && settings_get(SETTING_MODLIGHT_INTERLOCK))
+            modlight_off(MODLIGHT_CAUSE_INTERLOCK, now);
+        modlight_poll(now);
+    }
     if (sv.state == STATE_RUNNING && elapsed_us(now, t_host) > settings_get(SETTING_HOST_TIMEOUT_MS) * 1000UL)
         seq_alarm(ALARM_HOST_TIMEOUT, now);
     safety_poll(now);

@@ -42,6 +42,8 @@ void port_release(uint8_t focus, uint8_t shutter);
 /* Dome-closed interlock switch: 1 when closed (safe to fire). */
 uint8_t port_interlock_closed(void);
 void port_led(uint8_t on);
+/* Modelling light brightness, 0-100 % (PWM); 0 is fully off. */
+void port_modlight(uint8_t percent);
 
 /* Queue bytes for the host link (blocks while the transmit buffer is full). */
 void port_serial_write(const uint8_t *buf, uint8_t len);

@@ -20,17 +20,21 @@ const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM = {
     {MSG_GET_FRAME, PK_COMMAND, 1, 22, 1},
     {MSG_GET_SEQ_DIGEST, PK_COMMAND, 0, 23, 0},
     {MSG_SEQ_LAMPS, PK_COMMAND, 45, 23, 48},
-    {MSG_OK, PK_REPLY, 1, 68, 1},
-    {MSG_IDENTITY, PK_REPLY, 12, 69, 20},
-    {MSG_STATUS_REPLY, PK_REPLY, 9, 81, 13},
-    {MSG_SETTING, PK_REPLY, 2, 90, 5},
-    {MSG_FRAME_INFO, PK_REPLY, 5, 92, 8},
-    {MSG_SEQ_DIGEST, PK_REPLY, 3, 97, 5},
-    {MSG_ERROR, PK_REPLY, 4, 100, 5},
-    {MSG_BOOT, PK_EVENT, 3, 104, 4},
-    {MSG_FRAME, PK_EVENT, 11, 107, 25},
-    {MSG_ARMED, PK_EVENT, 5, 118, 9},
-    {MSG_STATE, PK_EVENT, 4, 123, 5},
+    {MSG_MODLIGHT, PK_COMMAND, 1, 68, 1},
+    {MSG_GET_MODLIGHT, PK_COMMAND, 0, 69, 0},
+    {MSG_OK, PK_REPLY, 1, 69, 1},
+    {MSG_IDENTITY, PK_REPLY, 12, 70, 20},
+    {MSG_STATUS_REPLY, PK_REPLY, 9, 82, 13},
+    {MSG_SETTING, PK_REPLY, 2, 91, 5},
+    {MSG_FRAME_INFO, PK_REPLY, 5, 93, 8},
+    {MSG_SEQ_DIGEST, PK_REPLY, 3, 98, 5},
+    {MSG_MODLIGHT_STATE, PK_REPLY, 3, 101, 4},
+    {MSG_ERROR, PK_REPLY, 4, 104, 5},
+    {MSG_BOOT, PK_EVENT, 3, 108, 4},
+    {MSG_FRAME, PK_EVENT, 11, 111, 25},
+    {MSG_ARMED, PK_EVENT, 5, 122, 9},
+    {MSG_STATE, PK_EVENT, 4, 127, 5},
+    {MSG_MODLIGHT_OFF, PK_EVENT, 2, 131, 2},
 };
 
 const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
@@ -52,8 +56,8 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {1, 0UL, 63UL}, /* TEST_FIRE.lamp */
     {2, 10UL, 10000UL}, /* TEST_FIRE.pulse_us */
     {2, 50UL, 50000UL}, /* TEST_FIRE.confirm_us */
-    {1, 1UL, 6UL}, /* GET_SETTING.key */
-    {1, 1UL, 6UL}, /* SET_SETTING.key */
+    {1, 1UL, 8UL}, /* GET_SETTING.key */
+    {1, 1UL, 8UL}, /* SET_SETTING.key */
     {4, 0UL, 4294967295UL}, /* SET_SETTING.value */
     {1, 0UL, 255UL}, /* EVENT_ACK.event_seq */
     {1, 0UL, 127UL}, /* GET_FRAME.index */
@@ -102,6 +106,7 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_37 */
     {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_38 */
     {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_39 */
+    {1, 0UL, 100UL}, /* MODLIGHT.level */
     {1, 0UL, 255UL}, /* OK.cmd */
     {1, 0UL, 255UL}, /* IDENTITY.proto */
     {1, 0UL, 255UL}, /* IDENTITY.fw_major */
@@ -134,6 +139,9 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {2, 0UL, 65535UL}, /* SEQ_DIGEST.seq_id */
     {1, 0UL, 255UL}, /* SEQ_DIGEST.frame_count */
     {2, 0UL, 65535UL}, /* SEQ_DIGEST.crc */
+    {1, 0UL, 255UL}, /* MODLIGHT_STATE.level */
+    {2, 0UL, 65535UL}, /* MODLIGHT_STATE.remaining_s */
+    {1, 0UL, 255UL}, /* MODLIGHT_STATE.cause */
     {1, 0UL, 255UL}, /* ERROR.cmd */
     {1, 0UL, 255UL}, /* ERROR.code */
     {1, 0UL, 255UL}, /* ERROR.field */
@@ -161,6 +169,8 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {1, 0UL, 255UL}, /* STATE.alarm */
     {2, 0UL, 65535UL}, /* STATE.seq_id */
     {1, 0UL, 255UL}, /* STATE.frame */
+    {1, 0UL, 255UL}, /* MODLIGHT_OFF.cause */
+    {1, 0UL, 255UL}, /* MODLIGHT_OFF.level */
 };
 
 const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM = {
@@ -170,6 +180,8 @@ const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM = {
     {SETTING_DUTY_REFILL_MS, 250UL, 20UL, 60000UL},
     {SETTING_BOARD_ID, 0UL, 0UL, 4294967295UL},
     {SETTING_EVENT_RETRY_MS, 100UL, 10UL, 5000UL},
+    {SETTING_MODLIGHT_TIMEOUT_S, 300UL, 10UL, 3600UL},
+    {SETTING_MODLIGHT_INTERLOCK, 1UL, 0UL, 1UL},
 };
 
 #ifdef PROTO_WITH_NAMES
@@ -192,17 +204,21 @@ const char *const proto_msg_names[PROTO_NMSGS] = {
     "GET_FRAME",
     "GET_SEQ_DIGEST",
     "SEQ_LAMPS",
+    "MODLIGHT",
+    "GET_MODLIGHT",
     "OK",
     "IDENTITY",
     "STATUS_REPLY",
     "SETTING",
     "FRAME_INFO",
     "SEQ_DIGEST",
+    "MODLIGHT_STATE",
     "ERROR",
     "BOOT",
     "FRAME",
     "ARMED",
     "STATE",
+    "MODLIGHT_OFF",
 };
 const char *const proto_field_names[PROTO_NFIELDS] = {
     "seq_id",
@@ -273,6 +289,7 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "lamp_37",
     "lamp_38",
     "lamp_39",
+    "level",
     "cmd",
     "proto",
     "fw_major",
@@ -305,6 +322,9 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "seq_id",
     "frame_count",
     "crc",
+    "level",
+    "remaining_s",
+    "cause",
     "cmd",
     "code",
     "field",
@@ -332,6 +352,8 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "alarm",
     "seq_id",
     "frame",
+    "cause",
+    "level",
 };
 const char *const proto_error_names[] = {
     "NONE",

@@ -33,17 +33,21 @@
 #define MSG_GET_FRAME 0x10
 #define MSG_GET_SEQ_DIGEST 0x11
 #define MSG_SEQ_LAMPS 0x12
+#define MSG_MODLIGHT 0x13
+#define MSG_GET_MODLIGHT 0x14
 #define MSG_OK 0x40
 #define MSG_IDENTITY 0x41
 #define MSG_STATUS_REPLY 0x42
 #define MSG_SETTING 0x4A
 #define MSG_FRAME_INFO 0x50
 #define MSG_SEQ_DIGEST 0x51
+#define MSG_MODLIGHT_STATE 0x52
 #define MSG_ERROR 0x7F
 #define MSG_BOOT 0x80
 #define MSG_FRAME 0x81
 #define MSG_ARMED 0x82
 #define MSG_STATE 0x83
+#define MSG_MODLIGHT_OFF 0x84
 
 /* field indices within each message, and field counts */
 #define NF_IDENTIFY 0
@@ -133,6 +137,9 @@
 #define F_SEQ_LAMPS_LAMP_38 43
 #define F_SEQ_LAMPS_LAMP_39 44
 #define NF_SEQ_LAMPS 45
+#define F_MODLIGHT_LEVEL 0
+#define NF_MODLIGHT 1
+#define NF_GET_MODLIGHT 0
 #define F_OK_CMD 0
 #define NF_OK 1
 #define F_IDENTITY_PROTO 0
@@ -171,6 +178,10 @@
 #define F_SEQ_DIGEST_FRAME_COUNT 1
 #define F_SEQ_DIGEST_CRC 2
 #define NF_SEQ_DIGEST 3
+#define F_MODLIGHT_STATE_LEVEL 0
+#define F_MODLIGHT_STATE_REMAINING_S 1
+#define F_MODLIGHT_STATE_CAUSE 2
+#define NF_MODLIGHT_STATE 3
 #define F_ERROR_CMD 0
 #define F_ERROR_CODE 1
 #define F_ERROR_FIELD 2
@@ -203,6 +214,9 @@
 #define F_STATE_SEQ_ID 2
 #define F_STATE_FRAME 3
 #define NF_STATE 4
+#define F_MODLIGHT_OFF_CAUSE 0
+#define F_MODLIGHT_OFF_LEVEL 1
+#define NF_MODLIGHT_OFF 2
 #define PROTO_MAX_FIELDS 45
 #define PROTO_MAX_REPLY_FIELDS 12 /* replies and events: what the controller packs */
 
@@ -250,6 +264,14 @@
 #define FRAME_STATUS_HOST_TIMEOUT 6
 #define FRAME_STATUS_DOUBLE_FLASH 7
 
+/* enum modlight_cause */
+#define MODLIGHT_CAUSE_HOST 0
+#define MODLIGHT_CAUSE_TIMEOUT 1
+#define MODLIGHT_CAUSE_SEQUENCE 2
+#define MODLIGHT_CAUSE_TEST_FIRE 3
+#define MODLIGHT_CAUSE_INTERLOCK 4
+#define MODLIGHT_CAUSE_ALARM 5
+
 /* enum error */
 #define ERROR_NONE 0
 #define ERROR_BAD_FRAME 1
@@ -281,15 +303,17 @@
 #define SETTING_DUTY_REFILL_MS 4
 #define SETTING_BOARD_ID 5
 #define SETTING_EVENT_RETRY_MS 6
-#define SETTING_COUNT 6
+#define SETTING_MODLIGHT_TIMEOUT_S 7
+#define SETTING_MODLIGHT_INTERLOCK 8
+#define SETTING_COUNT 8
 
 enum proto_kind { PK_COMMAND = 0, PK_REPLY = 1, PK_EVENT = 2 };
 struct proto_field { uint8_t size; uint32_t min, max; };
 struct proto_msg { uint8_t id, kind, nfields, first_field, length; };
 struct setting_desc { uint8_t key; uint32_t def, min, max; };
 
-#define PROTO_NMSGS 29
-#define PROTO_NFIELDS 127
+#define PROTO_NMSGS 33
+#define PROTO_NFIELDS 133
 extern const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM;
 extern const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM;
 extern const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM;

@@ -93,6 +93,8 @@ void fake_run(uint32_t us, uint32_t step_us)
     while ((int32_t)(end - fake.now) > 0) {
         fake.now += step_us;
         tick_hardware();
+        if (fake.modlight && (fake.shutter || fake.gate_on))
+            fake.modlight_exposed++;
         controller_poll();
     }
 }
@@ -146,6 +148,7 @@ void port_release(uint8_t focus, uint8_t shutter)
 
 uint8_t port_interlock_closed(void) { return fake.interlock_closed; }
 void port_led(uint8_t on) { (void)on; }
+void port_modlight(uint8_t percent) { fake.modlight = percent; }
 
 void port_serial_write(const uint8_t *buf, uint8_t len)
 {

@@ -41,7 +41,9 @@ struct fake {
     uint8_t xsync_pending, pd_pending, second_pending;
     uint32_t t_xsync_due, t_pd_due, t_second_due;
     uint8_t stuck_gate;         /* fault: the pulse timer never ends the pulse */
-    uint8_t xsync_in_read;      /* race: an X-sync interrupt lands 3 us into the next port_sync_fired() */
+    uint8_t xsync_in_read;
+    uint8_t modlight;           /* the modelling light's level, % */
+    uint32_t modlight_exposed;  /* times it was on while the shutter was open or a lamp was lit */      /* race: an X-sync interrupt lands 3 us into the next port_sync_fired() */
 };
 
 extern struct fake fake;

@@ -14,6 +14,7 @@ from .protocol.messages import ENUMS, TABLE, flag_names
 FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
 STATE = {v: k for k, v in ENUMS["state"].items()}
 ALARM = {v: k for k, v in ENUMS["alarm"].items()}
+MODLIGHT_CAUSE = {v: k for k, v in ENUMS["modlight_cause"].items()}
 SEQ_LAMPS_MAX = next(f["repeat"] for m in TABLE["messages"] if m["name"] == "SEQ_LAMPS" for f in m["fields"]
                      if f.get("group") == "lamp")  # frames one SEQ_LAMPS loads at most
 
@@ -30,6 +31,20 @@ class FramePlan:
     def as_tuple(self) -> tuple[int, int, int, int]:
         """(lamp, pulse_us, xsync_timeout_ms, confirm_us): a frame as SEQ_FRAME carries it, without its index."""
         return self.lamp, self.pulse_us, self.xsync_timeout_ms, self.confirm_us
+
+
+@dataclass(frozen=True)
+class ModlightState:
+    """The modelling light as the controller reports it: level (%, 0 = off), seconds until its automatic off, and
+    what last set it (HOST) or turned it off (TIMEOUT, SEQUENCE, TEST_FIRE, INTERLOCK, ALARM)."""
+
+    level: int
+    remaining_s: int
+    cause: str
+
+    @classmethod
+    def from_reply(cls, f: dict) -> "ModlightState":
+        return cls(f["level"], f["remaining_s"], MODLIGHT_CAUSE.get(f["cause"], str(f["cause"])))
 
 
 @dataclass
@@ -217,6 +232,14 @@ class Controller:
                 out.state, out.alarm = STATE[f["state"]], ALARM.get(f["alarm"], str(f["alarm"]))
                 return out
         raise SequenceError(f"no word from the controller for {timeout_s:.0f} s during sequence {seq_id}")
+
+    def modlight(self, level: int) -> ModlightState:
+        """Set the modelling light to level % (0 = off); ControllerError (BAD_STATE, ALARM_ACTIVE, INTERLOCK_OPEN)
+        when the firmware refuses it."""
+        return ModlightState.from_reply(self.link.call("MODLIGHT", level=level))
+
+    def modlight_state(self) -> ModlightState:
+        return ModlightState.from_reply(self.link.call("GET_MODLIGHT"))
 
     def plan(self, lamps: Iterable[int], **limits) -> list[FramePlan]:
         return [FramePlan(lamp=k, **limits) for k in lamps]

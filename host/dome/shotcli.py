@@ -1,5 +1,5 @@
-"""`dome preview`, `dome focus` and `dome camera`: the camera's live view, the focus aid and the camera's settings
-and presets, through domed (added to the `dome` CLI's parser)."""
+"""`dome preview`, `dome focus`, `dome camera` and `dome light`: the camera's live view, the focus aid, the camera's
+settings and presets and the modelling light, through domed (added to the `dome` CLI's parser)."""
 from __future__ import annotations
 
 import base64
@@ -104,7 +104,36 @@ def cmd_camera(args) -> int:
     return 0
 
 
+def cmd_light(args) -> int:
+    from .client import DaemonError
+
+    word = (args.level or "").lower()
+    if word in ("", "status"):
+        call = ("modlight.get", {})
+    elif word in ("off", "on"):
+        call = ("modlight.set", {"level": 0 if word == "off" else 100})
+    elif word.rstrip("%").isdigit():
+        call = ("modlight.set", {"level": int(word.rstrip("%"))})
+    else:
+        raise SystemExit(f"dome light: {args.level!r}: give a level 0-100 (%), on, off, or nothing for the state")
+    try:
+        with client_for(args) as c:
+            r = c.call(call[0], **call[1])
+    except DaemonError as exc:
+        print(f"dome light: {exc}", file=sys.stderr)
+        return 2
+    if r["level"]:
+        print(f"modelling light {r['level']} %, off by itself in {r['remaining_s']} s")
+    else:
+        print("modelling light off" + (f" ({r['cause'].lower().replace('_', ' ')})" if r["cause"] != "HOST" else ""))
+    return 0
+
+
 def add_commands(sub):
+    c = sub.add_parser("light", help="the modelling light (to frame and focus by): dome light 60 | on | off")
+    c.add_argument("level", nargs="?", help="0-100 (%%), on (100), off; nothing: its state")
+    c.add_argument("--socket", default=DEFAULT_SOCKET)
+    c.set_defaults(func=cmd_light)
     c = sub.add_parser("camera", help="the camera's settings and named presets, through domed")
     c.add_argument("action", choices=["get", "set", "presets", "save", "apply"],
                    help="get [NAME…]: settings with their choices; set NAME=VALUE…; presets; save NAME; apply NAME")

@@ -83,6 +83,7 @@ def test_the_focus_figure_of_the_live_view_peaks_at_the_sharp_setting_and_falls_
         stack = synth.generate(tmp_path / f"s{albedo_scale}", synth.Scene(camera=synth.CameraModel(320, 240),
                                                                          relief=relief, noise=False))
         cam = SimulatedCamera(tmp_path / "trace.jsonl", lambda: None, stack, read_noise=0.0005)
+        cam.modlight = 100
         out = []
         for ring in (-4, -2, -1, 0, 1, 2, 4):            # the ring's positions either side of sharp focus
             cam.defocus_px = abs(ring)

@@ -121,6 +121,8 @@ static void update_outputs(void)
     if (__builtin_popcountll(lit) > 1)
         violation("%d lamps lit at once", __builtin_popcountll(lit));
     sim.lit = lit;
+    if (lit)
+        modlight_sample();
 }
 
 static void on_spi_byte(struct avr_irq_t *irq, uint32_t value, void *param)
@@ -197,6 +199,7 @@ void board_reset(void)
     board_drive(LETTER(CAPTURE_ID), XSYNC_NUM, sim.cam_state == 2 ? 0 : 1);
     board_drive(LETTER(CAPTURE_ID), PHOTODIODE_NUM, sim.emitting > 0);
     board_set_interlock(sim.interlock_closed);
+    modlight_reset();
 }
 
 void board_init(void)

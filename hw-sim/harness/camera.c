@@ -64,6 +64,7 @@ static avr_cycle_count_t shutter_open(avr_t *avr, avr_cycle_count_t when, void *
     memset(sim.exposure_energy, 0, sizeof(sim.exposure_energy));
     sim.shutter_open_at = avr->cycle;
     sim.cam_state = CAM_OPEN;
+    modlight_sample();
     /* Flashes already burning when the shutter opens count for the part inside the window. */
     for (int k = 0; k < LAMPS; k++)
         if (sim.flash_end[k] > avr->cycle && sim.flash_start[k] < avr->cycle)

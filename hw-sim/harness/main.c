@@ -169,6 +169,7 @@ int main(int argc, char **argv)
     monitor_reset();
     board_init();
     camera_init();
+    modlight_reset();
     int link_fd = hostlink_init(link);
     if (link_fd < 0) {
         perror("domesim: pty");
@@ -202,6 +203,7 @@ int main(int argc, char **argv)
         if (sim.avr->cycle < next_check)
             continue;
         next_check = sim.avr->cycle + check_every;
+        modlight_sample();
         hostlink_poll();
         double sim_s = (double)sim.avr->cycle / sim.avr->frequency;
         if (sim.avr->cycle % 16000 < check_every) { /* every simulated millisecond */

@@ -83,6 +83,8 @@ void monitor_from_host(uint8_t b);          /* bytes as the host sent them */
 void monitor_to_host(uint8_t b);            /* bytes as the controller sent them */
 void monitor_lamp_on(int lamp);
 void monitor_reset(void);
+void modlight_sample(void);                 /* read the modelling light's output; trace and check it */
+void modlight_reset(void);
 int hostlink_init(const char *link_path);    /* returns the pty master fd */
 void hostlink_poll(void);
 int hostlink_idle(void);                     /* every byte read from the pty is delivered */

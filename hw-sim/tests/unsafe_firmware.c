@@ -1,6 +1,7 @@
 /* A deliberately unsafe controller program, only for testing the simulator's safety monitor: it lights lamp 5
  * for 20 ms (over the 10 ms maximum), outside any sequence, re-fires it 5 ms later (under the re-fire interval),
- * then lights two lamps at once and keeps firing after the interlock opens. Never flash this to a dome. */
+ * then lights two lamps at once, releases the camera with the modelling light on and keeps firing with it on, after
+ * the interlock opens too. Never flash this to a dome. */
 #include <avr/io.h>
 #include <util/delay.h>
 #include "wiring.h"
@@ -38,6 +39,12 @@ int main(void)
     PORTB &= (uint8_t)~_BV(OE_NUM);
     _delay_ms(1);
     PORTB |= _BV(OE_NUM);
+    DDRH |= _BV(MODLIGHT_NUM);      /* the modelling light on for good */
+    PORTH |= _BV(MODLIGHT_NUM);
+    DDRA |= _BV(SHUTTER_NUM);       /* an exposure with it on */
+    PORTA |= _BV(SHUTTER_NUM);
+    _delay_ms(50);
+    PORTA &= (uint8_t)~_BV(SHUTTER_NUM);
     select(2, _BV(4));              /* then lamp 20 every 200 ms, interlock or not */
     for (;;) {
         _delay_ms(200);

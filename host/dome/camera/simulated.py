@@ -247,19 +247,24 @@ class SimulatedCamera(Camera):
     PREVIEW_WIDTH = 1024          # live view's width at most, as a camera's is smaller than its photographs
     PREVIEW_LAMPS = 8             # lamps whose mean stands for the light to frame by
 
+    ROOM_LIGHT = 0.02             # the live view's light with the modelling light off (the room's, through the skirt)
+
     defocus_px = 0.0              # the live view's blur (Gaussian sigma, pixels of the full frame): the focus ring
+    modlight = 0                  # the modelling light's level, %: from the simulator's trace while the camera runs
 
     def preview(self) -> bytes:
-        """A live-view frame: the object under the mean light of a few lamps spread over the dome (the modelling
-        light is not built yet), at most PREVIEW_WIDTH wide, blurred by defocus_px, with sensor noise; JPEG."""
+        """A live-view frame: the object under the modelling light at its level (a diffuse light: the mean of a few
+        lamps spread over the dome) plus the room's light, as bright as ISO and aperture make it, at most
+        PREVIEW_WIDTH wide, blurred by defocus_px, with sensor noise; JPEG."""
         from scipy import ndimage
 
         self._check_plugged()
         base, factor = self._preview_image()
-        img = base
+        light = (self.ROOM_LIGHT + (1 - self.ROOM_LIGHT) * self.modlight / 100.0) * self.exposure_gain
+        img = base * np.float32(light)
         if self.defocus_px > 0:
             sigma = self.defocus_px / factor
-            img = ndimage.gaussian_filter(base, (sigma, sigma, 0), mode="nearest")
+            img = ndimage.gaussian_filter(img, (sigma, sigma, 0), mode="nearest")
         # read noise: one field drawn per object, moved by a random offset each frame (fresh draws took half a
         # frame's time at 1024 x 680)
         rng = np.random.default_rng()
@@ -360,6 +365,9 @@ class SimulatedCamera(Camera):
                 while self._pending:
                     self._events.put(self._pending.pop(0))
             for e in events:
+                if e["ev"] == "modlight":
+                    self.modlight = e["level"]
+                    continue
                 if e["ev"] == "camera_ready" and self._pending:
                     if self._skip_ready:      # late-file fault: this file waits for the next one's
                         self._skip_ready = False

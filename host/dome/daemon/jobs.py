@@ -9,6 +9,7 @@ from pathlib import Path
 from ..capture import CaptureEngine
 from ..session import Session, SessionBusy
 from .jobqueue import Job
+from .shotapi import session_starting
 
 log = logging.getLogger("domed")
 
@@ -38,6 +39,7 @@ def run_job(d, job: Job):
         d.current = {"session": None, "object": job.object, "engine": None}
         calibrate(d, [Path(d.cfg.sessions_dir) / sid for sid in job.sessions], job, job.calibration)
         return
+    session_starting(d)
     if d.devices.lines.dome_closed() is False:
         line = d.devices.lines.describe().get("interlock_line")
         raise RuntimeError(f"the dome is open (host interlock, GPIO line {line}): close it, then start the "

@@ -16,7 +16,7 @@ from .. import events
 from ..focus import FocusTracker
 from ..ownership import OwnedElsewhere, OwnerLock
 from ..session import Session
-from . import api
+from . import api, shotapi  # noqa: F401 (shotapi registers the shot set-up methods)
 from .config import DaemonConfig
 from .devices import Devices
 from .errors import RpcError
@@ -49,6 +49,8 @@ class Daemon:
         self.modbus = None                     # the Modbus TCP view ([modbus] listen), when configured
         self.notifier = Notifier(NotifyConfig.from_dict(cfg.notify))
         self.focus = FocusTracker()            # the focus aid's best figure since the operator's last reset
+        self.liveview = shotapi.LiveView(self.publish, lambda: bool(self.subscribers), lambda: bool(self.current))
+        self.modlight: dict | None = None      # the modelling light as last read from the controller
         from ..calibration.store import CalibrationStore
 
         self.store = CalibrationStore(cfg.calibrations_dir)
