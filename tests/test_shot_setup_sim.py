@@ -192,3 +192,56 @@ def _modelling_light_session(sock, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dome.cli", "light", "45", "--socket", str(sock)], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("modelling light 45 %, off by itself in"), r.stdout + r.stderr
+
+
+@pytest.fixture(scope="module")
+def matte_stack(tmp_path_factory):
+    """A plain matte relief (no gloss, no noise added): one exposure serves all its lamps at ISO 100."""
+    relief = synth.Relief(gold_albedo=(0.6, 0.5, 0.3), silver_albedo=(0.5, 0.5, 0.5))
+    return synth.generate(tmp_path_factory.mktemp("matte"), synth.Scene(
+        camera=synth.CameraModel(160, 120), noise=False, lobe=synth.Lobe(kind="none"), relief=relief))
+
+
+def test_exposure_check_recommends_a_setting_that_then_passes(tmp_path, matte_stack):
+    """At ISO 400 the matte object clips under its high lamps: exposure.check names the lamp that clips most, the
+    clipped share, and recommends a lower ISO with the settings to apply; applied (dome exposure-check --apply),
+    the next check passes. The check's session holds exposure.json and the marked picture; a lamp the calibration
+    does not have is refused, and so is a check while a session is queued."""
+    sock, sessions, proc = _start_domed(tmp_path, matte_stack, "--no-fit")
+    try:
+        with DomeClient(str(sock)) as c:
+            c.call("camera.config.set", values={"iso": "400"})
+            with pytest.raises(DaemonError, match="99 not on the dome") as e:
+                c.call("exposure.check", lamps=[0, 99])
+            assert e.value.code == -32602
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "exposure-check", "--apply", "--socket", str(sock)],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1, r.stdout + r.stderr                    # it did not pass ...
+        out = r.stdout
+        sid = out.splitlines()[1]
+        check = json.loads((sessions / sid / "exposure.json").read_text())
+        worst = max(check["lamps"], key=lambda x: x["clipped"])
+        assert not check["passed"] and worst["verdict"] == "clips" and worst["clipped"] > 0.002
+        assert f"lamp {worst['lamp']} (" in check["recommendation"] and "ISO 400 → " in check["recommendation"]
+        lowered = check["apply"]["imgsettings/iso"]
+        assert lowered in ("100", "200") and f"set imgsettings/iso={lowered}" in out     # ... and it was applied
+        assert len(check["lamps"]) >= 2 and {x["lamp"] for x in check["lamps"]} == set(
+            int(v) for v in out.splitlines()[0].split("lamps ")[1].split(", "))
+        picture = st.read_image(sessions / sid / "exposure.png")
+        red = (picture[..., 0] > 0.9) & (picture[..., 1] < 0.1) & (picture[..., 2] < 0.1)
+        assert red.sum() > 0                                              # the clipped pixels are marked
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "exposure-check", "--socket", str(sock)],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        again = json.loads((sessions / r.stdout.splitlines()[1] / "exposure.json").read_text())
+        assert again["passed"] and again["settings"]["imgsettings/iso"] == lowered
+        assert all(x["verdict"] == "ok" and x["clipped"] <= 0.002 for x in again["lamps"])
+        assert "PASSED: exposure good" in r.stdout
+        with DomeClient(str(sock)) as c:
+            c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
+            with pytest.raises(DaemonError, match="check the exposure when the dome is idle") as e:
+                c.call("exposure.check")
+            assert e.value.code == -32000
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

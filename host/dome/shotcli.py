@@ -1,5 +1,6 @@
-"""`dome preview`, `dome focus`, `dome camera` and `dome light`: the camera's live view, the focus aid, the camera's
-settings and presets and the modelling light, through domed (added to the `dome` CLI's parser)."""
+"""`dome preview`, `dome focus`, `dome camera`, `dome light` and `dome exposure-check`: the camera's live view, the
+focus aid, the camera's settings and presets, the modelling light and the exposure check, through domed (added to
+the `dome` CLI's parser)."""
 from __future__ import annotations
 
 import base64
@@ -129,7 +130,54 @@ def cmd_light(args) -> int:
     return 0
 
 
+def _lamp_line(r: dict) -> str:
+    return (f"lamp {r['lamp']:2d} ({r['elevation_deg']:4.0f}°)  clipped {100 * r['clipped']:6.2f} %  light p1 "
+            f"{r['p1']:.4f}  p50 {r['p50']:.4f}  p99.9 {r['p999']:.4f}  noise {r['noise_floor']:.5f}  "
+            f"median {r['snr']:.0f}× noise  {r['verdict']}")
+
+
+def cmd_exposure_check(args) -> int:
+    """Queue the check, wait for its result, print it; with --apply, set what it recommends. 0: passed."""
+    from .client import DaemonError
+
+    lamps = {}
+    if args.lamps:
+        try:
+            lamps = {"lamps": [int(v) for v in args.lamps.split(",")]}
+        except ValueError:
+            raise SystemExit(f"dome exposure-check: --lamps {args.lamps!r}: give lamp numbers, e.g. 0,31,63") from None
+    try:
+        with client_for(args) as c:
+            c.subscribe()
+            queued = c.call("exposure.check", **lamps)
+            job = queued["job"]
+            print(f"exposure check: shooting lamps {', '.join(map(str, queued['lamps']))}", flush=True)
+            for ev in c.events():
+                if ev["ev"] == "exposure_checked" and ev["job"] == job:
+                    break
+                if ev["ev"] == "session_finished" and ev["job"] == job:
+                    print(f"\ndome exposure-check: the check did not complete: {ev['reason']}", file=sys.stderr)
+                    return 2
+            print(ev["session"])
+            for r in ev["lamps"]:
+                print("  " + _lamp_line(r))
+            print(("PASSED: " if ev["passed"] else "") + ev["recommendation"])
+            print(f"picture: {ev['picture']}")
+            if args.apply and ev["apply"]:
+                done = c.call("camera.config.set", values=ev["apply"])["set"]
+                print("set " + ", ".join(f"{k}={v}" for k, v in done.items()) + ": check again")
+    except DaemonError as exc:
+        print(f"\ndome exposure-check: {exc}", file=sys.stderr)
+        return 2
+    return 0 if ev["passed"] else 1
+
+
 def add_commands(sub):
+    c = sub.add_parser("exposure-check", help="shoot a few lamps and say whether the exposure clips or is too dark")
+    c.add_argument("--lamps", help="lamps to shoot, e.g. 0,31,63 (default: the lowest, the highest, the brightest)")
+    c.add_argument("--apply", action="store_true", help="set the camera settings the check recommends")
+    c.add_argument("--socket", default=DEFAULT_SOCKET)
+    c.set_defaults(func=cmd_exposure_check)
     c = sub.add_parser("light", help="the modelling light (to frame and focus by): dome light 60 | on | off")
     c.add_argument("level", nargs="?", help="0-100 (%%), on (100), off; nothing: its state")
     c.add_argument("--socket", default=DEFAULT_SOCKET)

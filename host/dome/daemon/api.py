@@ -304,7 +304,7 @@ def sim_place(d, stack):
     if d.devices.sim is None:
         raise RpcError(NOT_AVAILABLE, "sim.place works on the simulated dome only: on a real dome, open it and place "
                                       "the object by hand")
-    if d.current or d.pending:
+    if d.current or d.queue.current or d.pending:
         raise RpcError(BUSY, "a session is running or queued: place the object when the dome is idle")
     if stack is None:
         raise RpcError(INVALID_PARAMS, "stack must be the path of a stack folder")

@@ -17,13 +17,14 @@ from ..atomic import atomic_write_json
 
 SCHEMA = "dome-queue/1"
 FILE = ".domed-queue.json"
-KINDS = ("capture", "resume", "calibration", "calibration_solve")
+KINDS = ("capture", "resume", "calibration", "calibration_solve", "exposure_check")
 
 
 @dataclass
 class Job:
     """One unit of the daemon's work. kind: capture (a new session), resume (an existing one), calibration (a
-    target captured and solved), calibration_solve (solved from sessions captured before)."""
+    target captured and solved), calibration_solve (solved from sessions captured before), exposure_check (a few
+    lamps shot and measured: docs/exposure.md)."""
 
     kind: str
     object: str

@@ -6,6 +6,9 @@ import dataclasses
 import logging
 from pathlib import Path
 
+import numpy as np
+
+from ..atomic import atomic_write_json
 from ..capture import CaptureEngine
 from ..session import Session, SessionBusy
 from .jobqueue import Job
@@ -76,7 +79,8 @@ def new_session(d, job: Job) -> Session:
                           calibration_id=d.calibration_id, controller=d.devices.identity,
                           camera=dict(d.devices.camera.config(), settings=camera_settings(d)),
                           camera_model=d.devices.camera_model(d.calibration),
-                          settings={"calibration_run": job.calibration} if job.kind == "calibration" else None,
+                          settings={"calibration_run": job.calibration} if job.kind == "calibration" else
+                          {"exposure_check": True} if job.kind == "exposure_check" else None,
                           own=True, sid=job.session)
 
 
@@ -117,8 +121,12 @@ def capture(d, job: Job, session: Session):
                "lamps": len(session.manifest["lamps"]), "remaining": len(session.remaining())})
     policy = d.cfg.policy
     run = (session.manifest.get("settings") or {}).get("calibration_run")
+    exposure_check = (session.manifest.get("settings") or {}).get("exposure_check")
     if run:
         policy = dataclasses.replace(policy, verify=dataclasses.replace(policy.verify, registration=False))
+    if exposure_check:      # every frame kept as shot, clipped or dark: the check is there to say how much
+        policy = dataclasses.replace(policy, max_shots_per_lamp=1, check_shot_every=0, verify=dataclasses.replace(
+            policy.verify, registration=False, saturated_max=1.0, dark_floor=0.0, dark_fraction=0.0))
     if d.devices.link.closed:           # lost since the last session: open it again before shooting
         d.devices.reconnect(d.cfg.reconnect_s)
     engine = CaptureEngine(d.devices.link, d.devices.camera, session, policy, on_event=d.publish,
@@ -126,7 +134,9 @@ def capture(d, job: Job, session: Session):
     d.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
     state = engine.run()
     check_camera_settings(d, session, job)
-    if run and run.get("capture_only"):
+    if exposure_check:
+        check_exposure(d, session, job, policy, state)
+    elif run and run.get("capture_only"):
         pass                                        # solved later, with other captures (calibration.run sessions)
     elif run:
         if state == "done":
@@ -143,6 +153,33 @@ def capture(d, job: Job, session: Session):
     d.publish({"ev": "session_finished", "job": job.job, "session": session.id, "state": session.state,
                "reason": session.manifest.get("reason", ""), "folder": str(session.root),
                "object": session.manifest["object"]})
+
+
+def check_exposure(d, session: Session, job: Job, policy, state: str):
+    """The exposure check of a captured check session: SESSION/exposure.json and exposure.png, and an
+    `exposure_checked` event with the figures and the recommendation."""
+    from .. import exposure
+    from ..protocol.table import TABLE
+    from ..stack import read_image
+
+    frames = {k: read_image(session.root / rec.linear) for k, rec in sorted(session.frames.items())}
+    if not frames:
+        d.publish({"ev": "exposure_checked", "job": job.job, "session": session.id, "passed": False, "lamps": [],
+                   "recommendation": f"no frame was captured ({session.manifest.get('reason', '')})"})
+        return
+    elevations = {k: float(np.degrees(np.arcsin(np.clip(session.light_direction(k)[2], -1, 1)))) for k in frames}
+    settings = [s.as_dict() for s in d.devices.camera.settings()] if d.devices.camera else []
+    check, mask = exposure.check_frames(frames, elevations, settings, pulse_us=policy.pulse_us,
+                                        min_pulse_us=TABLE["protocol"]["min_pulse_us"],
+                                        max_pulse_us=TABLE["protocol"]["max_pulse_us"])
+    out = check.as_dict()
+    atomic_write_json(session.root / "exposure.json", out)
+    exposure.write_picture(session.root / "exposure.png", frames, mask, check)
+    if state == "done":
+        session.set_state("done", "exposure check: " + check.advice.text)
+    d.publish(dict({k: out[k] for k in ("passed", "recommendation", "apply", "lamps", "factor")},
+                   ev="exposure_checked", job=job.job, session=session.id,
+                   picture=str(session.root / "exposure.png")))
 
 
 def fit(d, session: Session, job: Job):

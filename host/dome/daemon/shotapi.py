@@ -7,9 +7,9 @@ import threading
 import time
 from pathlib import Path
 
-from .api import method
+from .api import LAMP_COUNT, method
 from .errors import BUSY, INTERNAL, INVALID_PARAMS, NOT_AVAILABLE, NOT_FOUND, RpcError
-from .params import REQUIRED, Param, ParamError, boolean, list_of, number, text, whole
+from .params import REQUIRED, Param, ParamError, boolean, lamp_list, list_of, number, text, whole
 
 log = logging.getLogger("domed")
 
@@ -280,3 +280,26 @@ def modlight_get(d):
     TEST_FIRE, INTERLOCK, ALARM)."""
     ctl = _controller(d)
     return _modlight_call(d, ctl.modlight_state)
+
+
+# ---------------------------------------------------------------------------------------------- exposure check
+@method("exposure.check", lamps=Param(lamp_list(LAMP_COUNT)))
+def exposure_check(d, lamps):
+    """Shoot a few representative lamps as real frames (by default the lowest, the highest and the intensity
+    calibration's brightest) into a session of their own, and measure them: the `exposure_checked` event (and
+    SESSION/exposure.json, exposure.png) carries per lamp the clipped share of the object, the percentiles of its
+    linear light and the noise floor, and one recommendation with the camera settings that carry it out."""
+    from .. import exposure
+    from .api import available_lamps, queued
+    from .jobqueue import Job
+
+    if d.current or d.queue.current or d.pending:
+        raise RpcError(BUSY, "a session is running or queued: check the exposure when the dome is idle")
+    if d.devices.camera is None:
+        raise RpcError(NOT_AVAILABLE, "no camera is open")
+    available, dirs, _, gains = d.devices.light_geometry(d.calibration)
+    where = "the calibration in force" if d.calibration else "the simulated dome's stack"
+    chosen = available_lamps(lamps, available, where) if lamps else exposure.choose_lamps(
+        {k: dirs[k] for k in available}, gains)
+    job, = d.queue.add([Job(kind="exposure_check", object="exposure check", lamps=chosen)])
+    return dict(queued(d, job), lamps=chosen)
