@@ -157,7 +157,7 @@ def _run_job(args, method: str, describe, **params) -> int:
 
 
 def cmd_capture(args):
-    params = {"object": args.object, "operator": args.operator or "", "notes": args.notes or ""}
+    params = {"object": args.object, "operator": args.operator or "", "notes": args.notes or "", "wait": args.wait}
     if args.lamps:
         params["lamps"] = [int(x) for x in args.lamps.split(",")]
     return _run_job(args, "session.start", lambda j: f"queued as job {j['job']}"
@@ -189,6 +189,8 @@ def cmd_status(args):
     print(f"queue: {len(st['queue'])} job(s)" + "".join(f"\n  {j['kind']} {j['object']}" for j in st["queue"]))
     if st.get("queue_held"):
         print(f"queue held: {st['queue_held']}")
+    if st.get("queue_waiting"):
+        print(f"waiting for the operator: {st['queue_waiting']['object']} (`dome queue next` or the foot switch)")
     for sid in st.get("interrupted") or []:
         print(f"interrupted: {sid} (`dome resume {sid}` finishes it)")
     print(f"controller: firmware {ctl.get('fw_major')}.{ctl.get('fw_minor')}.{ctl.get('fw_patch')}, "
@@ -208,23 +210,6 @@ def cmd_sessions(args):
     rows = _query(args, "sessions.list")
     for r in rows or []:
         print(f"{r['id']:<48} {r['state']:<16} {r['frames']:>2}/{r['lamps']}  {r['reason']}")
-    return 0
-
-
-def cmd_queue(args):
-    """dome queue: the jobs waiting; dome queue release: let a queue held after a crash go on."""
-    with client_for(args) as c:
-        if args.action == "release":
-            r = c.call("queue.release")
-            print("queue released" if r["released"] else "the queue was not held", f"({r['queue_length']} job(s))")
-            return 0
-        st = c.call("status")
-    if st.get("queue_held"):
-        print(f"held: {st['queue_held']}")
-    for j in st["queue"]:
-        print(f"job {j.get('job')}: {j['kind']} {j['object']}" + (f" (session {j['session']})" if j["session"] else ""))
-    if not st["queue"]:
-        print("the queue is empty")
     return 0
 
 
@@ -376,11 +361,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_controller_commands(sub)
     _add_daemon_commands(sub)
     _add_simulator_commands(sub)
-    from . import shotcli
+    from . import footswitchcli, queuecli, shotcli
     from .calibration import cli as calibration_cli
     from .export import cli as export_cli
     from .fit import cli as fit_cli
-    for commands in (shotcli, fit_cli, export_cli, calibration_cli):     # (each module adds its subcommands)
+    for commands in (queuecli, shotcli, footswitchcli, fit_cli, export_cli, calibration_cli):   # (their commands)
         commands.add_commands(sub)
     return p
 
@@ -421,6 +406,7 @@ def _add_daemon_commands(sub):
     c.add_argument("--operator")
     c.add_argument("--notes")
     c.add_argument("--lamps", help="comma-separated lamp numbers (default: all)")
+    c.add_argument("--wait", action="store_true", help="wait for the operator: `dome queue next` or the foot switch")
     c = daemon_cmd("resume", "continue a session from its first missing or failed lamp", cmd_resume)
     c.add_argument("session", help="session id (folder name)")
     c = daemon_cmd("status", "what the daemon is doing, its devices and calibration", cmd_status)
@@ -428,8 +414,6 @@ def _add_daemon_commands(sub):
     c = daemon_cmd("sessions", "list sessions", cmd_sessions)
     c.add_argument("--json", action="store_true")
     daemon_cmd("abort", "stop the running session now (lamps off) and drop the queue", cmd_abort)
-    c = daemon_cmd("queue", "the jobs waiting; `release` lets a queue held after a crash go on", cmd_queue)
-    c.add_argument("action", nargs="?", choices=["release"])
     c = daemon_cmd("verify", "the per-frame verification report of a session", cmd_verify)
     c.add_argument("session", help="session id, or the session folder (with --drift, any stack or .lp folder)")
     c.add_argument("--json", action="store_true")

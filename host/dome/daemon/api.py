@@ -109,16 +109,16 @@ def queued(d, job: Job) -> dict:
 CAPTURE = {"object": Param(text(200, non_empty=True, rule="object must be a non-empty name (at most 200 "
                                                            "characters)"), REQUIRED),
            "operator": Param(text(10000), ""), "notes": Param(text(10000), ""),
-           "lamps": Param(lamp_list(LAMP_COUNT))}
+           "lamps": Param(lamp_list(LAMP_COUNT)), "wait": Param(boolean, False)}
 
 
-def capture_job(d, object, operator, notes, lamps) -> Job:
+def capture_job(d, object, operator, notes, lamps, wait) -> Job:
     # The lamps the session will have, now: no calibration on a real dome is refused here, not in the queue.
     available, _, _, _ = d.devices.light_geometry(d.calibration)
     if lamps is not None:
         where = "the calibration in force" if d.calibration else "the simulated dome's stack"
         available_lamps(lamps, available, where)
-    return Job(kind="capture", object=object, operator=operator, notes=notes, lamps=lamps)
+    return Job(kind="capture", object=object, operator=operator, notes=notes, lamps=lamps, wait=wait)
 
 
 @method("status")
@@ -128,8 +128,10 @@ def status(d):
             "session": cur and {"id": cur["session"], "object": cur["object"]},
             "queue": [{"kind": j.kind, "object": j.object, "session": j.session, "job": j.job} for j in d.pending],
             "queue_held": d.queue.held, "interrupted": list(d.interrupted),
+            "queue_waiting": (lambda w: w and {"job": w.job, "object": w.object})(d.queue.waiting),
             "controller": d.devices.identity, "calibration_id": d.calibration_id,
             "host_lines": dict(d.devices.lines.describe(), dome_closed=d.devices.lines.dome_closed()),
+            "footswitch": d.footswitch.describe() if d.footswitch else None,
             "calibration": calibration_summary(d),
             "camera": d.devices.camera.config() if d.devices.camera else None,
             "sessions_dir": str(Path(d.cfg.sessions_dir).resolve())}
@@ -162,6 +164,24 @@ def queue_release(d):
     was = d.queue.held
     d.queue.release()
     return {"released": was is not None, "queue_length": len(d.pending)}
+
+
+@method("queue.next")
+def queue_next(d):
+    """Start the first queued session when it waits for the operator (queued with `wait`: the object is placed
+    first): the foot switch's `next`, `dome queue next`."""
+    cur, running = d.current, d.queue.current
+    if cur or running:
+        raise RpcError(BUSY, f"{(cur or {}).get('object') or running.object} is still being shot: the next session "
+                             "waits until it has finished")
+    if d.queue.held:
+        raise RpcError(BUSY, f"the queue is held: {d.queue.held}")
+    job = d.queue.go()
+    if job is None:
+        raise RpcError(NOT_FOUND, "no session waits for the operator (queue one with wait: `dome capture --wait`, "
+                                  "or queue.add with \"wait\": true)" if not d.pending else
+                                  "the next job in the queue does not wait for the operator: it starts by itself")
+    return {"started": job.job, "object": job.object, "queue_length": len(d.pending)}
 
 
 @method("session.abort")

@@ -38,6 +38,7 @@ class DaemonConfig:
     modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
     modbus_allow_remote: bool = False     # Modbus has no authentication: non-local addresses only if set
     gpio: dict | None = None              # [gpio]: host lines (dome.gpio.GpioConfig), on an SBC host
+    footswitch: dict | None = None        # [footswitch]: a USB HID pedal (dome.footswitch.FootswitchConfig)
     notify: dict = field(default_factory=dict)                     # [notify] (dome.daemon.notify.NotifyConfig)
     export_formats: list = field(default_factory=lambda: ["lp"])   # [export] formats: SESSION/export/FORMAT after
                                                                    # the fit (dome.export.formats.FORMATS)
@@ -196,6 +197,16 @@ def _gpio(cfg: DaemonConfig, values: dict):
     cfg.gpio = dict(values) or None
 
 
+def _footswitch(cfg: DaemonConfig, values: dict):
+    from ..footswitch import FootswitchConfig
+
+    try:
+        FootswitchConfig.from_dict(values)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(str(exc)) from None
+    cfg.footswitch = dict(values)
+
+
 def _notify(cfg: DaemonConfig, values: dict):
     from .notify import NotifyConfig
 
@@ -237,5 +248,5 @@ def _export(cfg: DaemonConfig, values: dict):
 
 SECTIONS: dict[str, Callable[[DaemonConfig, dict], None]] = {
     **{name: _plain(name) for name in PLAIN}, "camera": _camera, "capture": _capture, "verify": _verify, "fit": _fit, "gpio": _gpio,
-    "notify": _notify, "export": _export}
+    "footswitch": _footswitch, "notify": _notify, "export": _export}
 

@@ -35,6 +35,7 @@ class Job:
     session: str | None = None            # the session it shoots (resume: from the start; others: once created)
     calibration: dict | None = None       # calibration and calibration_solve: the run's settings
     sessions: list[str] | None = None     # calibration_solve: the captures to solve from
+    wait: bool = False                    # starts only when the operator says so (queue.next, the foot switch)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -67,6 +68,7 @@ class JobQueue:
         self.interrupted: Job | None = self._state.current   # running when the daemon last stopped
         self._state.current = None
         self._held: str | None = None
+        self._go: int | None = None        # the waiting job the operator has let start (queue.next)
         self._closed = False
 
     def _load(self) -> QueueState:
@@ -108,6 +110,13 @@ class JobQueue:
         """Why the queue is held (nothing starts until release), or None."""
         return self._held
 
+    @property
+    def waiting(self) -> Job | None:
+        """The first job, when it waits for the operator (Job.wait) and has not been let go."""
+        with self._cv:
+            head = self._state.pending[0] if self._state.pending else None
+            return head if head is not None and head.wait and self._go != head.job else None
+
     def holds(self, session_id: str) -> bool:
         """Whether a job for this session is running or queued."""
         with self._cv:
@@ -142,10 +151,26 @@ class JobQueue:
             self._held = None
             self._cv.notify_all()
 
-    def take(self, timeout: float) -> Job | None:
-        """The next job, now running (None after timeout, when held, or once closed)."""
+    def go(self) -> Job | None:
+        """Let the first job start if it waits for the operator; returns it (None: the first job does not wait)."""
         with self._cv:
-            if not self._cv.wait_for(lambda: self._closed or (self._state.pending and not self._held), timeout):
+            head = self._state.pending[0] if self._state.pending else None
+            if head is None or not head.wait:
+                return None
+            self._go = head.job
+            self._cv.notify_all()
+            return head
+
+    def _startable(self) -> bool:
+        if not self._state.pending or self._held:
+            return False
+        head = self._state.pending[0]
+        return not head.wait or self._go == head.job
+
+    def take(self, timeout: float) -> Job | None:
+        """The next job, now running (None after timeout, when held, waiting for the operator, or once closed)."""
+        with self._cv:
+            if not self._cv.wait_for(lambda: self._closed or self._startable(), timeout):
                 return None
             if self._closed:
                 return None

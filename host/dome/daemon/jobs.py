@@ -19,9 +19,14 @@ log = logging.getLogger("domed")
 
 def work(d):
     """The worker thread's loop, until the daemon stops."""
+    announced = None
     while not d.stopping.is_set():
         job = d.queue.take(timeout=0.2)
         if job is None:
+            waiting = d.queue.waiting
+            if waiting is not None and waiting.job != announced:     # said once per job
+                announced = waiting.job
+                d.publish({"ev": "queue_waiting", "job": waiting.job, "object": waiting.object})
             continue
         try:
             run_job(d, job)

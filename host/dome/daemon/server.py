@@ -14,11 +14,13 @@ from pathlib import Path
 
 from .. import events
 from ..focus import FocusTracker
+from ..footswitch import FootswitchConfig, open_hidapi
 from ..ownership import OwnedElsewhere, OwnerLock
 from ..session import Session
 from . import api, shotapi  # noqa: F401 (shotapi registers the shot set-up methods)
 from .config import DaemonConfig
 from .devices import Devices
+from .footswitch import FootswitchReader
 from .errors import RpcError
 from .jobqueue import Job, JobQueue
 from .jobs import work
@@ -51,6 +53,8 @@ class Daemon:
         self.focus = FocusTracker()            # the focus aid's best figure since the operator's last reset
         self.liveview = shotapi.LiveView(self.publish, lambda: bool(self.subscribers), lambda: bool(self.current))
         self.modlight: dict | None = None      # the modelling light as last read from the controller
+        self.footswitch = None                 # the foot switch's reader ([footswitch]), once running
+        self.footswitch_opener = open_hidapi   # how it opens the pedal (the tests': a replaying device)
         from ..calibration.store import CalibrationStore
 
         self.store = CalibrationStore(cfg.calibrations_dir)
@@ -210,9 +214,14 @@ class Daemon:
         self._recover()
         self.devices.open()
         threading.Thread(target=work, args=(self,), name="domed-worker", daemon=True).start()
+        if self.cfg.footswitch:
+            self.footswitch = FootswitchReader(self, FootswitchConfig.from_dict(self.cfg.footswitch),
+                                               self.footswitch_opener).start()
         try:
             asyncio.run(self.serve())
         finally:
+            if self.footswitch is not None:
+                self.footswitch.stop()
             self.queue.close()
             self.devices.close()
             self.notifier.close()
