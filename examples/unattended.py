@@ -26,6 +26,8 @@ def main():
             for ev in c.events():
                 if ev["ev"] == "frame_verified" and not ev["ok"]:
                     print(f"  {ev['session']}: lamp {ev['lamp']}: {ev['reason']}", flush=True)
+                if ev["ev"] == "warning":
+                    print(f"  {ev.get('session') or 'domed'}: {ev['reason']}", flush=True)
                 if ev["ev"] == "session_finished":
                     results.append(ev)
                     print(f"{ev['state']:<16} {ev['folder']}" + (f"  ({ev['reason']})" if ev["reason"] else ""),

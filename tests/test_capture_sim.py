@@ -236,29 +236,37 @@ def test_a_miswired_lamp_is_caught_by_the_shading_and_stops_the_session(tmp_path
 
 
 @pytest.mark.parametrize("every", [16, 0])
-def test_real_coin_session_no_false_alarm_and_a_saturated_frame_is_not_shot_again(tmp_path, every):
+def test_real_coin_session_no_false_alarm_and_its_clipped_frames_kept_flagged(tmp_path, every):
     # The real item9 capture replayed: its lamps are 20-25 deg apart, and a few frames read 0.5-0.73 px against
     # their one verified neighbour (the shading's pull), or against two that disagree: left to the check shots,
-    # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 14 % saturated: the session
-    # stops there at once, before the one check shot that would come at the end without periodic ones.
+    # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 14 % clipped: kept, flagged,
+    # not shot again, and the session completes and says which frames clipped.
     from dome import paths
 
     coin = st.open_stack(paths.realrti_stacks() / "item9")
     s, state, events = capture(tmp_path, coin, check_shot_every=every)
-    assert state == "needs_attention"
-    assert "lamp 46" in s.manifest["reason"] and "saturated" in s.manifest["reason"]
-    assert "not shot again" in s.manifest["reason"]
-    # (no re-shot for a camera-motion reading or the saturated frame; a transient misfire may be re-shot)
+    assert state == "done", s.manifest.get("reason")
+    assert all(s.frames[k].ok for k in coin.lamp_indices)             # no camera-motion false alarm
+    # (no re-shot for a camera-motion reading or a clipped frame; a transient misfire may be re-shot)
     assert not [e for e in events if e["ev"] == "retry" and ("camera moved" in e["reason"] or e["lamp"] == 46)]
     shots_46 = [e for e in events if e["ev"] == "frame_verified" and e["lamp"] == 46]
-    assert len(shots_46) == 1 and not shots_46[0]["ok"]
-    assert all(s.frames[k].ok for k in coin.lamp_indices[:46])       # no camera-motion false alarm
+    assert len(shots_46) == 1 and shots_46[0]["ok"] and shots_46[0]["clipped"] > 0.10
+    clipped = s.manifest["clipped_frames"]
+    assert 46 in [c["lamp"] for c in clipped] and all(c["share"] > 0.10 and len(c["box"]) == 4 for c in clipped)
+    warned = [e for e in events if e["ev"] == "warning" and e["what"] == "frames_clipped"]
+    assert len(warned) == 1 and warned[0]["lamps"] == [c["lamp"] for c in clipped]
+    share = next(c["share"] for c in clipped if c["lamp"] == 46)
+    assert f"lamp 46 clips {100 * share:.1f} % of its pixels (over 10 %): kept" in warned[0]["reason"] or \
+        f"lamp 46 most, {100 * share:.1f} %" in warned[0]["reason"]
+    assert "dome exposure-check" in warned[0]["reason"] and 0.13 < share < 0.15
     noted = [e for e in events if e["ev"] == "frame_verified" and e.get("note")]
     assert noted and all("check shot" in e["note"] for e in noted)
     checks = [e for e in events if e["ev"] == "check_shot_verified"]
-    assert all(e["status"] == "ok" for e in checks) and bool(checks) == bool(every)
+    assert all(e["status"] == "ok" for e in checks) and checks
     report = {r["lamp"]: r for r in s.verification_report()}
     assert all("check shot" in report[e["lamp"]]["reason"] for e in noted)
+    assert report[46]["status"] == "ok" and f"kept, clipped: {100 * share:.1f} % of the pixels at full scale " \
+        "within x" in report[46]["reason"]
 
 
 def test_real_face_session_completes_with_every_frame_verified(tmp_path):

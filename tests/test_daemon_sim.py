@@ -425,3 +425,25 @@ def test_the_config_schema_takes_every_documented_kind_of_value(tmp_path):
     assert cfg.policy.release_ms == 30 and cfg.policy.camera_cycle_s == 0.7
     assert cfg.policy.verify.fiducial_box == (1, 2, 30, 40) and cfg.policy.verify.shift_limit_px == 1.0
     assert cfg.sim_faults == ["misfire:lamp=3"]
+
+
+@pytest.mark.parametrize("item", ["item9", "item12"])
+def test_example_unattended_script_completes_on_the_real_captures(tmp_path, item):
+    """Replaying the real coin (its overhead lamps clip 10-14 % of the frame) and the real face through domed, the
+    unattended queue completes every session: a clipped frame is kept and flagged, never a stop."""
+    from dome import paths
+
+    sock, sessions, proc = start_domed(tmp_path, paths.realrti_stacks() / item, "--no-fit")
+    try:
+        objects = tmp_path / "objects.txt"
+        objects.write_text(f"{item} a\n{item} b\n")
+        r = subprocess.run([sys.executable, "examples/unattended.py", str(objects), "--socket", str(sock)],
+                           capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+        assert r.returncode == 0 and r.stdout.strip().endswith("2/2 sessions done"), r.stdout + r.stderr
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    for s in Session.every(sessions):
+        assert s.state == "done" and all(rec.ok for rec in s.frames.values())
+        if item == "item9":
+            assert 46 in [c["lamp"] for c in s.manifest["clipped_frames"]]

@@ -39,9 +39,11 @@ def follow(client, job: int, out=sys.stdout) -> dict:
             mark = "ok" if ev["ok"] else "FAILED: " + ev["reason"]
             if ev["ok"] and ev.get("note"):
                 mark = f"ok ({ev['note']})"
+            if ev["ok"] and ev.get("clipped"):
+                mark += f" (kept, clipped: {100 * ev['clipped']:.1f} % of its pixels)"
             shift = f"{ev['shift_px']:.2f} px" if ev["shift_px"] is not None else "  — px"
             line = f"{bar(ev['done'], total)} lamp {ev['lamp']:2d} shift {shift}  {mark}"
-            quiet = tty and ev["ok"] and not ev.get("note")
+            quiet = tty and ev["ok"] and not ev.get("note") and not ev.get("clipped")
             print(("\r" + line) if quiet else line, end="" if quiet else "\n",
                   file=out, flush=True)
         elif ev["ev"] == "check_shot_verified":

@@ -71,6 +71,13 @@ class FrameRecord:
         return self.status == "OK" and self.verification.get("status") == "ok"
 
 
+def clipped_words(v: dict) -> str:
+    """What a clipped frame's verification says: its share clipped and where."""
+    box = v.get("clipped_box")
+    where = f" within x {box[0]}-{box[2]}, y {box[1]}-{box[3]} px" if box else ""
+    return f"kept, clipped: {100 * v.get('saturated', 0):.1f} % of the pixels at full scale{where}"
+
+
 @dataclass
 class Session:
     root: Path
@@ -339,6 +346,8 @@ class Session:
                 v = dict(rec.verification)
                 if v.get("status") == "ok" and v.get("note"):
                     v["reason"] = v["note"]
+                if v.get("status") == "ok" and v.get("clipped"):
+                    v["reason"] = "; ".join(filter(None, [v.get("reason"), clipped_words(v)]))
                 elif v.get("shift_px") is None and v.get("status") == "ok":
                     v["reason"] = "registration not measured: no verified lamp within reach yet"
                 if rec.status != "OK":
@@ -346,6 +355,11 @@ class Session:
                 out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),
                             "reason": v.get("reason", ""), "attempt": rec.attempt})
         return out
+
+    def clipped_frames(self) -> list[dict]:
+        """The verified frames flagged clipped: [{lamp, share, box}], in lamp order."""
+        return [{"lamp": k, "share": rec.verification.get("saturated"), "box": rec.verification.get("clipped_box")}
+                for k, rec in sorted(self.frames.items()) if rec.ok and rec.verification.get("clipped")]
 
     DIRS_LP, LIGHTS_DOME = "export/dirs.lp", "export/lights.dome"
     EXPORTS = (st.MANIFEST, DIRS_LP, LIGHTS_DOME)   # what write_exports writes

@@ -1,12 +1,13 @@
 """Per-frame verification of a capture, as each image arrives: decodable, the expected size and depth, not dark,
-not saturated, not the previous frame's picture again, lit from the expected side, and in pixel register with the
-frames already verified. (Check shots, the camera against itself under the same light, are checkshot.py.)
+not the previous frame's picture again, lit from the expected side, and in pixel register with the frames already
+verified; clipping is flagged. (Check shots, the camera against itself under the same light, are checkshot.py.)
 
 Plain functions over arrays: images are float32 linear RGB (H, W, 3); light directions are unit 3-vectors in the
 dome frame (x image right, y image top, z toward the camera).
 
 The rules, in the order Verifier.check applies them:
-- Dark below dark_floor or dark_fraction of the verified frames' median; saturated past saturated_max.
+- Dark below dark_floor or dark_fraction of the verified frames' median. Clipped past saturated_max: kept and
+  flagged, not failed (the fit leaves clipped samples out; the session says so at its end).
 - Lit as the frame before it (another lamp) to within same_light_max_change: the same picture again.
 - Lit side (lamps below side_max_elevation_deg): by the shading against a Lambertian prediction from the verified
   frames once side_min_references of them span the directions (litside.shading_side_score < 0: the lamp across
@@ -43,7 +44,8 @@ class VerifyConfig:
     shape: tuple[int, int] | None = None     # expected (H, W); None: take the first frame's
     dark_fraction: float = 0.05              # dark if the mean is below this share of the verified frames' median
     dark_floor: float = 0.002                # ... or below this absolute level (linear, full scale 1)
-    saturated_max: float = 0.10              # largest share of pixels at full scale
+    saturated_max: float = 0.10              # a frame with more of its pixels at full scale is flagged clipped
+                                             # (kept: the fit leaves clipped samples out; told at the end)
     # Per-frame registration limits (shift, model, knock) are in pixels of the image registered (the frame binned
     # to at most registration_size wide); the check shots' and the fiducial's are the frame's own.
     shift_limit_px: float = 0.5              # nearest-lamp: flag a shift at or above this
@@ -118,6 +120,8 @@ class FrameCheck:
     note: str = ""                           # for an ok frame: what was seen and left to a later check
     deferred: bool = False                   # a shift at the limit, left to a check shot (note says which)
     reshoot: bool = True                     # False: another shot under the same settings would fail the same way
+    clipped: bool = False                    # more than saturated_max of its pixels at full scale (kept, flagged)
+    clipped_box: tuple | None = None         # where: (x0, y0, x1, y1) px from the top left round the clipped pixels
 
     @property
     def moved(self) -> bool:
@@ -133,7 +137,8 @@ class FrameCheck:
                 "reference_lamp": self.reference_lamp, "limit_px": self.limit_px,
                 "registration": self.registration or None, "model_lamps": list(self.model_lamps),
                 "same_as": self.same_as, "readings": [list(x) for x in self.readings], "note": self.note,
-                "deferred": self.deferred}
+                "deferred": self.deferred, "clipped": self.clipped,
+                "clipped_box": list(self.clipped_box) if self.clipped_box else None}
 
 
 def saturated_share(img: np.ndarray, level: float = 0.999) -> float:
@@ -146,6 +151,18 @@ def saturated_share(img: np.ndarray, level: float = 0.999) -> float:
     for c in range(1, over.shape[-1]):
         any_over |= over[..., c]
     return float(np.count_nonzero(any_over)) / any_over.size
+
+
+def clipped_box(img: np.ndarray, level: float = 0.999) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1), pixels from the top left, end exclusive: the box round an (H, W[, C]) linear image's pixels
+    with a channel at `level` or over; None if there are none."""
+    over = np.asarray(img) >= np.float32(level)
+    if over.ndim == 3:
+        over = over.any(axis=-1)
+    rows, cols = np.flatnonzero(over.any(axis=1)), np.flatnonzero(over.any(axis=0))
+    if not rows.size:
+        return None
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
 
 
 class _Reference(NamedTuple):
@@ -182,6 +199,8 @@ class Verifier:
             return FrameCheck(lamp, False, f"lamp {lamp}: the image is {img.shape[1]}x{img.shape[0]}, the session's "
                               f"are {cfg.shape[1]}x{cfg.shape[0]}: were camera settings changed?")
         r = FrameCheck(lamp, True, mean=float(img.mean()), saturated=saturated_share(img))
+        if r.saturated > cfg.saturated_max:
+            r.clipped, r.clipped_box = True, clipped_box(img)
         # (binned once: the same-picture check and registration both work on it)
         mono, factor = binned_mono(img, cfg.registration_size)
         blocks, previous = block_means(mono), self._previous
@@ -207,18 +226,14 @@ class Verifier:
         return r
 
     def _exposure_ok(self, r: FrameCheck) -> bool:
-        """Not dark (the flash lit it), not saturated."""
+        """Not dark (the flash lit it). A clipped frame passes, flagged (r.clipped): on a metal some clipping is the
+        normal case, the fit leaves clipped samples out, and another shot at the same exposure would clip alike."""
         cfg, lamp, mean = self.config, r.lamp, r.mean
         typical = float(np.median(self._means)) if self._means else None
         if mean < cfg.dark_floor or (typical and mean < cfg.dark_fraction * typical):
             r.ok, r.reason = False, (f"lamp {lamp}: the image is dark (mean {mean:.4f}"
                                      + (f", typical {typical:.4f}" if typical else "") + ") — the flash did not "
                                      "light this exposure: check the flash unit and the X-sync cable")
-            return False
-        if r.saturated > cfg.saturated_max:
-            r.ok, r.reshoot = False, False
-            r.reason = (f"lamp {lamp}: {100 * r.saturated:.1f} % of the pixels are saturated (limit "
-                        f"{100 * cfg.saturated_max:.0f} %): reduce the exposure or flash power")
             return False
         return True
 

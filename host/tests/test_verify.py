@@ -64,23 +64,26 @@ def test_wrong_lamp_mid_session_is_caught_by_the_shading(name):
         VerifyConfig(side_min_references=2)
 
 
-def test_dark_saturated_and_resized_frames_fail_with_reasons(item12):
+def test_dark_and_resized_frames_fail_with_reasons_and_a_clipped_one_is_kept_flagged(item12):
     s, imgs = item12
 
     def spoil(i, img):
         if i == 10:
             return img * 0.01  # the flash did not light it
         if i == 11:
-            return np.clip(img * 40, 0, 1)  # blown out
+            return np.clip(img * 20, 0, 1)  # over-exposed: much of the face at full scale
         if i == 12:
             return img[:-2]  # another size
         return img
 
     r = run(s, imgs, spoil)
     assert not r[10].ok and "dark" in r[10].reason and "flash" in r[10].reason
-    assert not r[11].ok and "saturated" in r[11].reason
+    over = (np.clip(imgs[11] * 20, 0, 1) >= 0.999).any(axis=-1)
+    rows, cols = np.flatnonzero(over.any(axis=1)), np.flatnonzero(over.any(axis=0))
+    assert r[11].ok and r[11].clipped and r[11].saturated == pytest.approx(over.mean()) and over.mean() > 0.1
+    assert r[11].clipped_box == (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
     assert not r[12].ok and "500x498" in r[12].reason
-    assert r[13].ok
+    assert r[13].ok and not r[13].clipped and r[13].clipped_box is None
 
 
 def test_wrong_lamp_is_caught_by_the_lit_side():

@@ -183,9 +183,30 @@ class CaptureEngine:
             s.set_state("needs_attention", reason)
             self.out.emit("state", state="needs_attention", reason=reason)
             return s.state
+        self._tell_clipped()
         s.set_state("done")
         self.out.emit("state", state="done")
         return s.state
+
+    def _tell_clipped(self):
+        """The frames kept although clipped, in session.json (`clipped_frames`) and a warning with the remedy."""
+        s = self.session
+        clipped = s.clipped_frames()
+        if not clipped:
+            return
+        s.manifest["clipped_frames"] = clipped
+        s.save_manifest()
+        lamps = [c["lamp"] for c in clipped]
+        worst = max(clipped, key=lambda c: c["share"])
+        limit = self.policy.verify.saturated_max
+        which = (f"lamp {lamps[0]} clips {100 * worst['share']:.1f} % of its pixels (over {100 * limit:g} %)"
+                 if len(lamps) == 1 else
+                 f"{len(lamps)} frames clip more than {100 * limit:g} % of their pixels (lamps {lamp_ranges(lamps)}; "
+                 f"lamp {worst['lamp']} most, {100 * worst['share']:.1f} %)")
+        self.out.emit("warning", what="frames_clipped", lamps=lamps, reason=(
+            f"{which}: kept, and the fit leaves the clipped samples out, so those highlights are fitted from their "
+            "flanks. To measure them, lower the exposure (`dome exposure-check` says by how much) and capture "
+            "again"))
 
     def _write_exports_if_complete(self) -> bool | OSError | None:
         """Every frame shot and verified: the state "verifying" and the exports are written. True once written,

@@ -91,7 +91,7 @@ class Recorder:
             self.warn_if_space_short(rec)
         self.out.emit("frame_verified", lamp=r.lamp, ok=check.ok,
                    shift_px=None if verification["shift_px"] is None else round(verification["shift_px"], 3),
-                   reason=check.reason, note=check.note,
+                   reason=check.reason, note=check.note, clipped=round(check.saturated, 4) if check.clipped else None,
                    done=len([k for k in s.manifest["lamps"] if k in s.frames and s.frames[k].ok]),
                    total=len(s.manifest["lamps"]))
         if check.same_as is not None and not self.trust.distrust:
