@@ -50,10 +50,15 @@ def test_dome_calibrate_full_and_after_servicing(capture, tmp_path):
     # Lamp 22's flash unit is replaced and sits 6 mm off; the target is shot again (the whole sequence, as a
     # capture session does) and only 22 and 40 are re-measured.
     serviced = generate(tmp_path / "serviced", CalibrationScene(lamps=LAMPS, lamp_offsets_mm={22: (0, 6, 0)}))
-    cal2 = tmp_path / "cal2.json"
+    (tmp_path / "a-file").write_text("")
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", str(serviced.root), "--lamps", "22,40",
+                        "--previous", str(cal1), "--out", str(tmp_path / "a-file" / "cal2.json")],
+                       capture_output=True, text=True, timeout=300)                  # refused before the work
+    assert r.returncode == 2 and "cannot write in" in r.stderr and "(not a folder)" in r.stderr, r.stderr
+    cal2 = tmp_path / "new" / "folder" / "cal2.json"                                  # a folder not made yet
     r = subprocess.run([sys.executable, "-m", "dome.cli", "calibrate", str(serviced.root), "--lamps", "22,40",
                         "--previous", str(cal1), "--out", str(cal2)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0 and cal2.exists() and cal2.with_suffix(".lp").exists(), r.stderr
     assert "lamp 22: moved" in r.stdout and "lamp 40" not in r.stdout
     second = load_calibration(cal2)
     by = {x["lamp"]: x for x in second["lamps"]}

@@ -3,6 +3,7 @@ on capture folders, or through the daemon, which captures the target itself) and
 (intrinsics, distortion and pose from checkerboard images)."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -31,6 +32,15 @@ def print_summary(cal, lamps=None, failed_outputs=()) -> tuple[list, list]:
     return failed, flagged
 
 
+def writable_or_refuse(out: Path):
+    """Before the work: the file `out` can be written once its folder is made (ValueError saying why not)."""
+    folder = out.resolve().parent
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: cannot write in {existing}" + (" (not a folder)" if not existing.is_dir()
+                                                                        else " (permission denied)"))
+
+
 def cmd_calibrate(args) -> int:
     if not args.capture and not args.white_capture:
         from .daemon_cli import calibrate_through_daemon
@@ -48,6 +58,7 @@ def cmd_calibrate(args) -> int:
     try:
         if out is None:
             raise ValueError("--out CAL.json is needed for an offline calibration (of capture folders)")
+        writable_or_refuse(out)
         previous = load_calibration(args.previous) if args.previous else None
         camera = load_camera_file(args.camera) if args.camera else None
         reference = ({r["lamp"]: np.array(r["position_mm"]) for r in previous["lamps"] if r["ok"]}
@@ -80,6 +91,7 @@ def cmd_calibrate(args) -> int:
         print(f"dome calibrate: {len(failed) + len(failed_outputs)} lamp(s) could not be calibrated; the previous "
               "calibration stays in force (re-shoot, or --allow-missing to write the rest)", file=sys.stderr)
         return 1
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_calibration(cal, out)
     print(f"calibration {cal.id} (report: {out.with_suffix('.html')})")
     print(out)
@@ -99,6 +111,7 @@ def cmd_camera_calibrate(args) -> int:
               file=sys.stderr)
         return 2
     try:
+        writable_or_refuse(Path(args.out))
         grey = [read_image(p).mean(axis=2) ** (1 / 2.2) for p in args.images]
         res = calibrate_intrinsics(grey, board, args.square_mm, names=[str(p) for p in args.images])
         cam = res["camera"]
@@ -118,6 +131,7 @@ def cmd_camera_calibrate(args) -> int:
     print(f"{res['views']} views, reprojection rms {res['rms_px']:.3f} px: fx {cam['fx']:.1f} fy {cam['fy']:.1f} "
           f"cx {cam['cx']:.1f} cy {cam['cy']:.1f} px, distortion {[round(v, 5) for v in cam['distortion']]}")
     print(f"pose {pose}: position {[round(v, 2) for v in cam['position_mm']]} mm")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_camera_file(cam, Path(args.out), {"board": list(board), "square_mm": args.square_mm,
                                            "views": res["views"], "rms_px": res["rms_px"], "pose": pose})
     print(args.out)
