@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from . import diligent
 from .atomic import atomic_write_json, replacing
 
 SCHEMA = "dome-stack/1"
@@ -60,8 +61,9 @@ class Stack:
     encoding: str = "linear"       # "linear" or "srgb" (8-bit JPEG and the like)
     camera: dict | None = None
     truth: dict = field(default_factory=dict)
-    source: str = "stack"          # "stack" or "lp"
+    source: str = "stack"          # "stack", "lp" or "diligent"
     warnings: list[str] = field(default_factory=list)
+    mask: str | None = None        # an object mask the stack comes with (white = object; relative): the fit's default
 
     @property
     def lamp_indices(self) -> list[int]:
@@ -315,13 +317,30 @@ def read_manifest(folder: Path) -> Stack:
 
 
 def open_stack(path: str | Path) -> Stack:
-    """A stack folder (stack.json) or an .lp folder."""
+    """A stack folder (stack.json), an .lp folder or a DiLiGenT benchmark object's folder (filenames.txt)."""
     path = Path(path)
     if not path.is_dir():
         raise StackError(f"{path} is not a folder")
     if (path / MANIFEST).exists():
         return read_manifest(path)
+    if diligent.is_diligent(path):
+        return read_diligent(path)
     return read_lp(path)
+
+
+def read_diligent(folder: Path) -> Stack:
+    """A DiLiGenT object folder (dome.diligent): lamps 0..N-1 in image order, far, their light intensities as
+    gains; linear images; its mask as the fit's default; truth: its normals and mask when present."""
+    try:
+        lay = diligent.read_layout(folder)
+    except diligent.LayoutError as exc:
+        raise StackError(str(exc)) from None
+    lamps = [Lamp(index=i, direction=lay.directions[i], gain=tuple(float(g) for g in lay.intensities[i]))
+             for i in range(len(lay.files))]
+    truth = {k: v for k, v in (("mask", lay.mask), ("normals", lay.normals)) if v}
+    return Stack(root=Path(folder), name=Path(folder).name, lamps=lamps,
+                 images=[StackImage(lamp=i, file=f) for i, f in enumerate(lay.files)], encoding="linear",
+                 truth=truth, source="diligent", mask=lay.mask)
 
 
 def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackImage], *, encoding="linear",

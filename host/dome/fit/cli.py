@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..console import bar
-from ..stack import StackError
+from ..stack import StackError, open_stack
 
 
 def _progress(label: str, quiet: bool):
@@ -60,8 +60,32 @@ def cmd_fit(args) -> int:
     s = res.stats
     print(f"fitted {res.width}x{res.height} x {res.lamps} lamps in {res.seconds:.1f} s "
           f"({s['megapixels_per_second']:.2f} MP/s); {100 * s['valid_fraction']:.1f} % of pixels fitted")
+    if args.score_against and _score(out, Path(args.score_against)) != 0:
+        return 2
     print(out)
     return _exports(out, args.export, args.quiet)
+
+
+def _score(fit: Path, truth: Path) -> int:
+    """Print the fit's mean angular error against `truth`: a folder with ground truth (a synthetic stack, a
+    DiLiGenT object) or a normal-map file (Normal_gt.txt or .png, an EXR of normals)."""
+    from .report import truth_errors
+
+    try:
+        if truth.is_dir():
+            errors = truth_errors(fit, truth_stack=open_stack(truth))
+        else:
+            errors = truth_errors(fit, normals=truth)
+    except (StackError, ValueError, OSError) as exc:
+        print(f"dome fit: --score-against {truth}: {exc}", file=sys.stderr)
+        return 2
+    if errors is None:
+        print(f"dome fit: --score-against {truth}: no ground-truth normals there", file=sys.stderr)
+        return 2
+    n, ls = errors["normals"], errors["normals_ls"]
+    print(f"against {truth}: mean angular error {n['mean']:.2f}° (median {n['median']:.2f}°, p95 {n['p95']:.2f}°) "
+          f"over {errors['pixels']} pixels; least squares {ls['mean']:.2f}°")
+    return 0
 
 
 DEFAULT_EXPORTS = "lp,dome"
@@ -171,6 +195,9 @@ def add_commands(sub) -> None:
     c.add_argument("--export", default=DEFAULT_EXPORTS, metavar="F[,F...]",
                    help=f"exports written after the fit into SESSION/export/F or OUT/export/F (default "
                         f"{DEFAULT_EXPORTS}; `none`: none; formats: docs/exports.md)")
+    c.add_argument("--score-against", metavar="GT",
+                   help="print the normals' mean angular error against ground truth: a folder that has it (a "
+                        "synthetic stack, a DiLiGenT object) or a normal map (Normal_gt.txt, .png, .exr)")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_fit)
     c = sub.add_parser("relight", help="render the fitted object under new lights")

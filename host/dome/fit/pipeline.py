@@ -76,7 +76,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
               far: bool = False, progress=None, workers_note: str | None = None) -> FitResult:
     """Fit the stack (a stack folder, session folder, .lp folder or an open Stack) into maps in folder `out`.
 
-    mask: an image path or (H, W) array (nonzero = fit). exclude: lamp indices to leave out.
+    mask: an image path or (H, W) array (nonzero = fit; default: the stack's own mask, if it has one). exclude: lamp
+    indices to leave out.
     progress(done_rows, total_rows) is called after every strip. Raises FitError / StackError on unusable input."""
     params = (params or FitParams()).validate()
     stack = source if isinstance(source, st.Stack) else st.open_stack(Path(source))
@@ -96,6 +97,8 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
     out.mkdir(parents=True, exist_ok=True)
     reader = StripReader(stack, native=True)
     H, W = reader.height, reader.width
+    if mask is None and stack.mask:                 # the stack's own object mask (a benchmark's mask.png)
+        mask = stack.root / stack.mask
     if mask is not None:
         mask = read_mask(mask, (H, W)) if not isinstance(mask, np.ndarray) else (mask != 0).astype(np.uint8)
         if mask.shape != (H, W):

@@ -19,19 +19,40 @@ def angular_error_deg(n: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((nn * tt).sum(-1), -1, 1)))
 
 
-def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None) -> dict | None:
+def read_normals(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W, 3) unit normals from a ground-truth file: DiLiGenT's text (H·W rows, row by row; `shape` (H, W)
+    needed), an 8- or 16-bit PNG holding (n + 1) / 2 per channel, or a float image (EXR) of the normals."""
+    path = Path(path)
+    if path.suffix.lower() == ".txt":
+        if shape is None:
+            raise st.StackError(f"{path}: the image size is needed to read normals from text")
+        n = np.loadtxt(path, ndmin=2)
+        if n.shape != (shape[0] * shape[1], 3):
+            raise st.StackError(f"{path}: {n.shape[0]} rows of {n.shape[1]}, not {shape[0]}x{shape[1]} pixels of 3")
+        n = n.reshape(shape[0], shape[1], 3)
+    elif path.suffix.lower() == ".png":
+        n = st.read_image(path, encoding="linear") * 2.0 - 1.0
+    else:
+        n = st.read_image(path, encoding="linear")
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
+
+
+def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None, normals: Path | None = None) -> dict | None:
     """Mean / median / p95 angular error of normals.exr and normals_ls.exr over the object mask, against the
-    fitted stack's ground truth (or that of `truth_stack`, e.g. the synthetic stack a session replayed); None
-    without ground truth."""
+    fitted stack's ground truth (or that of `truth_stack`, e.g. the synthetic stack a session replayed, or the
+    normal map file `normals`, read by read_normals, over the fitted stack's mask); None without ground truth."""
     if truth_stack is not None:
         t = {k: str(truth_stack.root / v) for k, v in truth_stack.truth.items() if k in ("normals", "mask")}
     else:
         t = json.loads((Path(fit_dir) / "fit.json").read_text()).get("truth") or {}
+    if normals is not None:
+        t = dict(t, normals=str(normals))
     if "normals" not in t:
         return None
-    tn = st.read_image(Path(t["normals"]), encoding="linear")
-    mask = st.read_image(Path(t["mask"]), encoding="linear")[..., 0] > 0.5 if "mask" in t else np.ones(tn.shape[:2], bool)
     valid = read_map(fit_dir, "valid.png")[..., 0] > 0.5
+    tn = read_normals(Path(t["normals"]), valid.shape)
+    mask = st.read_image(Path(t["mask"]), encoding="linear")[..., 0] > 0.5 if "mask" in t else np.ones(tn.shape[:2], bool)
     out = {}
     for name in ("normals", "normals_ls"):
         e = angular_error_deg(read_map(fit_dir, f"{name}.exr"), tn)[mask & valid]
