@@ -38,6 +38,10 @@ bench-soak: $(STAMPS)/venv firmware sim
 bench-export: $(STAMPS)/kernels
 	$(PY) bench/export.py
 
+.PHONY: bench-accuracy
+bench-accuracy: $(STAMPS)/kernels
+	$(PY) bench/accuracy.py
+
 .PHONY: bench-preview
 bench-preview: $(STAMPS)/venv firmware sim
 	$(PY) bench/preview.py
@@ -58,6 +62,7 @@ help:
 	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n, POOL=3 for 3x3 pooling) against a numpy reference"
 	@echo "make bench-relight  leave-one-out relighting (PSNR, SSIM) on the real captures and synthetic reliefs, against PTM and HSH"
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
+	@echo "make bench-accuracy normals on reflectance the fit does not assume (GGX, Beckmann, Ward, varnish, Oren-Nayar, plaster) x 3 shapes, every selection rule"
 	@echo "make bench-preview live view through domed on the simulated dome: frames/s, camera setting round trip"
 	@echo "make bench-export  every export format of the 10 MP bench fit (after bench-fit): seconds, peak memory"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"

@@ -24,6 +24,7 @@ import numpy as np
 
 from .. import stack as st
 from ..nominal import DomeGeometry  # noqa: F401  (re-exported: scenes are built with it)
+from .brdf import Material
 
 
 # ---------------------------------------------------------------------------------------------- geometry
@@ -131,14 +132,33 @@ def _smoothstep(e0, e1, x):
 
 
 @dataclass
+class CapRelief(Relief):
+    """A spherical cap of footprint radius_mm and height cap_mm on the baseplate (a ball's normals, from flat at the
+    top to steep at the edge); no rim, boss or engraving."""
+    radius_mm: float = 20.0
+    cap_mm: float = 12.0
+    base_mm: float = 12.0            # (the cast-shadow march's ceiling: base + rim + boss + 0.3)
+    rim_mm: float = 0.0
+    boss_mm: float = 0.0
+    engraving_mm: float = 0.0
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        big = (self.radius_mm ** 2 + self.cap_mm ** 2) / (2 * self.cap_mm)      # the sphere's radius
+        r2 = x * x + y * y
+        return np.maximum(np.sqrt(np.maximum(big * big - r2, 0.0)) - (big - self.cap_mm), 0.0)
+
+
+@dataclass
 class Lobe:
-    kind: str = "lorentzian"        # "lorentzian" (the fitting model), "ggx" (heavy-tailed), or "none"
+    kind: str = "lorentzian"        # "lorentzian" (the fitting model), "ggx" (heavy-tailed), "brdf" (material's
+                                    # own model, sim/brdf.py: the object's whole reflectance), or "none"
     pa: float = 40.0                # Lorentzian peak height (quotient units)
     ps: float = 6.0                 # Lorentzian half width, degrees
     fa: float = -0.002              # linear flank slope, per degree
     fs: float = 1.0                 # flank offset
     ggx_alpha: float = 0.12         # GGX roughness
     ggx_ks: float = 0.8             # GGX specular scale
+    material: Material | None = None    # kind "brdf": the object's reflectance (the baseplate stays Lambertian)
 
 
 def lobe_quotient(w_deg: np.ndarray, lobe: Lobe) -> np.ndarray:
@@ -288,6 +308,10 @@ def render_lamp(scene: Scene, surf, lamp_pos: np.ndarray, energy: float, rng, gr
         a2 = scene.lobe.ggx_alpha ** 2
         d = a2 / (np.pi * (nh * nh * (a2 - 1) + 1) ** 2)
         img = img + (scene.lobe.ggx_ks * d * lit / np.maximum(4 * ndv, 1e-3))[..., None] * spec * mask[..., None]
+    elif scene.lobe.kind == "brdf":
+        brushing = np.broadcast_to(np.array([1.0, 0.0, 0.0]), n.shape)     # (Ward: brushed along x)
+        refl = scene.lobe.material.reflectance(n, light, view, brushing)
+        img = np.where(mask[..., None], refl * lit[..., None], img)
     # Chrome spheres: a mirror reflecting the lamp (a diffuser disc of radius 8 mm), on a faint diffuse base.
     on_sphere = sphere_id >= 0
     if on_sphere.any():
