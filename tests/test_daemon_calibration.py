@@ -66,7 +66,8 @@ def test_calibration_through_the_daemon(tmp_path, targets):
             assert c.call("status")["calibration"] is None
             for bad, why in (({"target": "mirror"}, "target must be"), ({"target": "white"}, "positions first"),
                              ({"lamps": [3]}, "needs a calibration in force"), ({"sphere_diameter_mm": -1}, "5..200"),
-                             ({"grid": [0, 4]}, "grid must be"), ({"colour": 1}, "unknown parameters")):
+                             ({"grid": [0, 4]}, "grid must be"), ({"colour": 1}, "unknown parameters"),
+                             ({"sphere_hints": [[1, 2, 3]]}, "sphere_hints must be a list of \\[x, y\\]")):
                 with pytest.raises(DaemonError, match=why):
                     c.call("calibration.run", **bad)
         # 1. The sphere target: `dome calibrate` through the daemon.

@@ -88,7 +88,7 @@ def test_capture_without_camera_model_or_spheres_is_refused(capture, tmp_path):
 
 def test_one_sphere_moved_between_positions(tmp_path):
     """Three captures of a single ball in three places: their rays add up as three spheres would."""
-    places = [(-170.0, -120.0, 25.4), (170.0, -120.0, 25.4), (0.0, 130.0, 25.4)]
+    places = [(-170.0, -120.0, 25.4), (170.0, -120.0, 25.4), (0.0, 105.0, 25.4)]    # (each wholly in the frame)
     caps = [generate(tmp_path / f"pos{i}", CalibrationScene(lamps=(0, 22, 55), spheres=[p])) for i, p in
             enumerate(places)]
     cal = calibrate([c.root for c in caps], 25.4, spheres=1)

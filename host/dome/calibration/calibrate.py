@@ -71,7 +71,7 @@ class Calibration:
 def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, lamps: list[int] | None = None,
               reference: dict | None = None, shell_radius_mm: float | None = None,
               shell_sigma_mm: float = SHELL_SIGMA_MM, tolerance_mm: float = 3.0, camera: dict | None = None,
-              reference_label: str = "nominal", progress=None) -> Calibration:
+              reference_label: str = "nominal", progress=None, sphere_hints: list | None = None) -> Calibration:
     """Calibrate the lamps of `lamps` (default all) from the capture `source`: a stack folder or Stack, or a list
     of them (one sphere moved between positions, or several targets: every capture's spheres add rays).
 
@@ -79,16 +79,18 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
     which, for the messages). shell_radius_mm: the dome
     radius for the shell prior (default: the median distance of the reference positions from the origin), known to
     +-2 mm (a uniform +-2 mm has a standard deviation of 2/sqrt(3) = 1.15 mm: the prior's sigma). camera: the
-    camera model (default: each capture's own, stack.json 'camera')."""
+    camera model (default: each capture's own, stack.json 'camera'). sphere_hints: [(col, row)] pixel positions
+    of the balls, for a target whose balls the detection does not find by itself."""
     sources = source if isinstance(source, (list, tuple)) else [source]
     stacks = [s if isinstance(s, st.Stack) else st.open_stack(s) for s in sources]
     rays: dict[int, list] = {}          # lamp -> [(sphere index, (point, direction) or None)]
     lamp_seen: set[int] = set()
     found_all: list[tuple[Sphere, dict]] = []
     reference = {} if reference is None else reference
+    notes: list[str] = []                # what the sphere detection left out, and why
     for stack in stacks:
         _gather_rays(stack, camera or stack.camera, sphere_radius_mm, spheres, lamps, reference, rays, lamp_seen,
-                     found_all)
+                     found_all, sphere_hints, notes)
     if shell_radius_mm is None and reference:
         shell_radius_mm = float(np.median([np.linalg.norm(p) for p in reference.values()]))
     wanted = lamps if lamps is not None else sorted(lamp_seen)
@@ -104,7 +106,8 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
     method = {"reference": reference_label, "spheres": len(found_all), "sphere_radius_mm": sphere_radius_mm,
               "shell_radius_mm": shell_radius_mm, "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
               "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
-              "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check"}
+              "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check",
+              "sphere_notes": notes}
     cal = Calibration(id="", date="", camera=found_all[0][1], method=method,
                       spheres=[_sphere_dict(s, c) for s, c in found_all], lamps=results,
                       controller=_controller_of(stacks[0]))
@@ -113,7 +116,8 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
 
 
 def _gather_rays(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: int | None, lamps: list[int] | None,
-                 reference: dict, rays: dict, lamp_seen: set, found_all: list):
+                 reference: dict, rays: dict, lamp_seen: set, found_all: list, hints: list | None = None,
+                 notes: list | None = None):
     """One capture's spheres (appended to found_all, numbered on from those before) and each wanted lamp's
     reflected ray off every sphere (rays[lamp]); the capture's own lamp positions join `reference` where it has
     none."""
@@ -122,7 +126,7 @@ def _gather_rays(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: i
                          "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
                          "file: dome camera-calibrate)")
     imgs = np.stack([(stack.read(i) * MONO).sum(axis=2) for i in range(len(stack.images))])
-    found = find_spheres(target_image(imgs), cam, sphere_radius_mm, expected=spheres)
+    found = find_spheres(target_image(imgs), cam, sphere_radius_mm, expected=spheres, hints=hints, notes=notes)
     base = len(found_all)
     for s in found:
         s.index += base

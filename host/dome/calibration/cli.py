@@ -17,6 +17,8 @@ def print_summary(cal, lamps=None, failed_outputs=()) -> tuple[list, list]:
     measured = [r for r in cal.lamps if lamps is None or r.lamp in lamps]     # (the kept ones were reported then)
     failed = [r for r in measured if not r.ok]
     flagged = [r for r in measured if r.ok and r.message]
+    for note in cal.method.get("sphere_notes") or []:
+        print(f"  {note}")
     for r in failed + flagged:
         print(f"  {r.message if r.message.startswith('lamp') else f'lamp {r.lamp}: ' + r.message}")
     for o in failed_outputs:
@@ -30,6 +32,20 @@ def print_summary(cal, lamps=None, failed_outputs=()) -> tuple[list, list]:
         iv = [r.intensity for r in lit]
         print(f"{len(lit)} lamps' output measured: intensity {min(iv):.3f}..{max(iv):.3f} of the median lamp")
     return failed, flagged
+
+
+def sphere_hints(text: str) -> list[tuple[float, float]]:
+    """--sphere-hint X,Y;X,Y... as [(x, y)] pixels."""
+    import argparse
+
+    try:
+        out = [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
+        if not out or any(len(h) != 2 or min(h) < 0 for h in out):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give the balls' pixel positions as X,Y;X,Y (e.g. "
+                                         "410,330;1190,330)") from None
+    return out
 
 
 def writable_or_refuse(out: Path):
@@ -70,7 +86,7 @@ def cmd_calibrate(args) -> int:
         if args.capture:
             cal = calibrate(args.capture, args.sphere_diameter_mm / 2, spheres=args.spheres, lamps=lamps,
                             reference=reference, tolerance_mm=args.tolerance_mm, camera=camera,
-                            reference_label="previous" if previous else "nominal")
+                            reference_label="previous" if previous else "nominal", sphere_hints=args.sphere_hint)
             if lamps:
                 cal = merge(previous, cal)
         elif previous:
@@ -174,6 +190,8 @@ def add_commands(sub) -> None:
                    help="through the daemon: what is in the dome (default spheres)")
     c.add_argument("--sphere-diameter-mm", type=float, default=50.8, help="ball diameter (default 2 inch)")
     c.add_argument("--spheres", type=int, help="how many balls are on the target (default: all found)")
+    c.add_argument("--sphere-hint", type=sphere_hints, metavar="X,Y[;X,Y...]",
+                   help="where the balls are, in pixels of the capture, for a target the detection does not find")
     c.add_argument("--lamps", help="re-measure only these lamps (after servicing), e.g. 12,13; needs --previous")
     c.add_argument("--previous", help="the calibration in force (compared against; kept for the other lamps)")
     c.add_argument("--camera", help="camera file (dome camera-calibrate) instead of the capture's camera model")

@@ -26,12 +26,14 @@ def solve_run(roots: list, run: dict, *, in_force: dict | None, store, camera: d
                          if in_force else None)
             cal = calibrate(roots, run["sphere_diameter_mm"] / 2, spheres=run.get("spheres"),
                             lamps=run.get("lamps"), reference=reference, tolerance_mm=run["tolerance_mm"],
-                            camera=camera, reference_label="previous" if in_force else "nominal")
+                            camera=camera, reference_label="previous" if in_force else "nominal",
+                            sphere_hints=run.get("sphere_hints"))
             if run.get("lamps"):
                 cal = merge(in_force, cal)
             measured = [r for r in cal.lamps if not run.get("lamps") or r.lamp in run["lamps"]]
-            problems = [r.message if r.message.startswith("lamp") else f"lamp {r.lamp}: {r.message}"
-                        for r in measured if r.message]
+            problems = list(cal.method.get("sphere_notes") or []) + [
+                r.message if r.message.startswith("lamp") else f"lamp {r.lamp}: {r.message}"
+                for r in measured if r.message]
             failed = [r.lamp for r in measured if not r.ok]
         else:
             cal = Calibration.from_dict(in_force)

@@ -248,6 +248,14 @@ def _grid(name, v):
     return v
 
 
+def _hints(name, v):
+    if not isinstance(v, list) or not 1 <= len(v) <= 20 or not all(
+            isinstance(h, list) and len(h) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        and 0 <= x <= 100000 for x in h) for h in v):
+        raise ParamError("sphere_hints must be a list of [x, y] pixel positions of the balls (1..20)")
+    return v
+
+
 @method("calibration.run",
         target=Param(choice("spheres", "white", rule="target must be \"spheres\" (lamp positions) or \"white\" "
                                                       "(lamp output)"), "spheres"),
@@ -255,7 +263,7 @@ def _grid(name, v):
         lamps=Param(lamp_list(LAMP_COUNT)), tolerance_mm=Param(number(0.1, 50), 3.0),
         target_height_mm=Param(number(0, 100), 0.0), grid=Param(_grid), activate=Param(boolean, True),
         allow_missing=Param(boolean, False), capture_only=Param(boolean, False),
-        object=Param(text(200)),
+        object=Param(text(200)), sphere_hints=Param(_hints),
         sessions=Param(list_of(session_id, 1, 20, "sessions must be a list of 1..20 captured session ids (and no "
                                                   "capture_only)")))
 def calibration_run(d, object, sessions, **run):

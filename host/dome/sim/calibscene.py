@@ -28,7 +28,9 @@ class CalibrationScene:
     lamp_radial_mm: float = 2.0         # ... and off it by up to this (the mounts sit on the shell)
     lamp_radius_mm: float = 12.0        # the flash's diffuser: a glowing disc of this radius
     lamp_radiance: float = 8.0          # its reflection's brightness (saturates, as a real glint does)
-    baseplate_albedo: float = 0.18
+    baseplate_albedo: float = 0.18      # black velvet 0.02, grey card 0.18, white card 0.80
+    interior_radiance: float = 0.0      # what the balls mirror of the dome's inside while a lamp fires: 0 a black
+                                        # interior; a white-painted dome scatters the flash back (0.3: bright)
     sphere_diffuse: float = 0.03        # a polished ball still scatters a little
     sphere_reflectance: float = 0.6     # chrome: what the mirror passes on of what it sees
     # What makes real sphere captures harder; off by default, because the detection does not cope with them yet
@@ -97,7 +99,7 @@ def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 
     by the ball's reflectance."""
     out = scene.lamp_radiance * _lamp_disc(scene, p, d, lamp_pos)
     if not scene.reflections:
-        return out
+        return out + scene.interior_radiance * (d[..., 2] > 0)
     nearest = np.full(len(p), np.inf)
     which = np.full(len(p), -1)
     for j, (cx, cy, r) in enumerate(spheres_true):
@@ -119,6 +121,8 @@ def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 
         d2 = d[m] - 2 * np.einsum("ik,ik->i", d[m], n)[:, None] * n
         seen[m] = (_seen_in_mirror(scene, q, d2, lamp_pos, spheres_true, int(j), depth + 1) if depth < 1 else
                    scene.lamp_radiance * _lamp_disc(scene, q, d2, lamp_pos))
+    up = (d[:, 2] > 0) & ~np.isfinite(nearest)          # to the dome's inside, no other ball in the way
+    seen[up] = scene.interior_radiance
     down = d[:, 2] < -1e-9
     t = np.full(len(p), np.inf)
     t[down] = -p[down, 2] / d[down, 2]
