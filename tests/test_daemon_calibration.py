@@ -106,6 +106,7 @@ def test_calibration_through_the_daemon(tmp_path, targets):
             for x in cal2["lamps"]:
                 assert lamps[x["lamp"]]["position_mm"] == pytest.approx(x["position_mm"])
                 assert lamps[x["lamp"]]["gain"] == pytest.approx(x["gain"])
+                assert np.shape(x["grid"]) == (3, 4) and lamps[x["lamp"]]["beam"] == x["grid"]   # for the fit
             dome = domeprobe(folder / "export" / "lights.dome")          # as relight's Dome::load reads it
             assert len(dome["used"]) == len(LAMPS) and dome["ledAdjust"] == len(LAMPS)
             centre = image_centre_mm(manifest["camera_model"])

@@ -95,7 +95,8 @@ class Session:
                operator: str = "", notes: str = "", positions_mm: dict[int, list] | None = None,
                calibration_id: str | None = None, controller: dict | None = None, camera: dict | None = None,
                settings: dict | None = None, camera_model: dict | None = None,
-               gains: dict[int, list] | None = None, own: bool = False, sid: str | None = None) -> "Session":
+               gains: dict[int, list] | None = None, own: bool = False, sid: str | None = None,
+               beams: dict[int, list] | None = None) -> "Session":
         """A new session folder (named by free_id unless `sid` is given: one chosen, and recorded, before);
         own: claimed by this process from the start (release() when done with it)."""
         sessions_dir = Path(sessions_dir)
@@ -111,6 +112,7 @@ class Session:
                     "lamp_positions_mm": ({str(k): list(map(float, v)) for k, v in positions_mm.items()}
                                           if positions_mm else None),
                     "lamp_gains": ({str(k): list(map(float, v)) for k, v in gains.items()} if gains else None),
+                    "lamp_beams": {str(k): v for k, v in beams.items()} if beams else None,
                     "calibration_id": calibration_id, "controller": controller or {}, "camera": camera or {},
                     "settings": settings or {}, "camera_model": camera_model}
         s.manifest = manifest
@@ -375,9 +377,11 @@ class Session:
         good = [self.frames[k] for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok]
         positions = self.manifest.get("lamp_positions_mm") or {}
         gains = self.manifest.get("lamp_gains") or {}
+        beams = self.manifest.get("lamp_beams") or {}
         lamps = [st.Lamp(index=r.lamp, direction=self.light_direction(r.lamp),
                          position_mm=np.array(positions[str(r.lamp)]) if str(r.lamp) in positions else None,
-                         gain=tuple(gains[str(r.lamp)]) if str(r.lamp) in gains else None)
+                         gain=tuple(gains[str(r.lamp)]) if str(r.lamp) in gains else None,
+                         beam=beams.get(str(r.lamp)))
                  for r in good]
         images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) for r in good]
         st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,

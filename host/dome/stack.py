@@ -42,6 +42,8 @@ class Lamp:
     direction: np.ndarray
     position_mm: np.ndarray | None = None
     gain: tuple | None = None      # relative (R, G, B) output of the lamp from the calibration; None = 1
+    beam: list | None = None       # its beam's falloff over the image, rows x cols cells (1 in the middle), from the
+                                   # white-card calibration's grid; None = flat
 
 
 @dataclass
@@ -304,9 +306,13 @@ def read_manifest(folder: Path) -> Stack:
         gain = entry.get("gain")
         if gain is not None and (len(gain) != 3 or not all(float(g) > 0 for g in gain)):
             raise StackError(f"{folder / MANIFEST}: lamp {entry.get('index')} gain {gain}: three positive numbers")
+        beam = entry.get("beam")
+        if beam is not None and (not isinstance(beam, list) or not beam or not all(
+                isinstance(row, list) and len(row) == len(beam[0]) for row in beam)):
+            raise StackError(f"{folder / MANIFEST}: lamp {entry.get('index')} beam: rows of equal length")
         lamps.append(Lamp(index=int(entry["index"]), direction=_unit(direction),
                           position_mm=None if pos is None else np.asarray(pos, dtype=np.float64),
-                          gain=None if gain is None else tuple(float(g) for g in gain)))
+                          gain=None if gain is None else tuple(float(g) for g in gain), beam=beam))
     images = [StackImage(lamp=int(e["lamp"]), file=e["file"], sha256=e.get("sha256"),
                          exposure=float(e.get("exposure", 1.0))) for e in m["images"]]
     for im in images:
@@ -356,7 +362,8 @@ def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackI
          "lamps": [{"index": lp.index, "direction": [round(float(x), 9) for x in lp.direction],
                     **({"position_mm": [round(float(x), 6) for x in lp.position_mm]}
                        if lp.position_mm is not None else {}),
-                    **({"gain": [round(float(g), 6) for g in lp.gain]} if lp.gain is not None else {})}
+                    **({"gain": [round(float(g), 6) for g in lp.gain]} if lp.gain is not None else {}),
+                    **({"beam": lp.beam} if lp.beam is not None else {})}
                    for lp in lamps],
          "images": [{"lamp": im.lamp, "file": im.file, "sha256": im.sha256,
                      **({"exposure": im.exposure} if im.exposure != 1.0 else {})} for im in images],

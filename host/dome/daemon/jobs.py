@@ -86,7 +86,13 @@ def new_session(d, job: Job) -> Session:
                           camera_model=d.devices.camera_model(d.calibration),
                           settings={"calibration_run": job.calibration} if job.kind == "calibration" else
                           {"exposure_check": True} if job.kind == "exposure_check" else None,
-                          own=True, sid=job.session)
+                          own=True, sid=job.session, beams=None if job.kind == "calibration" else beam_grids(d.calibration))
+
+
+def beam_grids(calibration: dict | None) -> dict[int, list] | None:
+    """Each lamp's beam falloff grid from the calibration in force (its white-card --grid), for the fit."""
+    out = {r["lamp"]: r["grid"] for r in (calibration or {}).get("lamps", []) if r.get("ok") and r.get("grid")}
+    return out or None
 
 
 # Settings that change what a frame measures: a change mid-session leaves frames that are no longer comparable.

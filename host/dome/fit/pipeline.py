@@ -72,6 +72,38 @@ def lamp_gains(stack: st.Stack) -> np.ndarray:
     return np.array([stack.lamp(im.lamp).gain or (1.0, 1.0, 1.0) for im in stack.images], dtype=np.float64)
 
 
+NO_BEAM = np.ones((0, 1, 1))
+
+
+def lamp_beams(stack: st.Stack) -> np.ndarray:
+    """(K, rows, cols) each lamp's beam falloff over the image (its cells' centres; the kernel interpolates
+    bilinearly between them), image order; a lamp without one is flat, a cell without a reading (saturated, off the
+    card) takes its nearest cell's. NO_BEAM (K = 0) when no lamp has one. FitError for grids of unequal size."""
+    from scipy import ndimage
+
+    grids = [stack.lamp(im.lamp).beam for im in stack.images]
+    shapes = {np.shape(g) for g in grids if g is not None}
+    if not shapes:
+        return NO_BEAM
+    if len(shapes) > 1:
+        raise FitError(f"{stack.name}: the lamps' beam grids differ in size ({', '.join(map(str, sorted(shapes)))}): "
+                       "measure them on one grid (dome calibrate --target white --grid ROWSxCOLS)")
+    shape = shapes.pop()
+    out = np.ones((len(grids),) + shape)
+    for k, g in enumerate(grids):
+        if g is None:
+            continue
+        a = np.array(g, dtype=np.float64)
+        bad = ~np.isfinite(a) | (a <= 0)
+        if bad.all():
+            continue
+        if bad.any():
+            idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
+            a = a[tuple(idx)]
+        out[k] = a
+    return out
+
+
 def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclude: list[int] | None = None,
               far: bool = False, progress=None, workers_note: str | None = None) -> FitResult:
     """Fit the stack (a stack folder, session folder, .lp folder or an open Stack) into maps in folder `out`.
@@ -137,6 +169,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                              "lamps": np.round(geom.lamps, 6).tolist(), "camera": geom.camera,
                              "surface_height_mm": geom.surface_height_mm, "reference_mm": geom.reference_mm},
                 "gains": np.round(gains, 6).tolist(), "encoding": stack.encoding,
+                "beam_grid": list(lamp_beams(stack).shape[1:]) if lamp_beams(stack).shape[0] else None,
                 "params": params.as_dict(), "seconds": round(result.seconds, 3), "stats": result.stats,
                 "histogram": {"log10_range": [HIST_LO, HIST_HI], "counts": result.histogram.tolist()},
                 "maps": [f for f, _, _ in MAPS] + ["valid.png"] + (["quotients.exr"] if params.write_quotients else [])
@@ -190,13 +223,14 @@ class _Summary:
         return out
 
 
-def _fit_setup(reader: StripReader, geom: LightGeometry, gains, params: FitParams) -> FitSetup:
+def _fit_setup(reader: StripReader, geom: LightGeometry, gains, params: FitParams, beams=NO_BEAM) -> FitSetup:
     # (the saturation level is of the values as stored: an image with a longer exposure divided out clips lower)
     return FitSetup(G=geom.vector(), lamps=np.ascontiguousarray(geom.lamps, dtype=np.float64),
                     gain=np.ascontiguousarray(gains, dtype=np.float64),
                     wmono=np.asarray(params.mono_weights, dtype=np.float64), prm=params.vector(),
                     pscale=np.ascontiguousarray(reader.pixel_scale, dtype=np.float64),
-                    psat=params.saturation * np.asarray(reader.scale, dtype=np.float64))
+                    psat=params.saturation * np.asarray(reader.scale, dtype=np.float64),
+                    beam=np.ascontiguousarray(beams, dtype=np.float64), height=reader.height)
 
 
 def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress,
@@ -204,7 +238,7 @@ def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitPara
     H, W, K = reader.height, reader.width, len(stack.images)
     halo = 1 if params.pool == 3 else 0
     rows = max(1, params.strip_pixels // W)
-    setup = _fit_setup(reader, geom, gains, params)
+    setup = _fit_setup(reader, geom, gains, params, lamp_beams(stack))
     summary = _Summary(H, W, params.histogram_bins)
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
     # Two map buffers in turn: one strip's maps are written to their files (a thread of its own) while the next

@@ -183,6 +183,10 @@ class Scene:
     full_well_e: float = 15000.0
     read_noise: float = 0.0015
     exposure: float = 1.0                          # scales everything; saturation at 1.0
+    beam_tilt: float = 0.0                         # each lamp's beam falls off by this share across the field,
+                                                   # brighter on its own side (0.2: the issue's 20 %)
+    beam_grid: tuple | None = None                 # (rows, cols): write each lamp's beam over the image as a grid
+                                                   # in stack.json (as a white-card calibration would measure it)
     seed: int = 1
 
 
@@ -279,6 +283,31 @@ def _cast_shadow(scene: Scene, grid: HeightGrid, pts: np.ndarray, lamp: np.ndarr
     return out.reshape(pts.shape[:2])
 
 
+def beam_factor(scene: Scene, lamp_pos: np.ndarray, pts: np.ndarray) -> np.ndarray | float:
+    """The lamp's beam at points pts (..., 3) mm: 1 + tilt/2 * (the point's offset toward the lamp's azimuth, over
+    half the field's width): `beam_tilt` brighter on the lamp's side than across the field; 1 for an overhead lamp."""
+    a = np.asarray(lamp_pos[:2], dtype=float)
+    if scene.beam_tilt == 0 or np.linalg.norm(a) < 1e-6:
+        return 1.0
+    a /= np.linalg.norm(a)
+    half = scene.camera.field_mm / 2
+    return 1.0 + 0.5 * scene.beam_tilt * np.clip((pts[..., 0] * a[0] + pts[..., 1] * a[1]) / half, -1, 1)
+
+
+def beam_grid(scene: Scene, lamp_pos: np.ndarray) -> list:
+    """The lamp's beam at the centres of scene.beam_grid's cells over the image, on the baseplate, normalised to
+    the image's middle (as intensity.measure_outputs' grid is)."""
+    rows, cols = scene.beam_grid
+    cam = scene.camera
+    r = (np.arange(rows) + 0.5) * cam.height / rows - 0.5
+    c = (np.arange(cols) + 0.5) * cam.width / cols - 0.5
+    rr, cc = np.meshgrid(r, c, indexing="ij")
+    x, y = (cc - cam.cx) / cam.fx * cam.height_mm, -(rr - cam.cy) / cam.fx * cam.height_mm
+    pts = np.stack([x, y, np.zeros_like(x)], axis=-1)
+    b = beam_factor(scene, lamp_pos, pts) * np.ones(x.shape)
+    return np.round(b, 5).tolist()
+
+
 def render_lamp(scene: Scene, surf, lamp_pos: np.ndarray, energy: float, rng, grid: HeightGrid | None = None
                 ) -> np.ndarray:
     """The linear image (H, W, 3) for one lamp at lamp_pos (mm)."""
@@ -291,7 +320,7 @@ def render_lamp(scene: Scene, surf, lamp_pos: np.ndarray, energy: float, rng, gr
     view /= np.linalg.norm(view, axis=-1, keepdims=True)
     ndl = np.einsum("hwk,hwk->hw", n, light)
     lit = np.clip(ndl, 0, None)
-    falloff = energy * (scene.dome.radius_mm / dist) ** 2
+    falloff = energy * (scene.dome.radius_mm / dist) ** 2 * beam_factor(scene, lamp_pos, pts)
     img = lit[..., None] * albedo
     ndv = np.einsum("hwk,hwk->hw", n, view)
     mirror = 2 * ndv[..., None] * n - view
@@ -397,6 +426,8 @@ def generate(out: str | Path, scene: Scene | None = None, *, name: str = "synthe
     for k, pos in enumerate(true_pos):
         img = render_lamp(scene, surf, pos, energies[k], np.random.default_rng(scene.seed * 1000 + k), grid)
         store_lamp_image(out, k, img, nominal[k], lamps, images)
+        if scene.beam_grid:
+            lamps[-1].beam = beam_grid(scene, pos)
         if progress:
             progress(k + 1, len(true_pos))
     pts, normals, albedo, spec, mask, sphere_id = surf

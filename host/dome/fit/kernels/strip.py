@@ -79,18 +79,37 @@ def albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
     o[C_RESIDUAL] = math.sqrt(se / max(cnt, 1))
 
 
+@njit(cache=True, inline="always", fastmath=FAST, error_model="numpy")
+def beam_at(beam, gy, gx, fall):
+    """fall[k] /= lamp k's beam at grid position (gy, gx) (cell-centre units), bilinear, clamped to the grid."""
+    GR, GC = beam.shape[1], beam.shape[2]
+    gy = min(max(gy, 0.0), GR - 1.0)
+    gx = min(max(gx, 0.0), GC - 1.0)
+    r0, c0 = min(int(gy), GR - 2) if GR > 1 else 0, min(int(gx), GC - 2) if GC > 1 else 0
+    fy, fx = (gy - r0) if GR > 1 else 0.0, (gx - c0) if GC > 1 else 0.0
+    r1, c1 = min(r0 + 1, GR - 1), min(c0 + 1, GC - 1)
+    for k in range(beam.shape[0]):
+        b = ((beam[k, r0, c0] * (1.0 - fx) + beam[k, r0, c1] * fx) * (1.0 - fy)
+             + (beam[k, r1, c0] * (1.0 - fx) + beam[k, r1, c1] * fx) * fy)
+        fall[k] /= b
+
+
 @njit(parallel=True, cache=True, nogil=True, fastmath=FAST, error_model="numpy")
 def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, wmono, prm, mask, out, hist, qout,
-                     vis):
+                     vis, beam, height):
     """Steps 1-5 for rows [first, first + nout) of `pix` (image rows row0 + first ...; linear values
     pix * pscale[k]), pixels where mask (nout, W) is nonzero. Strip, FitSetup and StripMaps below name the arguments. psat (K,): a sample of image
     k is clipped from this linear value (the saturation level as stored, times the exposure scaling: clipping
     happens in the camera). pts: (nout, W, 3) surface points (mm) of the output pixels when G[0] = 2
     (the camera model's rays), else an empty array. qout: (nout, W, K) per-lamp quotients (NaN where undefined), or
     an empty array when they are not wanted. vis: (nout, W, ceil(K / VIS_PER_BYTE)) uint8, each lamp's visibility
-    (see visibility_levels), or an empty array."""
+    (see visibility_levels), or an empty array. beam: (K, GR, GC) each lamp's beam falloff at the centres of a
+    GR x GC grid of cells over the image (height rows, W columns), divided out of its samples (bilinear, clamped at
+    the outer centres), or (0, 1, 1) for none."""
     want_q = qout.shape[0] > 0
     want_v = vis.shape[0] > 0
+    want_b = beam.shape[0] > 0
+    GR, GC = beam.shape[1], beam.shape[2]
     K, R, W = pix.shape[0], pix.shape[1], pix.shape[2]
     pool = int(prm[I_POOL])
     mode = int(prm[I_SELECTION])
@@ -157,6 +176,8 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
             else:
                 px, py, pz = pinhole_point(rimg, c, G)
             pixel_geometry(px, py, pz, G, lamp_rows, K, L, fall, v)
+            if want_b:
+                beam_at(beam, (rimg + 0.5) * GR / height - 0.5, (c + 0.5) * GC / W - 0.5, fall)
             for k in range(K):
                 for ch in range(3):
                     scale[k, ch] = fall[k] * igain[k, ch]
@@ -408,6 +429,9 @@ class FitSetup:
     prm: np.ndarray        # float64 parameter vector (params.FitParams.vector, indices params.P)
     pscale: np.ndarray     # (K,) float64: image k's linear value is its stored value times pscale[k]
     psat: np.ndarray       # (K,) float64: image k's samples are clipped from this linear value
+    beam: np.ndarray       # (K, rows, cols) float64 each lamp's beam falloff over the image's cells (divided out,
+                           # bilinear between cell centres), or (0, 1, 1): none
+    height: int            # the image's height (the cells' rows span it)
 
 
 @dataclass(frozen=True)
@@ -434,4 +458,4 @@ def fit_strip(strip: Strip, setup: FitSetup, maps: StripMaps):
     """Fit one strip (fit_strip_kernel) into `maps`."""
     fit_strip_kernel(strip.pix, setup.pscale, setup.psat, strip.row0, strip.first, strip.nout, setup.G, strip.points,
                      setup.lamps, setup.gain, setup.wmono, setup.prm, strip.mask, maps.out, maps.hist,
-                     maps.quotients, maps.visibility)
+                     maps.quotients, maps.visibility, setup.beam, setup.height)
