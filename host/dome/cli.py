@@ -249,6 +249,9 @@ def cmd_verify(args):
             shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
             print(f"check shot (lamp {c['lamp']} again) {check_covers(c):<22} {c['status']:<8} "
                   f"shift {shift:>6}  {c.get('reason', '')}")
+        if (path / "fit" / "lampcheck.json").exists():      # the lamp check after the fit: lamps that moved
+            for line in json.loads((path / "fit" / "lampcheck.json").read_text())["flagged"]:
+                print(f"LAMP CHECK: {line}")
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
 

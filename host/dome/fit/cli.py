@@ -52,6 +52,7 @@ def cmd_fit(args) -> int:
         exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
         res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
                         progress=_progress("fitting", args.quiet))
+        moved = _lamp_check(out) if args.check_lamps else []
         if not args.no_report:
             write_report(out)
     except (FitError, StackError, ValueError, TypeError) as exc:
@@ -62,8 +63,23 @@ def cmd_fit(args) -> int:
           f"({s['megapixels_per_second']:.2f} MP/s); {100 * s['valid_fraction']:.1f} % of pixels fitted")
     if args.score_against and _score(out, Path(args.score_against)) != 0:
         return 2
+    for line in moved:
+        print(f"LAMP CHECK: {line}")
     print(out)
     return _exports(out, args.export, args.quiet)
+
+
+def _lamp_check(fit: Path) -> list[str]:
+    """The lamp check (fit/lampcheck.py) of a near-light fit into fit/lampcheck.json; the moved lamps' messages."""
+    from .lampcheck import check_lamps, write_check
+
+    try:
+        checks = check_lamps(fit)
+    except Exception as exc:  # (advice on top of a finished fit: it never fails the fit)
+        return [f"the lamp check could not run: {exc}"]
+    if checks:
+        write_check(fit, checks)
+    return [c.message() for c in checks if c.flagged]
 
 
 def _score(fit: Path, truth: Path) -> int:
@@ -195,6 +211,9 @@ def add_commands(sub) -> None:
     c.add_argument("--export", default=DEFAULT_EXPORTS, metavar="F[,F...]",
                    help=f"exports written after the fit into SESSION/export/F or OUT/export/F (default "
                         f"{DEFAULT_EXPORTS}; `none`: none; formats: docs/exports.md)")
+    c.add_argument("--check-lamps", action="store_true",
+                   help="re-estimate each lamp's position from its frame on the object's matte pixels and name "
+                        "those over 3 mm from the calibration (fit/lampcheck.json; matte objects: see docs/fitting.md)")
     c.add_argument("--score-against", metavar="GT",
                    help="print the normals' mean angular error against ground truth: a folder that has it (a "
                         "synthetic stack, a DiLiGenT object) or a normal map (Normal_gt.txt, .png, .exr)")

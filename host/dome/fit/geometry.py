@@ -51,6 +51,14 @@ class LightGeometry:
             raise ValueError("some pixels' rays do not reach the surface plane (the camera looks away from it)")
         return np.ascontiguousarray((o + t[:, None] * d).reshape(y1 - y0, width, 3))
 
+    def points_at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(N, 3) points (mm) where the rays of pixels (rows, cols) meet the surface plane (camera model)."""
+        cam = self.camera
+        d = pixel_rays(cam, np.asarray(cols, dtype=np.float64), np.asarray(rows, dtype=np.float64))
+        o = np.asarray(cam["position_mm"], dtype=np.float64)
+        t = (self.surface_height_mm - o[2]) / d[:, 2]
+        return o + t[:, None] * d
+
     def describe(self) -> str:
         if self.near:
             return (f"near light: {len(self.lamps)} lamp positions, per-pixel vectors and 1/d^2 falloff on the plane "

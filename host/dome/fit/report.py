@@ -167,8 +167,15 @@ def write_report(fit_dir: Path) -> Path:
                    for k, v in m["stats"].items())
     prm = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in m["params"].items())
     tr = ""
+    if (Path(fit_dir) / "lampcheck.json").exists():
+        lc = json.loads((Path(fit_dir) / "lampcheck.json").read_text())
+        worst = sorted(lc["lamps"], key=lambda c: -c["offset_mm"])[:5]
+        tr += ("<h2>Lamp check</h2><p>" + ("<br>".join(html.escape(x) for x in lc["flagged"]) or
+                                          f"every lamp within {lc['tolerance_mm']:g} mm of its calibrated position")
+               + "</p><p>largest offsets: " + ", ".join(f"lamp {c['lamp']} {c['offset_mm']:.1f} ± {c['sigma_mm']:.1f} mm"
+                                                         for c in worst) + "</p>")
     if truth:
-        tr = (f"<h2>Against ground truth ({truth['pixels']} object pixels)</h2><table>"
+        tr += (f"<h2>Against ground truth ({truth['pixels']} object pixels)</h2><table>"
               f"<tr><th></th><th>mean</th><th>median</th><th>p95</th></tr>"
               + "".join(f"<tr><td>{k}</td><td>{truth[k]['mean']:.2f}&deg;</td><td>{truth[k]['median']:.2f}&deg;</td>"
                         f"<td>{truth[k]['p95']:.2f}&deg;</td></tr>" for k in ("normals", "normals_ls"))

@@ -1,0 +1,195 @@
+"""A lamp check without spheres: from a fit's normals and albedo, each lamp's 3-D position re-estimated from its own
+frame over the object's diffuse, unshadowed pixels (near light: every pixel sees the lamp from its own point, so
+the pixels across the field together fix the position), compared with the position the fit used (the calibration
+in force). A lamp knocked since its calibration shows as a position off by more than the tolerance.
+
+Model, per pixel p of lamp k at X: I_p = s * rho_p * max(n_p . u, 0) * (d_ref / |X - p|)^2, u = (X - p) / |X - p|,
+with s the lamp's scale (its output: free), rho_p and n_p the fit's monochrome albedo and normal, I_p the frame's
+monochrome value with the lamp's gain and beam divided out. X moves across the line from the dome's centre (along
+it a frame tells little: further away is only dimmer) from the calibrated position; X and s by robust least
+squares (soft L1, so cast shadows and highlights weigh little); the uncertainty from the Jacobian."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import stack as st
+from ..colour import REC709_LUMA
+from .pipeline import lamp_beams, lamp_gains, read_map
+
+TOLERANCE_MM = 3.0       # a lamp further than this from its calibrated position is flagged ...
+SIGMAS = 3.0             # ... when that is also this many times its uncertainty
+SAMPLES = 3000           # pixels used per lamp (chosen once, spread over the object)
+SPECULAR_CONE_DEG = 40.0  # samples lit from within this of the mirror direction are left out (a gloss's lobe)
+MATTE_QUOTIENT = 1.5      # ... and pixels where any lamp lit them this many times over the diffuse model (gloss)
+
+
+@dataclass
+class LampCheck:
+    """One lamp's check: its position as the fit used it, as its frame shows it, how far apart, how sure."""
+
+    lamp: int
+    calibrated_mm: list
+    estimated_mm: list
+    offset_mm: float
+    sigma_mm: float          # the estimate's standard uncertainty along the offset's direction
+    pixels: int
+    flagged: bool
+
+    def message(self) -> str:
+        return (f"lamp {self.lamp} looks {self.offset_mm:.1f} ± {self.sigma_mm:.1f} mm from its calibrated "
+                f"position: re-calibrate with `dome calibrate --lamps {self.lamp}`")
+
+    def as_dict(self) -> dict:
+        return {"lamp": self.lamp, "calibrated_mm": [round(v, 3) for v in self.calibrated_mm],
+                "estimated_mm": [round(v, 3) for v in self.estimated_mm], "offset_mm": round(self.offset_mm, 3),
+                "sigma_mm": round(self.sigma_mm, 3), "pixels": self.pixels, "flagged": self.flagged}
+
+
+def _pixels(fit_dir: Path, samples: int, seed: int = 0):
+    """The fitted pixels to use: valid, matte (no lamp lit them MATTE_QUOTIENT times over the diffuse model), lit
+    enough to be read, taken evenly at random. Returns (rows, cols, normals (N, 3), albedo (N,))."""
+    valid = read_map(fit_dir, "valid.png")[..., 0] > 0.5
+    normals = read_map(fit_dir, "normals.exr")
+    albedo = read_map(fit_dir, "albedo.exr") @ np.asarray(REC709_LUMA, dtype=np.float32)
+    matte = read_map(fit_dir, "quotient_max.exr")[..., 0] < MATTE_QUOTIENT          # no lamp's highlight there
+    ok = (valid & matte & (albedo > 0.02 * max(float(np.percentile(albedo[valid], 95)), 1e-6))
+          & (normals[..., 2] > 0.2))
+    rows, cols = np.nonzero(ok)
+    if len(rows) > samples:
+        pick = np.random.default_rng(seed).choice(len(rows), samples, replace=False)
+        rows, cols = rows[pick], cols[pick]
+    return rows, cols, normals[rows, cols].astype(np.float64), albedo[rows, cols].astype(np.float64)
+
+
+def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: float = TOLERANCE_MM,
+                samples: int = SAMPLES) -> list[LampCheck]:
+    """Each lamp of a near-light fit in `fit_dir` (fit.json: its stack, geometry) checked against its frame; [] for
+    a far-light fit (no positions to check). The object's height above the plane the fit assumed is unknown and
+    shifts every lamp alike: it is taken as the height at which the lamps' median offset is least (most lamps have
+    not moved)."""
+    import json
+
+    from .geometry import light_geometry
+
+    fit_dir = Path(fit_dir)
+    meta = json.loads((fit_dir / "fit.json").read_text())
+    if not meta["geometry"]["near"]:
+        return []
+    stack = _subset(stack or st.open_stack(meta["stack"]), meta["lamps"])
+    geom = light_geometry(stack, meta["geometry"]["surface_height_mm"])
+    rows, cols, n, rho = _pixels(fit_dir, samples)
+    if len(rows) < 50:
+        return []
+    gains, beams = lamp_gains(stack), lamp_beams(stack)
+    luma = np.asarray(REC709_LUMA)
+    frames = []                      # per lamp: (monochrome values with gain and beam divided out, clipped)
+    for i in range(len(stack.images)):
+        img = stack.read(i)[rows, cols]
+        meas = (img / gains[i]) @ luma
+        if beams.shape[0]:
+            meas = meas / _beam_at(beams[i], rows, cols, img_shape(stack))
+        frames.append((meas, (img >= 0.98).any(axis=1)))
+    dref = float(meta["geometry"]["reference_mm"])
+    base = geom.surface_height_mm
+    camera_o = np.asarray(geom.camera["position_mm"], dtype=np.float64)
+
+    def at(z):
+        pts = light_geometry(stack, z).points_at(rows, cols)
+        return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, n, rho, *frames[i], dref, tolerance_mm,
+                     camera_o) for i, im in enumerate(stack.images)]
+
+    def median_offset(z):
+        return float(np.median([c.offset_mm for c in at(z)]))
+
+    coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
+    best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
+    return at(best)
+
+
+def _one(lamp, X0, pts, n, rho, meas, clipped, dref, tolerance_mm, camera_o) -> LampCheck:
+    """One lamp: its tangential offset from X0 and its scale by robust least squares over the unclipped samples."""
+    from scipy.optimize import least_squares
+
+    t1, t2 = _tangents(X0)
+    # Samples outside the specular lobe only (the light over SPECULAR_CONE_DEG from the view's mirror direction):
+    # there a glossy surface reflects as the diffuse model says.
+    to = X0 - pts
+    lv = to / np.linalg.norm(to, axis=1, keepdims=True)
+    view = camera_o - pts
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    mirror = 2 * np.einsum("ij,ij->i", n, view)[:, None] * n - view
+    keep = ~clipped & (np.einsum("ij,ij->i", mirror, lv) < np.cos(np.radians(SPECULAR_CONE_DEG)))
+    if keep.sum() < 30:
+        return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False)
+    P, N, R, M = pts[keep], n[keep], rho[keep], meas[keep]
+
+    def residual(x):
+        d = X0 + x[0] * t1 + x[1] * t2 - P
+        r = np.linalg.norm(d, axis=1)
+        cos = np.clip(np.einsum("ij,ij->i", N, d) / r, 0, None)
+        return x[2] * R * cos * (dref / r) ** 2 - M
+
+    d0 = X0 - P
+    r0 = np.linalg.norm(d0, axis=1)
+    model0 = R * np.clip(np.einsum("ij,ij->i", N, d0) / r0, 0, None) * (dref / r0) ** 2
+    lit = model0 > 0
+    s0 = float(np.median(M[lit] / model0[lit])) if lit.any() else 1.0
+    scale = float(np.median(np.abs(M))) + 1e-9
+    fit = least_squares(residual, np.r_[0.0, 0.0, s0], loss="soft_l1", f_scale=0.05 * scale,
+                        x_scale=np.r_[10.0, 10.0, abs(s0) + 1e-9])
+    X = X0 + fit.x[0] * t1 + fit.x[1] * t2
+    dist = float(np.hypot(fit.x[0], fit.x[1]))
+    # Uncertainty: Gauss-Newton covariance, scaled by the robust residual level.
+    J = fit.jac[:, :2]
+    sig2 = float(np.median(fit.fun ** 2) / 0.455)               # (median of chi2(1) is 0.455)
+    try:
+        cov = np.linalg.inv(J.T @ J) * sig2
+    except np.linalg.LinAlgError:
+        cov = np.eye(2) * 1e6
+    u = fit.x[:2] / dist if dist > 1e-9 else np.array([1.0, 0.0])
+    sigma = float(np.sqrt(max(u @ cov @ u, 0.0)))
+    return LampCheck(lamp, X0.tolist(), X.tolist(), dist, sigma, int(keep.sum()),
+                     dist > tolerance_mm and dist > SIGMAS * sigma)
+
+
+def _tangents(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors across the line from the dome's centre to x: the lamp moves along them when knocked on its
+    mount (along the line itself a frame tells little: a lamp further away is only a dimmer one)."""
+    u = x / np.linalg.norm(x)
+    t1 = np.cross(u, [0.0, 0.0, 1.0])
+    t1 = t1 / np.linalg.norm(t1) if np.linalg.norm(t1) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    return t1, np.cross(u, t1)
+
+
+def img_shape(stack: st.Stack) -> tuple[int, int]:
+    h, w = stack.shape()[:2]
+    return h, w
+
+
+def _beam_at(grid: np.ndarray, rows, cols, shape) -> np.ndarray:
+    """The beam grid (GR, GC) at pixels (rows, cols) of an image of `shape`, bilinear between cell centres."""
+    from scipy.ndimage import map_coordinates
+
+    gr, gc = grid.shape
+    y = np.clip((rows + 0.5) * gr / shape[0] - 0.5, 0, gr - 1)
+    x = np.clip((cols + 0.5) * gc / shape[1] - 0.5, 0, gc - 1)
+    return map_coordinates(grid, [y, x], order=1, mode="nearest")
+
+
+def _subset(stack: st.Stack, lamps: list[int]) -> st.Stack:
+    from .pipeline import subset
+
+    return subset(stack, [k for k in stack.lamp_indices if k not in lamps])
+
+
+def write_check(fit_dir: Path, checks: list[LampCheck]) -> Path:
+    """FIT/lampcheck.json: every lamp's check and the flagged ones' messages."""
+    from ..atomic import atomic_write_json
+
+    path = Path(fit_dir) / "lampcheck.json"
+    atomic_write_json(path, {"tolerance_mm": TOLERANCE_MM, "lamps": [c.as_dict() for c in checks],
+                             "flagged": [c.message() for c in checks if c.flagged]})
+    return path
