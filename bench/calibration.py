@@ -3,7 +3,8 @@
 +-10 mm and off it by +-2 mm; 1600x1200 camera, supersampled glints, lens blur, shot and read noise, saturation.
 Everything goes through the real detection (spheres, highlights) and the solver. Prints the error per lamp tier
 and with fewer spheres, on balls rendered as real ones look (shadows, mirrored plate and neighbours, bloom), and
-the lamps' output measured on a rendered white card. Last line: calibration lamps=64 spheres=S max_mm=X rms_mm=Y
+the lamps' output measured on a rendered white card, then the grid of set-ups (black, grey, white plates x dark and
+lit dome interiors). Last line: calibration lamps=N spheres=S max_mm=X rms_mm=Y for the worst set-up of the grid
 Usage: python bench/calibration.py
 """
 import sys
@@ -75,8 +76,37 @@ def main():
           f"{np.sqrt(np.mean(low ** 2)):.2f} mm)")
     ev = np.array(list(e.values()))
     print(f"solve time {sec:.1f} s for {len(s.images)} images")
-    print(f"calibration lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "
-          f"rms_mm={np.sqrt(np.mean(ev ** 2)):.2f}")
+    print(f"(the main set-up: lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "
+          f"rms_mm={np.sqrt(np.mean(ev ** 2)):.2f})")
+    worst = setups_grid()
+    print(f"calibration lamps={worst['lamps']} spheres={worst['spheres']} max_mm={worst['max']:.2f} "
+          f"rms_mm={worst['rms']:.2f}   (the worst set-up: {worst['name']})")
+
+
+def setups_grid() -> dict:
+    """Black (2 %), grey (18 %) and white (80 %) plates x a dark and a lit (0.3) dome interior, the main scene
+    otherwise: per set-up the balls used and the lamps' RMS and max error; returns the worst (by RMS)."""
+    rows = []
+    for plate in (0.02, 0.18, 0.80):
+        for interior in (0.0, 0.3):
+            name = f"plate {plate:.2f}, interior {interior:.1f}"
+            path = ROOT / f"build/bench/calibration-grid-{plate:.2f}-{interior:.1f}"
+            if not (path / "stack.json").exists():
+                print(f"rendering the set-up {name} (64 lamps) ...", file=sys.stderr)
+                generate(path, CalibrationScene(baseplate_albedo=plate, interior_radiance=interior))
+            g = st.open_stack(path)
+            try:
+                cal = calibrate(g, 25.4)
+            except Exception as exc:  # (a set-up no method copes with is a row too)
+                print(f"  {name}: no calibration ({exc})")
+                rows.append({"name": name, "lamps": 0, "spheres": 0, "rms": float("inf"), "max": float("inf")})
+                continue
+            e = np.array(list(errors(cal, np.array(g.truth["lamp_positions_mm"])).values()))
+            rows.append({"name": name, "lamps": len(e), "spheres": cal.method["spheres"],
+                         "rms": float(np.sqrt(np.mean(e ** 2))), "max": float(e.max())})
+            print(f"  {name}: {cal.method['spheres']} balls, {len(e)} lamps, rms {rows[-1]['rms']:.2f} mm, max "
+                  f"{rows[-1]['max']:.2f} mm" + "".join(f"\n    {n}" for n in cal.method.get("sphere_notes") or []))
+    return max(rows, key=lambda r: r["rms"])
 
 
 if __name__ == "__main__":
