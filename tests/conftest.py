@@ -40,3 +40,15 @@ def dome():
 @pytest.fixture
 def dome_factory():
     return running_dome
+
+
+@pytest.fixture
+def domed(tmp_path, stack):
+    """domed --sim replaying the test module's `stack` fixture, without fitting: (socket, sessions folder,
+    process); at the end it must stop cleanly (it never crashed on the way)."""
+    from domed_proc import start_domed
+
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    yield sock, sessions, proc
+    proc.terminate()
+    assert proc.wait(timeout=20) == 0

@@ -28,20 +28,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_domed(tmp_path, stack, *extra):
-    return start_domed(tmp_path, stack.root, *extra)
-
-
-@pytest.fixture
-def domed(tmp_path, stack):
-    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit")
-    yield sock, sessions, proc
-    proc.terminate()
-    assert proc.wait(timeout=20) == 0  # and it never crashed on the way
-
-
 def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
-    sock, sessions, proc = _start_domed(tmp_path, stack)
+    sock, sessions, proc = start_domed(tmp_path, stack.root)
     try:
         with DomeClient(str(sock)) as c:
             c.subscribe()
@@ -263,8 +251,8 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
     assert loose.returncode != 0 and "can be read by other users (mode 644)" in loose.stderr
     assert "chmod 600" in loose.stderr and "Traceback" not in loose.stderr
     token.chmod(0o600)
-    sock, _, proc = _start_domed(tmp_path, stack, "--no-fit", "--tcp", f"127.0.0.1:{port}", "--token-file",
-                                 str(token))
+    sock, _, proc = start_domed(tmp_path, stack.root, "--no-fit", "--tcp", f"127.0.0.1:{port}", "--token-file",
+                                str(token))
     try:
         url = f"tcp://127.0.0.1:{port}"
         deadline = time.monotonic() + 10
@@ -343,7 +331,7 @@ def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
     from dome.daemon import modbus as mb
 
     port = _free_port()
-    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit", "--modbus", f"127.0.0.1:{port}")
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit", "--modbus", f"127.0.0.1:{port}")
     c = ModbusTcpClient("127.0.0.1", port=port)
     try:
         deadline = time.monotonic() + 10

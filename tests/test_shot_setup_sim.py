@@ -18,18 +18,6 @@ def stack(tmp_path_factory):
     return synth.generate(tmp_path_factory.mktemp("stack"), synth.Scene(camera=synth.CameraModel(160, 120)))
 
 
-def _start_domed(tmp_path, stack, *extra):
-    return start_domed(tmp_path, stack.root, *extra)
-
-
-@pytest.fixture
-def domed(tmp_path, stack):
-    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit")
-    yield sock, sessions, proc
-    proc.terminate()
-    assert proc.wait(timeout=20) == 0  # and it never crashed on the way
-
-
 def _refused_while_capturing(c, message: str, method: str, **params) -> dict:
     """Start a session; at its first verified frame `method` must be refused busy (-32000) with `message`; returns
     the session's finishing event."""
@@ -83,7 +71,7 @@ def test_camera_settings_and_presets_through_the_daemon(tmp_path, stack):
     from [camera.presets.NAME] and from camera.preset.save, and apply as they were; all refused while capturing."""
     conf = tmp_path / "domed.toml"
     conf.write_text('[camera.presets.coins]\niso = "400"\naperture = "f/11"\n')
-    sock, sessions, proc = _start_domed(tmp_path, stack, "--no-fit", "--config", str(conf))
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit", "--config", str(conf))
     try:
         with DomeClient(str(sock)) as c:
             settings = {s["name"]: s for s in c.call("camera.config.get")}
@@ -142,7 +130,7 @@ def test_the_modelling_light_lights_the_live_view_and_a_session_stops_both(tmp_p
     the stream and turns the light off first (the clients see both before the session's first frame), and the
     simulator's safety monitor saw no exposure lit by it (its trace, kept by DOMESIM_KEEP)."""
     monkeypatch.setenv("DOMESIM_KEEP", str(tmp_path / "sim"))
-    sock, _, proc = _start_domed(tmp_path, stack, "--no-fit")
+    sock, _, proc = start_domed(tmp_path, stack.root, "--no-fit")
     try:
         _modelling_light_session(sock, tmp_path)
     finally:
@@ -207,7 +195,7 @@ def test_exposure_check_recommends_a_setting_that_then_passes(tmp_path, matte_st
     clipped share, and recommends a lower ISO with the settings to apply; applied (dome exposure-check --apply),
     the next check passes. The check's session holds exposure.json and the marked picture; a lamp the calibration
     does not have is refused, and so is a check while a session is queued."""
-    sock, sessions, proc = _start_domed(tmp_path, matte_stack, "--no-fit")
+    sock, sessions, proc = start_domed(tmp_path, matte_stack.root, "--no-fit")
     try:
         with DomeClient(str(sock)) as c:
             c.call("camera.config.set", values={"iso": "400"})
