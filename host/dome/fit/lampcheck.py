@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import stack as st
 from ..colour import REC709_LUMA
-from .pipeline import lamp_beams, lamp_gains, read_map
+from .pipeline import lamp_beams, lamp_gains, read_map, subset
 
 TOLERANCE_MM = 3.0       # a lamp further than this from its calibrated position is flagged ...
 SIGMAS = 3.0             # ... when that is also this many times its uncertainty
@@ -180,8 +180,7 @@ def _beam_at(grid: np.ndarray, rows, cols, shape) -> np.ndarray:
 
 
 def _subset(stack: st.Stack, lamps: list[int]) -> st.Stack:
-    from .pipeline import subset
-
+    """The stack's images of `lamps` (those the fit used)."""
     return subset(stack, [k for k in stack.lamp_indices if k not in lamps])
 
 

@@ -125,6 +125,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
         raise FitError(f"{stack.name}: {len(geom.lamps)} lamp positions for {K} images")
     if not np.all(np.isfinite(geom.lamps)):
         raise FitError(f"{stack.name}: a lamp position or direction is not a number")
+    beams = lamp_beams(stack)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     reader = StripReader(stack, native=True)
@@ -154,7 +155,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
             # but 0.4 against 3.0 s of CPU, which the writer's thread takes from the kernels beside it)
             writers.append(MapWriter(out / "visibility.tif", W, H, names, "uint8",
                                      dict(attrs, **{"dome:visibility": VISIBILITY_LAYOUT}), "packbits"))
-        result = _run(reader, stack, geom, gains, params, mask, writers, progress, out)
+        result = _run(reader, stack, geom, gains, beams, params, mask, writers, progress, out)
         for w in writers:
             w.commit()
     except BaseException:
@@ -169,7 +170,7 @@ def fit_stack(source, out, params: FitParams | None = None, *, mask=None, exclud
                              "lamps": np.round(geom.lamps, 6).tolist(), "camera": geom.camera,
                              "surface_height_mm": geom.surface_height_mm, "reference_mm": geom.reference_mm},
                 "gains": np.round(gains, 6).tolist(), "encoding": stack.encoding,
-                "beam_grid": list(lamp_beams(stack).shape[1:]) if lamp_beams(stack).shape[0] else None,
+                "beam_grid": list(beams.shape[1:]) if beams.shape[0] else None,
                 "params": params.as_dict(), "seconds": round(result.seconds, 3), "stats": result.stats,
                 "histogram": {"log10_range": [HIST_LO, HIST_HI], "counts": result.histogram.tolist()},
                 "maps": [f for f, _, _ in MAPS] + ["valid.png"] + (["quotients.exr"] if params.write_quotients else [])
@@ -233,12 +234,12 @@ def _fit_setup(reader: StripReader, geom: LightGeometry, gains, params: FitParam
                     beam=np.ascontiguousarray(beams, dtype=np.float64), height=reader.height)
 
 
-def _run(reader: StripReader, stack, geom: LightGeometry, gains, params: FitParams, mask, writers, progress,
+def _run(reader: StripReader, stack, geom: LightGeometry, gains, beams, params: FitParams, mask, writers, progress,
          out: Path):
     H, W, K = reader.height, reader.width, len(stack.images)
     halo = 1 if params.pool == 3 else 0
     rows = max(1, params.strip_pixels // W)
-    setup = _fit_setup(reader, geom, gains, params, lamp_beams(stack))
+    setup = _fit_setup(reader, geom, gains, params, beams)
     summary = _Summary(H, W, params.histogram_bins)
     strips = [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
     # Two map buffers in turn: one strip's maps are written to their files (a thread of its own) while the next
