@@ -1,6 +1,7 @@
 """Sphere detection on any target (dome.calibration.spheres): balls darker than a lit grey or white plate and
 brighter than a black one, under a dark or a lit dome interior, found by their limbs; a ball partly outside the
-frame and a ball whose limb does not fit are left out and named; balls can be pointed at by hand."""
+frame and a ball whose limb does not fit are left out and named; balls touching are told apart; balls can be pointed
+at by hand."""
 import numpy as np
 import pytest
 
@@ -65,3 +66,13 @@ def test_balls_pointed_at_by_hand_are_fitted_from_there(tmp_path):
     assert max(_errors(stack, hinted)) < 0.3
     with pytest.raises(SphereError, match="no sphere found"):
         find_spheres(img, stack.camera, 25.4, hints=[(400.0, 300.0)])
+
+
+@pytest.mark.parametrize("plate", [0.18, 0.02])
+def test_balls_touching_each_other_are_told_apart(tmp_path, plate):
+    """Two balls 1 mm apart (their limbs meet in the image) and a third: each found, to 0.3 mm."""
+    stack, img = _capture(tmp_path, "touching", spheres=[(-25.9, 0.0, 25.4), (25.9, 0.0, 25.4), (-170.0, -120.0, 25.4)],
+                          placement_error_mm=0.0, baseplate_albedo=plate)
+    notes = []
+    found = find_spheres(img, stack.camera, 25.4, notes=notes)
+    assert len(found) == 3 and not notes and max(_errors(stack, found)) < 0.3
