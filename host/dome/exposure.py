@@ -127,12 +127,11 @@ def lowering_factor(lum: np.ndarray, clipped: float, limit: float = CLIP_LIMIT) 
     return min(16.0, max(2.0, MARGIN * best[1] / CLIP_LEVEL))
 
 
-def lamp_exposure(lamp: int, elevation_deg: float, img: np.ndarray, mask: np.ndarray,
+def lamp_exposure(lamp: int, elevation_deg: float, img: np.ndarray, mask: np.ndarray, noise: float,
                   limit: float = CLIP_LIMIT) -> LampExposure:
-    """One lamp's figures over the object `mask` of its linear frame (H, W, 3)."""
+    """One lamp's figures over the object `mask` of its linear frame (H, W, 3), whose noise floor is `noise`."""
     lum = luminance(img)[mask]
     clipped = float(clipped_pixels(img)[mask].mean())
-    noise = noise_floor(img)
     p1, p50, p999 = (float(v) for v in np.percentile(lum, (1, 50, 99.9)))
     snr = p50 / noise if noise > 0 else float("inf")
     verdict = "clips" if clipped > limit else "dark" if snr < MIN_SNR else "ok"
@@ -241,16 +240,16 @@ def advise(lamps: list[LampExposure], settings: list[dict], *, pulse_us: int, mi
     return ExposureAdvice(False, factor, f"{what}: {how}", apply, pulse)
 
 
-def marked(img: np.ndarray, mask: np.ndarray, width: int = 480) -> np.ndarray:
+def marked(img: np.ndarray, mask: np.ndarray, noise: float, width: int = 480) -> np.ndarray:
     """(h, w, 3) uint8 sRGB picture of a linear frame, at most `width` wide: clipped pixels red, object pixels
-    under 3 noise floors blue, the rest as shot."""
+    under 3 noise floors (`noise`, the frame's) blue, the rest as shot."""
     from .stack import linear_to_srgb
 
     step = max(1, -(-img.shape[1] // width))
     small = np.asarray(img, np.float32)[::step, ::step]
     out = (np.clip(linear_to_srgb(np.clip(small, 0, 1)), 0, 1) * 255 + 0.5).astype(np.uint8)
     clipped = clipped_pixels(small)
-    dark = (luminance(small) < 3 * noise_floor(img)) & mask[::step, ::step]
+    dark = (luminance(small) < 3 * noise) & mask[::step, ::step]
     out[clipped] = (255, 0, 0)
     out[dark & ~clipped] = (0, 80, 255)
     return out
@@ -276,9 +275,9 @@ def check_frames(frames: dict[int, np.ndarray], elevations: dict[int, float], se
                  pulse_us: int, min_pulse_us: int = 10, max_pulse_us: int = 10000,
                  limit: float = CLIP_LIMIT) -> tuple[ExposureCheck, np.ndarray]:
     """The check of linear frames {lamp: (H, W, 3)}: (its outcome, the object mask (H, W))."""
-    imgs = list(frames.values())
-    mask = object_mask(imgs, min(noise_floor(f) for f in imgs))
-    lamps = [lamp_exposure(k, elevations[k], img, mask, limit) for k, img in frames.items()]
+    noise = {k: noise_floor(img) for k, img in frames.items()}        # (each frame's, once)
+    mask = object_mask(list(frames.values()), min(noise.values()))
+    lamps = [lamp_exposure(k, elevations[k], img, mask, noise[k], limit) for k, img in frames.items()]
     advice = advise(lamps, settings, pulse_us=pulse_us, min_pulse_us=min_pulse_us, max_pulse_us=max_pulse_us)
     return ExposureCheck(lamps, advice, {s["name"]: s["value"] for s in settings}, pulse_us), mask
 
@@ -294,7 +293,7 @@ def write_picture(path, frames: dict[int, np.ndarray], mask: np.ndarray, check: 
     n = len(frames)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.9), squeeze=False)
     for ax, (k, img), r in zip(axes[0], frames.items(), check.lamps):
-        ax.imshow(marked(img, mask))
+        ax.imshow(marked(img, mask, r.noise_floor))
         ax.set_title(f"lamp {k} ({r.elevation_deg:.0f}°): {100 * r.clipped:.2f} % clipped, {r.verdict}", fontsize=9)
         ax.set_axis_off()
     fig.suptitle(("PASSED: " if check.advice.passed else "") + check.advice.text, fontsize=9, wrap=True)

@@ -90,5 +90,5 @@ def test_check_frames_marks_the_clipped_pixels():
     check, mask = ex.check_frames({1: base, 2: hot}, {1: 10.0, 2: 80.0}, _settings(), pulse_us=500)
     assert [r.verdict for r in check.lamps] == ["ok", "clips"]
     assert check.lamps[1].clipped == pytest.approx(400 / mask.sum(), rel=0.01)
-    pic = ex.marked(hot, mask)
+    pic = ex.marked(hot, mask, check.lamps[1].noise_floor)
     assert (pic[10:30, 10:30] == (255, 0, 0)).all() and not (pic[40:, 40:] == (255, 0, 0)).all(axis=-1).any()

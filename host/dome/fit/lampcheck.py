@@ -85,12 +85,13 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
         return []
     gains, beams = lamp_gains(stack), lamp_beams(stack)
     luma = np.asarray(REC709_LUMA)
+    shape = stack.shape()
     frames = []                      # per lamp: (monochrome values with gain and beam divided out, clipped)
     for i in range(len(stack.images)):
         img = stack.read(i)[rows, cols]
         meas = (img / gains[i]) @ luma
         if beams.shape[0]:
-            meas = meas / _beam_at(beams[i], rows, cols, img_shape(stack))
+            meas = meas / _beam_at(beams[i], rows, cols, shape)
         frames.append((meas, (img >= 0.98).any(axis=1)))
     dref = float(meta["geometry"]["reference_mm"])
     base = geom.surface_height_mm
@@ -162,11 +163,6 @@ def _tangents(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     t1 = np.cross(u, [0.0, 0.0, 1.0])
     t1 = t1 / np.linalg.norm(t1) if np.linalg.norm(t1) > 1e-6 else np.array([1.0, 0.0, 0.0])
     return t1, np.cross(u, t1)
-
-
-def img_shape(stack: st.Stack) -> tuple[int, int]:
-    h, w = stack.shape()[:2]
-    return h, w
 
 
 def _beam_at(grid: np.ndarray, rows, cols, shape) -> np.ndarray:
