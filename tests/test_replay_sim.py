@@ -40,7 +40,9 @@ def test_real_stack_replays_frame_for_frame(dome_factory, tmp_path, item):
     assert len(got) == len(stack.images)
     for r, img in got:
         ref = stack.read(stack.lamp_indices.index(r.lamp))
-        assert np.abs(img - ref).max() <= 1 / 65535 + 1e-6, f"lamp {r.lamp}"  # 16-bit TIFF of the same light
+        # 16-bit TIFF of the same light; the flash's energy follows its trigger's length, which the firmware's
+        # gate ends within a microsecond or two of its time (0.1-0.3 % of a 500 us flash's light)
+        assert (np.abs(img - ref) <= 0.003 * ref + 1 / 65535 + 1e-6).all(), f"lamp {r.lamp}"
 
 
 def test_noise_dark_frame_and_jpeg(dome_factory, tmp_path):
@@ -68,20 +70,49 @@ def test_noise_dark_frame_and_jpeg(dome_factory, tmp_path):
 
 def test_double_flash_and_partial_exposure(dome_factory, tmp_path):
     stack = open_stack(REALRTI / "item9")
-    # frame 0: the flash fires twice inside the exposure; frame 1: X-sync 19.5 ms into a 20 ms exposure, so about
-    # half of the 1 ms flash falls inside the window.
-    with dome_factory(faults=["double-flash:frame=0", "late-xsync:frame=1,us=19500"]) as (sim, link):
+    # frame 0: the flash fires twice inside the exposure; frame 1: X-sync 19.8 ms into a 20 ms exposure, so the
+    # first 180 us of the 500 us flash fall inside the window: (1 - e^-180/400) / (1 - e^-500/400) = 0.51 of its
+    # light (the discharge decays: more than the 0.36 of its duration).
+    with dome_factory(faults=["double-flash:frame=0", "late-xsync:frame=1,us=19800"]) as (sim, link):
         with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
             got = capture(sim, link, cam, [5, 6], tmp_path)
         fractions = [e["lamps"] for e in sim.exposures()]
     assert fractions[0] == {"5": pytest.approx(2.0)}
-    assert 0.4 < fractions[1]["6"] < 0.5
+    assert fractions[1]["6"] == pytest.approx(0.508, abs=0.02)
     (r0, twice), (r1, part) = got
     ref5, ref6 = stack.read(5), stack.read(6)
     unsat = ref5 < 0.45
     assert np.allclose(twice[unsat], 2 * ref5[unsat], atol=2e-4)
     assert np.allclose(part, fractions[1]["6"] * ref6, atol=2e-4)
     assert r1.t_xsync - r1.t_release > 19000
+
+
+def test_flash_energy_follows_the_discharge_not_the_pulse(dome_factory, tmp_path):
+    """A flash gives light while its trigger is held: a quarter of the pulse gives more than a quarter of the
+    light ((1 - e^-128/400) / (1 - e^-503/400) = 0.383: the gate closes 3 us late), a pulse past the discharge
+    no more than the tube holds."""
+    stack = open_stack(REALRTI / "item9")
+    with dome_factory() as (sim, link):
+        with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
+            ctl = Controller(link)
+            plan = ctl.plan([5, 6, 7], xsync_timeout_ms=500)
+            plan[1].pulse_us, plan[2].pulse_us = 125, 10000
+            seq = ctl.load(plan, release_ms=20)
+            images = []
+
+            def on_frame(r):
+                ev = cam.wait_for_event(timeout=5)
+                (tmp_path / ev.name).write_bytes(cam.download(ev.folder, ev.name))
+                images.append(read_image(tmp_path / ev.name))
+                return "advance"
+
+            assert ctl.run(seq, on_frame=on_frame, timeout_s=15).state == "DONE"
+        fractions = [e["lamps"] for e in sim.exposures()]
+    assert fractions[0]["5"] == pytest.approx(1.0, abs=0.01)
+    assert fractions[1]["6"] == pytest.approx(0.383, abs=0.01)
+    assert fractions[2]["7"] == pytest.approx(0.9994 / 0.7156, abs=0.01)   # 3 ms of discharge
+    ref6 = stack.read(6)
+    assert np.allclose(images[1], np.clip(fractions[1]["6"] * ref6, 0, 1), atol=2e-4)   # scaled before clipping
 
 
 def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):

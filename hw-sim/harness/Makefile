@@ -4,7 +4,7 @@ BUILD := ../../build/hw-sim
 CORE := ../../firmware/core
 CORE_SRC := $(CORE)/frame.c $(CORE)/cobs.c $(CORE)/crc16.c
 CFLAGS := -std=gnu11 -O2 -g -Wall -Wextra -Werror -I../../firmware/avr -I$(CORE) $(shell pkg-config --cflags simavr)
-LDLIBS := $(shell pkg-config --libs simavr) -lelf -lpthread -lutil
+LDLIBS := $(shell pkg-config --libs simavr) -lelf -lpthread -lutil -lm
 
 $(BUILD)/domesim: $(wildcard *.c *.h) ../../firmware/avr/wiring.h $(CORE_SRC) $(wildcard $(CORE)/*.h)
 	@mkdir -p $(BUILD)

@@ -86,6 +86,7 @@ static void trigger_on(int lamp)
         avr_cycle_timer_register(sim.avr, start - now, flash_on, (void *)(intptr_t)unit);
         avr_cycle_timer_register(sim.avr, end - now, flash_off, (void *)(intptr_t)(unit + LAMPS));
         camera_on_flash(unit, start, end);
+        sim.extra_start[unit] = 0;
         int frame = (int)sim.triggers - 1;
         if (lamp == sim.fault_double_lamp || (sim.fault_double_frame >= 0 && frame == sim.fault_double_frame)) {
             /* Fault double-flash: the unit fires again 3 ms later (a bouncing trigger, a faulty unit). */
@@ -93,8 +94,32 @@ static void trigger_on(int lamp)
             avr_cycle_timer_register(sim.avr, start - now + gap, flash_on, (void *)(intptr_t)(unit + 2 * LAMPS));
             avr_cycle_timer_register(sim.avr, end - now + gap, flash_off, (void *)(intptr_t)(unit + 3 * LAMPS));
             camera_on_flash_extra(unit, start + gap, end + gap);
+            sim.extra_start[unit] = start + gap;
             trace_event("\"ev\":\"fault\",\"what\":\"double-flash\",\"lamp\":%d", lamp);
         }
+    }
+}
+
+/* An IGBT-controlled flash gives light while its trigger is held: the trigger's end quenches the tube (after the
+ * same delay as its start), unless its discharge is over by then. The flash's energy is the part of the decaying
+ * discharge it lasted for (camera.c: flash_energy), so a pulse of half the length gives more than half the light. */
+static void quench(int unit, avr_cycle_count_t now)
+{
+    avr_cycle_count_t at = now + avr_usec_to_cycles(sim.avr, sim.flash_delay_us);
+    if (at <= sim.flash_start[unit] || at >= sim.flash_end[unit])
+        return;
+    avr_cycle_count_t lasted = at - sim.flash_start[unit];
+    avr_cycle_timer_cancel(sim.avr, flash_off, (void *)(intptr_t)(unit + LAMPS));
+    avr_cycle_timer_register(sim.avr, at - now, flash_off, (void *)(intptr_t)(unit + LAMPS));
+    camera_on_quench(unit, at);
+    if (sim.extra_start[unit]) {   /* a double flash's second one lasts as long as its first */
+        avr_cycle_timer_cancel(sim.avr, flash_off, (void *)(intptr_t)(unit + 3 * LAMPS));
+        avr_cycle_timer_register(sim.avr, sim.extra_start[unit] + lasted - now, flash_off,
+                                 (void *)(intptr_t)(unit + 3 * LAMPS));
+        camera_on_quench_extra(unit, sim.extra_start[unit],
+                               sim.extra_start[unit] + avr_usec_to_cycles(sim.avr, sim.flash_us),
+                               sim.extra_start[unit] + lasted);
+        sim.extra_start[unit] = 0;
     }
 }
 
@@ -104,6 +129,8 @@ static void trigger_off(int lamp)
     trace_event("\"ev\":\"lamp_off\",\"lamp\":%d,\"on_us\":%.3f", lamp, us);
     if (us > sim.max_pulse_us + 600)
         violation("lamp %d output lasted %.1f us (maximum %u us)", lamp, us, sim.max_pulse_us);
+    if (!sim.dead[sim.wired[lamp]])
+        quench(sim.wired[lamp], sim.avr->cycle);
 }
 
 static void update_outputs(void)

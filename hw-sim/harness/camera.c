@@ -1,6 +1,7 @@
 /* Camera model: release -> shutter lag -> shutter open (X-sync contact closed) -> exposure -> closed ->
  * transfer (busy, releases ignored) -> ready. Records, for every exposure, the flash energy of each lamp that
  * fell inside the shutter-open window. */
+#include <math.h>
 #include <string.h>
 #include <unistd.h>
 #include "sim.h"
@@ -40,7 +41,7 @@ static avr_cycle_count_t shutter_close(avr_t *avr, avr_cycle_count_t when, void 
     for (int k = 0; k < LAMPS; k++)
         if (sim.exposure_energy[k] > 0)
             n += (size_t)snprintf(lamps + n, sizeof(lamps) - n, "%s\"%d\":%.4f", n ? "," : "", k,
-                                  sim.exposure_energy[k] / sim.flash_us);
+                                  sim.exposure_energy[k]);
     trace_event("\"ev\":\"exposure\",\"shot\":%u,\"t_open_us\":%.3f,\"open_us\":%.3f,\"lamps\":{%s}", sim.shot,
                 (double)avr_cycles_to_usec(avr, sim.shutter_open_at), open_us, lamps);
     notify_camera();
@@ -93,28 +94,52 @@ void camera_trigger(void)
     avr_cycle_timer_register_usec(sim.avr, sim.cam.shutter_lag_us, shutter_open, (void *)(intptr_t)frame);
 }
 
+double flash_energy(double t0_us, double t1_us)
+{
+    double tau = sim.flash_tau_us, ref = sim.flash_ref_us < sim.flash_us ? sim.flash_ref_us : sim.flash_us;
+    if (t1_us <= t0_us)
+        return 0;
+    if (tau <= 0)
+        return (t1_us - t0_us) / ref;     /* a lamp of constant output */
+    return (exp(-t0_us / tau) - exp(-t1_us / tau)) / (1 - exp(-ref / tau));
+}
+
+/* The energy of a flash from start to end that falls inside the open shutter's window (0 when it is not open). */
+static double energy_inside(avr_cycle_count_t start, avr_cycle_count_t end)
+{
+    if (sim.cam_state != CAM_OPEN)
+        return 0;
+    avr_cycle_count_t open = sim.shutter_open_at;
+    avr_cycle_count_t close = open + avr_usec_to_cycles(sim.avr, sim.cam.exposure_us);
+    avr_cycle_count_t a = start > open ? start : open, b = end < close ? end : close;
+    if (b <= a)
+        return 0;
+    return flash_energy((double)avr_cycles_to_usec(sim.avr, a - start), (double)avr_cycles_to_usec(sim.avr, b - start));
+}
+
 void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
 {
     sim.flash_start[lamp] = start;
     sim.flash_end[lamp] = end;
-    if (sim.cam_state != CAM_OPEN)
-        return;
-    avr_cycle_count_t open = sim.shutter_open_at;
-    avr_cycle_count_t close = open + avr_usec_to_cycles(sim.avr, sim.cam.exposure_us);
-    avr_cycle_count_t a = start > open ? start : open, b = end < close ? end : close;
-    if (b > a)
-        sim.exposure_energy[lamp] += (double)avr_cycles_to_usec(sim.avr, b - a);
+    sim.exposure_energy[lamp] += energy_inside(start, end);
 }
 
 /* A second flash of the same lamp in the same exposure adds its light (fault double-flash). */
 void camera_on_flash_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t end)
 {
-    avr_cycle_count_t s0 = sim.flash_start[lamp], e0 = sim.flash_end[lamp];
-    camera_on_flash(lamp, start, end);
-    if (sim.cam_state != CAM_OPEN) {
-        sim.flash_start[lamp] = s0;
-        sim.flash_end[lamp] = e0;
-    }
+    sim.exposure_energy[lamp] += energy_inside(start, end);
+}
+
+void camera_on_quench(int lamp, avr_cycle_count_t end)
+{
+    sim.exposure_energy[lamp] += energy_inside(sim.flash_start[lamp], end)
+                               - energy_inside(sim.flash_start[lamp], sim.flash_end[lamp]);
+    sim.flash_end[lamp] = end;
+}
+
+void camera_on_quench_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t old_end, avr_cycle_count_t end)
+{
+    sim.exposure_energy[lamp] += energy_inside(start, end) - energy_inside(start, old_end);
 }
 
 void camera_init(void) { sim.cam_state = CAM_READY; }

@@ -32,6 +32,7 @@ static void usage(void)
     fprintf(stderr,
             "usage: domesim --elf FILE [--pty-link PATH] [--trace FILE] [--time-scale X] [--camera fast|dslr]\n"
             "               [--noise RATE] [--seed N] [--dead-lamp K]... [--interlock-open] [--flash-us US] [--flash-delay-us US]\n"
+            "               [--flash-tau-us US] [--flash-ref-us US]\n"
             "               [--min-refire-ms MS] [--max-seconds S] [--fault NAME[:key=value,...]]...\n"
             "               [--control FIFO] [--camera-notify FIFO]\n"
             "faults (frame = camera trigger index from 0): misfire:lamp=K[,frame=F] double-flash:lamp=K|frame=F\n"
@@ -107,14 +108,17 @@ int main(int argc, char **argv)
     sim.cam_enabled = 1;
     sim.interlock_closed = 1;
     sim.flash_delay_us = 20;
-    sim.flash_us = 1000;
+    sim.flash_us = 3000;
+    sim.flash_tau_us = 400;
+    sim.flash_ref_us = 503;   /* the light of a 500 us pulse: the firmware's gate closes 3 us after its time */
     sim.max_pulse_us = 10000;
     sim.min_refire_ms = 100;
     sim.camera_notify_fd = -1;
     static struct option opts[] = {
         {"elf", 1, 0, 'e'}, {"pty-link", 1, 0, 'p'}, {"trace", 1, 0, 't'}, {"time-scale", 1, 0, 's'},
         {"camera", 1, 0, 'c'}, {"noise", 1, 0, 'n'}, {"seed", 1, 0, 'S'}, {"dead-lamp", 1, 0, 'd'},
-        {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"flash-delay-us", 1, 0, 'D'}, {"min-refire-ms", 1, 0, 'r'},
+        {"interlock-open", 0, 0, 'i'}, {"flash-us", 1, 0, 'f'}, {"flash-delay-us", 1, 0, 'D'},
+        {"flash-tau-us", 1, 0, 'T'}, {"flash-ref-us", 1, 0, 'R'}, {"min-refire-ms", 1, 0, 'r'},
         {"max-seconds", 1, 0, 'm'}, {"fault", 1, 0, 'F'}, {"control", 1, 0, 'C'},
         {"camera-notify", 1, 0, 'N'}, {"help", 0, 0, 'h'}, {0, 0, 0, 0}};
     int o;
@@ -136,6 +140,8 @@ int main(int argc, char **argv)
         case 'i': sim.interlock_closed = 0; break;
         case 'f': sim.flash_us = (uint32_t)atoi(optarg); break;
         case 'D': sim.flash_delay_us = (uint32_t)atoi(optarg); break;
+        case 'T': sim.flash_tau_us = (uint32_t)atoi(optarg); break;
+        case 'R': sim.flash_ref_us = (uint32_t)atoi(optarg); break;
         case 'r': sim.min_refire_ms = (uint32_t)atoi(optarg); break;
         case 'm': max_seconds = atof(optarg); break;
         case 'F': if (faults_parse(optarg)) return 2; break;

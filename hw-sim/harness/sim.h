@@ -26,10 +26,12 @@ struct sim {
     avr_cycle_count_t lit_since[LAMPS], last_fire[LAMPS];
     uint8_t ever_fired[LAMPS];
     /* flashes */
-    uint32_t flash_delay_us, flash_us;
+    uint32_t flash_delay_us, flash_us; /* trigger to light; the tube's full discharge */
+    uint32_t flash_tau_us, flash_ref_us; /* the discharge's time constant; the light time that gives energy 1 */
     uint8_t dead[LAMPS];
     uint8_t wired[LAMPS];     /* the flash unit on each lamp output (the identity unless a miswired fault) */
     avr_cycle_count_t flash_start[LAMPS], flash_end[LAMPS];
+    avr_cycle_count_t extra_start[LAMPS];  /* a double-flash fault's second flash (0: none pending) */
     int emitting;             /* flashes giving light now */
     /* camera */
     struct camera_profile cam;
@@ -37,7 +39,7 @@ struct sim {
     avr_cycle_count_t shutter_open_at;
     uint32_t shot;
     int camera_notify_fd;     /* --camera-notify FIFO: a byte after each exposure and camera_ready trace line */
-    double exposure_energy[LAMPS]; /* us of flash light inside the current exposure */
+    double exposure_energy[LAMPS]; /* flash energy inside the current exposure (flash_energy units) */
     /* interlock */
     int interlock_closed;
     /* safety monitor */
@@ -74,6 +76,12 @@ void camera_init(void);
 void camera_trigger(void);                   /* the host fires the camera (as over PTP) */
 void camera_on_flash(int lamp, avr_cycle_count_t start, avr_cycle_count_t end);
 void camera_on_flash_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t end);
+/* The unit's flash is quenched early (its trigger ended): its light in the exposure is counted again to `end`. */
+void camera_on_quench(int lamp, avr_cycle_count_t end);
+void camera_on_quench_extra(int lamp, avr_cycle_count_t start, avr_cycle_count_t old_end, avr_cycle_count_t end);
+/* The light of a flash from t0 to t1 us after it began, in units of the reference flash (flash_ref_us of light):
+ * the tube's output decays as exp(-t/tau), so energy is not proportional to the pulse. */
+double flash_energy(double t0_us, double t1_us);
 int faults_parse(const char *spec);        /* 0 ok, -1 with a message on stderr */
 void faults_init(void);
 int faults_on_trigger(void);                /* 1: this trigger is to be ignored (camera busy) */

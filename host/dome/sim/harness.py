@@ -26,7 +26,7 @@ class DomeSim:
 
     def __init__(self, *, camera: str = "fast", time_scale: float = 1.0, noise: float = 0.0, seed: int = 1,
                  dead_lamps=(), interlock_open: bool = False, min_refire_ms: int = 100, faults=(),
-                 flash_delay_us: int = 20, flash_us: int = 1000,
+                 flash_delay_us: int = 20, flash_us: int = 3000, flash_tau_us: int = 400, flash_ref_us: int = 503,
                  workdir: str | Path | None = None, elf: str | Path | None = None, stack: str | Path | None = None):
         # DOMESIM_KEEP=DIR keeps every run's trace and log under DIR (for looking into a failed test).
         keep = os.environ.get("DOMESIM_KEEP")
@@ -51,7 +51,8 @@ class DomeSim:
                      "--noise", str(noise), "--seed", str(seed), "--min-refire-ms", str(min_refire_ms),
                      "--control", str(self.control_path), "--camera-notify", str(self.camera_notify_path),
                      "--flash-delay-us", str(flash_delay_us),
-                     "--flash-us", str(flash_us)]
+                     "--flash-us", str(flash_us), "--flash-tau-us", str(flash_tau_us),
+                     "--flash-ref-us", str(flash_ref_us)]
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
         self.camera = camera
         # Harness faults go to domesim; the camera's (drift, unplug) are for SimulatedCamera (camera_faults).
