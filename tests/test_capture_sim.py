@@ -240,11 +240,12 @@ def test_real_coin_session_no_false_alarm_and_its_clipped_frames_kept_flagged(tm
     # The real item9 capture replayed: its lamps are 20-25 deg apart, and a few frames read 0.5-0.73 px against
     # their one verified neighbour (the shading's pull), or against two that disagree: left to the check shots,
     # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 14 % clipped: kept, flagged,
-    # not shot again, and the session completes and says which frames clipped.
+    # not shot again, and the session completes and says which frames clipped (with hdr off: test_hdr_sim.py
+    # has them bracketed).
     from dome import paths
 
     coin = st.open_stack(paths.realrti_stacks() / "item9")
-    s, state, events = capture(tmp_path, coin, check_shot_every=every)
+    s, state, events = capture(tmp_path, coin, check_shot_every=every, hdr="off")
     assert state == "done", s.manifest.get("reason")
     assert all(s.frames[k].ok for k in coin.lamp_indices)             # no camera-motion false alarm
     # (no re-shot for a camera-motion reading or a clipped frame; a transient misfire may be re-shot)

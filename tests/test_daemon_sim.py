@@ -418,7 +418,8 @@ def test_the_config_schema_takes_every_documented_kind_of_value(tmp_path):
 @pytest.mark.parametrize("item", ["item9", "item12"])
 def test_example_unattended_script_completes_on_the_real_captures(tmp_path, item):
     """Replaying the real coin (its overhead lamps clip 10-14 % of the frame) and the real face through domed, the
-    unattended queue completes every session: a clipped frame is kept and flagged, never a stop."""
+    unattended queue completes every session: a clipped frame is bracketed at a shorter pulse (hdr "auto"), never
+    a stop."""
     from dome import paths
 
     sock, sessions, proc = start_domed(tmp_path, paths.realrti_stacks() / item, "--no-fit")
@@ -434,4 +435,5 @@ def test_example_unattended_script_completes_on_the_real_captures(tmp_path, item
     for s in Session.every(sessions):
         assert s.state == "done" and all(rec.ok for rec in s.frames.values())
         if item == "item9":
-            assert 46 in [c["lamp"] for c in s.manifest["clipped_frames"]]
+            assert 46 in s.brackets and 46 not in [c["lamp"] for c in s.manifest.get("clipped_frames", [])]
+            assert st.open_stack(s.root).images[s.manifest["lamps"].index(46)].file == "hdr/lamp46.exr"

@@ -8,6 +8,9 @@ Layout of a session folder:
     linear/             16-bit linear TIFF copies for processing (lampNN.tif, uncompressed: see add_frame)
     check/              check shots: the first lamp fired again every so many frames (checkNN-lampKK.<ext>),
                         compared with its frame to catch camera motion (checkshot.check_repeat)
+    original/lampNN-short.<ext>  a clipped frame's bracket, its lamp fired again at a shorter pulse ([capture] hdr)
+    hdr/lampNN.exr      the lamp's long and short frames merged (hdr.merge), in the short frame's units; stack.json
+                        lists it instead of the linear copy, with the measured ratio as its exposure
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
     export/dirs.lp      RTIBuilder/relight light directions
     export/lights.dome  relight's dome file: lamp positions (mm, relight's frame), their output when measured
@@ -79,6 +82,32 @@ def clipped_words(v: dict) -> str:
 
 
 @dataclass
+class BracketRecord:
+    """A lamp's bracket: its frame shot again at a shorter pulse and merged with it (hdr.py)."""
+    lamp: int
+    file: str                 # original/lampNN-short.<ext>
+    sha256: str
+    merged: str               # hdr/lampNN.exr
+    merged_sha256: str
+    pulse_us: int             # the bracket's pulse
+    long_pulse_us: int        # its frame's
+    ratio: float              # the frame's light over the bracket's, measured (hdr.Ratio)
+    ratio_spread: float
+    ratio_pixels: int
+    replaced: float           # share of the pixels taken from the bracket
+    still_clipped: float      # share clipped in both
+    check: dict               # the bracket against its frame (checkshot.RepeatCheck.as_dict())
+    timestamps_us: dict
+
+
+def bracket_words(b: BracketRecord) -> str:
+    """What a lamp's bracket did, for the verification report."""
+    still = f", {100 * b.still_clipped:.2f} % clipped in both" if b.still_clipped else ""
+    return (f"bracketed at {b.pulse_us} us (its frame's light 1/{b.ratio:.2f}, measured): {100 * b.replaced:.2f} % "
+            f"of the pixels from the bracket{still}; shift {b.check.get('shift_px')} px against the frame")
+
+
+@dataclass
 class Session:
     root: Path
     manifest: dict
@@ -86,6 +115,7 @@ class Session:
     attempts: dict[int, int] = field(default_factory=dict)          # lamp -> shots taken (all attempts)
     check_shots: list[dict] = field(default_factory=list)           # journalled check shots, in order
     unchecked: list[int] = field(default_factory=list)              # lamps verified since the last good check shot
+    brackets: dict[int, BracketRecord] = field(default_factory=dict)  # lamp -> its frame's bracket (HDR)
     _lock: OwnerLock | None = field(default=None, repr=False)
     _claims: int = field(default=0, repr=False)
 
@@ -162,6 +192,10 @@ class Session:
                 s.frames[rec.lamp] = rec
                 s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
                 s.unchecked = [k for k in s.unchecked if k != rec.lamp] + ([rec.lamp] if rec.ok else [])
+                s.brackets.pop(rec.lamp, None)      # (a bracket is of the frame it was merged with)
+            elif entry.get("ev") == "bracket":
+                b = BracketRecord(**{k: entry[k] for k in BracketRecord.__dataclass_fields__})
+                s.brackets[b.lamp] = b
             elif entry.get("ev") == "check_shot":
                 s.check_shots.append({k: v for k, v in entry.items() if k not in ("t", "ev")})
                 if entry.get("status") == "ok":
@@ -174,6 +208,10 @@ class Session:
                 if not p.exists() or st.sha256_file(p) != digest:
                     del s.frames[lamp]  # damaged or missing since: it will be shot again
                     break
+        for lamp, b in list(s.brackets.items()) if check_files else ():
+            if lamp not in s.frames or any(not (root / n).exists() or st.sha256_file(root / n) != d
+                                           for n, d in ((b.file, b.sha256), (b.merged, b.merged_sha256))):
+                del s.brackets[lamp]    # shot again if still due
         return s
 
     def read_journal(self) -> list[dict]:
@@ -276,6 +314,7 @@ class Session:
     def save_manifest(self):
         self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}
         self.manifest["check_shots"] = self.check_shots
+        self.manifest["brackets"] = {str(k): vars(v) for k, v in sorted(self.brackets.items())}
         atomic_write_json(self.root / "session.json", self.manifest)
 
     def store_original(self, lamp: int, data: bytes, suffix: str) -> str:
@@ -300,8 +339,37 @@ class Session:
                           timestamps_us=timestamps_us, verification=verification)
         self.journal("frame", **vars(rec))
         self.frames[lamp] = rec
+        self.brackets.pop(lamp, None)
         self.attempts[lamp] = max(self.attempts.get(lamp, 0), attempt + 1)
         return rec
+
+    def store_bracket(self, lamp: int, data: bytes, suffix: str) -> str:
+        """Store a bracket as the camera delivered it (atomically) and journal that; returns its name."""
+        name = f"original/lamp{lamp:02d}-short{suffix.lower()}"
+        atomic_write_bytes(self.root / name, data)
+        self.journal("stored", lamp=lamp, file=name)
+        return name
+
+    def add_bracket(self, *, lamp: int, file: str, merged: np.ndarray, **fields) -> BracketRecord:
+        """Write the merged frame (half-float EXR: 11 bits of mantissa, finer than any frame's noise) and journal
+        the bracket: from then on the lamp's stack image is the merged frame. fields: BracketRecord's others."""
+        (self.root / "hdr").mkdir(exist_ok=True)
+        name = f"hdr/lamp{lamp:02d}.exr"
+        st.write_image(self.root / name, merged, "half", {"compression": "zip"})
+        fsync_dir(self.root / "hdr")
+        rec = BracketRecord(lamp=lamp, file=file, sha256=st.sha256_file(self.root / file), merged=name,
+                            merged_sha256=st.sha256_file(self.root / name), **fields)
+        self.journal("bracket", **vars(rec))
+        self.brackets[lamp] = rec
+        return rec
+
+    def brackets_due(self, mode: str, clip_share: float) -> list[int]:
+        """Lamps whose verified frame is to be bracketed and is not yet: in "auto" those clipping more than
+        clip_share of their pixels, in "always" all, in "off" none; in plan order."""
+        if mode == "off":
+            return []
+        return [k for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok and k not in self.brackets
+                and (mode == "always" or self.frames[k].verification.get("saturated", 0) > clip_share)]
 
     def store_check_shot(self, lamp: int, data: bytes, suffix: str) -> str:
         """Store a check shot as the camera delivered it (atomically) and journal that; returns its name."""
@@ -352,6 +420,9 @@ class Session:
                     v["reason"] = "; ".join(filter(None, [v.get("reason"), clipped_words(v)]))
                 elif v.get("shift_px") is None and v.get("status") == "ok":
                     v["reason"] = "registration not measured: no verified lamp within reach yet"
+                b = self.brackets.get(k)
+                if v.get("status") == "ok" and b is not None:
+                    v["reason"] = "; ".join(filter(None, [v.get("reason"), bracket_words(b)]))
                 if rec.status != "OK":
                     v["status"], v["reason"] = "failed", f"controller reported {rec.status}"
                 out.append({"lamp": k, "status": v.get("status"), "shift_px": v.get("shift_px"),
@@ -359,9 +430,10 @@ class Session:
         return out
 
     def clipped_frames(self) -> list[dict]:
-        """The verified frames flagged clipped: [{lamp, share, box}], in lamp order."""
+        """The verified frames flagged clipped and not bracketed: [{lamp, share, box}], in lamp order."""
         return [{"lamp": k, "share": rec.verification.get("saturated"), "box": rec.verification.get("clipped_box")}
-                for k, rec in sorted(self.frames.items()) if rec.ok and rec.verification.get("clipped")]
+                for k, rec in sorted(self.frames.items())
+                if rec.ok and rec.verification.get("clipped") and k not in self.brackets]
 
     DIRS_LP, LIGHTS_DOME = "export/dirs.lp", "export/lights.dome"
     EXPORTS = (st.MANIFEST, DIRS_LP, LIGHTS_DOME)   # what write_exports writes
@@ -383,7 +455,12 @@ class Session:
                          gain=tuple(gains[str(r.lamp)]) if str(r.lamp) in gains else None,
                          beam=beams.get(str(r.lamp)))
                  for r in good]
-        images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) for r in good]
+        # (a bracketed lamp: its merged frame, in its bracket's units; the ratio brings it back to its frame's)
+        images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) if r.lamp not in self.brackets
+                  else st.StackImage(lamp=r.lamp, file=self.brackets[r.lamp].merged,
+                                     sha256=self.brackets[r.lamp].merged_sha256,
+                                     exposure=1.0 / self.brackets[r.lamp].ratio)
+                  for r in good]
         st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,
                           encoding="linear", camera=self.manifest.get("camera_model"))
         atomic_write_bytes(self.root / self.DIRS_LP,

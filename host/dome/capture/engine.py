@@ -34,6 +34,7 @@ from ..protocol import LinkError, PortLost
 from ..session import Session, lamp_ranges
 from ..verify import Verifier
 from . import plan
+from .brackets import BracketShot, Brackets, CheckedBracket
 from .camera_watch import CameraWatch
 from .items import CheckedFrame, CheckShot, Downloaded, Pending, StoredFrame, StoredName
 from .outbox import Outbox
@@ -63,6 +64,7 @@ class CaptureEngine:
         self._abort_requested = False
         self.recorder = Recorder(session, self.verifier, self.policy, self.trust, self.out)
         self.watch = CameraWatch(camera, self.policy, self.out)
+        self.brackets = Brackets(session, self.policy, self.out)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         # The threads after the camera (pipeline.py): "store" writes a downloaded file and journals it (on a busy
         # disk up to 100 ms: in the link's thread it held the next frame's NEXT back by as long); "verify" decodes
@@ -112,8 +114,9 @@ class CaptureEngine:
         check = self._check_lamp()
         confirm_first = (check is not None and check in s.frames and s.frames[check].ok
                          and bool(s.remaining() or self.trust.since_check))
-        while ((s.remaining() or self.trust.owed or confirm_first) and self.trust.stop_reason is None
-               and not self._abort_requested):
+        # Once every frame is in (and its check shots), the clipped ones are bracketed ([capture] hdr).
+        while ((s.remaining() or self.trust.owed or confirm_first or self.brackets.due())
+               and self.trust.stop_reason is None and not self._abort_requested):
             for stage in (self._store, self._verify, self._record):   # the last pass's check shot may still be
                 stage.join()                                            # compared: its verdict before shooting more
             if self.trust.stop_reason is not None:
@@ -123,10 +126,11 @@ class CaptureEngine:
             # still moved then.
             owed = list(self.trust.owed) if not s.remaining() else []
             lamps = [] if confirm_first or owed else s.remaining()
+            brackets = [] if confirm_first or owed or lamps else self.brackets.due()
             if owed:
                 self.out.note("check_shot_owed", frames=owed)
             try:
-                self._run_sequence(lamps, check_only=bool(owed))
+                self._run_sequence(brackets or lamps, check_only=bool(owed), brackets=bool(brackets))
                 confirm_first = False
                 if owed:
                     self.trust.owed = []
@@ -164,6 +168,7 @@ class CaptureEngine:
         self.out.writes_done()
         for stage in (self._store, self._verify, self._record):
             stage.stop()
+        self.brackets.finish()
         exports = self._exports if self._exports is not None else self._write_exports_if_complete()
         if exports is True and (self._abort_requested or self.trust.stop_reason):
             s.remove_exports()    # the last check shot failed: the session is not done
@@ -205,8 +210,9 @@ class CaptureEngine:
                  f"lamp {worst['lamp']} most, {100 * worst['share']:.1f} %)")
         self.out.emit("warning", what="frames_clipped", lamps=lamps, reason=(
             f"{which}: kept, and the fit leaves the clipped samples out, so those highlights are fitted from their "
-            "flanks. To measure them, lower the exposure (`dome exposure-check` says by how much) and capture "
-            "again"))
+            "flanks. To measure them, " + ('set [capture] hdr = "auto" (brackets each clipped frame at a shorter '
+                                           'pulse) or ' if self.policy.hdr == "off" else "")
+            + "lower the exposure (`dome exposure-check` says by how much) and capture again"))
 
     def _write_exports_if_complete(self) -> bool | OSError | None:
         """Every frame shot and verified: the state "verifying" and the exports are written. True once written,
@@ -217,7 +223,7 @@ class CaptureEngine:
         costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
         exports away again (run())."""
         s = self.session
-        if self._abort_requested or self.trust.stop_reason or s.remaining():
+        if self._abort_requested or self.trust.stop_reason or s.remaining() or self.brackets.due():
             return None
         s.set_state("verifying")
         self.out.emit("state", state="verifying")
@@ -269,15 +275,20 @@ class CaptureEngine:
                 return 0     # (the controller waits, as it always does: only the speed is lost)
         return plan.check_spacing(self._refire_ms, self.policy.camera_cycle_s)
 
-    def _run_sequence(self, lamps: list[int], check_only: bool = False):
+    def _run_sequence(self, lamps: list[int], check_only: bool = False, brackets: bool = False):
+        """Shoot `lamps` (with their check shots); brackets: the lamps' brackets, at their shorter pulses."""
         p = self.policy
         if self._stray_possible:  # a file that timed out may arrive now, before this sequence's first
             self._stray_possible = False
             self.watch.drain_stray_files()
-        planned = self._shot_list(lamps, check_only)
-        shots, self._kinds = planned.lamps, planned.kinds
-        plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
-                                    confirm_us=p.confirm_us)
+        if brackets:
+            shots, self._kinds = list(lamps), ["bracket"] * len(lamps)
+            plan = self.brackets.plan(lamps)
+        else:
+            planned = self._shot_list(lamps, check_only)
+            shots, self._kinds = planned.lamps, planned.kinds
+            plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
+                                        confirm_us=p.confirm_us)
         seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
         # Journalled beside the start and the first exposure (a busy disk's fsync took up to 20 ms before the
         # start): its first frame's file is stored only after it (_store_one).
@@ -310,6 +321,8 @@ class CaptureEngine:
             return "abort"
         if r.frame < len(self._kinds) and self._kinds[r.frame] == "check":
             return self._on_check_shot(r)
+        if r.frame < len(self._kinds) and self._kinds[r.frame] == "bracket":
+            return self._on_bracket(r)
         shots = s.attempts.get(r.lamp, 0) + 1
         s.attempts[r.lamp] = shots
         self.out.emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
@@ -361,7 +374,7 @@ class CaptureEngine:
                 self.recorder.failed(r.lamp, p.shots, f"lamp {r.lamp}: its file could not be downloaded from the camera "
                                               f"({exc}) — check its USB cable")
             return
-        if p.kind == "frame":
+        if p.kind in ("frame", "bracket"):
             with self._frames_done:     # (counted from here: _frames_verified waits for the store too)
                 self._frames_queued += 1
         self._store.put(Downloaded(p, data))
@@ -371,7 +384,7 @@ class CaptureEngine:
             self._store_one(item)
         except Exception as exc:  # a bug here must not hang the session
             self.trust.stop(f"storing a frame failed unexpectedly: {exc}")
-            if item.pending.kind == "frame":
+            if item.pending.kind in ("frame", "bracket"):
                 self._frame_done()   # (_store_one hands a frame to the worker only as its last step)
 
     def _frame_done(self):
@@ -396,6 +409,13 @@ class CaptureEngine:
                 self.trust.stop(self.out.disk_reason(f"store lamp {r.lamp}", exc))
             finally:
                 stored.set()         # (None: not stored, not to be recorded; any other failure too)
+            return
+        if p.kind == "bracket":
+            try:
+                self._verify.put(BracketShot(r, s.store_bracket(r.lamp, item.data, item.suffix), ts))
+            except OSError as exc:
+                self.trust.stop(self.out.disk_reason(f"store lamp {r.lamp}'s bracket", exc))
+                self._frame_done()
             return
         try:
             name = s.store_original(r.lamp, item.data, item.suffix)
@@ -432,11 +452,40 @@ class CaptureEngine:
         self._pending = Pending("check", r, ev.folder, ev.name, after=after)  # stored after NEXT, as a frame is
         return "advance"
 
-    def _verify_item(self, item: StoredFrame | CheckShot):
+    def _on_bracket(self, r: FrameResult) -> str:
+        """A bracket: stored, merged and compared with its frame in the worker; one that did not fire or whose file
+        did not come is only noted (the frame stays as shot)."""
+        self.out.emit("bracket_captured", lamp=r.lamp, frame=r.frame, status=r.status,
+                      pulse_us=self.brackets.pulses.get(r.lamp))
+        try:
+            ev = self.watch.wait_file() if r.status == "OK" else None
+        except CameraError as exc:
+            if not self.watch.wait_replug(exc):
+                self.trust.stop(f"the camera stopped answering at lamp {r.lamp}'s bracket and did not come back: "
+                                "reconnect it, then `dome resume`")
+                return "abort"
+            ev = None
+        if ev is None:
+            self.watch.drain_stray_files()
+            self._stray_possible = r.status == "OK"
+            self.out.note("bracket_missed", lamp=r.lamp, status=r.status if r.status != "OK" else "NO_FILE")
+            return "advance"
+        self._pending = Pending("bracket", r, ev.folder, ev.name)  # stored after NEXT, as a frame is
+        return "advance"
+
+    def _verify_item(self, item: StoredFrame | CheckShot | BracketShot):
         """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record". A
-        check shot passes through untouched: it is compared with its lamp's frame once that is recorded."""
+        check shot passes through untouched: it is compared with its lamp's frame once that is recorded. A bracket
+        is merged with its frame and compared with it."""
         if isinstance(item, CheckShot):
             self._record.put(item)
+            return
+        if isinstance(item, BracketShot):
+            try:
+                checked = self.brackets.check(item)
+            except Exception as exc:  # (said in "record", which goes on without the bracket)
+                checked = CheckedBracket(item, 0, failure=f"lamp {item.result.lamp}'s bracket: {exc}")
+            self._record.put(checked)
             return
         checked = CheckedFrame(item)
         try:
@@ -450,11 +499,16 @@ class CaptureEngine:
         finally:
             self._record.put(checked)
 
-    def _record_item(self, item: CheckedFrame | CheckShot):
+    def _record_item(self, item: CheckedFrame | CheckShot | CheckedBracket):
         """The "record" thread: compare a check shot, or record a checked frame (_record_one)."""
         try:
             if isinstance(item, CheckShot):
                 self.recorder.check_one(item)
+            elif isinstance(item, CheckedBracket):
+                try:              # (the exports wait for every bracket: _finish writes them)
+                    self.brackets.record(item)
+                finally:
+                    self._frame_done()
             else:
                 try:
                     self.recorder.record_one(item)

@@ -35,4 +35,9 @@ class CapturePolicy:
     # needs (frames, their linear copies, check shots) plus this much, the operator is warned (event "warning",
     # disk_space_low) while there is time to free space. The session goes on: a full disk stops it, resumably.
     reserve_bytes: int = 2 << 30         # (the fit's maps, the system's own needs)
+    # HDR by flash pulse (brackets.py): "auto" fires again, at a shorter pulse, each lamp whose frame has more than
+    # hdr_clip_share of its pixels at full scale, and merges the two; "always" every lamp; "off" none.
+    hdr: str = "auto"
+    hdr_clip_share: float = 0.002
+    flash_ratios_file: str | None = None  # the flash table (flashtable.py); domed: in the calibrations folder
     verify: VerifyConfig = field(default_factory=VerifyConfig)

@@ -125,6 +125,9 @@ CAPTURE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
                          "a whole number of frames, 0 for none but one at the end when a frame's reading is in doubt"),
     "reserve_bytes": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
                       "bytes to keep free beyond what a session needs (a whole number, 0 or more)"),
+    "hdr": (lambda v: v in ("auto", "off", "always"), 'one of "auto", "off", "always" (docs/fitting.md: HDR)'),
+    "hdr_clip_share": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < 1,
+                       "the share of a frame's pixels at full scale that has it bracketed (0 to 1, e.g. 0.002)"),
     "camera_cycle_s": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0,
                        "the camera's release-to-ready time in seconds (a positive number), or leave it out"),
 }

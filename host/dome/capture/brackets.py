@@ -1,0 +1,115 @@
+"""A session's HDR brackets ([capture] hdr): once every frame is in, the lamps whose frames clip are fired again at
+a shorter pulse; each such bracket is compared with its frame (the same light: a register check like a check
+shot's), merged with it (hdr.merge, the ratio measured and checked against the lamp's history in the flash table)
+and recorded, so the session's stack gives the fit the merged frame."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import hdr
+from .. import stack as st
+from ..checkshot import check_repeat
+from ..controller import FramePlan, FrameResult
+from ..flashtable import FlashTable
+from ..protocol.table import TABLE
+from ..session import Session
+from .outbox import Outbox
+from .policy import CapturePolicy
+
+HDR_MODES = ("auto", "off", "always")
+
+
+@dataclass
+class BracketShot:
+    """A bracket stored, for the verify thread."""
+    result: FrameResult
+    file: str                 # original/lampNN-short.<ext>
+    timestamps_us: dict
+
+
+@dataclass
+class CheckedBracket:
+    """A bracket as the verify thread found it: merged with its frame and compared with it, or why not."""
+    shot: BracketShot
+    long_pulse_us: int
+    merged: hdr.Merged | None = None
+    check: dict | None = None
+    failure: str = ""
+
+
+class Brackets:
+    def __init__(self, session: Session, policy: CapturePolicy, out: Outbox):
+        self.session, self.policy, self.out = session, policy, out
+        self.table = FlashTable.load(Path(policy.flash_ratios_file) if policy.flash_ratios_file else None)
+        if self.table.problem:
+            out.emit("warning", what="flash_ratios_unreadable", reason=self.table.problem)
+        self.tried: set[int] = set()      # lamps bracketed (or tried) in this run: one bracket each
+        self.pulses: dict[int, int] = {}  # lamp -> its bracket's pulse, as planned
+
+    def due(self) -> list[int]:
+        """Lamps still to bracket in this run (Session.brackets_due, less those tried)."""
+        return [k for k in self.session.brackets_due(self.policy.hdr, self.policy.hdr_clip_share)
+                if k not in self.tried]
+
+    def plan(self, lamps: list[int]) -> list[FramePlan]:
+        """The bracket sequence: each lamp at a pulse shorter by hdr.step_for its clipped share."""
+        p, out = self.policy, []
+        for k in lamps:
+            share = self.session.frames[k].verification.get("saturated", 0.0)
+            self.pulses[k] = hdr.short_pulse(p.pulse_us, share, TABLE["protocol"]["min_pulse_us"])
+            self.tried.add(k)
+            out.append(FramePlan(lamp=k, pulse_us=self.pulses[k], xsync_timeout_ms=p.xsync_timeout_ms,
+                                 confirm_us=p.confirm_us))
+        return out
+
+    def check(self, shot: BracketShot) -> CheckedBracket:
+        """Verify thread: decode the bracket, merge it with its frame's linear copy, compare the two."""
+        s, lamp = self.session, shot.result.lamp
+        rec = s.frames[lamp]
+        got = CheckedBracket(shot, long_pulse_us=self.policy.pulse_us)   # (as planned: the measured one jitters)
+        try:
+            short = st.read_image(s.root / shot.file)
+            long = st.read_image(s.root / rec.linear)
+            got.merged = hdr.merge(long, short)
+        except (st.StackError, hdr.HdrError) as exc:
+            got.failure = f"lamp {lamp}'s bracket could not be merged: {exc}"
+            return got
+        # The bracket as the frame would show it (clipped where the frame is), so only motion is left between them.
+        like_long = np.minimum(short * np.float32(got.merged.ratio.value), np.float32(1.0))
+        got.check = check_repeat(lamp, long, like_long, self.policy.verify).as_dict()
+        return got
+
+    def record(self, got: CheckedBracket):
+        """Record thread: journal a merged bracket (or say why there is none) and learn its lamp's ratio."""
+        lamp = got.shot.result.lamp
+        if got.failure or got.check["status"] in ("moved", "mismatch"):
+            reason = got.failure or (f"lamp {lamp}'s bracket does not match its frame ({got.check['reason']}): not "
+                                     "merged, the frame is kept as shot")
+            self.out.note("bracket_failed", lamp=lamp, reason=reason)
+            self.out.emit("warning", what="bracket_failed", lamp=lamp, reason=reason)
+            return
+        m, pulse = got.merged, self.pulses.get(lamp, got.shot.result.pulse_us)
+        off = self.table.check(lamp, got.long_pulse_us, pulse, m.ratio.value)
+        rec = self.session.add_bracket(
+            lamp=lamp, file=got.shot.file, merged=m.image, pulse_us=pulse, long_pulse_us=got.long_pulse_us,
+            ratio=round(m.ratio.value, 5), ratio_spread=round(m.ratio.spread, 5), ratio_pixels=m.ratio.pixels,
+            replaced=round(m.replaced, 6), still_clipped=round(m.still_clipped, 6), check=got.check,
+            timestamps_us=got.shot.timestamps_us)
+        self.table.add(lamp, got.long_pulse_us, pulse, m.ratio.value)
+        self.out.emit("frame_bracketed", lamp=lamp, pulse_us=pulse, ratio=rec.ratio, replaced=rec.replaced,
+                      still_clipped=rec.still_clipped, shift_px=got.check.get("shift_px"))
+        if off:
+            self.out.emit("warning", what="flash_ratio_changed", lamp=lamp, reason=off)
+
+    def finish(self):
+        """The run is over: the flash table learnt from it is kept (a table that cannot be written is said)."""
+        if not self.tried:
+            return
+        try:
+            self.table.save()
+        except OSError as exc:
+            self.out.emit("warning", what="flash_ratios_unsaved", reason=f"the flash ratios could not be saved to "
+                          f"{self.table.path} ({exc}); the merges used the measured ratios all the same")
