@@ -42,6 +42,10 @@ bench-export: $(STAMPS)/kernels
 bench-accuracy: $(STAMPS)/kernels
 	$(PY) bench/accuracy.py
 
+.PHONY: bench-hdr
+bench-hdr: $(STAMPS)/kernels
+	$(PY) bench/hdr.py
+
 .PHONY: bench-preview
 bench-preview: $(STAMPS)/venv firmware sim
 	$(PY) bench/preview.py

@@ -228,7 +228,11 @@ def test_config_file_with_a_bad_check_shot_interval_is_refused(tmp_path, value):
     *[("camera_cycle_s", v, r"camera_cycle_s.*release-to-ready time in seconds", 0.7)
       for v in ["0", "-0.05", '"fast"', "true"]],
     *[("reserve_bytes", v, r"reserve_bytes.*bytes to keep free beyond what a session needs", 0)
-      for v in ["-1", "1.5e9", '"2G"', "true"]]])
+      for v in ["-1", "1.5e9", '"2G"', "true"]],
+    *[("hdr", v, r'hdr.*one of "auto", "off", "always"', '"always"') for v in ['"on"', "true", "1"]],
+    *[("hdr_clip_share", v, r"hdr_clip_share.*share of a frame's pixels at full scale", 0.01)
+      for v in ["-0.1", "1", '"0.2 %"']],
+    *[("hdr_budget", v, r"hdr_budget.*share of a session's lamps", 0.5) for v in ["1.5", "-1", "false"]]])
 def test_config_file_with_a_bad_capture_number_is_refused_and_a_good_one_taken(tmp_path, key, value, message, good):
     from dome.daemon import DaemonConfig
 
@@ -237,7 +241,7 @@ def test_config_file_with_a_bad_capture_number_is_refused_and_a_good_one_taken(t
     with pytest.raises(ValueError, match=message):
         DaemonConfig.load(bad)
     bad.write_text(f"[capture]\n{key} = {good}\n")
-    assert getattr(DaemonConfig.load(bad).policy, key) == good
+    assert getattr(DaemonConfig.load(bad).policy, key) == (good.strip('"') if isinstance(good, str) else good)
 
 
 def test_tcp_on_localhost_needs_the_token(tmp_path, stack):

@@ -47,8 +47,10 @@ def test_real_coin_clipped_frames_bracketed_and_merged(tmp_path):
     coin = st.open_stack(paths.realrti_stacks() / "item9")
     s, state, events = run(tmp_path, coin)
     assert state == "done", s.manifest.get("reason")
-    clipping = [k for k in coin.lamp_indices if s.frames[k].verification["saturated"] > 0.002]
-    assert 46 in clipping and sorted(s.brackets) == sorted(clipping)          # each clipped frame, and no other
+    shares = {k: s.frames[k].verification["saturated"] for k in coin.lamp_indices}
+    clipping = sorted((k for k in shares if shares[k] > 0.002), key=lambda k: -shares[k])
+    assert len(clipping) <= 0.3 * len(coin.lamp_indices)                        # (within hdr_budget: all of them)
+    assert 46 in clipping and sorted(s.brackets) == sorted(clipping)          # the most clipped, and no other
     b = s.brackets[46]
     assert b.pulse_us == 500 // 16 and b.long_pulse_us == 500                  # 14 % clipped: 16x shorter
     # the ratio measured is the flash's, not the pulses': 8.5, where 500/31 would be 16
@@ -87,6 +89,10 @@ def test_hdr_off_and_always(tmp_path):
     assert not [e for e in events if e["ev"] == "bracket_captured"]
     warned = next(e for e in events if e["ev"] == "warning" and e["what"] == "frames_clipped")
     assert 'hdr = "auto"' in warned["reason"]
+    shares = {k: s.frames[k].verification["saturated"] for k in lamps}
+    s, state, events = run(tmp_path / "budget", sub, hdr_budget=0.25)        # 2 of the 8 lamps: the most clipped
+    assert state == "done" and sorted(s.brackets) == sorted(sorted(shares, key=lambda k: -shares[k])[:2])
+    assert sum(e["ev"] == "bracket_captured" for e in events) == 2
     s, state, events = run(tmp_path / "always", sub, hdr="always")
     assert state == "done" and sorted(s.brackets) == sorted(lamps)
     assert sum(e["ev"] == "bracket_captured" for e in events) == len(lamps)   # one bracket each, no more
@@ -100,7 +106,7 @@ def test_a_flash_that_changed_is_told_from_its_history(tmp_path):
     for _ in range(5):
         table.add(46, 500, 31, 16.0)                                  # what a weaker short flash once gave
     table.save()
-    s, state, events = run(tmp_path, sub, check_shot_every=0)
+    s, state, events = run(tmp_path, sub, check_shot_every=0, hdr_budget=1.0)   # (one lamp: 30 % of it is none)
     assert state == "done" and 46 in s.brackets
     warned = [e for e in events if e["ev"] == "warning" and e["what"] == "flash_ratio_changed"]
     assert len(warned) == 1 and warned[0]["lamp"] == 46 and "% off the 1/16.00 it gave before" in warned[0]["reason"]

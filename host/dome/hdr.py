@@ -39,6 +39,13 @@ class Merged:
     still_clipped: float       # share clipped in both
 
 
+def to_bracket(shares: dict[int, float], clip_share: float, budget: int) -> list[int]:
+    """The lamps to bracket, of those whose frames clip more than clip_share of their pixels (shares: lamp ->
+    share): the most clipped first, at most `budget` of them (the flashes a session may add)."""
+    over = sorted((k for k, v in shares.items() if v > clip_share), key=lambda k: -shares[k])
+    return over[:max(0, budget)]
+
+
 def step_for(clipped_share: float) -> int:
     """How much shorter the bracket's light should be: 4x for a frame that clips a little (up to 1 % of its
     pixels), 16x for one that clips more (a mirror highlight is tens of times brighter than the diffuse light)."""

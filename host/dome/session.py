@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import hdr
 from . import stack as st
 from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, json_default
 from .ownership import OwnedElsewhere, OwnerLock, held_by
@@ -363,13 +364,19 @@ class Session:
         self.brackets[lamp] = rec
         return rec
 
-    def brackets_due(self, mode: str, clip_share: float) -> list[int]:
-        """Lamps whose verified frame is to be bracketed and is not yet: in "auto" those clipping more than
-        clip_share of their pixels, in "always" all, in "off" none; in plan order."""
+    def brackets_due(self, mode: str, clip_share: float, budget: float = 1.0) -> list[int]:
+        """Lamps whose verified frame is to be bracketed and is not yet, in plan order: in "auto" those clipping
+        more than clip_share of their pixels, the most clipped first, as long as the session's brackets stay
+        within `budget` (a share of its lamps: hdr.to_bracket); in "always" all; in "off" none."""
         if mode == "off":
             return []
-        return [k for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok and k not in self.brackets
-                and (mode == "always" or self.frames[k].verification.get("saturated", 0) > clip_share)]
+        todo = [k for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok and k not in self.brackets]
+        if mode == "auto":
+            shares = {k: self.frames[k].verification.get("saturated", 0.0) for k in todo}
+            chosen = set(hdr.to_bracket(shares, clip_share,
+                                        int(budget * len(self.manifest["lamps"]) + 1e-9) - len(self.brackets)))
+            todo = [k for k in todo if k in chosen]
+        return todo
 
     def store_check_shot(self, lamp: int, data: bytes, suffix: str) -> str:
         """Store a check shot as the camera delivered it (atomically) and journal that; returns its name."""

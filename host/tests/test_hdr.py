@@ -40,6 +40,13 @@ def test_merge_takes_the_long_frame_where_unclipped_and_the_bracket_elsewhere():
     assert m.image.max() <= 1.0                                    # the short frame's units: a uint16 range
 
 
+def test_the_most_clipped_frames_are_bracketed_within_the_budget():
+    shares = {0: 0.001, 1: 0.30, 2: 0.05, 3: 0.0021, 4: 0.12}
+    assert hdr.to_bracket(shares, 0.002, 10) == [1, 4, 2, 3]         # over the share, most clipped first
+    assert hdr.to_bracket(shares, 0.002, 2) == [1, 4]
+    assert hdr.to_bracket(shares, 0.002, 0) == [] and hdr.to_bracket(shares, 0.5, 5) == []
+
+
 def test_bracket_pulse_and_the_cases_it_cannot_merge():
     assert hdr.step_for(0.005) == 4 and hdr.step_for(0.14) == 16
     assert hdr.short_pulse(500, 0.14, 10) == 31 and hdr.short_pulse(100, 0.14, 10) == 10   # never below the minimum

@@ -51,8 +51,8 @@ class Brackets:
 
     def due(self) -> list[int]:
         """Lamps still to bracket in this run (Session.brackets_due, less those tried)."""
-        return [k for k in self.session.brackets_due(self.policy.hdr, self.policy.hdr_clip_share)
-                if k not in self.tried]
+        p = self.policy
+        return [k for k in self.session.brackets_due(p.hdr, p.hdr_clip_share, p.hdr_budget) if k not in self.tried]
 
     def plan(self, lamps: list[int]) -> list[FramePlan]:
         """The bracket sequence: each lamp at a pulse shorter by hdr.step_for its clipped share."""

@@ -36,8 +36,10 @@ class CapturePolicy:
     # disk_space_low) while there is time to free space. The session goes on: a full disk stops it, resumably.
     reserve_bytes: int = 2 << 30         # (the fit's maps, the system's own needs)
     # HDR by flash pulse (brackets.py): "auto" fires again, at a shorter pulse, each lamp whose frame has more than
-    # hdr_clip_share of its pixels at full scale, and merges the two; "always" every lamp; "off" none.
+    # hdr_clip_share of its pixels at full scale, the most clipped first, up to hdr_budget of the session's lamps,
+    # and merges the two; "always" every lamp; "off" none.
     hdr: str = "auto"
     hdr_clip_share: float = 0.002
+    hdr_budget: float = 0.3
     flash_ratios_file: str | None = None  # the flash table (flashtable.py); domed: in the calibrations folder
     verify: VerifyConfig = field(default_factory=VerifyConfig)
