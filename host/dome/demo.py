@@ -125,6 +125,10 @@ def _verification_checks(folder: Path, out) -> bool:
     shifts = [r["shift_px"] for r in report if r["shift_px"] is not None]
     print(f"verified: {sum(r['status'] == 'ok' for r in report)}/{n} frames; largest measured shift "
           f"{max(shifts):.2f} px; exports: stack.json, export/dirs.lp", file=out)
+    ratios = [b.ratio for b in s.brackets.values()]
+    print(f"HDR: {len(ratios)} of {n} frames clipped and bracketed at a shorter pulse" +
+          (f" (their light 1/{min(ratios):.2f} to 1/{max(ratios):.2f} of the frame's, measured)" if ratios else ""),
+          file=out)
     return len(report) == n and all(r["status"] == "ok" for r in report)
 
 
