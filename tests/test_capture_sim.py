@@ -21,6 +21,12 @@ from dome.session import Session, lamp_ranges
 from dome.sim import DomeSim, synth
 
 
+def mechanics(**policy) -> CapturePolicy:
+    """The policy for these tests of the capture's mechanics (shots, order, re-shoots, resume): without HDR brackets,
+    which shoot clipped frames again at the end (tests/test_hdr_sim.py has them)."""
+    return CapturePolicy(**{"hdr": "off", **policy})
+
+
 @pytest.fixture(scope="module")
 def relief(tmp_path_factory):
     """A 64-lamp synthetic relief (240x180), rendered once for the module."""
@@ -41,7 +47,7 @@ def capture(tmp_path, stack, faults=(), session=None, file_format="tiff", **poli
     with DomeSim(faults=faults) as sim:
         port = serial.Serial(sim.port, BAUD, timeout=0.05)
         with Link(port) as link, sim.simulated_camera(stack, seed=7, file_format=file_format) as cam:
-            state = CaptureEngine(link, cam, session, CapturePolicy(**policy), on_event=events.append).run()
+            state = CaptureEngine(link, cam, session, mechanics(**policy), on_event=events.append).run()
         port.close()
         assert sim.stop() == 0 and not sim.violations()
     return session, state, events
@@ -90,7 +96,7 @@ def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path
     with DomeSim() as sim:
         port = serial.Serial(sim.port, BAUD, timeout=0.05)
         with Link(port) as link, sim.simulated_camera(relief, seed=7) as cam:
-            state = CaptureEngine(link, cam, session, CapturePolicy(), on_event=on_event).run()
+            state = CaptureEngine(link, cam, session, mechanics(), on_event=on_event).run()
         port.close()
     assert held["released"], "lamp 6 was not shot while lamp 3's store was held"
     assert state == "done" and [r["status"] for r in session.verification_report()] == ["ok"] * 64
@@ -185,7 +191,7 @@ def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the
         with Link(port) as link, sim.simulated_camera(relief, seed=7, file_format="tiff") as cam:
             cam.trigger()                   # an exposure before the run, without a flash: its file is queued
             sim.wait_camera_ready(1)
-            state = CaptureEngine(link, cam, session, CapturePolicy()).run()
+            state = CaptureEngine(link, cam, session, mechanics()).run()
             stray = cam.records[0]["file"]
         port.close()
     assert state == "done" and [r["status"] for r in session.verification_report()] == ["ok"] * 64
@@ -245,7 +251,7 @@ def test_real_coin_session_no_false_alarm_and_its_clipped_frames_kept_flagged(tm
     from dome import paths
 
     coin = st.open_stack(paths.realrti_stacks() / "item9")
-    s, state, events = capture(tmp_path, coin, check_shot_every=every, hdr="off")
+    s, state, events = capture(tmp_path, coin, check_shot_every=every)
     assert state == "done", s.manifest.get("reason")
     assert all(s.frames[k].ok for k in coin.lamp_indices)             # no camera-motion false alarm
     # (no re-shot for a camera-motion reading or a clipped frame; a transient misfire may be re-shot)
@@ -612,7 +618,7 @@ def test_a_file_lost_in_its_download_after_next_is_shot_again_and_nothing_shifts
         port = serial.Serial(sim.port, BAUD, timeout=0.05)
         cam = FlakyDownload(sim.trace_path, lambda: sim.command("trigger"), relief, seed=7)
         with Link(port) as link, cam:
-            engine = CaptureEngine(link, cam, session, CapturePolicy(), on_event=events.append)
+            engine = CaptureEngine(link, cam, session, mechanics(), on_event=events.append)
             state = engine.run()
         port.close()
         assert sim.stop() == 0 and not sim.violations()
