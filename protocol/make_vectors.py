@@ -134,6 +134,11 @@ def main():
                           reply=codec.encode(33, "MODLIGHT_STATE", level=0, remaining_s=0, cause="HOST")))
     v.append(frame_vector("modlight_state", 34, "MODLIGHT_STATE", level=100, remaining_s=3600, cause="TIMEOUT"))
     v.append(frame_vector("modlight_off_event", 35, "MODLIGHT_OFF", cause="SEQUENCE", level=55))
+    v.append(frame_vector("seq_ambient", 37, "SEQ_AMBIENT", reply=error_reply(37, 0x15, "NOT_LOADED"), index=0,
+                          xsync_timeout_ms=2000, confirm_us=5000))
+    v.append(frame_vector("frame_event_ambient", 38, "FRAME", seq_id=513, frame=0, lamp=255, status=8, attempt=0,
+                          t_release=2_000_000, t_xsync=2_031_250, t_fire=2_031_251, t_confirm=2_031_300,
+                          pulse_us=0, xsync_count=1))
     v.append(frame_vector("seq_zero_in_payload", 0, "SEQ_CONFIG", seq_id=256, frame_count=1, trigger="HOST",
                           pacing="FREE_RUN", focus_lead_ms=0, release_ms=10, interval_ms=0))
     v.append(frame_vector("ok", 200, "OK", cmd=3))
@@ -162,6 +167,7 @@ def main():
     v.append(refused_vector("seq_lamps_count_zero", 28, 0x12, struct.pack("<BBHHH", 0, 0, 500, 100, 1000) + bytes(40),
                             "RANGE", 1))
     v.append(refused_vector("modlight_over_100", 36, 0x13, bytes([101]), "RANGE", 0))
+    v.append(refused_vector("seq_ambient_confirm_too_short", 39, 0x15, struct.pack("<BHH", 0, 2000, 49), "RANGE", 2))
     v.append(refused_vector("seq_id_zero", 26, 0x05, struct.pack("<H", 0), "RANGE", 0))
     # Frames the receiver drops (answered with an uncached ERROR, seq 0, cmd 0: the host takes it as a NAK).
     good = codec.encode(30, "STATUS")

@@ -129,6 +129,17 @@ static void pulse_started(uint16_t now_ticks)
     if (overflow_pending && !(TIFR4 & _BV(TOV4)))
         overflows++;
     TIMSK4 |= _BV(OCIE4A);
+    /* A pulse so short that the timer has passed its end already (10 us is 160 cycles, about what the capture
+     * interrupt takes to get here) would otherwise last until the timer came round again, 32 ms: it ends now, a
+     * few microseconds late. (Interrupts are off: the compare cannot come in between.) */
+    uint16_t t = TCNT4;
+    if ((uint16_t)(t - now_ticks) >= pulse_ticks) {
+        OE_PORT |= _BV(OE_BIT);
+        TIMSK4 &= (uint8_t)~_BV(OCIE4A);
+        TIFR4 = _BV(OCF4A);
+        cap.ended = 1;
+        cap.t_end = to_us(ovf_for(t), t);
+    }
 }
 
 /* TCNT4 latched right after the gate opened (by the vector below): the true fire time, to one tick. */

@@ -34,6 +34,5 @@ void lamps_init(void)
 
 void port_lamp_select(uint8_t lamp)
 {
-    if (lamp < PROTO_LAMP_COUNT)
-        chain_write(lamp);
+    chain_write(lamp < PROTO_LAMP_COUNT ? lamp : 0xFF); /* no such lamp: zeros (port_lamps_off, ambient frames) */
 }

@@ -134,6 +134,11 @@ static void execute(uint8_t seq, uint8_t cmd, const uint32_t *v, uint32_t now)
         if (err == ERROR_RANGE)
             field = F_SEQ_LAMPS_COUNT;
         break;
+    case MSG_SEQ_AMBIENT:
+        err = seq_load_ambient(v, &detail);
+        if (err == ERROR_RANGE)
+            field = F_SEQ_AMBIENT_INDEX;
+        break;
     case MSG_SEQ_START:
         modlight_off(MODLIGHT_CAUSE_SEQUENCE, now); /* before the first release, even if the start is refused */
         err = seq_start((uint16_t)v[F_SEQ_START_SEQ_ID], now, &detail);

@@ -22,19 +22,20 @@ const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM = {
     {MSG_SEQ_LAMPS, PK_COMMAND, 45, 23, 48},
     {MSG_MODLIGHT, PK_COMMAND, 1, 68, 1},
     {MSG_GET_MODLIGHT, PK_COMMAND, 0, 69, 0},
-    {MSG_OK, PK_REPLY, 1, 69, 1},
-    {MSG_IDENTITY, PK_REPLY, 12, 70, 20},
-    {MSG_STATUS_REPLY, PK_REPLY, 9, 82, 13},
-    {MSG_SETTING, PK_REPLY, 2, 91, 5},
-    {MSG_FRAME_INFO, PK_REPLY, 5, 93, 8},
-    {MSG_SEQ_DIGEST, PK_REPLY, 3, 98, 5},
-    {MSG_MODLIGHT_STATE, PK_REPLY, 3, 101, 4},
-    {MSG_ERROR, PK_REPLY, 4, 104, 5},
-    {MSG_BOOT, PK_EVENT, 3, 108, 4},
-    {MSG_FRAME, PK_EVENT, 11, 111, 25},
-    {MSG_ARMED, PK_EVENT, 5, 122, 9},
-    {MSG_STATE, PK_EVENT, 4, 127, 5},
-    {MSG_MODLIGHT_OFF, PK_EVENT, 2, 131, 2},
+    {MSG_SEQ_AMBIENT, PK_COMMAND, 3, 69, 5},
+    {MSG_OK, PK_REPLY, 1, 72, 1},
+    {MSG_IDENTITY, PK_REPLY, 12, 73, 20},
+    {MSG_STATUS_REPLY, PK_REPLY, 9, 85, 13},
+    {MSG_SETTING, PK_REPLY, 2, 94, 5},
+    {MSG_FRAME_INFO, PK_REPLY, 5, 96, 8},
+    {MSG_SEQ_DIGEST, PK_REPLY, 3, 101, 5},
+    {MSG_MODLIGHT_STATE, PK_REPLY, 3, 104, 4},
+    {MSG_ERROR, PK_REPLY, 4, 107, 5},
+    {MSG_BOOT, PK_EVENT, 3, 111, 4},
+    {MSG_FRAME, PK_EVENT, 11, 114, 25},
+    {MSG_ARMED, PK_EVENT, 5, 125, 9},
+    {MSG_STATE, PK_EVENT, 4, 130, 5},
+    {MSG_MODLIGHT_OFF, PK_EVENT, 2, 134, 2},
 };
 
 const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
@@ -107,6 +108,9 @@ const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM = {
     {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_38 */
     {1, 0UL, 63UL}, /* SEQ_LAMPS.lamp_39 */
     {1, 0UL, 100UL}, /* MODLIGHT.level */
+    {1, 0UL, 127UL}, /* SEQ_AMBIENT.index */
+    {2, 10UL, 30000UL}, /* SEQ_AMBIENT.xsync_timeout_ms */
+    {2, 50UL, 50000UL}, /* SEQ_AMBIENT.confirm_us */
     {1, 0UL, 255UL}, /* OK.cmd */
     {1, 0UL, 255UL}, /* IDENTITY.proto */
     {1, 0UL, 255UL}, /* IDENTITY.fw_major */
@@ -206,6 +210,7 @@ const char *const proto_msg_names[PROTO_NMSGS] = {
     "SEQ_LAMPS",
     "MODLIGHT",
     "GET_MODLIGHT",
+    "SEQ_AMBIENT",
     "OK",
     "IDENTITY",
     "STATUS_REPLY",
@@ -290,6 +295,9 @@ const char *const proto_field_names[PROTO_NFIELDS] = {
     "lamp_38",
     "lamp_39",
     "level",
+    "index",
+    "xsync_timeout_ms",
+    "confirm_us",
     "cmd",
     "proto",
     "fw_major",

@@ -13,6 +13,7 @@
 #define PROTO_MIN_PULSE_US 10
 #define PROTO_MIN_REFIRE_FLOOR_MS 100
 #define PROTO_TEST_FIRE_FRAME 255
+#define PROTO_NO_LAMP 255
 
 /* message ids */
 #define MSG_IDENTIFY 0x01
@@ -35,6 +36,7 @@
 #define MSG_SEQ_LAMPS 0x12
 #define MSG_MODLIGHT 0x13
 #define MSG_GET_MODLIGHT 0x14
+#define MSG_SEQ_AMBIENT 0x15
 #define MSG_OK 0x40
 #define MSG_IDENTITY 0x41
 #define MSG_STATUS_REPLY 0x42
@@ -140,6 +142,10 @@
 #define F_MODLIGHT_LEVEL 0
 #define NF_MODLIGHT 1
 #define NF_GET_MODLIGHT 0
+#define F_SEQ_AMBIENT_INDEX 0
+#define F_SEQ_AMBIENT_XSYNC_TIMEOUT_MS 1
+#define F_SEQ_AMBIENT_CONFIRM_US 2
+#define NF_SEQ_AMBIENT 3
 #define F_OK_CMD 0
 #define NF_OK 1
 #define F_IDENTITY_PROTO 0
@@ -263,6 +269,7 @@
 #define FRAME_STATUS_INTERLOCK 5
 #define FRAME_STATUS_HOST_TIMEOUT 6
 #define FRAME_STATUS_DOUBLE_FLASH 7
+#define FRAME_STATUS_STRAY_FLASH 8
 
 /* enum modlight_cause */
 #define MODLIGHT_CAUSE_HOST 0
@@ -312,8 +319,8 @@ struct proto_field { uint8_t size; uint32_t min, max; };
 struct proto_msg { uint8_t id, kind, nfields, first_field, length; };
 struct setting_desc { uint8_t key; uint32_t def, min, max; };
 
-#define PROTO_NMSGS 33
-#define PROTO_NFIELDS 133
+#define PROTO_NMSGS 34
+#define PROTO_NFIELDS 136
 extern const struct proto_msg proto_msgs[PROTO_NMSGS] PROTO_ROM;
 extern const struct proto_field proto_fields[PROTO_NFIELDS] PROTO_ROM;
 extern const struct setting_desc setting_descs[SETTING_COUNT] PROTO_ROM;

@@ -1,6 +1,8 @@
 /* Sequencer. Every frame goes WAIT_SAFE -> (FOCUS) -> WAIT_XSYNC -> CONFIRM -> report -> WAIT_NEXT or GAP.
  * The X-sync edge itself fires the lamp inside the port's capture interrupt; this code runs in the main loop,
- * arms the lamp beforehand and reads the captured times afterwards, so it needs no cycle-exact timing. */
+ * arms the lamp beforehand and reads the captured times afterwards, so it needs no cycle-exact timing.
+ * An ambient frame (lamp PROTO_NO_LAMP) runs the same way with the chain empty: the X-sync opens the gate on no
+ * lamp, and the photodiode, which counts light from then on, must see none. */
 #include "sequencer.h"
 #include "crc16.h"
 #include "elapsed.h"
@@ -151,6 +153,29 @@ uint8_t seq_load_lamps(const uint32_t *v, uint16_t *detail)
     return err;
 }
 
+uint8_t seq_load_ambient(const uint32_t *v, uint16_t *detail)
+{
+    uint8_t i = (uint8_t)v[F_SEQ_AMBIENT_INDEX];
+    uint8_t err = load_check(i, 1, detail);
+    if (!err)
+        store_frame(i, PROTO_NO_LAMP, 0, (uint16_t)v[F_SEQ_AMBIENT_XSYNC_TIMEOUT_MS], (uint16_t)v[F_SEQ_AMBIENT_CONFIRM_US]);
+    return err;
+}
+
+static uint8_t ambient(const struct seq_frame *f) { return f->lamp == PROTO_NO_LAMP; }
+
+/* Arm the frame's lamp for the X-sync; an ambient frame's gate opens on the empty chain, for the shortest pulse. */
+static void arm_frame(const struct seq_frame *f)
+{
+    if (ambient(f)) {
+        port_lamps_off();
+        port_fire_arm(PROTO_MIN_PULSE_US);
+    } else {
+        port_lamp_select(f->lamp);
+        port_fire_arm(f->pulse_us);
+    }
+}
+
 uint8_t seq_get_frame(uint8_t index, uint32_t *reply)
 {
     if (index >= s.frame_count || !(loaded[index >> 3] & (1 << (index & 7))))
@@ -230,7 +255,14 @@ static void report(const struct seq_frame *f, uint8_t frame, uint8_t status, uin
 {
     struct sync_capture c;
     port_sync_read(&c);
-    if (status == FRAME_STATUS_OK) {
+    if (status == FRAME_STATUS_OK && ambient(f)) {
+        if (!c.fired)
+            status = FRAME_STATUS_NO_XSYNC;
+        else if (c.confirm_count)
+            status = FRAME_STATUS_STRAY_FLASH;
+        else if (c.xsync_count > 1)
+            status = FRAME_STATUS_DOUBLE_XSYNC;
+    } else if (status == FRAME_STATUS_OK) {
         if (!c.fired)
             status = FRAME_STATUS_NO_XSYNC;
         else if (!(c.confirm_count && elapsed_us(c.t_confirm, c.t_fire) <= f->confirm_us))
@@ -250,7 +282,7 @@ static void report(const struct seq_frame *f, uint8_t frame, uint8_t status, uin
     v[F_FRAME_T_XSYNC] = c.xsync_count ? c.t_xsync : 0;
     v[F_FRAME_T_FIRE] = c.fired ? c.t_fire : 0;
     v[F_FRAME_T_CONFIRM] = c.confirm_count ? c.t_confirm : 0;
-    v[F_FRAME_PULSE_US] = (c.fired && c.ended) ? elapsed_us(c.t_end, c.t_fire) : 0;
+    v[F_FRAME_PULSE_US] = (c.fired && c.ended && !ambient(f)) ? elapsed_us(c.t_end, c.t_fire) : 0;
     v[F_FRAME_XSYNC_COUNT] = c.xsync_count;
     events_push(MSG_FRAME, v, now);
 }
@@ -365,7 +397,8 @@ uint8_t seq_test_fire(uint8_t lamp, uint16_t pulse_us, uint16_t confirm_us, uint
 /* The confirm window is over and the pulse has ended: the frame can be judged. */
 static uint8_t fire_settled(const struct seq_frame *f, const struct sync_capture *c, uint32_t now)
 {
-    uint32_t wait = f->confirm_us > f->pulse_us ? f->confirm_us : f->pulse_us;
+    uint16_t pulse = ambient(f) ? PROTO_MIN_PULSE_US : f->pulse_us;
+    uint32_t wait = f->confirm_us > pulse ? f->confirm_us : pulse;
     return c->ended && elapsed_us(now, c->t_fire) >= wait;
 }
 
@@ -394,8 +427,7 @@ static void start_release(uint32_t now)
     port_release(1, 1);
     s.release_held = 1;
     s.t_release = now;
-    port_lamp_select(frames[s.cur].lamp);
-    port_fire_arm(frames[s.cur].pulse_us);
+    arm_frame(&frames[s.cur]);
     s.phase = PHASE_WAIT_XSYNC;
 }
 
@@ -412,8 +444,9 @@ static void poll_running(uint32_t now)
     }
     switch (s.phase) {
     case PHASE_WAIT_SAFE:
-        /* Room for this frame's report and a state change, so a report can never be lost. */
-        if (safety_wait_ms(f->lamp, now, &why) || events_free() < 2)
+        /* Room for this frame's report and a state change, so a report can never be lost. (An ambient frame
+         * fires no lamp: no safety wait.) */
+        if ((!ambient(f) && safety_wait_ms(f->lamp, now, &why)) || events_free() < 2)
             return;
         /* The camera needs a fresh edge: the previous release must be over, and low for a moment. */
         if (s.trigger == TRIGGER_CONTROLLER &&
@@ -422,8 +455,7 @@ static void poll_running(uint32_t now)
         port_sync_reset();
         if (s.trigger == TRIGGER_HOST) {
             uint32_t v[NF_ARMED];
-            port_lamp_select(f->lamp); /* pre-load: the X-sync interrupt only has to open the gate */
-            port_fire_arm(f->pulse_us);
+            arm_frame(f); /* pre-load: the X-sync interrupt only has to open the gate */
             s.t_release = now;
             s.phase = PHASE_WAIT_XSYNC;
             v[F_ARMED_SEQ_ID] = s.run_id;

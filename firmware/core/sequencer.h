@@ -18,6 +18,7 @@ void seq_view(struct seq_view *v);
 uint8_t seq_config(const uint32_t *v, uint16_t *detail);
 uint8_t seq_load_frame(const uint32_t *v, uint16_t *detail);
 uint8_t seq_load_lamps(const uint32_t *v, uint16_t *detail);   /* SEQ_LAMPS: frames sharing their limits */
+uint8_t seq_load_ambient(const uint32_t *v, uint16_t *detail); /* SEQ_AMBIENT: a frame with no lamp fired */
 uint8_t seq_get_frame(uint8_t index, uint32_t *reply);
 uint8_t seq_digest(uint32_t *reply);                      /* CRC-16 of the loaded sequence */
 uint8_t seq_start(uint16_t seq_id, uint32_t now_us, uint16_t *detail);

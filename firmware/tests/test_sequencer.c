@@ -463,6 +463,67 @@ static void test_no_lamp_fires_within_the_floor_of_a_reset(void **state)
     assert_true(fake.fires[1].t_on - t_boot >= PROTO_MIN_REFIRE_FLOOR_MS * 1000UL);
 }
 
+/* Ambient frames: released and exposed as any frame, the gate opened on an empty chain (no lamp lit), reported with
+ * lamp PROTO_NO_LAMP and no pulse; FRAME_INFO says the same. */
+static void test_ambient_frames_fire_no_lamp(void **state)
+{
+    (void)state;
+    uint32_t c[NF_SEQ_CONFIG] = {41, 3, TRIGGER_CONTROLLER, PACING_HOST_ACK, 0, 50, 200};
+    assert_int_equal(host_call(MSG_SEQ_CONFIG, c).id, MSG_OK);
+    uint32_t a0[NF_SEQ_AMBIENT] = {0, 200, 2000}, a2[NF_SEQ_AMBIENT] = {2, 200, 2000};
+    uint32_t f1[NF_SEQ_FRAME] = {1, 9, 500, 200, 2000};
+    assert_int_equal(host_call(MSG_SEQ_AMBIENT, a0).id, MSG_OK);
+    assert_int_equal(host_call(MSG_SEQ_FRAME, f1).id, MSG_OK);
+    assert_int_equal(host_call(MSG_SEQ_AMBIENT, a2).id, MSG_OK);
+    struct hmsg info = call1(MSG_GET_FRAME, 2);
+    assert_int_equal(info.id, MSG_FRAME_INFO);
+    assert_int_equal(info.v[F_FRAME_INFO_LAMP], PROTO_NO_LAMP);
+    assert_int_equal(info.v[F_FRAME_INFO_PULSE_US], 0);
+    uint32_t past[NF_SEQ_AMBIENT] = {3, 200, 2000};
+    assert_int_equal(host_call(MSG_SEQ_AMBIENT, past).v[F_ERROR_CODE], ERROR_RANGE);   /* beyond frame_count */
+    assert_int_equal(call1(MSG_SEQ_START, 41).id, MSG_OK);
+    assert_int_equal(run_acked(3), 3);
+    uint32_t want_lamp[3] = {PROTO_NO_LAMP, 9, PROTO_NO_LAMP}, k = 0;
+    for (uint32_t i = 0; i < host.nevents; i++) {
+        struct hmsg *e = &host.events[i];
+        if (e->id != MSG_FRAME)
+            continue;
+        assert_int_equal(e->v[F_FRAME_STATUS], FRAME_STATUS_OK);
+        assert_int_equal(e->v[F_FRAME_LAMP], want_lamp[k]);
+        assert_true(e->v[F_FRAME_T_XSYNC] != 0);
+        if (want_lamp[k] == PROTO_NO_LAMP)
+            assert_int_equal(e->v[F_FRAME_PULSE_US], 0);
+        k++;
+    }
+    assert_int_equal(k, 3);
+    uint32_t lit = 0;
+    for (uint32_t i = 0; i < fake.nfires; i++)
+        if (fake.fires[i].lamp != 255) {
+            assert_int_equal(fake.fires[i].lamp, 9);
+            lit++;
+        }
+    assert_int_equal(lit, 1);
+}
+
+/* A flash seen in an ambient frame's dark window is reported, not taken for the room's light. */
+static void test_ambient_frame_with_a_flash_is_a_stray_flash(void **state)
+{
+    (void)state;
+    uint32_t c[NF_SEQ_CONFIG] = {42, 1, TRIGGER_CONTROLLER, PACING_HOST_ACK, 0, 50, 200};
+    assert_int_equal(host_call(MSG_SEQ_CONFIG, c).id, MSG_OK);
+    uint32_t a0[NF_SEQ_AMBIENT] = {0, 200, 2000};
+    assert_int_equal(host_call(MSG_SEQ_AMBIENT, a0).id, MSG_OK);
+    assert_int_equal(call1(MSG_SEQ_START, 42).id, MSG_OK);
+    for (int i = 0; i < 100000 && !fake.cap.fired; i++)
+        fake_run(10, 10);
+    assert_true(fake.cap.fired);
+    fake_photodiode();
+    int i = host_wait_event(MSG_FRAME, 1000000);
+    assert_true(i >= 0);
+    assert_int_equal(host.events[i].v[F_FRAME_LAMP], PROTO_NO_LAMP);
+    assert_int_equal(host.events[i].v[F_FRAME_STATUS], FRAME_STATUS_STRAY_FLASH);
+}
+
 int main(void)
 {
     const struct CMUnitTest tests[] = {
@@ -484,6 +545,8 @@ int main(void)
         cmocka_unit_test_setup(test_sequence_digest_matches_the_shared_vector, setup),
         cmocka_unit_test_setup(test_seq_lamps_loads_what_seq_frame_loads, setup),
         cmocka_unit_test_setup(test_no_lamp_fires_within_the_floor_of_a_reset, setup),
+        cmocka_unit_test_setup(test_ambient_frames_fire_no_lamp, setup),
+        cmocka_unit_test_setup(test_ambient_frame_with_a_flash_is_a_stray_flash, setup),
     };
     return cmocka_run_group_tests_name("sequencer", tests, NULL, NULL);
 }

@@ -222,7 +222,7 @@ def cmd_abort(args):
 
 
 def cmd_verify(args):
-    from .session import Session, SessionError
+    from .session import Session, SessionError, ambient_line
 
     path = Path(args.session)
     if args.drift and args.against_fiducial:
@@ -238,7 +238,8 @@ def cmd_verify(args):
         report = Session.open(path).verification_report()
     except SessionError as exc:
         raise SystemExit(f"dome verify: {exc}") from None
-    checks = Session.open(path, check_files=False).check_shots
+    listed = Session.open(path, check_files=False)
+    checks = listed.check_shots
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -249,6 +250,7 @@ def cmd_verify(args):
             shift = f"{c['shift_px']:.3f}" if c.get("shift_px") is not None else "-"
             print(f"check shot (lamp {c['lamp']} again) {check_covers(c):<22} {c['status']:<8} "
                   f"shift {shift:>6}  {c.get('reason', '')}")
+        print(ambient_line(listed))
         if (path / "fit" / "lampcheck.json").exists():      # the lamp check after the fit: lamps that moved
             for line in json.loads((path / "fit" / "lampcheck.json").read_text())["flagged"]:
                 print(f"LAMP CHECK: {line}")

@@ -15,6 +15,7 @@ FRAME_STATUS = {v: k for k, v in ENUMS["frame_status"].items()}
 STATE = {v: k for k, v in ENUMS["state"].items()}
 ALARM = {v: k for k, v in ENUMS["alarm"].items()}
 MODLIGHT_CAUSE = {v: k for k, v in ENUMS["modlight_cause"].items()}
+NO_LAMP = TABLE["protocol"]["no_lamp"]      # an ambient frame's lamp: no lamp fires (SEQ_AMBIENT)
 SEQ_LAMPS_MAX = next(f["repeat"] for m in TABLE["messages"] if m["name"] == "SEQ_LAMPS" for f in m["fields"]
                      if f.get("group") == "lamp")  # frames one SEQ_LAMPS loads at most
 
@@ -28,8 +29,18 @@ class FramePlan:
     xsync_timeout_ms: int = 2000
     confirm_us: int = 5000
 
+    @classmethod
+    def ambient(cls, xsync_timeout_ms: int = 2000, confirm_us: int = 5000) -> "FramePlan":
+        """A frame exposed with no lamp fired: the room's light (SEQ_AMBIENT; confirm_us: its dark window)."""
+        return cls(lamp=NO_LAMP, pulse_us=0, xsync_timeout_ms=xsync_timeout_ms, confirm_us=confirm_us)
+
+    @property
+    def is_ambient(self) -> bool:
+        return self.lamp == NO_LAMP
+
     def as_tuple(self) -> tuple[int, int, int, int]:
-        """(lamp, pulse_us, xsync_timeout_ms, confirm_us): a frame as SEQ_FRAME carries it, without its index."""
+        """(lamp, pulse_us, xsync_timeout_ms, confirm_us): a frame as SEQ_FRAME carries it (an ambient frame as
+        the controller holds it), without its index."""
         return self.lamp, self.pulse_us, self.xsync_timeout_ms, self.confirm_us
 
 
@@ -130,9 +141,15 @@ class Controller:
         per_message = SEQ_LAMPS_MAX if self._seq_lamps else 1
         i = 0
         while i < len(plan):
+            if plan[i].is_ambient:
+                self.link.call("SEQ_AMBIENT", index=i, xsync_timeout_ms=plan[i].xsync_timeout_ms,
+                               confirm_us=plan[i].confirm_us)
+                i += 1
+                continue
             limits = plan[i].as_tuple()[1:]
             n = 1
-            while n < per_message and i + n < len(plan) and plan[i + n].as_tuple()[1:] == limits:
+            while (n < per_message and i + n < len(plan) and not plan[i + n].is_ambient
+                   and plan[i + n].as_tuple()[1:] == limits):
                 n += 1
             if n > 1:
                 lamps = {f"lamp_{k}": plan[i + k].lamp if k < n else 0 for k in range(SEQ_LAMPS_MAX)}

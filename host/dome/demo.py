@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from .client import DomeClient
-from .session import Session
+from .session import Session, ambient_line
 
 
 def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str | None = None, faults=(),
@@ -129,6 +129,7 @@ def _verification_checks(folder: Path, out) -> bool:
     print(f"HDR: {len(ratios)} of {n} frames clipped and bracketed at a shorter pulse" +
           (f" (their light 1/{min(ratios):.2f} to 1/{max(ratios):.2f} of the frame's, measured)" if ratios else ""),
           file=out)
+    print(ambient_line(s), file=out)
     return len(report) == n and all(r["status"] == "ok" for r in report)
 
 

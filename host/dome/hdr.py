@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .stack import subtract_ambient
+
 FULL_SCALE = 0.98           # a linear value at or above this (any channel) is clipped (fit.params.saturation)
 WELL_EXPOSED = (0.1, 0.9)   # the long frame's range (of full scale) whose pixels measure the ratio
 MIN_PIXELS = 200            # fewer than this in both frames' good range: the ratio is not measured
@@ -90,11 +92,17 @@ def measure_ratio(long: np.ndarray, short: np.ndarray, full: float = FULL_SCALE)
     return Ratio(r, float(sigma / lv[keep].mean()), int(keep.sum()))
 
 
-def merge(long: np.ndarray, short: np.ndarray, ratio: Ratio | None = None, full: float = FULL_SCALE) -> Merged:
+def merge(long: np.ndarray, short: np.ndarray, ratio: Ratio | None = None, full: float = FULL_SCALE,
+          ambient: np.ndarray | None = None) -> Merged:
     """One frame from a lamp's long and short frames (both (H, W, 3) linear in [0, 1]): each pixel from the long
-    frame where it is unclipped (divided by the ratio), else from the short one. ratio: measured when not given."""
-    ratio = ratio or measure_ratio(long, short, full)
+    frame where it is unclipped (divided by the ratio), else from the short one. ratio: measured when not given.
+    ambient: the room's light (H, W, 3), in both frames alike: taken out of both first (a clipped value stays as it
+    is), so the ratio is the flashes' and the merged frame holds no room light."""
     clipped = clipped_mask(long, full)
+    still = clipped & clipped_mask(short, full)
+    if ambient is not None:
+        long, short = subtract_ambient(long, ambient, full), subtract_ambient(short, ambient, full)
+    ratio = ratio or measure_ratio(long, short, full)
     out = long.astype(np.float32) / np.float32(ratio.value)
     out[clipped] = short[clipped]
-    return Merged(out, ratio, replaced=float(clipped.mean()), still_clipped=float((clipped & clipped_mask(short, full)).mean()))
+    return Merged(out, ratio, replaced=float(clipped.mean()), still_clipped=float(still.mean()))

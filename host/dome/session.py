@@ -9,6 +9,9 @@ Layout of a session folder:
     check/              check shots: the first lamp fired again every so many frames (checkNN-lampKK.<ext>),
                         compared with its frame to catch camera motion (checkshot.check_repeat)
     original/lampNN-short.<ext>  a clipped frame's bracket, its lamp fired again at a shorter pulse ([capture] hdr)
+    original/ambient-start.<ext>, ambient-end.<ext>   frames with no lamp fired, at the session's start and end: the
+                        room's light ([capture] ambient_frames), with their linear copies in linear/; stack.json
+                        subtracts it from each frame, interpolated between the two by the frame's time
     hdr/lampNN.exr      the lamp's long and short frames merged (hdr.merge), in the short frame's units; stack.json
                         lists it instead of the linear copy, with the measured ratio as its exposure
     stack.json          the stack manifest over linear/ (docs/stack-format.md), for fitting
@@ -83,6 +86,19 @@ def clipped_words(v: dict) -> str:
 
 
 @dataclass
+class AmbientRecord:
+    """A frame of the room's light: no lamp fired (SEQ_AMBIENT), at the session's start or end."""
+    which: str                # "start" or "end"
+    file: str                 # original/ambient-<which>.<ext>
+    sha256: str
+    linear: str               # linear/ambient-<which>.tif
+    linear_sha256: str
+    wall_s: float             # when it was exposed (seconds since the epoch)
+    mean: float               # its mean linear value
+    timestamps_us: dict
+
+
+@dataclass
 class BracketRecord:
     """A lamp's bracket: its frame shot again at a shorter pulse and merged with it (hdr.py)."""
     lamp: int
@@ -101,6 +117,18 @@ class BracketRecord:
     timestamps_us: dict
 
 
+def ambient_line(s: "Session") -> str:
+    """The session's room light, for `dome verify`."""
+    if not s.ambient:
+        return "ambient: no ambient frame ([capture] ambient_frames off, or the session stopped before it)"
+    share = s.manifest.get("ambient_share")
+    level = f"{100 * share:.2f} % of a lamp's light" if share is not None else "not measured yet"
+    frames = ", ".join(f"{w} mean {s.ambient[w].mean:.5f}" for w in ("start", "end") if w in s.ambient)
+    done = ("subtracted from every frame" if share is not None and share >= s.AMBIENT_FLOOR else
+            "below 0.1 %: not subtracted")
+    return f"ambient: {level} ({frames}); {done}"
+
+
 def bracket_words(b: BracketRecord) -> str:
     """What a lamp's bracket did, for the verification report."""
     still = f", {100 * b.still_clipped:.2f} % clipped in both" if b.still_clipped else ""
@@ -117,7 +145,9 @@ class Session:
     check_shots: list[dict] = field(default_factory=list)           # journalled check shots, in order
     unchecked: list[int] = field(default_factory=list)              # lamps verified since the last good check shot
     brackets: dict[int, BracketRecord] = field(default_factory=dict)  # lamp -> its frame's bracket (HDR)
+    ambient: dict[str, AmbientRecord] = field(default_factory=dict)   # "start", "end" -> the room's light
     _lock: OwnerLock | None = field(default=None, repr=False)
+    _share: tuple = field(default=(None, None), repr=False)     # (what ambient_share was computed from, it)
     _claims: int = field(default=0, repr=False)
 
     # ------------------------------------------------------------------ creation and opening
@@ -194,6 +224,9 @@ class Session:
                 s.attempts[rec.lamp] = max(s.attempts.get(rec.lamp, 0), rec.attempt + 1)
                 s.unchecked = [k for k in s.unchecked if k != rec.lamp] + ([rec.lamp] if rec.ok else [])
                 s.brackets.pop(rec.lamp, None)      # (a bracket is of the frame it was merged with)
+            elif entry.get("ev") == "ambient":
+                a = AmbientRecord(**{k: entry[k] for k in AmbientRecord.__dataclass_fields__})
+                s.ambient[a.which] = a
             elif entry.get("ev") == "bracket":
                 b = BracketRecord(**{k: entry[k] for k in BracketRecord.__dataclass_fields__})
                 s.brackets[b.lamp] = b
@@ -209,6 +242,10 @@ class Session:
                 if not p.exists() or st.sha256_file(p) != digest:
                     del s.frames[lamp]  # damaged or missing since: it will be shot again
                     break
+        for which, a in list(s.ambient.items()) if check_files else ():
+            if any(not (root / n).exists() or st.sha256_file(root / n) != d
+                   for n, d in ((a.file, a.sha256), (a.linear, a.linear_sha256))):
+                del s.ambient[which]    # shot again
         for lamp, b in list(s.brackets.items()) if check_files else ():
             if lamp not in s.frames or any(not (root / n).exists() or st.sha256_file(root / n) != d
                                            for n, d in ((b.file, b.sha256), (b.merged, b.merged_sha256))):
@@ -316,6 +353,7 @@ class Session:
         self.manifest["frames"] = {str(k): vars(v) for k, v in sorted(self.frames.items())}
         self.manifest["check_shots"] = self.check_shots
         self.manifest["brackets"] = {str(k): vars(v) for k, v in sorted(self.brackets.items())}
+        self.manifest["ambient"] = {k: vars(v) for k, v in self.ambient.items()}
         atomic_write_json(self.root / "session.json", self.manifest)
 
     def store_original(self, lamp: int, data: bytes, suffix: str) -> str:
@@ -343,6 +381,64 @@ class Session:
         self.brackets.pop(lamp, None)
         self.attempts[lamp] = max(self.attempts.get(lamp, 0), attempt + 1)
         return rec
+
+    def store_ambient(self, which: str, data: bytes, suffix: str) -> str:
+        """Store an ambient frame as the camera delivered it (atomically) and journal that; returns its name."""
+        name = f"original/ambient-{which}{suffix.lower()}"
+        atomic_write_bytes(self.root / name, data)
+        self.journal("stored", file=name)
+        return name
+
+    def add_ambient(self, *, which: str, stored: str, linear: np.ndarray, wall_s: float,
+                    timestamps_us: dict) -> AmbientRecord:
+        """Add an ambient frame's linear copy and journal it."""
+        lin = f"linear/ambient-{which}.tif"
+        st.write_image(self.root / lin, linear, "uint16", {"compression": "none"})
+        fsync_dir(self.root / "linear")
+        rec = AmbientRecord(which=which, file=stored, sha256=st.sha256_file(self.root / stored), linear=lin,
+                            linear_sha256=st.sha256_file(self.root / lin), wall_s=round(wall_s, 3),
+                            mean=round(float(linear.mean()), 7), timestamps_us=timestamps_us)
+        self.journal("ambient", **vars(rec))
+        self.ambient[which] = rec
+        return rec
+
+    AMBIENT_FLOOR = 0.001      # room light below this share of a lamp's is not subtracted: it would add only noise
+
+    def ambient_weights(self, wall_s: float | None) -> tuple | None:
+        """A frame's weights of the ambient frames (in their order: start, end) at its time: the room's light
+        interpolated linearly between them (held beyond them); one frame: all of it; None without ambient frames
+        or with less room light than AMBIENT_FLOOR (ambient_share)."""
+        frames = [self.ambient[w] for w in ("start", "end") if w in self.ambient]
+        share = self.ambient_share()
+        if not frames or share is None or share < self.AMBIENT_FLOOR:
+            return None
+        if len(frames) == 1:
+            return (1.0,)
+        if wall_s is None:
+            return (0.5, 0.5)
+        t0, t1 = frames[0].wall_s, frames[1].wall_s
+        f = 0.5 if t1 <= t0 else min(1.0, max(0.0, (wall_s - t0) / (t1 - t0)))
+        return (1.0 - f, f)
+
+    def ambient_share(self) -> float | None:
+        """The room's light over a lamp's, on what the lamps light: over the brighter half of the median lamp's
+        frame (the verified frame of median mean light), the median of the ambient frames' light over the median
+        of that frame's light less it (medians, per frame and channel: a dark frame's clipped read noise reads 0).
+        None without an ambient frame or a verified frame. Computed once per session state (it reads three
+        frames)."""
+        key = (tuple(sorted(self.ambient)), len(self.frames))
+        if self._share[0] == key:
+            return self._share[1]
+        ok = sorted((rec.verification.get("mean") or 0.0, k) for k, rec in self.frames.items() if rec.ok)
+        share = None
+        if self.ambient and ok:
+            frame = st.read_image(self.root / self.frames[ok[len(ok) // 2][1]].linear).mean(axis=2)
+            lit = frame >= np.median(frame)
+            room = float(np.mean([np.median(st.read_image(self.root / a.linear)[lit], axis=0)
+                                  for a in self.ambient.values()]))      # (each frame's and channel's own median)
+            share = room / max(float(np.median(frame[lit])) - room, 1e-9)
+        self._share = (key, share)
+        return share
 
     def store_bracket(self, lamp: int, data: bytes, suffix: str) -> str:
         """Store a bracket as the camera delivered it (atomically) and journal that; returns its name."""
@@ -462,14 +558,19 @@ class Session:
                          gain=tuple(gains[str(r.lamp)]) if str(r.lamp) in gains else None,
                          beam=beams.get(str(r.lamp)))
                  for r in good]
-        # (a bracketed lamp: its merged frame, in its bracket's units; the ratio brings it back to its frame's)
-        images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256) if r.lamp not in self.brackets
+        # (a bracketed lamp: its merged frame, in its bracket's units, its room light taken out when merged; the
+        # ratio brings it back to its frame's; every other frame has the room's light subtracted on reading)
+        images = [st.StackImage(lamp=r.lamp, file=r.linear, sha256=r.linear_sha256,
+                                ambient_weights=self.ambient_weights(r.timestamps_us.get("wall_s")))
+                  if r.lamp not in self.brackets
                   else st.StackImage(lamp=r.lamp, file=self.brackets[r.lamp].merged,
                                      sha256=self.brackets[r.lamp].merged_sha256,
                                      exposure=1.0 / self.brackets[r.lamp].ratio)
                   for r in good]
+        ambient = [st.StackImage(lamp=-1, file=a.linear, sha256=a.linear_sha256)
+                   for a in (self.ambient[w] for w in ("start", "end") if w in self.ambient)]
         st.write_manifest(self.root, f"session {self.id}: {self.manifest['object']}", lamps, images,
-                          encoding="linear", camera=self.manifest.get("camera_model"))
+                          encoding="linear", camera=self.manifest.get("camera_model"), ambient=ambient)
         atomic_write_bytes(self.root / self.DIRS_LP,
                            lp_text([(f"../{r.linear}", self.light_direction(r.lamp)) for r in good]).encode())
         if good and all(str(r.lamp) in positions for r in good):

@@ -52,6 +52,8 @@ class StackImage:
     file: str                      # relative to the stack root
     sha256: str | None = None
     exposure: float = 1.0          # relative exposure (divided out on reading)
+    ambient_weights: tuple | None = None  # weights of the stack's ambient frames, subtracted on reading (the room's
+                                          # light at this image's time, interpolated between them); None: none
 
 
 @dataclass
@@ -66,6 +68,8 @@ class Stack:
     source: str = "stack"          # "stack", "lp" or "diligent"
     warnings: list[str] = field(default_factory=list)
     mask: str | None = None        # an object mask the stack comes with (white = object; relative): the fit's default
+    ambient: list[StackImage] = field(default_factory=list)   # frames of the room's light (no lamp), linear
+    _ambient_cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def lamp_indices(self) -> list[int]:
@@ -92,10 +96,20 @@ class Stack:
         return spec.height, spec.width
 
     def read(self, i: int) -> np.ndarray:
-        """Image i (image order) as float32 linear RGB, shape (H, W, 3)."""
+        """Image i (image order) as float32 linear RGB, shape (H, W, 3); its ambient light subtracted where it has
+        weights (subtract_ambient)."""
         im = self.images[i]
         arr = read_image(self.root / im.file, encoding=self.encoding)
+        if im.ambient_weights and self.ambient:
+            arr = subtract_ambient(arr, self.ambient_light(im.ambient_weights))
         return arr / np.float32(im.exposure) if im.exposure != 1.0 else arr
+
+    def ambient_light(self, weights) -> np.ndarray:
+        """The room's light for an image with these weights of the ambient frames: (H, W, 3) linear."""
+        for j, a in enumerate(self.ambient):
+            if j not in self._ambient_cache:
+                self._ambient_cache[j] = read_image(self.root / a.file, encoding="linear")
+        return sum(np.float32(w) * self._ambient_cache[j] for j, w in enumerate(weights) if w)
 
     def verify_checksums(self) -> list[str]:
         """Names of the images whose sha256 differs from the manifest's (empty when all match or none given)."""
@@ -289,6 +303,15 @@ def read_lp(folder: Path) -> Stack:
                  encoding="linear" if suffix in LINEAR_SUFFIXES else "srgb", source="lp", warnings=warnings)
 
 
+SATURATED = 0.98        # a stored value at or above this is clipped (fit.params.saturation): kept as it is
+
+
+def subtract_ambient(img: np.ndarray, ambient: np.ndarray, saturated: float = SATURATED) -> np.ndarray:
+    """img (H, W, 3) less the room's light `ambient` (same shape), except in channel values at full scale: a clipped
+    sample stays clipped, so the fit still leaves it out."""
+    return np.where(img >= saturated, img, img - ambient).astype(np.float32)
+
+
 def read_manifest(folder: Path) -> Stack:
     folder = Path(folder)
     try:
@@ -313,13 +336,21 @@ def read_manifest(folder: Path) -> Stack:
         lamps.append(Lamp(index=int(entry["index"]), direction=_unit(direction),
                           position_mm=None if pos is None else np.asarray(pos, dtype=np.float64),
                           gain=None if gain is None else tuple(float(g) for g in gain), beam=beam))
+    ambient = [StackImage(lamp=-1, file=e["file"], sha256=e.get("sha256")) for e in m.get("ambient", [])]
     images = [StackImage(lamp=int(e["lamp"]), file=e["file"], sha256=e.get("sha256"),
-                         exposure=float(e.get("exposure", 1.0))) for e in m["images"]]
-    for im in images:
+                         exposure=float(e.get("exposure", 1.0)),
+                         ambient_weights=tuple(e["ambient_weights"]) if e.get("ambient_weights") else None)
+              for e in m["images"]]
+    for im in images + ambient:
         if not (folder / im.file).exists():
             raise StackError(f"{folder / MANIFEST}: image {im.file} is missing")
+    for im in images:
+        if im.ambient_weights and len(im.ambient_weights) != len(ambient):
+            raise StackError(f"{folder / MANIFEST}: image {im.file} has {len(im.ambient_weights)} ambient weights "
+                             f"for {len(ambient)} ambient frames")
     return Stack(root=folder, name=m.get("name", folder.name), lamps=lamps, images=images,
-                 encoding=m.get("encoding", "linear"), camera=m.get("camera"), truth=m.get("truth", {}))
+                 encoding=m.get("encoding", "linear"), camera=m.get("camera"), truth=m.get("truth", {}),
+                 ambient=ambient)
 
 
 def open_stack(path: str | Path) -> Stack:
@@ -350,10 +381,12 @@ def read_diligent(folder: Path) -> Stack:
 
 
 def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackImage], *, encoding="linear",
-                   camera: dict | None = None, truth: dict | None = None, extra: dict | None = None) -> Path:
-    """Write stack.json atomically, computing missing checksums."""
+                   camera: dict | None = None, truth: dict | None = None, extra: dict | None = None,
+                   ambient: list[StackImage] = ()) -> Path:
+    """Write stack.json atomically, computing missing checksums. ambient: frames of the room's light, which the
+    images' ambient_weights refer to."""
     root = Path(root)
-    for im in images:
+    for im in list(images) + list(ambient):
         if im.sha256 is None:
             im.sha256 = sha256_file(root / im.file)
     m = {"schema": SCHEMA, "name": name,
@@ -366,8 +399,12 @@ def write_manifest(root: Path, name: str, lamps: list[Lamp], images: list[StackI
                     **({"beam": lp.beam} if lp.beam is not None else {})}
                    for lp in lamps],
          "images": [{"lamp": im.lamp, "file": im.file, "sha256": im.sha256,
-                     **({"exposure": im.exposure} if im.exposure != 1.0 else {})} for im in images],
+                     **({"exposure": im.exposure} if im.exposure != 1.0 else {}),
+                     **({"ambient_weights": [round(float(w), 6) for w in im.ambient_weights]}
+                        if im.ambient_weights else {})} for im in images],
          "truth": truth or {}}
+    if ambient:
+        m["ambient"] = [{"file": a.file, "sha256": a.sha256} for a in ambient]
     if extra:
         m.update(extra)
     path = root / MANIFEST

@@ -2,7 +2,8 @@
 recorded stack, and serves it through the Camera interface (file-added events, download).
 
 An exposure lit by lamp k gives the stack's image for lamp k; two lamps give the sum; no lamp gives a dark frame;
-a flash only partly inside the shutter window gives that fraction of its light. Sensor noise (shot and read),
+a flash only partly inside the shutter window gives that fraction of its light. The room's light, when set
+(RoomLight), is in every exposure, lit or not. Sensor noise (shot and read),
 saturation and injected camera motion are applied, then the image is encoded as 16-bit linear TIFF (or 8-bit sRGB
 JPEG, like a camera's JPEG).
 """
@@ -74,6 +75,21 @@ class Drift:
 
 
 @dataclass
+class RoomLight:
+    """The room's light reaching the object through the skirt, in every exposure: `share` of the mean lamp's light
+    at shot 0, changing linearly to `end` at shot `shots` (a lamp switched on in the room; None: constant)."""
+
+    share: float
+    end: float | None = None
+    shots: int = 64
+
+    def at(self, shot: int) -> float:
+        if self.end is None:
+            return self.share
+        return self.share + (self.end - self.share) * min(1.0, shot / max(1, self.shots))
+
+
+@dataclass
 class Unplug:
     """The camera is unplugged at shot `frame` and comes back `replug_s` seconds later (never, if None). Wedged:
     it stays on the bus but stops answering (every call fails with an I/O error) until its USB is reset."""
@@ -111,12 +127,14 @@ class SimulatedCamera(Camera):
     def __init__(self, trace_path, trigger, stack: Stack, *, profile: str = "fast", file_format: str = "tiff",
                  gain: float = 1.0, read_noise: float = 0.002, full_well_e: float = 20000.0, seed: int = 0,
                  drift: Drift | None = None, unplug: Unplug | None = None, late_file: int | None = None,
+                 room_light: RoomLight | None = None,
                  notify_path: str | Path | None = None, preload: bool = False):
         self.trace_path, self._trigger, self.profile = Path(trace_path), trigger, profile
         self.stack = stack
         self.file_format, self.gain = file_format, gain
         self.read_noise, self.full_well_e = read_noise, full_well_e
-        self.seed, self.drift, self.unplug = seed, drift, unplug
+        self.seed, self.drift, self.unplug, self.room_light = seed, drift, unplug, room_light
+        self._room: np.ndarray | None = None   # the room light's image at share 1: the mean lamp's
         self.preload = preload
         self.notify_path = Path(notify_path) if notify_path else None
         self._notify: int | None = None       # the FIFO's descriptor, while open
@@ -316,6 +334,10 @@ class SimulatedCamera(Camera):
             if src is not None:
                 img += np.float32(fraction * self.gain * self.exposure_gain) * src
         shot = record["shot"]
+        if self.room_light is not None and self.room_light.at(shot) > 0:
+            if self._room is None:
+                self._room = np.mean([self._lamp_image(k) for k in self.stack.lamp_indices], axis=0, dtype=np.float32)
+            img += np.float32(self.room_light.at(shot) * self.gain * self.exposure_gain) * self._room
         if self.drift and shot >= self.drift.frame:
             img = shift_image(img, self.drift.dx, -self.drift.dy)  # dy is toward image top (dome frame)
         if self.full_well_e > 0 or self.read_noise > 0:
@@ -443,5 +465,7 @@ def attach(endpoint: str | Path, stack: Stack | None = None, **options) -> Simul
         stack = open_stack(desc["stack"])
     drift = Drift(**desc["drift"]) if desc.get("drift") else None
     unplug = Unplug(**desc["unplug"]) if desc.get("unplug") else None
+    room = RoomLight(**desc["room_light"]) if desc.get("room_light") else None
     return SimulatedCamera(desc["trace"], trigger, stack, profile=desc["camera"], drift=drift, unplug=unplug,
-                           late_file=desc.get("late_file"), notify_path=desc.get("camera_notify"), **options)
+                           late_file=desc.get("late_file"), room_light=room, notify_path=desc.get("camera_notify"),
+                           **options)

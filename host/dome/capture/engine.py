@@ -29,11 +29,12 @@ from typing import Callable
 from .. import stack as st
 from ..blas import one_blas_thread
 from ..camera import Camera, CameraError, CameraUnplugged
-from ..controller import Controller, ControllerReset, FrameResult
-from ..protocol import LinkError, PortLost
+from ..controller import NO_LAMP, Controller, ControllerReset, FrameResult
+from ..protocol import ControllerError, LinkError, PortLost
 from ..session import Session, lamp_ranges
 from ..verify import Verifier
 from . import plan
+from .ambient import Ambient, AmbientShot, CheckedAmbient
 from .brackets import BracketShot, Brackets, CheckedBracket
 from .camera_watch import CameraWatch
 from .items import CheckedFrame, CheckShot, Downloaded, Pending, StoredFrame, StoredName
@@ -65,6 +66,7 @@ class CaptureEngine:
         self.recorder = Recorder(session, self.verifier, self.policy, self.trust, self.out)
         self.watch = CameraWatch(camera, self.policy, self.out)
         self.brackets = Brackets(session, self.policy, self.out)
+        self.ambient = Ambient(session, self.policy, self.out)
         self._exports: bool | OSError | None = None  # what _write_exports_if_complete() gave the worker, once not None
         # The threads after the camera (pipeline.py): "store" writes a downloaded file and journals it (on a busy
         # disk up to 100 ms: in the link's thread it held the next frame's NEXT back by as long); "verify" decodes
@@ -114,8 +116,9 @@ class CaptureEngine:
         check = self._check_lamp()
         confirm_first = (check is not None and check in s.frames and s.frames[check].ok
                          and bool(s.remaining() or self.trust.since_check))
-        # Once every frame is in (and its check shots), the clipped ones are bracketed ([capture] hdr).
-        while ((s.remaining() or self.trust.owed or confirm_first or self.brackets.due())
+        # Once every frame is in (and its check shots), the clipped ones are bracketed ([capture] hdr); the last
+        # shot is the ambient frame of the session's end.
+        while ((s.remaining() or self.trust.owed or confirm_first or self.brackets.due() or self._ambient_end_due())
                and self.trust.stop_reason is None and not self._abort_requested):
             for stage in (self._store, self._verify, self._record):   # the last pass's check shot may still be
                 stage.join()                                            # compared: its verdict before shooting more
@@ -130,6 +133,9 @@ class CaptureEngine:
             if owed:
                 self.out.note("check_shot_owed", frames=owed)
             try:
+                if not (confirm_first or owed or lamps or brackets):
+                    self._run_ambient_end()
+                    continue
                 self._run_sequence(brackets or lamps, check_only=bool(owed), brackets=bool(brackets))
                 confirm_first = False
                 if owed:
@@ -169,6 +175,8 @@ class CaptureEngine:
         for stage in (self._store, self._verify, self._record):
             stage.stop()
         self.brackets.finish()
+        if not (self._abort_requested or self.trust.stop_reason):
+            self.ambient.finish()
         exports = self._exports if self._exports is not None else self._write_exports_if_complete()
         if exports is True and (self._abort_requested or self.trust.stop_reason):
             s.remove_exports()    # the last check shot failed: the session is not done
@@ -223,7 +231,8 @@ class CaptureEngine:
         costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
         exports away again (run())."""
         s = self.session
-        if self._abort_requested or self.trust.stop_reason or s.remaining() or self.brackets.due():
+        if (self._abort_requested or self.trust.stop_reason or s.remaining() or self.brackets.due()
+                or self._ambient_end_due()):
             return None
         s.set_state("verifying")
         self.out.emit("state", state="verifying")
@@ -275,8 +284,18 @@ class CaptureEngine:
                 return 0     # (the controller waits, as it always does: only the speed is lost)
         return plan.check_spacing(self._refire_ms, self.policy.camera_cycle_s)
 
+    def _ambient_end_due(self) -> bool:
+        s = self.session
+        return not (s.remaining() or self.trust.owed or self.brackets.due()) and self.ambient.due("end")
+
+    def _run_ambient_end(self):
+        """The session's last shot: its ambient frame, a sequence of its own."""
+        self._kinds, self._ambient_which = ["ambient"], {0: "end"}
+        self._shoot([NO_LAMP], [self.ambient.plan("end")], [])
+
     def _run_sequence(self, lamps: list[int], check_only: bool = False, brackets: bool = False):
-        """Shoot `lamps` (with their check shots); brackets: the lamps' brackets, at their shorter pulses."""
+        """Shoot `lamps` (with their check shots); brackets: the lamps' brackets, at their shorter pulses. A
+        session's first sequence begins with its start's ambient frame."""
         p = self.policy
         if self._stray_possible:  # a file that timed out may arrive now, before this sequence's first
             self._stray_possible = False
@@ -289,7 +308,27 @@ class CaptureEngine:
             shots, self._kinds = planned.lamps, planned.kinds
             plan = self.controller.plan(shots, pulse_us=p.pulse_us, xsync_timeout_ms=p.xsync_timeout_ms,
                                         confirm_us=p.confirm_us)
-        seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
+        self._ambient_which = {}
+        if not brackets and self.ambient.due("start"):
+            shots, self._kinds, plan = [NO_LAMP] + shots, ["ambient"] + self._kinds, [self.ambient.plan("start")] + plan
+            self._ambient_which = {0: "start"}
+        self._shoot(shots, plan, lamps)
+
+    def _shoot(self, shots: list[int], plan: list, lamps: list[int]):
+        """Load and run one sequence (self._kinds says what each shot is), then wait for its frames' verdicts."""
+        p = self.policy
+        try:
+            seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
+        except ControllerError as exc:
+            if exc.code != "UNKNOWN_MSG" or "ambient" not in self._kinds:
+                raise
+            self.ambient.unsupported()       # a firmware from before SEQ_AMBIENT: the sequence without them
+            keep = [i for i, kind in enumerate(self._kinds) if kind != "ambient"]
+            if not keep:
+                return
+            shots, plan, self._kinds = [shots[i] for i in keep], [plan[i] for i in keep], [self._kinds[i] for i in keep]
+            self._ambient_which = {}
+            seq = self.controller.load(plan, trigger=p.trigger, release_ms=p.release_ms)
         # Journalled beside the start and the first exposure (a busy disk's fsync took up to 20 ms before the
         # start): its first frame's file is stored only after it (_store_one).
         self.out.beside(lambda: self.out.journal("sequence", seq_id=seq, lamps=lamps, shots=shots))
@@ -308,7 +347,7 @@ class CaptureEngine:
 
     def _on_frame(self, r: FrameResult) -> str:
         s, p = self.session, self.policy
-        t_event = time.monotonic()
+        t_event, wall_s = time.monotonic(), time.time()
         if self._quiet_since is not None:
             # The run's first frame event: any file the camera announces until it has been quiet for 50 ms since
             # the run began is from before the run (this frame's own file comes only after its exposure and the
@@ -323,6 +362,8 @@ class CaptureEngine:
             return self._on_check_shot(r)
         if r.frame < len(self._kinds) and self._kinds[r.frame] == "bracket":
             return self._on_bracket(r)
+        if r.frame < len(self._kinds) and self._kinds[r.frame] == "ambient":
+            return self._on_ambient(r)
         shots = s.attempts.get(r.lamp, 0) + 1
         s.attempts[r.lamp] = shots
         self.out.emit("frame_captured", lamp=r.lamp, frame=r.frame, status=r.status, attempt=r.attempt)
@@ -349,7 +390,7 @@ class CaptureEngine:
         # the next frame is released and exposed (_store_pending, after NEXT). A frame counts as taken only once
         # it is stored and journalled: one lost before that (a killed daemon, a camera gone mid-download) is
         # simply still missing, and shot again.
-        self._pending = Pending("frame", r, ev.folder, ev.name, shots=shots)
+        self._pending = Pending("frame", r, ev.folder, ev.name, shots=shots, wall_s=wall_s)
         self.timings.append({"lamp": r.lamp, "event": t_event, "file": t_file, "decided": time.monotonic()})
         return "advance"
 
@@ -374,7 +415,7 @@ class CaptureEngine:
                 self.recorder.failed(r.lamp, p.shots, f"lamp {r.lamp}: its file could not be downloaded from the camera "
                                               f"({exc}) — check its USB cable")
             return
-        if p.kind in ("frame", "bracket"):
+        if p.kind in ("frame", "bracket", "ambient"):
             with self._frames_done:     # (counted from here: _frames_verified waits for the store too)
                 self._frames_queued += 1
         self._store.put(Downloaded(p, data))
@@ -384,7 +425,7 @@ class CaptureEngine:
             self._store_one(item)
         except Exception as exc:  # a bug here must not hang the session
             self.trust.stop(f"storing a frame failed unexpectedly: {exc}")
-            if item.pending.kind in ("frame", "bracket"):
+            if item.pending.kind in ("frame", "bracket", "ambient"):
                 self._frame_done()   # (_store_one hands a frame to the worker only as its last step)
 
     def _frame_done(self):
@@ -400,6 +441,8 @@ class CaptureEngine:
         self.out.writes_done()   # (the run's state and its sequence journalled first)
         s, p, r = self.session, item.pending, item.pending.result
         ts = {k: getattr(r, k) for k in ("t_release", "t_xsync", "t_fire", "t_confirm", "pulse_us")}
+        if p.wall_s:
+            ts["wall_s"] = round(p.wall_s, 3)
         if p.kind == "check":
             stored = StoredName()
             self._verify.put(CheckShot(r, item.data, item.suffix, stored, ts, p.after))
@@ -409,6 +452,14 @@ class CaptureEngine:
                 self.trust.stop(self.out.disk_reason(f"store lamp {r.lamp}", exc))
             finally:
                 stored.set()         # (None: not stored, not to be recorded; any other failure too)
+            return
+        if p.kind == "ambient":
+            try:
+                name = s.store_ambient(p.which, item.data, item.suffix)
+                self._verify.put(AmbientShot(r, p.which, name, p.wall_s, ts))
+            except OSError as exc:
+                self.trust.stop(self.out.disk_reason(f"store the {p.which} ambient frame", exc))
+                self._frame_done()
             return
         if p.kind == "bracket":
             try:
@@ -473,12 +524,45 @@ class CaptureEngine:
         self._pending = Pending("bracket", r, ev.folder, ev.name)  # stored after NEXT, as a frame is
         return "advance"
 
-    def _verify_item(self, item: StoredFrame | CheckShot | BracketShot):
+    def _on_ambient(self, r: FrameResult) -> str:
+        """An ambient frame: stored and decoded in the worker. One whose X-sync did not come is shot once more; a
+        flash seen in it is a lamp firing uncommanded (warned of); either way the session goes on."""
+        which = self._ambient_which.get(r.frame, "start")
+        self.out.emit("ambient_captured", which=which, frame=r.frame, status=r.status)
+        if r.status == "STRAY_FLASH":
+            self.out.emit("warning", what="stray_flash", reason=(
+                f"a flash lit the {which} ambient frame, where no lamp was to fire: a flash unit that fires on its "
+                "own, or another flash in the room — check the units' trigger wiring; the frame is not used"))
+        if r.status in ("NO_XSYNC", "DOUBLE_XSYNC") and r.attempt == 0:
+            self.watch.drain_stray_files()
+            return "repeat"
+        try:
+            ev = self.watch.wait_file() if r.status in ("OK", "STRAY_FLASH") else None
+        except CameraError as exc:
+            if not self.watch.wait_replug(exc):
+                self.trust.stop(f"the camera stopped answering at the {which} ambient frame and did not come back: "
+                                "reconnect it, then `dome resume`")
+                return "abort"
+            ev = None
+        if ev is not None and r.status != "OK":
+            self.watch.drain_stray_files()      # (its file is taken off the camera's queue, not kept)
+            ev = None
+        if ev is None:
+            self.watch.drain_stray_files()
+            self.out.note("ambient_missed", which=which, status=r.status)
+            return "advance"
+        self._pending = Pending("ambient", r, ev.folder, ev.name, wall_s=time.time(), which=which)
+        return "advance"
+
+    def _verify_item(self, item: StoredFrame | CheckShot | BracketShot | AmbientShot):
         """The "verify" thread: decode a stored frame and check it, then hand it (or what went wrong) to "record". A
         check shot passes through untouched: it is compared with its lamp's frame once that is recorded. A bracket
         is merged with its frame and compared with it."""
         if isinstance(item, CheckShot):
             self._record.put(item)
+            return
+        if isinstance(item, AmbientShot):
+            self._record.put(self.ambient.check(item))
             return
         if isinstance(item, BracketShot):
             try:
@@ -499,11 +583,16 @@ class CaptureEngine:
         finally:
             self._record.put(checked)
 
-    def _record_item(self, item: CheckedFrame | CheckShot | CheckedBracket):
+    def _record_item(self, item: CheckedFrame | CheckShot | CheckedBracket | CheckedAmbient):
         """The "record" thread: compare a check shot, or record a checked frame (_record_one)."""
         try:
             if isinstance(item, CheckShot):
                 self.recorder.check_one(item)
+            elif isinstance(item, CheckedAmbient):
+                try:
+                    self.ambient.record(item)
+                finally:
+                    self._frame_done()
             elif isinstance(item, CheckedBracket):
                 try:              # (the exports wait for every bracket: _finish writes them)
                     self.brackets.record(item)

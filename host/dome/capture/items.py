@@ -14,12 +14,14 @@ from ..verify import FrameCheck
 @dataclass
 class Pending:
     """A file the camera announced for a frame or check shot: downloaded once the controller is told to go on."""
-    kind: str                 # "frame" or "check"
+    kind: str                 # "frame", "check", "bracket" or "ambient"
     result: FrameResult
     folder: str
     name: str
     shots: int = 0            # a frame: its lamp's shots so far, this one included
     after: int = 0            # a check shot: the frames its sequence shot before it
+    wall_s: float = 0.0       # when its frame event came (seconds since the epoch): the ambient light's time
+    which: str = ""           # an ambient frame: "start" or "end"
 
 
 @dataclass

@@ -42,4 +42,8 @@ class CapturePolicy:
     hdr_clip_share: float = 0.002
     hdr_budget: float = 0.3
     flash_ratios_file: str | None = None  # the flash table (flashtable.py); domed: in the calibrations folder
+    # Ambient frames (ambient.py): no lamp fired, at the session's start and end; their light is subtracted from
+    # every frame, and a session whose room light is over ambient_limit of a lamp's is warned of.
+    ambient_frames: bool = True
+    ambient_limit: float = 0.01
     verify: VerifyConfig = field(default_factory=VerifyConfig)

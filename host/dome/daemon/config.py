@@ -130,6 +130,8 @@ CAPTURE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
                        "the share of a frame's pixels at full scale that has it bracketed (0 to 1, e.g. 0.002)"),
     "hdr_budget": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1,
                    "the share of a session's lamps that may be bracketed (0 to 1, e.g. 0.3)"),
+    "ambient_limit": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < 1,
+                      "the room light's share of a lamp's light that is warned of (0 to 1, e.g. 0.01)"),
     "camera_cycle_s": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0,
                        "the camera's release-to-ready time in seconds (a positive number), or leave it out"),
 }

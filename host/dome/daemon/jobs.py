@@ -136,9 +136,10 @@ def capture(d, job: Job, session: Session):
     policy = dataclasses.replace(policy, flash_ratios_file=policy.flash_ratios_file
                                  or str(Path(d.cfg.calibrations_dir) / "flash-ratios.json"))
     if run:                 # (a target's glints are found in the frames as shot: no brackets)
-        policy = dataclasses.replace(policy, hdr="off", verify=dataclasses.replace(policy.verify, registration=False))
+        policy = dataclasses.replace(policy, hdr="off", ambient_frames=False,
+                                     verify=dataclasses.replace(policy.verify, registration=False))
     if exposure_check:      # every frame kept as shot, clipped or dark: the check is there to say how much
-        policy = dataclasses.replace(policy, hdr="off", max_shots_per_lamp=1, check_shot_every=0, verify=dataclasses.replace(
+        policy = dataclasses.replace(policy, hdr="off", ambient_frames=False, max_shots_per_lamp=1, check_shot_every=0, verify=dataclasses.replace(
             policy.verify, registration=False, saturated_max=1.0, dark_floor=0.0, dark_fraction=0.0))
     if d.devices.link.closed:           # lost since the last session: open it again before shooting
         d.devices.reconnect(d.cfg.reconnect_s)

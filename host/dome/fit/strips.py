@@ -11,7 +11,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from ..atomic import commit, temp_path
-from ..stack import LINEAR_SUFFIXES, Stack, StackError, srgb_to_linear
+from ..stack import LINEAR_SUFFIXES, Stack, StackError, srgb_to_linear, subtract_ambient
 from .exr import ScanlineWriter
 
 
@@ -31,7 +31,11 @@ class StripReader:
     time, and half the bytes go through memory). Otherwise strips are float32 and `pixel_scale` is 1.
 
     Requests must move forward; a request may start up to `keep` rows before the end of the previous one (the
-    halo of a 3x3 neighbourhood), those rows are served from memory."""
+    halo of a 3x3 neighbourhood), those rows are served from memory.
+
+    An image with ambient weights has the room's light (its weights of the stack's ambient frames, read strip by
+    strip beside the images) subtracted, except in channel values at full scale (stack.subtract_ambient); such a
+    stack is read as float32."""
 
     def __init__(self, stack: Stack, keep: int = 2, threads: int | None = None, native: bool = False):
         self.stack = stack
@@ -64,8 +68,21 @@ class StripReader:
             raise
         self.height, self.width = shape
         self.nchannels = [inp.spec().nchannels for inp in self.inputs]
-        self.native = native and all(enc == "linear" and inp.spec().format == oiio.UINT16
-                                     for enc, inp in zip(self.encodings, self.inputs))
+        self.weights = [im.ambient_weights if stack.ambient else None for im in stack.images]
+        self.ambient_inputs = []
+        for a in stack.ambient if any(self.weights) else ():
+            inp = oiio.ImageInput.open(str(stack.root / a.file))
+            if inp is None:
+                self.close()
+                raise FitError(f"cannot read the ambient frame {stack.root / a.file}: {oiio.geterror()}")
+            if (inp.spec().height, inp.spec().width) != shape:
+                inp.close()
+                self.close()
+                raise FitError(f"the ambient frame {a.file} is not the size of the images")
+            self.ambient_inputs.append(inp)
+        self._ambient_rows: np.ndarray | None = None     # (J, rows, W, 3) of the strip being read
+        self.native = native and not self.ambient_inputs and all(
+            enc == "linear" and inp.spec().format == oiio.UINT16 for enc, inp in zip(self.encodings, self.inputs))
         if self.native:
             self.formats = ["uint16"] * len(self.inputs)
             self.pixel_scale = np.array(self.scale) / 65535.0
@@ -95,6 +112,10 @@ class StripReader:
             out[:, :n] = self._tail[:, y0 - self._tail_start:y0 - self._tail_start + n]
             start = y0 + n
         if start < y1:
+            if self.ambient_inputs:
+                self._ambient_rows = np.stack([np.asarray(a.read_scanlines(0, 0, start, y1, 0, 0, 3, "float"))
+                                               .reshape(y1 - start, self.width, -1)[..., :3]
+                                               for a in self.ambient_inputs])
             for _ in self._pool.map(lambda k: self._decode(k, start, y1, out[k, start - y0:]), range(K)):
                 pass
             self._next = y1
@@ -130,13 +151,16 @@ class StripReader:
         elif self.encodings[k] == "srgb":
             arr = srgb_to_linear(arr)
         dest[...] = arr            # (a grey image's one channel is broadcast to R, G, B)
+        if self.weights[k] and self._ambient_rows is not None:
+            room = sum(np.float32(w) * self._ambient_rows[j] for j, w in enumerate(self.weights[k]) if w)
+            np.copyto(dest, subtract_ambient(dest, room))
         if self.scale[k] != 1.0:
             dest *= np.float32(self.scale[k])
 
     def close(self):
-        for inp in self.inputs:
+        for inp in self.inputs + getattr(self, "ambient_inputs", []):
             inp.close()
-        self.inputs = []
+        self.inputs, self.ambient_inputs = [], []
         if getattr(self, "_pool", None) is not None:
             self._pool.shutdown()
             self._pool = None

@@ -56,7 +56,8 @@ class DomeSim:
         self.argv += [a for k in dead_lamps for a in ("--dead-lamp", str(k))]
         self.camera = camera
         # Harness faults go to domesim; the camera's (drift, unplug) are for SimulatedCamera (camera_faults).
-        harness_faults, self.drift, self.unplug, self.late_file = fault_specs.split(faults)
+        harness_faults, cam = fault_specs.split(faults)
+        self.drift, self.unplug, self.late_file, self.room_light = cam.drift, cam.unplug, cam.late_file, cam.room_light
         self.argv += [a for f in harness_faults for a in ("--fault", f)]
         if interlock_open:
             self.argv.append("--interlock-open")
@@ -106,6 +107,7 @@ class DomeSim:
                 "camera": self.camera, "stack": self.stack,
                 "drift": vars(self.drift) if self.drift else None,
                 "unplug": vars(self.unplug) if self.unplug else None, "late_file": self.late_file,
+                "room_light": vars(self.room_light) if self.room_light else None,
                 "pid": self.proc.pid}
         atomic_write_json(self.workdir / "sim.json", desc)
 
@@ -115,7 +117,7 @@ class DomeSim:
 
         return SimulatedCamera(self.trace_path, lambda: self.command("trigger"), stack, profile=self.camera,
                                drift=self.drift, unplug=self.unplug, late_file=self.late_file,
-                               notify_path=self.camera_notify_path, **options)
+                               notify_path=self.camera_notify_path, **{"room_light": self.room_light, **options})
 
     def command(self, text: str, timeout: float = 5.0):
         """Steer the simulation: interlock 0|1, camera-busy 0|1, dead K, alive K, trigger, noise RATE.
