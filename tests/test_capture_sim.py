@@ -23,8 +23,9 @@ from dome.sim import DomeSim, synth
 
 def mechanics(**policy) -> CapturePolicy:
     """The policy for these tests of the capture's mechanics (shots, order, re-shoots, resume): without HDR brackets,
-    which shoot clipped frames again at the end (tests/test_hdr_sim.py has them)."""
-    return CapturePolicy(**{"hdr": "off", **policy})
+    which shoot clipped frames again at the end, and ambient frames, first and last (tests/test_hdr_sim.py and
+    tests/test_ambient_sim.py have them)."""
+    return CapturePolicy(**{"hdr": "off", "ambient_frames": False, **policy})
 
 
 @pytest.fixture(scope="module")
@@ -484,7 +485,7 @@ def test_host_triggered_session(tmp_path, relief):
 WORKER = """
 import sys, serial
 from dome import stack as st
-from dome.capture import CaptureEngine
+from dome.capture import CaptureEngine, CapturePolicy
 from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
@@ -492,7 +493,7 @@ from dome.sim import DomeSim
 stack = st.open_stack(sys.argv[1]); session = Session.open(sys.argv[2])
 with DomeSim() as sim:
     with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
-        CaptureEngine(link, cam, session).run()
+        CaptureEngine(link, cam, session, CapturePolicy(hdr="off", ambient_frames=False)).run()
 """
 
 
@@ -535,7 +536,7 @@ def test_exports_that_cannot_be_written_stop_the_session_with_what_to_do(tmp_pat
 DISK_WORKER = """
 import json, shutil, sys, serial
 from dome import stack as st
-from dome.capture import CaptureEngine
+from dome.capture import CaptureEngine, CapturePolicy
 from dome.ports import BAUD
 from dome.protocol import Link
 from dome.session import Session
@@ -546,7 +547,8 @@ session = Session.create(sys.argv[2], object_name="full disk", lamps=stack.lamp_
 with DomeSim() as sim:
     with Link(serial.Serial(sim.port, BAUD, timeout=0.05)) as link, sim.simulated_camera(stack) as cam:
         events = []
-        state = CaptureEngine(link, cam, session, on_event=events.append).run()
+        state = CaptureEngine(link, cam, session, CapturePolicy(hdr="off", ambient_frames=False),
+                              on_event=events.append).run()
 warnings = [e for e in events if e["ev"] == "warning"]
 frames_before = len([e for e in events[:events.index(warnings[0])] if e["ev"] == "frame_verified"]) if warnings else None
 print(json.dumps({"state": state, "reason": session.manifest["reason"], "warnings": warnings,

@@ -98,6 +98,8 @@ def merge(long: np.ndarray, short: np.ndarray, ratio: Ratio | None = None, full:
     frame where it is unclipped (divided by the ratio), else from the short one. ratio: measured when not given.
     ambient: the room's light (H, W, 3), in both frames alike: taken out of both first (a clipped value stays as it
     is), so the ratio is the flashes' and the merged frame holds no room light."""
+    if long.shape != short.shape:
+        raise HdrError(f"the short frame is {short.shape[1]}x{short.shape[0]}, the long {long.shape[1]}x{long.shape[0]}")
     clipped = clipped_mask(long, full)
     still = clipped & clipped_mask(short, full)
     if ambient is not None:

@@ -139,3 +139,43 @@ def test_bad_stacks_say_what_is_wrong(tmp_path, realrti):
         st.read_image(tmp_path / "junk.tif")
     with pytest.raises(st.StackError, match="not a folder"):
         st.open_stack(tmp_path / "nowhere")
+
+
+def test_ambient_frames_are_subtracted_by_every_reader(tmp_path):
+    """A stack with ambient frames: Stack.read and the fit's strip reader both give each image less its weights of
+    them, except where a channel is at full scale (a clipped sample stays clipped)."""
+    from dome.fit.strips import StripReader
+
+    rng = np.random.default_rng(3)
+    (tmp_path / "images").mkdir()
+    room = [rng.uniform(0.0, 0.05, (12, 16, 3)).astype(np.float32) for _ in range(2)]
+    lit = [rng.uniform(0.1, 0.9, (12, 16, 3)).astype(np.float32) for _ in range(3)]
+    lit[2][0, 0] = 1.0                                               # clipped in all channels
+    weights = [(1.0, 0.0), (0.5, 0.5), (0.0, 1.0)]
+    for j, a in enumerate(room):
+        st.write_image(tmp_path / f"images/ambient{j}.tif", a, "uint16")
+    images = []
+    for i, (img, w) in enumerate(zip(lit, weights)):
+        shot = np.minimum(img + w[0] * room[0] + w[1] * room[1], 1.0)
+        st.write_image(tmp_path / f"images/lamp{i}.tif", shot, "uint16")
+        images.append(st.StackImage(lamp=i, file=f"images/lamp{i}.tif", ambient_weights=w))
+    lamps = [st.Lamp(index=i, direction=np.array([0.3 * i, 0.0, 1.0]) / np.hypot(0.3 * i, 1.0)) for i in range(3)]
+    ambient = [st.StackImage(lamp=-1, file=f"images/ambient{j}.tif") for j in range(2)]
+    st.write_manifest(tmp_path, "ambient", lamps, images, ambient=ambient)
+    stack = st.open_stack(tmp_path)
+    assert [a.file for a in stack.ambient] == ["images/ambient0.tif", "images/ambient1.tif"]
+    reader = StripReader(stack)
+    strips = reader.read(0, 12)
+    reader.close()
+    for i, img in enumerate(lit):
+        got = stack.read(i)
+        assert np.allclose(strips[i], got, atol=1e-6)                # the fit reads what every reader reads
+        want = img.copy()
+        if i == 2:
+            want[0, 0] = 1.0                                          # (clipped: left as stored)
+        assert np.abs(got - want).max() < 3e-4                        # (16-bit quantisation of three images)
+    broken = json.loads((tmp_path / "stack.json").read_text())
+    broken["images"][0]["ambient_weights"] = [1.0]
+    (tmp_path / "stack.json").write_text(json.dumps(broken))
+    with pytest.raises(st.StackError, match="1 ambient weights for 2 ambient frames"):
+        st.open_stack(tmp_path)
