@@ -67,7 +67,8 @@ def test_calibration_through_the_daemon(tmp_path, targets):
             for bad, why in (({"target": "mirror"}, "target must be"), ({"target": "white"}, "positions first"),
                              ({"lamps": [3]}, "needs a calibration in force"), ({"sphere_diameter_mm": -1}, "5..200"),
                              ({"grid": [0, 4]}, "grid must be"), ({"colour": 1}, "unknown parameters"),
-                             ({"sphere_hints": [[1, 2, 3]]}, "sphere_hints must be a list of \\[x, y\\]")):
+                             ({"sphere_hints": [[1, 2, 3]]}, "sphere_hints must be a list of \\[x, y\\]"),
+                             ({"flash_ratios": True}, "flash_ratios are measured on the white target")):
                 with pytest.raises(DaemonError, match=why):
                     c.call("calibration.run", **bad)
         # 1. The sphere target: `dome calibrate` through the daemon.
@@ -86,8 +87,16 @@ def test_calibration_through_the_daemon(tmp_path, targets):
                 assert np.linalg.norm(np.array(x["position_mm"]) - truth[x["lamp"]]) < 3.0, x
             # 2. The white card in the dome: every lamp's output at its calibrated position.
             assert c.call("sim.place", stack=str(targets["white"].root))["lamps"] == len(LAMPS)
-        r = _dome(sock, "calibrate", "--target", "white", "--grid", "3x4", "--target-height-mm", "2")
+        r = _dome(sock, "calibrate", "--target", "white", "--grid", "3x4", "--target-height-mm", "2",
+                  "--flash-ratios")
         assert r.returncode == 0, r.stdout + r.stderr
+        # ... and each lamp's light at the HDR brackets' pulses: the simulated tube's, not the pulses' 1/4 and 1/16
+        ratios = json.loads((tmp_path / "cal" / "flash-ratios.json").read_text())["readings"]
+        assert sorted(ratios) == sorted(f"{k}:500>{p}" for k in LAMPS for p in (125, 31))
+        tube = {125: (1 - np.exp(-503 / 400)) / (1 - np.exp(-129 / 400)),
+                31: (1 - np.exp(-503 / 400)) / (1 - np.exp(-35 / 400))}             # (2.6 and 8.5)
+        for key, got in ratios.items():
+            assert got[0] == pytest.approx(tube[int(key.split(">")[1])], rel=0.03), key
         with DomeClient(str(sock)) as c:
             cal2 = c.call("calibration.get")
             assert cal2["id"] != cal["id"] and cal2["method"]["previous"] == cal["id"]

@@ -48,16 +48,19 @@ def to_bracket(shares: dict[int, float], clip_share: float, budget: int) -> list
     return over[:max(0, budget)]
 
 
+STEPS = (4, 16)              # how much shorter a bracket's pulse is (step_for); a white card's run measures both
+
+
 def step_for(clipped_share: float) -> int:
     """How much shorter the bracket's light should be: 4x for a frame that clips a little (up to 1 % of its
     pixels), 16x for one that clips more (a mirror highlight is tens of times brighter than the diffuse light)."""
-    return 4 if clipped_share <= 0.01 else 16
+    return STEPS[0] if clipped_share <= 0.01 else STEPS[1]
 
 
-def short_pulse(long_pulse_us: int, clipped_share: float, min_pulse_us: int) -> int:
-    """The bracket's pulse for a frame shot at long_pulse_us that clipped `clipped_share` of its pixels (step_for),
-    never below the firmware's minimum. (The light falls by less than the pulse: the ratio is measured.)"""
-    return max(int(min_pulse_us), int(round(long_pulse_us / step_for(clipped_share))))
+def short_pulse(long_pulse_us: int, step: int, min_pulse_us: int) -> int:
+    """The bracket's pulse for a frame shot at long_pulse_us, `step` times shorter (step_for), never below the
+    firmware's minimum. (The light falls by less than the pulse: the ratio is measured.)"""
+    return max(int(min_pulse_us), int(round(long_pulse_us / step)))
 
 
 def clipped_mask(img: np.ndarray, full: float = FULL_SCALE) -> np.ndarray:

@@ -463,7 +463,8 @@ class Session:
     def brackets_due(self, mode: str, clip_share: float, budget: float = 1.0) -> list[int]:
         """Lamps whose verified frame is to be bracketed and is not yet, in plan order: in "auto" those clipping
         more than clip_share of their pixels, the most clipped first, as long as the session's brackets stay
-        within `budget` (a share of its lamps: hdr.to_bracket); in "always" all; in "off" none."""
+        within `budget` (a share of its lamps: hdr.to_bracket); in "always" and "ratios" (a white card's run:
+        measured, not merged) all; in "off" none."""
         if mode == "off":
             return []
         todo = [k for k in self.manifest["lamps"] if k in self.frames and self.frames[k].ok and k not in self.brackets]

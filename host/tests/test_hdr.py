@@ -49,7 +49,8 @@ def test_the_most_clipped_frames_are_bracketed_within_the_budget():
 
 def test_bracket_pulse_and_the_cases_it_cannot_merge():
     assert hdr.step_for(0.005) == 4 and hdr.step_for(0.14) == 16
-    assert hdr.short_pulse(500, 0.14, 10) == 31 and hdr.short_pulse(100, 0.14, 10) == 10   # never below the minimum
+    assert hdr.short_pulse(500, hdr.step_for(0.14), 10) == 31
+    assert hdr.short_pulse(100, 16, 10) == 10                        # never below the firmware's minimum
     _, long, short = _pair()
     with pytest.raises(hdr.HdrError, match="well exposed"):
         hdr.measure_ratio(np.ones_like(long), short)               # all clipped: nothing to measure from

@@ -198,6 +198,8 @@ def add_commands(sub) -> None:
     c.add_argument("--tolerance-mm", type=float, default=3.0, help="flag lamps that moved more than this")
     c.add_argument("--target-height-mm", type=float, default=0.0, help="white target's surface above the baseplate")
     c.add_argument("--grid", help="also measure each lamp's beam falloff on a ROWSxCOLS grid (e.g. 6x8)")
+    c.add_argument("--flash-ratios", action="store_true", help="white target, through the daemon: also fire each "
+                   "lamp at the HDR brackets' shorter pulses and learn its light ratios (the flash table)")
     c.add_argument("--allow-missing", action="store_true", help="write the file even if some lamps failed")
     c.add_argument("--no-activate", action="store_true", help="through the daemon: keep the calibration in force")
     c.add_argument("--capture-only", action="store_true", help="through the daemon: capture the target, solve "

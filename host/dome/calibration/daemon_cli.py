@@ -21,6 +21,8 @@ def calibrate_through_daemon(args) -> int:
         params["sessions"] = [x.strip() for x in args.sessions.split(",") if x.strip()]
     if args.grid:
         params["grid"] = list(grid_size(args.grid))
+    if args.flash_ratios:
+        params["flash_ratios"] = True
     if args.sphere_hint:
         params["sphere_hints"] = [list(h) for h in args.sphere_hint]
     if args.previous or args.out or args.camera:

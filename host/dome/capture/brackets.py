@@ -36,6 +36,7 @@ class CheckedBracket:
     shot: BracketShot
     long_pulse_us: int
     merged: hdr.Merged | None = None
+    ratio: hdr.Ratio | None = None        # ratios only: measured, not merged
     check: dict | None = None
     failure: str = ""
 
@@ -47,7 +48,8 @@ class Brackets:
         if self.table.problem:
             out.emit("warning", what="flash_ratios_unreadable", reason=self.table.problem)
         self.tried: set[int] = set()      # lamps bracketed (or tried) in this run: one bracket each
-        self.pulses: dict[int, int] = {}  # lamp -> its bracket's pulse, as planned
+        self.pulses: dict[int, int] = {}  # frame of the bracket sequence -> its pulse, as planned
+        self.ratios_only = policy.hdr == "ratios"   # (a white card's run: each lamp's ratios measured, not merged)
 
     def due(self) -> list[int]:
         """Lamps still to bracket in this run (Session.brackets_due, less those tried)."""
@@ -55,15 +57,27 @@ class Brackets:
         return [k for k in self.session.brackets_due(p.hdr, p.hdr_clip_share, p.hdr_budget) if k not in self.tried]
 
     def plan(self, lamps: list[int]) -> list[FramePlan]:
-        """The bracket sequence: each lamp at a pulse shorter by hdr.step_for its clipped share."""
-        p, out = self.policy, []
+        """The bracket sequence: each lamp at a pulse shorter by hdr.step_for its clipped share (ratios only: at
+        each of hdr.STEPS)."""
+        p, out, least = self.policy, [], TABLE["protocol"]["min_pulse_us"]
         for k in lamps:
             share = self.session.frames[k].verification.get("saturated", 0.0)
-            self.pulses[k] = hdr.short_pulse(p.pulse_us, share, TABLE["protocol"]["min_pulse_us"])
+            steps = hdr.STEPS if self.ratios_only else (hdr.step_for(share),)
+            for step in steps:
+                self.pulses[len(out)] = hdr.short_pulse(p.pulse_us, step, least)
+                out.append(FramePlan(lamp=k, pulse_us=self.pulses[len(out)], xsync_timeout_ms=p.xsync_timeout_ms,
+                                     confirm_us=p.confirm_us))
             self.tried.add(k)
-            out.append(FramePlan(lamp=k, pulse_us=self.pulses[k], xsync_timeout_ms=p.xsync_timeout_ms,
-                                 confirm_us=p.confirm_us))
         return out
+
+    def _room(self) -> np.ndarray | None:
+        """The room's light to take out of a frame and its bracket: the session's start ambient frame, when there
+        is enough of it to subtract (Session.ambient_weights' rule)."""
+        s = self.session
+        share = s.ambient_share()
+        if "start" not in s.ambient or share is None or share < s.AMBIENT_FLOOR:
+            return None
+        return st.read_image(s.root / s.ambient["start"].linear)
 
     def check(self, shot: BracketShot) -> CheckedBracket:
         """Verify thread: decode the bracket, merge it with its frame's linear copy, compare the two."""
@@ -73,7 +87,13 @@ class Brackets:
         try:
             short = st.read_image(s.root / shot.file)
             long = st.read_image(s.root / rec.linear)
-            got.merged = hdr.merge(long, short)
+            room = self._room()
+            if self.ratios_only:
+                if room is not None:
+                    long, short = st.subtract_ambient(long, room), st.subtract_ambient(short, room)
+                got.ratio = hdr.measure_ratio(long, short)
+                return got
+            got.merged = hdr.merge(long, short, ambient=room)
         except (st.StackError, hdr.HdrError) as exc:
             got.failure = f"lamp {lamp}'s bracket could not be merged: {exc}"
             return got
@@ -84,14 +104,18 @@ class Brackets:
 
     def record(self, got: CheckedBracket):
         """Record thread: journal a merged bracket (or say why there is none) and learn its lamp's ratio."""
-        lamp = got.shot.result.lamp
+        lamp, pulse = got.shot.result.lamp, self.pulses.get(got.shot.result.frame, got.shot.result.pulse_us)
+        if self.ratios_only and not got.failure:
+            self.table.add(lamp, got.long_pulse_us, pulse, got.ratio.value)
+            self.out.emit("flash_ratio_measured", lamp=lamp, pulse_us=pulse, ratio=round(got.ratio.value, 5))
+            return
         if got.failure or got.check["status"] in ("moved", "mismatch"):
             reason = got.failure or (f"lamp {lamp}'s bracket does not match its frame ({got.check['reason']}): not "
                                      "merged, the frame is kept as shot")
             self.out.note("bracket_failed", lamp=lamp, reason=reason)
             self.out.emit("warning", what="bracket_failed", lamp=lamp, reason=reason)
             return
-        m, pulse = got.merged, self.pulses.get(lamp, got.shot.result.pulse_us)
+        m = got.merged
         off = self.table.check(lamp, got.long_pulse_us, pulse, m.ratio.value)
         rec = self.session.add_bracket(
             lamp=lamp, file=got.shot.file, merged=m.image, pulse_us=pulse, long_pulse_us=got.long_pulse_us,

@@ -301,8 +301,8 @@ class CaptureEngine:
             self._stray_possible = False
             self.watch.drain_stray_files()
         if brackets:
-            shots, self._kinds = list(lamps), ["bracket"] * len(lamps)
             plan = self.brackets.plan(lamps)
+            shots, self._kinds = [f.lamp for f in plan], ["bracket"] * len(plan)
         else:
             planned = self._shot_list(lamps, check_only)
             shots, self._kinds = planned.lamps, planned.kinds
@@ -507,7 +507,7 @@ class CaptureEngine:
         """A bracket: stored, merged and compared with its frame in the worker; one that did not fire or whose file
         did not come is only noted (the frame stays as shot)."""
         self.out.emit("bracket_captured", lamp=r.lamp, frame=r.frame, status=r.status,
-                      pulse_us=self.brackets.pulses.get(r.lamp))
+                      pulse_us=self.brackets.pulses.get(r.frame))
         try:
             ev = self.watch.wait_file() if r.status == "OK" else None
         except CameraError as exc:

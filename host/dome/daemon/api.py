@@ -261,7 +261,8 @@ def _hints(name, v):
                                                       "(lamp output)"), "spheres"),
         sphere_diameter_mm=Param(number(5, 200), 50.8), spheres=Param(whole(1, 20, "spheres must be a count 1..20")),
         lamps=Param(lamp_list(LAMP_COUNT)), tolerance_mm=Param(number(0.1, 50), 3.0),
-        target_height_mm=Param(number(0, 100), 0.0), grid=Param(_grid), activate=Param(boolean, True),
+        target_height_mm=Param(number(0, 100), 0.0), grid=Param(_grid), flash_ratios=Param(boolean, False),
+        activate=Param(boolean, True),
         allow_missing=Param(boolean, False), capture_only=Param(boolean, False),
         object=Param(text(200)), sphere_hints=Param(_hints),
         sessions=Param(list_of(session_id, 1, 20, "sessions must be a list of 1..20 captured session ids (and no "
@@ -271,6 +272,9 @@ def calibration_run(d, object, sessions, **run):
         if d.calibration is None:
             raise RpcError(INVALID_PARAMS, "re-measuring some lamps needs a calibration in force for the others")
         available_lamps(run["lamps"], [r["lamp"] for r in d.calibration["lamps"]], "the calibration in force")
+    if run["flash_ratios"] and (run["target"] != "white" or sessions is not None):
+        raise RpcError(INVALID_PARAMS, "flash_ratios are measured on the white target as it is captured (target "
+                                       "\"white\", no sessions)")
     if run["target"] == "white" and d.calibration is None:
         raise RpcError(INVALID_PARAMS, "the lamps' output is measured at their calibrated positions: calibrate "
                                        "the positions first (target \"spheres\")")

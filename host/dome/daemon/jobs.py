@@ -135,8 +135,9 @@ def capture(d, job: Job, session: Session):
     exposure_check = (session.manifest.get("settings") or {}).get("exposure_check")
     policy = dataclasses.replace(policy, flash_ratios_file=policy.flash_ratios_file
                                  or str(Path(d.cfg.calibrations_dir) / "flash-ratios.json"))
-    if run:                 # (a target's glints are found in the frames as shot: no brackets)
-        policy = dataclasses.replace(policy, hdr="off", ambient_frames=False,
+    if run:                 # (a target's glints are found in the frames as shot: no brackets; a white card's run
+        # may measure the lamps' flash ratios: each lamp fired at the brackets' pulses too, measured, not merged)
+        policy = dataclasses.replace(policy, hdr="ratios" if run.get("flash_ratios") else "off", ambient_frames=False,
                                      verify=dataclasses.replace(policy.verify, registration=False))
     if exposure_check:      # every frame kept as shot, clipped or dark: the check is there to say how much
         policy = dataclasses.replace(policy, hdr="off", ambient_frames=False, max_shots_per_lamp=1, check_shot_every=0, verify=dataclasses.replace(
