@@ -26,12 +26,12 @@ def true_ratio(s: Session, lamp: int) -> float:
     return lit[0] / lit[-1]
 
 
-def run(tmp_path, stack, gain=1.0, noise=True, name="coin", **policy):
+def run(tmp_path, stack, gain=1.0, noise=True, name="coin", room=None, **policy):
     dirs = {im.lamp: stack.lamp(im.lamp).direction for im in stack.images}
     session = Session.create(tmp_path / "sessions", object_name=name, lamps=stack.lamp_indices, light_dirs=dirs)
     events = []
     policy.setdefault("flash_ratios_file", str(tmp_path / "flash-ratios.json"))
-    cam_opts = {} if noise else {"read_noise": 0, "full_well_e": 0}
+    cam_opts = ({} if noise else {"read_noise": 0, "full_well_e": 0}) | ({"room_light": room} if room else {})
     with DomeSim() as sim:
         port = serial.Serial(sim.port, BAUD, timeout=0.05)
         with Link(port) as link, sim.simulated_camera(stack, seed=7, gain=gain, **cam_opts) as cam:
@@ -133,3 +133,22 @@ def test_relief_clipped_hard_merges_to_the_unclipped_light(tmp_path):
         assert b.ratio == pytest.approx(true_ratio(s, k), rel=0.005)
         assert np.abs(merged - truth)[good].max() < 0.01 * truth.max(), f"lamp {k}"
 
+
+
+def test_room_light_is_taken_out_before_the_ratio_is_measured(tmp_path):
+    """With 4 % room light in every exposure (in the frame and its bracket alike), the bracket's ratio is still the
+    flashes' (the start's ambient frame taken out of both first), and the merged frame holds no room light."""
+    from dome.camera.simulated import RoomLight
+
+    coin = st.open_stack(paths.realrti_stacks() / "item9")
+    lamps = [39, 44, 45, 46, 47]
+    sub = st.Stack(root=coin.root, name="part", lamps=[coin.lamp(k) for k in lamps],
+                   images=[im for im in coin.images if im.lamp in lamps], encoding=coin.encoding, source=coin.source)
+    s, state, events = run(tmp_path, sub, room=RoomLight(0.04), hdr_budget=1.0)
+    assert state == "done" and 46 in s.brackets and s.manifest["ambient_share"] > 0.01, [e["reason"] for e in events if e["ev"] == "warning"]
+    assert s.brackets[46].ratio == pytest.approx(true_ratio(s, 46), rel=0.02)
+    exported = st.open_stack(s.root)
+    i = exported.lamp_indices.index(46)
+    assert exported.images[i].ambient_weights is None                       # (merged without it)
+    frame = exported.images[exported.lamp_indices.index(39)]
+    assert frame.ambient_weights is not None or 39 in s.brackets

@@ -97,8 +97,11 @@ class Brackets:
         except (st.StackError, hdr.HdrError) as exc:
             got.failure = f"lamp {lamp}'s bracket could not be merged: {exc}"
             return got
-        # The bracket as the frame would show it (clipped where the frame is), so only motion is left between them.
-        like_long = np.minimum(short * np.float32(got.merged.ratio.value), np.float32(1.0))
+        # The bracket as the frame would show it (its flash's light scaled, the room's as it is, clipped where the
+        # frame is), so only motion is left between them.
+        flash = short if room is None else st.subtract_ambient(short, room)
+        like_long = flash * np.float32(got.merged.ratio.value) + (0 if room is None else room)
+        like_long = np.minimum(like_long, np.float32(1.0))
         got.check = check_repeat(lamp, long, like_long, self.policy.verify).as_dict()
         return got
 
