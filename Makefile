@@ -8,10 +8,12 @@ PY           := $(VENV)/bin/python
 # Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
 # libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
 # libclang-rt-14-dev), host (python3, python3-venv, python3-dev; libusb-1.0-0 for pyusb's camera reset), the
-# relight tools the export tests run (../shared/tools/relight: Qt 6, exiv2, lcms2, libjpeg, libtiff, libpng, OpenMP).
+# relight tools the export tests run (../shared/tools/relight: Qt 6, exiv2, lcms2, libjpeg, libtiff, libpng, OpenMP),
+# the browser the web console is tested in (chromium, driven by Playwright: no browser download).
 APT_PACKAGES := gcc make pkg-config git gcc-avr avr-libc binutils-avr simavr libsimavr-dev libelf-dev \
                 libcmocka-dev clang libclang-rt-14-dev python3 python3-venv python3-dev libusb-1.0-0 \
-                libqt6core6 libqt6gui6 libexiv2-27 liblcms2-2 libjpeg62-turbo libtiff6 libpng16-16 libgomp1
+                libqt6core6 libqt6gui6 libexiv2-27 liblcms2-2 libjpeg62-turbo libtiff6 libpng16-16 libgomp1 \
+                chromium
 SUDO         := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: bench-session
@@ -122,6 +124,12 @@ fuzz: $(STAMPS)/apt
 
 demo: $(STAMPS)/kernels firmware sim
 	$(VENV)/bin/dome demo
+
+
+.PHONY: console
+# The simulated dome with the web console on http://127.0.0.1:8017/ (the demo's sessions), until Ctrl-C.
+console: $(STAMPS)/kernels firmware sim
+	$(VENV)/bin/dome demo --console
 
 clean:
 	$(MAKE) -C firmware clean

@@ -438,6 +438,7 @@ def test_example_unattended_script_completes_on_the_real_captures(tmp_path, item
         proc.wait(timeout=30)
     for s in Session.every(sessions):
         assert s.state == "done" and all(rec.ok for rec in s.frames.values())
+        assert sorted(s.ambient) == ["end", "start"] and s.manifest["ambient_share"] < 0.01   # (a dark room)
         if item == "item9":
             assert 46 in s.brackets and 46 not in [c["lamp"] for c in s.manifest.get("clipped_frames", [])]
             assert st.open_stack(s.root).images[s.manifest["lamps"].index(46)].file == "hdr/lamp46.exr"

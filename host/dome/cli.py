@@ -141,6 +141,8 @@ def cmd_synth(args):
 def cmd_demo(args):
     from . import demo
 
+    if args.console:
+        return demo.serve_console(out_root=args.out, port=args.console)
     return demo.run(camera=args.camera, stack_dir=args.stack, faults=args.fault, out_root=args.out,
                     calibrate=not args.no_calibrate)
 
@@ -461,6 +463,8 @@ def _add_simulator_commands(sub):
     c.add_argument("--out", default="out/demo", help="where the capture folder goes")
     c.add_argument("--no-calibrate", action="store_true", help="skip the lamp calibration (nominal positions); "
                                                                "also skipped with --stack or --fault")
+    c.add_argument("--console", nargs="?", type=int, const=8017, metavar="PORT",
+                   help="serve the simulated dome with the web console on 127.0.0.1:PORT (8017) until Ctrl-C")
     c.set_defaults(func=cmd_demo)
 
 

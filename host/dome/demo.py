@@ -42,9 +42,33 @@ def run(camera: str = "fast", out_root: str | Path = "out/demo", stack_dir: str 
     if ok:
         ok = _verification_checks(folder, out) and _fit_checks(folder, stack_dir, out)
     print(f"wall time {time.monotonic() - t0:.1f} s", file=out)
+    print(f"to see the session in the web console: dome demo --console --out {out_root} (or make console)", file=out)
     print("demo " + ("PASSED" if ok else "FAILED"), file=out)
     print(folder, file=out)
     return 0 if ok else 1
+
+
+def serve_console(out_root: str | Path = "out/demo", port: int = 8017, out=sys.stdout) -> int:
+    """The simulated dome with the web console, its sessions those of `dome demo` in out_root (the relief is
+    rendered when missing, and placed in the dome), served on 127.0.0.1:PORT until Ctrl-C."""
+    root = Path(out_root).resolve()
+    stack_dir = root / "synthetic-relief"
+    if not (stack_dir / "stack.json").exists():
+        root.mkdir(parents=True, exist_ok=True)
+        stack_dir = _render_relief(root, None, out)
+    sock = Path(tempfile.mkdtemp(prefix="domed-")) / "domed.sock"
+    cmd = [sys.executable, "-m", "dome.daemon", "--sim", str(stack_dir), "--socket", str(sock),
+           "--sessions", str(root / "sessions"), "--calibrations", str(root / "calibrations"),
+           "--console", f"127.0.0.1:{port}"]
+    daemon = subprocess.Popen(cmd)
+    print(f"the web console: http://127.0.0.1:{port}/ (the simulated dome, sessions in {root / 'sessions'}; "
+          "Ctrl-C stops it)", file=out, flush=True)
+    try:
+        return daemon.wait()
+    except KeyboardInterrupt:
+        daemon.terminate()
+        daemon.wait(timeout=30)
+        return 0
 
 
 def _render_target(root: Path, target: Path, out) -> list:

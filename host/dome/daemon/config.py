@@ -35,6 +35,7 @@ class DaemonConfig:
     policy: CapturePolicy = field(default_factory=CapturePolicy)   # [capture], with [verify] as policy.verify
     fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
     fit_params: dict = field(default_factory=dict)                 # [fit] (dome.fit.params.FitParams)
+    console: str | None = None            # "HOST:PORT": serve the web console there (127.0.0.1 unless a token)
     modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
     modbus_allow_remote: bool = False     # Modbus has no authentication: non-local addresses only if set
     gpio: dict | None = None              # [gpio]: host lines (dome.gpio.GpioConfig), on an SBC host
@@ -93,6 +94,7 @@ PLAIN: dict[str, dict[str, Key]] = {
     "sim": {"stack": Key("sim_stack", str, _or_none), "faults": Key("sim_faults", list, _strings)},
     "calibration": {"file": Key("calibration_file", str, _or_none), "dir": Key("calibrations_dir", str)},
     "modbus": {"listen": Key("modbus", str, _or_none), "allow_remote": Key("modbus_allow_remote", bool)},
+    "console": {"listen": Key("console", str, _or_none)},
 }
 _KIND_NAMES = {str: "text", int: "a whole number", bool: "true or false", list: "a list", (int, float): "a number"}
 

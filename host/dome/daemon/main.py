@@ -14,6 +14,8 @@ def main(argv=None):
     ap.add_argument("--config", help="TOML configuration (see docs/domed.toml)")
     ap.add_argument("--socket", help="override the socket path")
     ap.add_argument("--tcp", metavar="127.0.0.1:PORT", help="also serve TCP on localhost (needs --token-file)")
+    ap.add_argument("--console", metavar="HOST:PORT", help="also serve the web console (127.0.0.1:8017; another "
+                    "address needs --token-file)")
     ap.add_argument("--modbus", metavar="HOST:PORT", help="also serve the Modbus TCP register map (docs/modbus.md)")
     ap.add_argument("--token-file", help="the TCP clients' token (one line, 16+ characters)")
     ap.add_argument("--sessions", help="override the sessions folder")
@@ -29,7 +31,7 @@ def main(argv=None):
         cfg = DaemonConfig.load(args.config) if args.config else DaemonConfig()
     except (OSError, ValueError) as exc:
         raise SystemExit(f"domed: {exc}") from None
-    for attr, value in (("socket", args.socket), ("tcp", args.tcp), ("modbus", args.modbus), ("token_file", args.token_file),
+    for attr, value in (("socket", args.socket), ("tcp", args.tcp), ("console", args.console), ("modbus", args.modbus), ("token_file", args.token_file),
                         ("sessions_dir", args.sessions), ("calibrations_dir", args.calibrations),
                         ("calibration_file", args.calibration), ("camera_model_file", args.camera_model)):
         if value:                                   # a command-line option overrides the config file's key

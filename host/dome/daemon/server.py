@@ -114,6 +114,18 @@ class Daemon:
         if host not in LOCAL_HOSTS or not port.isdigit() or not 0 < int(port) < 65536:
             raise SystemExit(f"domed: [daemon] tcp = {self.cfg.tcp!r}: give 127.0.0.1:PORT with a port 1..65535 "
                              "(localhost only; reach it from elsewhere through an SSH tunnel)")
+        return host, int(port), self._token("TCP")
+
+    def _console_settings(self) -> tuple[str, int, str | None]:
+        """The console's address, and the token it asks for: on a non-local address it needs one (web.Console)."""
+        host, _, port = self.cfg.console.rpartition(":")
+        host = host.strip("[]")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise SystemExit(f"domed: [console] listen = {self.cfg.console!r}: give HOST:PORT, e.g. "
+                             "127.0.0.1:8017")
+        return host, int(port), self._token("the console") if self.cfg.token_file else None
+
+    def _token(self, what: str) -> str:
         path = Path(self.cfg.token_file or "")
         try:
             mode = path.stat().st_mode if self.cfg.token_file else 0
@@ -124,9 +136,9 @@ class Daemon:
             raise SystemExit(f"domed: the token file {path} can be read by other users (mode "
                              f"{stat.S_IMODE(mode):o}): anyone could log in over TCP. `chmod 600 {path}`")
         if len(token) < 16:
-            raise SystemExit("domed: TCP needs a token of 16 characters or more in [daemon] token_file: e.g. "
+            raise SystemExit(f"domed: {what} needs a token of 16 characters or more in [daemon] token_file: e.g. "
                              "`head -c 24 /dev/urandom | base64 > /etc/dome/token; chmod 600 /etc/dome/token`")
-        return host, int(port), token
+        return token
 
     def _claim_folder(self):
         """Be the one daemon on this sessions folder (a second would shoot the first one's sessions)."""
@@ -190,6 +202,10 @@ class Daemon:
             host, port, token = self._tcp              # (checked by run(), before any device was opened)
             await rpc.serve_tcp(host, port, token)
             log.info("listening on tcp %s:%d (token required)", host, port)
+        if self.cfg.console:
+            from .web import Console
+
+            Console(self, *self._console).start()
         if self.cfg.modbus:
             from .modbus import ModbusView
 
@@ -208,6 +224,11 @@ class Daemon:
             self._tcp = self._tcp_settings()  # refuse a bad TCP setup before opening any device
         if self.cfg.modbus:
             self._modbus_address()
+        if self.cfg.console:
+            self._console = self._console_settings()
+            from .web import Console
+
+            Console(self, *self._console)         # (refuses a non-local address without a token, now)
         self._claim_folder()
         self._check_socket_free()
         _raise_open_file_limit()

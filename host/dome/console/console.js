@@ -1,0 +1,217 @@
+// The console page: a snapshot of the dome on connecting, then its events; calls are the socket API's methods.
+"use strict";
+
+const state = { ws: null, nextId: 1, pending: new Map(), lamps: [], session: null, backoff: 500, warnings: [] };
+const $ = (sel) => document.querySelector(sel);
+
+function show(page) {
+  document.querySelectorAll(".page").forEach((p) => p.classList.toggle("active", p.id === `page-${page}`));
+  document.querySelectorAll("nav .tab").forEach((b) => b.classList.toggle("active", b.dataset.page === page));
+  location.hash = page;
+}
+
+function problem(text) {
+  const box = $("#problem");
+  box.textContent = text || "";
+  box.hidden = !text;
+}
+
+// ------------------------------------------------------------------ the link
+function connect() {
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  state.ws = ws;
+  ws.onopen = () => { state.backoff = 500; };
+  ws.onmessage = (m) => receive(JSON.parse(m.data));
+  ws.onclose = () => {
+    $("#link").textContent = "reconnecting…";
+    $("#link").className = "link down";
+    for (const { reject } of state.pending.values()) reject(new Error("the connection to domed was lost"));
+    state.pending.clear();
+    setTimeout(connect, state.backoff);          // (the next snapshot resynchronises the page)
+    state.backoff = Math.min(state.backoff * 2, 8000);
+  };
+}
+
+function call(method, params = {}) {
+  return new Promise((resolve, reject) => {
+    if (!state.ws || state.ws.readyState !== WebSocket.OPEN) {
+      reject(new Error("not connected to domed"));
+      return;
+    }
+    const id = state.nextId++;
+    state.pending.set(id, { resolve, reject });
+    state.ws.send(JSON.stringify({ jsonrpc: "2.0", id, method, params }));
+  });
+}
+
+function receive(msg) {
+  if (msg.method === "snapshot") return applySnapshot(msg.params);
+  if (msg.method === "event") return onEvent(msg.params);
+  const waiting = state.pending.get(msg.id);
+  if (!waiting) return;
+  state.pending.delete(msg.id);
+  if (msg.error) waiting.reject(new Error(msg.error.message));
+  else waiting.resolve(msg.result);
+}
+
+// ------------------------------------------------------------------ what is shown
+function applySnapshot(s) {
+  $("#link").textContent = "connected";
+  $("#link").className = "link up";
+  renderStatus(s.status);
+  renderLampMap(s.lamps);
+  renderSessions(s.sessions);
+  if (s.session) {
+    beginSession(s.session.manifest.id, s.session.manifest.object);
+    for (const row of s.session.verification) {
+      if (row.status === "ok") verified(row.lamp, true, row.shift_px, row.reason);
+      else if (row.status === "failed") verified(row.lamp, false, row.shift_px, row.reason);
+    }
+    for (const lamp of Object.keys(s.session.manifest.brackets || {})) lampClass(Number(lamp), "bracketed", true);
+  }
+}
+
+function renderStatus(st) {
+  const c = st.controller || {};
+  const rows = [
+    ["state", st.session ? `capturing ${st.session.object} (${st.session.id})` : st.state],
+    ["controller", c.fw_major !== undefined ? `firmware ${c.fw_major}.${c.fw_minor}.${c.fw_patch}, board ${c.board_id}` : "—"],
+    ["interlock", st.host_lines && st.host_lines.dome_closed === false ? "OPEN" : "closed"],
+    ["camera", st.camera ? JSON.stringify(st.camera) : "—"],
+    ["calibration", st.calibration ? `${st.calibration.id} (${st.calibration.lamps} lamps)` : "none in force"],
+    ["queue", st.queue.length ? st.queue.map((j) => j.object).join(", ") : "empty"],
+    ["sessions", st.sessions_dir],
+  ];
+  const dl = $("#dome-status");
+  dl.replaceChildren();
+  for (const [k, v] of rows) {
+    const dt = document.createElement("dt"); dt.textContent = k;
+    const dd = document.createElement("dd"); dd.textContent = v; dd.dataset.key = k;
+    dl.append(dt, dd);
+  }
+}
+
+function renderLampMap(lamps) {
+  state.lamps = lamps;
+  const svg = $("#lamp-map");
+  svg.replaceChildren();
+  for (const l of lamps) {
+    const r = 100 * (90 - l.elevation_deg) / 90, a = l.azimuth_deg * Math.PI / 180;
+    const c = document.createElementNS("http://www.w3.org/2000/svg", "circle");
+    c.setAttribute("cx", (r * Math.cos(a)).toFixed(2));
+    c.setAttribute("cy", (-r * Math.sin(a)).toFixed(2));       // image top is up
+    c.setAttribute("r", "6");
+    c.setAttribute("class", "lamp pending");
+    c.id = `lamp-${l.lamp}`;
+    const t = document.createElementNS("http://www.w3.org/2000/svg", "title");
+    t.textContent = `lamp ${l.lamp}: azimuth ${l.azimuth_deg}°, elevation ${l.elevation_deg}°`;
+    c.append(t);
+    svg.append(c);
+  }
+}
+
+function lampState(lamp, cls) {
+  const c = document.getElementById(`lamp-${lamp}`);
+  if (!c) return;
+  for (const k of ["pending", "fired", "verified", "failed", "reshot"]) c.classList.remove(k);
+  c.classList.add(cls);
+}
+
+function lampClass(lamp, cls, on) {
+  const c = document.getElementById(`lamp-${lamp}`);
+  if (c) c.classList.toggle(cls, on);
+}
+
+function beginSession(id, object) {
+  if (state.session === id) return;
+  state.session = id;
+  $("#session-line").textContent = `session ${id}: ${object}`;
+  $("#session-line").dataset.session = id;
+  $("#stop-reason").hidden = true;
+  $("#resume").hidden = true;
+  $("#thumbs").replaceChildren();
+  $("#frames tbody").replaceChildren();
+  for (const l of state.lamps) lampState(l.lamp, "pending");
+  document.querySelectorAll("#lamp-map circle").forEach((c) => c.classList.remove("bracketed"));
+}
+
+function verified(lamp, ok, shift, reason) {
+  lampState(lamp, ok ? "verified" : "failed");
+  const id = `frame-${lamp}`;
+  let tr = document.getElementById(id);
+  if (!tr) {
+    tr = document.createElement("tr");
+    tr.id = id;
+    $("#frames tbody").append(tr);
+  }
+  const shiftText = shift === null || shift === undefined ? "–" : Number(shift).toFixed(3);
+  tr.replaceChildren(...[lamp, ok ? "ok" : "failed", shiftText, reason || ""].map((v) => {
+    const td = document.createElement("td"); td.textContent = v; return td;
+  }));
+  tr.dataset.shift = shiftText;
+  if (ok && state.session && !document.getElementById(`thumb-${lamp}`)) {
+    const img = document.createElement("img");
+    img.id = `thumb-${lamp}`;
+    img.alt = `lamp ${lamp}`;
+    img.src = `/thumb/${encodeURIComponent(state.session)}/${lamp}.jpg`;
+    $("#thumbs").append(img);
+  }
+}
+
+function renderSessions(rows) {
+  const body = $("#sessions tbody");
+  body.replaceChildren();
+  for (const r of rows) {
+    const tr = document.createElement("tr");
+    for (const v of [r.id, r.object, r.state + (r.reason ? `: ${r.reason}` : ""), `${r.frames}/${r.lamps}`, r.created]) {
+      const td = document.createElement("td"); td.textContent = v; tr.append(td);
+    }
+    body.append(tr);
+  }
+}
+
+function onEvent(ev) {
+  switch (ev.ev) {
+    case "session_started": beginSession(ev.session, ev.object); break;
+    case "frame_captured": lampState(ev.lamp, ev.status === "OK" ? "fired" : "failed"); break;
+    case "retry": lampState(ev.lamp, "reshot"); break;
+    case "frame_verified": verified(ev.lamp, ev.ok, ev.shift_px, ev.reason || ev.note); break;
+    case "frame_bracketed": lampClass(ev.lamp, "bracketed", true); break;
+    case "state":
+      if (ev.state === "needs_attention") {
+        $("#stop-reason").textContent = `stopped: ${ev.reason}`;
+        $("#stop-reason").hidden = false;
+        $("#resume").hidden = false;
+      }
+      break;
+    case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); break;
+    case "warning":
+      state.warnings.push(ev.reason || ev.what);
+      { const li = document.createElement("li"); li.textContent = `${ev.what}: ${ev.reason || ""}`; $("#warnings").append(li); }
+      break;
+    default: break;
+  }
+}
+
+// ------------------------------------------------------------------ the operator's actions
+function wire() {
+  document.querySelectorAll("nav .tab").forEach((b) => b.addEventListener("click", () => show(b.dataset.page)));
+  $("#start-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const f = new FormData(e.target);
+    const params = { object: f.get("object") };
+    if (f.get("operator")) params.operator = f.get("operator");
+    if (f.get("notes")) params.notes = f.get("notes");
+    problem("");
+    call("session.start", params).catch((err) => problem(`could not start: ${err.message}`));
+  });
+  $("#abort").addEventListener("click", () => call("session.abort").catch((err) => problem(err.message)));
+  $("#resume").addEventListener("click", () => {
+    call("session.resume", { session_id: state.session }).then(() => { $("#resume").hidden = true; })
+      .catch((err) => problem(`could not resume: ${err.message}`));
+  });
+  show((location.hash || "#capture").slice(1));
+  connect();
+}
+
+document.addEventListener("DOMContentLoaded", wire);

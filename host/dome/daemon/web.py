@@ -1,0 +1,258 @@
+"""The web console's transport (tornado, on the daemon's own event loop): the pages in host/dome/console/, and a
+WebSocket carrying the same JSON-RPC methods and events as the Unix socket — one implementation of the methods
+(api.dispatch), one more way in. A page that connects gets a snapshot of the state first, then the events.
+
+Security: the console binds 127.0.0.1 by default, and there it answers only requests whose Host is this
+computer's (a page elsewhere cannot reach it by a name that resolves here). Any other bind needs the token file:
+a login page sets an HttpOnly, SameSite=Strict session cookie, without which no page, file or socket is served.
+Every WebSocket upgrade must come from a page of this console (its Origin is the Host asked for).
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import secrets
+import tempfile
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+import numpy as np
+import tornado.web
+import tornado.websocket
+
+from .. import stack as st
+from ..nominal import DomeGeometry
+from ..session import Session
+from . import api
+from .errors import RpcError
+from .params import ParamError
+from .transport import Limits, RequestError, error, parse_request
+
+log = logging.getLogger("domed")
+
+PAGES = Path(__file__).resolve().parent.parent / "console"
+COOKIE = "dome_console"
+LOCAL = ("127.0.0.1", "localhost", "::1")
+THUMB_WIDTH = 160              # px: a frame's thumbnail on the capture page
+
+
+class Console:
+    def __init__(self, d, host: str, port: int, token: str | None):
+        if host not in LOCAL and not token:
+            raise SystemExit(f"domed: the console on {host}:{port} is reachable from other computers: it needs the "
+                             "token file ([daemon] token_file, --token-file); or bind it to 127.0.0.1 and use an "
+                             "SSH tunnel")
+        self.d, self.host, self.port, self.token = d, host, port, token
+        self.keys: set[str] = set()          # session cookies given out by the login page
+        self.failures: dict[str, list[float]] = {}
+        self.limits = Limits()
+        self._thumbs: dict[tuple, bytes] = {}
+
+    def application(self) -> tornado.web.Application:
+        args = {"console": self}
+        return tornado.web.Application([
+            (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args),
+            (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
+            (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
+        ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
+
+    def start(self):
+        self.server = self.application().listen(self.port, address=self.host, max_body_size=1 << 16)
+        log.info("console on http://%s:%d/%s", "127.0.0.1" if self.host in LOCAL else self.host, self.port,
+                 " (token required)" if self.token else "")
+
+    # ------------------------------------------------------------------ rules
+    def host_allowed(self, host_header: str) -> bool:
+        """A local bind answers only to this computer's names (no page elsewhere reaches it through DNS)."""
+        if self.host not in LOCAL:
+            return True
+        name = urlparse(f"//{host_header}").hostname or ""
+        return name in LOCAL
+
+    def logged_in(self, handler: tornado.web.RequestHandler) -> bool:
+        return not self.token or handler.get_cookie(COOKIE, "") in self.keys
+
+    def login(self, given: str, peer: str) -> str | None:
+        """A new session key for the right token; None for a wrong one (and too many wrong ones from one address
+        are refused unchecked for a minute)."""
+        recent = [t for t in self.failures.get(peer, []) if t > time.monotonic() - 60]
+        self.failures[peer] = recent
+        if len(recent) >= self.limits.failed_logins:
+            return None
+        if self.token and hmac.compare_digest(given.encode(), self.token.encode()):
+            key = secrets.token_urlsafe(24)
+            self.keys.add(key)
+            return key
+        recent.append(time.monotonic())
+        log.warning("console: failed login from %s", peer)
+        return None
+
+    # ------------------------------------------------------------------ what a page is given
+    def call(self, method: str, **params):
+        reply = api.dispatch(self.d, {"jsonrpc": "2.0", "id": 0, "method": method, "params": params})
+        return reply.get("result")
+
+    def snapshot(self) -> dict:
+        """The state a page starts from: the daemon's status, the lamp map, the sessions, and the one being shot
+        (its manifest, frames and verification so far)."""
+        status = self.call("status")
+        out = {"status": status, "lamps": self.lamp_map(), "sessions": self.call("sessions.list")}
+        if status["session"]:
+            out["session"] = self.call("session.get", session_id=status["session"]["id"])
+        return out
+
+    def lamp_map(self) -> list[dict]:
+        """Each lamp's azimuth and elevation (degrees), from the calibration in force or the dome's design."""
+        cal = self.d.calibration
+        if cal:
+            pos = {r["lamp"]: np.array(r["position_mm"]) for r in cal["lamps"] if r.get("position_mm")}
+        else:
+            pos = dict(enumerate(DomeGeometry().nominal_positions()))
+        return [{"lamp": k, "azimuth_deg": round(float(np.degrees(np.arctan2(p[1], p[0]))), 2),
+                 "elevation_deg": round(float(np.degrees(np.arctan2(p[2], np.hypot(p[0], p[1])))), 2)}
+                for k, p in sorted(pos.items())]
+
+    def thumbnail(self, session: str, lamp: int) -> bytes:
+        """A frame's thumbnail: its linear copy, reduced to THUMB_WIDTH by whole-pixel averaging, sRGB JPEG."""
+        api.session_id("session", session)
+        s = Session.open(api.session_dir(self.d, session), check_files=False)
+        rec = s.frames.get(lamp)
+        if rec is None:
+            raise tornado.web.HTTPError(404, f"session {session} has no frame of lamp {lamp}")
+        key = (session, lamp, rec.linear_sha256)
+        if key not in self._thumbs:
+            img = st.read_image(s.root / rec.linear)
+            f = max(1, -(-img.shape[1] // THUMB_WIDTH))
+            h, w = img.shape[0] // f * f, img.shape[1] // f * f
+            small = img[:h, :w].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / "t.jpg"
+                st.write_image(path, st.linear_to_srgb(small), "uint8", {"Compression": "jpeg:85"}, durable=False)
+                self._thumbs[key] = path.read_bytes()
+        return self._thumbs[key]
+
+
+class _Guarded(tornado.web.RequestHandler):
+    """Every request: this computer's Host (local bind), the login (token), and headers that keep the pages to
+    themselves."""
+
+    def initialize(self, console: Console, **_):
+        self.console = console
+
+    def set_default_headers(self):
+        self.set_header("X-Frame-Options", "DENY")
+        self.set_header("X-Content-Type-Options", "nosniff")
+        self.set_header("Referrer-Policy", "no-referrer")
+        self.set_header("Content-Security-Policy", "default-src 'self'; img-src 'self' data: blob:; "
+                                                   "connect-src 'self'; frame-ancestors 'none'")
+
+    def prepare(self):
+        if not self.console.host_allowed(self.request.host):
+            raise tornado.web.HTTPError(403, f"this console answers only as 127.0.0.1 or localhost, not "
+                                             f"{self.request.host}")
+        if not self.console.logged_in(self):
+            if self.request.method == "GET" and self.request.path == "/":
+                self.redirect("/login")
+                return
+            raise tornado.web.HTTPError(401, "log in first (/login)")
+
+    def write_error(self, status_code, **kwargs):
+        exc = kwargs.get("exc_info", (None, None))[1]
+        self.set_header("Content-Type", "text/plain; charset=utf-8")
+        self.finish(f"{status_code}: {getattr(exc, 'log_message', None) or self._reason}\n")
+
+
+class Page(_Guarded):
+    def get(self):
+        self.set_header("Cache-Control", "no-store")
+        self.write((PAGES / "index.html").read_bytes())
+        self.set_header("Content-Type", "text/html; charset=utf-8")
+
+
+class Static(_Guarded, tornado.web.StaticFileHandler):
+    def initialize(self, path, console: Console, **_):
+        tornado.web.StaticFileHandler.initialize(self, path)
+        self.console = console
+
+
+class Thumb(_Guarded):
+    async def get(self, session, lamp):
+        try:
+            data = await asyncio.get_running_loop().run_in_executor(None, self.console.thumbnail, session, int(lamp))
+        except RpcError as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        except ParamError as exc:
+            raise tornado.web.HTTPError(400, str(exc)) from None
+        self.set_header("Content-Type", "image/jpeg")
+        self.write(data)
+
+
+class Login(_Guarded):
+    def prepare(self):
+        if not self.console.host_allowed(self.request.host):
+            raise tornado.web.HTTPError(403, "not this computer's name")
+
+    def get(self):
+        self.set_header("Content-Type", "text/html; charset=utf-8")
+        self.write((PAGES / "login.html").read_bytes())
+
+    async def post(self):
+        if not self.console.token:
+            self.redirect("/")
+            return
+        origin = self.request.headers.get("Origin")
+        if origin and urlparse(origin).netloc != self.request.host:
+            raise tornado.web.HTTPError(403, "a login from another site's page")
+        key = self.console.login(self.get_body_argument("token", ""), self.request.remote_ip or "?")
+        if key is None:
+            await asyncio.sleep(self.console.limits.wrong_token_delay_s)
+            raise tornado.web.HTTPError(403, "wrong token (or too many wrong ones from here: wait a minute)")
+        self.set_cookie(COOKIE, key, httponly=True, samesite="Strict", path="/")
+        self.redirect("/")
+
+
+class Socket(_Guarded, tornado.websocket.WebSocketHandler):
+    """JSON-RPC over the WebSocket: the snapshot first, then replies and every event."""
+
+    def check_origin(self, origin: str) -> bool:
+        return urlparse(origin).netloc == self.request.host       # a page of this console, nobody else's
+
+    async def open(self):
+        d = self.console.d
+        self.events: asyncio.Queue = asyncio.Queue(maxsize=10000)
+        d.subscribers.add(self.events)            # (before the snapshot: nothing after it is missed)
+        snap = await asyncio.get_running_loop().run_in_executor(None, self.console.snapshot)
+        await self._send({"jsonrpc": "2.0", "method": "snapshot", "params": snap})
+        self.pump = asyncio.create_task(self._pump())
+
+    async def _pump(self):
+        try:
+            while True:
+                await self._send(await self.events.get())
+        except (tornado.websocket.WebSocketClosedError, asyncio.CancelledError):
+            return
+
+    async def _send(self, msg: dict):
+        await self.write_message(json.dumps(msg))
+
+    async def on_message(self, message):
+        raw = message if isinstance(message, bytes) else message.encode()
+        try:
+            msg = parse_request(raw, self.console.limits)
+        except RequestError as exc:
+            await self._send(error(None, exc.code, str(exc)))
+            return
+        reply = await asyncio.get_running_loop().run_in_executor(None, self.console.d.dispatch, msg)
+        if reply is not None:
+            try:
+                await self._send(reply)
+            except tornado.websocket.WebSocketClosedError:
+                pass
+
+    def on_close(self):
+        self.console.d.subscribers.discard(getattr(self, "events", None))
+        if getattr(self, "pump", None):
+            self.pump.cancel()

@@ -1,0 +1,176 @@
+"""The web console in a real browser: Debian's Chromium, driven by Playwright (launched with executable_path: no
+browser download), against domed --sim; and the console's refusals (other sites' pages, other host names, no
+login), over plain HTTP and WebSocket."""
+import asyncio
+import json
+import shutil
+import socket
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tornado.httpclient
+import tornado.websocket
+
+from dome import stack as st
+from dome.session import Session
+from dome.sim import synth
+from domed_proc import refused, start_domed
+
+CHROMIUM = shutil.which("chromium")
+SHOTS = Path(__file__).resolve().parents[1] / "build" / "console-screenshots"
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def relief(tmp_path_factory):
+    return synth.generate(tmp_path_factory.mktemp("relief"), synth.Scene(camera=synth.CameraModel(160, 120)))
+
+
+@pytest.fixture
+def console(tmp_path, relief):
+    port = _port()
+    sock, sessions, proc = start_domed(tmp_path, relief.root, "--no-fit", "--console", f"127.0.0.1:{port}")
+    yield f"http://127.0.0.1:{port}", sessions
+    proc.terminate()
+    assert proc.wait(timeout=30) == 0
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup installs it)")
+def test_capture_watched_in_the_browser(console, relief):
+    from playwright.sync_api import sync_playwright
+
+    url, sessions = console
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    n = len(relief.images)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        # (bypass_csp: the page's own Content-Security-Policy forbids eval, which Playwright's waits use; the
+        # policy itself is checked below)
+        page = browser.new_page(viewport={"width": 1200, "height": 800}, bypass_csp=True)
+        page.goto(url + "/#capture")
+        page.wait_for_selector("#link.up")
+        assert page.locator("#lamp-map circle").count() == n                    # the lamp map, from the daemon
+        page.fill("input[name=object]", "")
+        page.click("#start")                                                      # refused by the form: no object
+        page.fill("input[name=object]", "coin in the browser")
+        page.click("#start")
+        page.wait_for_function("document.querySelectorAll('#lamp-map circle.verified').length >= 12")
+        page.reload()                                                             # mid-session: the snapshot
+        page.wait_for_selector("#link.up")
+        after_reload = page.eval_on_selector_all("#lamp-map circle.verified", "cs => cs.length")
+        assert after_reload >= 12
+        page.wait_for_function(f"document.querySelectorAll('#lamp-map circle.verified').length === {n}",
+                               timeout=120_000)
+        page.screenshot(path=str(SHOTS / "capture.png"))
+        sid = page.get_attribute("#session-line", "data-session")
+        s = Session.open(sessions / sid)
+        report = {r["lamp"]: r for r in s.verification_report()}
+        lamp = relief.lamp_indices[10]
+        shown = page.get_attribute(f"#frame-{lamp}", "data-shift")
+        want = report[lamp]["shift_px"]
+        assert shown == ("–" if want is None else f"{want:.3f}")             # the figure is the session's
+        page.wait_for_function(f"document.getElementById('thumb-{lamp}').naturalWidth > 0")
+        thumb = page.evaluate(f"""async () => {{
+            const img = document.getElementById('thumb-{lamp}');
+            const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+            const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+            return [c.width, c.height, Array.from(g.getImageData(0, 0, c.width, c.height).data)];
+        }}""")
+        w, h, rgba = thumb
+        shown_img = np.array(rgba, dtype=np.float64).reshape(h, w, 4)[..., :3] / 255
+        frame = st.read_image(s.root / s.frames[lamp].linear)
+        assert (w, h) == (frame.shape[1], frame.shape[0])                        # (160 px: not reduced)
+        mse = float(((shown_img - st.linear_to_srgb(frame)) ** 2).mean())
+        assert 10 * np.log10(1 / mse) > 30                                        # the frame itself, as JPEG
+        page.click("button[data-page=sessions]")
+        page.wait_for_selector(f"#sessions td:text('{sid}')")
+        page.screenshot(path=str(SHOTS / "sessions.png"))
+        page.click("button[data-page=dome]")
+        page.screenshot(path=str(SHOTS / "dome.png"))
+        # bad input from the page: the API's own error, shown
+        page.click("button[data-page=capture]")
+        page.evaluate("call('session.resume', {session_id: 'no-such-session'})"
+                      ".catch((e) => problem('could not resume: ' + e.message))")
+        page.wait_for_selector("#problem:not([hidden])")
+        assert "no-such-session" in page.inner_text("#problem")
+        browser.close()
+
+
+async def _ws(url: str, origin: str | None = None, cookie: str | None = None, host: str | None = None):
+    headers = {k: v for k, v in (("Origin", origin), ("Cookie", cookie), ("Host", host)) if v}
+    req = tornado.httpclient.HTTPRequest(url.replace("http", "ws") + "/ws", headers=headers)
+    conn = await tornado.websocket.websocket_connect(req)
+    first = json.loads(await conn.read_message())
+    conn.close()
+    return first
+
+
+def _get(url: str, **headers):
+    try:
+        with urllib.request.urlopen(urllib.request.Request(url, headers=headers)) as r:
+            return r.status, r.read().decode(errors="replace"), r.headers
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read().decode(errors="replace"), exc.headers
+
+
+def test_local_console_refuses_other_sites_and_other_names(console):
+    url, _ = console
+    status, body, headers = _get(url + "/")
+    assert status == 200 and "lamp-map" in body
+    assert "default-src 'self'" in headers["Content-Security-Policy"] and headers["X-Frame-Options"] == "DENY"
+    snap = asyncio.run(_ws(url, origin=url))
+    assert snap["method"] == "snapshot" and snap["params"]["status"]["state"] == "idle"
+    with pytest.raises(tornado.httpclient.HTTPClientError, match="403"):          # another site's page
+        asyncio.run(_ws(url, origin="http://evil.example"))
+    status, body, _ = _get(url + "/", Host="evil.example:80")                    # a name that resolves here
+    assert status == 403 and "answers only as 127.0.0.1 or localhost" in body
+    status, body, _ = _get(url + "/thumb/no-such/3.jpg")
+    assert status == 404 and "no session" in body
+
+
+def test_console_beyond_this_computer_needs_the_token(tmp_path, relief):
+    r = refused(tmp_path, relief.root, "--socket", str(tmp_path / "x.sock"), "--sessions", str(tmp_path / "s"),
+                "--console", f"0.0.0.0:{_port()}")
+    assert r.returncode != 0 and "needs the token file" in r.stderr
+    token = tmp_path / "token"
+    token.write_text("a-token-of-twenty-chars\n")
+    token.chmod(0o600)
+    port = _port()
+    sock, sessions, proc = start_domed(tmp_path, relief.root, "--no-fit", "--console", f"0.0.0.0:{port}",
+                                       "--token-file", str(token))
+    url = f"http://127.0.0.1:{port}"
+    try:
+        status, body, _ = _get(url + "/static/console.js")
+        assert status == 401 and "log in first" in body                           # nothing without the login
+        with pytest.raises(tornado.httpclient.HTTPClientError, match="401"):
+            asyncio.run(_ws(url, origin=url))
+        opener = urllib.request.build_opener(urllib.request.HTTPRedirectHandler())
+        assert opener.open(url + "/").geturl().endswith("/login")                # the page sends one to log in
+        bad = urllib.request.Request(url + "/login", data=b"token=wrong-token-of-twenty", method="POST")
+        with pytest.raises(urllib.error.HTTPError, match="403"):
+            urllib.request.urlopen(bad)
+
+        class NoRedirect(urllib.request.HTTPRedirectHandler):
+            def redirect_request(self, *a, **k):
+                return None
+        good = urllib.request.Request(url + "/login", data=b"token=a-token-of-twenty-chars", method="POST")
+        with pytest.raises(urllib.error.HTTPError) as answer:
+            urllib.request.build_opener(NoRedirect()).open(good)
+        cookie = answer.value.headers["Set-Cookie"]
+        assert answer.value.code == 302 and "HttpOnly" in cookie and "SameSite=Strict" in cookie
+        key = cookie.split(";")[0]
+        assert asyncio.run(_ws(url, origin=url, cookie=key))["method"] == "snapshot"
+        with pytest.raises(tornado.httpclient.HTTPClientError, match="403"):      # logged in, but not its page
+            asyncio.run(_ws(url, origin="http://evil.example", cookie=key))
+        assert _get(url + "/static/console.js", Cookie=key)[0] == 200
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
