@@ -43,10 +43,10 @@ def console(tmp_path, relief):
     assert proc.wait(timeout=30) == 0
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make setup installs it)")
 def test_capture_watched_in_the_browser(console, relief):
     from playwright.sync_api import sync_playwright
 
+    assert CHROMIUM, "Debian's chromium is not installed: `make setup` installs it"
     url, sessions = console
     SHOTS.mkdir(parents=True, exist_ok=True)
     n = len(relief.images)
