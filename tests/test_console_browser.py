@@ -5,6 +5,7 @@ import asyncio
 import json
 import shutil
 import socket
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -55,6 +56,9 @@ def test_capture_watched_in_the_browser(console, relief):
         # (bypass_csp: the page's own Content-Security-Policy forbids eval, which Playwright's waits use; the
         # policy itself is checked below)
         page = browser.new_page(viewport={"width": 1200, "height": 800}, bypass_csp=True)
+        errors = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
         page.goto(url + "/#capture")
         page.wait_for_selector("#link.up")
         assert page.locator("#lamp-map circle").count() == n                    # the lamp map, from the daemon
@@ -95,6 +99,35 @@ def test_capture_watched_in_the_browser(console, relief):
         page.screenshot(path=str(SHOTS / "sessions.png"))
         page.click("button[data-page=dome]")
         page.screenshot(path=str(SHOTS / "dome.png"))
+        # the viewer: the session fitted, relit in WebGL under a light, as `dome relight` renders it
+        from dome.fit import FitParams
+        from dome.fit.geometry import light_from_azel
+        from dome.fit.pipeline import fit_stack, read_map
+        from dome.fit.relight import load_maps, relight
+
+        deadline = time.monotonic() + 60                  # (its brackets and last ambient frame after the lamps)
+        while Session.open(s.root, check_files=False).state != "done":
+            assert time.monotonic() < deadline, "the session did not finish"
+            time.sleep(0.1)
+        fit_stack(s.root, s.root / "fit", FitParams.from_dict({"write_visibility": False}))
+        page.click("button[data-page=viewer]")
+        page.fill("#viewer-session", sid)
+        page.click("#viewer-form button[type=submit]")
+        page.wait_for_function("(window.viewer && window.viewer.ready) || !document.getElementById('problem').hidden",
+                               timeout=10_000) if not errors else None
+        assert not errors, errors
+        assert page.is_hidden("#problem"), page.inner_text("#problem")
+        page.evaluate("window.viewer.setLight(30, 40)")
+        w, h, rgba = page.evaluate("window.viewer.pixels()")
+        canvas = np.array(rgba, dtype=np.float64).reshape(h, w, 4)[..., :3]
+        want = np.round(255 * st.linear_to_srgb(relight(load_maps(s.root / "fit"), light_from_azel(30, 40)[None],
+                                                        shadows=False)))
+        valid = read_map(s.root / "fit", "valid.png")[..., 0] > 0.5
+        mse = float(((canvas - want) ** 2)[valid].mean())
+        psnr = 10 * np.log10(255 ** 2 / max(mse, 1e-9))
+        print(f"viewer against dome relight: {psnr:.1f} dB")
+        assert psnr >= 35, psnr
+        page.screenshot(path=str(SHOTS / "viewer.png"))
         # bad input from the page: the API's own error, shown
         page.click("button[data-page=capture]")
         page.evaluate("call('session.resume', {session_id: 'no-such-session'})"

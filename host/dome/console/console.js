@@ -166,6 +166,14 @@ function renderSessions(rows) {
     for (const v of [r.id, r.object, r.state + (r.reason ? `: ${r.reason}` : ""), `${r.frames}/${r.lamps}`, r.created]) {
       const td = document.createElement("td"); td.textContent = v; tr.append(td);
     }
+    const view = document.createElement("button");
+    view.textContent = "view";
+    view.addEventListener("click", () => {
+      document.getElementById("viewer-session").value = r.id;
+      show("viewer");
+      window.viewer.open(r.id).catch((err) => problem(`the viewer: ${err.message}`));
+    });
+    const td = document.createElement("td"); td.append(view); tr.append(td);
     body.append(tr);
   }
 }

@@ -27,7 +27,7 @@ from .. import stack as st
 from ..nominal import DomeGeometry
 from ..session import Session
 from . import api
-from .errors import RpcError
+from .errors import NOT_FOUND, RpcError
 from .params import ParamError
 from .transport import Limits, RequestError, error, parse_request
 
@@ -50,12 +50,14 @@ class Console:
         self.failures: dict[str, list[float]] = {}
         self.limits = Limits()
         self._thumbs: dict[tuple, bytes] = {}
+        self._fit, self._fit_key = None, None   # the viewer's fit, and which (session, fit.json's time) it is
 
     def application(self) -> tornado.web.Application:
         args = {"console": self}
         return tornado.web.Application([
-            (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args),
+            (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args), (r"/favicon\.ico", NoIcon, args),
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
+            (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f32", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
 
@@ -135,6 +137,42 @@ class Console:
         return self._thumbs[key]
 
 
+    # ------------------------------------------------------------------ the viewer's maps
+    VIEWER_MAPS = ("normal", "albedo", "axis", "specular_colour", "lobe", "ambient")
+
+    def fitted(self, session: str):
+        """A session's fit (fit/relight.FittedMaps), read once per fit (its fit.json's modification time)."""
+        from ..fit.relight import load_maps
+
+        api.session_id("session", session)
+        fit_dir = api.session_dir(self.d, session) / "fit"
+        if not (fit_dir / "fit.json").exists():
+            raise RpcError(NOT_FOUND, f"session {session} has no fit yet (`dome fit {session}`)")
+        key = (session, (fit_dir / "fit.json").stat().st_mtime_ns)
+        if self._fit_key != key:
+            self._fit, self._fit_key = load_maps(fit_dir), key
+        return self._fit
+
+    def fit_meta(self, session: str) -> dict:
+        m = self.fitted(session)
+        h, w = m.shape
+        return {"width": w, "height": h, "maps": [k for k in self.VIEWER_MAPS if self._map(m, k) is not None],
+                "near": bool(m.manifest.get("geometry", {}).get("near"))}
+
+    @staticmethod
+    def _map(m, name: str):
+        return getattr(m, name, None)
+
+    def fit_map(self, session: str, name: str) -> bytes:
+        """One map as little-endian float32, rows from the top, RGB (RGBA for the lobe: pa, ps, fa, fs)."""
+        if name not in self.VIEWER_MAPS:
+            raise RpcError(NOT_FOUND, f"no map {name!r}: one of {', '.join(self.VIEWER_MAPS)}")
+        arr = self._map(self.fitted(session), name)
+        if arr is None:
+            raise RpcError(NOT_FOUND, f"this fit has no {name} map")
+        return np.nan_to_num(np.ascontiguousarray(arr, dtype="<f4"), nan=0.0).tobytes()
+
+
 class _Guarded(tornado.web.RequestHandler):
     """Every request: this computer's Host (local bind), the login (token), and headers that keep the pages to
     themselves."""
@@ -172,6 +210,11 @@ class Page(_Guarded):
         self.set_header("Content-Type", "text/html; charset=utf-8")
 
 
+class NoIcon(_Guarded):
+    def get(self):
+        self.set_status(204)        # (no icon: a browser asks for one with every page)
+
+
 class Static(_Guarded, tornado.web.StaticFileHandler):
     def initialize(self, path, console: Console, **_):
         tornado.web.StaticFileHandler.initialize(self, path)
@@ -187,6 +230,25 @@ class Thumb(_Guarded):
         except ParamError as exc:
             raise tornado.web.HTTPError(400, str(exc)) from None
         self.set_header("Content-Type", "image/jpeg")
+        self.write(data)
+
+
+class FitMeta(_Guarded):
+    async def get(self, session):
+        try:
+            meta = await asyncio.get_running_loop().run_in_executor(None, self.console.fit_meta, session)
+        except (RpcError, ParamError) as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        self.write(meta)
+
+
+class FitMap(_Guarded):
+    async def get(self, session, name):
+        try:
+            data = await asyncio.get_running_loop().run_in_executor(None, self.console.fit_map, session, name)
+        except (RpcError, ParamError) as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        self.set_header("Content-Type", "application/octet-stream")
         self.write(data)
 
 
