@@ -48,6 +48,10 @@ bench-accuracy: $(STAMPS)/kernels
 bench-hdr: $(STAMPS)/kernels
 	$(PY) bench/hdr.py
 
+.PHONY: bench-console
+bench-console: $(STAMPS)/kernels firmware sim
+	$(PY) bench/console.py
+
 .PHONY: bench-preview
 bench-preview: $(STAMPS)/venv firmware sim
 	$(PY) bench/preview.py
@@ -68,6 +72,7 @@ help:
 	@echo "make bench-fit  full fit of a 10 MP x 64 stack (MEGAPIXELS=n, POOL=3 for 3x3 pooling) against a numpy reference"
 	@echo "make bench-relight  leave-one-out relighting (PSNR, SSIM) on the real captures and synthetic reliefs, against PTM and HSH"
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
+	@echo "make bench-console  the web console: verification to the page, the viewer's first image and frame rate"
 	@echo "make bench-hdr      one exposure per lamp against HDR brackets by flash pulse on a relief that clips; beam falloff"
 	@echo "make bench-accuracy normals on reflectance the fit does not assume (GGX, Beckmann, Ward, varnish, Oren-Nayar, plaster) x 3 shapes, every selection rule"
 	@echo "make bench-preview live view through domed on the simulated dome: frames/s, camera setting round trip"
