@@ -134,6 +134,19 @@ def test_capture_watched_in_the_browser(console, relief):
                       ".catch((e) => problem('could not resume: ' + e.message))")
         page.wait_for_selector("#problem:not([hidden])")
         assert "no-such-session" in page.inner_text("#problem")
+        # the calibration page: a sphere calibration started from the page; the relief is no sphere target, and
+        # the page says what the daemon says
+        page.click("button[data-page=calibration]")
+        page.fill("input[name=lamps]", "99")
+        page.click("#calibrate")
+        page.wait_for_selector("#problem:not([hidden])")
+        assert "could not calibrate" in page.inner_text("#problem")            # lamp 99: refused, said
+        page.fill("input[name=lamps]", "")
+        page.click("#calibrate")
+        page.wait_for_function("document.getElementById('calibration-line').textContent.includes('failed')",
+                               timeout=120_000)
+        assert "the calibration in force stays" in page.inner_text("#calibration-line")
+        page.screenshot(path=str(SHOTS / "calibration.png"))
         browser.close()
 
 

@@ -61,6 +61,7 @@ function applySnapshot(s) {
   renderStatus(s.status);
   renderLampMap(s.lamps);
   renderSessions(s.sessions);
+  refreshCalibrations();
   if (s.session) {
     beginSession(s.session.manifest.id, s.session.manifest.object);
     for (const row of s.session.verification) {
@@ -178,8 +179,41 @@ function renderSessions(rows) {
   }
 }
 
+function renderCalibrations(rows) {
+  const body = $("#calibrations tbody");
+  body.replaceChildren();
+  for (const r of rows.slice().reverse()) {
+    const tr = document.createElement("tr");
+    tr.dataset.id = r.id;
+    for (const v of [r.id, r.date, r.lamps, r.outputs, r.active ? "yes" : ""]) {
+      const td = document.createElement("td"); td.textContent = v; tr.append(td);
+    }
+    const report = document.createElement("a");
+    report.href = `/calibration/${encodeURIComponent(r.id)}/report.html`;
+    report.textContent = "report";
+    report.target = "_blank";
+    const act = document.createElement("button");
+    act.textContent = "put in force";
+    act.disabled = r.active;
+    act.addEventListener("click", () => call("calibration.activate", { id: r.id })
+      .then(refreshCalibrations).catch((err) => problem(`could not activate ${r.id}: ${err.message}`)));
+    for (const el of [report, act]) { const td = document.createElement("td"); td.append(el); tr.append(td); }
+    body.append(tr);
+  }
+}
+
+function refreshCalibrations() {
+  return call("calibration.list").then(renderCalibrations).catch((err) => problem(err.message));
+}
+
 function onEvent(ev) {
   switch (ev.ev) {
+    case "calibration_finished":
+      $("#calibration-line").textContent = `calibration ${ev.id}: ${ev.lamps} lamps` + (ev.active ? ", now in force" : "")
+        + (ev.problems && ev.problems.length ? ` — ${ev.problems.join("; ")}` : "");
+      refreshCalibrations();
+      break;
+    case "calibration_failed": $("#calibration-line").textContent = `the calibration failed: ${ev.reason}`; break;
     case "session_started": beginSession(ev.session, ev.object); break;
     case "frame_captured": lampState(ev.lamp, ev.status === "OK" ? "fired" : "failed"); break;
     case "retry": lampState(ev.lamp, "reshot"); break;
@@ -212,6 +246,18 @@ function wire() {
     if (f.get("notes")) params.notes = f.get("notes");
     problem("");
     call("session.start", params).catch((err) => problem(`could not start: ${err.message}`));
+  });
+  $("#calibrate-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const f = new FormData(e.target);
+    const params = { target: f.get("target") };
+    if (params.target === "spheres") params.sphere_diameter_mm = Number(f.get("sphere_diameter_mm"));
+    const lamps = String(f.get("lamps") || "").split(",").map((x) => x.trim()).filter(Boolean);
+    if (lamps.length) params.lamps = lamps.map(Number);
+    problem("");
+    call("calibration.run", params)
+      .then((job) => { $("#calibration-line").textContent = `calibration (${job.target}) queued as job ${job.job}`; })
+      .catch((err) => problem(`could not calibrate: ${err.message}`));
   });
   $("#abort").addEventListener("click", () => call("session.abort").catch((err) => problem(err.message)));
   $("#resume").addEventListener("click", () => {

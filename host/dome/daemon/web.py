@@ -57,6 +57,7 @@ class Console:
         return tornado.web.Application([
             (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args), (r"/favicon\.ico", NoIcon, args),
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
+            (r"/calibration/([^/]+)/report\.html", CalibrationReport, args),
             (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f32", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
@@ -231,6 +232,17 @@ class Thumb(_Guarded):
             raise tornado.web.HTTPError(400, str(exc)) from None
         self.set_header("Content-Type", "image/jpeg")
         self.write(data)
+
+
+class CalibrationReport(_Guarded):
+    def get(self, cal_id):
+        for v in self.console.d.store.versions():
+            if v["id"] == cal_id and v.get("report") and Path(v["report"]).exists():
+                self.set_header("Content-Type", "text/html; charset=utf-8")
+                self.set_header("Content-Security-Policy", "default-src 'self' data:; style-src 'self' 'unsafe-inline'")
+                self.write(Path(v["report"]).read_bytes())
+                return
+        raise tornado.web.HTTPError(404, f"no calibration report {cal_id!r}")
 
 
 class FitMeta(_Guarded):
