@@ -66,6 +66,8 @@ def test_capture_watched_in_the_browser(console, relief):
         page.click("#start")                                                      # refused by the form: no object
         page.fill("input[name=object]", "coin in the browser")
         page.click("#start")
+        other = browser.new_page(bypass_csp=True)                                 # a second watcher
+        other.goto(url + "/#capture")
         page.wait_for_function("document.querySelectorAll('#lamp-map circle.verified').length >= 12")
         page.reload()                                                             # mid-session: the snapshot
         page.wait_for_selector("#link.up")
@@ -74,6 +76,9 @@ def test_capture_watched_in_the_browser(console, relief):
         page.wait_for_function(f"document.querySelectorAll('#lamp-map circle.verified').length === {n}",
                                timeout=120_000)
         page.screenshot(path=str(SHOTS / "capture.png"))
+        other.wait_for_function(f"document.querySelectorAll('#lamp-map circle.verified').length === {n}")
+        assert other.get_attribute("#session-line", "data-session") == page.get_attribute("#session-line",
+                                                                                          "data-session")
         sid = page.get_attribute("#session-line", "data-session")
         s = Session.open(sessions / sid)
         report = {r["lamp"]: r for r in s.verification_report()}
@@ -128,6 +133,16 @@ def test_capture_watched_in_the_browser(console, relief):
         print(f"viewer against dome relight: {psnr:.1f} dB")
         assert psnr >= 35, psnr
         page.screenshot(path=str(SHOTS / "viewer.png"))
+        # the session's fit report and exports, and nothing else of the computer's
+        assert _get(f"{url}/files/{sid}/export/dirs.lp")[0] == 200
+        assert _get(f"{url}/files/{sid}/export/dirs.lp")[2]["Content-Disposition"].startswith("attachment")
+        for bad in (f"/files/{sid}/fit/../session.json", f"/files/{sid}/export/%2e%2e/journal.jsonl",
+                    f"/files/{sid}/linear/lamp00.tif", "/files/..%2f..%2fetc/export/passwd"):
+            assert _get(url + bad)[0] == 404, bad
+        # a dropped socket: the page connects again by itself, from a snapshot
+        page.evaluate("state.ws.close()")
+        page.wait_for_selector("#link.down")
+        page.wait_for_selector("#link.up", timeout=15_000)
         # bad input from the page: the API's own error, shown
         page.click("button[data-page=capture]")
         page.evaluate("call('session.resume', {session_id: 'no-such-session'})"

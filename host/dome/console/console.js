@@ -167,6 +167,11 @@ function renderSessions(rows) {
     for (const v of [r.id, r.object, r.state + (r.reason ? `: ${r.reason}` : ""), `${r.frames}/${r.lamps}`, r.created]) {
       const td = document.createElement("td"); td.textContent = v; tr.append(td);
     }
+    const report = document.createElement("a");
+    report.href = `/files/${encodeURIComponent(r.id)}/fit/index.html`;
+    report.textContent = "fit report";
+    report.target = "_blank";
+    const td0 = document.createElement("td"); td0.append(report); tr.append(td0);
     const view = document.createElement("button");
     view.textContent = "view";
     view.addEventListener("click", () => {

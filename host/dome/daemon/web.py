@@ -58,6 +58,7 @@ class Console:
             (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args), (r"/favicon\.ico", NoIcon, args),
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
             (r"/calibration/([^/]+)/report\.html", CalibrationReport, args),
+            (r"/files/([^/]+)/((?:fit|export)/.+)", SessionFile, args),
             (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f32", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
@@ -243,6 +244,30 @@ class CalibrationReport(_Guarded):
                 self.write(Path(v["report"]).read_bytes())
                 return
         raise tornado.web.HTTPError(404, f"no calibration report {cal_id!r}")
+
+
+class SessionFile(_Guarded, tornado.web.StaticFileHandler):
+    """A session's fit report and exports (its fit/ and export/ folders), to look at and download; nothing
+    outside them."""
+
+    def initialize(self, console: Console, **_):
+        tornado.web.StaticFileHandler.initialize(self, console.d.cfg.sessions_dir)
+        self.console = console
+
+    async def get(self, session, rest, include_body=True):
+        try:
+            api.session_id("session", session)
+            root = api.session_dir(self.console.d, session).resolve()
+        except (RpcError, ParamError) as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        target = (root / rest).resolve()
+        if not (target.is_relative_to(root / "fit") or target.is_relative_to(root / "export")) or not target.is_file():
+            raise tornado.web.HTTPError(404, f"{rest}: not a file of the session's fit or exports")
+        if target.suffix in (".html", ".htm"):      # (a report's own inline styles and images)
+            self.set_header("Content-Security-Policy", "default-src 'self' data:; style-src 'self' 'unsafe-inline'")
+        elif target.suffix not in (".png", ".jpg", ".json", ".mp4", ".svg"):
+            self.set_header("Content-Disposition", f'attachment; filename="{target.name}"')
+        return await super().get(f"{session}/{rest}", include_body)
 
 
 class FitMeta(_Guarded):
