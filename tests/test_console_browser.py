@@ -62,6 +62,22 @@ def test_capture_watched_in_the_browser(console, relief):
         page.goto(url + "/#capture")
         page.wait_for_selector("#link.up")
         assert page.locator("#lamp-map circle").count() == n                    # the lamp map, from the daemon
+        # setting up the shot: the modelling light, a preview with its focus figure, a camera setting, the exposure
+        page.click("button[data-page=dome]")
+        page.click("[data-light='60']")
+        page.wait_for_function("document.getElementById('modlight').textContent === '60 %'")
+        page.click("#preview")
+        page.wait_for_function("document.getElementById('preview-image').naturalWidth > 0")
+        assert "best" in page.inner_text("#focus-figure")
+        page.select_option("select[data-setting='imgsettings/iso']", "200")
+        page.wait_for_function("document.querySelector(\"select[data-setting='imgsettings/iso']\").value === '200'")
+        page.select_option("select[data-setting='imgsettings/iso']", "100")
+        page.click("#exposure-check")
+        page.wait_for_function("document.getElementById('exposure-picture').naturalWidth > 0", timeout=60_000)
+        assert "lamp" in page.inner_text("#exposure-result")
+        page.screenshot(path=str(SHOTS / "dome.png"))
+        page.click("[data-light='0']")
+        page.click("button[data-page=capture]")
         page.fill("input[name=object]", "")
         page.click("#start")                                                      # refused by the form: no object
         page.fill("input[name=object]", "coin in the browser")
@@ -102,8 +118,6 @@ def test_capture_watched_in_the_browser(console, relief):
         page.click("button[data-page=sessions]")
         page.wait_for_selector(f"#sessions td:text('{sid}')")
         page.screenshot(path=str(SHOTS / "sessions.png"))
-        page.click("button[data-page=dome]")
-        page.screenshot(path=str(SHOTS / "dome.png"))
         # the viewer: the session fitted, relit in WebGL under a light, as `dome relight` renders it
         from dome.fit import FitParams
         from dome.fit.geometry import light_from_azel

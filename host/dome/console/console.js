@@ -62,6 +62,10 @@ function applySnapshot(s) {
   renderLampMap(s.lamps);
   renderSessions(s.sessions);
   refreshCalibrations();
+  if (!s.status.session) {          // (the camera and controller are the session's while it captures)
+    refreshCamera();
+    call("modlight.get").then((m) => { $("#modlight").textContent = m.level ? `${m.level} %` : "off"; }).catch(() => {});
+  }
   if (s.session) {
     beginSession(s.session.manifest.id, s.session.manifest.object);
     for (const row of s.session.verification) {
@@ -211,8 +215,65 @@ function refreshCalibrations() {
   return call("calibration.list").then(renderCalibrations).catch((err) => problem(err.message));
 }
 
+// ------------------------------------------------------------------ setting up the shot
+function showPreview(p) {
+  if (p.jpeg) $("#preview-image").src = `data:image/jpeg;base64,${p.jpeg}`;
+  $("#focus").value = p.best > 0 ? p.sharpness / p.best : 0;
+  $("#focus-figure").textContent = `${p.sharpness} (best ${p.best})`;
+}
+
+function refreshCamera() {
+  call("camera.config.get").then((settings) => {
+    const body = $("#camera-settings tbody");
+    body.replaceChildren();
+    for (const st of settings) {
+      const tr = document.createElement("tr");
+      const name = document.createElement("td"); name.textContent = st.label || st.name;
+      const cell = document.createElement("td");
+      if (st.choices && st.choices.length && !st.readonly) {
+        const sel = document.createElement("select");
+        sel.dataset.setting = st.name;
+        for (const c of st.choices) { const o = document.createElement("option"); o.textContent = c; o.selected = c === st.value; sel.append(o); }
+        sel.addEventListener("change", () => call("camera.config.set", { values: { [st.name]: sel.value } })
+          .then(refreshCamera).catch((err) => { problem(`the camera: ${err.message}`); refreshCamera(); }));
+        cell.append(sel);
+      } else cell.textContent = st.value;
+      tr.append(name, cell);
+      body.append(tr);
+    }
+  }).catch((err) => problem(`the camera: ${err.message}`));
+  call("camera.presets").then((presets) => {
+    const sel = $("#presets");
+    sel.replaceChildren();
+    for (const name of Object.keys(presets)) { const o = document.createElement("option"); o.textContent = name; sel.append(o); }
+  }).catch(() => {});
+}
+
+function showExposure(ev) {
+  const lamps = ev.lamps.map((l) => `lamp ${l.lamp}: ${l.verdict} (clipped ${(100 * l.clipped).toFixed(2)} %)`);
+  $("#exposure-result").textContent = `${ev.passed ? "passed" : "not passed"}: ${ev.recommendation} — ${lamps.join("; ")}`;
+  $("#exposure-picture").src = `/files/${encodeURIComponent(ev.session)}/exposure.png`;
+}
+
+function wireSetup() {
+  document.querySelectorAll("[data-light]").forEach((b) => b.addEventListener("click", () =>
+    call("modlight.set", { level: Number(b.dataset.light) }).catch((err) => problem(`the modelling light: ${err.message}`))));
+  $("#preview").addEventListener("click", () => call("camera.preview").then(showPreview)
+    .catch((err) => problem(`the preview: ${err.message}`)));
+  $("#liveview").addEventListener("click", () => call("camera.liveview.start").catch((err) => problem(`the live view: ${err.message}`)));
+  $("#liveview-stop").addEventListener("click", () => call("camera.liveview.stop").catch(() => {}));
+  $("#preset-apply").addEventListener("click", () => call("camera.preset.apply", { preset: $("#presets").value })
+    .then(refreshCamera).catch((err) => problem(`the preset: ${err.message}`)));
+  $("#exposure-check").addEventListener("click", () => call("exposure.check")
+    .then(() => { $("#exposure-result").textContent = "checking: the lowest, highest and brightest lamps are shot…"; })
+    .catch((err) => problem(`the exposure check: ${err.message}`)));
+}
+
 function onEvent(ev) {
   switch (ev.ev) {
+    case "modlight": $("#modlight").textContent = ev.level ? `${ev.level} %` : "off"; break;
+    case "preview": case "focus": showPreview(ev); break;
+    case "exposure_checked": showExposure(ev); break;
     case "calibration_finished":
       $("#calibration-line").textContent = `calibration ${ev.id}: ${ev.lamps} lamps` + (ev.active ? ", now in force" : "")
         + (ev.problems && ev.problems.length ? ` — ${ev.problems.join("; ")}` : "");
@@ -231,7 +292,7 @@ function onEvent(ev) {
         $("#resume").hidden = false;
       }
       break;
-    case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); break;
+    case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); refreshCamera(); break;
     case "warning":
       state.warnings.push(ev.reason || ev.what);
       { const li = document.createElement("li"); li.textContent = `${ev.what}: ${ev.reason || ""}`; $("#warnings").append(li); }
@@ -269,6 +330,7 @@ function wire() {
     call("session.resume", { session_id: state.session }).then(() => { $("#resume").hidden = true; })
       .catch((err) => problem(`could not resume: ${err.message}`));
   });
+  wireSetup();
   show((location.hash || "#capture").slice(1));
   connect();
 }

@@ -58,7 +58,7 @@ class Console:
             (r"/", Page, args), (r"/login", Login, args), (r"/ws", Socket, args), (r"/favicon\.ico", NoIcon, args),
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
             (r"/calibration/([^/]+)/report\.html", CalibrationReport, args),
-            (r"/files/([^/]+)/((?:fit|export)/.+)", SessionFile, args),
+            (r"/files/([^/]+)/((?:fit|export)/.+|exposure\.png)", SessionFile, args),
             (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f32", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
@@ -247,8 +247,8 @@ class CalibrationReport(_Guarded):
 
 
 class SessionFile(_Guarded, tornado.web.StaticFileHandler):
-    """A session's fit report and exports (its fit/ and export/ folders), to look at and download; nothing
-    outside them."""
+    """A session's fit report and exports (its fit/ and export/ folders) and an exposure check's picture, to look at
+    and download; nothing else."""
 
     def initialize(self, console: Console, **_):
         tornado.web.StaticFileHandler.initialize(self, console.d.cfg.sessions_dir)
@@ -261,8 +261,9 @@ class SessionFile(_Guarded, tornado.web.StaticFileHandler):
         except (RpcError, ParamError) as exc:
             raise tornado.web.HTTPError(404, str(exc)) from None
         target = (root / rest).resolve()
-        if not (target.is_relative_to(root / "fit") or target.is_relative_to(root / "export")) or not target.is_file():
-            raise tornado.web.HTTPError(404, f"{rest}: not a file of the session's fit or exports")
+        if not (target.is_relative_to(root / "fit") or target.is_relative_to(root / "export")
+                or target == root / "exposure.png") or not target.is_file():
+            raise tornado.web.HTTPError(404, f"{rest}: not a file of the session's fit, exports or exposure check")
         if target.suffix in (".html", ".htm"):      # (a report's own inline styles and images)
             self.set_header("Content-Security-Policy", "default-src 'self' data:; style-src 'self' 'unsafe-inline'")
         elif target.suffix not in (".png", ".jpg", ".json", ".mp4", ".svg"):
