@@ -147,6 +147,18 @@ def test_capture_watched_in_the_browser(console, relief):
         print(f"viewer against dome relight: {psnr:.1f} dB")
         assert psnr >= 35, psnr
         page.screenshot(path=str(SHOTS / "viewer.png"))
+        # deep zoom: opened at a coarser level (as a large fit opens), then zoomed in 2x: the part on screen comes
+        # from the fit's own pixels, as `dome relight` renders them
+        page.evaluate(f"window.viewer.open('{sid}', 80)")
+        assert page.evaluate("[window.viewer.meta.overview, window.viewer.size]") == [1, [80, 60]]
+        page.evaluate("window.viewer.setLight(30, 40)")
+        page.evaluate("window.viewer.setView(2, [0, 0])")
+        assert page.evaluate("window.viewer.detail.level") == 0
+        w2, h2, rgba2 = page.evaluate("window.viewer.pixels()")
+        zoomed = np.array(rgba2, dtype=np.float64).reshape(h2, w2, 4)[..., :3]
+        part = (slice(0, h2), slice(0, w2))
+        mse = float(((zoomed - want[part]) ** 2)[valid[part]].mean())
+        assert 10 * np.log10(255 ** 2 / max(mse, 1e-9)) >= 35
         # the session's fit report and exports, and nothing else of the computer's
         assert _get(f"{url}/files/{sid}/export/dirs.lp")[0] == 200
         assert _get(f"{url}/files/{sid}/export/dirs.lp")[2]["Content-Disposition"].startswith("attachment")

@@ -1,5 +1,6 @@
 // The viewer: a session's fit relit in WebGL 2 from its maps, by the model `dome relight` uses (fit/relight.py,
-// Eq. 3 with the ambient floor; far light, no cast shadows), or one of the maps shown as it is.
+// Eq. 3 with the ambient floor; far light, no cast shadows), or one of the maps shown as it is. A large fit opens
+// at a small level of its pyramid (fit/pyramid.py); zoomed in, the part on screen is read from a finer one.
 "use strict";
 
 const VERTEX = `#version 300 es
@@ -9,13 +10,14 @@ void main() { gl_Position = vec4(p, 0.0, 1.0); }`;
 const FRAGMENT = `#version 300 es
 precision highp float;
 precision highp sampler2D;
-uniform sampler2D uNormal, uAlbedo, uAxis, uSpec, uLobe, uAmbient;
-uniform bool uHasAmbient;
+uniform sampler2D oNormal, oAlbedo, oAxis, oSpec, oLobe, oAmbient;   // the overview level
+uniform sampler2D dNormal, dAlbedo, dAxis, dSpec, dLobe, dAmbient;   // a finer level's window (the part on screen)
+uniform bool uHasAmbient, uHasDetail;
 uniform vec3 uLight;
-uniform int uMode;
+uniform int uMode, uDetailScale;
 uniform float uExposure, uZoom;
 uniform vec2 uOffset;
-uniform ivec2 uSize;
+uniform ivec2 uSize, uDetailOrigin, uDetailSize;
 out vec4 colour;
 const vec3 LUMA = vec3(0.2126, 0.7152, 0.0722);
 const float SPECULAR_COLOUR_MIN = 0.1;      // (kernels/relighting.py)
@@ -25,27 +27,24 @@ vec3 srgb(vec3 v) {
   return mix(1.055 * pow(v, vec3(1.0 / 2.4)) - 0.055, v * 12.92, vec3(lessThanEqual(v, vec3(0.0031308))));
 }
 
-void main() {
-  vec2 px = (vec2(gl_FragCoord.x, float(uSize.y) * uZoom - gl_FragCoord.y) - uOffset) / uZoom;
-  ivec2 at = ivec2(floor(px));
-  if (at.x < 0 || at.y < 0 || at.x >= uSize.x || at.y >= uSize.y) { colour = vec4(0.1, 0.1, 0.1, 1.0); return; }
-  vec3 n = texelFetch(uNormal, at, 0).xyz;
-  vec3 a = texelFetch(uAlbedo, at, 0).rgb;
-  if (any(isnan(n)) || any(isnan(a))) { colour = vec4(0.0, 0.0, 0.0, 1.0); return; }
-  vec4 lobe = texelFetch(uLobe, at, 0);
-  vec3 ax = texelFetch(uAxis, at, 0).xyz;
-  vec3 out_;
-  if (uMode == 1) { out_ = (n + 1.0) * 0.5; colour = vec4(out_, 1.0); return; }
-  if (uMode == 2) { out_ = a * uExposure; colour = vec4(srgb(out_), 1.0); return; }
-  if (uMode == 3) { float g = isnan(lobe.x) ? 0.0 : log(max(lobe.x, 1.0)) / log(100.0); colour = vec4(vec3(g), 1.0); return; }
-  if (uMode == 4) { float w = degrees(acos(clamp(ax.z, -1.0, 1.0))) / 45.0; colour = vec4(vec3(clamp(w, 0.0, 1.0)), 1.0); return; }
-  vec3 s = texelFetch(uSpec, at, 0).rgb;
+vec4 shade(sampler2D N, sampler2D A, sampler2D X, sampler2D S, sampler2D B, sampler2D M, ivec2 at) {
+  vec3 n = texelFetch(N, at, 0).xyz;
+  vec3 a = texelFetch(A, at, 0).rgb;
+  if (any(isnan(n)) || any(isnan(a))) return vec4(0.0, 0.0, 0.0, 1.0);
+  vec4 lobe = texelFetch(B, at, 0);
+  vec3 ax = texelFetch(X, at, 0).xyz;
+  if (uMode == 1) return vec4((n + 1.0) * 0.5, 1.0);
+  if (uMode == 2) return vec4(srgb(a * uExposure), 1.0);
+  if (uMode == 3) { float g = isnan(lobe.x) ? 0.0 : log(max(lobe.x, 1.0)) / log(100.0); return vec4(vec3(g), 1.0); }
+  if (uMode == 4) { float w = degrees(acos(clamp(ax.z, -1.0, 1.0))) / 45.0; return vec4(vec3(clamp(w, 0.0, 1.0)), 1.0); }
+  vec3 s = texelFetch(S, at, 0).rgb;
   float am = dot(LUMA, a), sm = dot(LUMA, s);
   if (!(sm > SPECULAR_COLOUR_MIN * am)) s = a; else s *= (sm > 1e-9 ? am / sm : 0.0);
-  vec3 floorLight = uHasAmbient ? texelFetch(uAmbient, at, 0).rgb : vec3(0.0);
+  vec3 floorLight = uHasAmbient ? texelFetch(M, at, 0).rgb : vec3(0.0);
   if (any(isnan(floorLight))) floorLight = vec3(0.0);
   float ln = dot(uLight, n);
-  if (ln <= 0.0) { out_ = floorLight; }
+  vec3 light;
+  if (ln <= 0.0) { light = floorLight; }
   else {
     float pa = lobe.x, ps = lobe.y, f1 = 0.0;
     if (ps > 0.0 && !isnan(pa) && !isnan(ps)) {
@@ -53,49 +52,121 @@ void main() {
       float t = w / ps;
       f1 = pa / (1.0 + t * t) + lobe.z * w + lobe.w - 1.0;
     }
-    out_ = max(ln * max(a + f1 * s, 0.0), floorLight);
+    light = max(ln * max(a + f1 * s, 0.0), floorLight);
   }
-  colour = vec4(srgb(out_ * uExposure), 1.0);
+  return vec4(srgb(light * uExposure), 1.0);
+}
+
+void main() {
+  vec2 po = (vec2(gl_FragCoord.x, float(uSize.y) - gl_FragCoord.y) - uOffset) / uZoom;   // overview pixels
+  if (uHasDetail) {
+    ivec2 at = ivec2(floor(po * float(uDetailScale))) - uDetailOrigin;
+    if (all(greaterThanEqual(at, ivec2(0))) && all(lessThan(at, uDetailSize))) {
+      colour = shade(dNormal, dAlbedo, dAxis, dSpec, dLobe, dAmbient, at);
+      return;
+    }
+  }
+  ivec2 at = ivec2(floor(po));
+  if (at.x < 0 || at.y < 0 || at.x >= uSize.x || at.y >= uSize.y) { colour = vec4(0.1, 0.1, 0.1, 1.0); return; }
+  colour = shade(oNormal, oAlbedo, oAxis, oSpec, oLobe, oAmbient, at);
 }`;
+
+const MAPS = ["normal", "albedo", "axis", "specular_colour", "lobe", "ambient"];
+const UNIFORMS = { normal: "Normal", albedo: "Albedo", axis: "Axis", specular_colour: "Spec", lobe: "Lobe",
+                   ambient: "Ambient" };
 
 const viewer = {
   gl: null, prog: null, size: [0, 0], light: [0.5, 0.5, Math.SQRT1_2], az: 45, el: 45,
-  zoom: 1, offset: [0, 0], session: null, ready: false,
+  zoom: 1, offset: [0, 0], session: null, ready: false, meta: null, detail: null, pendingDetail: null,
 
-  async open(session) {
+  // Open a session's fit at its overview level (the finest no wider than maxWidth, 1024 px by default).
+  async open(session, maxWidth = 1024) {
     const canvas = document.getElementById("viewer");
-    const meta = await (await fetchOk(`/fit/${encodeURIComponent(session)}/meta.json`)).json();
+    const meta = await (await fetchOk(`/fit/${encodeURIComponent(session)}/meta.json?max=${maxWidth}`)).json();
     const gl = this.gl || canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
     if (!gl) throw new Error("this browser has no WebGL 2");
     this.gl = gl;
-    canvas.width = meta.width;
-    canvas.height = meta.height;
-    this.size = [meta.width, meta.height];
-    this.zoom = 1; this.offset = [0, 0];
+    this.meta = meta;
+    const [w, h] = meta.levels[meta.overview];
+    canvas.width = w;
+    canvas.height = h;
+    this.size = [w, h];
+    this.zoom = 1; this.offset = [0, 0]; this.detail = null;
     if (!this.prog) this.prog = program(gl);
     gl.useProgram(this.prog);
-    const units = { normal: "uNormal", albedo: "uAlbedo", axis: "uAxis", specular_colour: "uSpec", lobe: "uLobe",
-                    ambient: "uAmbient" };
-    let unit = 0;
-    for (const [name, uniform] of Object.entries(units)) {
-      const have = meta.maps.includes(name);
-      const data = have ? new Float32Array(await (await fetchOk(`/fit/${encodeURIComponent(session)}/${name}.f32`)).arrayBuffer())
-                        : new Float32Array(meta.width * meta.height * 3);
-      const channels = name === "lobe" ? 4 : 3;
-      gl.activeTexture(gl.TEXTURE0 + unit);
+    this.session = session;
+    const maps = await this.fetchLevel(meta.overview, null);
+    this.upload("o", 0, maps, w, h);
+    gl.uniform1i(gl.getUniformLocation(this.prog, "uHasAmbient"), meta.maps.includes("ambient") ? 1 : 0);
+    gl.uniform1i(gl.getUniformLocation(this.prog, "uHasDetail"), 0);
+    this.ready = true;
+    this.draw();
+  },
+
+  async fetchLevel(level, win) {
+    const q = win ? `&x=${win[0]}&y=${win[1]}&w=${win[2]}&h=${win[3]}` : "";
+    const out = {};
+    await Promise.all(MAPS.filter((m) => this.meta.maps.includes(m)).map(async (m) => {
+      const r = await fetchOk(`/fit/${encodeURIComponent(this.session)}/${m}.f16?level=${level}${q}`);
+      out[m] = { data: new Uint16Array(await r.arrayBuffer()), w: Number(r.headers.get("X-Width")),
+                 h: Number(r.headers.get("X-Height")) };
+    }));
+    return out;
+  },
+
+  // Six textures from `first` on, named prefix + Normal, Albedo, ...; a missing map is zeros.
+  upload(prefix, first, maps, w, h) {
+    const gl = this.gl;
+    MAPS.forEach((m, i) => {
+      const channels = m === "lobe" ? 4 : 3;
+      const data = maps[m] ? maps[m].data : new Uint16Array(w * h * channels);
+      gl.activeTexture(gl.TEXTURE0 + first + i);
       gl.bindTexture(gl.TEXTURE_2D, gl.createTexture());
       gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
       gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
       gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-      gl.texImage2D(gl.TEXTURE_2D, 0, channels === 4 ? gl.RGBA32F : gl.RGB32F, meta.width, meta.height, 0,
-                    channels === 4 ? gl.RGBA : gl.RGB, gl.FLOAT, data);
-      gl.uniform1i(gl.getUniformLocation(this.prog, uniform), unit);
-      if (name === "ambient") gl.uniform1i(gl.getUniformLocation(this.prog, "uHasAmbient"), have ? 1 : 0);
-      unit++;
+      gl.texImage2D(gl.TEXTURE_2D, 0, channels === 4 ? gl.RGBA16F : gl.RGB16F, w, h, 0,
+                    channels === 4 ? gl.RGBA : gl.RGB, gl.HALF_FLOAT, data);
+      gl.uniform1i(gl.getUniformLocation(this.prog, prefix + UNIFORMS[m]), first + i);
+    });
+  },
+
+  // Zoomed in past the overview's own pixels: the finer level's pixels for the part on screen (deep zoom).
+  async refineDetail() {
+    const meta = this.meta;
+    const step = Math.floor(Math.log2(this.zoom));
+    const level = Math.max(0, meta.overview - step);
+    if (level === meta.overview) {
+      this.detail = null;
+      this.gl.uniform1i(this.gl.getUniformLocation(this.prog, "uHasDetail"), 0);
+      this.draw();
+      return;
     }
-    this.session = session;
-    this.ready = true;
+    const scale = 2 ** (meta.overview - level), [w, h] = this.size, pad = 8;
+    const x0 = Math.max(0, Math.floor((-this.offset[0] / this.zoom) * scale) - pad);
+    const y0 = Math.max(0, Math.floor((-this.offset[1] / this.zoom) * scale) - pad);
+    const x1 = Math.ceil(((w - this.offset[0]) / this.zoom) * scale) + pad;
+    const y1 = Math.ceil(((h - this.offset[1]) / this.zoom) * scale) + pad;
+    const ticket = Symbol("detail");
+    this.pendingDetail = ticket;
+    const maps = await this.fetchLevel(level, [x0, y0, x1 - x0, y1 - y0]);
+    if (this.pendingDetail !== ticket) return;          // (a newer request superseded it)
+    const dw = maps.normal.w, dh = maps.normal.h;
+    const gl = this.gl;
+    this.upload("d", 6, maps, dw, dh);
+    gl.uniform1i(gl.getUniformLocation(this.prog, "uHasDetail"), 1);
+    gl.uniform1i(gl.getUniformLocation(this.prog, "uDetailScale"), scale);
+    gl.uniform2iv(gl.getUniformLocation(this.prog, "uDetailOrigin"), [x0, y0]);
+    gl.uniform2iv(gl.getUniformLocation(this.prog, "uDetailSize"), [dw, dh]);
+    this.detail = { level, x0, y0, w: dw, h: dh };
     this.draw();
+  },
+
+  async setView(zoom, offset) {
+    this.zoom = Math.min(64, Math.max(1, zoom));
+    this.offset = offset;
+    this.draw();
+    await this.refineDetail();
   },
 
   setLight(azDeg, elDeg) {
@@ -154,6 +225,12 @@ function program(gl) {
   return p;
 }
 
+let laterTimer = null;
+function later(f) {               // (the finer level is asked for once the view has settled)
+  clearTimeout(laterTimer);
+  laterTimer = setTimeout(() => f().catch((err) => problem(`the viewer: ${err.message}`)), 150);
+}
+
 async function fetchOk(url) {
   const r = await fetch(url);
   if (!r.ok) throw new Error(`${url}: ${(await r.text()).trim()}`);
@@ -179,6 +256,7 @@ function wireViewer() {
       viewer.offset = [viewer.offset[0] + (e.clientX - dragging.x) * k, viewer.offset[1] + (e.clientY - dragging.y) * k];
       dragging.x = e.clientX; dragging.y = e.clientY;
       viewer.draw();
+      later(() => viewer.refineDetail());
       return;
     }
     const x = 2 * (e.clientX - box.left) / box.width - 1, y = 1 - 2 * (e.clientY - box.top) / box.height;
@@ -187,8 +265,9 @@ function wireViewer() {
   });
   canvas.addEventListener("wheel", (e) => {
     e.preventDefault();
-    viewer.zoom = Math.min(16, Math.max(1, viewer.zoom * (e.deltaY < 0 ? 1.25 : 0.8)));
+    viewer.zoom = Math.min(64, Math.max(1, viewer.zoom * (e.deltaY < 0 ? 1.25 : 0.8)));
     viewer.draw();
+    later(() => viewer.refineDetail());
   }, { passive: false });
 }
 

@@ -202,6 +202,7 @@ def fit(d, session: Session, job: Job):
     frame is safe) with the reason and the command to retry."""
     from ..fit import fit_stack
     from ..fit.params import FitParams
+    from ..fit.pyramid import build as build_pyramid
     from ..fit.report import write_report
 
     session.set_state("fitting")
@@ -216,6 +217,7 @@ def fit(d, session: Session, job: Job):
     try:
         res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params), progress=progress)
         write_report(session.root / "fit")
+        build_pyramid(session.root / "fit")     # (the console's viewer opens a large fit at once from it)
         session.set_state("done")
         d.publish({"ev": "fit_finished", "job": job.job, "session": session.id, "folder": str(session.root / "fit"),
                    "seconds": round(res.seconds, 2)})

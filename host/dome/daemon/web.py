@@ -59,7 +59,7 @@ class Console:
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
             (r"/calibration/([^/]+)/report\.html", CalibrationReport, args),
             (r"/files/([^/]+)/((?:fit|export)/.+|exposure\.png)", SessionFile, args),
-            (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f32", FitMap, args),
+            (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f16", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
 
@@ -140,11 +140,10 @@ class Console:
 
 
     # ------------------------------------------------------------------ the viewer's maps
-    VIEWER_MAPS = ("normal", "albedo", "axis", "specular_colour", "lobe", "ambient")
 
-    def fitted(self, session: str):
-        """A session's fit (fit/relight.FittedMaps), read once per fit (its fit.json's modification time)."""
-        from ..fit.relight import load_maps
+    def pyramid(self, session: str):
+        """A session's fit as fit/pyramid.Pyramid, read once per fit (its fit.json's modification time)."""
+        from ..fit.pyramid import Pyramid
 
         api.session_id("session", session)
         fit_dir = api.session_dir(self.d, session) / "fit"
@@ -152,27 +151,27 @@ class Console:
             raise RpcError(NOT_FOUND, f"session {session} has no fit yet (`dome fit {session}`)")
         key = (session, (fit_dir / "fit.json").stat().st_mtime_ns)
         if self._fit_key != key:
-            self._fit, self._fit_key = load_maps(fit_dir), key
+            self._fit, self._fit_key = Pyramid(fit_dir), key
         return self._fit
 
-    def fit_meta(self, session: str) -> dict:
-        m = self.fitted(session)
-        h, w = m.shape
-        return {"width": w, "height": h, "maps": [k for k in self.VIEWER_MAPS if self._map(m, k) is not None],
-                "near": bool(m.manifest.get("geometry", {}).get("near"))}
+    def fit_meta(self, session: str, max_width: int) -> dict:
+        pyr = self.pyramid(session)
+        top = pyr.level_for(max(16, min(max_width, 8192)))
+        w, h = pyr.size(0)
+        return {"width": w, "height": h, "maps": list(pyr.names), "overview": top,
+                "levels": [list(pyr.size(k)) for k in range(top + 1)],
+                "near": bool(pyr.manifest.get("geometry", {}).get("near"))}
 
-    @staticmethod
-    def _map(m, name: str):
-        return getattr(m, name, None)
-
-    def fit_map(self, session: str, name: str) -> bytes:
-        """One map as little-endian float32, rows from the top, RGB (RGBA for the lobe: pa, ps, fa, fs)."""
-        if name not in self.VIEWER_MAPS:
-            raise RpcError(NOT_FOUND, f"no map {name!r}: one of {', '.join(self.VIEWER_MAPS)}")
-        arr = self._map(self.fitted(session), name)
-        if arr is None:
-            raise RpcError(NOT_FOUND, f"this fit has no {name} map")
-        return np.nan_to_num(np.ascontiguousarray(arr, dtype="<f4"), nan=0.0).tobytes()
+    def fit_map(self, session: str, name: str, level: int, window: tuple | None) -> tuple[bytes, int, int]:
+        """One map of a level (or its window x, y, w, h) as little-endian float16, rows from the top, RGB (RGBA for
+        the lobe: pa, ps, fa, fs): (bytes, width, height)."""
+        pyr = self.pyramid(session)
+        if name not in pyr.names:
+            raise RpcError(NOT_FOUND, f"this fit has no {name!r} map (it has {', '.join(pyr.names)})")
+        if not 0 <= level <= 16:
+            raise RpcError(NOT_FOUND, f"level {level}: 0 (the fit) to 16")
+        arr = pyr.window(name, level, *window) if window else pyr.level(level)[name]
+        return np.ascontiguousarray(arr, dtype="<f2").tobytes(), arr.shape[1], arr.shape[0]
 
 
 class _Guarded(tornado.web.RequestHandler):
@@ -273,8 +272,11 @@ class SessionFile(_Guarded, tornado.web.StaticFileHandler):
 
 class FitMeta(_Guarded):
     async def get(self, session):
+        from ..fit.pyramid import OVERVIEW_WIDTH
+
+        width = int(self.get_query_argument("max", str(OVERVIEW_WIDTH)) or OVERVIEW_WIDTH)
         try:
-            meta = await asyncio.get_running_loop().run_in_executor(None, self.console.fit_meta, session)
+            meta = await asyncio.get_running_loop().run_in_executor(None, self.console.fit_meta, session, width)
         except (RpcError, ParamError) as exc:
             raise tornado.web.HTTPError(404, str(exc)) from None
         self.write(meta)
@@ -283,10 +285,19 @@ class FitMeta(_Guarded):
 class FitMap(_Guarded):
     async def get(self, session, name):
         try:
-            data = await asyncio.get_running_loop().run_in_executor(None, self.console.fit_map, session, name)
+            level = int(self.get_query_argument("level", "0"))
+            box = [self.get_query_argument(k, None) for k in ("x", "y", "w", "h")]
+            window = tuple(int(v) for v in box) if all(v is not None for v in box) else None
+        except ValueError:
+            raise tornado.web.HTTPError(400, "level, x, y, w, h: whole numbers") from None
+        try:
+            data, w, h = await asyncio.get_running_loop().run_in_executor(
+                None, self.console.fit_map, session, name, level, window)
         except (RpcError, ParamError) as exc:
             raise tornado.web.HTTPError(404, str(exc)) from None
         self.set_header("Content-Type", "application/octet-stream")
+        self.set_header("X-Width", str(w))
+        self.set_header("X-Height", str(h))
         self.write(data)
 
 

@@ -38,6 +38,7 @@ def _param(text: str):
 def cmd_fit(args) -> int:
     from .params import FitParams
     from .pipeline import fit_stack
+    from .pyramid import build as build_pyramid
     from .report import write_report
     from .strips import FitError
 
@@ -55,6 +56,7 @@ def cmd_fit(args) -> int:
         moved = _lamp_check(out) if args.check_lamps else []
         if not args.no_report:
             write_report(out)
+            build_pyramid(out)          # (the web console's viewer opens a large fit at once from it)
     except (FitError, StackError, ValueError, TypeError) as exc:
         print(f"dome fit: {exc}", file=sys.stderr)
         return 2
