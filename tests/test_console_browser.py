@@ -117,6 +117,9 @@ def test_capture_watched_in_the_browser(console, relief):
         assert 10 * np.log10(1 / mse) > 30                                        # the frame itself, as JPEG
         page.click("button[data-page=sessions]")
         page.wait_for_selector(f"#sessions td:text('{sid}')")
+        page.click(f"#sessions tr:has(td:text('{sid}')) button:text('frames')")
+        page.wait_for_function(f"document.querySelectorAll('#detail-frames tbody tr').length === {n}")
+        assert page.locator("#detail-thumbs img").count() == sum(r["status"] == "ok" for r in report.values())
         page.screenshot(path=str(SHOTS / "sessions.png"))
         # the viewer: the session fitted, relit in WebGL under a light, as `dome relight` renders it
         from dome.fit import FitParams
@@ -128,6 +131,9 @@ def test_capture_watched_in_the_browser(console, relief):
         while Session.open(s.root, check_files=False).state != "done":
             assert time.monotonic() < deadline, "the session did not finish"
             time.sleep(0.1)
+        s = Session.open(s.root)
+        assert s.check_shots
+        page.wait_for_function(f"document.querySelectorAll('#checks tbody tr').length === {len(s.check_shots)}")
         fit_stack(s.root, s.root / "fit", FitParams.from_dict({"write_visibility": False}))
         page.click("button[data-page=viewer]")
         page.fill("#viewer-session", sid)

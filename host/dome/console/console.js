@@ -73,6 +73,7 @@ function applySnapshot(s) {
       else if (row.status === "failed") verified(row.lamp, false, row.shift_px, row.reason);
     }
     for (const lamp of Object.keys(s.session.manifest.brackets || {})) lampClass(Number(lamp), "bracketed", true);
+    for (const c of s.session.check_shots) checkShot(c);
   }
 }
 
@@ -136,6 +137,7 @@ function beginSession(id, object) {
   $("#resume").hidden = true;
   $("#thumbs").replaceChildren();
   $("#frames tbody").replaceChildren();
+  $("#checks tbody").replaceChildren();
   for (const l of state.lamps) lampState(l.lamp, "pending");
   document.querySelectorAll("#lamp-map circle").forEach((c) => c.classList.remove("bracketed"));
 }
@@ -163,6 +165,47 @@ function verified(lamp, ok, shift, reason) {
   }
 }
 
+function row(cells) {
+  const tr = document.createElement("tr");
+  for (const v of cells) { const td = document.createElement("td"); td.textContent = v; tr.append(td); }
+  return tr;
+}
+
+function checkShot(c) {
+  const shift = c.shift_px === null || c.shift_px === undefined ? "–" : Number(c.shift_px).toFixed(3);
+  $("#checks tbody").append(row([`lamp ${c.lamp} again`, c.status, shift, c.reason || ""]));
+}
+
+// A session's frames and verification, thumbnails, and its fit report and exports.
+async function showSession(id) {
+  const s = await call("session.get", { session_id: id });
+  $("#session-detail").hidden = false;
+  $("#detail-title").textContent = `${id}: ${s.manifest.object}`;
+  $("#detail-line").textContent = `${s.manifest.state}${s.manifest.reason ? ": " + s.manifest.reason : ""}; ` +
+    `${s.verification.filter((r) => r.status === "ok").length} of ${s.verification.length} frames verified, ` +
+    `${s.check_shots.length} check shots`;
+  const thumbs = $("#detail-thumbs"), body = $("#detail-frames tbody");
+  thumbs.replaceChildren(); body.replaceChildren();
+  for (const r of s.verification) {
+    const shift = r.shift_px === null || r.shift_px === undefined ? "–" : Number(r.shift_px).toFixed(3);
+    body.append(row([r.lamp, r.status, shift, r.reason || ""]));
+    if (r.status === "ok") {
+      const img = document.createElement("img");
+      img.alt = `lamp ${r.lamp}`; img.loading = "lazy";
+      img.src = `/thumb/${encodeURIComponent(id)}/${r.lamp}.jpg`;
+      thumbs.append(img);
+    }
+  }
+  const list = $("#detail-exports");
+  list.replaceChildren();
+  for (const [href, text] of [[`fit/index.html`, "the fit's report"], ["export/dirs.lp", "dirs.lp (RTIBuilder, relight)"],
+                              ["export/lights.dome", "lights.dome (relight)"]]) {
+    const li = document.createElement("li"), a = document.createElement("a");
+    a.href = `/files/${encodeURIComponent(id)}/${href}`; a.textContent = text;
+    li.append(a); list.append(li);
+  }
+}
+
 function renderSessions(rows) {
   const body = $("#sessions tbody");
   body.replaceChildren();
@@ -176,6 +219,10 @@ function renderSessions(rows) {
     report.textContent = "fit report";
     report.target = "_blank";
     const td0 = document.createElement("td"); td0.append(report); tr.append(td0);
+    const open = document.createElement("button");
+    open.textContent = "frames";
+    open.addEventListener("click", () => showSession(r.id).catch((err) => problem(err.message)));
+    const tdo = document.createElement("td"); tdo.append(open); tr.append(tdo);
     const view = document.createElement("button");
     view.textContent = "view";
     view.addEventListener("click", () => {
@@ -283,6 +330,7 @@ function onEvent(ev) {
     case "session_started": beginSession(ev.session, ev.object); break;
     case "frame_captured": lampState(ev.lamp, ev.status === "OK" ? "fired" : "failed"); break;
     case "retry": lampState(ev.lamp, "reshot"); break;
+    case "check_shot_verified": checkShot(ev); break;
     case "frame_verified": verified(ev.lamp, ev.ok, ev.shift_px, ev.reason || ev.note); break;
     case "frame_bracketed": lampClass(ev.lamp, "bracketed", true); break;
     case "state":
