@@ -134,7 +134,7 @@ def test_capture_watched_in_the_browser(console, relief):
         s = Session.open(s.root)
         assert s.check_shots
         page.wait_for_function(f"document.querySelectorAll('#checks tbody tr').length === {len(s.check_shots)}")
-        fit_stack(s.root, s.root / "fit", FitParams.from_dict({"write_visibility": False}))
+        fit_stack(s.root, s.root / "fit", FitParams())
         page.click("button[data-page=viewer]")
         page.fill("#viewer-session", sid)
         page.click("#viewer-form button[type=submit]")
@@ -153,6 +153,17 @@ def test_capture_watched_in_the_browser(console, relief):
         print(f"viewer against dome relight: {psnr:.1f} dB")
         assert psnr >= 35, psnr
         page.screenshot(path=str(SHOTS / "viewer.png"))
+        # with the cast shadows the fit measured (its visibility map), as `dome relight` draws them
+        page.check("#viewer-shadows")
+        w, h, rgba = page.evaluate("window.viewer.pixels()")
+        shaded = np.array(rgba, dtype=np.float64).reshape(h, w, 4)[..., :3]
+        want_shadows = np.round(255 * st.linear_to_srgb(relight(load_maps(s.root / "fit"),
+                                                                light_from_azel(30, 40)[None])))
+        mse = float(((shaded - want_shadows) ** 2)[valid].mean())
+        print(f"viewer with cast shadows against dome relight: {10 * np.log10(255 ** 2 / max(mse, 1e-9)):.1f} dB")
+        assert 10 * np.log10(255 ** 2 / max(mse, 1e-9)) >= 35
+        assert float(np.abs(want_shadows - want)[valid].mean()) > 0.5       # (the shadows do change the picture)
+        page.uncheck("#viewer-shadows")
         # deep zoom: opened at a coarser level (as a large fit opens), then zoomed in 2x: the part on screen comes
         # from the fit's own pixels, as `dome relight` renders them
         page.evaluate(f"window.viewer.open('{sid}', 80)")

@@ -12,6 +12,12 @@ precision highp float;
 precision highp sampler2D;
 uniform sampler2D oNormal, oAlbedo, oAxis, oSpec, oLobe, oAmbient;   // the overview level
 uniform sampler2D dNormal, dAlbedo, dAxis, dSpec, dLobe, dAmbient;   // a finer level's window (the part on screen)
+uniform highp usampler2D v0, v1, v2, v3;   // the fit's visibility (level 0's window): 2 bits a lamp, 16 bytes a pixel
+uniform bool uShadows;
+uniform ivec4 uVisLamps;
+uniform vec4 uVisWeights;
+uniform ivec2 uVisOrigin, uVisSize;
+uniform int uOverviewScale;
 uniform bool uHasAmbient, uHasDetail;
 uniform vec3 uLight;
 uniform int uMode, uDetailScale;
@@ -27,7 +33,23 @@ vec3 srgb(vec3 v) {
   return mix(1.055 * pow(v, vec3(1.0 / 2.4)) - 0.055, v * 12.92, vec3(lessThanEqual(v, vec3(0.0031308))));
 }
 
-vec4 shade(sampler2D N, sampler2D A, sampler2D X, sampler2D S, sampler2D B, sampler2D M, ivec2 at) {
+// The light's visibility at a pixel of the fit (level 0): its nearest fitted lamps' levels, weighted
+// (relight.visibility_weights; kernels/relighting.light_visibility); 1 outside the window read, or without shadows.
+float visibility(ivec2 pf) {
+  ivec2 at = pf - uVisOrigin;
+  if (!uShadows || any(lessThan(at, ivec2(0))) || any(greaterThanEqual(at, uVisSize))) return 1.0;
+  float s = 0.0;
+  for (int i = 0; i < 4; i++) {
+    int k = uVisLamps[i], b = k / 4, t = b / 4, c = b % 4;
+    uvec4 v = t == 0 ? texelFetch(v0, at, 0) : t == 1 ? texelFetch(v1, at, 0) : t == 2 ? texelFetch(v2, at, 0)
+                     : texelFetch(v3, at, 0);
+    uint lev = (v[c] >> uint(2 * (k % 4))) & 3u;
+    s += uVisWeights[i] * float(lev);
+  }
+  return s / 3.0;
+}
+
+vec4 shade(sampler2D N, sampler2D A, sampler2D X, sampler2D S, sampler2D B, sampler2D M, ivec2 at, ivec2 pf) {
   vec3 n = texelFetch(N, at, 0).xyz;
   vec3 a = texelFetch(A, at, 0).rgb;
   if (any(isnan(n)) || any(isnan(a))) return vec4(0.0, 0.0, 0.0, 1.0);
@@ -52,7 +74,7 @@ vec4 shade(sampler2D N, sampler2D A, sampler2D X, sampler2D S, sampler2D B, samp
       float t = w / ps;
       f1 = pa / (1.0 + t * t) + lobe.z * w + lobe.w - 1.0;
     }
-    light = max(ln * max(a + f1 * s, 0.0), floorLight);
+    light = max(ln * visibility(pf) * max(a + f1 * s, 0.0), floorLight);
   }
   return vec4(srgb(light * uExposure), 1.0);
 }
@@ -62,13 +84,13 @@ void main() {
   if (uHasDetail) {
     ivec2 at = ivec2(floor(po * float(uDetailScale))) - uDetailOrigin;
     if (all(greaterThanEqual(at, ivec2(0))) && all(lessThan(at, uDetailSize))) {
-      colour = shade(dNormal, dAlbedo, dAxis, dSpec, dLobe, dAmbient, at);
+      colour = shade(dNormal, dAlbedo, dAxis, dSpec, dLobe, dAmbient, at, ivec2(floor(po * float(uOverviewScale))));
       return;
     }
   }
   ivec2 at = ivec2(floor(po));
   if (at.x < 0 || at.y < 0 || at.x >= uSize.x || at.y >= uSize.y) { colour = vec4(0.1, 0.1, 0.1, 1.0); return; }
-  colour = shade(oNormal, oAlbedo, oAxis, oSpec, oLobe, oAmbient, at);
+  colour = shade(oNormal, oAlbedo, oAxis, oSpec, oLobe, oAmbient, at, ivec2(floor(po * float(uOverviewScale))));
 }`;
 
 const MAPS = ["normal", "albedo", "axis", "specular_colour", "lobe", "ambient"];
@@ -78,6 +100,7 @@ const UNIFORMS = { normal: "Normal", albedo: "Albedo", axis: "Axis", specular_co
 const viewer = {
   gl: null, prog: null, size: [0, 0], light: [0.5, 0.5, Math.SQRT1_2], az: 45, el: 45,
   zoom: 1, offset: [0, 0], session: null, ready: false, meta: null, detail: null, pendingDetail: null,
+  shadows: false, visWindow: null,
 
   // Open a session's fit at its overview level (the finest no wider than maxWidth, 1024 px by default).
   async open(session, maxWidth = 1024) {
@@ -99,9 +122,40 @@ const viewer = {
     this.upload("o", 0, maps, w, h);
     gl.uniform1i(gl.getUniformLocation(this.prog, "uHasAmbient"), meta.maps.includes("ambient") ? 1 : 0);
     gl.uniform1i(gl.getUniformLocation(this.prog, "uHasDetail"), 0);
+    gl.uniform1i(gl.getUniformLocation(this.prog, "uOverviewScale"), 2 ** meta.overview);
+    for (let t = 0; t < 4; t++) gl.uniform1i(gl.getUniformLocation(this.prog, `v${t}`), 12 + t);
+    this.visWindow = null;
+    this.uploadVisibility(0, 0, 1, 1, new Uint8Array(16));       // (none yet: every unit bound)
+    if (meta.visibility && meta.overview === 0) await this.loadVisibility([0, 0, w, h]);
     this.ready = true;
     this.draw();
   },
+
+  // The fit's visibility for a window of its own pixels (cast shadows: shown where it is loaded, level 0).
+  async loadVisibility(win) {
+    const r = await fetchOk(`/fit/${encodeURIComponent(this.session)}/visibility.u8?x=${win[0]}&y=${win[1]}&w=${win[2]}&h=${win[3]}`);
+    const w = Number(r.headers.get("X-Width")), h = Number(r.headers.get("X-Height"));
+    this.uploadVisibility(win[0], win[1], w, h, new Uint8Array(await r.arrayBuffer()));
+  },
+
+  uploadVisibility(x0, y0, w, h, bytes) {
+    const gl = this.gl;
+    for (let t = 0; t < 4; t++) {
+      const part = new Uint8Array(w * h * 4);
+      for (let i = 0; i < w * h; i++) part.set(bytes.subarray(i * 16 + 4 * t, i * 16 + 4 * t + 4), i * 4);
+      gl.activeTexture(gl.TEXTURE0 + 12 + t);
+      gl.bindTexture(gl.TEXTURE_2D, gl.createTexture());
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+      gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+      gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA8UI, w, h, 0, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, part);
+    }
+    gl.uniform2iv(gl.getUniformLocation(this.prog, "uVisOrigin"), [x0, y0]);
+    gl.uniform2iv(gl.getUniformLocation(this.prog, "uVisSize"), [w, h]);
+    this.visWindow = [x0, y0, w, h];
+  },
+
+  setShadows(on) { this.shadows = on; this.draw(); },
 
   async fetchLevel(level, win) {
     const q = win ? `&x=${win[0]}&y=${win[1]}&w=${win[2]}&h=${win[3]}` : "";
@@ -159,6 +213,7 @@ const viewer = {
     gl.uniform2iv(gl.getUniformLocation(this.prog, "uDetailOrigin"), [x0, y0]);
     gl.uniform2iv(gl.getUniformLocation(this.prog, "uDetailSize"), [dw, dh]);
     this.detail = { level, x0, y0, w: dw, h: dh };
+    if (level === 0 && meta.visibility) await this.loadVisibility([x0, y0, dw, dh]);
     this.draw();
   },
 
@@ -188,6 +243,10 @@ const viewer = {
     gl.uniform1f(gl.getUniformLocation(p, "uZoom"), this.zoom);
     gl.uniform2fv(gl.getUniformLocation(p, "uOffset"), this.offset);
     gl.uniform2iv(gl.getUniformLocation(p, "uSize"), this.size);
+    const [lamps, weights] = nearestLamps(this.meta.lamp_directions || [], this.light);
+    gl.uniform1i(gl.getUniformLocation(p, "uShadows"), this.shadows && lamps.length === 4 ? 1 : 0);
+    gl.uniform4iv(gl.getUniformLocation(p, "uVisLamps"), lamps.length === 4 ? lamps : [0, 0, 0, 0]);
+    gl.uniform4fv(gl.getUniformLocation(p, "uVisWeights"), weights.length === 4 ? weights : [0, 0, 0, 0]);
     gl.drawArrays(gl.TRIANGLES, 0, 6);
   },
 
@@ -201,6 +260,24 @@ const viewer = {
     return [w, h, Array.from(top)];
   },
 };
+
+// A light's four nearest fitted lamps and their weights (relight.visibility_weights: the elevation counted twice,
+// weights 1/d^2 - 1/d5^2, so a shadow moves continuously as the light does).
+function nearestLamps(dirs, light, n = 4, elevationWeight = 2) {
+  if (dirs.length < n) return [[], []];
+  const deg = (x) => x * 180 / Math.PI;
+  const el = deg(Math.asin(Math.max(-1, Math.min(1, light[2]))));
+  const d = dirs.map((l, k) => {
+    const ang = deg(Math.acos(Math.max(-1, Math.min(1, l[0] * light[0] + l[1] * light[1] + l[2] * light[2]))));
+    const de = el - deg(Math.asin(Math.max(-1, Math.min(1, l[2]))));
+    return [Math.sqrt(ang * ang + (elevationWeight * elevationWeight - 1) * de * de), k];
+  }).sort((a, b) => a[0] - b[0] || a[1] - b[1]);
+  const a = d.slice(0, n + 1).map(([x]) => Math.max(x, 0.5));
+  let w = a.slice(0, n).map((x) => 1 / (x * x) - (d.length > n ? 1 / (a[n] * a[n]) : 0));
+  const total = w.reduce((s, x) => s + x, 0);
+  w = total > 0 ? w.map((x) => x / total) : w.map(() => 1 / n);
+  return [d.slice(0, n).map(([, k]) => k), w];
+}
 
 function program(gl) {
   const compile = (type, src) => {
@@ -245,6 +322,7 @@ function wireViewer() {
       .catch((err) => problem(`the viewer: ${err.message}`));
   });
   for (const id of ["viewer-mode", "viewer-exposure"]) document.getElementById(id).addEventListener("input", () => viewer.draw());
+  document.getElementById("viewer-shadows").addEventListener("change", (e) => viewer.setShadows(e.target.checked));
   let dragging = null;
   canvas.addEventListener("pointerdown", (e) => { dragging = { x: e.clientX, y: e.clientY, pan: e.shiftKey }; canvas.setPointerCapture(e.pointerId); });
   canvas.addEventListener("pointerup", () => { dragging = null; });

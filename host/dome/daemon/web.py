@@ -59,7 +59,8 @@ class Console:
             (r"/thumb/([^/]+)/([0-9]+)\.jpg", Thumb, args),
             (r"/calibration/([^/]+)/report\.html", CalibrationReport, args),
             (r"/files/([^/]+)/((?:fit|export)/.+|exposure\.png)", SessionFile, args),
-            (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/([a-z_]+)\.f16", FitMap, args),
+            (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/visibility\.u8", FitVisibility, args),
+            (r"/fit/([^/]+)/([a-z_]+)\.f16", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
         ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
 
@@ -158,9 +159,33 @@ class Console:
         pyr = self.pyramid(session)
         top = pyr.level_for(max(16, min(max_width, 8192)))
         w, h = pyr.size(0)
+        g = pyr.manifest.get("geometry", {})
+        lamps = np.asarray(g.get("lamps") or np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
+        if g.get("near"):          # (directions from the scene centre, as relight.FittedMaps.lamp_directions)
+            lamps = lamps - np.array([0.0, 0.0, g.get("surface_height_mm", 0.0)])
+        lamps = lamps / np.maximum(np.linalg.norm(lamps, axis=1, keepdims=True), 1e-12)
         return {"width": w, "height": h, "maps": list(pyr.names), "overview": top,
-                "levels": [list(pyr.size(k)) for k in range(top + 1)],
-                "near": bool(pyr.manifest.get("geometry", {}).get("near"))}
+                "levels": [list(pyr.size(k)) for k in range(top + 1)], "near": bool(g.get("near")),
+                "visibility": (pyr.fit_dir / "visibility.tif").exists(), "lamp_directions": lamps.round(6).tolist()}
+
+    def fit_visibility(self, session: str, window: tuple | None) -> tuple[bytes, int, int, int]:
+        """The fit's packed visibility (level 0; its window x, y, w, h), padded to 16 bytes a pixel (four RGBA
+        textures): (bytes, width, height, bytes per pixel as stored)."""
+        from ..fit.pyramid import visibility_rows
+
+        pyr = self.pyramid(session)
+        W, H = pyr.size(0)
+        x, y, w, h = window or (0, 0, W, H)
+        x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
+        vis = visibility_rows(pyr.fit_dir, y0, y1)
+        if vis is None:
+            raise RpcError(NOT_FOUND, "this fit has no visibility map (fit it again with write_visibility on)")
+        vis = vis[:, x0:x1]
+        if vis.shape[2] > 16:
+            raise RpcError(NOT_FOUND, f"the viewer shows cast shadows for up to 64 lamps, this fit has {4 * vis.shape[2]}")
+        padded = np.zeros(vis.shape[:2] + (16,), np.uint8)
+        padded[..., :vis.shape[2]] = vis
+        return padded.tobytes(), vis.shape[1], vis.shape[0], vis.shape[2]
 
     def fit_map(self, session: str, name: str, level: int, window: tuple | None) -> tuple[bytes, int, int]:
         """One map of a level (or its window x, y, w, h) as little-endian float16, rows from the top, RGB (RGBA for
@@ -293,6 +318,24 @@ class FitMap(_Guarded):
         try:
             data, w, h = await asyncio.get_running_loop().run_in_executor(
                 None, self.console.fit_map, session, name, level, window)
+        except (RpcError, ParamError) as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        self.set_header("Content-Type", "application/octet-stream")
+        self.set_header("X-Width", str(w))
+        self.set_header("X-Height", str(h))
+        self.write(data)
+
+
+class FitVisibility(_Guarded):
+    async def get(self, session):
+        try:
+            box = [self.get_query_argument(k, None) for k in ("x", "y", "w", "h")]
+            window = tuple(int(v) for v in box) if all(v is not None for v in box) else None
+        except ValueError:
+            raise tornado.web.HTTPError(400, "x, y, w, h: whole numbers") from None
+        try:
+            data, w, h, b = await asyncio.get_running_loop().run_in_executor(
+                None, self.console.fit_visibility, session, window)
         except (RpcError, ParamError) as exc:
             raise tornado.web.HTTPError(404, str(exc)) from None
         self.set_header("Content-Type", "application/octet-stream")

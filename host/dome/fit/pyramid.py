@@ -122,6 +122,25 @@ def _rows(path: Path, y0: int, y1: int) -> np.ndarray:
     return np.asarray(arr, dtype=np.float32).reshape(y1 - y0, spec.width, -1)
 
 
+def visibility_rows(fit_dir: Path, y0: int, y1: int) -> np.ndarray | None:
+    """Rows [y0, y1) of the fit's visibility.tif as (rows, W, B) uint8, packed as the fit writes it (B = lamps / 4:
+    2 bits a lamp); None when the fit has none. Level 0 only: packed levels do not average."""
+    import OpenImageIO as oiio
+
+    path = Path(fit_dir) / "visibility.tif"
+    if not path.exists():
+        return None
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ValueError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        arr = inp.read_scanlines(0, 0, y0, max(y0 + 1, y1), 0, 0, spec.nchannels, "uint8")
+    finally:
+        inp.close()
+    return np.asarray(arr, dtype=np.uint8).reshape(max(1, y1 - y0), spec.width, -1)[:max(0, y1 - y0)]
+
+
 OVERVIEW_WIDTH = 1024              # px: the level a fit opens at in the viewer is the finest no wider than this
 
 
