@@ -224,8 +224,9 @@ def advise(lamps: list[LampExposure], settings: list[dict], *, pulse_us: int, mi
         need = (f"{1 / hi:.0f}× less light for the highlights" if clips else "more light for the dark lamp")
         return ExposureAdvice(False, 1.0, f"{what}: it needs {need}, more than the other lamps allow (lamp "
                                           f"{worst_dark.lamp}'s median at {worst_dark.snr:.1f}× the noise floor): "
-                                          "the object's range is wider than one exposure; keep this one, or shoot "
-                                          "HDR (docs/exposure.md)")
+                                          "the object's range is wider than one exposure; keep this one: with "
+                                          "[capture] hdr = \"auto\" (the default) the clipped lamps are shot again "
+                                          "shorter and merged (HDR, docs/fitting.md)")
     lowering = bool(clips)
     phrases, apply, pulse = _options(lo, min(hi, 1.0) if lowering else hi, lowering, settings, pulse_us,
                                      min_pulse_us, max_pulse_us)
