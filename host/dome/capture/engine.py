@@ -503,19 +503,28 @@ class CaptureEngine:
         self._pending = Pending("check", r, ev.folder, ev.name, after=after)  # stored after NEXT, as a frame is
         return "advance"
 
+    def _extra_file(self, expected: bool, what: str):
+        """A bracket's or ambient frame's file, when one is expected: the camera's event, None when none came (or
+        the camera came back without it), "abort" when the camera went and did not come back (the session stops)."""
+        if not expected:
+            return None
+        try:
+            return self.watch.wait_file()
+        except CameraError as exc:
+            if not self.watch.wait_replug(exc):
+                self.trust.stop(f"the camera stopped answering at {what} and did not come back: reconnect it, then "
+                                "`dome resume`")
+                return "abort"
+            return None
+
     def _on_bracket(self, r: FrameResult) -> str:
         """A bracket: stored, merged and compared with its frame in the worker; one that did not fire or whose file
         did not come is only noted (the frame stays as shot)."""
         self.out.emit("bracket_captured", lamp=r.lamp, frame=r.frame, status=r.status,
                       pulse_us=self.brackets.pulses.get(r.frame))
-        try:
-            ev = self.watch.wait_file() if r.status == "OK" else None
-        except CameraError as exc:
-            if not self.watch.wait_replug(exc):
-                self.trust.stop(f"the camera stopped answering at lamp {r.lamp}'s bracket and did not come back: "
-                                "reconnect it, then `dome resume`")
-                return "abort"
-            ev = None
+        ev = self._extra_file(r.status == "OK", f"lamp {r.lamp}'s bracket")
+        if ev == "abort":
+            return "abort"
         if ev is None:
             self.watch.drain_stray_files()
             self._stray_possible = r.status == "OK"
@@ -536,14 +545,9 @@ class CaptureEngine:
         if r.status in ("NO_XSYNC", "DOUBLE_XSYNC") and r.attempt == 0:
             self.watch.drain_stray_files()
             return "repeat"
-        try:
-            ev = self.watch.wait_file() if r.status in ("OK", "STRAY_FLASH") else None
-        except CameraError as exc:
-            if not self.watch.wait_replug(exc):
-                self.trust.stop(f"the camera stopped answering at the {which} ambient frame and did not come back: "
-                                "reconnect it, then `dome resume`")
-                return "abort"
-            ev = None
+        ev = self._extra_file(r.status in ("OK", "STRAY_FLASH"), f"the {which} ambient frame")
+        if ev == "abort":
+            return "abort"
         if ev is not None and r.status != "OK":
             self.watch.drain_stray_files()      # (its file is taken off the camera's queue, not kept)
             ev = None

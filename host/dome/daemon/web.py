@@ -168,9 +168,9 @@ class Console:
                 "levels": [list(pyr.size(k)) for k in range(top + 1)], "near": bool(g.get("near")),
                 "visibility": (pyr.fit_dir / "visibility.tif").exists(), "lamp_directions": lamps.round(6).tolist()}
 
-    def fit_visibility(self, session: str, window: tuple | None) -> tuple[bytes, int, int, int]:
+    def fit_visibility(self, session: str, window: tuple | None) -> tuple[bytes, int, int]:
         """The fit's packed visibility (level 0; its window x, y, w, h), padded to 16 bytes a pixel (four RGBA
-        textures): (bytes, width, height, bytes per pixel as stored)."""
+        textures): (bytes, width, height)."""
         from ..fit.pyramid import visibility_rows
 
         pyr = self.pyramid(session)
@@ -185,7 +185,7 @@ class Console:
             raise RpcError(NOT_FOUND, f"the viewer shows cast shadows for up to 64 lamps, this fit has {4 * vis.shape[2]}")
         padded = np.zeros(vis.shape[:2] + (16,), np.uint8)
         padded[..., :vis.shape[2]] = vis
-        return padded.tobytes(), vis.shape[1], vis.shape[0], vis.shape[2]
+        return padded.tobytes(), vis.shape[1], vis.shape[0]
 
     def fit_map(self, session: str, name: str, level: int, window: tuple | None) -> tuple[bytes, int, int]:
         """One map of a level (or its window x, y, w, h) as little-endian float16, rows from the top, RGB (RGBA for
@@ -307,41 +307,39 @@ class FitMeta(_Guarded):
         self.write(meta)
 
 
-class FitMap(_Guarded):
+class _Binary(_Guarded):
+    """A fit's arrays for the viewer: an optional window (x, y, w, h) in, bytes with their size out."""
+
+    def window(self) -> tuple | None:
+        box = [self.get_query_argument(k, None) for k in ("x", "y", "w", "h")]
+        try:
+            return tuple(int(v) for v in box) if all(v is not None for v in box) else None
+        except ValueError:
+            raise tornado.web.HTTPError(400, "x, y, w, h: whole numbers") from None
+
+    async def answer(self, make, *args):
+        try:
+            data, w, h = await asyncio.get_running_loop().run_in_executor(None, make, *args)
+        except (RpcError, ParamError) as exc:
+            raise tornado.web.HTTPError(404, str(exc)) from None
+        self.set_header("Content-Type", "application/octet-stream")
+        self.set_header("X-Width", str(w))
+        self.set_header("X-Height", str(h))
+        self.write(data)
+
+
+class FitMap(_Binary):
     async def get(self, session, name):
         try:
             level = int(self.get_query_argument("level", "0"))
-            box = [self.get_query_argument(k, None) for k in ("x", "y", "w", "h")]
-            window = tuple(int(v) for v in box) if all(v is not None for v in box) else None
         except ValueError:
-            raise tornado.web.HTTPError(400, "level, x, y, w, h: whole numbers") from None
-        try:
-            data, w, h = await asyncio.get_running_loop().run_in_executor(
-                None, self.console.fit_map, session, name, level, window)
-        except (RpcError, ParamError) as exc:
-            raise tornado.web.HTTPError(404, str(exc)) from None
-        self.set_header("Content-Type", "application/octet-stream")
-        self.set_header("X-Width", str(w))
-        self.set_header("X-Height", str(h))
-        self.write(data)
+            raise tornado.web.HTTPError(400, "level: a whole number") from None
+        await self.answer(self.console.fit_map, session, name, level, self.window())
 
 
-class FitVisibility(_Guarded):
+class FitVisibility(_Binary):
     async def get(self, session):
-        try:
-            box = [self.get_query_argument(k, None) for k in ("x", "y", "w", "h")]
-            window = tuple(int(v) for v in box) if all(v is not None for v in box) else None
-        except ValueError:
-            raise tornado.web.HTTPError(400, "x, y, w, h: whole numbers") from None
-        try:
-            data, w, h, b = await asyncio.get_running_loop().run_in_executor(
-                None, self.console.fit_visibility, session, window)
-        except (RpcError, ParamError) as exc:
-            raise tornado.web.HTTPError(404, str(exc)) from None
-        self.set_header("Content-Type", "application/octet-stream")
-        self.set_header("X-Width", str(w))
-        self.set_header("X-Height", str(h))
-        self.write(data)
+        await self.answer(self.console.fit_visibility, session, self.window())
 
 
 class Login(_Guarded):
