@@ -69,6 +69,7 @@ def test_capture_watched_in_the_browser(console, relief):
         page.click("#preview")
         page.wait_for_function("document.getElementById('preview-image').naturalWidth > 0")
         assert "best" in page.inner_text("#focus-figure")
+        assert "GB free" in page.inner_text("dd[data-key=sessions]")             # the disk the sessions fill
         page.select_option("select[data-setting='imgsettings/iso']", "200")
         page.wait_for_function("document.querySelector(\"select[data-setting='imgsettings/iso']\").value === '200'")
         page.select_option("select[data-setting='imgsettings/iso']", "100")
@@ -80,7 +81,12 @@ def test_capture_watched_in_the_browser(console, relief):
         page.click("button[data-page=capture]")
         page.fill("input[name=object]", "")
         page.click("#start")                                                      # refused by the form: no object
+        page.fill("#start-form input[name=lamps]", "0-3,x")
         page.fill("input[name=object]", "coin in the browser")
+        page.click("#start")                                                      # lamps not a list: said, not sent
+        page.wait_for_selector("#problem:not([hidden])")
+        assert "lamps: give numbers and ranges" in page.inner_text("#problem")
+        page.fill("#start-form input[name=lamps]", "")
         page.click("#start")
         other = browser.new_page(bypass_csp=True)                                 # a second watcher
         other.goto(url + "/#capture")
@@ -195,11 +201,11 @@ def test_capture_watched_in_the_browser(console, relief):
         # the calibration page: a sphere calibration started from the page; the relief is no sphere target, and
         # the page says what the daemon says
         page.click("button[data-page=calibration]")
-        page.fill("input[name=lamps]", "99")
+        page.fill("#calibrate-form input[name=lamps]", "99")
         page.click("#calibrate")
         page.wait_for_selector("#problem:not([hidden])")
         assert "could not calibrate" in page.inner_text("#problem")            # lamp 99: refused, said
-        page.fill("input[name=lamps]", "")
+        page.fill("#calibrate-form input[name=lamps]", "")
         page.click("#calibrate")
         page.wait_for_function("document.getElementById('calibration-line').textContent.includes('failed')",
                                timeout=120_000)

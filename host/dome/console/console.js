@@ -86,7 +86,7 @@ function renderStatus(st) {
     ["camera", st.camera ? JSON.stringify(st.camera) : "—"],
     ["calibration", st.calibration ? `${st.calibration.id} (${st.calibration.lamps} lamps)` : "none in force"],
     ["queue", st.queue.length ? st.queue.map((j) => j.object).join(", ") : "empty"],
-    ["sessions", st.sessions_dir],
+    ["sessions", st.sessions_dir + (st.disk ? ` — ${(st.disk.free_bytes / 1e9).toFixed(1)} GB free of ${(st.disk.total_bytes / 1e9).toFixed(0)} GB` : "")],
   ];
   const dl = $("#dome-status");
   dl.replaceChildren();
@@ -349,6 +349,17 @@ function onEvent(ev) {
   }
 }
 
+// "0-3,7" -> [0, 1, 2, 3, 7]; "" -> [] (every lamp); null when it is not such a list (the daemon checks the rest)
+function lampList(text) {
+  const out = [];
+  for (const part of String(text || "").split(",").map((x) => x.trim()).filter(Boolean)) {
+    const m = part.match(/^(\d+)(?:-(\d+))?$/);
+    if (!m) return null;
+    for (let k = Number(m[1]); k <= Number(m[2] ?? m[1]); k++) out.push(k);
+  }
+  return out;
+}
+
 // ------------------------------------------------------------------ the operator's actions
 function wire() {
   document.querySelectorAll("nav .tab").forEach((b) => b.addEventListener("click", () => show(b.dataset.page)));
@@ -358,6 +369,9 @@ function wire() {
     const params = { object: f.get("object") };
     if (f.get("operator")) params.operator = f.get("operator");
     if (f.get("notes")) params.notes = f.get("notes");
+    const lamps = lampList(f.get("lamps"));
+    if (lamps === null) { problem("lamps: give numbers and ranges, e.g. 0-31,40"); return; }
+    if (lamps.length) params.lamps = lamps;
     problem("");
     call("session.start", params).catch((err) => problem(`could not start: ${err.message}`));
   });

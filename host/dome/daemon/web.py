@@ -14,6 +14,7 @@ import hmac
 import json
 import logging
 import secrets
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -101,9 +102,11 @@ class Console:
         return reply.get("result")
 
     def snapshot(self) -> dict:
-        """The state a page starts from: the daemon's status, the lamp map, the sessions, and the one being shot
-        (its manifest, frames and verification so far)."""
+        """The state a page starts from: the daemon's status (with the sessions disk's free space), the lamp map,
+        the sessions, and the one being shot (its manifest, frames and verification so far)."""
         status = self.call("status")
+        disk = shutil.disk_usage(status["sessions_dir"])
+        status["disk"] = {"free_bytes": disk.free, "total_bytes": disk.total}
         out = {"status": status, "lamps": self.lamp_map(), "sessions": self.call("sessions.list")}
         if status["session"]:
             out["session"] = self.call("session.get", session_id=status["session"]["id"])
