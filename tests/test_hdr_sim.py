@@ -67,8 +67,10 @@ def test_real_coin_clipped_frames_bracketed_and_merged(tmp_path):
     assert np.allclose(merged[ok], long[ok], atol=1e-3)                       # unclipped: the frame itself
     short = st.read_image(s.root / b.file)
     assert np.allclose(merged[~ok], b.ratio * short[~ok], rtol=2e-3, atol=1e-4)  # clipped: the bracket, scaled
-    # (the replay's highlight was recorded clipped at 1: scaled down by the short flash and merged, it is ~1 again)
-    assert abs(float(merged[long >= hdr.FULL_SCALE].mean()) - 1.0) < 0.05
+    # (the replay's highlight was clipped when recorded: the simulated camera keeps it at full scale whatever the
+    # flash, so it stays clipped in the bracket and in the merged frame, and the fit leaves it out)
+    recorded = coin.read(coin.lamp_indices.index(46))
+    assert (merged[recorded >= 0.98] >= 0.98 * b.ratio).all() and b.still_clipped > 0
     # not reported as clipped any more; every bracket in the events and the flash table
     assert 46 not in [c["lamp"] for c in s.manifest.get("clipped_frames", [])]
     assert {e["lamp"] for e in events if e["ev"] == "frame_bracketed"} == set(clipping)

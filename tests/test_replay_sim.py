@@ -7,7 +7,7 @@ import pytest
 from dome import paths
 from dome.controller import Controller
 from dome.stack import StackError, open_stack, read_image
-from dome.camera.simulated import shift_image
+from dome.camera.simulated import SOURCE_FULL, shift_image
 
 REALRTI = paths.realrti_stacks()
 
@@ -42,6 +42,7 @@ def test_real_stack_replays_frame_for_frame(dome_factory, tmp_path, item):
         ref = stack.read(stack.lamp_indices.index(r.lamp))
         # 16-bit TIFF of the same light; the flash's energy follows its trigger's length, which the firmware's
         # gate ends within a microsecond or two of its time (0.1-0.3 % of a 500 us flash's light)
+        ref = np.where(ref >= SOURCE_FULL, np.float32(1.0), ref)   # (clipped when recorded: full scale)
         assert (np.abs(img - ref) <= 0.003 * ref + 1 / 65535 + 1e-6).all(), f"lamp {r.lamp}"
 
 
@@ -83,7 +84,7 @@ def test_double_flash_and_partial_exposure(dome_factory, tmp_path):
     ref5, ref6 = stack.read(5), stack.read(6)
     unsat = ref5 < 0.45
     assert np.allclose(twice[unsat], 2 * ref5[unsat], atol=2e-4)
-    assert np.allclose(part, fractions[1]["6"] * ref6, atol=2e-4)
+    assert np.allclose(part, np.where(ref6 >= SOURCE_FULL, 1.0, fractions[1]["6"] * ref6), atol=2e-4)
     assert r1.t_xsync - r1.t_release > 19000
 
 
@@ -112,7 +113,9 @@ def test_flash_energy_follows_the_discharge_not_the_pulse(dome_factory, tmp_path
     assert fractions[1]["6"] == pytest.approx(0.383, abs=0.01)
     assert fractions[2]["7"] == pytest.approx(0.9994 / 0.7156, abs=0.01)   # 3 ms of discharge
     ref6 = stack.read(6)
-    assert np.allclose(images[1], np.clip(fractions[1]["6"] * ref6, 0, 1), atol=2e-4)   # scaled before clipping
+    # scaled before clipping; what the recording has at full scale stays there (how bright it was is not recorded)
+    assert np.allclose(images[1], np.where(ref6 >= SOURCE_FULL, 1.0, np.clip(fractions[1]["6"] * ref6, 0, 1)),
+                       atol=2e-4)
 
 
 def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
@@ -123,6 +126,8 @@ def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
     for (r, img) in got:
         ref = stack.read(r.lamp)
         want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else ref  # the camera saturates at 1
+        full = ref >= SOURCE_FULL                 # (clipped when recorded: at full scale, moved with the image)
+        want = np.where(shift_image(full.astype(np.float32), 0.6, 0) > 0.5 if r.frame >= 2 else full, 1.0, want)
         assert np.abs(img - want).max() < 2e-4, r.frame
     assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible
 

@@ -3,7 +3,9 @@ recorded stack, and serves it through the Camera interface (file-added events, d
 
 An exposure lit by lamp k gives the stack's image for lamp k; two lamps give the sum; no lamp gives a dark frame;
 a flash only partly inside the shutter window gives that fraction of its light. The room's light, when set
-(RoomLight), is in every exposure, lit or not. Sensor noise (shot and read),
+(RoomLight), is in every exposure, lit or not. A value the recorded stack has at full scale stays at full scale
+whatever the flash's energy: how bright it really was is not in the recording, so a shorter flash (an HDR
+bracket) does not make one up. Sensor noise (shot and read),
 saturation and injected camera motion are applied, then the image is encoded as 16-bit linear TIFF (or 8-bit sRGB
 JPEG, like a camera's JPEG).
 """
@@ -46,6 +48,8 @@ _PREVIEW_SRGB = linear_to_srgb(np.arange(_PREVIEW_CODES, dtype=np.float32) / np.
 
 # The camera's scratch folder for encoding its files: memory where the machine has it
 _SCRATCH = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+
+SOURCE_FULL = 0.98     # a recorded value at or above this was clipped when recorded (fit.params.saturation)
 
 
 @njit(nogil=True, cache=True)
@@ -135,6 +139,7 @@ class SimulatedCamera(Camera):
         self.read_noise, self.full_well_e = read_noise, full_well_e
         self.seed, self.drift, self.unplug, self.room_light = seed, drift, unplug, room_light
         self._room: np.ndarray | None = None   # the room light's image at share 1: the mean lamp's
+        self._saturated: dict[int, np.ndarray | None] = {}   # per lamp: its recorded values at full scale
         self.preload = preload
         self.notify_path = Path(notify_path) if notify_path else None
         self._notify: int | None = None       # the FIFO's descriptor, while open
@@ -323,17 +328,32 @@ class SimulatedCamera(Camera):
             except ValueError:
                 return None
             self._cache[lamp] = self.stack.read(i)
+            full = self._cache[lamp] >= SOURCE_FULL
+            self._saturated[lamp] = full if full.any() else None
         return self._cache[lamp]
 
     def render(self, record: dict) -> np.ndarray:
         """The linear image (H, W, 3) for one exposure record."""
         h, w = self._shape
         img = np.zeros((h, w, 3), np.float32)
+        full = None                       # the recording's values at full scale, in every lamp lit
         for lamp, fraction in record["lamps"].items():
             src = self._lamp_image(int(lamp))
             if src is not None:
                 img += np.float32(fraction * self.gain * self.exposure_gain) * src
+                sat = self._saturated.get(int(lamp))
+                if sat is not None and fraction > 0:
+                    full = sat if full is None else full | sat
         shot = record["shot"]
+        img = self._finish(img, shot)
+        if full is not None:
+            if self.drift and shot >= self.drift.frame:
+                full = shift_image(full.astype(np.float32), self.drift.dx, -self.drift.dy) > 0.5
+            img[full] = 1.0
+        return img
+
+    def _finish(self, img: np.ndarray, shot: int) -> np.ndarray:
+        """The room's light, camera motion, sensor noise and saturation on a frame's light."""
         if self.room_light is not None and self.room_light.at(shot) > 0:
             if self._room is None:
                 self._room = np.mean([self._lamp_image(k) for k in self.stack.lamp_indices], axis=0, dtype=np.float32)
