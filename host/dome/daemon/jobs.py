@@ -164,7 +164,8 @@ def capture(d, job: Job, session: Session):
         if d.cfg.fit_after_capture:
             fit(d, session, job)
         exports(d, session, job)
-    d.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle
+    d.current = None     # before the event: a client acting on it (sim.place, activate) finds the dome idle,
+    d.queue.finish(job)  # the queue too (it was finished only after the event: `dome demo`'s sim.place was refused)
     d.publish({"ev": "session_finished", "job": job.job, "session": session.id, "state": session.state,
                "reason": session.manifest.get("reason", ""), "folder": str(session.root),
                "object": session.manifest["object"]})
