@@ -70,8 +70,8 @@ def test_full_session_verified_end_to_end(tmp_path, relief):
         err = [np.abs(got - relief.read(j)).mean() for j in range(64)]
         assert int(np.argmin(err)) == k
     assert sum(e["ev"] == "frame_verified" for e in events) == 64
-    if shutil.disk_usage(tmp_path).free > 4 << 30:                     # room for it: no warning
-        assert not [e for e in events if e["ev"] == "warning"]
+    if shutil.disk_usage(tmp_path).free > 4 << 30:                     # room for it: no disk warning (its top
+        assert not [e for e in events if e["ev"] == "warning" and e["what"] != "frames_clipped"]   # lamps clip)
 
 
 def test_a_store_held_up_by_the_disk_does_not_hold_back_the_next_frames(tmp_path, relief, monkeypatch):
@@ -246,7 +246,7 @@ def test_a_miswired_lamp_is_caught_by_the_shading_and_stops_the_session(tmp_path
 def test_real_coin_session_no_false_alarm_and_its_clipped_frames_kept_flagged(tmp_path, every):
     # The real item9 capture replayed: its lamps are 20-25 deg apart, and a few frames read 0.5-0.73 px against
     # their one verified neighbour (the shading's pull), or against two that disagree: left to the check shots,
-    # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 14 % clipped: kept, flagged,
+    # which read the camera in register. Lamp 46 (overhead, on a polished coin) is 21 % clipped: kept, flagged,
     # not shot again, and the session completes and says which frames clipped (with hdr off: test_hdr_sim.py
     # has them bracketed).
     from dome import paths
@@ -266,7 +266,9 @@ def test_real_coin_session_no_false_alarm_and_its_clipped_frames_kept_flagged(tm
     share = next(c["share"] for c in clipped if c["lamp"] == 46)
     assert f"lamp 46 clips {100 * share:.1f} % of its pixels (over 10 %): kept" in warned[0]["reason"] or \
         f"lamp 46 most, {100 * share:.1f} %" in warned[0]["reason"]
-    assert "dome exposure-check" in warned[0]["reason"] and 0.13 < share < 0.15
+    # (21 %: the recording's own full-scale pixels read full scale, as a saturated photosite does, not pulled
+    # below it by the simulated noise)
+    assert "dome exposure-check" in warned[0]["reason"] and 0.19 < share < 0.23
     noted = [e for e in events if e["ev"] == "frame_verified" and e.get("note")]
     assert noted and all("check shot" in e["note"] for e in noted)
     checks = [e for e in events if e["ev"] == "check_shot_verified"]

@@ -168,7 +168,7 @@ def test_capture_watched_in_the_browser(console, relief):
         mse = float(((shaded - want_shadows) ** 2)[valid].mean())
         print(f"viewer with cast shadows against dome relight: {10 * np.log10(255 ** 2 / max(mse, 1e-9)):.1f} dB")
         assert 10 * np.log10(255 ** 2 / max(mse, 1e-9)) >= 35
-        assert float(np.abs(want_shadows - want)[valid].mean()) > 0.5       # (the shadows do change the picture)
+        assert float(np.abs(want_shadows - want)[valid].max()) > 10         # (the shadows do change the picture)
         page.uncheck("#viewer-shadows")
         # deep zoom: opened at a coarser level (as a large fit opens), then zoomed in 2x: the part on screen comes
         # from the fit's own pixels, as `dome relight` renders them

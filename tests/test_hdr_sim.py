@@ -9,6 +9,7 @@ import serial
 
 from dome import hdr, paths
 from dome import stack as st
+from dome.camera.simulated import SOURCE_FULL
 from dome.capture import CaptureEngine, CapturePolicy
 from dome.flashtable import FlashTable
 from dome.ports import BAUD
@@ -52,7 +53,7 @@ def test_real_coin_clipped_frames_bracketed_and_merged(tmp_path):
     assert len(clipping) <= 0.3 * len(coin.lamp_indices)                        # (within hdr_budget: all of them)
     assert 46 in clipping and sorted(s.brackets) == sorted(clipping)          # the most clipped, and no other
     b = s.brackets[46]
-    assert b.pulse_us == 500 // 16 and b.long_pulse_us == 500                  # 14 % clipped: 16x shorter
+    assert b.pulse_us == 500 // 16 and b.long_pulse_us == 500                  # 21 % clipped: 16x shorter
     # the ratio measured is the flash's, not the pulses': 8.5, where 500/31 would be 16
     assert b.ratio == pytest.approx(true_ratio(s, 46), rel=0.01) and b.ratio < 0.6 * 500 / b.pulse_us
     assert b.check["status"] == "ok" and b.check["shift_px"] < 0.05            # the same light: in register
@@ -70,7 +71,7 @@ def test_real_coin_clipped_frames_bracketed_and_merged(tmp_path):
     # (the replay's highlight was clipped when recorded: the simulated camera keeps it at full scale whatever the
     # flash, so it stays clipped in the bracket and in the merged frame, and the fit leaves it out)
     recorded = coin.read(coin.lamp_indices.index(46))
-    assert (merged[recorded >= 0.98] >= 0.98 * b.ratio).all() and b.still_clipped > 0
+    assert (merged[recorded >= SOURCE_FULL] >= 0.98 * b.ratio).all() and b.still_clipped > 0
     # not reported as clipped any more; every bracket in the events and the flash table
     assert 46 not in [c["lamp"] for c in s.manifest.get("clipped_frames", [])]
     assert {e["lamp"] for e in events if e["ev"] == "frame_bracketed"} == set(clipping)

@@ -4,6 +4,8 @@ import subprocess
 import sys
 
 import numpy as np
+
+from dome.camera.simulated import SOURCE_FULL
 import serial
 
 from dome import paths
@@ -45,7 +47,9 @@ def test_dome_sim_process_serves_controller_and_camera(tmp_path):
         ser.close()
         assert out.state == "DONE"
         for lamp, img in got:
-            assert np.abs(img - stack.read(lamp)).max() <= 1 / 65535 + 1e-6
+            ref = stack.read(lamp)
+            ref = np.where(ref >= SOURCE_FULL, np.float32(1.0), ref)     # (clipped when recorded: full scale)
+            assert np.abs(img - ref).max() <= 1 / 65535 + 1e-6
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0

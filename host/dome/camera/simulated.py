@@ -49,7 +49,7 @@ _PREVIEW_SRGB = linear_to_srgb(np.arange(_PREVIEW_CODES, dtype=np.float32) / np.
 # The camera's scratch folder for encoding its files: memory where the machine has it
 _SCRATCH = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
 
-SOURCE_FULL = 0.98     # a recorded value at or above this was clipped when recorded (fit.params.saturation)
+SOURCE_FULL = 0.999    # a recorded value at or above this was clipped when it was recorded (at full scale)
 
 
 @njit(nogil=True, cache=True)
