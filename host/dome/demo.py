@@ -112,8 +112,8 @@ def _capture(root: Path, first: Path, stack_dir: Path, recorded: bool, calibrate
     print("starting domed on a simulated dome (the real firmware in simavr) ...", file=out, flush=True)
     daemon = subprocess.Popen(cmd)
     try:
-        deadline = time.monotonic() + 30
-        while not sock.exists():
+        deadline = time.monotonic() + 60
+        while not _answers(sock):      # (the socket's file is there a moment before it listens)
             if daemon.poll() is not None or time.monotonic() > deadline:
                 print("demo FAILED: domed did not start", file=out)
                 return None
@@ -139,6 +139,18 @@ def _capture(root: Path, first: Path, stack_dir: Path, recorded: bool, calibrate
     finally:
         daemon.terminate()
         daemon.wait(timeout=30)
+
+
+def _answers(sock: Path) -> bool:
+    """Whether a domed answers on the socket."""
+    from .client import DaemonError
+
+    try:
+        with DomeClient(str(sock)) as c:
+            c.call("status")
+        return True
+    except (DaemonError, OSError):
+        return False
 
 
 def _verification_checks(folder: Path, out) -> bool:
