@@ -50,6 +50,7 @@ class Brackets:
         self.tried: set[int] = set()      # lamps bracketed (or tried) in this run: one bracket each
         self.pulses: dict[int, int] = {}  # frame of the bracket sequence -> its pulse, as planned
         self.ratios_only = policy.hdr == "ratios"   # (a white card's run: each lamp's ratios measured, not merged)
+        self._room_image: tuple = (None, None)      # (the start ambient frame's checksum, its image): read once
 
     def due(self) -> list[int]:
         """Lamps still to bracket in this run (Session.brackets_due, less those tried)."""
@@ -77,7 +78,10 @@ class Brackets:
         share = s.ambient_share()
         if "start" not in s.ambient or share is None or share < s.AMBIENT_FLOOR:
             return None
-        return st.read_image(s.root / s.ambient["start"].linear)
+        start = s.ambient["start"]
+        if self._room_image[0] != start.linear_sha256:
+            self._room_image = (start.linear_sha256, st.read_image(s.root / start.linear))
+        return self._room_image[1]
 
     def check(self, shot: BracketShot) -> CheckedBracket:
         """Verify thread: decode the bracket, merge it with its frame's linear copy, compare the two."""
