@@ -621,13 +621,15 @@ def test_a_flyover_frame_takes_the_cast_shadows_of_the_nearest_map_pixel_unless_
 
 def test_batch_fit_on_a_dask_local_cluster(stacks, tmp_path):
     from dask.distributed import Client, LocalCluster
-    from dome.fit.batch import fit_many
+    from dome.fit.batch import FitTask, fit_many
+    tasks = [FitTask(str(stacks["ggx"].root), str(tmp_path / "fits" / "ggx")),
+             FitTask(str(tmp_path / "missing"), str(tmp_path / "fits" / "missing"))]
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        res = fit_many(client, [str(stacks["ggx"].root), str(tmp_path / "missing")], str(tmp_path / "fits"),
-                       params={"lobe_refine": 0}, report=False)
-    assert res[0]["ok"] and (tmp_path / "fits" / "ggx" / "normals.exr").exists()
-    assert not res[1]["ok"] and "missing" in res[1]["error"]
+        res = fit_many(client, tasks, params={"lobe_refine": 0}, report=False)
+    assert res[0].ok and (tmp_path / "fits" / "ggx" / "normals.exr").exists()
+    assert res[0].worker.startswith(("inproc://", "tcp://"))
+    assert not res[1].ok and "missing" in res[1].error
 
 
 def test_per_lamp_quotients_on_request(stacks, tmp_path):

@@ -35,6 +35,7 @@ class DaemonConfig:
     policy: CapturePolicy = field(default_factory=CapturePolicy)   # [capture], with [verify] as policy.verify
     fit_after_capture: bool = True        # fit every completed session into SESSION/fit (maps, previews, report)
     fit_params: dict = field(default_factory=dict)                 # [fit] (dome.fit.params.FitParams)
+    fit_scheduler: str = ""               # [fit] scheduler: "tcp://HOST:PORT" of a Dask cluster for those fits
     console: str | None = None            # "HOST:PORT": serve the web console there (127.0.0.1 unless a token)
     modbus: str | None = None             # "HOST:PORT": serve the Modbus TCP register map there (docs/modbus.md)
     modbus_allow_remote: bool = False     # Modbus has no authentication: non-local addresses only if set
@@ -189,6 +190,10 @@ def _fit(cfg: DaemonConfig, values: dict):
     after = fit.pop("after_capture", cfg.fit_after_capture)
     if not isinstance(after, bool):
         raise ValueError(f"[fit] after_capture = {after!r}: true or false")
+    scheduler = fit.pop("scheduler", cfg.fit_scheduler)
+    if not isinstance(scheduler, str) or (scheduler and "://" not in scheduler):
+        raise ValueError(f"[fit] scheduler = {scheduler!r}: a Dask scheduler's address, e.g. \"tcp://fitserver:8786\"")
+    cfg.fit_scheduler = scheduler
     try:
         FitParams.from_dict(fit)
     except (ValueError, TypeError) as exc:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -216,16 +217,60 @@ def fit(d, session: Session, job: Job):
             last[0] = pct
             d.publish({"ev": "fit_progress", "job": job.job, "session": session.id, "percent": pct})
     try:
-        res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params), progress=progress)
-        write_report(session.root / "fit")
-        build_pyramid(session.root / "fit")     # (the console's viewer opens a large fit at once from it)
+        remote = _fit_on_cluster(d, session) if d.cfg.fit_scheduler else None
+        if remote is not None and not remote.ok:
+            raise RuntimeError(remote.error)
+        if remote is None:
+            res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params),
+                            progress=progress)
+            write_report(session.root / "fit")
+            build_pyramid(session.root / "fit")     # (the console's viewer opens a large fit at once from it)
         session.set_state("done")
         d.publish({"ev": "fit_finished", "job": job.job, "session": session.id, "folder": str(session.root / "fit"),
-                   "seconds": round(res.seconds, 2)})
+                   "seconds": round(remote.seconds if remote else res.seconds, 2),
+                   "worker": remote.worker if remote else "here"})
     except Exception as exc:                    # the capture stands; say what failed and how to retry
         log.exception("fit of %s failed", session.id)
         session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
         d.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
+
+
+CLUSTER_IDLE_S = 60.0      # a cluster without a worker this long: the fit is done here instead
+
+
+def _fit_on_cluster(d, session: Session):
+    """The session's fit (maps, report, pyramid) on the `[fit] scheduler` cluster, waited for; None when the
+    cluster cannot do it (unreachable, no worker for CLUSTER_IDLE_S, the task given up): then a warning, and the
+    caller fits here. A fit that fails on the cluster is returned, not retried here."""
+    from ..fit.batch import ClusterError, FitTask, connect, fit_one
+
+    def unavailable(why: str):
+        d.publish({"ev": "warning", "what": "fit_cluster_unavailable", "session": session.id,
+                   "reason": f"{why}: fitting here instead (check `dask worker` on the cluster)"})
+    try:
+        client = connect(d.cfg.fit_scheduler)
+    except ClusterError as exc:
+        unavailable(str(exc))
+        return None
+    with client:
+        fut = client.submit(fit_one, FitTask(str(session.root), str(session.root / "fit")), d.cfg.fit_params, True,
+                            pure=False)
+        idle_since = time.monotonic()
+        while True:
+            try:
+                outcome = fut.result(timeout=5)
+                break
+            except TimeoutError:
+                if client.scheduler_info().get("workers"):
+                    idle_since = time.monotonic()
+                elif time.monotonic() - idle_since > CLUSTER_IDLE_S:
+                    fut.cancel()
+                    unavailable(f"the cluster at {d.cfg.fit_scheduler} has had no worker for {CLUSTER_IDLE_S:.0f} s")
+                    return None
+            except Exception as exc:        # (a lost scheduler, a task the cluster gave up)
+                unavailable(f"the cluster at {d.cfg.fit_scheduler} did not fit it ({type(exc).__name__}: {exc})")
+                return None
+    return outcome
 
 
 def exports(d, session: Session, job: Job):

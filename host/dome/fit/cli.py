@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..console import bar
 from ..stack import StackError, open_stack
+from .folders import default_out, export_folder
 
 
 def _progress(label: str, quiet: bool):
@@ -20,11 +21,6 @@ def _progress(label: str, quiet: bool):
     return progress
 
 
-def default_out(src: Path) -> Path:
-    """A session's fit goes inside it (SESSION/fit); any other stack's into ./fit-NAME."""
-    return src / "fit" if (src / "journal.jsonl").exists() else Path(f"fit-{src.resolve().name}")
-
-
 def _param(text: str):
     k, _, v = text.partition("=")
     if not v:
@@ -35,21 +31,30 @@ def _param(text: str):
         return k, v
 
 
+def _params(args) -> dict:
+    d = dict(_param(p) for p in args.param)
+    d.update({k: v for k, v in (("selection", args.selection), ("pool", args.pool)) if v is not None})
+    if args.quotients:
+        d["write_quotients"] = True
+    return d
+
+
 def cmd_fit(args) -> int:
+    if args.scheduler or args.sessions_dir or len(args.source) > 1:
+        return cmd_fit_many(args)
+    if not args.source:
+        print("dome fit: name a session, stack or .lp folder (or --sessions-dir DIR)", file=sys.stderr)
+        return 2
     from .params import FitParams
     from .pipeline import fit_stack
     from .pyramid import build as build_pyramid
     from .report import write_report
     from .strips import FitError
 
-    src = Path(args.source)
+    src = Path(args.source[0])
     out = Path(args.out) if args.out else default_out(src)
     try:
-        d = dict(_param(p) for p in args.param)
-        d.update({k: v for k, v in (("selection", args.selection), ("pool", args.pool)) if v is not None})
-        if args.quotients:
-            d["write_quotients"] = True
-        params = FitParams.from_dict(d)
+        params = FitParams.from_dict(_params(args))
         exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
         res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
                         progress=_progress("fitting", args.quiet))
@@ -69,6 +74,96 @@ def cmd_fit(args) -> int:
         print(f"LAMP CHECK: {line}")
     print(out)
     return _exports(out, args.export, args.quiet)
+
+
+ONE_STACK_ONLY = (("mask", "--mask"), ("exclude", "--exclude"), ("far", "--far"), ("check_lamps", "--check-lamps"),
+                  ("score_against", "--score-against"), ("quotients", "--quotients"))
+
+
+def cmd_fit_many(args) -> int:
+    """Many stacks at once (several folders, --sessions-dir), each into its own fit folder; on the Dask cluster of
+    --scheduler, else one after the other here. A summary of the failures at the end; exit 2 if any."""
+    from ..export.formats import FORMATS
+    from .batch import ClusterError, FitTask, connect, fit_many, fit_one
+    from .campaign import choose, parse_date
+    from .params import FitParams
+
+    def refuse(text: str) -> int:
+        print(f"dome fit: {text}", file=sys.stderr)
+        return 2
+    given = [flag for name, flag in ONE_STACK_ONLY if getattr(args, name)]
+    if given:
+        return refuse(f"{', '.join(given)} apply to one stack's fit: fit that one alone")
+    if args.since and not args.sessions_dir:
+        return refuse("--since chooses among --sessions-dir's sessions")
+    sources = [Path(p) for p in args.source]
+    if args.sessions_dir:
+        try:
+            choices = choose(Path(args.sessions_dir), parse_date(args.since) if args.since else None)
+        except ValueError as exc:
+            return refuse(str(exc))
+        passed = [c for c in choices if not c.taken]
+        if passed and not args.quiet:
+            print(f"{len(passed)} session(s) of {args.sessions_dir} passed over:", file=sys.stderr)
+            for c in passed:
+                print(f"  {c.folder.name}: {c.reason}", file=sys.stderr)
+        sources += [c.folder for c in choices if c.taken]
+    if not sources:
+        return refuse("no stack to fit" + (f" in {args.sessions_dir}" + (f" since {args.since}" if args.since else "")
+                                            if args.sessions_dir else ""))
+    missing = [str(p) for p in sources if not p.is_dir()]
+    if missing:
+        return refuse(f"not a folder: {', '.join(missing)}")
+    names = [p.resolve().name for p in sources]
+    if args.out and len(set(names)) < len(names):
+        return refuse("--out OUT puts each fit in OUT/NAME, and two of these folders have the same name")
+    tasks = [FitTask(str(p.resolve()), str((Path(args.out) / p.resolve().name if args.out else default_out(p)).resolve()))
+             for p in sources]
+    exports = tuple(f.strip() for f in args.export.split(",") if f.strip() and f.strip() != "none")
+    unknown = [f for f in exports if f not in FORMATS]
+    if unknown:
+        return refuse(f"--export {', '.join(unknown)} unknown (formats: {', '.join(FORMATS)})")
+    try:
+        params = FitParams.from_dict(_params(args)).as_dict()
+    except (ValueError, TypeError) as exc:
+        return refuse(str(exc))
+    progress = _progress(f"fitting {len(tasks)} stacks", args.quiet)
+    report = not args.no_report
+    if args.scheduler:
+        try:
+            client = connect(args.scheduler)
+        except ClusterError as exc:
+            return refuse(str(exc))
+        with client:
+            workers = len(client.scheduler_info().get("workers", {}))
+            if not workers and not args.quiet:
+                print(f"the scheduler at {args.scheduler} has no worker yet: the fits wait for one "
+                      "(`dask worker " + args.scheduler + "`)", file=sys.stderr)
+            outcomes = fit_many(client, tasks, params, report, exports, progress)
+    else:
+        progress(0, len(tasks))
+        outcomes = []
+        for i, t in enumerate(tasks, 1):
+            outcomes.append(fit_one(t, params, report, exports))
+            progress(i, len(tasks))
+    return _summary(outcomes)
+
+
+def _summary(outcomes) -> int:
+    ok = [o for o in outcomes if o.ok]
+    where = sorted({o.worker for o in ok})
+    seconds = sum(o.seconds for o in ok)
+    print(f"fitted {len(ok)} of {len(outcomes)} stacks ({seconds:.1f} s of fitting on {len(where)} "
+          f"worker{'s' if len(where) != 1 else ''})")
+    for o in ok:
+        notes = [f"{fmt} {v}" for fmt, v in o.exports.items() if v.startswith(("skipped", "failed"))]
+        print(f"  {o.out}" + (f"  ({'; '.join(notes)})" if notes else ""))
+    failed = [o for o in outcomes if not o.ok]
+    for o in failed:
+        print(f"FAILED {o.source}: {o.error}" + (f" (on {o.worker})" if o.worker else ""), file=sys.stderr)
+    if failed:
+        print(f"{len(failed)} failed: fix what each says and run `dome fit` on those again", file=sys.stderr)
+    return 2 if failed else 0
 
 
 def _lamp_check(fit: Path) -> list[str]:
@@ -107,11 +202,6 @@ def _score(fit: Path, truth: Path) -> int:
 
 
 DEFAULT_EXPORTS = "lp,dome"
-
-
-def export_folder(fit: Path) -> Path:
-    """Where `dome fit` puts its exports: SESSION/export beside a session's fit (as domed does), else FIT/export."""
-    return fit.parent / "export" if (fit.parent / "journal.jsonl").exists() else fit / "export"
 
 
 def _exports(fit: Path, formats: str, quiet: bool) -> int:
@@ -197,8 +287,18 @@ def _lighting_options(c) -> None:
 
 def add_commands(sub) -> None:
     c = sub.add_parser("fit", help="photometric fit of a session, stack or .lp folder: normals, albedo, gloss maps")
-    c.add_argument("source", help="session folder, stack folder (stack.json) or RTIBuilder/relight .lp folder")
-    c.add_argument("--out", help="output folder (default: SESSION/fit, or ./fit-NAME)")
+    c.add_argument("source", nargs="*",
+                   help="session folder, stack folder (stack.json), RTIBuilder/relight .lp folder or DiLiGenT object; "
+                        "several: each fitted into its own folder")
+    c.add_argument("--out", help="output folder (default: SESSION/fit, or ./fit-NAME); with several stacks, the "
+                                 "folder that holds OUT/NAME for each")
+    c.add_argument("--sessions-dir", metavar="DIR",
+                   help="fit every completed session in DIR (exposure checks and calibration captures passed over)")
+    c.add_argument("--since", metavar="DATE", help="with --sessions-dir: only sessions created on or after DATE "
+                                                   "(YYYY-MM-DD)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="fit on a Dask cluster (`dask scheduler`, `dask worker`): every worker must see the folders "
+                        "under the same paths (docs/fitting.md: campaigns)")
     c.add_argument("--selection", choices=["adaptive", "cumulative", "all"],
                    help="sample selection: adaptive (default), cumulative (the paper's fixed 0.1-0.2 band), all (LS)")
     c.add_argument("--pool", type=int, choices=[1, 3], help="3: pool each 3x3 neighbourhood (noisy data)")
