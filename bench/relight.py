@@ -1,13 +1,17 @@
 """Leave-one-out relighting quality: fit without lamp k, render lamp k, compare with the photograph (PSNR, SSIM),
-for the fitting model and for a plain PTM and HSH fit of the same images — on the two real captures
+for the fitting model and for a plain PTM and HSH fit of the same images and relight's RBF (its default: Gaussian
+blending over the light directions, sigma 0.125; uncompressed, and with its 9 PCA planes) — on the two real captures
 (../shared/stacks/realrti: item9, a bimetallic coin, 48 lamps; item12, a bronze face, 47 lamps) and on two
-synthetic reliefs (Lorentzian and GGX lobes, 64 lamps, near light). Every fourth lamp is left out in turn.
+synthetic reliefs (Lorentzian and GGX lobes, 64 lamps, near light). Every fourth lamp is left out in turn; the
+lamps on the rim of the lights' hull (an extrapolation for every method) are reported apart from those inside it.
 
 This is the guard for changes to the fit that the synthetic tests cannot see: a change that keeps the synthetic
 normals but lands real pixels in worse minima shows here as lower held-out PSNR on item9.
 Last line: relight-loo stacks=N lamps=L model_psnr_median=M ptm_psnr_median=P hsh_psnr_median=H
-noshadow_psnr_median=S noambient_psnr_median=A (real captures; S: the model without the cast shadows of its
-visibility map; A: without its ambient floor)
+noshadow_psnr_median=S noambient_psnr_median=A rbf_psnr_median=R model_inside=I rbf_inside=RI model_rim=E
+rbf_rim=RE (real captures; S: the model without the cast shadows of its visibility map; A: without its ambient
+floor; R: relight's RBF uncompressed; I/RI and E/RE: the model's and the RBF's medians over the lamps inside the
+hull and on its rim)
 Usage: python bench/relight.py [--every N]
 """
 import argparse
@@ -37,7 +41,13 @@ def synthetic(kind: str, seed: int) -> st.Stack:
 
 def medians(rows: list[dict]) -> dict:
     """The median of every figure (PSNR, SSIM per method) over the rows (one per lamp left out)."""
-    return {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "lamp"}
+    return {k: statistics.median(r[k] for r in rows) for k in rows[0] if k not in ("lamp", "rim")}
+
+
+def by_place(rows: list[dict]) -> dict:
+    """Medians of the lamps inside the lights' hull and of those on its rim (an empty class is left out)."""
+    return {place: medians(sel) for place, sel in (("inside", [r for r in rows if not r["rim"]]),
+                                                   ("rim", [r for r in rows if r["rim"]])) if sel}
 
 
 def summarise(name: str, rows: list[dict], seconds: float) -> None:
@@ -49,9 +59,17 @@ def summarise(name: str, rows: list[dict], seconds: float) -> None:
           f"HSH {med['hsh_psnr']:.2f}; median SSIM model {med['model_ssim']:.3f} "
           f"({med['model_noshadow_ssim']:.3f}), PTM {med['ptm_ssim']:.3f}, HSH {med['hsh_ssim']:.3f}; "
           f"model best on {wins} of {len(rows)}")
-    print("  per lamp (model / without shadows / PTM / HSH dB): " + ", ".join(
-        f"{r['lamp']}: {r['model_psnr']:.1f}/{r['model_noshadow_psnr']:.1f}/{r['ptm_psnr']:.1f}/{r['hsh_psnr']:.1f}"
-        for r in rows))
+    for place, m in by_place(rows).items():
+        n = sum(1 for r in rows if r["rim"] == (place == "rim"))
+        beat = sum(1 for r in rows
+                   if r["rim"] == (place == "rim") and r["model_psnr"] > max(r["rbf_psnr"], r["rbf9_psnr"]))
+        where = "inside the hull" if place == "inside" else "on its rim"
+        print(f"  {where} ({n} lamps): median PSNR model {m['model_psnr']:.2f} dB, relight's RBF "
+              f"{m['rbf_psnr']:.2f} (9 planes {m['rbf9_psnr']:.2f}), HSH {m['hsh_psnr']:.2f}, PTM {m['ptm_psnr']:.2f};"
+              f" SSIM model {m['model_ssim']:.3f}, RBF {m['rbf_ssim']:.3f}; model above the RBF on {beat} of {n}")
+    print("  per lamp (model / without shadows / PTM / HSH / RBF dB, * on the rim): " + ", ".join(
+        f"{r['lamp']}{'*' if r['rim'] else ''}: {r['model_psnr']:.1f}/{r['model_noshadow_psnr']:.1f}/"
+        f"{r['ptm_psnr']:.1f}/{r['hsh_psnr']:.1f}/{r['rbf_psnr']:.1f}" for r in rows))
 
 
 def main():
@@ -81,7 +99,10 @@ def main():
     n_real = sum(1 for _, _, real in stacks if real)
     print(f"relight-loo stacks={n_real} lamps={len(real_rows)} model_psnr_median={med['model_psnr']:.2f} "
           f"ptm_psnr_median={med['ptm_psnr']:.2f} hsh_psnr_median={med['hsh_psnr']:.2f} "
-          f"noshadow_psnr_median={med['model_noshadow_psnr']:.2f} noambient_psnr_median={med['model_noambient_psnr']:.2f}")
+          f"noshadow_psnr_median={med['model_noshadow_psnr']:.2f} noambient_psnr_median={med['model_noambient_psnr']:.2f} "
+          f"rbf_psnr_median={med['rbf_psnr']:.2f} " + " ".join(
+              f"model_{place}={m['model_psnr']:.2f} rbf_{place}={m['rbf_psnr']:.2f}"
+              for place, m in by_place(real_rows).items()))
 
 
 if __name__ == "__main__":

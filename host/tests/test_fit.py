@@ -303,6 +303,8 @@ def test_leave_one_out_relighting_beats_ptm_and_hsh_on_synthetic_metal(stacks):
         assert r["model_psnr"] > 24, r
         assert r["model_psnr"] > r["ptm_psnr"] + 3 and r["model_psnr"] > r["hsh_psnr"] + 3, r
         assert r["model_ssim"] > r["ptm_ssim"], r
+        assert r["model_psnr"] > r["rbf_psnr"] + 3 and r["model_psnr"] > r["rbf9_psnr"] + 3, r   # (relight's RBF)
+    assert not any(r["rim"] for r in rows)          # (lamps 20 and 45: inside the lights' hull)
 
 
 def test_relight_several_lights_add_up(fits):
