@@ -480,7 +480,9 @@ def test_the_ambient_floor_gives_a_lamp_behind_the_surface_the_light_its_photogr
     away = (maps.normal @ d <= 0) & (maps.ambient.max(axis=-1) > 0.5 * amb)
     lit, unlit = (FrameRenderer(maps, 160, 120, exposure=10.0, ambient=f).render(d, (0, 0, 160, 120))
                   for f in (True, False))
-    assert away.sum() > 50 and np.all(lit >= unlit)
+    # (ambient light only adds: up to the 8-bit rounding, in which numba's cached and freshly compiled renderers
+    # may differ by one code value)
+    assert away.sum() > 50 and np.all(lit.astype(int) >= unlit.astype(int) - 1)
     assert lit[away].mean() > 80 and unlit[away].max() == 0      # (0.2 linear is about 124 in 8-bit sRGB)
 
 

@@ -32,6 +32,8 @@ class FitParams:
     iterations: int = 6             # at most this many, and fewer once the normal moves less than converge_deg
     converge_deg: float = 0.05      # between two iterations (what still changes then is noise at the band edges)
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
+    joint_rel_max: float = 0.10     # and its rms residual below this share of its samples' mean: a lobe of another
+                                    # shape (anisotropic, brushed) fits an isotropic one badly and bends the normal
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
     lm_damping: float = 0.01        # its starting damping (relative to the diagonal): the first step from the biased
                                     # start is the one that overshoots; at 1e-3 it landed in a worse minimum more often
@@ -109,5 +111,5 @@ class FitParams:
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
-                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping")
+                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping", "joint_rel_max")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}

@@ -7,7 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .layout import DEG, FAST, I_JOINT_GAIN, I_LM_DAMPING, I_LM_ITERATIONS, I_MIN_COS, I_PS_MAX, I_PS_MIN, I_Q_LO
+from .layout import (DEG, FAST, I_JOINT_GAIN, I_JOINT_REL_MAX, I_LM_DAMPING, I_LM_ITERATIONS, I_MIN_COS, I_PS_MAX,
+                     I_PS_MIN, I_Q_LO)
 from .linalg import acos_deg, lambert_lsq, solve3
 
 
@@ -396,6 +397,13 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
     # surface its extra freedom would only fit the noise).
     slam = lambert_sse(L, m, S, n, step)
     if not sse < prm[I_JOINT_GAIN] * slam:
+        return False
+    # Nor where the lobe does not fit the samples (rms residual over their mean): a lobe of another shape
+    # (brushed, anisotropic) is matched by bending the normal.
+    msum = 0.0
+    for i in range(nc):
+        msum += C[3, i]
+    if not math.sqrt(sse / nc) < prm[I_JOINT_REL_MAX] * msum / nc:
         return False
     nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
     jc[0], jc[1], jc[2], jc[3] = coef[0], coef[1], coef[2], ps

@@ -260,17 +260,23 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm) and jc[2] > 0:
-                        # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
-                        joint = True
+                    if joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm):
                         prev2[0], prev2[1], prev2[2], prev2[3] = prev1[0], prev1[1], prev1[2], prev1[3]
                         prev1[0], prev1[1], prev1[2], prev1[3] = n0[0], n0[1], n0[2], jc[3]
                         col2, col1 = col1, c
-                        b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
-                        cnt = 0
-                        for i in range(ns):
-                            sel[i] = js[i] if i < K else False
-                            cnt += 1 if sel[i] else 0
+                        if jc[2] > 0:
+                            # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
+                            joint = True
+                            b[0], b[1], b[2] = n0[0] * jc[2], n0[1] * jc[2], n0[2] * jc[2]
+                            cnt = 0
+                            for i in range(ns):
+                                sel[i] = js[i] if i < K else False
+                                cnt += 1 if sel[i] else 0
+                        else:
+                            # A metal: the lobe is all its light, no diffuse level is left (c2 <= 0). Its normal
+                            # stands; the albedo stays stage 1's level (the lobe's tails), so the quotients and the
+                            # lobe below keep their scale.
+                            b[0], b[1], b[2] = n0[0] * rho, n0[1] * rho, n0[2] * rho
             rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
             if not rho > 0.0:
                 continue

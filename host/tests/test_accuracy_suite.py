@@ -1,0 +1,47 @@
+"""The accuracy suite in small (make bench-accuracy has all of it): reflectance the fit does not assume, rendered by
+the generator's own BRDFs (dome.sim.brdf), fitted with the default rule and the plain ones. The goals: the default
+never more than 0.2° worse than the best plain rule, and within 1.0° on the materials it meets it on here."""
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from dome.fit import FitParams
+from dome.fit.pipeline import fit_stack
+from dome.fit.report import truth_errors
+from dome.sim import synth
+from dome.sim.brdf import SUITE
+
+RULES = {"adaptive": {},
+         "cumulative": {"selection": "cumulative"},
+         "rank": {"init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0, "lobe_refine": 0, "gloss_gate": 1e9},
+         "all": {"selection": "all"}}
+MATERIALS = {m.name: m for m in SUITE}
+# material: the default rule's goal (mean angular error, degrees) on the relief, None where only "never worse than
+# the plain rules by more than 0.2°" holds (docs/fitting.md: the suite's table).
+GOALS = {"copper Beckmann m0.15": 1.0, "dark dielectric GGX a0.2": 1.0, "brushed steel Ward": 1.0,
+         "gold GGX a0.3": None}
+
+
+@pytest.fixture(scope="module")
+def errors(tmp_path_factory):
+    root = tmp_path_factory.mktemp("accuracy")
+    out = {}
+    for name in GOALS:
+        scene = synth.Scene(camera=synth.CameraModel(width=160, height=120, field_mm=64.0), relief=synth.Relief(),
+                            lobe=synth.Lobe(kind="brdf", material=MATERIALS[name]), seed=11)
+        stack = synth.generate(root / name.replace(" ", "-"), scene, name=name)
+        for rule, params in RULES.items():
+            with tempfile.TemporaryDirectory() as fit:
+                fit_stack(stack, fit, FitParams.from_dict(dict(params, write_visibility=False)))
+                out[name, rule] = truth_errors(Path(fit))["normals"]["mean"]
+    return out
+
+
+@pytest.mark.parametrize("material", list(GOALS))
+def test_the_default_rule_holds_against_the_plain_rules(errors, material):
+    best_plain = min(errors[material, r] for r in ("cumulative", "rank", "all"))
+    figures = {r: round(errors[material, r], 2) for r in RULES}
+    assert errors[material, "adaptive"] <= best_plain + 0.2, figures
+    if GOALS[material] is not None:
+        assert errors[material, "adaptive"] <= GOALS[material], figures
