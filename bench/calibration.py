@@ -78,9 +78,54 @@ def main():
     print(f"solve time {sec:.1f} s for {len(s.images)} images")
     print(f"(the main set-up: lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "
           f"rms_mm={np.sqrt(np.mean(ev ** 2)):.2f})")
+    lamp_check_rates()
     worst = setups_grid()
     print(f"calibration lamps={worst['lamps']} spheres={worst['spheres']} max_mm={worst['max']:.2f} "
           f"rms_mm={worst['rms']:.2f}   (the worst set-up: {worst['name']})")
+
+
+def lamp_check_rates(renders: int = 20) -> None:
+    """The lamp check without spheres (fit/lampcheck.py) over `renders` renders each of a matte relief and the
+    glossy coin (320x240, 64 near lamps): in each, one lamp knocked 5 mm across its line and one 1 mm; a detection
+    is the 5 mm lamp named, a false alarm any other lamp named (the 1 mm one included)."""
+    import tempfile
+
+    from dome.fit.lampcheck import check_lamps
+    from dome.fit.pipeline import fit_stack
+    from dome.sim import synth
+
+    nominal = synth.DomeGeometry().nominal_positions()
+    rng = np.random.default_rng(7)
+    objects = {"matte relief": dict(lobe=synth.Lobe(kind="none"),
+                                    relief=synth.Relief(gold_albedo=(0.5, 0.4, 0.3), silver_albedo=(0.4, 0.4, 0.4))),
+               "glossy coin": {}}
+    for name, scene_kw in objects.items():
+        found = false = 0
+        reads, bars = [], []
+        t0 = time.perf_counter()
+        for i in range(renders):
+            knocked, slight = rng.choice(len(nominal), 2, replace=False)
+            true = nominal.copy()
+            for k, mm in ((knocked, 5.0), (slight, 1.0)):
+                u = nominal[k] / np.linalg.norm(nominal[k])
+                t = np.cross(u, [0.0, 0.0, 1.0])
+                a = rng.uniform(0, 2 * np.pi)
+                true[k] += mm * (np.cos(a) * t / np.linalg.norm(t) + np.sin(a) * np.cross(u, t / np.linalg.norm(t)))
+            with tempfile.TemporaryDirectory(prefix="dome-lampcheck-") as tmp:
+                stack = synth.generate(Path(tmp) / "s", synth.Scene(camera=synth.CameraModel(320, 240), seed=100 + i,
+                                                                    lamp_positions_mm=true.tolist(), **scene_kw))
+                # (the stack records the nominal positions, as a calibration made before the knock would)
+                fit_stack(stack, Path(tmp) / "fit")
+                checks = check_lamps(Path(tmp) / "fit")
+            flagged = {c.lamp for c in checks if c.flagged}
+            found += knocked in flagged
+            false += len(flagged - {int(knocked)})
+            reads.append(next(c.offset_mm for c in checks if c.lamp == knocked))
+            bars.append(checks[0].bar_mm)
+        print(f"lamp check, {name} ({renders} renders, {time.perf_counter() - t0:.0f} s): the 5 mm lamp named in "
+              f"{found} of {renders} (read {np.median(reads):.1f} mm median), false alarms {false} "
+              f"({false / (renders * (len(nominal) - 1)):.2%} of the unmoved and 1 mm lamps); bar median "
+              f"{np.median(bars):.1f} mm")
 
 
 def setups_grid() -> dict:
@@ -110,4 +155,7 @@ def setups_grid() -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["--lamp-check"]:      # (that part alone)
+        lamp_check_rates()
+    else:
+        main()

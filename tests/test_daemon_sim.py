@@ -49,6 +49,7 @@ def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
         m = json.loads((fit / "fit.json").read_text())
         assert len(m["lamps"]) == 32 and m["stats"]["valid_fraction"] > 0.9
         assert Session.open(Path(ev["folder"])).state == "done"
+        assert (fit / "lampcheck.json").exists()            # (the lamp check runs after every fit)
     finally:
         proc.terminate()
         assert proc.wait(timeout=60) == 0

@@ -254,8 +254,12 @@ def cmd_verify(args):
                   f"shift {shift:>6}  {c.get('reason', '')}")
         print(ambient_line(listed))
         if (path / "fit" / "lampcheck.json").exists():      # the lamp check after the fit: lamps that moved
-            for line in json.loads((path / "fit" / "lampcheck.json").read_text())["flagged"]:
+            lc = json.loads((path / "fit" / "lampcheck.json").read_text())
+            for line in lc["flagged"]:
                 print(f"LAMP CHECK: {line}")
+            if not lc["flagged"]:
+                print(f"lamp check: every lamp within {lc.get('bar_mm', lc['tolerance_mm']):.1f} mm of its "
+                      "calibrated position" + (f" ({lc['note']})" if lc.get("note") else ""))
     return 0 if all(r["status"] == "ok" for r in report) and not any(c["status"] in ("moved", "mismatch")
                                                                      for c in checks) else 1
 

@@ -42,3 +42,18 @@ def test_a_far_light_fit_has_no_lamp_positions_to_check(tmp_path):
     stack = synth.generate(tmp_path / "s", synth.Scene(camera=synth.CameraModel(64, 48)))
     fit_stack(stack, tmp_path / "fit", far=True)
     assert check_lamps(tmp_path / "fit") == []
+
+
+def test_on_a_glossy_coin_the_check_raises_its_own_bar_and_names_no_unmoved_lamp(tmp_path):
+    """The synthetic coin (dark metal on a matte plate): unmoved lamps read several mm off; the check runs after
+    every `dome fit` and names none of them, saying how far a lamp would have to move to be named."""
+    import json
+    stack = synth.generate(tmp_path / "s", synth.Scene(camera=synth.CameraModel(320, 240), seed=2))
+    r = subprocess.run([sys.executable, "-m", "dome.cli", "fit", str(stack.root), "--out", str(tmp_path / "f"),
+                        "--export", "none", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    lc = json.loads((tmp_path / "f" / "lampcheck.json").read_text())
+    assert lc["flagged"] == [] and "LAMP CHECK" not in r.stdout
+    assert max(c["offset_mm"] for c in lc["lamps"]) > lc["tolerance_mm"]      # (what a fixed 3 mm would have named)
+    assert lc["bar_mm"] > max(c["offset_mm"] for c in lc["lamps"]) and "matte object" in lc["note"]
+    assert "unmoved lamps read up to" in (tmp_path / "f" / "index.html").read_text()

@@ -203,6 +203,7 @@ def fit(d, session: Session, job: Job):
     """The photometric fit of a completed session into SESSION/fit. A failed fit leaves the capture done (every
     frame is safe) with the reason and the command to retry."""
     from ..fit import fit_stack
+    from ..fit.lampcheck import check_and_write
     from ..fit.params import FitParams
     from ..fit.pyramid import build as build_pyramid
     from ..fit.report import write_report
@@ -223,8 +224,14 @@ def fit(d, session: Session, job: Job):
         if remote is None:
             res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params),
                             progress=progress)
+            moved = check_and_write(session.root / "fit")       # (the lamp check: has a lamp moved?)
             write_report(session.root / "fit")
             build_pyramid(session.root / "fit")     # (the console's viewer opens a large fit at once from it)
+        else:
+            moved = remote.lamps_moved
+        if moved:
+            d.publish({"ev": "warning", "what": "lamp_moved", "session": session.id, "reason": "; ".join(moved),
+                       "lamps": _moved_lamps(session.root / "fit")})
         session.set_state("done")
         d.publish({"ev": "fit_finished", "job": job.job, "session": session.id, "folder": str(session.root / "fit"),
                    "seconds": round(remote.seconds if remote else res.seconds, 2),
@@ -233,6 +240,15 @@ def fit(d, session: Session, job: Job):
         log.exception("fit of %s failed", session.id)
         session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
         d.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
+
+
+def _moved_lamps(fit: Path) -> list[int]:
+    import json
+
+    try:
+        return [c["lamp"] for c in json.loads((fit / "lampcheck.json").read_text())["lamps"] if c["flagged"]]
+    except (OSError, ValueError, KeyError):
+        return []
 
 
 CLUSTER_IDLE_S = 60.0      # a cluster without a worker this long: the fit is done here instead

@@ -38,6 +38,7 @@ class FitOutcome:
     megapixels: float = 0.0
     error: str = ""
     exports: dict = field(default_factory=dict)     # format -> its folder, or "skipped: why" / "failed: why"
+    lamps_moved: list = field(default_factory=list)  # the lamp check's messages (fit/lampcheck.py)
     stats: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -53,14 +54,17 @@ def _worker_name() -> str:
 
 
 def fit_one(task: FitTask, params: dict | None = None, report: bool = True,
-            exports: tuple[str, ...] = ()) -> FitOutcome:
-    """Fit one stack (runs on a worker): maps, then (report) its report and viewer pyramid, then the exports named,
-    each in EXPORT/FORMAT beside the fit (fit.folders.export_folder). Any error is the outcome's, not raised."""
+            exports: tuple[str, ...] = (), check_lamps: bool = True) -> FitOutcome:
+    """Fit one stack (runs on a worker): maps, the lamp check, then (report) its report and viewer pyramid, then the
+    exports named, each in EXPORT/FORMAT beside the fit (fit.folders.export_folder). Any error is the outcome's,
+    not raised."""
+    from .lampcheck import check_and_write
     from .pipeline import fit_stack
 
     worker = _worker_name()
     try:
         res = fit_stack(task.source, task.out, FitParams.from_dict(params or {}), workers_note=worker)
+        moved = check_and_write(Path(task.out)) if check_lamps else []
         if report:
             from .pyramid import build as build_pyramid
             from .report import write_report
@@ -69,7 +73,8 @@ def fit_one(task: FitTask, params: dict | None = None, report: bool = True,
     except Exception as exc:       # one bad stack must not sink the batch: report it with the others
         return FitOutcome(task.source, task.out, ok=False, worker=worker, error=f"{type(exc).__name__}: {exc}")
     return FitOutcome(task.source, task.out, ok=True, worker=worker, seconds=round(res.seconds, 3),
-                      megapixels=res.megapixels, stats=res.stats, exports=_export(Path(task.out), exports))
+                      megapixels=res.megapixels, stats=res.stats, exports=_export(Path(task.out), exports),
+                      lamps_moved=moved)
 
 
 def _export(fit: Path, names: tuple[str, ...]) -> dict:
@@ -115,12 +120,13 @@ def connect(address: str, timeout_s: float = 10.0):
 
 
 def fit_many(client, tasks: list[FitTask], params: dict | None = None, report: bool = True,
-             exports: tuple[str, ...] = (), progress=None) -> list[FitOutcome]:
+             exports: tuple[str, ...] = (), progress=None, check_lamps: bool = True) -> list[FitOutcome]:
     """Submit every task to the cluster behind `client` and gather the outcomes, in the tasks' order.
     progress(done, total) after each one."""
     from distributed import as_completed
 
-    futures = {client.submit(fit_one, t, params, report, tuple(exports), pure=False, retries=0): t for t in tasks}
+    futures = {client.submit(fit_one, t, params, report, tuple(exports), check_lamps, pure=False, retries=0): t
+               for t in tasks}
     results: dict[FitTask, FitOutcome] = {}
     for i, fut in enumerate(as_completed(futures), 1):
         task = futures[fut]

@@ -1,6 +1,7 @@
 """The `dome fit`, `dome relight` and `dome flyover` commands (added to the `dome` CLI's parser)."""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -45,6 +46,7 @@ def cmd_fit(args) -> int:
     if not args.source:
         print("dome fit: name a session, stack or .lp folder (or --sessions-dir DIR)", file=sys.stderr)
         return 2
+    from .lampcheck import check_and_write
     from .params import FitParams
     from .pipeline import fit_stack
     from .pyramid import build as build_pyramid
@@ -58,7 +60,7 @@ def cmd_fit(args) -> int:
         exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
         res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
                         progress=_progress("fitting", args.quiet))
-        moved = _lamp_check(out) if args.check_lamps else []
+        moved = check_and_write(out) if args.check_lamps else []
         if not args.no_report:
             write_report(out)
             build_pyramid(out)          # (the web console's viewer opens a large fit at once from it)
@@ -76,8 +78,8 @@ def cmd_fit(args) -> int:
     return _exports(out, args.export, args.quiet)
 
 
-ONE_STACK_ONLY = (("mask", "--mask"), ("exclude", "--exclude"), ("far", "--far"), ("check_lamps", "--check-lamps"),
-                  ("score_against", "--score-against"), ("quotients", "--quotients"))
+ONE_STACK_ONLY = (("mask", "--mask"), ("exclude", "--exclude"), ("far", "--far"), ("score_against", "--score-against"),
+                  ("quotients", "--quotients"))
 
 
 def cmd_fit_many(args) -> int:
@@ -139,12 +141,12 @@ def cmd_fit_many(args) -> int:
             if not workers and not args.quiet:
                 print(f"the scheduler at {args.scheduler} has no worker yet: the fits wait for one "
                       "(`dask worker " + args.scheduler + "`)", file=sys.stderr)
-            outcomes = fit_many(client, tasks, params, report, exports, progress)
+            outcomes = fit_many(client, tasks, params, report, exports, progress, check_lamps=args.check_lamps)
     else:
         progress(0, len(tasks))
         outcomes = []
         for i, t in enumerate(tasks, 1):
-            outcomes.append(fit_one(t, params, report, exports))
+            outcomes.append(fit_one(t, params, report, exports, check_lamps=args.check_lamps))
             progress(i, len(tasks))
     return _summary(outcomes)
 
@@ -158,25 +160,14 @@ def _summary(outcomes) -> int:
     for o in ok:
         notes = [f"{fmt} {v}" for fmt, v in o.exports.items() if v.startswith(("skipped", "failed"))]
         print(f"  {o.out}" + (f"  ({'; '.join(notes)})" if notes else ""))
+        for line in o.lamps_moved:
+            print(f"    LAMP CHECK: {line}")
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         print(f"FAILED {o.source}: {o.error}" + (f" (on {o.worker})" if o.worker else ""), file=sys.stderr)
     if failed:
         print(f"{len(failed)} failed: fix what each says and run `dome fit` on those again", file=sys.stderr)
     return 2 if failed else 0
-
-
-def _lamp_check(fit: Path) -> list[str]:
-    """The lamp check (fit/lampcheck.py) of a near-light fit into fit/lampcheck.json; the moved lamps' messages."""
-    from .lampcheck import check_lamps, write_check
-
-    try:
-        checks = check_lamps(fit)
-    except Exception as exc:  # (advice on top of a finished fit: it never fails the fit)
-        return [f"the lamp check could not run: {exc}"]
-    if checks:
-        write_check(fit, checks)
-    return [c.message() for c in checks if c.flagged]
 
 
 def _score(fit: Path, truth: Path) -> int:
@@ -313,9 +304,10 @@ def add_commands(sub) -> None:
     c.add_argument("--export", default=DEFAULT_EXPORTS, metavar="F[,F...]",
                    help=f"exports written after the fit into SESSION/export/F or OUT/export/F (default "
                         f"{DEFAULT_EXPORTS}; `none`: none; formats: docs/exports.md)")
-    c.add_argument("--check-lamps", action="store_true",
-                   help="re-estimate each lamp's position from its frame on the object's matte pixels and name "
-                        "those over 3 mm from the calibration (fit/lampcheck.json; matte objects: see docs/fitting.md)")
+    c.add_argument("--check-lamps", action=argparse.BooleanOptionalAction, default=True,
+                   help="after the fit, re-estimate each lamp's position from its frame on the object's matte pixels "
+                        "and name those over 3 mm (and over the object's own spread) from the calibration "
+                        "(fit/lampcheck.json; default on; docs/fitting.md)")
     c.add_argument("--score-against", metavar="GT",
                    help="print the normals' mean angular error against ground truth: a folder that has it (a "
                         "synthetic stack, a DiLiGenT object) or a normal map (Normal_gt.txt, .png, .exr)")

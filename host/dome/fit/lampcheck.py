@@ -24,6 +24,9 @@ SIGMAS = 3.0             # ... when that is also this many times its uncertainty
 SAMPLES = 3000           # pixels used per lamp (chosen once, spread over the object)
 SPECULAR_CONE_DEG = 40.0  # samples lit from within this of the mirror direction are left out (a gloss's lobe)
 MATTE_QUOTIENT = 1.5      # ... and pixels where any lamp lit them this many times over the diffuse model (gloss)
+SPREAD = 7.0             # a lamp is flagged only beyond the session's own spread too: the lamps' median offset plus
+                         # this many robust sigmas (MAD), so an object the check reads less well (a glossy coin, whose
+                         # unmoved lamps read up to 6 mm) raises its own bar instead of naming lamps that did not move
 
 
 @dataclass
@@ -37,6 +40,7 @@ class LampCheck:
     sigma_mm: float          # the estimate's standard uncertainty along the offset's direction
     pixels: int
     flagged: bool
+    bar_mm: float = TOLERANCE_MM    # the offset it had to pass to be flagged (the tolerance, or the session's spread)
 
     def message(self) -> str:
         return (f"lamp {self.lamp} looks {self.offset_mm:.1f} ± {self.sigma_mm:.1f} mm from its calibrated "
@@ -45,7 +49,8 @@ class LampCheck:
     def as_dict(self) -> dict:
         return {"lamp": self.lamp, "calibrated_mm": [round(v, 3) for v in self.calibrated_mm],
                 "estimated_mm": [round(v, 3) for v in self.estimated_mm], "offset_mm": round(self.offset_mm, 3),
-                "sigma_mm": round(self.sigma_mm, 3), "pixels": self.pixels, "flagged": self.flagged}
+                "sigma_mm": round(self.sigma_mm, 3), "pixels": self.pixels, "flagged": self.flagged,
+                "bar_mm": round(self.bar_mm, 3)}
 
 
 def _pixels(fit_dir: Path, samples: int, seed: int = 0):
@@ -107,7 +112,19 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
 
     coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
     best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
-    return at(best)
+    return held_to_spread(at(best), tolerance_mm)
+
+
+def held_to_spread(checks: list[LampCheck], tolerance_mm: float = TOLERANCE_MM) -> list[LampCheck]:
+    """Flag a lamp only over the larger of the tolerance and the session's own spread (SPREAD)."""
+    import dataclasses
+
+    offsets = np.array([c.offset_mm for c in checks if np.isfinite(c.sigma_mm)])
+    if len(offsets) < 8:
+        return checks
+    med = float(np.median(offsets))
+    bar = max(tolerance_mm, med + SPREAD * 1.4826 * float(np.median(np.abs(offsets - med))))
+    return [dataclasses.replace(c, bar_mm=bar, flagged=c.flagged and c.offset_mm > bar) for c in checks]
 
 
 def _one(lamp, X0, pts, n, rho, meas, clipped, dref, tolerance_mm, camera_o) -> LampCheck:
@@ -185,6 +202,23 @@ def write_check(fit_dir: Path, checks: list[LampCheck]) -> Path:
     from ..atomic import atomic_write_json
 
     path = Path(fit_dir) / "lampcheck.json"
-    atomic_write_json(path, {"tolerance_mm": TOLERANCE_MM, "lamps": [c.as_dict() for c in checks],
+    bar = max((c.bar_mm for c in checks), default=TOLERANCE_MM)
+    note = (f"on this object unmoved lamps read up to about {bar:.1f} mm (its gloss or relief): only a lamp moved "
+            f"further than that is named here; check lamps on a session of a matte object"
+            if bar > TOLERANCE_MM + 0.5 else "")
+    atomic_write_json(path, {"tolerance_mm": TOLERANCE_MM, "bar_mm": round(bar, 3), "note": note,
+                             "lamps": [c.as_dict() for c in checks],
                              "flagged": [c.message() for c in checks if c.flagged]})
     return path
+
+
+def check_and_write(fit_dir: Path) -> list[str]:
+    """The check after a fit: FIT/lampcheck.json, and the moved lamps' messages (none for a far-light fit). It is
+    advice on top of a finished fit, so it never fails it: a check that cannot run says so in its one message."""
+    try:
+        checks = check_lamps(fit_dir)
+    except Exception as exc:
+        return [f"the lamp check could not run: {exc}"]
+    if checks:
+        write_check(fit_dir, checks)
+    return [c.message() for c in checks if c.flagged]

@@ -170,8 +170,10 @@ def write_report(fit_dir: Path) -> Path:
     if (Path(fit_dir) / "lampcheck.json").exists():
         lc = json.loads((Path(fit_dir) / "lampcheck.json").read_text())
         worst = sorted(lc["lamps"], key=lambda c: -c["offset_mm"])[:5]
+        bar = lc.get("bar_mm", lc["tolerance_mm"])
         tr += ("<h2>Lamp check</h2><p>" + ("<br>".join(html.escape(x) for x in lc["flagged"]) or
-                                          f"every lamp within {lc['tolerance_mm']:g} mm of its calibrated position")
+                                          f"every lamp within {bar:.1f} mm of its calibrated position")
+               + (f"</p><p>{html.escape(lc['note'])}" if lc.get("note") else "")
                + "</p><p>largest offsets: " + ", ".join(f"lamp {c['lamp']} {c['offset_mm']:.1f} ± {c['sigma_mm']:.1f} mm"
                                                          for c in worst) + "</p>")
     if truth:
