@@ -102,13 +102,13 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
     base = geom.surface_height_mm
     camera_o = np.asarray(geom.camera["position_mm"], dtype=np.float64)
 
-    def at(z):
+    def at(z, every=1):
         pts = light_geometry(stack, z).points_at(rows, cols)
         return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, n, rho, *frames[i], dref, tolerance_mm,
-                     camera_o) for i, im in enumerate(stack.images)]
+                     camera_o) for i, im in enumerate(stack.images) if i % every == 0]
 
-    def median_offset(z):
-        return float(np.median([c.offset_mm for c in at(z)]))
+    def median_offset(z):           # (the height is searched with every fourth lamp: it shifts them all alike)
+        return float(np.median([c.offset_mm for c in at(z, every=4)]))
 
     coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
     best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
