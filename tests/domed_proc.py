@@ -34,3 +34,18 @@ def refused(tmp_path: Path, stack_root, *args, timeout=60) -> subprocess.Complet
     return subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack_root),
                            "--calibrations", str(tmp_path / "cal"), *args],
                           capture_output=True, text=True, timeout=timeout)
+
+
+def capture_events(sock: Path, lamps: list[int], object_name: str = "coin") -> list[dict]:
+    """Start a session of `lamps` through the daemon at `sock` and return every event up to its session_finished."""
+    from dome.client import DomeClient
+
+    with DomeClient(str(sock)) as c:
+        c.subscribe()
+        c.call("session.start", object=object_name, lamps=lamps)
+        seen = []
+        for ev in c.events():
+            seen.append(ev)
+            if ev["ev"] == "session_finished":
+                return seen
+    return seen

@@ -14,7 +14,7 @@ from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.session import Session
 from dome.sim import synth
-from domed_proc import start_domed
+from domed_proc import capture_events, start_domed
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +31,8 @@ def _free_port() -> int:
 def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
     sock, sessions, proc = start_domed(tmp_path, stack.root)
     try:
-        with DomeClient(str(sock)) as c:
-            c.subscribe()
-            c.call("session.start", object="coin", lamps=list(range(0, 64, 2)))
-            seen = []
-            for ev in c.events():
-                seen.append(ev["ev"])
-                if ev["ev"] == "session_finished":
-                    break
+        events = capture_events(sock, list(range(0, 64, 2)))
+        ev, seen = events[-1], [e["ev"] for e in events]
         assert ev["state"] == "done" and "fit_finished" in seen and "fit_progress" in seen
         assert seen.index("fit_finished") < seen.index("export_finished")     # ([export] formats: lp by default)
         lp = Path(ev["folder"]) / "export" / "lp"

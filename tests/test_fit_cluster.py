@@ -132,21 +132,12 @@ def test_an_unreachable_scheduler_is_told_plainly(tmp_path):
 
 
 def _capture_with_config(tmp_path: Path, stack_root: Path, config: str) -> list[dict]:
-    from dome.client import DomeClient
-    from domed_proc import start_domed
+    from domed_proc import capture_events, start_domed
 
     (tmp_path / "domed.toml").write_text(config)
     sock, _, proc = start_domed(tmp_path, stack_root, "--config", str(tmp_path / "domed.toml"))
     try:
-        with DomeClient(str(sock)) as c:
-            c.subscribe()
-            c.call("session.start", object="coin", lamps=list(range(0, 64, 4)))
-            seen = []
-            for ev in c.events():
-                seen.append(ev)
-                if ev["ev"] == "session_finished":
-                    break
-        return seen
+        return capture_events(sock, list(range(0, 64, 4)))
     finally:
         proc.terminate()
         assert proc.wait(timeout=60) == 0
