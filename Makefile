@@ -42,7 +42,7 @@ bench-export: $(STAMPS)/kernels
 
 .PHONY: bench-accuracy
 bench-accuracy: $(STAMPS)/kernels
-	$(PY) bench/accuracy.py
+	$(PY) bench/accuracy.py $(if $(SCHEDULER),--scheduler $(SCHEDULER))
 
 .PHONY: bench-hdr
 bench-hdr: $(STAMPS)/kernels
@@ -74,7 +74,7 @@ help:
 	@echo "make bench-calibration  lamp-calibration accuracy on a rendered sphere capture with ground truth"
 	@echo "make bench-console  the web console: verification to the page, the viewer's first image and frame rate"
 	@echo "make bench-hdr      one exposure per lamp against HDR brackets by flash pulse on a relief that clips; beam falloff"
-	@echo "make bench-accuracy normals on reflectance the fit does not assume (GGX, Beckmann, Ward, varnish, Oren-Nayar, plaster) x 3 shapes, every selection rule"
+	@echo "make bench-accuracy normals on reflectance the fit does not assume (GGX, Beckmann, Ward, varnish, Oren-Nayar, plaster) x 3 shapes, every selection rule (SCHEDULER=tcp://HOST:PORT: on a Dask cluster)"
 	@echo "make bench-preview live view through domed on the simulated dome: frames/s, camera setting round trip"
 	@echo "make bench-export  every export format of the 10 MP bench fit (after bench-fit): seconds, peak memory"
 	@echo "make bench-session  per-frame host overhead and session time against the camera-bound minimum"

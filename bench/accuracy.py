@@ -7,9 +7,12 @@ true normals over the object (mean and median angular error, degrees).
 Last line: accuracy materials=N adaptive_mean_deg= best_plain_mean_deg= worst_deg= (means over the materials of
 each material's mean over its shapes; best plain: per material the best of cumulative, rank, all; worst: the
 adaptive rule's worst material).
-Usage: python bench/accuracy.py [--size 160x120] [--materials N]"""
+With --scheduler tcp://HOST:PORT every fit is a task on that Dask cluster (dome.fit.batch; the workers must see
+build/bench/accuracy under the same path).
+Usage: python bench/accuracy.py [--size 160x120] [--materials N] [--scheduler tcp://HOST:PORT]"""
 import argparse
 import re
+import shutil
 import statistics
 import sys
 import tempfile
@@ -49,19 +52,45 @@ def score(stack: st.Stack, rule: str) -> dict:
         return truth_errors(Path(out))["normals"]
 
 
+def on_cluster(address: str, stacks: dict) -> dict:
+    """Every (material, shape) stack fitted with every rule as tasks on the Dask cluster at `address`; returns
+    {(material, shape, rule): truth_errors normals}."""
+    from dome.fit.batch import FitTask, connect, fit_many
+
+    out_root = Path(tempfile.mkdtemp(prefix="dome-acc-", dir=ROOT / "build/bench"))
+    keys, tasks = [], []
+    for (material, shape), stack in stacks.items():
+        for rule in RULES:
+            keys.append((material, shape, rule))
+            tasks.append(FitTask(str(stack.root), str(out_root / f"{stack.root.name}-{rule}"),
+                                 tuple(dict(RULES[rule], write_visibility=False).items())))
+    with connect(address) as client:
+        outcomes = fit_many(client, tasks, report=False, check_lamps=False)
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        sys.exit(f"{len(failed)} fits failed on the cluster, the first: {failed[0].source}: {failed[0].error}")
+    try:
+        return {k: truth_errors(Path(o.out))["normals"] for k, o in zip(keys, outcomes)}
+    finally:
+        shutil.rmtree(out_root, ignore_errors=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--materials", type=int, default=len(SUITE), help="only the first N materials")
+    ap.add_argument("--scheduler", help="fit on this Dask cluster (tcp://HOST:PORT)")
     a = ap.parse_args()
     size = tuple(int(v) for v in a.size.split("x"))
     t0 = time.perf_counter()
+    stacks = {(m.name, shape): rendered(m, shape, size) for m in SUITE[:a.materials] for shape in SHAPES}
+    remote = on_cluster(a.scheduler, stacks) if a.scheduler else {}
     table = {}                                        # material -> rule -> [(mean, median) per shape]
     for material in SUITE[:a.materials]:
         for shape in SHAPES:
-            stack = rendered(material, shape, size)
+            stack = stacks[material.name, shape]
             for rule in RULES:
-                e = score(stack, rule)
+                e = remote[material.name, shape, rule] if remote else score(stack, rule)
                 table.setdefault(material.name, {}).setdefault(rule, []).append((e["mean"], e["median"]))
             print(f"  {material.name} on the {shape}: " + ", ".join(
                 f"{rule} {table[material.name][rule][-1][0]:.2f}°" for rule in RULES), file=sys.stderr, flush=True)

@@ -26,6 +26,7 @@ class ClusterError(Exception):
 class FitTask:
     source: str            # a stack, session or .lp folder, as every worker sees it
     out: str               # its fit folder
+    params: tuple = ()     # this task's fit parameters over the batch's, as (name, value) pairs
 
 
 @dataclass
@@ -63,7 +64,8 @@ def fit_one(task: FitTask, params: dict | None = None, report: bool = True,
 
     worker = _worker_name()
     try:
-        res = fit_stack(task.source, task.out, FitParams.from_dict(params or {}), workers_note=worker)
+        res = fit_stack(task.source, task.out, FitParams.from_dict(dict(params or {}, **dict(task.params))),
+                        workers_note=worker)
         moved = check_and_write(Path(task.out)) if check_lamps else []
         if report:
             from .pyramid import build as build_pyramid
