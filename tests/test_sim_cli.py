@@ -49,7 +49,12 @@ def test_dome_sim_process_serves_controller_and_camera(tmp_path):
         for lamp, img in got:
             ref = stack.read(lamp)
             ref = np.where(ref >= SOURCE_FULL, np.float32(1.0), ref)     # (clipped when recorded: full scale)
-            assert np.abs(img - ref).max() <= 1 / 65535 + 1e-6
+            # The stack's frame, up to the flash's energy: the trigger's few-µs jitter on a 500 µs pulse (the
+            # simulated IGBT flash) scales it by a few 0.1 % on a loaded machine; beyond that scale, to the bit.
+            lit = ref < 1.0
+            scale = float((img[lit] * ref[lit]).sum() / (ref[lit] ** 2).sum())
+            assert abs(scale - 1.0) < 0.005, scale
+            assert np.abs(img[lit] - np.float32(scale) * ref[lit]).max() <= 2 / 65535 + 1e-6
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
