@@ -203,10 +203,8 @@ def fit(d, session: Session, job: Job):
     """The photometric fit of a completed session into SESSION/fit. A failed fit leaves the capture done (every
     frame is safe) with the reason and the command to retry."""
     from ..fit import fit_stack
-    from ..fit.lampcheck import check_and_write
+    from ..fit.finish import finish
     from ..fit.params import FitParams
-    from ..fit.pyramid import build as build_pyramid
-    from ..fit.report import write_report
 
     session.set_state("fitting")
     d.publish({"ev": "state", "session": session.id, "state": "fitting"})
@@ -224,9 +222,7 @@ def fit(d, session: Session, job: Job):
         if remote is None:
             res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params),
                             progress=progress)
-            moved = check_and_write(session.root / "fit")       # (the lamp check: has a lamp moved?)
-            write_report(session.root / "fit")
-            build_pyramid(session.root / "fit")     # (the console's viewer opens a large fit at once from it)
+            moved = finish(session.root / "fit")        # (the lamp check, the report, the viewer's pyramid)
         else:
             moved = remote.lamps_moved
         if moved:

@@ -59,19 +59,14 @@ def fit_one(task: FitTask, params: dict | None = None, report: bool = True,
     """Fit one stack (runs on a worker): maps, the lamp check, then (report) its report and viewer pyramid, then the
     exports named, each in EXPORT/FORMAT beside the fit (fit.folders.export_folder). Any error is the outcome's,
     not raised."""
-    from .lampcheck import check_and_write
+    from .finish import finish
     from .pipeline import fit_stack
 
     worker = _worker_name()
     try:
         res = fit_stack(task.source, task.out, FitParams.from_dict(dict(params or {}, **dict(task.params))),
                         workers_note=worker)
-        moved = check_and_write(Path(task.out)) if check_lamps else []
-        if report:
-            from .pyramid import build as build_pyramid
-            from .report import write_report
-            write_report(Path(task.out))
-            build_pyramid(Path(task.out))
+        moved = finish(Path(task.out), report, check_lamps)
     except Exception as exc:       # one bad stack must not sink the batch: report it with the others
         return FitOutcome(task.source, task.out, ok=False, worker=worker, error=f"{type(exc).__name__}: {exc}")
     return FitOutcome(task.source, task.out, ok=True, worker=worker, seconds=round(res.seconds, 3),

@@ -46,11 +46,9 @@ def cmd_fit(args) -> int:
     if not args.source:
         print("dome fit: name a session, stack or .lp folder (or --sessions-dir DIR)", file=sys.stderr)
         return 2
-    from .lampcheck import check_and_write
+    from .finish import finish
     from .params import FitParams
     from .pipeline import fit_stack
-    from .pyramid import build as build_pyramid
-    from .report import write_report
     from .strips import FitError
 
     src = Path(args.source[0])
@@ -60,10 +58,7 @@ def cmd_fit(args) -> int:
         exclude = [int(x) for x in args.exclude.split(",")] if args.exclude else None
         res = fit_stack(src, out, params, mask=args.mask, exclude=exclude, far=args.far,
                         progress=_progress("fitting", args.quiet))
-        moved = check_and_write(out) if args.check_lamps else []
-        if not args.no_report:
-            write_report(out)
-            build_pyramid(out)          # (the web console's viewer opens a large fit at once from it)
+        moved = finish(out, report=not args.no_report, check_lamps=args.check_lamps)
     except (FitError, StackError, ValueError, TypeError) as exc:
         print(f"dome fit: {exc}", file=sys.stderr)
         return 2
