@@ -222,12 +222,13 @@ def fit(d, session: Session, job: Job):
         if remote is None:
             res = fit_stack(session.root, session.root / "fit", FitParams.from_dict(d.cfg.fit_params),
                             progress=progress)
-            moved = finish(session.root / "fit")        # (the lamp check, the report, the viewer's pyramid)
+            found = finish(session.root / "fit")        # (the lamp check, the report, the viewer's pyramid)
+            messages, lamps = found.messages(), found.lamps
         else:
-            moved = remote.lamps_moved
-        if moved:
-            d.publish({"ev": "warning", "what": "lamp_moved", "session": session.id, "reason": "; ".join(moved),
-                       "lamps": _moved_lamps(session.root / "fit")})
+            messages, lamps = remote.lamps_moved, remote.moved_lamps
+        if messages:
+            d.publish({"ev": "warning", "what": "lamp_moved", "session": session.id, "reason": "; ".join(messages),
+                       "lamps": lamps})
         session.set_state("done")
         d.publish({"ev": "fit_finished", "job": job.job, "session": session.id, "folder": str(session.root / "fit"),
                    "seconds": round(remote.seconds if remote else res.seconds, 2),
@@ -236,15 +237,6 @@ def fit(d, session: Session, job: Job):
         log.exception("fit of %s failed", session.id)
         session.set_state("done", f"captured; the fit failed ({exc}) — run `dome fit {session.root}`")
         d.publish({"ev": "fit_failed", "job": job.job, "session": session.id, "reason": str(exc)})
-
-
-def _moved_lamps(fit: Path) -> list[int]:
-    import json
-
-    try:
-        return [c["lamp"] for c in json.loads((fit / "lampcheck.json").read_text())["lamps"] if c["flagged"]]
-    except (OSError, ValueError, KeyError):
-        return []
 
 
 CLUSTER_IDLE_S = 60.0      # a cluster without a worker this long: the fit is done here instead

@@ -40,6 +40,7 @@ class FitOutcome:
     error: str = ""
     exports: dict = field(default_factory=dict)     # format -> its folder, or "skipped: why" / "failed: why"
     lamps_moved: list = field(default_factory=list)  # the lamp check's messages (fit/lampcheck.py)
+    moved_lamps: list = field(default_factory=list)  # ... and the lamps it names
     stats: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -71,7 +72,7 @@ def fit_one(task: FitTask, params: dict | None = None, report: bool = True,
         return FitOutcome(task.source, task.out, ok=False, worker=worker, error=f"{type(exc).__name__}: {exc}")
     return FitOutcome(task.source, task.out, ok=True, worker=worker, seconds=round(res.seconds, 3),
                       megapixels=res.megapixels, stats=res.stats, exports=_export(Path(task.out), exports),
-                      lamps_moved=moved)
+                      lamps_moved=moved.messages(), moved_lamps=moved.lamps)
 
 
 def _export(fit: Path, names: tuple[str, ...]) -> dict:

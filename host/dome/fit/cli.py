@@ -67,7 +67,7 @@ def cmd_fit(args) -> int:
           f"({s['megapixels_per_second']:.2f} MP/s); {100 * s['valid_fraction']:.1f} % of pixels fitted")
     if args.score_against and _score(out, Path(args.score_against)) != 0:
         return 2
-    for line in moved:
+    for line in moved.messages():
         print(f"LAMP CHECK: {line}")
     print(out)
     return _exports(out, args.export, args.quiet)

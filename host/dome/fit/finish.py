@@ -5,13 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def finish(fit_dir: Path, report: bool = True, check_lamps: bool = True) -> list[str]:
-    """FIT/lampcheck.json (check_lamps), FIT/index.html and FIT/viewer/ (report); returns the moved lamps'
-    messages."""
-    from .lampcheck import check_and_write
+def finish(fit_dir: Path, report: bool = True, check_lamps: bool = True):
+    """FIT/lampcheck.json (check_lamps), FIT/index.html and FIT/viewer/ (report); returns the lamp check's
+    lampcheck.Findings."""
+    from .lampcheck import Findings, check_and_write
 
     fit_dir = Path(fit_dir)
-    moved = check_and_write(fit_dir) if check_lamps else []
+    moved = check_and_write(fit_dir) if check_lamps else Findings()
     if report:
         from .pyramid import build as build_pyramid
         from .report import write_report

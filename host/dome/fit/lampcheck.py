@@ -10,7 +10,7 @@ it a frame tells little: further away is only dimmer) from the calibrated positi
 squares (soft L1, so cast shadows and highlights weigh little); the uncertainty from the Jacobian."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -212,13 +212,29 @@ def write_check(fit_dir: Path, checks: list[LampCheck]) -> Path:
     return path
 
 
-def check_and_write(fit_dir: Path) -> list[str]:
-    """The check after a fit: FIT/lampcheck.json, and the moved lamps' messages (none for a far-light fit). It is
-    advice on top of a finished fit, so it never fails it: a check that cannot run says so in its one message."""
+@dataclass
+class Findings:
+    """What the check after a fit found: the lamps it names, or why it could not run."""
+
+    moved: list = field(default_factory=list)      # LampCheck of each flagged lamp
+    error: str = ""
+
+    @property
+    def lamps(self) -> list[int]:
+        return [c.lamp for c in self.moved]
+
+    def messages(self) -> list[str]:
+        return [c.message() for c in self.moved] + ([f"the lamp check could not run: {self.error}"]
+                                                     if self.error else [])
+
+
+def check_and_write(fit_dir: Path) -> Findings:
+    """The check after a fit: FIT/lampcheck.json, and what it found (nothing for a far-light fit). It is advice on
+    top of a finished fit, so it never fails it: a check that cannot run says why."""
     try:
         checks = check_lamps(fit_dir)
     except Exception as exc:
-        return [f"the lamp check could not run: {exc}"]
+        return Findings(error=str(exc))
     if checks:
         write_check(fit_dir, checks)
-    return [c.message() for c in checks if c.flagged]
+    return Findings(moved=[c for c in checks if c.flagged])
