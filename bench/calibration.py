@@ -69,11 +69,19 @@ def main():
         print("rendering the realistic calibration capture (64 lamps, ~5 min) ...", file=sys.stderr)
         generate(real, CalibrationScene(shadows=True, reflections=True, bloom=0.01))
     r = st.open_stack(real)
-    er = np.array(list(errors(calibrate(r, 25.4), np.array(r.truth["lamp_positions_mm"])).values()))
-    low = er[:tiers[0]]
-    print(f"realistic balls (shadows, mirrored plate and neighbours, bloom): {len(er)} lamps, rms "
-          f"{np.sqrt(np.mean(er ** 2)):.2f} mm, max {er.max():.2f} mm (lowest tier rms "
-          f"{np.sqrt(np.mean(low ** 2)):.2f} mm)")
+    real_cal = calibrate(r, 25.4)
+    er = errors(real_cal, np.array(r.truth["lamp_positions_mm"]))
+    every = np.array(list(er.values()))
+    print(f"realistic balls (shadows, mirrored plate and neighbours, bloom): {len(every)} lamps, rms "
+          f"{np.sqrt(np.mean(every ** 2)):.2f} mm, max {every.max():.2f} mm; per tier:")
+    start = 0
+    for n, el in zip(tiers, els):
+        v = np.array([er[k] for k in range(start, start + n) if k in er])
+        print(f"  tier {el:4.0f} deg ({n} lamps): rms {np.sqrt(np.mean(v ** 2)):.2f} mm, max {v.max():.2f} mm")
+        start += n
+    moved = [sp["moved_by_glints_mm"] for sp in real_cal.spheres]
+    print(f"  the balls' centres moved by the glints {min(moved):.3f}-{max(moved):.3f} mm from their limbs' "
+          f"(truth: {_ball_errors(real_cal, r)})")
     ev = np.array(list(e.values()))
     print(f"solve time {sec:.1f} s for {len(s.images)} images")
     print(f"(the main set-up: lamps={len(ev)} spheres={cal.method['spheres']} max_mm={ev.max():.2f} "
@@ -82,6 +90,11 @@ def main():
     worst = setups_grid()
     print(f"calibration lamps={worst['lamps']} spheres={worst['spheres']} max_mm={worst['max']:.2f} "
           f"rms_mm={worst['rms']:.2f}   (the worst set-up: {worst['name']})")
+
+
+def _ball_errors(cal, stack) -> str:
+    truth = np.array([t["centre_mm"] for t in stack.truth["spheres"]])
+    return ", ".join(f"{np.linalg.norm(truth - np.array(b['centre_mm']), axis=1).min():.3f}" for b in cal.spheres) + " mm off"
 
 
 def lamp_check_rates(renders: int = 20) -> None:
@@ -149,8 +162,8 @@ def setups_grid() -> dict:
             e = np.array(list(errors(cal, np.array(g.truth["lamp_positions_mm"])).values()))
             rows.append({"name": name, "lamps": len(e), "spheres": cal.method["spheres"],
                          "rms": float(np.sqrt(np.mean(e ** 2))), "max": float(e.max())})
-            print(f"  {name}: {cal.method['spheres']} balls, {len(e)} lamps, rms {rows[-1]['rms']:.2f} mm, max "
-                  f"{rows[-1]['max']:.2f} mm" + "".join(f"\n    {n}" for n in cal.method.get("sphere_notes") or []))
+            print(f"  {name}: {cal.method['spheres']} balls ({_ball_errors(cal, g)}), {len(e)} lamps, rms "
+                  f"{rows[-1]['rms']:.2f} mm, max {rows[-1]['max']:.2f} mm" + "".join(f"\n    {n}" for n in cal.method.get("sphere_notes") or []))
     return max(rows, key=lambda r: r["rms"])
 
 

@@ -14,7 +14,9 @@ from .. import stack as st
 from ..atomic import atomic_write_bytes, atomic_write_json, read_versioned_json
 from ..colour import REC709_LUMA
 from ..lightfiles import dome_json, lp_text
-from .highlights import highlight, predicted_glint, reflected_ray
+from ..optics import pixel_rays
+from .adjust import Adjusted, Sighting, refine_centres
+from .highlights import Glint, highlight, predicted_glint, reflected_ray
 from .solve import SHELL_SIGMA_MM, LampError, solve_lamp
 from .spheres import Sphere, find_spheres
 
@@ -83,23 +85,26 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
     of the balls, for a target whose balls the detection does not find by itself."""
     sources = source if isinstance(source, (list, tuple)) else [source]
     stacks = [s if isinstance(s, st.Stack) else st.open_stack(s) for s in sources]
-    rays: dict[int, list] = {}          # lamp -> [(sphere index, (point, direction) or None)]
-    lamp_seen: set[int] = set()
+    seen: list[Seen] = []               # every lamp's glint (or none) on every ball of every capture
     found_all: list[tuple[Sphere, dict]] = []
     reference = {} if reference is None else reference
     notes: list[str] = []                # what the sphere detection left out, and why
     for stack in stacks:
-        _gather_rays(stack, camera or stack.camera, sphere_radius_mm, spheres, lamps, reference, rays, lamp_seen,
-                     found_all, sphere_hints, notes)
+        _gather_glints(stack, camera or stack.camera, sphere_radius_mm, spheres, reference, seen, found_all,
+                       sphere_hints, notes)
     if shell_radius_mm is None and reference:
         shell_radius_mm = float(np.median([np.linalg.norm(p) for p in reference.values()]))
+    adjusted = _adjust_balls(found_all, seen, reference, shell_radius_mm, shell_sigma_mm, notes)
+    lamp_seen = {x.lamp for x in seen}
     wanted = lamps if lamps is not None else sorted(lamp_seen)
     results = []
     for j, lamp in enumerate(wanted):
         if lamp not in lamp_seen:
             results.append(LampResult(lamp, False, message=f"lamp {lamp}: no image in the capture"))
             continue
-        results.append(_solve_one(lamp, rays[lamp], reference.get(lamp), shell_radius_mm, shell_sigma_mm,
+        rays = _rays(lamp, [x for x in seen if x.lamp == lamp], found_all, adjusted, reference.get(lamp),
+                     shell_radius_mm)
+        results.append(_solve_one(lamp, rays, reference.get(lamp), shell_radius_mm, shell_sigma_mm,
                                   tolerance_mm, reference_label))
         if progress:
             progress(j + 1, len(wanted))
@@ -107,20 +112,31 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
               "shell_radius_mm": shell_radius_mm, "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
               "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
               "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check",
+              "centres": ("refined from every lamp's glints (bundle adjustment), the limb's centre as a prior"
+                          if adjusted.refined else "the limbs' (too few lamps to refine them from the glints)"),
               "sphere_notes": notes}
     cal = Calibration(id="", date="", camera=found_all[0][1], method=method,
-                      spheres=[_sphere_dict(s, c) for s, c in found_all], lamps=results,
-                      controller=_controller_of(stacks[0]))
+                      spheres=[_sphere_dict(s, c, adjusted, i) for i, (s, c) in enumerate(found_all)],
+                      lamps=results, controller=_controller_of(stacks[0]))
     cal.renew()
     return cal
 
 
-def _gather_rays(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: int | None, lamps: list[int] | None,
-                 reference: dict, rays: dict, lamp_seen: set, found_all: list, hints: list | None = None,
-                 notes: list | None = None):
-    """One capture's spheres (appended to found_all, numbered on from those before) and each wanted lamp's
-    reflected ray off every sphere (rays[lamp]); the capture's own lamp positions join `reference` where it has
-    none."""
+@dataclass
+class Seen:
+    """One lamp's glint on one ball (None: the ball shows none)."""
+    lamp: int
+    sphere: int                 # index into the calibration's balls
+    glint: Glint | None
+
+
+MOVED_NOTE_MM = 0.3    # a ball the glints moved this far from its limb's centre is named (its limb was pulled)
+
+
+def _gather_glints(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: int | None, reference: dict,
+                   seen: list, found_all: list, hints: list | None = None, notes: list | None = None):
+    """One capture's spheres (appended to found_all, numbered on from those before) and every lamp's glint on
+    every sphere (appended to seen); the capture's own lamp positions join `reference` where it has none."""
     if not cam or "fx" not in cam:
         raise ValueError(f"{stack.root}: no camera model in the stack: calibration needs the camera's "
                          "intrinsics and position (stack.json 'camera', see docs/stack-format.md, or a camera "
@@ -136,25 +152,70 @@ def _gather_rays(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: i
         if p is not None:
             reference.setdefault(im.lamp, p)
     for i, lamp in enumerate(stack.lamp_indices):
-        if lamps is not None and lamp not in lamps:
-            continue
-        lamp_seen.add(lamp)
         ref = reference.get(lamp)
         for s in found:
-            h = highlight(imgs[i], s, expected=None if ref is None else predicted_glint(cam, s, ref))
-            ray = reflected_ray(cam, s, *h) if h else None
-            rays.setdefault(lamp, []).append((s.index, ray))
+            seen.append(Seen(lamp, s.index, highlight(imgs[i], s, expected=None if ref is None
+                                                      else predicted_glint(cam, s, ref))))
+
+
+def _adjust_balls(found_all: list, seen: list, reference: dict, shell_radius_mm, shell_sigma_mm: float,
+                  notes: list) -> Adjusted:
+    """The balls' centres refined from the glints (adjust.py), set in place; a ball that moved far from its limb's
+    centre, or whose glints disagree with the others', is named in `notes`."""
+    sightings = []
+    for x in seen:
+        if x.glint is None:
+            continue
+        s, cam = found_all[x.sphere]
+        ray = pixel_rays(cam, np.array([x.glint.col]), np.array([x.glint.row]))[0]
+        sightings.append(Sighting(x.lamp, x.sphere, np.asarray(cam["position_mm"], float), ray,
+                                  2 * x.glint.sigma_px / s.radius_px))
+    adj = refine_centres(sightings, np.array([s.centre_mm for s, _ in found_all]), found_all[0][0].radius_mm,
+                         {k: np.asarray(v, float) for k, v in reference.items()}, shell_radius_mm, shell_sigma_mm)
+    if not adj.refined:
+        return adj
+    typical = float(np.nanmedian(adj.spread))
+    for (s, _), c, moved, spread, scale in zip(found_all, adj.centres_mm, adj.moved_mm, adj.spread, adj.ray_scale):
+        s.centre_mm = c
+        where = f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f})"
+        if moved > MOVED_NOTE_MM:
+            notes.append(f"{where}: its glints put it {moved:.2f} mm from where its limb did (the limb was pulled "
+                         "by something beside it): the glints' centre is used")
+        if scale > 1:
+            notes.append(f"{where}: its glints sit {spread / typical:.1f} times further from their lamps than the "
+                         "other balls' (a dented or dirty ball, or one that moved during the capture): its rays are "
+                         "weighted down")
+    return adj
+
+
+def _rays(lamp: int, lamp_seen: list, found_all: list, adj: Adjusted, ref, shell_radius_mm) -> list:
+    """[(sphere index, (point, direction, sigma_mm) or None)] for one lamp: its reflected ray off every ball and
+    how far from the lamp that ray may pass (the glint's angular sigma over the distance to the lamp)."""
+    out = []
+    for x in lamp_seen:
+        s, cam = found_all[x.sphere]
+        got = reflected_ray(cam, s, x.glint.col, x.glint.row) if x.glint else None
+        if got is None:
+            out.append((x.sphere, None))
+            continue
+        p, d = got
+        far = np.linalg.norm(np.asarray(ref, float) - p) if ref is not None else (shell_radius_mm or 500.0)
+        out.append((x.sphere, (p, d, 2 * x.glint.sigma_px / s.radius_px * far * adj.noise_scale
+                                * adj.ray_scale[x.sphere])))
+    return out
 
 
 def _solve_one(lamp: int, lamp_rays: list, ref, shell_radius_mm, shell_sigma_mm: float, tolerance_mm: float,
                reference_label: str) -> LampResult:
-    """One lamp's position from its reflected rays, compared with its reference position."""
+    """One lamp's position from its reflected rays (weighted by their sigmas), compared with its reference
+    position."""
     P = [r[0] for _, r in lamp_rays if r is not None]
     D = [r[1] for _, r in lamp_rays if r is not None]
+    S = [r[2] for _, r in lamp_rays if r is not None]
     missing = [i for i, r in lamp_rays if r is None]
     try:
         sol = solve_lamp(np.array(P).reshape(-1, 3), np.array(D).reshape(-1, 3), shell_radius_mm, shell_sigma_mm,
-                         start=ref)
+                         start=ref, ray_sigmas_mm=np.array(S) if S else None)
     except LampError as exc:
         why = ("no highlight on any sphere — did the lamp fire?" if not P else str(exc))
         return LampResult(lamp, False, message=f"lamp {lamp}: {why}")
@@ -221,13 +282,18 @@ def _controller_of(stack: st.Stack) -> dict:
         return {}
 
 
-def _sphere_dict(s: Sphere, cam: dict) -> dict:
+def _sphere_dict(s: Sphere, cam: dict, adj: Adjusted, i: int) -> dict:
     """A found sphere for the file; depth_check_mm: the limb's own depth minus the plane prior's (a tilted or
-    lifted ball, or a wrong diameter, shows here)."""
+    lifted ball, or a wrong diameter, shows here); moved_by_glints_mm: how far the glints moved its centre from the
+    limb's; glint_spread: its glints' rms distance from their lamps in their own sigmas; ray_weight: 1, or less for
+    a ball whose glints disagree with the others'."""
     prior = float(np.linalg.norm(s.centre_mm - np.asarray(cam["position_mm"], dtype=float)))
     return {"index": s.index, "centre_px": [round(v, 3) for v in s.centre_px], "radius_px": round(s.radius_px, 3),
-            "centre_mm": np.round(s.centre_mm, 3).tolist(), "limb_rms_px": round(s.limb_rms_px, 4),
-            "depth_check_mm": round(s.depth_from_limb_mm - prior, 3)}
+            "centre_mm": np.round(s.centre_mm, 4).tolist(), "limb_rms_px": round(s.limb_rms_px, 4),
+            "depth_check_mm": round(s.depth_from_limb_mm - prior, 3),
+            "moved_by_glints_mm": round(float(adj.moved_mm[i]), 4),
+            "glint_spread": None if not np.isfinite(adj.spread[i]) else round(float(adj.spread[i]), 3),
+            "ray_weight": round(1.0 / float(adj.ray_scale[i]) ** 2, 3)}
 
 
 def merge(previous: dict, new: Calibration) -> Calibration:

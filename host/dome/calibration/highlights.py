@@ -1,17 +1,34 @@
 """The lamp's specular highlight on each sphere: the compact blob inside the sphere's disc (above half its peak)
 that carries the most light, located by the background-subtracted, intensity-weighted centroid of the blob and a
-small halo (a clipped highlight is a plateau: its centroid is still its centre), and turned into the reflected ray
-that points at the lamp."""
+small halo (a clipped highlight is a plateau: its centroid is still its centre), checked against the centre of its
+high contour, given an uncertainty from how far the two disagree, and turned into the reflected ray that points at
+the lamp."""
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.ndimage import map_coordinates
 
 from ..optics import pixel_rays, project
 from .spheres import Sphere
 
 MERGED_OFF_PX = 1.5   # a blob whose centre is this far from the predicted glint, and elongated, is a merger
 FLOOR = 0.15          # tails above this fraction of the glint over the local background count in its centroid
+CONTOUR_LEVEL = 0.7   # the contour checked against the centroid: this far from the local background to the peak
+AGREE_PX = 0.1        # centroid and contour closer than this: the glint is clean and its centroid is taken
+CLEAN_SIGMA_PX = 0.04  # a clean glint's centroid error (rendered glints with blur, noise and bloom: 0.03-0.04 px)
+
+
+@dataclass
+class Glint:
+    """A lamp's glint on one ball: where it is, and how well that is known."""
+    col: float
+    row: float
+    sigma_px: float            # its position's standard error (CLEAN_SIGMA_PX, more where the two estimates differ)
+    disagreement_px: float     # centroid against the high contour's centre (0: no contour could be traced)
+    from_contour: bool         # the contour's centre was taken (the centroid pulled by something beside it)
 
 
 def predicted_glint(camera: dict, sphere: Sphere, lamp_mm) -> np.ndarray:
@@ -29,9 +46,15 @@ def predicted_glint(camera: dict, sphere: Sphere, lamp_mm) -> np.ndarray:
 
 
 def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: int = 2, expected=None,
-              near_px: float = 8.0) -> tuple[float, float] | None:
-    """(col, row) of the highlight on `sphere` in the (H, W) monochrome image, or None when there is none (a dead
+              near_px: float = 8.0) -> Glint | None:
+    """The Glint of the highlight on `sphere` in the (H, W) monochrome image, or None when there is none (a dead
     lamp, or the reflection falls outside the ball's visible part).
+
+    Its position: the centroid below, unless the centre of its contour at CONTOUR_LEVEL (between the local
+    background and the peak) lies more than AGREE_PX from it — then something bright beside the glint (the lit
+    plate mirrored near the rim, a bloom's gradient) has pulled the centroid's tails, which the steep high contour
+    barely feels, and the contour's centre is taken. Its sigma_px grows with that disagreement, so the solver
+    trusts such a ray less.
 
     expected: (col, row) where the reference (nominal or previous) lamp position puts the glint. Of the candidate
     blobs, the one nearest it within near_px wins: beside a low lamp's glint the ball can mirror other saturated
@@ -98,7 +121,49 @@ def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: 
         if w.sum() <= 0:
             return None
         x, y = (w * cc).sum() / w.sum(), (w * rr).sum() / w.sum()
-    return float(x), float(y)
+    x, y = float(x), float(y)
+    contour = contour_centre(img, x, y, local, float(top[chosen - 1]), reach=rho + halo + 4)
+    if contour is None:
+        return Glint(x, y, CLEAN_SIGMA_PX, 0.0, False)
+    gap = float(np.hypot(contour[0] - x, contour[1] - y))
+    if gap <= AGREE_PX:
+        return Glint(x, y, float(np.hypot(CLEAN_SIGMA_PX, gap)), gap, False)
+    return Glint(contour[0], contour[1], float(np.hypot(CLEAN_SIGMA_PX, gap)), gap, True)
+
+
+def contour_centre(img: np.ndarray, col: float, row: float, background: float, peak: float, reach: float,
+                   level: float = CONTOUR_LEVEL, rays: int = 64, step: float = 0.1) -> tuple[float, float] | None:
+    """Centre of the glint's contour at `level` between background and peak: along `rays` lines out from
+    (col, row) to `reach` pixels, the sub-pixel point where the image first falls below that level; an ellipse
+    (conic) fitted to those points, twice from its own centre. A line that never falls below it (it runs into
+    something as bright: an arc, the rim) is left out. None with fewer than 16 points or no ellipse."""
+    thr = background + level * (peak - background)
+    phi = np.linspace(0, 2 * np.pi, rays, endpoint=False)
+    ts = np.arange(0.0, reach, step)
+    if not (reach + 1 < col < img.shape[1] - reach - 1 and reach + 1 < row < img.shape[0] - reach - 1):
+        return None
+    for _ in range(2):
+        px = col + np.cos(phi)[:, None] * ts
+        py = row + np.sin(phi)[:, None] * ts
+        prof = map_coordinates(img, [py, px], order=1)
+        below = prof < thr
+        first = np.argmax(below, axis=1)
+        ok = below.any(axis=1) & (first > 0)
+        if ok.sum() < 16:
+            return None
+        k = np.nonzero(ok)[0]
+        a, b = prof[k, first[k] - 1], prof[k, first[k]]
+        t = ts[first[k] - 1] + (a - thr) / (a - b) * step
+        x, y = np.cos(phi[k]) * t, np.sin(phi[k]) * t
+        conic, *_ = np.linalg.lstsq(np.stack([x * x, x * y, y * y, x, y], 1), np.ones(len(k)), rcond=None)
+        m = np.array([[2 * conic[0], conic[1]], [conic[1], 2 * conic[2]]])
+        if np.linalg.det(m) <= 0:            # not an ellipse
+            return None
+        off = np.linalg.solve(m, [-conic[3], -conic[4]])
+        if np.hypot(*off) > reach / 2:
+            return None
+        col, row = col + off[0], row + off[1]
+    return float(col), float(row)
 
 
 def _elongation(mask: np.ndarray) -> float:

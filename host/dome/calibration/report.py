@@ -95,6 +95,48 @@ def plots(cal: dict) -> dict[str, str]:
     return out
 
 
+def tiers(lamps: list[dict], gap_deg: float = 5.0) -> list[list[dict]]:
+    """The calibrated lamps grouped into the dome's rings by elevation (a new ring where sorted elevations jump by
+    more than gap_deg), lowest first."""
+    good = sorted((r for r in lamps if r["ok"]), key=lambda r: _elevation(r["position_mm"]))
+    out: list[list[dict]] = []
+    for r in good:
+        if out and _elevation(r["position_mm"]) - _elevation(out[-1][-1]["position_mm"]) <= gap_deg:
+            out[-1].append(r)
+        else:
+            out.append([r])
+    return out
+
+
+def _elevation(p) -> float:
+    return float(np.degrees(np.arctan2(p[2], np.hypot(p[0], p[1]))))
+
+
+def _balls_html(cal: dict) -> str:
+    """The balls used, how each was located and trusted, what the detection said about them, and per ring of
+    lamps their median 95 % bound and ray residual."""
+    head = ("<tr><th>ball</th><th>centre (px)</th><th>centre (mm)</th><th>limb rms (px)</th><th>depth check (mm)</th>"
+            "<th>moved by the glints (mm)</th><th>glint spread (sigmas)</th><th>ray weight</th></tr>")
+    rows = []
+    for b in cal.get("spheres") or []:
+        weight = b.get("ray_weight", 1.0)
+        cls = ' class="bad"' if weight < 1 else ""
+        cells = [b["index"], ", ".join(f"{v:.1f}" for v in b["centre_px"]),
+                 ", ".join(f"{v:.2f}" for v in b["centre_mm"]), f"{b['limb_rms_px']:.2f}",
+                 f"{b['depth_check_mm']:.2f}", f"{b.get('moved_by_glints_mm', 0.0):.3f}",
+                 "" if b.get("glint_spread") is None else f"{b['glint_spread']:.2f}", f"{weight:.2f}"]
+        rows.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in cal["method"].get("sphere_notes") or [])
+    ring_rows = "".join(
+        f"<tr><td>{np.median([_elevation(r['position_mm']) for r in t]):.0f}°</td><td>{len(t)}</td>"
+        f"<td>{np.median([r['bound95_mm'] for r in t]):.2f}</td><td>{np.median([r['residual_mm'] for r in t]):.2f}"
+        "</td></tr>" for t in tiers(cal["lamps"]))
+    return (f"<h2>balls</h2><p>Centres: {html.escape(str(cal['method'].get('centres', 'the limbs')))}.</p>"
+            f"<table>{head}{''.join(rows)}</table>" + (f"<ul>{notes}</ul>" if notes else "") +
+            "<h2>per ring of lamps</h2><table><tr><th>elevation</th><th>lamps</th><th>95 % bound median (mm)</th>"
+            f"<th>ray residual median (mm)</th></tr>{ring_rows}</table>")
+
+
 def write_report(cal: dict, path: Path) -> Path:
     """The HTML report for calibration `cal` (its dict) at `path`, atomically."""
     path = Path(path)
@@ -132,6 +174,7 @@ td,th{{border:1px solid #ccc;padding:2px 6px}} tr.bad td{{color:{RED};font-weigh
 {'Re-measured lamps: ' + ', '.join(map(str, m['partial'])) + '.' if m.get('partial') else ''}</p>
 <p><b>{'Out of tolerance or failed: lamps ' + ', '.join(map(str, bad)) if bad else 'Every lamp within tolerance.'}</b></p>
 {imgs}
+{_balls_html(cal)}
 <h2>lamps</h2><table><tr><th>lamp</th><th>position (mm)</th><th>azimuth °</th><th>elevation °</th>
 <th>95 % bound (mm)</th><th>residual (mm)</th><th>change (mm)</th><th>intensity</th><th>colour (R G B)</th>
 <th>note</th></tr>

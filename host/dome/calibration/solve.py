@@ -26,30 +26,37 @@ class LampError(ValueError):
 
 def solve_lamp(points: np.ndarray, dirs: np.ndarray, shell_radius_mm: float | None = None,
                shell_sigma_mm: float = SHELL_SIGMA_MM, ray_sigma_mm: float | None = None, reject: float = 3.0,
-               start: np.ndarray | None = None) -> LampSolution:
+               start: np.ndarray | None = None, ray_sigmas_mm: np.ndarray | None = None) -> LampSolution:
     """points, dirs: (N, 3) ray origins on the spheres and unit directions. shell: |X| = radius +- sigma about the
     dome frame's origin. ray_sigma_mm: the expected distance of a ray from the lamp (default: from the residuals).
+    ray_sigmas_mm: (N,) each ray's own expected distance (a clean glint's ray is trusted more than one beside a
+    mirrored arc); the rays are weighted by them, an outlier is judged by its distance over its own sigma, and they
+    are scaled up together when the rays disagree by more than they say (never down).
     Needs two rays at least (three if the shell prior is off and the rays are nearly parallel)."""
     P, D = np.asarray(points, float), np.asarray(dirs, float)
     D = D / np.linalg.norm(D, axis=1, keepdims=True)
     use = np.ones(len(P), bool)
     if len(P) < 2:
         raise LampError(f"{len(P)} usable ray(s): at least two spheres must show this lamp's highlight")
-    X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, 1.0, start)
+    rel = np.ones(len(P)) if ray_sigmas_mm is None else np.asarray(ray_sigmas_mm, float)
+    X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, rel, start)
     for _ in range(3):
-        dist = _ray_distances(P, D, X)
+        dist = _ray_distances(P, D, X) / rel
         med = np.median(dist[use])
-        keep = dist <= max(reject * 1.4826 * med, 0.05)
+        keep = dist <= max(reject * 1.4826 * med, 0.05 if ray_sigmas_mm is None else 1.0)
         if keep.sum() < 2 or np.array_equal(keep, use):
             break
         use = keep
-        X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, 1.0, X)
+        X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, rel, X)
     dist = _ray_distances(P, D, X)[use]
     resid = float(np.sqrt(np.mean(dist ** 2)))
-    sigma = ray_sigma_mm if ray_sigma_mm is not None else max(resid * np.sqrt(use.sum() / max(use.sum() - 1, 1)),
-                                                              0.05)
+    spread = float(np.sqrt(np.mean((dist / rel[use]) ** 2) * use.sum() / max(use.sum() - 1, 1)))
+    if ray_sigmas_mm is not None:
+        sigma = rel * max(spread, 1.0)
+    else:
+        sigma = rel * (ray_sigma_mm if ray_sigma_mm is not None else max(spread, 0.05))
     X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, sigma, X)
-    A = _information(D[use], X, shell_radius_mm, shell_sigma_mm, sigma)
+    A = _information(D[use], X, shell_radius_mm, shell_sigma_mm, sigma[use])
     cov = np.linalg.inv(A)
     bound = float(np.sqrt(CHI2_3D_95 * np.linalg.eigvalsh(cov).max()))
     return LampSolution(position_mm=X, residual_mm=resid, bound95_mm=bound, rays_used=int(use.sum()),
@@ -62,8 +69,9 @@ def _ray_distances(P, D, X):
 
 
 def _information(D, X, shell_r, shell_s, sigma):
-    """Fisher information of X: each ray constrains the two directions across it; the shell the radial one."""
-    A = sum(np.eye(3) - np.outer(d, d) for d in D) / sigma ** 2
+    """Fisher information of X: each ray constrains the two directions across it (by its own sigma); the shell
+    the radial one."""
+    A = sum((np.eye(3) - np.outer(d, d)) / s ** 2 for d, s in zip(D, sigma))
     if shell_r is not None:
         u = X / np.linalg.norm(X)
         A = A + np.outer(u, u) / shell_s ** 2
@@ -71,12 +79,12 @@ def _information(D, X, shell_r, shell_s, sigma):
 
 
 def _intersect(P, D, use, shell_r, shell_s, sigma, start):
-    """Gauss-Newton on sum |(I - d d^T)(X - p)|^2 / sigma^2 + ((|X| - R) / s)^2."""
-    Pu, Du = P[use], D[use]
+    """Gauss-Newton on sum |(I - d d^T)(X - p)|^2 / sigma_i^2 + ((|X| - R) / s)^2 (sigma: (N,) per ray)."""
+    Pu, Du, Su = P[use], D[use], np.asarray(sigma, float)[use]
     A = np.zeros((3, 3))
     b = np.zeros(3)
-    for p, d in zip(Pu, Du):
-        M = np.eye(3) - np.outer(d, d)
+    for p, d, sg in zip(Pu, Du, Su):
+        M = (np.eye(3) - np.outer(d, d)) / sg ** 2
         A += M
         b += M @ p
     if shell_r is None:
@@ -89,8 +97,8 @@ def _intersect(P, D, use, shell_r, shell_s, sigma, start):
     for _ in range(10):
         nX = np.linalg.norm(X)
         u = X / nX
-        H = A / sigma ** 2 + np.outer(u, u) / shell_s ** 2
-        g = (A @ X - b) / sigma ** 2 + u * (nX - shell_r) / shell_s ** 2
+        H = A + np.outer(u, u) / shell_s ** 2
+        g = (A @ X - b) + u * (nX - shell_r) / shell_s ** 2
         step = np.linalg.solve(H, g)
         X = X - step
         if np.linalg.norm(step) < 1e-6:

@@ -86,6 +86,8 @@ def find_spheres(target_image: np.ndarray, camera: dict, radius_mm: float, expec
                           radius_mm=radius_mm, limb_rms_px=float(np.sqrt(np.mean(ang ** 2)) * camera["fx"]),
                           depth_from_limb_mm=float(depth)))
     out = _reject_bad_limbs(out, notes)
+    if plane_prior:
+        out = _check_depths(out, cam_o, radius_mm, notes)
     if not out:
         raise SphereError("no sphere found: the capture shows no ball's limb on the baseplate — check the target "
                           "is in view, the exposure, and the ball diameter given"
@@ -115,6 +117,48 @@ def _reject_bad_limbs(found: list[Sphere], notes: list) -> list[Sphere]:
                          f"fits a circle to {s.limb_rms_px:.2f} px rms (the cleanest ball {best:.2f} px), so its "
                          "centre cannot be trusted: an edge inside it was taken for its limb (a lit dome's horizon "
                          "in the mirror on a dark plate, a ball touching it) — a grey card under the balls helps")
+            continue
+        keep.append(s)
+    for i, s in enumerate(keep):
+        s.index = i
+    return keep
+
+
+SIZE_LIMIT = 0.01           # a ball whose limb says it is this much larger or smaller (relative) than given ...
+SIZE_LIMIT_PX = 0.6         # ... or, at a low resolution, more than this many pixels in radius, is not as assumed
+
+
+def size_errors(found: list[Sphere], cam_o: np.ndarray) -> np.ndarray:
+    """Per ball, how much larger (+) or smaller (-) than the diameter given the limb says it is, relative: the
+    limb's depth over the plane prior's, less one (a ball of radius R seen under the limb's angle is at R / sin a;
+    the plane prior puts it at z = R)."""
+    return np.array([s.depth_from_limb_mm / np.linalg.norm(s.centre_mm - cam_o) - 1 for s in found])
+
+
+def _check_depths(found: list[Sphere], cam_o: np.ndarray, radius_mm: float, notes: list) -> list[Sphere]:
+    """The depth check: every ball's limb against the plane prior. When they all disagree alike, the diameter
+    given (or the camera's height) is wrong and every lamp would come out millimetres off: refused, with the
+    diameter the limbs measure. A single ball that disagrees with the rest does not rest on the plate as the others
+    do (on a stand, or another size): left out, said in `notes`; renumbered."""
+    if not found:
+        return found
+    err = size_errors(found, cam_o)
+    limit = max(SIZE_LIMIT, SIZE_LIMIT_PX / float(np.median([s.radius_px for s in found])))
+    typical = float(np.median(err))
+    if abs(typical) > limit:
+        measured = 2 * radius_mm / (1 + typical)
+        raise SphereError(
+            f"the balls' limbs say they are {abs(typical):.1%} {'smaller' if typical > 0 else 'larger'} than "
+            f"{2 * radius_mm:g} mm across (about {measured:.1f} mm): every lamp would come out millimetres off. "
+            "Check the ball diameter given (--sphere-diameter-mm) and the camera's height above the baseplate "
+            "in the camera model")
+    keep = []
+    for s, e in zip(found, err):
+        if abs(e - typical) > limit:
+            notes.append(f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f}) was left out: its limb "
+                         f"puts it {abs(e - typical) * np.linalg.norm(s.centre_mm - cam_o):.0f} mm "
+                         f"{'further' if e > typical else 'nearer'} than the baseplate does (the other balls agree "
+                         "with it): it does not rest on the plate, or is not of the diameter given")
             continue
         keep.append(s)
     for i, s in enumerate(keep):

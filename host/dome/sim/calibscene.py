@@ -33,8 +33,8 @@ class CalibrationScene:
                                         # interior; a white-painted dome scatters the flash back (0.3: bright)
     sphere_diffuse: float = 0.03        # a polished ball still scatters a little
     sphere_reflectance: float = 0.6     # chrome: what the mirror passes on of what it sees
-    # What makes real sphere captures harder; off by default, because the detection does not cope with them yet
-    # (see calibration/README.md, "Known limits"): the balls' cast shadows on the plate, the plate mirrored in the
+    # What makes real sphere captures harder; off by default (the benchmark's main figure is without them; it
+    # renders them too, see calibration/README.md, "Known limits"): the balls' cast shadows on the plate, the plate mirrored in the
     # balls (a bright rim out to the limb, and beside a low lamp's glint the strongly lit plate near that lamp as a
     # saturated arc), each ball seen (with its glint) in the others, and bloom (a halo around a saturated glint,
     # its peak `bloom` times the glint's excess over full scale, Gaussian of bloom_px).
