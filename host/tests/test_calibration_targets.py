@@ -76,3 +76,14 @@ def test_balls_touching_each_other_are_told_apart(tmp_path, plate):
     notes = []
     found = find_spheres(img, stack.camera, 25.4, notes=notes)
     assert len(found) == 3 and not notes and max(_errors(stack, found)) < 0.3
+
+
+def test_a_ball_of_another_size_among_the_others_is_left_out_and_named(tmp_path):
+    """A 52.4 mm ball among 2-inch ones: its limb fits a circle, but its depth check disagrees with the others'
+    (the plane prior would put its centre wrong): left out, named; the three others found."""
+    stack, img = _capture(tmp_path, "odd", spheres=[(-170.0, -120.0, 25.4), (170.0, -120.0, 26.2),
+                                                    (-170.0, 120.0, 25.4), (170.0, 120.0, 25.4)])
+    notes = []
+    found = find_spheres(img, stack.camera, 25.4, notes=notes)
+    assert len(found) == 3 and max(_errors(stack, found)) < 0.3
+    assert len(notes) == 1 and "nearer than the baseplate does" in notes[0] and "not of the diameter given" in notes[0]

@@ -109,16 +109,23 @@ def _reject_bad_limbs(found: list[Sphere], notes: list) -> list[Sphere]:
     if not found:
         return found
     best = min(s.limb_rms_px for s in found)
+    limit = min(LIMB_RMS_LIMIT_PX, max(LIMB_RMS_MAX_PX, LIMB_RMS_RATIO * best if len(found) > 1 else 0.0))
+    return _left_out(found, notes, lambda s: None if s.limb_rms_px <= limit else (
+        f"its limb fits a circle to {s.limb_rms_px:.2f} px rms (the cleanest ball {best:.2f} px), so its centre "
+        "cannot be trusted: an edge inside it was taken for its limb (a lit dome's horizon in the mirror on a dark "
+        "plate, a ball touching it) — a grey card under the balls helps"))
+
+
+def _left_out(found: list[Sphere], notes: list, why) -> list[Sphere]:
+    """The balls for which why(ball) is None, renumbered; of each other one, "the ball at pixel (x, y) was left
+    out: <why>" in `notes`."""
     keep = []
     for s in found:
-        if s.limb_rms_px > min(LIMB_RMS_LIMIT_PX, max(LIMB_RMS_MAX_PX, LIMB_RMS_RATIO * best if len(found) > 1
-                                                      else 0.0)):
-            notes.append(f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f}) was left out: its limb "
-                         f"fits a circle to {s.limb_rms_px:.2f} px rms (the cleanest ball {best:.2f} px), so its "
-                         "centre cannot be trusted: an edge inside it was taken for its limb (a lit dome's horizon "
-                         "in the mirror on a dark plate, a ball touching it) — a grey card under the balls helps")
-            continue
-        keep.append(s)
+        reason = why(s)
+        if reason is None:
+            keep.append(s)
+        else:
+            notes.append(f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f}) was left out: {reason}")
     for i, s in enumerate(keep):
         s.index = i
     return keep
@@ -152,18 +159,11 @@ def _check_depths(found: list[Sphere], cam_o: np.ndarray, radius_mm: float, note
             f"{2 * radius_mm:g} mm across (about {measured:.1f} mm): every lamp would come out millimetres off. "
             "Check the ball diameter given (--sphere-diameter-mm) and the camera's height above the baseplate "
             "in the camera model")
-    keep = []
-    for s, e in zip(found, err):
-        if abs(e - typical) > limit:
-            notes.append(f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f}) was left out: its limb "
-                         f"puts it {abs(e - typical) * np.linalg.norm(s.centre_mm - cam_o):.0f} mm "
-                         f"{'further' if e > typical else 'nearer'} than the baseplate does (the other balls agree "
-                         "with it): it does not rest on the plate, or is not of the diameter given")
-            continue
-        keep.append(s)
-    for i, s in enumerate(keep):
-        s.index = i
-    return keep
+    off = {id(s): e - typical for s, e in zip(found, err)}
+    return _left_out(found, notes, lambda s: None if abs(off[id(s)]) <= limit else (
+        f"its limb puts it {abs(off[id(s)]) * np.linalg.norm(s.centre_mm - cam_o):.0f} mm "
+        f"{'further' if off[id(s)] > 0 else 'nearer'} than the baseplate does (the other balls agree with it): it "
+        "does not rest on the plate, or is not of the diameter given"))
 
 
 def candidates(img: np.ndarray, r_px: float, expected: int | None = None) -> list[tuple[float, float, float]]:
