@@ -96,7 +96,9 @@ def test_calibration_through_the_daemon(tmp_path, targets):
         tube = {125: (1 - np.exp(-503 / 400)) / (1 - np.exp(-129 / 400)),
                 31: (1 - np.exp(-503 / 400)) / (1 - np.exp(-35 / 400))}             # (2.6 and 8.5)
         for key, got in ratios.items():
-            assert got[0] == pytest.approx(tube[int(key.split(">")[1])], rel=0.03), key
+            # (one reading each: now and then the firmware's pulse-off interrupt waits out a serial one, a few µs on
+            # the 35 µs pulse; the flash table itself tolerates 10 % between readings)
+            assert got[0] == pytest.approx(tube[int(key.split(">")[1])], rel=0.08), key
         with DomeClient(str(sock)) as c:
             cal2 = c.call("calibration.get")
             assert cal2["id"] != cal["id"] and cal2["method"]["previous"] == cal["id"]

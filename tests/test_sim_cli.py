@@ -57,7 +57,8 @@ def test_dome_sim_process_serves_controller_and_camera(tmp_path):
             assert np.abs(img[lit] - np.float32(scale) * ref[lit]).max() <= 2 / 65535 + 1e-6
     finally:
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=10) == 0
+        # (its own stop gives the simulator 10 s to quit before it kills it: on a loaded machine that wait is used)
+        assert proc.wait(timeout=30) == 0
 
 
 def test_dome_sim_refuses_bad_fault_and_stack(tmp_path):

@@ -46,7 +46,7 @@ def solve_run(roots: list, run: dict, *, in_force: dict | None, store, camera: d
     except Exception as exc:      # a target not found, unreadable images...: say so, keep the one in force
         log.exception("calibration from %s failed", [str(r) for r in roots])
         finish(f"captured; the calibration failed ({exc})")
-        publish(dict(base, ev="calibration_failed", reason=str(exc), lamps=[]))
+        publish(dict(base, ev="calibration_failed", reason=f"{exc}; the calibration in force stays", lamps=[]))
         return
     if failed and not run["allow_missing"]:
         reason = (f"{len(failed)} lamp(s) could not be calibrated; the calibration in force stays "
