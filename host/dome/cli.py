@@ -88,7 +88,7 @@ def cmd_settings(args):
 
 def cmd_sim(args):
     import signal
-    import time
+    import threading
 
     from .sim import DomeSim
     from .sim.faults import FaultSpecError
@@ -106,16 +106,17 @@ def cmd_sim(args):
                       workdir=args.workdir)
     except FaultSpecError as exc:
         raise SystemExit(f"dome sim: {exc}") from None
-    signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    # Ctrl-C and SIGTERM set a flag rather than raise: an exception thrown into subprocess's poll() can leave its
+    # wait lock held, and the simulator's stop then waits for it for ever.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *a: stop.set())
     with sim:
         print(f"controller: {sim.port} ({BAUD} baud; use it like /dev/ttyACM0)")
         print(f"camera: sim:{sim.endpoint}" + ("" if args.stack else "  (no --stack: exposures only, no images)"))
         print(f"trace: {sim.trace_path}")
         print("Ctrl-C to stop.", flush=True)
-        try:
-            while sim.proc.poll() is None:
-                time.sleep(0.2)
-        except KeyboardInterrupt:
+        while not stop.wait(0.2) and sim.proc.poll() is None:
             pass
     return 0
 

@@ -89,7 +89,9 @@ def _fit_aspect(crop, aspect, W, H):
 R_NORMAL, R_ALBEDO, R_EXCESS, R_PA, R_IPS, R_FA, R_FS1, R_AXIS, R_LEN = 0, 3, 6, 9, 10, 11, 12, 13, 16
 
 
-@njit(parallel=True, cache=True, nogil=True, fastmath=True)
+# (no fastmath here: it lets the compiler assume no NaN, and fold the isfinite checks that zero an unfitted pixel's
+# NaNs away, which the frame then turned into a random colour)
+@njit(parallel=True, cache=True, nogil=True)
 def _pack_records(normal, albedo, spec_colour, lobe, axis, wmono, rec):
     """rec (H, W, R_LEN) <- per pixel: normal, albedo, Eq. 3's excess colour (S A_m / S_m), pa, 1/ps (0 where
     the pixel has no lobe), fa, fs - 1, the lobe's axis; 0 for what is not a number (a pixel not fitted)."""
