@@ -89,8 +89,8 @@ def _fit_aspect(crop, aspect, W, H):
 R_NORMAL, R_ALBEDO, R_EXCESS, R_PA, R_IPS, R_FA, R_FS1, R_AXIS, R_LEN = 0, 3, 6, 9, 10, 11, 12, 13, 16
 
 
-# (no fastmath here: it lets the compiler assume no NaN, and fold the isfinite checks that zero an unfitted pixel's
-# NaNs away, which the frame then turned into a random colour)
+# (no fastmath here: it lets the compiler assume no NaN and fold away the isfinite checks that zero an unfitted
+# pixel's NaNs)
 @njit(parallel=True, cache=True, nogil=True)
 def _pack_records(normal, albedo, spec_colour, lobe, axis, wmono, rec):
     """rec (H, W, R_LEN) <- per pixel: normal, albedo, Eq. 3's excess colour (S A_m / S_m), pa, 1/ps (0 where
@@ -200,7 +200,7 @@ def _render_row(rec, vis, vsel, vwt, nearest_vis, ambient, ambient_bound, x0, sx
             v0 = e * (p[R_ALBEDO] + f1 * p[R_EXCESS])
             v1 = e * (p[R_ALBEDO + 1] + f1 * p[R_EXCESS + 1])
             v2 = e * (p[R_ALBEDO + 2] + f1 * p[R_EXCESS + 2])
-        if min(v0, v1, v2) < bound:
+        if floor and min(v0, v1, v2) < bound:      # (without a floor the ambient array is empty: not tapped)
             v0 = max(v0, _tap(ambient, iy, ix, fy, fx, 0) * exposure)
             v1 = max(v1, _tap(ambient, iy, ix, fy, fx, 1) * exposure)
             v2 = max(v2, _tap(ambient, iy, ix, fy, fx, 2) * exposure)
