@@ -1,4 +1,5 @@
 """`dome sim` as a separate process: another process attaches to its controller pty and its camera endpoint."""
+import os
 import signal
 import subprocess
 import sys
@@ -20,7 +21,7 @@ ITEM9 = paths.realrti_stacks() / "item9"
 
 def test_dome_sim_process_serves_controller_and_camera(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "dome.cli", "sim", "--stack", str(ITEM9), "--workdir",
-                             str(tmp_path / "sim")], stdout=subprocess.PIPE, text=True)
+                             str(tmp_path / "sim")], stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         lines = {}
         while "trace" not in lines:
@@ -57,8 +58,12 @@ def test_dome_sim_process_serves_controller_and_camera(tmp_path):
             assert np.abs(img[lit] - np.float32(scale) * ref[lit]).max() <= 2 / 65535 + 1e-6
     finally:
         proc.send_signal(signal.SIGINT)
-        # (its own stop gives the simulator 10 s to quit before it kills it: on a loaded machine that wait is used)
-        assert proc.wait(timeout=30) == 0
+        try:
+            # (its own stop gives the simulator 10 s to quit before it kills it: on a loaded machine that wait is used)
+            assert proc.wait(timeout=30) == 0
+        finally:
+            if proc.poll() is None:          # hung: not left running (with its simulator) to load every later test
+                os.killpg(proc.pid, signal.SIGKILL)
 
 
 def test_dome_sim_refuses_bad_fault_and_stack(tmp_path):
