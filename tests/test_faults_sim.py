@@ -78,7 +78,8 @@ def test_brownout_reported_as_controller_reset(dome_factory):
 
 
 def test_serial_noise_fault_spec(dome_factory):
-    with dome_factory(faults=["serial-noise:rate=0.003,seed=11"]) as (sim, link):
+    # 1 % of the bytes: at 0.3 % a run whose polls fell otherwise could pass without one byte hit
+    with dome_factory(faults=["serial-noise:rate=0.01,seed=11"]) as (sim, link):
         out, frames = run_frames(sim, link, list(range(16)))
         assert [f.status for f in frames] == ["OK"] * 16 and out.state == "DONE"
         assert [e["lamp"] for e in sim.trace() if e["ev"] == "lamp_on"] == list(range(16))

@@ -78,12 +78,13 @@ def test_double_flash_and_partial_exposure(dome_factory, tmp_path):
         with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
             got = capture(sim, link, cam, [5, 6], tmp_path)
         fractions = [e["lamps"] for e in sim.exposures()]
-    assert fractions[0] == {"5": pytest.approx(2.0)}
+    # (each flash's light as the firmware's gate timed it: within a few tenths of a percent of nominal)
+    assert fractions[0] == {"5": pytest.approx(2.0, rel=0.005)}
     assert fractions[1]["6"] == pytest.approx(0.508, abs=0.02)
     (r0, twice), (r1, part) = got
     ref5, ref6 = stack.read(5), stack.read(6)
     unsat = ref5 < 0.45
-    assert np.allclose(twice[unsat], 2 * ref5[unsat], atol=2e-4)
+    assert np.allclose(twice[unsat], fractions[0]["5"] * ref5[unsat], atol=2e-4)
     assert np.allclose(part, np.where(ref6 >= SOURCE_FULL, 1.0, fractions[1]["6"] * ref6), atol=2e-4)
     assert r1.t_xsync - r1.t_release > 19000
 
@@ -123,10 +124,12 @@ def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
     with dome_factory(faults=["drift:frame=2,dx=0.6,dy=0"]) as (sim, link):
         with sim.simulated_camera(stack, read_noise=0, full_well_e=0) as cam:
             got = capture(sim, link, cam, [0, 1, 2, 3], tmp_path)
+        fractions = [e["lamps"] for e in sim.exposures()]
     for (r, img) in got:
-        ref = stack.read(r.lamp)
-        want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else ref  # the camera saturates at 1
-        full = ref >= SOURCE_FULL                 # (clipped when recorded: at full scale, moved with the image)
+        # each flash's light as the firmware's gate timed it (0.1-0.3 % from nominal), then moved and saturated
+        ref = fractions[r.frame][str(r.lamp)] * stack.read(r.lamp)
+        want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else np.clip(ref, 0, 1)
+        full = stack.read(r.lamp) >= SOURCE_FULL  # (clipped when recorded: at full scale, moved with the image)
         want = np.where(shift_image(full.astype(np.float32), 0.6, 0) > 0.5 if r.frame >= 2 else full, 1.0, want)
         assert np.abs(img - want).max() < 2e-4, r.frame
     assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible
