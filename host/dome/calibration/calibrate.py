@@ -95,15 +95,16 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
     if shell_radius_mm is None and reference:
         shell_radius_mm = float(np.median([np.linalg.norm(p) for p in reference.values()]))
     adjusted = _adjust_balls(found_all, seen, reference, shell_radius_mm, shell_sigma_mm, notes)
-    lamp_seen = {x.lamp for x in seen}
+    lamp_seen: dict[int, list[Seen]] = {}
+    for x in seen:
+        lamp_seen.setdefault(x.lamp, []).append(x)
     wanted = lamps if lamps is not None else sorted(lamp_seen)
     results = []
     for j, lamp in enumerate(wanted):
         if lamp not in lamp_seen:
             results.append(LampResult(lamp, False, message=f"lamp {lamp}: no image in the capture"))
             continue
-        rays = _rays(lamp, [x for x in seen if x.lamp == lamp], found_all, adjusted, reference.get(lamp),
-                     shell_radius_mm)
+        rays = _rays(lamp, lamp_seen[lamp], found_all, adjusted, reference.get(lamp), shell_radius_mm)
         results.append(_solve_one(lamp, rays, reference.get(lamp), shell_radius_mm, shell_sigma_mm,
                                   tolerance_mm, reference_label))
         if progress:
@@ -169,23 +170,28 @@ def _adjust_balls(found_all: list, seen: list, reference: dict, shell_radius_mm,
         s, cam = found_all[x.sphere]
         ray = pixel_rays(cam, np.array([x.glint.col]), np.array([x.glint.row]))[0]
         sightings.append(Sighting(x.lamp, x.sphere, np.asarray(cam["position_mm"], float), ray,
-                                  2 * x.glint.sigma_px / s.radius_px))
+                                  _ray_sigma_rad(x.glint, s)))
     adj = refine_centres(sightings, np.array([s.centre_mm for s, _ in found_all]), found_all[0][0].radius_mm,
                          {k: np.asarray(v, float) for k, v in reference.items()}, shell_radius_mm, shell_sigma_mm)
     if not adj.refined:
         return adj
-    typical = float(np.nanmedian(adj.spread))
-    for (s, _), c, moved, spread, scale in zip(found_all, adj.centres_mm, adj.moved_mm, adj.spread, adj.ray_scale):
+    for (s, _), c, moved, scale in zip(found_all, adj.centres_mm, adj.moved_mm, adj.ray_scale):
         s.centre_mm = c
         where = f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f})"
         if moved > MOVED_NOTE_MM:
             notes.append(f"{where}: its glints put it {moved:.2f} mm from where its limb did (the limb was pulled "
                          "by something beside it): the glints' centre is used")
         if scale > 1:
-            notes.append(f"{where}: its glints sit {spread / typical:.1f} times further from their lamps than the "
+            notes.append(f"{where}: its glints sit {scale:.1f} times further from their lamps than the "
                          "other balls' (a dented or dirty ball, or one that moved during the capture): its rays are "
                          "weighted down")
     return adj
+
+
+def _ray_sigma_rad(glint: Glint, s: Sphere) -> float:
+    """A glint's reflected ray's angular standard error, rad: its position's sigma over the ball's radius, twice
+    (a mirror turns the ray by twice its normal's turn)."""
+    return 2 * glint.sigma_px / s.radius_px
 
 
 def _rays(lamp: int, lamp_seen: list, found_all: list, adj: Adjusted, ref, shell_radius_mm) -> list:
@@ -200,8 +206,7 @@ def _rays(lamp: int, lamp_seen: list, found_all: list, adj: Adjusted, ref, shell
             continue
         p, d = got
         far = np.linalg.norm(np.asarray(ref, float) - p) if ref is not None else (shell_radius_mm or 500.0)
-        out.append((x.sphere, (p, d, 2 * x.glint.sigma_px / s.radius_px * far * adj.noise_scale
-                                * adj.ray_scale[x.sphere])))
+        out.append((x.sphere, (p, d, _ray_sigma_rad(x.glint, s) * far * adj.noise_scale * adj.ray_scale[x.sphere])))
     return out
 
 
