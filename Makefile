@@ -5,6 +5,8 @@ SHELL        := /bin/bash
 STAMPS       := build/stamps
 VENV         := .venv
 PY           := $(VENV)/bin/python
+# pytest's worker processes (pytest-xdist): one per core of the 2-core machine the suite is sized for
+TEST_WORKERS ?= 2
 # Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
 # libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
 # libclang-rt-14-dev), host (python3, python3-venv, python3-dev; libusb-1.0-0 for pyusb's camera reset), the
@@ -120,7 +122,7 @@ test-python: $(STAMPS)/kernels firmware sim
 	$(PY) protocol/gen.py --check
 	$(PY) -m dome.events --check docs/api.md
 	$(VENV)/bin/ruff check host tests bench protocol examples
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS)
 
 test: firmware test-firmware test-python
 
