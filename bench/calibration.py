@@ -48,6 +48,13 @@ def main():
     for k in (2, 3):
         ek = np.array(list(errors(calibrate(s, 25.4, spheres=k), truth).values()))
         print(f"with {k} spheres: rms {np.sqrt(np.mean(ek ** 2)):.2f} mm, max {ek.max():.2f} mm")
+    print(f"the balls' diameter from the glints: {2 * cal.method['sphere_radius_from_glints_mm']:.3f} +- "
+          f"{2 * cal.method['sphere_radius_sigma_mm']:.3f} mm (true 50.8)")
+    for given in (50.6, 50.9):      # within the limbs' 1 % check: the glints' diameter is used
+        wrong = calibrate(s, given / 2)
+        ew = np.array(list(errors(wrong, truth).values()))
+        print(f"given {given} mm: {2 * wrong.method['sphere_radius_used_mm']:.3f} mm used, rms "
+              f"{np.sqrt(np.mean(ew ** 2)):.2f} mm, max {ew.max():.2f} mm")
     # Lamp output from a white card rendered at the true lamp positions, measured at the calibrated ones.
     white = ROOT / "build/bench/calibration-white"
     if not (white / "stack.json").exists():

@@ -1,7 +1,8 @@
 """How the calibration trusts what it sees (dome.calibration.highlights, adjust, spheres): a glint beside a bright
 arc is taken from its high contour and trusted less; the balls' centres come from every lamp's glints, not only
 their limbs (a black plate biases the limbs); a ball whose glints disagree with the others' is weighted down and
-named; a wrong ball diameter is refused with the diameter the limbs measure."""
+named; a wrong ball diameter is refused with the diameter the limbs measure, one slightly wrong measured by the
+glints."""
 import importlib
 
 import numpy as np
@@ -125,3 +126,26 @@ def test_a_wrong_ball_diameter_is_refused_with_the_measured_one(tmp_path):
     with pytest.raises(SphereError, match=r"larger than 50 mm across \(about 5[01]\.\d mm\).*--sphere-diameter-mm"):
         calibrate(grey, 25.0)
     assert len(calibrate(grey, 25.4).spheres) == 4
+
+
+def test_a_diameter_slightly_wrong_is_measured_by_the_glints(black_plate):
+    """2-inch balls given as 50.6 mm (0.4 % small: within the limbs' 1 % check): the glints of all the lamps agree
+    best at the true size, the calibration says so and uses it, and the lamps come out as with the right diameter
+    (held at the wrong one they would be over a millimetre further off on this coarse render, 3 on the bench's).
+    The right diameter is kept as given."""
+    right = calibrate(black_plate, 25.4)
+    assert right.method["sphere_radius_used_mm"] == 25.4
+    assert right.method["sphere_radius_from_glints_mm"] == pytest.approx(25.4, abs=0.03)
+    assert not [n for n in right.method["sphere_notes"] if "across" in n]
+    wrong = calibrate(black_plate, 25.3)
+    assert wrong.method["sphere_radius_used_mm"] == pytest.approx(25.4, abs=0.03)
+    assert any("glints say they are 50.8" in n and "not 50.6 mm as given" in n for n in wrong.method["sphere_notes"])
+    assert _lamp_rms(wrong, black_plate) < 1.3 * _lamp_rms(right, black_plate)
+    held = adjust_module.refine_centres
+
+    def at_the_given_size(*a, **kw):
+        return held(*a, **{**kw, "fit_radius": False})
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(calibrate_module, "refine_centres", at_the_given_size)
+        assert _lamp_rms(calibrate(black_plate, 25.3), black_plate) > 1.3 * _lamp_rms(right, black_plate)

@@ -6,9 +6,12 @@ so 0.02 mm of centre error on a 25 mm ball turns every ray through that ball by 
 limb is found to that order, but it is biased by what lies beside it (a black plate, a white one, the plate
 mirrored in the rim), the same way for every lamp; the glints are not.
 
-The problem: each lamp's position (3 values) and each ball's centre on its plane (2; the plane prior holds z),
-fitted to every sighting's angle between its reflected ray and the direction to its lamp (over that glint's own
-sigma), with the dome shell as a prior on the lamps and the limb's centre as a prior on each ball (LIMB_SIGMA_MM).
+The problem: each lamp's position (3 values), each ball's centre on its plane (2; the plane prior holds z) and the
+balls' common radius (1: they rest on the plate, so the centres rise with it), fitted to every sighting's angle
+between its reflected ray and the direction to its lamp (over that glint's own sigma), with the dome shell as a
+prior on the lamps, the limb's direction from the camera as a prior on each ball (LIMB_SIGMA_MM) and the given
+diameter as a weak prior on the radius (RADIUS_PRIOR). The radius is in it because the lamps hang on it: a diameter
+0.2 % wrong puts them 1.5 mm off, and the glints of many lamps on several balls agree best at the true size.
 A robust loss keeps a wrong glint from moving a ball. The lamps' positions are solved again afterwards, lamp by
 lamp, from the adjusted balls (solve.py): only the balls are taken from here.
 """
@@ -24,6 +27,7 @@ MIN_LAMPS = 16             # fewer lamps seen on two balls or more: the glints m
 LOSS_SCALE = 3.0           # sightings beyond this many sigma count less and less (soft L1)
 SPREAD_RATIO = 2.0         # a ball whose glints sit this many times further from their lamps than the others' ...
 SPREAD_MIN = 1.5           # ... (and over this many of their own sigmas) has its sigmas scaled up by that ratio
+RADIUS_PRIOR = 0.01        # the given diameter's weight: known to this share (a larger error the limbs refuse)
 
 
 @dataclass
@@ -44,6 +48,9 @@ class Adjusted:
     refined: bool               # False: too few lamps, the limbs' centres kept
     noise_scale: float = 1.0    # the glints' sigmas times this fit the residuals (degrees of freedom counted)
     ray_scale: np.ndarray | None = None   # (S,) each ball's sigmas' extra factor: 1, or its spread over the typical
+    radius_mm: float | None = None         # the balls' radius the centres belong to (given, or fitted)
+    measured_radius_mm: float | None = None    # the radius the glints agree on (None: not fitted)
+    measured_radius_sigma_mm: float | None = None   # its standard error
 
 
 def reflect(origin: np.ndarray, rays: np.ndarray, centres: np.ndarray, radius_mm: float):
@@ -60,10 +67,11 @@ def reflect(origin: np.ndarray, rays: np.ndarray, centres: np.ndarray, radius_mm
 
 def refine_centres(sightings: list[Sighting], centres_mm: np.ndarray, radius_mm: float,
                    lamps_start: dict[int, np.ndarray], shell_radius_mm: float | None, shell_sigma_mm: float,
-                   limb_sigma_mm: float = LIMB_SIGMA_MM) -> Adjusted:
-    """The balls' (S, 3) centres (on their planes: z kept) refined from the sightings, starting from the limbs'
-    centres and the lamps nearest their rays (lamps_start {lamp: (3,) mm}, nominal or previous positions, where
-    the rays are parallel). A ball whose glints disagree with the others' (SPREAD_RATIO, SPREAD_MIN) has its
+                   limb_sigma_mm: float = LIMB_SIGMA_MM, fit_radius: bool = True) -> Adjusted:
+    """The balls' (S, 3) centres (resting on the plate z = 0: z is the radius) and their common radius refined from
+    the sightings, starting from the limbs' centres, the given radius and the lamps nearest their rays (lamps_start
+    {lamp: (3,) mm}, nominal or previous positions, where the rays are parallel). fit_radius False: the radius is
+    held at radius_mm. A ball whose glints disagree with the others' (SPREAD_RATIO, SPREAD_MIN) has its
     sigmas scaled up by its spread over the typical ball's and the problem is solved again without its pull."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
@@ -75,7 +83,7 @@ def refine_centres(sightings: list[Sighting], centres_mm: np.ndarray, radius_mm:
         by_lamp.setdefault(s.lamp, set()).add(s.sphere)
     lamps = sorted(k for k, balls in by_lamp.items() if len(balls) >= 2 and k in lamps_start)
     if len(lamps) < MIN_LAMPS:
-        return Adjusted(c0.copy(), np.zeros(n_s), np.full(n_s, np.nan), False, 1.0, np.ones(n_s))
+        return Adjusted(c0.copy(), np.zeros(n_s), np.full(n_s, np.nan), False, 1.0, np.ones(n_s), radius_mm)
     col = {k: i for i, k in enumerate(lamps)}
     use = [s for s in sightings if s.lamp in col]
     li = np.array([col[s.lamp] for s in use])
@@ -84,26 +92,37 @@ def refine_centres(sightings: list[Sighting], centres_mm: np.ndarray, radius_mm:
     ray = np.array([s.ray for s in use], float)
     sig = np.array([s.sigma_rad for s in use], float)
     n_l = len(lamps)
+    # the limb gives each ball's direction from the camera: a larger ball sits higher on that line
+    slope = np.zeros((n_s, 2))
+    for k in range(n_s):
+        if (si == k).any():
+            u = c0[k] - org[si == k][0]
+            slope[k] = u[:2] / u[2]
+    ir = 3 * n_l + 2 * n_s                  # the radius's change, the last parameter
 
     def unpack(theta):
         x = theta[:3 * n_l].reshape(n_l, 3)
+        dr = theta[ir] if fit_radius else 0.0
         c = c0.copy()
-        c[:, :2] = theta[3 * n_l:].reshape(n_s, 2)
-        return x, c
+        c[:, :2] = theta[3 * n_l:ir].reshape(n_s, 2)
+        c[:, 2] += dr
+        return x, c, radius_mm + dr
 
     def residuals(theta):
-        x, c = unpack(theta)
-        p, r = reflect(org, ray, c[si], radius_mm)
+        x, c, rad = unpack(theta)
+        p, r = reflect(org, ray, c[si], rad)
         v = x[li] - p
         v /= np.linalg.norm(v, axis=1)[:, None]
         parts = [(np.cross(r, v) / sig[:, None]).ravel()]
         if shell_radius_mm is not None:
             parts.append((np.linalg.norm(x, axis=1) - shell_radius_mm) / shell_sigma_mm)
-        parts.append(((c[:, :2] - c0[:, :2]) / limb_sigma_mm).ravel())
+        parts.append(((c[:, :2] - c0[:, :2] - (rad - radius_mm) * slope) / limb_sigma_mm).ravel())
+        if fit_radius:
+            parts.append(np.array([(rad - radius_mm) / (RADIUS_PRIOR * radius_mm)]))
         return np.concatenate(parts)
 
-    n_par = 3 * n_l + 2 * n_s
-    rows = 3 * len(use) + (n_l if shell_radius_mm is not None else 0) + 2 * n_s
+    n_par = ir + (1 if fit_radius else 0)
+    rows = 3 * len(use) + (n_l if shell_radius_mm is not None else 0) + 2 * n_s + (1 if fit_radius else 0)
     pattern = lil_matrix((rows, n_par), dtype=int)
     for i, (lk, sk) in enumerate(zip(li, si)):
         pattern[3 * i:3 * i + 3, 3 * lk:3 * lk + 3] = 1
@@ -115,17 +134,20 @@ def refine_centres(sightings: list[Sighting], centres_mm: np.ndarray, radius_mm:
         r0 += n_l
     for k in range(2 * n_s):
         pattern[r0 + k, 3 * n_l + k] = 1
+    if fit_radius:
+        pattern[:3 * len(use), ir] = 1
+        pattern[r0:, ir] = 1
     p0, r0_ = reflect(org, ray, c0[si], radius_mm)
     x0 = np.array([_nearest_point(p0[li == k], r0_[li == k], lamps_start[lamp]) for k, lamp in enumerate(lamps)])
-    start = np.concatenate([x0.ravel(), c0[:, :2].ravel()])
+    start = np.concatenate([x0.ravel(), c0[:, :2].ravel()] + ([[0.0]] if fit_radius else []))
     sig0 = sig.copy()
     ball_scale = np.ones(n_s)
     for _ in range(2):
         sig = sig0 * ball_scale[si]
         fit = least_squares(residuals, start, jac_sparsity=pattern, loss="soft_l1", f_scale=LOSS_SCALE,
                             x_scale="jac", method="trf")
-        x, c = unpack(fit.x)
-        p, r = reflect(org, ray, c[si], radius_mm)
+        x, c, rad = unpack(fit.x)
+        p, r = reflect(org, ray, c[si], rad)
         v = x[li] - p
         v /= np.linalg.norm(v, axis=1)[:, None]
         z = np.linalg.norm(np.cross(r, v), axis=1) / sig0
@@ -139,9 +161,15 @@ def refine_centres(sightings: list[Sighting], centres_mm: np.ndarray, radius_mm:
         ball_scale = new_scale
     ball_scale = new_scale
     zs = z / ball_scale[si]
-    dof = 2 * len(use) - 3 * n_l - 2 * n_s + (n_l if shell_radius_mm is not None else 0)
+    dof = 2 * len(use) - n_par + (n_l if shell_radius_mm is not None else 0) + (1 if fit_radius else 0)
     scale = float(np.sqrt(np.sum(zs ** 2) / 2 / dof)) if dof >= 4 else 1.0
-    return Adjusted(c, np.linalg.norm(c - c0, axis=1), spread, True, scale, ball_scale)
+    rad_sigma = None
+    if fit_radius:
+        jac = fit.jac.toarray() if hasattr(fit.jac, "toarray") else np.asarray(fit.jac)
+        cov = np.linalg.pinv(jac.T @ jac)
+        rad_sigma = float(np.sqrt(max(cov[ir, ir], 0.0))) * max(scale, 1.0)
+    return Adjusted(c, np.linalg.norm(c - c0, axis=1), spread, True, scale, ball_scale, float(rad),
+                    float(rad) if fit_radius else None, rad_sigma)
 
 
 def _nearest_point(points: np.ndarray, dirs: np.ndarray, fallback: np.ndarray) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +110,11 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
         if progress:
             progress(j + 1, len(wanted))
     method = {"reference": reference_label, "spheres": len(found_all), "sphere_radius_mm": sphere_radius_mm,
+              "sphere_radius_used_mm": round(adjusted.radius_mm, 4),
+              "sphere_radius_from_glints_mm": (None if adjusted.measured_radius_mm is None
+                                               else round(adjusted.measured_radius_mm, 4)),
+              "sphere_radius_sigma_mm": (None if adjusted.measured_radius_sigma_mm is None
+                                         else round(adjusted.measured_radius_sigma_mm, 4)),
               "shell_radius_mm": shell_radius_mm, "shell_sigma_mm": shell_sigma_mm, "tolerance_mm": tolerance_mm,
               "capture": str(stacks[0].root) if len(stacks) == 1 else [str(s.root) for s in stacks],
               "depth": "spheres rest on the baseplate (z = radius); limb depth kept as a check",
@@ -132,6 +137,7 @@ class Seen:
 
 
 MOVED_NOTE_MM = 0.3    # a ball the glints moved this far from its limb's centre is named (its limb was pulled)
+DIAMETER_NOTE = 0.001  # the glints' diameter this share from the given one (and 3 sigmas) is said
 
 
 def _gather_glints(stack: st.Stack, cam: dict, sphere_radius_mm: float, spheres: int | None, reference: dict,
@@ -171,12 +177,27 @@ def _adjust_balls(found_all: list, seen: list, reference: dict, shell_radius_mm,
         ray = pixel_rays(cam, np.array([x.glint.col]), np.array([x.glint.row]))[0]
         sightings.append(Sighting(x.lamp, x.sphere, np.asarray(cam["position_mm"], float), ray,
                                   _ray_sigma_rad(x.glint, s)))
-    adj = refine_centres(sightings, np.array([s.centre_mm for s, _ in found_all]), found_all[0][0].radius_mm,
-                         {k: np.asarray(v, float) for k, v in reference.items()}, shell_radius_mm, shell_sigma_mm)
+    given = found_all[0][0].radius_mm
+
+    def adjusted(fit_radius: bool) -> Adjusted:
+        return refine_centres(sightings, np.array([s.centre_mm for s, _ in found_all]), given,
+                              {k: np.asarray(v, float) for k, v in reference.items()}, shell_radius_mm,
+                              shell_sigma_mm, fit_radius=fit_radius)
+
+    adj = adjusted(True)
     if not adj.refined:
         return adj
+    if adj.measured_radius_mm is not None and abs(adj.measured_radius_mm - given) > max(
+            DIAMETER_NOTE * given, 3 * adj.measured_radius_sigma_mm):
+        notes.append(f"the balls' glints say they are {2 * adj.radius_mm:.2f} ± "
+                     f"{2 * adj.measured_radius_sigma_mm:.2f} mm across, not {2 * given:g} mm as given: the "
+                     "measured size is used (measure a ball with calipers and give it with --sphere-diameter-mm)")
+    else:       # the given size holds: a true diameter is more exact than the glints' estimate of it
+        adj = replace(adjusted(False), measured_radius_mm=adj.measured_radius_mm,
+                      measured_radius_sigma_mm=adj.measured_radius_sigma_mm)
     for (s, _), c, moved, scale in zip(found_all, adj.centres_mm, adj.moved_mm, adj.ray_scale):
         s.centre_mm = c
+        s.radius_mm = adj.radius_mm
         where = f"the ball at pixel ({s.centre_px[0]:.0f}, {s.centre_px[1]:.0f})"
         if moved > MOVED_NOTE_MM:
             notes.append(f"{where}: its glints put it {moved:.2f} mm from where its limb did (the limb was pulled "
