@@ -96,14 +96,16 @@ def test_pedals_start_waiting_sessions_toggle_the_light_and_abort_under_the_api_
         assert ev["ok"] and ev["result"]["aborting"]
         assert _until(c, lambda e: e["ev"] == "session_finished", "session_finished")["state"] == "aborted"
         # the same from the command line
-        c.call("session.start", object="coin 3", lamps=list(range(0, 64, 4)), wait=True)
+        # (every lamp: the capture must outlast a second command's start-up on a loaded machine; aborted after)
+        c.call("session.start", object="coin 3", wait=True)
         _until(c, lambda e: e["ev"] == "queue_waiting", "queue_waiting")
         r = _dome("queue", sock, "next")
         assert r.returncode == 0 and "starting job" in r.stdout and "coin 3" in r.stdout, r.stdout + r.stderr
         _until(c, lambda e: e["ev"] == "session_started", "session_started")
         r = _dome("queue", sock, "next")
         assert r.returncode == 2 and "coin 3 is still being shot" in r.stderr, r.stdout + r.stderr
-        _until(c, lambda e: e["ev"] == "session_finished", "session_finished")
+        c.call("session.abort")
+        assert _until(c, lambda e: e["ev"] == "session_finished", "session_finished")["state"] == "aborted"
 
 
 def _dome(command: str, sock, *args) -> subprocess.CompletedProcess:
