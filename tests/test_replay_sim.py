@@ -127,9 +127,10 @@ def test_drift_shifts_images_from_frame_k(dome_factory, tmp_path):
         fractions = [e["lamps"] for e in sim.exposures()]
     for (r, img) in got:
         # each flash's light as the firmware's gate timed it (0.1-0.3 % from nominal), then moved and saturated
-        ref = fractions[r.frame][str(r.lamp)] * stack.read(r.lamp)
+        recorded = stack.read(r.lamp)
+        ref = fractions[r.frame][str(r.lamp)] * recorded
         want = np.clip(shift_image(ref, 0.6, 0), 0, 1) if r.frame >= 2 else np.clip(ref, 0, 1)
-        full = stack.read(r.lamp) >= SOURCE_FULL  # (clipped when recorded: at full scale, moved with the image)
+        full = recorded >= SOURCE_FULL            # (clipped when recorded: at full scale, moved with the image)
         want = np.where(shift_image(full.astype(np.float32), 0.6, 0) > 0.5 if r.frame >= 2 else full, 1.0, want)
         assert np.abs(img - want).max() < 2e-4, r.frame
     assert np.abs(got[3][1] - stack.read(3)).max() > 0.01  # and the shift is visible

@@ -104,7 +104,7 @@ def calibrate(source, sphere_radius_mm: float, *, spheres: int | None = None, la
         if lamp not in lamp_seen:
             results.append(LampResult(lamp, False, message=f"lamp {lamp}: no image in the capture"))
             continue
-        rays = _rays(lamp, lamp_seen[lamp], found_all, adjusted, reference.get(lamp), shell_radius_mm)
+        rays = _rays(lamp_seen[lamp], found_all, adjusted, reference.get(lamp), shell_radius_mm)
         results.append(_solve_one(lamp, rays, reference.get(lamp), shell_radius_mm, shell_sigma_mm,
                                   tolerance_mm, reference_label))
         if progress:
@@ -178,11 +178,12 @@ def _adjust_balls(found_all: list, seen: list, reference: dict, shell_radius_mm,
         sightings.append(Sighting(x.lamp, x.sphere, np.asarray(cam["position_mm"], float), ray,
                                   _ray_sigma_rad(x.glint, s)))
     given = found_all[0][0].radius_mm
+    limb_centres = np.array([s.centre_mm for s, _ in found_all])
+    starts = {k: np.asarray(v, float) for k, v in reference.items()}
 
     def adjusted(fit_radius: bool) -> Adjusted:
-        return refine_centres(sightings, np.array([s.centre_mm for s, _ in found_all]), given,
-                              {k: np.asarray(v, float) for k, v in reference.items()}, shell_radius_mm,
-                              shell_sigma_mm, fit_radius=fit_radius)
+        return refine_centres(sightings, limb_centres, given, starts, shell_radius_mm, shell_sigma_mm,
+                              fit_radius=fit_radius)
 
     adj = adjusted(True)
     if not adj.refined:
@@ -215,7 +216,7 @@ def _ray_sigma_rad(glint: Glint, s: Sphere) -> float:
     return 2 * glint.sigma_px / s.radius_px
 
 
-def _rays(lamp: int, lamp_seen: list, found_all: list, adj: Adjusted, ref, shell_radius_mm) -> list:
+def _rays(lamp_seen: list, found_all: list, adj: Adjusted, ref, shell_radius_mm) -> list:
     """[(sphere index, (point, direction, sigma_mm) or None)] for one lamp: its reflected ray off every ball and
     how far from the lamp that ray may pass (the glint's angular sigma over the distance to the lamp)."""
     out = []
