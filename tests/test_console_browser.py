@@ -94,7 +94,8 @@ def test_capture_watched_in_the_browser(console, relief):
         page.reload()                                                             # mid-session: the snapshot
         page.wait_for_selector("#link.up")
         after_reload = page.eval_on_selector_all("#lamp-map circle.verified", "cs => cs.length")
-        assert after_reload >= 12
+        assert page.is_hidden("#problem"), page.inner_text("#problem")           # every part of the snapshot shown
+        assert after_reload >= 12, (errors, page.inner_text("#session-line"), page.inner_text("#dome-status"))
         page.wait_for_function(f"document.querySelectorAll('#lamp-map circle.verified').length === {n}",
                                timeout=120_000)
         page.screenshot(path=str(SHOTS / "capture.png"))

@@ -56,6 +56,26 @@ def _rpc_error(sock, method, **params) -> DaemonError:
     return e.value
 
 
+def test_a_damaged_session_folder_is_named_and_the_others_still_listed(tmp_path, stack):
+    """One session.json cut short (a disk that filled before atomic writes, a hand edit) must not hide every
+    session from `dome sessions` and the console."""
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    try:
+        with DomeClient(str(sock)) as c:
+            c.subscribe()
+            c.call("session.start", object="kept", lamps=stack.lamp_indices[:3])
+            ev, = _until_finished(c)
+        bad = sessions / "20261224-000000-damaged"
+        bad.mkdir()
+        (bad / "session.json").write_text('{"schema": "dome-sess')
+        rows = _rpc(sock, "sessions.list")
+        assert [r["id"] for r in rows] == [ev["session"]]
+        err = _rpc_error(sock, "session.get", session_id=bad.name)
+        assert "session.json is damaged" in str(err) and "restore session.json" in str(err)
+    finally:
+        _stop(proc)
+
+
 def test_polling_sessions_while_a_session_is_captured_never_disturbs_it(tmp_path, stack):
     """Defect 1: sessions.list / session.get during a capture deleted the frame being written."""
     sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")

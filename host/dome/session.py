@@ -214,6 +214,11 @@ class Session:
             manifest = json.loads((root / "session.json").read_text())
         except FileNotFoundError:
             raise SessionError(f"{root} is not a session folder (no session.json)") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise SessionError(f"{root}/session.json is damaged ({exc}): the frames beside it are "
+                               "untouched; restore session.json from a backup") from None
+        if not isinstance(manifest, dict):
+            raise SessionError(f"{root}/session.json is not a session manifest")
         if manifest.get("schema") != SCHEMA:
             raise SessionError(f"{root}: schema {manifest.get('schema')!r}, this software reads {SCHEMA!r}")
         s = cls(root=root, manifest=manifest)
@@ -253,11 +258,12 @@ class Session:
         return s
 
     def read_journal(self) -> list[dict]:
-        path = self.root / "journal.jsonl"
-        if not path.exists():
+        try:
+            text = (self.root / "journal.jsonl").read_text()
+        except FileNotFoundError:
             return []
         out = []
-        for line in path.read_text().splitlines():
+        for line in text.splitlines():
             try:
                 out.append(json.loads(line))
             except json.JSONDecodeError:

@@ -56,17 +56,11 @@ function receive(msg) {
 
 // ------------------------------------------------------------------ what is shown
 function applySnapshot(s) {
-  $("#link").textContent = "connected";
-  $("#link").className = "link up";
-  renderStatus(s.status);
-  renderLampMap(s.lamps);
-  renderSessions(s.sessions);
-  refreshCalibrations();
-  if (!s.status.session) {          // (the camera and controller are the session's while it captures)
-    refreshCamera();
-    call("modlight.get").then((m) => { $("#modlight").textContent = m.level ? `${m.level} %` : "off"; }).catch(() => {});
-  }
-  if (s.session) {
+  // Each part on its own: one that fails to show is said, and the others are still shown (the session first).
+  const problems = [...(s.problems || [])];
+  const part = (what, fn) => { try { fn(); } catch (err) { problems.push(`showing ${what}: ${err.message}`); } };
+  part("the lamp map", () => renderLampMap(s.lamps));
+  if (s.session) part("the session being shot", () => {
     beginSession(s.session.manifest.id, s.session.manifest.object);
     for (const row of s.session.verification) {
       if (row.status === "ok") verified(row.lamp, true, row.shift_px, row.reason);
@@ -74,6 +68,16 @@ function applySnapshot(s) {
     }
     for (const lamp of Object.keys(s.session.manifest.brackets || {})) lampClass(Number(lamp), "bracketed", true);
     for (const c of s.session.check_shots) checkShot(c);
+  });
+  part("the dome's status", () => renderStatus(s.status));
+  part("the sessions", () => renderSessions(s.sessions));
+  $("#link").textContent = "connected";
+  $("#link").className = "link up";
+  if (problems.length) problem(problems.join("; "));
+  refreshCalibrations();
+  if (!s.status.session) {          // (the camera and controller are the session's while it captures)
+    refreshCamera();
+    call("modlight.get").then((m) => { $("#modlight").textContent = m.level ? `${m.level} %` : "off"; }).catch(() => {});
   }
 }
 

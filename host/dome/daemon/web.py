@@ -98,18 +98,29 @@ class Console:
 
     # ------------------------------------------------------------------ what a page is given
     def call(self, method: str, **params):
+        """A method's result; RuntimeError with its message when it is refused or fails."""
         reply = api.dispatch(self.d, {"jsonrpc": "2.0", "id": 0, "method": method, "params": params})
-        return reply.get("result")
+        if "error" in reply:
+            raise RuntimeError(f"{method}: {reply['error']['message']}")
+        return reply["result"]
 
     def snapshot(self) -> dict:
         """The state a page starts from: the daemon's status (with the sessions disk's free space), the lamp map,
-        the sessions, and the one being shot (its manifest, frames and verification so far)."""
+        the sessions, and the one being shot (its manifest, frames and verification so far). A part that cannot be
+        read is left out and said in `problems` (the page shows them): the rest still reaches the page."""
         status = self.call("status")
         disk = shutil.disk_usage(status["sessions_dir"])
         status["disk"] = {"free_bytes": disk.free, "total_bytes": disk.total}
-        out = {"status": status, "lamps": self.lamp_map(), "sessions": self.call("sessions.list")}
+        out = {"status": status, "lamps": self.lamp_map(), "sessions": [], "problems": []}
+        parts = [("sessions", "sessions.list", {})]
         if status["session"]:
-            out["session"] = self.call("session.get", session_id=status["session"]["id"])
+            parts.append(("session", "session.get", {"session_id": status["session"]["id"]}))
+        for key, method, params in parts:
+            try:
+                out[key] = self.call(method, **params)
+            except RuntimeError as exc:
+                log.warning("console snapshot: %s", exc)
+                out["problems"].append(f"the page could not be given {key}: {exc} (reload the page to try again)")
         return out
 
     def lamp_map(self) -> list[dict]:
