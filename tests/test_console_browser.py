@@ -232,6 +232,31 @@ def _get(url: str, **headers):
         return exc.code, exc.read().decode(errors="replace"), exc.headers
 
 
+def test_a_fault_during_a_capture_is_shown(console, relief):
+    """The controller's cable pulled mid-capture: the page lists the fault as it happens, and the session still
+    completes (every lamp verified)."""
+    from playwright.sync_api import sync_playwright
+
+    url, _ = console
+    lamps = relief.lamp_indices[:24]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        page = browser.new_page(bypass_csp=True)
+        page.goto(url + "/#capture")
+        page.wait_for_selector("#link.up")
+        page.fill("input[name=object]", "replugged")
+        page.fill("#start-form input[name=lamps]", f"{lamps[0]}-{lamps[-1]}")
+        page.click("#start")
+        page.wait_for_function("document.querySelectorAll('#lamp-map circle.verified').length >= 4")
+        page.evaluate("call('sim.replug', { seconds: 0.5 })")
+        page.wait_for_function("[...document.querySelectorAll('#warnings li.fault')]"
+                               ".some((li) => li.textContent.startsWith('controller_lost: '))", timeout=60_000)
+        page.wait_for_function(f"document.querySelectorAll('#lamp-map circle.verified').length === {len(lamps)}",
+                               timeout=120_000)
+        assert page.is_hidden("#problem"), page.inner_text("#problem")
+        browser.close()
+
+
 def test_local_console_refuses_other_sites_and_other_names(console):
     url, _ = console
     status, body, headers = _get(url + "/")

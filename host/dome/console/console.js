@@ -345,9 +345,10 @@ function onEvent(ev) {
       }
       break;
     case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); refreshCamera(); break;
-    case "warning":
+    case "warning": case "fault":       // (a fault: the controller or camera lost, a job that failed)
       state.warnings.push(ev.reason || ev.what);
-      { const li = document.createElement("li"); li.textContent = `${ev.what}: ${ev.reason || ""}`; $("#warnings").append(li); }
+      { const li = document.createElement("li"); li.textContent = `${ev.what}: ${ev.reason || ""}`; li.className = ev.ev; $("#warnings").append(li); }
+      if (ev.what === "job_failed") problem(`job ${ev.job} failed: ${ev.reason}`);
       break;
     default: break;
   }
