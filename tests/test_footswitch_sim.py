@@ -69,8 +69,9 @@ def test_pedals_start_waiting_sessions_toggle_the_light_and_abort_under_the_api_
         ev = _press(c, pedal, MIDDLE, "next")
         assert not ev["ok"] and "no session waits for the operator" in ev["reason"]
         # two objects queued to wait for the operator: the first waits, and starts on the pedal
-        c.call("queue.add", jobs=[{"object": "coin 1", "lamps": list(range(0, 64, 4)), "wait": True},
-                                  {"object": "coin 2", "lamps": list(range(0, 64, 4)), "wait": True}])
+        # (coin 1: long enough to outlast two pedal presses on a loaded machine; coin 2, aborted, every lamp)
+        c.call("queue.add", jobs=[{"object": "coin 1", "lamps": list(range(0, 64, 2)), "wait": True},
+                                  {"object": "coin 2", "wait": True}])
         waiting = _until(c, lambda e: e["ev"] == "queue_waiting", "queue_waiting")
         assert waiting["object"] == "coin 1"
         time.sleep(0.5)

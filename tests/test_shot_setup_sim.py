@@ -22,7 +22,7 @@ def _refused_while_capturing(c, message: str, method: str, **params) -> dict:
     """Start a session; at its first verified frame `method` must be refused busy (-32000) with `message`; returns
     the session's finishing event."""
     c.subscribe()
-    c.call("session.start", object="coin", lamps=list(range(0, 64, 8)))
+    c.call("session.start", object="coin", lamps=list(range(0, 64, 4)))     # (16: outlasts a call on a loaded machine)
     refused = False
     for ev in c.events():
         if ev["ev"] == "frame_verified" and not refused:
