@@ -140,3 +140,22 @@ def test_the_camera_s_settings_as_its_widgets_have_them_checked_before_they_are_
     with pytest.raises(CameraError, match="no setting 'iso'"):
         cam.apply_settings({"iso": "100"})
     assert {s.name: s.value for s in cam.settings()}["capturesettings/f-number"] == "f/5.6"
+
+
+def test_status_reads_the_camera_when_idle_and_never_while_a_session_captures(vcam, tmp_path, monkeypatch):
+    # domed's status (polled by scripts and the console) shows the camera's configuration: read when the dome is
+    # idle; while a session captures, the one last read, and the camera is not touched (here its handle is
+    # closed: any call would open it again). Idle, a camera that cannot be opened is said, not raised.
+    from dome.daemon.devices import Devices
+
+    cam, _ = vcam
+    devices = Devices(cfg=None)
+    devices.camera = cam
+    idle = devices.camera_status(capturing=False)
+    assert "Model: VC" in idle["summary"]
+    cam.close()
+    assert devices.camera_status(capturing=True) == idle and cam.camera is None       # (not opened again)
+    monkeypatch.setenv("VCAMERADIR", str(tmp_path / "no-card"))
+    monkeypatch.setenv("IOLIBS", str(tmp_path / "no-drivers"))
+    gone = devices.camera_status(capturing=False)
+    assert set(gone) == {"problem"} and gone["problem"].startswith(("no camera found", "the camera could not be")), gone

@@ -133,7 +133,7 @@ def status(d):
             "host_lines": dict(d.devices.lines.describe(), dome_closed=d.devices.lines.dome_closed()),
             "footswitch": d.footswitch.describe() if d.footswitch else None,
             "calibration": calibration_summary(d),
-            "camera": d.devices.camera.config() if d.devices.camera else None,
+            "camera": d.devices.camera_status(capturing=bool(cur)),
             "sessions_dir": str(Path(d.cfg.sessions_dir).resolve())}
 
 

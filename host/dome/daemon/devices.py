@@ -3,6 +3,7 @@ camera, the host's GPIO lines, and on the simulated dome the simulator and its s
 from __future__ import annotations
 
 import logging
+import threading
 
 from .errors import NOT_AVAILABLE, RpcError
 
@@ -25,6 +26,8 @@ class Devices:
         self.lines = HostLines()           # the host's GPIO lines ([gpio]); none by default
         self.stack = None
         self.camera_file = None            # the configured camera file's model, read once at start
+        self._camera_config: dict | None = None     # the camera's configuration as last read
+        self._camera_lock = threading.Lock()        # (one reader of it at a time: libgphoto2 is not reentrant)
 
     def open(self):
         from ..ports import PortError, PortSpec, open_controller
@@ -73,6 +76,27 @@ class Devices:
         else:
             raise RpcError(NOT_AVAILABLE, f"unknown camera backend {cam!r} (gphoto2, or sim:ENDPOINT)")
         self.camera.open()
+
+    def read_camera_config(self) -> dict:
+        """The camera's full configuration, read now (and kept for camera_status); CameraError when it cannot be."""
+        with self._camera_lock:
+            self._camera_config = self.camera.config()
+            return self._camera_config
+
+    def camera_status(self, capturing: bool) -> dict | None:
+        """The camera's configuration as `status` shows it. While a session captures, the one last read: the camera
+        is the session's then, and a status poll must not talk to it between a trigger and its file. A camera
+        that cannot be read is said ({"problem": why}), not raised: the rest of the status still answers."""
+        from ..camera import CameraError
+
+        if self.camera is None:
+            return None
+        if capturing:
+            return self._camera_config or {"problem": "not read yet: a session is capturing"}
+        try:
+            return self.read_camera_config()
+        except CameraError as exc:
+            return {"problem": str(exc)}
 
     def light_geometry(self, calibration: dict | None) -> tuple[list[int], dict, dict | None, dict | None]:
         """Lamps of the sequence with their directions, positions (mm) and (R, G, B) gains: from the calibration in

@@ -83,7 +83,7 @@ def new_session(d, job: Job) -> Session:
     return Session.create(d.cfg.sessions_dir, object_name=job.object, lamps=lamps, light_dirs=dirs,
                           positions_mm=pos, gains=gains, operator=job.operator, notes=job.notes,
                           calibration_id=d.calibration_id, controller=d.devices.identity,
-                          camera=dict(d.devices.camera.config(), settings=camera_settings(d)),
+                          camera=dict(d.devices.read_camera_config(), settings=camera_settings(d)),
                           camera_model=d.devices.camera_model(d.calibration),
                           settings={"calibration_run": job.calibration} if job.kind == "calibration" else
                           {"exposure_check": True} if job.kind == "exposure_check" else None,
