@@ -31,7 +31,7 @@ SHAPES = {"relief": synth.Relief, "sphere": synth.CapRelief, "stepped": synth.St
 RULES = {"adaptive": {},
          "cumulative": {"selection": "cumulative"},
          "rank": {"selection": "adaptive", "init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0,
-                  "lobe_refine": 0, "gloss_gate": 1e9},
+                  "lobe_refine": 0, "gloss_gate": 1e9, "matte_rank_hi": 0},
          "all": {"selection": "all"}}
 PLAIN = ("cumulative", "rank", "all")
 

@@ -38,6 +38,10 @@ class FitParams:
     lm_damping: float = 0.01        # its starting damping (relative to the diagonal): the first step from the biased
                                     # start is the one that overshoots; at 1e-3 it landed in a worse minimum more often
     gloss_gate: float = 1.5         # the joint fit runs only where some lamp's quotient exceeds this (a lobe to fit)
+    matte_rank_lo: float = 0.15     # adaptive: where the gloss gate stays shut (no lobe to fit), the bounded
+    matte_rank_hi: float = 0.50     # regression starts again from this lower rank band: on a matte
+                                    # surface that does not follow Lambert's law (rough clay) the start above drifts
+                                    # to its brighter samples (matte_rank_hi = 0: off)
     lobe_refine: int = 1            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
     saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
@@ -69,6 +73,8 @@ class FitParams:
             raise ValueError(f"band {self.band_lo}-{self.band_hi}: need 0 <= lo < hi <= 1")
         if not 0.0 <= self.init_rank_lo < self.init_rank_hi <= 1.0:
             raise ValueError("init_rank_lo/hi: need 0 <= lo < hi <= 1")
+        if not (0.0 <= self.matte_rank_lo < self.matte_rank_hi <= 1.0 or self.matte_rank_hi == 0.0):
+            raise ValueError("matte_rank_lo/hi: need 0 <= lo < hi <= 1 (or matte_rank_hi = 0: off)")
         if self.pool not in (1, 3):
             raise ValueError(f"pool {self.pool}: 1 (per pixel) or 3 (3x3 neighbourhood)")
         if self.lobe_axis not in ("specular", "mirror"):
@@ -111,5 +117,6 @@ class FitParams:
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
-                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping", "joint_rel_max")
+                 "lm_iterations", "gloss_gate", "converge_deg", "lm_damping", "joint_rel_max", "matte_rank_lo",
+                 "matte_rank_hi")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}

@@ -14,7 +14,8 @@ from .layout import (C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_FA, C_FS, C_LOBE_AXIS, 
                      C_PA, C_PS, C_QUOTIENT_MAX, C_RESIDUAL, C_SPECULAR_ANGLE, C_SPECULAR_COLOUR, C_SPECULAR_NORMAL,
                      C_SPECULAR_VECTOR, C_USED, C_VALID, CH_LO, CH_N, DEG, FAST, HIST_HI, HIST_LO, HIST_STRIDE,
                      I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_HISTOGRAM_BINS, I_LOBE_AXIS, I_LOBE_MIN_Q,
-                     I_LOBE_REFINE, I_MIN_COS, I_MIN_SAMPLES, I_POOL, I_PS_MAX, I_PS_MIN, I_SELECTION, NCH,
+                     I_INIT_RANK_HI, I_INIT_RANK_LO, I_LOBE_REFINE, I_MATTE_RANK_HI, I_MATTE_RANK_LO, I_MIN_COS,
+                     I_MIN_SAMPLES, I_POOL, I_PS_MAX, I_PS_MIN, I_SELECTION, NCH,
                      VIS_BITS, VIS_PER_BYTE, VIS_TOP)
 from .linalg import acos_deg, lambert_lsq
 from .lobe import fit_lobe, joint_fit
@@ -120,6 +121,7 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
     axis_mirror = prm[I_LOBE_AXIS] > 0.5
     minsamp = int(prm[I_MIN_SAMPLES])
     refine = int(prm[I_LOBE_REFINE])
+    matte = prm[I_MATTE_RANK_HI] > 0.0
     lamp_rows = np.ascontiguousarray(lamps.T)     # (3, K): pixel_geometry's layout
     for ro in prange(nout):
         r = first + ro
@@ -153,6 +155,11 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
         wk = np.empty((27, max(K, 6)))
         warm = np.zeros(5)
         band = np.full(2, np.nan)
+        band_m = np.full(2, np.nan)           # (the matte start's bounds at the last matte pixel)
+        prm_m = prm.copy()                    # the parameters with the matte start's rank band
+        prm_m[I_INIT_RANK_LO], prm_m[I_INIT_RANK_HI] = prm[I_MATTE_RANK_LO], prm[I_MATTE_RANK_HI]
+        b_s = np.empty(3)
+        sel_s = np.empty(NS, dtype=np.bool_)
         prev1 = np.zeros(4)
         prev2 = np.zeros(4)
         col1 = col2 = -3
@@ -218,9 +225,30 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                     o[C_NORMAL_LS], o[C_NORMAL_LS + 1], o[C_NORMAL_LS + 2] = b[0] / rl, b[1] / rl, b[2] / rl
                     o[C_ALBEDO_LS] = rl
             # Step 1: the selected regression.
+            glossy = False
             if mode == 0:
                 cnt = adaptive_select(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt, band)
                 ok = cnt >= 3
+                # The gloss gate: a lamp whose light is well above the regression's prediction (a lobe to fit).
+                rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2) if ok else 0.0
+                if rho > 0:
+                    for k in range(K):
+                        ck = (L[0, k] * b[0] + L[1, k] * b[1] + L[2, k] * b[2]) / rho
+                        if vs[k] and ck >= min_cos and ms[k] > prm[I_GLOSS_GATE] * rho * ck:
+                            glossy = True
+                            break
+                if ok and not glossy and matte:
+                    # Matte: the regression again from the lower rank band (kept only if it fits).
+                    b_s[0], b_s[1], b_s[2] = b[0], b[1], b[2]
+                    for i in range(ns):
+                        sel_s[i] = sel[i]
+                    cnt_m = adaptive_select(Ls, ms, vs, ns, K, v, prm_m, sel, newsel, prev, b, aw, bt, band_m)
+                    if cnt_m >= 3:
+                        cnt = cnt_m
+                    else:
+                        b[0], b[1], b[2] = b_s[0], b_s[1], b_s[2]
+                        for i in range(ns):
+                            sel[i] = sel_s[i]
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
                 cnt = select_cumulative(ms, fin, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
@@ -250,13 +278,6 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                 # normal and lobe together, I = (l.b) * f(w(n)), from that start (variable projection: the lobe's
                 # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples.
                 rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
-                glossy = False
-                if rho > 0:
-                    for k in range(K):
-                        ck = (L[0, k] * b[0] + L[1, k] * b[1] + L[2, k] * b[2]) / rho
-                        if vs[k] and ck >= min_cos and ms[k] > prm[I_GLOSS_GATE] * rho * ck:
-                            glossy = True
-                            break
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
