@@ -1,5 +1,6 @@
 """Capture sessions end to end on the simulated dome: store, verify, re-shoot, stop with a reason, resume."""
 import errno
+import fnmatch
 import json
 import os
 import re
@@ -515,9 +516,13 @@ def test_daemon_killed_mid_session_resumes_with_every_frame_intact(tmp_path, rel
     before = Session.open(s.root)
     done_before = {k: r.sha256 for k, r in before.frames.items()}
     assert len(done_before) >= 25
-    assert not [p for p in (s.root / "original").iterdir() if not p.name.startswith("lamp")]  # no partial files
+    # a frame being written when the kill came is at most a temp file (never under a frame's name), and the resume
+    # clears it
+    strays = [p.name for p in (s.root / "original").iterdir() if not p.name.startswith("lamp")]
+    assert all(fnmatch.fnmatch(n, ".lamp*.part*") for n in strays), strays
     resumed, state, _ = capture(tmp_path, relief, session=before)
     assert state == "done" and len(resumed.frames) == 64
+    assert not [p for p in (s.root / "original").iterdir() if not p.name.startswith("lamp")]
     assert {k: resumed.frames[k].sha256 for k in done_before} == done_before  # nothing earlier was touched
 
 

@@ -7,9 +7,10 @@ import functools
 from threadpoolctl import ThreadpoolController
 
 
-@functools.cache
 def _blas() -> ThreadpoolController:
-    """The BLAS libraries loaded (looked up once, at the first check: by then numpy's and scipy's are in)."""
+    """The BLAS libraries loaded now (looked up at each use, about 1 ms: numpy's and scipy's each bring their own
+    OpenBLAS, and scipy's may be loaded after the first check — by a fit or a calibration in the same process — when
+    a controller kept from then would leave it on all its threads)."""
     return ThreadpoolController()
 
 

@@ -478,3 +478,29 @@ def test_blas_is_held_to_one_thread_while_checks_overlap_under_a_capture_and_giv
     t.start(), t.join(5)
     assert seen == {"a": {1}, "b after a left": {1}, "run": {1}, "after": threads, "later": {1}}
     assert blas_threads() == threads
+
+
+def test_blas_loaded_after_the_first_check_is_held_too():
+    """scipy brings its own OpenBLAS, and a daemon may load it only after its first check (a fit, a calibration):
+    the next check holds that one to one thread as well. (In a process of its own: here scipy is loaded already.)"""
+    import subprocess
+    import sys
+
+    code = """
+import numpy, sys
+from threadpoolctl import threadpool_info
+from dome.blas import one_blas_thread
+blas = lambda: [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+with one_blas_thread():
+    first = blas()
+assert "scipy" not in sys.modules, "scipy was loaded before the first check"
+import scipy.linalg
+with one_blas_thread():
+    later = blas()
+print(len(first), len(later), max(later), max(blas()))
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "OPENBLAS_NUM_THREADS": "2"})
+    assert r.returncode == 0, r.stderr
+    n_first, n_later, held, after = map(int, r.stdout.split())
+    assert n_later == n_first + 1 and held == 1 and after == 2, r.stdout     # the new one held, then given back
