@@ -21,6 +21,7 @@ from pathlib import Path
 
 from dome import stack as st
 from dome.fit import FitParams
+from dome.fit.params import PLAIN_RULES, RULES
 from dome.fit.pipeline import fit_stack
 from dome.fit.report import truth_errors
 from dome.sim import synth
@@ -28,12 +29,6 @@ from dome.sim.brdf import SUITE
 
 ROOT = Path(__file__).resolve().parent.parent
 SHAPES = {"relief": synth.Relief, "sphere": synth.CapRelief, "stepped": synth.SteppedRelief}
-RULES = {"adaptive": {},
-         "cumulative": {"selection": "cumulative"},
-         "rank": {"selection": "adaptive", "init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0,
-                  "lobe_refine": 0, "gloss_gate": 1e9, "matte_rank_hi": 0},
-         "all": {"selection": "all"}}
-PLAIN = ("cumulative", "rank", "all")
 
 
 def rendered(material, shape: str, size: tuple[int, int]) -> st.Stack:
@@ -102,8 +97,8 @@ def main():
         medians = {r: statistics.mean(v[1] for v in rows) for r, rows in rules.items()}
         print(f"{name:<{width}}" + "".join(f"{means[name][r]:>17.2f}° / {medians[r]:.2f}°" for r in RULES))
     adaptive = [m["adaptive"] for m in means.values()]
-    best_plain = [min(m[r] for r in PLAIN) for m in means.values()]
-    worse = [(n, m["adaptive"] - min(m[r] for r in PLAIN)) for n, m in means.items()]
+    best_plain = [min(m[r] for r in PLAIN_RULES) for m in means.values()]
+    worse = [(n, m["adaptive"] - min(m[r] for r in PLAIN_RULES)) for n, m in means.items()]
     print(f"({len(table)} materials x {len(SHAPES)} shapes x {len(RULES)} rules in {time.perf_counter() - t0:.0f} s, "
           f"{size[0]}x{size[1]}; adaptive worse than the best plain rule by more than 0.2° on: "
           + (", ".join(f"{n} (+{d:.2f}°)" for n, d in worse if d > 0.2) or "none") + ")")

@@ -7,16 +7,12 @@ from pathlib import Path
 import pytest
 
 from dome.fit import FitParams
+from dome.fit.params import PLAIN_RULES, RULES
 from dome.fit.pipeline import fit_stack
 from dome.fit.report import truth_errors
 from dome.sim import synth
 from dome.sim.brdf import SUITE
 
-RULES = {"adaptive": {},
-         "cumulative": {"selection": "cumulative"},
-         "rank": {"init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0, "lobe_refine": 0, "gloss_gate": 1e9,
-                  "matte_rank_hi": 0},
-         "all": {"selection": "all"}}
 MATERIALS = {m.name: m for m in SUITE}
 # material: the default rule's goal (mean angular error, degrees), None where only "never worse than the plain
 # rules by more than 0.2°" holds (docs/fitting.md: the suite's table); on the relief, or the mean over the shapes
@@ -47,7 +43,7 @@ def errors(tmp_path_factory):
 
 @pytest.mark.parametrize("material", list(GOALS))
 def test_the_default_rule_holds_against_the_plain_rules(errors, material):
-    best_plain = min(errors[material, r] for r in ("cumulative", "rank", "all"))
+    best_plain = min(errors[material, r] for r in PLAIN_RULES)
     figures = {r: round(errors[material, r], 2) for r in RULES}
     assert errors[material, "adaptive"] <= best_plain + 0.2, figures
     if GOALS[material] is not None:

@@ -114,6 +114,15 @@ class FitParams:
         return cls(**d).validate()
 
 
+# The selection rules the accuracy suite compares (bench/accuracy.py, its test), as FitParams overrides: the default,
+# the paper's cumulative band, the plain rank band 10-40 % (no iteration, no lobe, no matte start), least squares.
+RULES = {"adaptive": {},
+         "cumulative": {"selection": "cumulative"},
+         "rank": {"selection": "adaptive", "init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0,
+                  "lobe_refine": 0, "gloss_gate": 1e9, "matte_rank_hi": 0},
+         "all": {"selection": "all"}}
+PLAIN_RULES = ("cumulative", "rank", "all")
+
 KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_hi", "min_cos", "exclude_cone_deg",
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",

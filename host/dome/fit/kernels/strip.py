@@ -276,8 +276,8 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                 # Adaptive, second stage: a glossy lobe reaches far (a Lorentzian's tail falls only as 1/w^2), so
                 # no sample is purely diffuse and the bounded regression leans toward the mirror direction. Fit
                 # normal and lobe together, I = (l.b) * f(w(n)), from that start (variable projection: the lobe's
-                # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples.
-                rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                # linear coefficients are solved inside), on the lit, unclipped, unshadowed samples. (A glossy
+                # pixel's b and rho are the gate's: the matte start ran only where the gate stayed shut.)
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
