@@ -141,6 +141,12 @@ def test_capture_watched_in_the_browser(console, relief):
         s = Session.open(s.root)
         assert s.check_shots
         page.wait_for_function(f"document.querySelectorAll('#checks tbody tr').length === {len(s.check_shots)}")
+        page.reload()                                  # opened after the capture: the session shot last is shown
+        page.wait_for_selector("#link.up")
+        assert page.eval_on_selector_all("#lamp-map circle.verified", "cs => cs.length") == n
+        assert page.inner_text("#session-line").endswith("(done)"), page.inner_text("#session-line")
+        assert page.locator("#checks tbody tr").count() == len(s.check_shots)
+        assert page.is_hidden("#problem"), page.inner_text("#problem")
         fit_stack(s.root, s.root / "fit", FitParams())
         page.click("button[data-page=viewer]")
         page.fill("#viewer-session", sid)

@@ -60,8 +60,18 @@ function applySnapshot(s) {
   const problems = [...(s.problems || [])];
   const part = (what, fn) => { try { fn(); } catch (err) { problems.push(`showing ${what}: ${err.message}`); } };
   part("the lamp map", () => renderLampMap(s.lamps));
+  // (while idle, the session shot last: a page opened after a capture shows its result, and a stop's reason)
   if (s.session) part("the session being shot", () => {
-    beginSession(s.session.manifest.id, s.session.manifest.object);
+    const m = s.session.manifest;
+    beginSession(m.id, m.object);
+    if (!s.status.session) {
+      $("#session-line").textContent = `session ${m.id}: ${m.object} (${m.state})`;
+      if (m.state === "needs_attention") {
+        $("#stop-reason").textContent = `stopped: ${m.reason}`;
+        $("#stop-reason").hidden = false;
+        $("#resume").hidden = false;
+      }
+    }
     for (const row of s.session.verification) {
       if (row.status === "ok") verified(row.lamp, true, row.shift_px, row.reason);
       else if (row.status === "failed") verified(row.lamp, false, row.shift_px, row.reason);

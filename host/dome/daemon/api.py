@@ -126,6 +126,7 @@ def status(d):
     cur = d.current
     return {"state": "capturing" if cur else "idle",
             "session": cur and {"id": cur["session"], "object": cur["object"]},
+            "last_session": d.last_session,
             "queue": [{"kind": j.kind, "object": j.object, "session": j.session, "job": j.job} for j in d.pending],
             "queue_held": d.queue.held, "interrupted": list(d.interrupted),
             "queue_waiting": (lambda w: w and {"job": w.job, "object": w.object})(d.queue.waiting),

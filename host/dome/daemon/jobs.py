@@ -148,6 +148,7 @@ def capture(d, job: Job, session: Session):
     engine = CaptureEngine(d.devices.link, d.devices.camera, session, policy, on_event=d.publish,
                            reconnect=lambda: d.devices.reconnect(d.cfg.reconnect_s))
     d.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
+    d.last_session = {"id": session.id, "object": session.manifest["object"]}
     state = engine.run()
     check_camera_settings(d, session, job)
     if exposure_check:

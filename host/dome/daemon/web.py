@@ -106,21 +106,28 @@ class Console:
 
     def snapshot(self) -> dict:
         """The state a page starts from: the daemon's status (with the sessions disk's free space), the lamp map,
-        the sessions, and the one being shot (its manifest, frames and verification so far). A part that cannot be
-        read is left out and said in `problems` (the page shows them): the rest still reaches the page."""
+        the sessions, and the one being shot (its manifest, frames and verification so far) or, when idle, the one shot
+        last (a page opened after a capture shows its result). A part that cannot be read is left out and said in
+        `problems` (the page shows them): the rest still reaches the page."""
         status = self.call("status")
         disk = shutil.disk_usage(status["sessions_dir"])
         status["disk"] = {"free_bytes": disk.free, "total_bytes": disk.total}
         out = {"status": status, "lamps": self.lamp_map(), "sessions": [], "problems": []}
         parts = [("sessions", "sessions.list", {})]
-        if status["session"]:
-            parts.append(("session", "session.get", {"session_id": status["session"]["id"]}))
+        shooting = status["session"] and status["session"]["id"]
+        if shooting:
+            parts.append(("session", "session.get", {"session_id": shooting}))
         for key, method, params in parts:
             try:
                 out[key] = self.call(method, **params)
             except RuntimeError as exc:
                 log.warning("console snapshot: %s", exc)
                 out["problems"].append(f"the page could not be given {key}: {exc} (reload the page to try again)")
+        if not shooting and status["last_session"]:
+            try:                    # (the folder may have been moved away since: then the page just shows none)
+                out["session"] = self.call("session.get", session_id=status["last_session"]["id"])
+            except RuntimeError as exc:
+                log.info("console snapshot: the last session is not shown: %s", exc)
         return out
 
     def lamp_map(self) -> list[dict]:
