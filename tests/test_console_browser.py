@@ -244,14 +244,14 @@ def test_a_fault_during_a_capture_is_shown(console, relief):
     from playwright.sync_api import sync_playwright
 
     url, _ = console
-    lamps = relief.lamp_indices[:24]
+    lamps = relief.lamp_indices            # (every lamp: the capture outlasts the call on a fast machine too)
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         page = browser.new_page(bypass_csp=True)
         page.goto(url + "/#capture")
         page.wait_for_selector("#link.up")
         page.fill("input[name=object]", "replugged")
-        page.fill("#start-form input[name=lamps]", f"{lamps[0]}-{lamps[-1]}")
+        page.fill("#start-form input[name=lamps]", "")
         page.click("#start")
         page.wait_for_function("document.querySelectorAll('#lamp-map circle.verified').length >= 4")
         page.evaluate("call('sim.replug', { seconds: 0.5 })")
