@@ -159,3 +159,58 @@ def test_status_reads_the_camera_when_idle_and_never_while_a_session_captures(vc
     monkeypatch.setenv("IOLIBS", str(tmp_path / "no-drivers"))
     gone = devices.camera_status(capturing=False)
     assert set(gone) == {"problem"} and gone["problem"].startswith(("no camera found", "the camera could not be")), gone
+
+
+class _Overlaps:
+    """The libgphoto2 camera object behind a counter of calls in progress at once (each held 20 ms longer, so two
+    threads that are not kept apart do overlap)."""
+
+    def __init__(self, camera):
+        import threading
+
+        self._camera, self._guard, self.inside, self.most, self.calls = camera, threading.Lock(), 0, 0, 0
+
+    def __getattr__(self, name):
+        import time
+
+        target = getattr(self._camera, name)
+        if not callable(target):
+            return target
+
+        def call(*args):
+            with self._guard:
+                self.inside += 1
+                self.most, self.calls = max(self.most, self.inside), self.calls + 1
+            try:
+                time.sleep(0.02)
+                return target(*args)
+            finally:
+                with self._guard:
+                    self.inside -= 1
+        return call
+
+
+def test_libgphoto2_is_entered_by_one_thread_at_a_time(vcam):
+    """The capture thread, a live-view stream and the socket's workers reach one camera: each call waits for the
+    one in progress (libgphoto2 is not reentrant for a camera), and every one of them still completes."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cam, _ = vcam
+    counter = _Overlaps(cam.camera)
+    cam.camera = counter
+
+    def shoot():
+        cam.trigger()
+        kinds = []
+        while not kinds or kinds[-1] not in ("file_added", "timeout"):
+            kinds.append(cam.wait_for_event(timeout=5).kind)
+        return kinds[-1]
+
+    with ThreadPoolExecutor(3) as pool:
+        configs = [pool.submit(cam.config) for _ in range(4)]
+        settings = [pool.submit(cam.settings) for _ in range(4)]
+        shots = [pool.submit(shoot) for _ in range(3)]
+        assert all("Model: VC" in f.result()["summary"] for f in configs)
+        assert all(any(s.name.endswith("capturetarget") for s in f.result()) for f in settings)
+        assert [f.result() for f in shots] == ["file_added"] * 3
+    assert counter.calls > 11 and counter.most == 1

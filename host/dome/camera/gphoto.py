@@ -6,6 +6,8 @@ Tested against libgphoto2's own virtual PTP camera (the `vusb` port driver shipp
 """
 from __future__ import annotations
 
+import functools
+import threading
 import time
 
 from .base import Camera, CameraError, CameraEvent, CameraUnplugged, Setting, resolve
@@ -13,6 +15,16 @@ from .base import Camera, CameraError, CameraEvent, CameraUnplugged, Setting, re
 # libgphoto2 error codes that mean "the camera is not there any more"
 _GONE = {-52, -7, -53, -105, -1}   # USB find failed, I/O, USB claim, unknown model (re-enumerated), generic
 _BUSY = -110                       # GP_ERROR_CAMERA_BUSY ("PTP Device Busy")
+
+
+def _one_at_a_time(method):
+    """The method holds the camera's lock: libgphoto2 must not be entered for one camera from two threads (the
+    capture thread, a live-view stream and the socket's workers all reach it)."""
+    @functools.wraps(method)
+    def locked(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return locked
 
 
 class GPhotoCamera(Camera):
@@ -32,6 +44,7 @@ class GPhotoCamera(Camera):
         self.capture_target = capture_target
         self.busy_retries, self.busy_wait_s = busy_retries, busy_wait_s
         self.camera = None
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ helpers
     def _retry(self, what: str, fn, *args):
@@ -55,6 +68,7 @@ class GPhotoCamera(Camera):
             self.open()
 
     # ------------------------------------------------------------------ Camera
+    @_one_at_a_time
     def open(self):
         gp = self.gp
         cam = gp.Camera()
@@ -87,6 +101,7 @@ class GPhotoCamera(Camera):
         if back != value:
             raise CameraError(f"the camera did not take {name} = {value!r} (it reports {back!r})")
 
+    @_one_at_a_time
     def close(self):
         if self.camera is not None:
             try:
@@ -95,6 +110,7 @@ class GPhotoCamera(Camera):
                 pass
             self.camera = None
 
+    @_one_at_a_time
     def reset_usb(self) -> str | None:
         """Close the camera and reset its USB device (the port it was last opened on); the next call opens it."""
         from .usbreset import UsbResetError
@@ -107,10 +123,12 @@ class GPhotoCamera(Camera):
         except UsbResetError as exc:
             raise CameraError(f"the camera could not be reset: {exc}") from None
 
+    @_one_at_a_time
     def trigger(self):
         self._ensure()
         self._retry("release", self.camera.trigger_capture)
 
+    @_one_at_a_time
     def wait_for_event(self, timeout: float) -> CameraEvent:
         self._ensure()
         gp = self.gp
@@ -125,11 +143,13 @@ class GPhotoCamera(Camera):
             if kind == gp.GP_EVENT_TIMEOUT or time.monotonic() >= deadline:
                 return CameraEvent("timeout")
 
+    @_one_at_a_time
     def download(self, folder: str, name: str) -> bytes:
         self._ensure()
         f = self._retry(f"download of {name}", self.camera.file_get, folder, name, self.gp.GP_FILE_TYPE_NORMAL)
         return bytes(f.get_data_and_size())
 
+    @_one_at_a_time
     def preview(self) -> bytes:
         """A live-view frame (libgphoto2's capture_preview), JPEG as the camera sends it."""
         self._ensure()
@@ -141,6 +161,7 @@ class GPhotoCamera(Camera):
             raise CameraError(f"live view failed: {exc}") from None
         return bytes(f.get_data_and_size())
 
+    @_one_at_a_time
     def delete(self, folder: str, name: str):
         self._ensure()
         self._retry(f"deletion of {name}", self.camera.file_delete, folder, name)
@@ -174,11 +195,13 @@ class GPhotoCamera(Camera):
         return Setting(path, w.get_label(), kind, value, choices, tuple(w.get_range()) if kind == "range" else None,
                        bool(w.get_readonly()))
 
+    @_one_at_a_time
     def settings(self) -> list[Setting]:
         self._ensure()
         cfg = self._retry("reading its configuration", self.camera.get_config)
         return [s for s in (self._setting(p, w) for p, w in self._widgets(cfg)) if s is not None]
 
+    @_one_at_a_time
     def apply_settings(self, values: dict) -> dict[str, object]:
         """Every value checked against its widget first (resolve), then all set in one set_config, then read back:
         a value the camera did not take is an error naming it."""
@@ -196,6 +219,7 @@ class GPhotoCamera(Camera):
                 raise CameraError(f"the camera did not take {path} = {value!r} (it reports {now.get(path)!r})")
         return {path: now[path] for path in wanted}
 
+    @_one_at_a_time
     def config(self) -> dict:
         """Every setting the camera reports, as {"section/name": value}, plus its summary."""
         self._ensure()

@@ -27,7 +27,7 @@ class Devices:
         self.stack = None
         self.camera_file = None            # the configured camera file's model, read once at start
         self._camera_config: dict | None = None     # the camera's configuration as last read
-        self._camera_lock = threading.Lock()        # (one reader of it at a time: libgphoto2 is not reentrant)
+        self._camera_lock = threading.Lock()        # (one reader of the configuration and its cache at a time)
 
     def open(self):
         from ..ports import PortError, PortSpec, open_controller
