@@ -275,6 +275,7 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
         r = subprocess.run([sys.executable, "-m", "dome.cli", "status", "--socket", url], capture_output=True,
                            text=True, timeout=60, env=env)
         assert r.returncode == 0 and "daemon: idle" in r.stdout, r.stderr
+        assert "camera: model domesim simulated camera, " in r.stdout and " settings " in r.stdout, r.stdout
     finally:
         proc.terminate()
         assert proc.wait(timeout=20) == 0

@@ -198,7 +198,9 @@ def cmd_status(args):
         print(f"interrupted: {sid} (`dome resume {sid}` finishes it)")
     print(f"controller: firmware {ctl.get('fw_major')}.{ctl.get('fw_minor')}.{ctl.get('fw_patch')}, "
           f"board {ctl.get('board_id')}, boot {ctl.get('boot_id')}")
-    print(f"camera: {(st['camera'] or {}).get('model', 'none')}")
+    cam = st["camera"] or {}
+    print("camera: " + (f"cannot be read: {cam['problem']}" if "problem" in cam
+                        else ", ".join(f"{k} {v}" for k, v in cam.items()) or "none"))
     cal = st.get("calibration")
     if cal:
         print(f"calibration: {cal['id']} ({cal['date']}): {cal['lamps']} lamps, {cal['spheres']} spheres, output "

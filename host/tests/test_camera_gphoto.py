@@ -152,7 +152,9 @@ def test_status_reads_the_camera_when_idle_and_never_while_a_session_captures(vc
     devices = Devices(cfg=None)
     devices.camera = cam
     idle = devices.camera_status(capturing=False)
-    assert "Model: VC" in idle["summary"]
+    full = cam.config()                                    # (the summary: what an operator checks, not the tree)
+    assert idle["cameramodel"] == "VC" and idle["capturetarget"] == "Internal RAM"
+    assert idle["settings"] == len(full) - 1 > len(idle) and "summary" not in idle
     cam.close()
     assert devices.camera_status(capturing=True) == idle and cam.camera is None       # (not opened again)
     monkeypatch.setenv("VCAMERADIR", str(tmp_path / "no-card"))

@@ -131,3 +131,21 @@ class Camera(ABC):
 
     def __exit__(self, *exc):
         self.close()
+
+
+# The settings a status line shows, by their name in the configuration (the last part of a libgphoto2 path),
+# in this order: what an operator checks before a shot. The full configuration goes into the session record.
+STATUS_SETTINGS = ("cameramodel", "model", "manufacturer", "serialnumber", "batterylevel", "capturetarget",
+                   "imageformat", "iso", "shutterspeed", "f-number", "aperture", "whitebalance", "focusmode",
+                   "profile", "format")
+
+
+def config_summary(config: dict) -> dict:
+    """{name: value} of the STATUS_SETTINGS a configuration ({"section/name": value}, as Camera.config gives it)
+    has, and `settings`: how many it has in all."""
+    leaf = {}
+    for path, value in config.items():
+        leaf.setdefault(path.rsplit("/", 1)[-1], value)
+    out = {name: leaf[name] for name in STATUS_SETTINGS if name in leaf}
+    out["settings"] = sum(1 for k in config if k != "summary")
+    return out

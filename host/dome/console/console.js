@@ -97,7 +97,8 @@ function renderStatus(st) {
     ["state", st.session ? `capturing ${st.session.object} (${st.session.id})` : st.state],
     ["controller", c.fw_major !== undefined ? `firmware ${c.fw_major}.${c.fw_minor}.${c.fw_patch}, board ${c.board_id}` : "—"],
     ["interlock", st.host_lines && st.host_lines.dome_closed === false ? "OPEN" : "closed"],
-    ["camera", st.camera ? JSON.stringify(st.camera) : "—"],
+    ["camera", !st.camera ? "—" : st.camera.problem ? `cannot be read: ${st.camera.problem}`
+      : Object.entries(st.camera).map(([k, v]) => `${k} ${v}`).join(", ")],
     ["calibration", st.calibration ? `${st.calibration.id} (${st.calibration.lamps} lamps)` : "none in force"],
     ["queue", st.queue.length ? st.queue.map((j) => j.object).join(", ") : "empty"],
     ["sessions", st.sessions_dir + (st.disk ? ` — ${(st.disk.free_bytes / 1e9).toFixed(1)} GB free of ${(st.disk.total_bytes / 1e9).toFixed(0)} GB` : "")],

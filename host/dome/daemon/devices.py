@@ -84,17 +84,21 @@ class Devices:
             return self._camera_config
 
     def camera_status(self, capturing: bool) -> dict | None:
-        """The camera's configuration as `status` shows it. While a session captures, the one last read: the camera
-        is the session's then, and a status poll must not talk to it between a trigger and its file. A camera
-        that cannot be read is said ({"problem": why}), not raised: the rest of the status still answers."""
+        """The camera as `status` shows it: the summary of its configuration (camera.base.config_summary; the whole
+        of it is camera.config.get's and the session record's). While a session captures, the one last read: the
+        camera is the session's then, and a status poll must not talk to it between a trigger and its file. A
+        camera that cannot be read is said ({"problem": why}), not raised: the rest of the status still answers."""
         from ..camera import CameraError
+        from ..camera.base import config_summary
 
         if self.camera is None:
             return None
         if capturing:
-            return self._camera_config or {"problem": "not read yet: a session is capturing"}
+            if self._camera_config is None:
+                return {"problem": "not read yet: a session is capturing"}
+            return config_summary(self._camera_config)
         try:
-            return self.read_camera_config()
+            return config_summary(self.read_camera_config())
         except CameraError as exc:
             return {"problem": str(exc)}
 
