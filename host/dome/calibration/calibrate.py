@@ -251,6 +251,10 @@ def _solve_one(lamp: int, lamp_rays: list, ref, shell_radius_mm, shell_sigma_mm:
     msg = ""
     if missing:
         msg = f"no highlight on sphere(s) {', '.join(map(str, missing))}"
+    if sol.off_shell_mm is not None:
+        msg = (msg + "; " if msg else "") + (
+            f"its rays put it {abs(sol.off_shell_mm):.1f} mm {'outside' if sol.off_shell_mm > 0 else 'inside'} the "
+            "dome shell (mounted deeper or shallower than the others?): placed by its rays alone")
     if change is not None and change > tolerance_mm:
         msg = (msg + "; " if msg else "") + f"moved {change:.1f} mm from the {reference_label} position"
     return LampResult(lamp, True, pos.round(4).tolist(), (pos / np.linalg.norm(pos)).round(6).tolist(),

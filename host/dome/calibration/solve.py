@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 CHI2_3D_95 = 7.815      # 95 % quantile of chi-square with 3 degrees of freedom
+OFF_SHELL_SIGMAS = 4.0  # a lamp whose rays alone put it this many sigmas off the shell is solved without the prior
 SHELL_SIGMA_MM = 2 / 3 ** 0.5   # lamp mounts on the shell to +-2 mm: uniform, so sigma = 2 / sqrt(3)
 
 
@@ -18,6 +19,8 @@ class LampSolution:
     bound95_mm: float           # radius of the 95 % confidence ellipsoid's longest axis
     rays_used: int
     rays_rejected: int
+    off_shell_mm: float | None = None   # where the rays alone put the lamp off the shell (+: outside) beyond what
+                                        # the rays and the mounts allow: solved without the shell prior; else None
 
 
 class LampError(ValueError):
@@ -57,10 +60,33 @@ def solve_lamp(points: np.ndarray, dirs: np.ndarray, shell_radius_mm: float | No
         sigma = rel * (ray_sigma_mm if ray_sigma_mm is not None else max(spread, 0.05))
     X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, sigma, X)
     A = _information(D[use], X, shell_radius_mm, shell_sigma_mm, sigma[use])
+    off = _off_shell(P, D, use, shell_radius_mm, shell_sigma_mm, rel, X) if shell_radius_mm is not None else None
+    if off is not None:
+        X, A, off_mm = off
     cov = np.linalg.inv(A)
     bound = float(np.sqrt(CHI2_3D_95 * np.linalg.eigvalsh(cov).max()))
     return LampSolution(position_mm=X, residual_mm=resid, bound95_mm=bound, rays_used=int(use.sum()),
-                        rays_rejected=int((~use).sum()))
+                        rays_rejected=int((~use).sum()), off_shell_mm=None if off is None else off_mm)
+
+
+def _off_shell(P, D, use, shell_r, shell_s, rel, X):
+    """The prior's check: the rays alone (where they cross at an angle that fixes the radial direction) against
+    the shell. When they put the lamp further off it than their radial sigma and the mounts' allow together
+    (a flash unit mounted deeper or shallower, a bracket bent), the prior would pull the lamp onto a shell it is
+    not on: then (X, information, offset mm) of the rays alone; None when the lamp sits on the shell."""
+    A = _information(D[use], X, None, shell_s, rel[use])
+    if use.sum() < 2 or np.linalg.cond(A) > 1e8:
+        return None
+    Xr = _intersect(P, D, use, None, shell_s, rel, X)
+    # (the rays' sigmas as they fit their own crossing: at X, pulled by the prior, they were scaled up by it)
+    dist = _ray_distances(P, D, Xr)[use] / rel[use]
+    sigma = rel * max(float(np.sqrt(np.mean(dist ** 2) * use.sum() / max(use.sum() - 1, 1))), 1.0)
+    A = _information(D[use], Xr, None, shell_s, sigma[use])
+    u = Xr / np.linalg.norm(Xr)
+    offset = float(np.linalg.norm(Xr) - shell_r)
+    if offset ** 2 <= OFF_SHELL_SIGMAS ** 2 * (u @ np.linalg.inv(A) @ u + shell_s ** 2):
+        return None
+    return Xr, A, offset
 
 
 def _ray_distances(P, D, X):
