@@ -164,6 +164,9 @@ def cmd_exposure_check(args) -> int:
             print(("PASSED: " if ev["passed"] else "") + ev["recommendation"])
             print(f"picture: {ev['picture']}")
             if args.apply and ev["apply"]:
+                for fin in c.events():        # (the camera is the check's session's until that has finished)
+                    if fin["ev"] == "session_finished" and fin["job"] == job:
+                        break
                 done = c.call("camera.config.set", values=ev["apply"])["set"]
                 print("set " + ", ".join(f"{k}={v}" for k, v in done.items()) + ": check again")
     except DaemonError as exc:
