@@ -58,14 +58,34 @@ int16_t uart_getc(void)
     return b;
 }
 
-ISR(USART0_UDRE_vect)
+/* UCSR0B with the transmit interrupt off (what uart_init sets; UDRIE0 is the only bit changed after). */
+#define UCSR0B_TX_IDLE (_BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0))
+
+/* The transmit buffer is empty. The vector turns its own interrupt off by writing UCSR0B as a constant (ldi/sts
+ * touch no flags) and lets every other interrupt in before sending the next byte: run through with them held off,
+ * its 65 cycles held an X-sync edge that met it 4.3 us longer. The body turns the interrupt on again when it has
+ * sent a byte; one that comes at once (the shift register took the byte, the buffer is empty again) sends one
+ * more and finds the buffer full, so they nest two deep at most. */
+void __vector_udre_body(void) __attribute__((signal, used));
+ISR(USART0_UDRE_vect, ISR_NAKED)
 {
-    if (tx_tail == tx_head) {
-        UCSR0B &= (uint8_t)~_BV(UDRIE0);
-        return;
-    }
+    __asm__ __volatile__(
+        "push r24\n\t"
+        "ldi r24, %[idle]\n\t"
+        "sts %[ucsrb], r24\n\t"
+        "pop r24\n\t"
+        "sei\n\t"
+        "jmp __vector_udre_body\n\t"
+        :: [idle] "M"(UCSR0B_TX_IDLE), [ucsrb] "i"(_SFR_MEM_ADDR(UCSR0B)));
+}
+
+void __vector_udre_body(void)
+{
+    if (tx_tail == tx_head)
+        return; /* all sent: the interrupt stays off until port_serial_write turns it on */
     UDR0 = tx_buf[tx_tail];
     tx_tail = (uint8_t)(tx_tail + 1); /* TX_SIZE 256: wraps by itself */
+    UCSR0B = UCSR0B_TX_IDLE | _BV(UDRIE0);
 }
 
 void port_serial_write(const uint8_t *buf, uint8_t len)
