@@ -263,6 +263,40 @@ def test_a_fault_during_a_capture_is_shown(console, relief):
         browser.close()
 
 
+def test_a_page_opened_after_a_session_stopped_says_why_and_offers_resume(tmp_path, relief):
+    """The dome opened at the fourth frame stops the session for the operator; a page opened after that shows the
+    session with its state, the reason and the resume button (the page had seen no event of it)."""
+    from playwright.sync_api import sync_playwright
+
+    from dome.client import DomeClient
+
+    port = _port()
+    sock, _, proc = start_domed(tmp_path, relief.root, "--no-fit", "--console", f"127.0.0.1:{port}",
+                                "--fault", "interlock:frame=3")
+    try:
+        with DomeClient(str(sock)) as c:
+            sid = c.call("session.start", object="opened", lamps=relief.lamp_indices[:8])["slug"]
+            deadline = time.monotonic() + 60
+            while c.call("status")["state"] != "idle" or not c.call("sessions.list"):
+                assert time.monotonic() < deadline, "the session did not stop"
+                time.sleep(0.2)
+            stopped = c.call("sessions.list")[0]
+        assert stopped["state"] == "needs_attention", stopped
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(bypass_csp=True)
+            page.goto(f"http://127.0.0.1:{port}/#capture")
+            page.wait_for_selector("#link.up")
+            line = page.inner_text("#session-line")
+            assert line == f"session {stopped['id']}: opened (needs_attention)", (line, sid)
+            assert page.is_visible("#stop-reason") and page.is_visible("#resume")
+            assert page.inner_text("#stop-reason") == f"stopped: {stopped['reason']}"
+            browser.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+
+
 def test_local_console_refuses_other_sites_and_other_names(console):
     url, _ = console
     status, body, headers = _get(url + "/")

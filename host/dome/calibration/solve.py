@@ -53,7 +53,7 @@ def solve_lamp(points: np.ndarray, dirs: np.ndarray, shell_radius_mm: float | No
         X = _intersect(P, D, use, shell_radius_mm, shell_sigma_mm, rel, X)
     dist = _ray_distances(P, D, X)[use]
     resid = float(np.sqrt(np.mean(dist ** 2)))
-    spread = float(np.sqrt(np.mean((dist / rel[use]) ** 2) * use.sum() / max(use.sum() - 1, 1)))
+    spread = _spread(dist / rel[use])
     if ray_sigmas_mm is not None:
         sigma = rel * max(spread, 1.0)
     else:
@@ -79,14 +79,18 @@ def _off_shell(P, D, use, shell_r, shell_s, rel, X):
         return None
     Xr = _intersect(P, D, use, None, shell_s, rel, X)
     # (the rays' sigmas as they fit their own crossing: at X, pulled by the prior, they were scaled up by it)
-    dist = _ray_distances(P, D, Xr)[use] / rel[use]
-    sigma = rel * max(float(np.sqrt(np.mean(dist ** 2) * use.sum() / max(use.sum() - 1, 1))), 1.0)
+    sigma = rel * max(_spread(_ray_distances(P, D, Xr)[use] / rel[use]), 1.0)
     A = _information(D[use], Xr, None, shell_s, sigma[use])
     u = Xr / np.linalg.norm(Xr)
     offset = float(np.linalg.norm(Xr) - shell_r)
     if offset ** 2 <= OFF_SHELL_SIGMAS ** 2 * (u @ np.linalg.inv(A) @ u + shell_s ** 2):
         return None
     return Xr, A, offset
+
+
+def _spread(z):
+    """How far the rays pass from their point, in their own sigmas (rms, with one degree of freedom taken)."""
+    return float(np.sqrt(np.mean(z ** 2) * len(z) / max(len(z) - 1, 1)))
 
 
 def _ray_distances(P, D, X):

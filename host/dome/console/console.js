@@ -66,11 +66,7 @@ function applySnapshot(s) {
     beginSession(m.id, m.object);
     if (!s.status.session) {
       $("#session-line").textContent = `session ${m.id}: ${m.object} (${m.state})`;
-      if (m.state === "needs_attention") {
-        $("#stop-reason").textContent = `stopped: ${m.reason}`;
-        $("#stop-reason").hidden = false;
-        $("#resume").hidden = false;
-      }
+      if (m.state === "needs_attention") showStop(m.reason);
     }
     for (const row of s.session.verification) {
       if (row.status === "ok") verified(row.lamp, true, row.shift_px, row.reason);
@@ -155,6 +151,13 @@ function beginSession(id, object) {
   $("#checks tbody").replaceChildren();
   for (const l of state.lamps) lampState(l.lamp, "pending");
   document.querySelectorAll("#lamp-map circle").forEach((c) => c.classList.remove("bracketed"));
+}
+
+// A session that stopped for the operator: why, and the button that resumes it.
+function showStop(reason) {
+  $("#stop-reason").textContent = `stopped: ${reason}`;
+  $("#stop-reason").hidden = false;
+  $("#resume").hidden = false;
 }
 
 function verified(lamp, ok, shift, reason) {
@@ -349,11 +352,7 @@ function onEvent(ev) {
     case "frame_verified": verified(ev.lamp, ev.ok, ev.shift_px, ev.reason || ev.note); break;
     case "frame_bracketed": lampClass(ev.lamp, "bracketed", true); break;
     case "state":
-      if (ev.state === "needs_attention") {
-        $("#stop-reason").textContent = `stopped: ${ev.reason}`;
-        $("#stop-reason").hidden = false;
-        $("#resume").hidden = false;
-      }
+      if (ev.state === "needs_attention") showStop(ev.reason);
       break;
     case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); refreshCamera(); break;
     case "warning": case "fault":       // (a fault: the controller or camera lost, a job that failed)
