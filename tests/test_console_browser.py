@@ -16,7 +16,7 @@ import tornado.httpclient
 import tornado.websocket
 
 from dome import stack as st
-from dome.session import Session
+from dome.session import ACTIVE_STATES, Session
 from dome.sim import synth
 from domed_proc import refused, start_domed
 
@@ -277,10 +277,13 @@ def test_a_page_opened_after_a_session_stopped_says_why_and_offers_resume(tmp_pa
         with DomeClient(str(sock)) as c:
             sid = c.call("session.start", object="opened", lamps=relief.lamp_indices[:8])["slug"]
             deadline = time.monotonic() + 60
-            while c.call("status")["state"] != "idle" or not c.call("sessions.list"):
-                assert time.monotonic() < deadline, "the session did not stop"
+            while True:                     # (stopped, and the daemon idle: the page's snapshot shows the last one)
+                st, listed = c.call("status"), c.call("sessions.list")
+                if st["state"] == "idle" and not st["queue"] and listed and listed[0]["state"] not in ACTIVE_STATES:
+                    break
+                assert time.monotonic() < deadline, ("the session did not stop", st, listed)
                 time.sleep(0.2)
-            stopped = c.call("sessions.list")[0]
+            stopped = listed[0]
         assert stopped["state"] == "needs_attention", stopped
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
