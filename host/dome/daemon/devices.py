@@ -3,7 +3,6 @@ camera, the host's GPIO lines, and on the simulated dome the simulator and its s
 from __future__ import annotations
 
 import logging
-import threading
 
 from .errors import NOT_AVAILABLE, RpcError
 
@@ -27,7 +26,6 @@ class Devices:
         self.stack = None
         self.camera_file = None            # the configured camera file's model, read once at start
         self._camera_config: dict | None = None     # the camera's configuration as last read
-        self._camera_lock = threading.Lock()        # (one reader of the configuration and its cache at a time)
 
     def open(self):
         from ..ports import PortError, PortSpec, open_controller
@@ -79,9 +77,8 @@ class Devices:
 
     def read_camera_config(self) -> dict:
         """The camera's full configuration, read now (and kept for camera_status); CameraError when it cannot be."""
-        with self._camera_lock:
-            self._camera_config = self.camera.config()
-            return self._camera_config
+        self._camera_config = self.camera.config()      # (the backend lets one thread in at a time)
+        return self._camera_config
 
     def camera_status(self, capturing: bool) -> dict | None:
         """The camera as `status` shows it: the summary of its configuration (camera.base.config_summary; the whole

@@ -113,22 +113,26 @@ class Console:
         disk = shutil.disk_usage(status["sessions_dir"])
         status["disk"] = {"free_bytes": disk.free, "total_bytes": disk.total}
         out = {"status": status, "lamps": self.lamp_map(), "sessions": [], "problems": []}
-        parts = [("sessions", "sessions.list", {})]
+        try:
+            out["sessions"] = self.call("sessions.list")
+        except RuntimeError as exc:
+            out["problems"].append(self._not_given("sessions", exc))
         shooting = status["session"] and status["session"]["id"]
-        if shooting:
-            parts.append(("session", "session.get", {"session_id": shooting}))
-        for key, method, params in parts:
+        shown = shooting or (status["last_session"] or {}).get("id")
+        if shown:
             try:
-                out[key] = self.call(method, **params)
+                out["session"] = self.call("session.get", session_id=shown)
             except RuntimeError as exc:
-                log.warning("console snapshot: %s", exc)
-                out["problems"].append(f"the page could not be given {key}: {exc} (reload the page to try again)")
-        if not shooting and status["last_session"]:
-            try:                    # (the folder may have been moved away since: then the page just shows none)
-                out["session"] = self.call("session.get", session_id=status["last_session"]["id"])
-            except RuntimeError as exc:
-                log.info("console snapshot: the last session is not shown: %s", exc)
+                if shooting:
+                    out["problems"].append(self._not_given("session", exc))
+                else:           # (the last one's folder may have been moved away: then the page shows none)
+                    log.info("console snapshot: the last session is not shown: %s", exc)
         return out
+
+    @staticmethod
+    def _not_given(part: str, exc: Exception) -> str:
+        log.warning("console snapshot: %s", exc)
+        return f"the page could not be given {part}: {exc} (reload the page to try again)"
 
     def lamp_map(self) -> list[dict]:
         """Each lamp's azimuth and elevation (degrees), from the calibration in force or the dome's design."""
