@@ -9,6 +9,7 @@ import numpy as np
 from ..colour import REC709_LUMA
 
 SELECTIONS = ("adaptive", "cumulative", "all")
+JOINT_LOBES = ("lorentzian", "microfacet", "best", "auto")
 MAP_COMPRESSIONS = ("none", "zip", "zips", "piz", "pxr24")
 
 
@@ -34,6 +35,11 @@ class FitParams:
     joint_gain: float = 0.5         # keep the joint fit where its squared residual is below this x the Lambertian one
     joint_rel_max: float = 0.10     # and its rms residual below this share of its samples' mean: a lobe of another
                                     # shape (anisotropic, brushed) fits an isotropic one badly and bends the normal
+    joint_lobe: str = "lorentzian"  # the joint fit's model: "lorentzian" (the paper's lobe, weighted by l.n),
+                                    # "microfacet" (a GGX-shaped lobe, 1 / (1 + (w/ps)^2)^2, not weighted by l.n),
+                                    # "best" (both, per pixel the smaller residual variance), "auto" (microfacet
+                                    # where the mirror direction is lobe_peak_elev_deg above the horizon)
+    lobe_peak_elev_deg: float = 30.0  # "auto": above this the lamps see the lobe's peak and both its flanks
     lm_iterations: int = 8          # Levenberg-Marquardt steps per pass of the joint fit
     lm_damping: float = 0.01        # its starting damping (relative to the diagonal): the first step from the biased
                                     # start is the one that overshoots; at 1e-3 it landed in a worse minimum more often
@@ -42,6 +48,10 @@ class FitParams:
     matte_rank_hi: float = 0.50     # regression starts again from this lower rank band: on a matte
                                     # surface that does not follow Lambert's law (rough clay) the start above drifts
                                     # to its brighter samples (matte_rank_hi = 0: off)
+    rough_diffuse: bool = True      # adaptive: where the gloss gate stays shut, fit the normal under Oren-Nayar's rough
+                                    # diffuse model too, kept where its BIC beats Lambert's law on the same samples
+    rough_min_tilt_deg: float = 10.0  # ... where stage 1's normal is at least this far from the camera's direction
+                                    # (nearer, the model is all but Lambert's: the fit would cost and change nothing)
     lobe_refine: int = 1            # adaptive: passes of the joint normal + lobe fit after the bounded regression (0: off)
     min_samples: int = 6
     saturation: float = 0.98       # a sample with any raw channel at or above this is clipped: not fitted
@@ -75,6 +85,8 @@ class FitParams:
             raise ValueError("init_rank_lo/hi: need 0 <= lo < hi <= 1")
         if not (0.0 <= self.matte_rank_lo < self.matte_rank_hi <= 1.0 or self.matte_rank_hi == 0.0):
             raise ValueError("matte_rank_lo/hi: need 0 <= lo < hi <= 1 (or matte_rank_hi = 0: off)")
+        if self.joint_lobe not in JOINT_LOBES:
+            raise ValueError(f"joint_lobe {self.joint_lobe!r}: one of {', '.join(JOINT_LOBES)}")
         if self.pool not in (1, 3):
             raise ValueError(f"pool {self.pool}: 1 (per pixel) or 3 (3x3 neighbourhood)")
         if self.lobe_axis not in ("specular", "mirror"):
@@ -100,6 +112,7 @@ class FitParams:
         d = asdict(self)
         d["selection"] = SELECTIONS.index(self.selection)
         d["lobe_axis"] = 0 if self.lobe_axis == "specular" else 1
+        d["joint_lobe"] = JOINT_LOBES.index(self.joint_lobe)
         return np.array([float(d[k]) for k in KERNEL_PARAMS], dtype=np.float64)
 
     def as_dict(self) -> dict:
@@ -115,11 +128,12 @@ class FitParams:
 
 
 # The selection rules the accuracy suite compares (bench/accuracy.py, its test), as FitParams overrides: the default,
-# the paper's cumulative band, the plain rank band 10-40 % (no iteration, no lobe, no matte start), least squares.
+# the default with the joint fit's "auto" form (docs/fitting.md), the paper's cumulative band, the plain rank band 10-40 % (no iteration, no lobe, no matte start), least squares.
 RULES = {"adaptive": {},
+         "auto": {"joint_lobe": "auto"},
          "cumulative": {"selection": "cumulative"},
          "rank": {"selection": "adaptive", "init_rank_lo": 0.10, "init_rank_hi": 0.40, "iterations": 0,
-                  "lobe_refine": 0, "gloss_gate": 1e9, "matte_rank_hi": 0},
+                  "lobe_refine": 0, "gloss_gate": 1e9, "matte_rank_hi": 0, "rough_diffuse": False},
          "all": {"selection": "all"}}
 PLAIN_RULES = ("cumulative", "rank", "all")
 
@@ -127,5 +141,5 @@ KERNEL_PARAMS = ("selection", "band_lo", "band_hi", "init_rank_lo", "init_rank_h
                  "q_lo", "q_hi", "iterations", "min_samples", "dark_level", "cone_deg", "lobe_axis", "lobe_min_q",
                  "ps_min", "ps_max", "histogram_bins", "pool", "lobe_refine", "saturation", "joint_gain",
                  "lm_iterations", "gloss_gate", "converge_deg", "lm_damping", "joint_rel_max", "matte_rank_lo",
-                 "matte_rank_hi")
+                 "matte_rank_hi", "joint_lobe", "rough_diffuse", "rough_min_tilt_deg", "lobe_peak_elev_deg")
 P = {name: i for i, name in enumerate(KERNEL_PARAMS)}

@@ -23,7 +23,7 @@ import numpy as np
 from .. import stack as st
 from ..atomic import atomic_write_json
 from .geometry import LightGeometry, light_geometry
-from .kernels.layout import HIST_HI, HIST_LO, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, group_views
+from .kernels.layout import HIST_HI, HIST_LO, MODEL_NAMES, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP, group_views
 from .kernels.strip import FitSetup, Strip, StripMaps, fit_strip
 from .params import FitParams
 from .strips import FitError, MapWriter, StripReader, read_mask
@@ -40,7 +40,7 @@ MAPS = [("normals.exr", "normal", "XYZ"), ("albedo.exr", "albedo", "RGB"), ("nor
         ("specular_vector.exr", "specular_vector", "XYZ"), ("specular_angle.exr", "specular_angle", "Y"),
         ("specular_colour.exr", "specular_colour", "RGB"), ("pa.exr", "pa", "Y"), ("ps.exr", "ps", "Y"),
         ("fa.exr", "fa", "Y"), ("fs.exr", "fs", "Y"), ("lobe_rms.exr", "lobe_rms", "Y"),
-        ("lobe_axis.exr", "lobe_axis", "XYZ"), ("ambient.exr", "ambient", "RGB")]
+        ("lobe_axis.exr", "lobe_axis", "XYZ"), ("ambient.exr", "ambient", "RGB"), ("model.exr", "model", "Y")]
 
 
 @dataclass
@@ -200,10 +200,13 @@ class _Summary:
         self.valid = 0
         self.scatter = []
         self.samples = {k: [] for k in self.MEDIANS}
+        self.models = np.zeros(len(MODEL_NAMES), dtype=np.int64)
 
     def add(self, maps: dict, hist: np.ndarray):
         self.hist += hist.sum(axis=0)
-        self.valid += int((maps["valid"][:, :, 0] > 0).sum())
+        ok = maps["valid"][:, :, 0] > 0
+        self.valid += int(ok.sum())
+        self.models += np.bincount(maps["model"][ok][:, 0].astype(np.int64), minlength=len(MODEL_NAMES))[:len(MODEL_NAMES)]
         sub = {g: v[::self.stride, ::self.stride] for g, v in maps.items()}
         oks = sub["valid"][:, :, 0] > 0
         if oks.any():
@@ -214,7 +217,8 @@ class _Summary:
                 self.samples[k].append(sub[k][oks][:, 0])
 
     def stats(self) -> dict:
-        out = {}
+        # (the share of the fitted pixels whose normal each reflectance model gave)
+        out = {"models": {name: round(float(n) / max(self.valid, 1), 4) for name, n in zip(MODEL_NAMES, self.models)}}
         for k, parts in self.samples.items():
             v = np.concatenate(parts) if parts else np.array([np.nan])
             v = v[np.isfinite(v)]

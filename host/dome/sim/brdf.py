@@ -1,7 +1,9 @@
 """Reflectance models the fit does not assume, for the accuracy suite (bench/accuracy.py): Cook-Torrance
 microfacet specular with a GGX or a Beckmann distribution (Smith shadowing, Schlick Fresnel, coloured F0 for
-metals), anisotropic Ward (brushed metal), Oren-Nayar rough diffuse, a clear varnish over a metal (two lobes) and
-a mostly diffuse plaster. Written from the models' papers, independently of the fit's Lorentzian lobe.
+metals), anisotropic Ward (brushed metal), Oren-Nayar and Burley rough diffuse, a clear varnish over a metal (two
+lobes), a mostly diffuse plaster and limestone. Written from the models' papers, independently of the fit's kernels
+(their lobe is a Lorentzian; their rough diffuse term is Oren-Nayar's qualitative model, so Burley's diffuse is here
+to render rough matte surfaces by a model the fit does not assume).
 
 Plain functions over arrays: n, l, v, t are (..., 3) unit vectors (normal, toward the light, toward the camera,
 a surface tangent); each model returns pi times the BRDF, (..., 3) per RGB channel, so that a white Lambertian
@@ -97,13 +99,24 @@ def oren_nayar(n, l, v, albedo, sigma_deg):
     return np.asarray(albedo) * f[..., None]
 
 
+def burley(n, l, v, albedo, roughness):
+    """pi * Burley's diffuse (the Disney BRDF, 2012): Lambert with a retro-reflective rise toward grazing light and
+    view on rough surfaces (a darkening on smooth ones), a model the fit's rough diffuse term is not, (..., 3)."""
+    nl, nv, lh = _dot(n, l), _dot(n, v), _dot(l, _half(l, v))
+    fd90 = 0.5 + 2.0 * roughness * lh * lh
+    f = (1.0 + (fd90 - 1.0) * (1.0 - nl) ** 5) * (1.0 + (fd90 - 1.0) * (1.0 - nv) ** 5)
+    return np.asarray(albedo) * f[..., None]
+
+
 @dataclass(frozen=True)
 class Material:
-    """One material of the suite: a diffuse part (Lambertian, or Oren-Nayar with sigma_deg) and a specular part."""
+    """One material of the suite: a diffuse part (Lambertian, Oren-Nayar with sigma_deg, or Burley's with
+    burley_roughness) and a specular part."""
 
     name: str
     albedo: tuple = (0.0, 0.0, 0.0)        # diffuse albedo (metals: none)
     sigma_deg: float = 0.0                 # Oren-Nayar roughness of the diffuse part (0: Lambertian)
+    burley_roughness: float = 0.0          # > 0: Burley's diffuse with this roughness instead
     specular: str = "ggx"                  # "ggx", "beckmann", "ward", "varnish" or "none"
     alpha: float = 0.2                     # microfacet roughness (GGX alpha, Beckmann m); varnish: the metal's
     f0: tuple = DIELECTRIC_F0
@@ -112,8 +125,12 @@ class Material:
 
     def reflectance(self, n, l, v, t) -> np.ndarray:
         """pi * BRDF, (..., 3)."""
-        diffuse = (oren_nayar(n, l, v, self.albedo, self.sigma_deg) if self.sigma_deg > 0 else
-                   np.broadcast_to(np.asarray(self.albedo, float), n.shape).copy())
+        if self.burley_roughness > 0:
+            diffuse = burley(n, l, v, self.albedo, self.burley_roughness)
+        elif self.sigma_deg > 0:
+            diffuse = oren_nayar(n, l, v, self.albedo, self.sigma_deg)
+        else:
+            diffuse = np.broadcast_to(np.asarray(self.albedo, float), n.shape).copy()
         if self.specular == "none":
             return diffuse
         if self.specular == "ward":
@@ -136,4 +153,7 @@ SUITE: tuple[Material, ...] = (
     Material("varnished bronze", specular="varnish", alpha=0.25, f0=COPPER_F0, albedo=(0.10, 0.07, 0.04)),
     Material("rough clay Oren-Nayar", sigma_deg=30.0, specular="none", albedo=(0.55, 0.40, 0.30)),
     Material("plaster", sigma_deg=15.0, specular="ggx", alpha=0.5, f0=(0.02, 0.02, 0.02), albedo=(0.80, 0.78, 0.74)),
+    Material("terracotta Burley", burley_roughness=1.0, specular="none", albedo=(0.50, 0.28, 0.18)),
+    Material("limestone Burley", burley_roughness=0.6, specular="ggx", alpha=0.6, f0=(0.03, 0.03, 0.03),
+             albedo=(0.70, 0.66, 0.58)),
 )

@@ -14,8 +14,11 @@ CH = {"normal": (0, 3), "albedo": (3, 6), "used": (6, 7), "normal_ls": (7, 10), 
       "residual": (11, 12), "quotient_max": (12, 13), "specular_normal": (13, 16), "specular_angle": (16, 17),
       "specular_colour": (17, 20), "pa": (20, 21), "ps": (21, 22), "fa": (22, 23), "fs": (23, 24),
       "lobe_rms": (24, 25), "valid": (25, 26), "specular_vector": (26, 29), "lobe_axis": (29, 32),
-      "ambient": (32, 35)}
-NCH = 35
+      "ambient": (32, 35), "model": (35, 36)}
+NCH = 36
+# The "model" channel: which reflectance model gave the pixel's normal.
+MODEL_LAMBERT, MODEL_ROUGH, MODEL_LORENTZIAN, MODEL_MICROFACET = 0.0, 1.0, 2.0, 3.0
+MODEL_NAMES = ("lambert", "rough_diffuse", "lorentzian_lobe", "microfacet_lobe")
 # Each group's first channel, for the kernels' stores (o[C_NORMAL + 1]: the normal's y); numba reads these
 # module constants as compile-time constants.
 C_NORMAL = CH["normal"][0]
@@ -37,6 +40,7 @@ C_VALID = CH["valid"][0]
 C_SPECULAR_VECTOR = CH["specular_vector"][0]
 C_LOBE_AXIS = CH["lobe_axis"][0]
 C_AMBIENT = CH["ambient"][0]
+C_MODEL = CH["model"][0]
 # Per channel: the first channel of its group, and the group's width (for the kernel's group-planar stores).
 CH_LO = np.array([lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
 CH_N = np.array([hi - lo for j in range(NCH) for lo, hi in CH.values() if lo <= j < hi], dtype=np.int64)
@@ -70,6 +74,10 @@ I_JOINT_REL_MAX = P["joint_rel_max"]
 I_LM_ITERATIONS = P["lm_iterations"]
 I_LM_DAMPING = P["lm_damping"]
 I_GLOSS_GATE = P["gloss_gate"]
+I_JOINT_LOBE = P["joint_lobe"]
+I_LOBE_PEAK_ELEV_DEG = P["lobe_peak_elev_deg"]
+I_ROUGH_DIFFUSE = P["rough_diffuse"]
+I_ROUGH_MIN_TILT_DEG = P["rough_min_tilt_deg"]
 I_MATTE_RANK_HI = P["matte_rank_hi"]
 I_MATTE_RANK_LO = P["matte_rank_lo"]
 I_MIN_COS = P["min_cos"]

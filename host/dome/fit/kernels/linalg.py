@@ -1,4 +1,4 @@
-"""Small dense solves shared by the kernels: the symmetric 3x3 system, least squares of m = L^T b over selected
+"""Small dense solves shared by the kernels: the symmetric 2x2 and 3x3 systems, least squares of m = L^T b over selected
 samples, a fast arccos."""
 from __future__ import annotations
 
@@ -27,6 +27,17 @@ def solve3(a00, a01, a02, a11, a12, a22, y0, y1, y2, out):
     out[0] = (c00 * y0 + c01 * y1 + c02 * y2) * idet
     out[1] = (c01 * y0 + c11 * y1 + c12 * y2) * idet
     out[2] = (c02 * y0 + c12 * y1 + c22 * y2) * idet
+    return True
+
+
+@njit(cache=True, inline="always", fastmath=FAST, error_model="numpy")
+def solve2(a00, a01, a11, y0, y1, out):
+    """Solve the symmetric 2x2 system; returns False when it is (nearly) singular."""
+    det = a00 * a11 - a01 * a01
+    if not (a00 * a11 > 0.0 and det > 1e-10 * a00 * a11):
+        return False
+    out[0] = (a11 * y0 - a01 * y1) / det
+    out[1] = (a00 * y1 - a01 * y0) / det
     return True
 
 

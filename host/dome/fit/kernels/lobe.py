@@ -12,6 +12,11 @@ from .layout import (DEG, FAST, I_JOINT_GAIN, I_JOINT_REL_MAX, I_LM_DAMPING, I_L
 from .linalg import acos_deg, lambert_lsq, solve3
 
 
+# The microfacet form's lobe, the squared Lorentzian 1 / (1 + (w/ps)^2)^2, has the half maximum of the Lorentzian
+# of half width ps at ps * sqrt(sqrt(2) - 1): its ps for the same width is the Lorentzian's times this.
+MF_WIDTH = 1.0 / math.sqrt(math.sqrt(2.0) - 1.0)
+
+
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def fit_lobe(w, q, n, ps_min, ps_max, res, beta, mo):
     """Fit q = pa / (1 + (w/ps)^2) + fa*w + fs: for a fixed ps the model is linear in (pa, fa, fs), so search ps
@@ -122,9 +127,11 @@ def compact_samples(L, m, S, n, C):
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
-def joint_eval(C, nc, nvec, v, ps, coef, keep):
-    """The model m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2), g = 1 / (1 + (w/ps)^2), w the angle (degrees) from
-    the mirror direction of nvec: solve c by least squares over the nc packed samples C (c0 >= 0) and return the
+def joint_eval(C, nc, nvec, v, ps, mf, coef, keep):
+    """The model m = (l.n) * (c0 g(w; ps) + c1 w/90 + c2), g = 1 / (1 + (w/ps)^2) (the paper's Lorentzian lobe
+    in quotient units), or with mf the microfacet form m = c0 g(w; ps)^2 + (l.n) (c1 w/90 + c2) (for l.n > 0): a
+    lobe of GGX's shape, whose tail falls as w^-4, and not weighted by l.n, as a Cook-Torrance lobe is not
+    (D G F / (4 n.l n.v) times the image's n.l). w: the angle (degrees) from the mirror direction of nvec: solve c by least squares over the nc packed samples C (c0 >= 0) and return the
     sum of squared residuals (from the normal equations: one pass).
     keep (5, >= nc): <- each sample's l.n (clipped at 0), w, cos w, g, and in keep[4, :6] the sums of the model's
     normal equations, which the Gauss-Newton step at this point takes rather than compute them again."""
@@ -139,9 +146,10 @@ def joint_eval(C, nc, nvec, v, ps, coef, keep):
         d = min(1.0, max(-1.0, lx * mx + ly * my + lz * mz))
         w = acos_deg(d)
         t = w * ips
-        gg = 1.0 / (1.0 + t * t)
+        h = 1.0 / (1.0 + t * t)
+        gg = h * (h if mf else 1.0)
         keep[0, i], keep[1, i], keep[2, i], keep[3, i] = c, w, d, gg
-        x0 = c * gg
+        x0 = (gg if mf else c * gg) if c > 0.0 else 0.0
         x1 = c * w * (1.0 / 90.0)
         a00 += x0 * x0
         a01 += x0 * x1
@@ -164,7 +172,7 @@ def joint_eval(C, nc, nvec, v, ps, coef, keep):
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
-def joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z, keep):
+def joint_normal_equations(C, nc, nvec, v, ps, mf, coef, A, g, z, keep):
     """Gauss-Newton normal equations for (tangent angles a, b of the normal; log ps) at fixed coefficients, over
     the nc packed samples C: A = D^T D, g = D^T r with D = d model / d theta (analytic), r the residuals.
     keep: what joint_eval kept at this point (nvec, ps; its coefficients are coef). z: scratch (3,)."""
@@ -183,20 +191,25 @@ def joint_normal_equations(C, nc, nvec, v, ps, coef, A, g, z, keep):
     dmbx, dmby, dmbz = 2 * uv * nx + 2 * nv * ux, 2 * uv * ny + 2 * nv * uy, 2 * uv * nz + 2 * nv * uz
     c0, c1, c2 = coef[0], coef[1], coef[2]
     ips = 1.0 / ps
+    pw = 2.0 if mf else 1.0      # g = h^pw, h = 1 / (1 + t^2): dg/dt = -2 pw t h^(pw+1), dg/dlog ps = 2 pw t^2 h^(pw+1)
     b00 = b01 = b02 = b10 = b11 = b12 = b20 = b21 = b22 = 0.0
     a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = 0.0
     for i in range(nc):
         lx, ly, lz, mi = C[0, i], C[1, i], C[2, i], C[3, i]
         c, w, d, gg = keep[0, i], keep[1, i], keep[2, i], keep[3, i]
         t = w * ips
-        shape = c0 * gg + c1 * w * (1.0 / 90.0) + c2
-        r = mi - c * shape
+        h = 1.0 / (1.0 + t * t)
+        gh = gg * h * pw
+        lit = 1.0 if c > 0.0 else 0.0
+        cl = lit if mf else c                  # what the lobe is multiplied by
+        shape = (0.0 if mf else c0 * gg) + c1 * w * (1.0 / 90.0) + c2     # (the part multiplied by l.n)
+        r = mi - c * shape - (c0 * gg * lit if mf else 0.0)
         dw_dd = -DEG / max(math.sqrt(1.0 - d * d), 1e-3)
-        dmodel_dw = c * (c0 * (-2.0 * t * ips) * gg * gg + c1 * (1.0 / 90.0))
-        da = (lx * tx + ly * ty + lz * tz) * shape + dmodel_dw * dw_dd * (lx * dmax + ly * dmay + lz * dmaz)
-        db = (lx * ux + ly * uy + lz * uz) * shape + dmodel_dw * dw_dd * (lx * dmbx + ly * dmby + lz * dmbz)
-        du = c * c0 * 2.0 * t * t * gg * gg
-        x0, x1 = c * gg, c * w * (1.0 / 90.0)
+        dmodel_dw = cl * c0 * (-2.0 * t * ips) * gh + c * c1 * (1.0 / 90.0)
+        da = (lx * tx + ly * ty + lz * tz) * shape * lit + dmodel_dw * dw_dd * (lx * dmax + ly * dmay + lz * dmaz)
+        db = (lx * ux + ly * uy + lz * uz) * shape * lit + dmodel_dw * dw_dd * (lx * dmbx + ly * dmby + lz * dmbz)
+        du = cl * c0 * 2.0 * t * t * gh
+        x0, x1 = cl * gg, c * w * (1.0 / 90.0)
         b00 += x0 * da
         b01 += x0 * db
         b02 += x0 * du
@@ -260,12 +273,14 @@ def lambert_sse(L, m, S, n, b):
 
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
-def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
+def joint_fit(L, m, valid, n, v, nvec, prm, passes, mf, S, jc, wk, warm):
     """Levenberg-Marquardt over (normal: two tangent angles, log ps) with the lobe's linear coefficients solved
     at every trial (variable projection; the Gauss-Newton step from the analytic Jacobian at fixed coefficients).
-    nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps). Samples: valid, l.n >= min_cos,
+    mf: the model's form (False: the Lorentzian lobe, True: the microfacet form; joint_eval).
+    nvec: the start on entry, the fitted normal on success; jc <- (c0, c1, c2, ps, mf, sum of squared residuals,
+    samples). Samples: valid, l.n >= min_cos,
     and not in cast shadow (measured below q_lo times the model), re-chosen on each pass.
-    warm (5,): (normal, ps, 1) proposed from the joint fits of the pixels to the left, or warm[4] = 0 for none:
+    warm (5,): (normal, ps as a Lorentzian's, 1) proposed from the joint fits of the pixels to the left, or warm[4] = 0 for none:
     the start where it fits this pixel's samples better than nvec does at the same ps (neighbours' normals differ
     little on most of a surface, and from there the fit converges in fewer steps, without the search for a ps).
     wk: scratch (27, >= max(n, 6)) float64, allocated once per row (allocating per pixel cost as much as the
@@ -299,10 +314,11 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         nc = compact_samples(L, m, S, n, C)
         trial[0], trial[1], trial[2] = warm[0], warm[1], warm[2]
         # (a start whose model cannot be solved at all is no start)
-        s_warm = joint_eval(C, nc, trial, v, warm[3], ctrial, kc)
-        if s_warm < np.inf and s_warm <= joint_eval(C, nc, cur, v, warm[3], coef, kt):
+        ps_warm = warm[3] * (MF_WIDTH if mf else 1.0)
+        s_warm = joint_eval(C, nc, trial, v, ps_warm, mf, ctrial, kc)
+        if s_warm < np.inf and s_warm <= joint_eval(C, nc, cur, v, ps_warm, mf, coef, kt):
             cur[0], cur[1], cur[2] = warm[0], warm[1], warm[2]
-            ps = warm[3]
+            ps = ps_warm
             coef[0], coef[1], coef[2] = ctrial[0], ctrial[1], ctrial[2]
             kept = s_warm
             warm_started = True
@@ -331,13 +347,15 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
             if sse < best:
                 best, ps = sse, p
             p *= ratio
+        if mf:
+            ps *= MF_WIDTH       # (searched as a Lorentzian: the microfacet lobe of the same half width)
     sse = np.inf
     for p_i in range(passes):
         # Samples: the lit, valid ones, minus those far below the current model (cast shadow). (A warm start's
         # coefficients, and a later pass's, are those of the current samples already.)
         if not kept < np.inf:
             nc = compact_samples(L, m, S, n, C)
-            kept = joint_eval(C, nc, cur, v, ps, coef, kc)
+            kept = joint_eval(C, nc, cur, v, ps, mf, coef, kc)
         nv = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nv * cur[0] - v[0], 2 * nv * cur[1] - v[1], 2 * nv * cur[2] - v[2]
         cnt = 0
@@ -346,7 +364,8 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
             c = L[0, i] * cur[0] + L[1, i] * cur[1] + L[2, i] * cur[2]
             d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
             w = acos_deg(d)
-            pred = c * (coef[0] / (1.0 + (w / ps) ** 2) + coef[1] * w / 90.0 + coef[2])
+            h = 1.0 / (1.0 + (w / ps) ** 2)
+            pred = (coef[0] * h * h * (1.0 if c > 0 else 0.0) if mf else c * coef[0] * h) + c * (coef[1] * w / 90.0 + coef[2])
             chosen = valid[i] & (c >= min_cos) & ~((pred > 0) & (m[i] < q_lo * pred))
             changed += 1 if chosen != S[i] else 0
             S[i] = chosen
@@ -356,13 +375,13 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         lam = prm[I_LM_DAMPING]
         if changed > 0 or not kept < np.inf:
             nc = compact_samples(L, m, S, n, C)
-            sse = joint_eval(C, nc, cur, v, ps, coef, kc)
+            sse = joint_eval(C, nc, cur, v, ps, mf, coef, kc)
         else:
             sse = kept
         if not sse < np.inf:
             return False         # (the model's coefficients are undetermined on these samples: no joint fit)
         for it in range(int(prm[I_LM_ITERATIONS])):
-            joint_normal_equations(C, nc, cur, v, ps, coef, A, g, z, kc)
+            joint_normal_equations(C, nc, cur, v, ps, mf, coef, A, g, z, kc)
             improved = False
             da = db = du = gain = 0.0
             for _t in range(6):
@@ -374,7 +393,7 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
                 du = max(-1.0, min(1.0, step[2]))
                 tangent_normal(cur, da, db, trial)
                 pt = min(ps_max, max(ps_min, ps * math.exp(du)))
-                st = joint_eval(C, nc, trial, v, pt, ctrial, kt)
+                st = joint_eval(C, nc, trial, v, pt, mf, ctrial, kt)
                 if st < sse:
                     kc, kt = kt, kc
                     cur[0], cur[1], cur[2] = trial[0], trial[1], trial[2]
@@ -407,4 +426,42 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, S, jc, wk, warm):
         return False
     nvec[0], nvec[1], nvec[2] = cur[0], cur[1], cur[2]
     jc[0], jc[1], jc[2], jc[3] = coef[0], coef[1], coef[2], ps
+    jc[4], jc[5], jc[6] = 1.0 if mf else 0.0, sse, nc
+    return True
+
+
+@njit(cache=True, fastmath=FAST, error_model="numpy")
+def choose_lobe(L, m, valid, n, v, b, rho, nvec, prm, passes, fitted, S, jc, wk, warm, n1, jc1, S1):
+    """Per pixel, the better of the two forms. On entry nvec, jc and S hold the Lorentzian joint fit (fitted:
+    whether it succeeded); the microfacet form is fitted from stage 1's start b / rho (warm: the Lorentzian's
+    solution, else the neighbour's), and the one with the smaller residual variance over its samples stays (the
+    two have as many parameters, so a criterion that penalises them, BIC or AIC, reduces to this).
+    n1, jc1, S1: scratch. Returns whether either succeeded; nvec, jc and S then hold it."""
+    if fitted:
+        n1[0], n1[1], n1[2] = nvec[0], nvec[1], nvec[2]
+        for i in range(7):
+            jc1[i] = jc[i]
+        for i in range(n):
+            S1[i] = S[i]
+        warm[0], warm[1], warm[2], warm[3], warm[4] = n1[0], n1[1], n1[2], jc1[3], 1.0
+    nvec[0], nvec[1], nvec[2] = b[0] / rho, b[1] / rho, b[2] / rho
+    if not joint_fit(L, m, valid, n, v, nvec, prm, passes, True, S, jc, wk, warm):
+        if fitted:
+            nvec[0], nvec[1], nvec[2] = n1[0], n1[1], n1[2]
+            for i in range(7):
+                jc[i] = jc1[i]
+            for i in range(n):
+                S[i] = S1[i]
+        return fitted
+    if not fitted:
+        return True
+    s_lor = jc1[5] / max(jc1[6] - 5, 1)
+    s_mf = jc[5] / max(jc[6] - 5, 1)
+    if s_mf < s_lor:
+        return True
+    nvec[0], nvec[1], nvec[2] = n1[0], n1[1], n1[2]
+    for i in range(7):
+        jc[i] = jc1[i]
+    for i in range(n):
+        S[i] = S1[i]
     return True

@@ -10,16 +10,18 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from .layout import (C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_FA, C_FS, C_LOBE_AXIS, C_LOBE_RMS, C_NORMAL, C_NORMAL_LS,
+from .layout import (C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_MODEL, MODEL_LAMBERT, MODEL_LORENTZIAN, MODEL_ROUGH,
+                     MODEL_MICROFACET, C_FA, C_FS, C_LOBE_AXIS, C_LOBE_RMS, C_NORMAL, C_NORMAL_LS,
                      C_PA, C_PS, C_QUOTIENT_MAX, C_RESIDUAL, C_SPECULAR_ANGLE, C_SPECULAR_COLOUR, C_SPECULAR_NORMAL,
                      C_SPECULAR_VECTOR, C_USED, C_VALID, CH_LO, CH_N, DEG, FAST, HIST_HI, HIST_LO, HIST_STRIDE,
-                     I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_HISTOGRAM_BINS, I_LOBE_AXIS, I_LOBE_MIN_Q,
+                     I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_JOINT_LOBE, I_LOBE_PEAK_ELEV_DEG, I_ROUGH_DIFFUSE, I_ROUGH_MIN_TILT_DEG, I_HISTOGRAM_BINS, I_LOBE_AXIS, I_LOBE_MIN_Q,
                      I_INIT_RANK_HI, I_INIT_RANK_LO, I_LOBE_REFINE, I_MATTE_RANK_HI, I_MATTE_RANK_LO, I_MIN_COS,
                      I_MIN_SAMPLES, I_POOL, I_PS_MAX, I_PS_MIN, I_SELECTION, NCH,
                      VIS_BITS, VIS_PER_BYTE, VIS_TOP)
 from .linalg import acos_deg, lambert_lsq
-from .lobe import fit_lobe, joint_fit
+from .lobe import MF_WIDTH, choose_lobe, fit_lobe, joint_fit
 from .pixel_light import pinhole_point, pixel_geometry
+from .rough_diffuse import rough_fit
 from .selection import adaptive_select, select_cumulative
 
 
@@ -50,12 +52,14 @@ def albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
     saa = sab = sbb = se = 0.0
     s0 = s1 = s2 = t0 = t1 = t2 = 0.0
     fa, pk, ips = jc[1] / jc[2] / 90.0, jc[0] / jc[2], 1.0 / jc[3]
+    mf = jc[4] > 0.5
     for i in range(ns):
         cs = Ls[0, i] * nx + Ls[1, i] * ny + Ls[2, i] * nz
         w = acos_deg(Ls[0, i] * mx + Ls[1, i] * my + Ls[2, i] * mz)
         t = w * ips
         xa = cs * (1.0 + fa * w) if sel[i] else 0.0
-        xb = cs / (1.0 + t * t) if sel[i] else 0.0
+        h = 1.0 / (1.0 + t * t)
+        xb = ((h * h if cs > 0.0 else 0.0) if mf else cs * h) if sel[i] else 0.0
         i0 = Is[0, i] if sel[i] else 0.0
         i1 = Is[1, i] if sel[i] else 0.0
         i2 = Is[2, i] if sel[i] else 0.0
@@ -121,6 +125,10 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
     axis_mirror = prm[I_LOBE_AXIS] > 0.5
     minsamp = int(prm[I_MIN_SAMPLES])
     refine = int(prm[I_LOBE_REFINE])
+    rough = prm[I_ROUGH_DIFFUSE] > 0.5
+    cos_rough = math.cos(prm[I_ROUGH_MIN_TILT_DEG] / DEG)
+    shapes = int(prm[I_JOINT_LOBE])
+    sin_peak = math.sin(prm[I_LOBE_PEAK_ELEV_DEG] / DEG)         # 0: Lorentzian, 1: its square, 2: both, the better per pixel
     matte = prm[I_MATTE_RANK_HI] > 0.0
     lamp_rows = np.ascontiguousarray(lamps.T)     # (3, K): pixel_geometry's layout
     for ro in prange(nout):
@@ -143,7 +151,12 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
         for k in range(K):
             for ch in range(3):
                 igain[k, ch] = 1.0 / gain[k, ch]
-        jc = np.zeros(4)
+        jc = np.zeros(7)
+        jc1 = np.zeros(7)
+        rc = np.zeros(2)
+        rwk = np.empty((6, max(K, 8)))
+        n1 = np.empty(3)
+        js1 = np.empty(NS, dtype=np.bool_)
         b = np.empty(3)
         n0 = np.empty(3)
         js = np.empty(NS, dtype=np.bool_)
@@ -226,6 +239,7 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                     o[C_ALBEDO_LS] = rl
             # Step 1: the selected regression.
             glossy = False
+            rough_kept = False
             if mode == 0:
                 cnt = adaptive_select(Ls, ms, vs, ns, K, v, prm, sel, newsel, prev, b, aw, bt, band)
                 ok = cnt >= 3
@@ -249,6 +263,20 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                         b[0], b[1], b[2] = b_s[0], b_s[1], b_s[2]
                         for i in range(ns):
                             sel[i] = sel_s[i]
+                rho = math.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2) if ok else 0.0
+                if (ok and not glossy and rough and rho > 0
+                        and b[0] * v[0] + b[1] * v[1] + b[2] * v[2] < cos_rough * rho):
+                    # Matte and tilted from the camera: rough diffuse reflection (brighter toward the camera than
+                    # Lambert's law as the surface tilts away) where it explains the centre pixel's samples better;
+                    # its normal, stage 1's level.
+                    n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
+                    if rough_fit(Ls, ms, vs, K, v, n0, prm, js, rc, rwk):
+                        rough_kept = True
+                        b[0], b[1], b[2] = n0[0] * rho, n0[1] * rho, n0[2] * rho
+                        cnt = 0
+                        for i in range(ns):
+                            sel[i] = js[i] if i < K else False
+                            cnt += 1 if sel[i] else 0
             elif mode == 1:
                 # (the paper's band: over every sample, clipped ones included — they sit above the band)
                 cnt = select_cumulative(ms, fin, ns, prm[I_BAND_LO], prm[I_BAND_HI], sel, minsamp)
@@ -262,6 +290,7 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
             if not ok:
                 continue
             joint = False
+            model = MODEL_ROUGH if rough_kept else MODEL_LAMBERT
             # (a start from the pixel to the left only: the rows are fitted in parallel, each from left to right)
             warm[4] = 0.0
             if col1 == c - 1:
@@ -281,9 +310,25 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                 if glossy:
                     n0[0], n0[1], n0[2] = b[0] / rho, b[1] / rho, b[2] / rho
                     # (the centre pixel's samples only: the neighbours' normals differ where the relief is fine)
-                    if joint_fit(Ls, ms, vs, K, v, n0, prm, refine, js, jc, wk, warm):
+                    if shapes == 3:
+                        # "auto": the microfacet form where the lobe's peak is in the lamps' view (the mirror
+                        # direction of stage 1's normal at least lobe_peak_elev_deg above the horizon), else the
+                        # Lorentzian, whose l.n weighting serves better where only the lobe's tail is seen
+                        nvd = n0[0] * v[0] + n0[1] * v[1] + n0[2] * v[2]
+                        mz = 2 * nvd * n0[2] - v[2]
+                        mf_here = mz >= sin_peak
+                    else:
+                        mf_here = shapes == 1
+                    fitted = joint_fit(Ls, ms, vs, K, v, n0, prm, refine, mf_here, js, jc, wk, warm)
+                    if shapes == 2:
+                        fitted = choose_lobe(Ls, ms, vs, K, v, b, rho, n0, prm, refine, fitted, js, jc, wk, warm,
+                                             n1, jc1, js1)
+                    if fitted:
+                        model = MODEL_MICROFACET if jc[4] > 0.5 else MODEL_LORENTZIAN
                         prev2[0], prev2[1], prev2[2], prev2[3] = prev1[0], prev1[1], prev1[2], prev1[3]
-                        prev1[0], prev1[1], prev1[2], prev1[3] = n0[0], n0[1], n0[2], jc[3]
+                        # (the neighbours' ps as a Lorentzian's: a start for either form)
+                        prev1[0], prev1[1], prev1[2] = n0[0], n0[1], n0[2]
+                        prev1[3] = jc[3] / MF_WIDTH if jc[4] > 0.5 else jc[3]
                         col2, col1 = col1, c
                         if jc[2] > 0:
                             # The albedo is the model's diffuse level (the lobe's flank line at w = 0: fs = 1).
@@ -305,6 +350,7 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
             o[C_NORMAL], o[C_NORMAL + 1], o[C_NORMAL + 2] = nx, ny, nz
             o[C_USED] = cnt
             o[C_VALID] = 1.0
+            o[C_MODEL] = model
             # RGB albedo from the same subset, and the fit's residual (in units of l.n).
             if joint:
                 nv = nx * v[0] + ny * v[1] + nz * v[2]
@@ -386,7 +432,7 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
                 lw[nl] = wall[k]
                 lq[nl] = q[k]
                 nl += 1 if vs[k] & (q[k] >= lobe_min_q) else 0
-            if joint and axis_mirror and nl >= 4:
+            if joint and axis_mirror and nl >= 4 and jc[4] < 0.5:
                 # The joint fit already fitted this lobe about this axis, to the same samples (in intensity, i.e.
                 # quotients weighted by (rho l.n)^2): report it rather than fit it again; fs = 1 by its albedo.
                 pa, fa, ps = jc[0] / jc[2], jc[1] / (90.0 * jc[2]), jc[3]
