@@ -1,6 +1,7 @@
 """The accuracy suite in small (make bench-accuracy has all of it): reflectance the fit does not assume, rendered by
 the generator's own BRDFs (dome.sim.brdf), fitted with the default rule and the plain ones. The goals: the default
-never more than 0.2° worse than the best plain rule, and within 1.0° on the materials it meets it on here."""
+never more than 0.2° worse than the best plain rule, and within 1.0° on the materials it meets it on here; the
+joint fit's microfacet form and the rough diffuse term each where they serve."""
 import json
 import tempfile
 from pathlib import Path
@@ -8,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dome import stack as st
 from dome.fit import FitParams
 from dome.fit.params import PLAIN_RULES, RULES
 from dome.fit.pipeline import fit_stack
-from dome.fit.report import read_map, truth_errors
+from dome.fit.report import MODEL_COLOURS, read_map, truth_errors, write_report
 from dome.sim import synth
 from dome.sim.brdf import SUITE
 
@@ -84,5 +86,17 @@ def test_a_rough_matte_slope_takes_the_rough_diffuse_model(tmp_path):
             assert set(np.unique(model)) <= {0.0, 1.0, 2.0, 3.0}
             assert abs((model == 1.0).mean() - shares[on]["rough_diffuse"]) < 0.02, shares
             errors[on] = truth_errors(Path(fit))["normals"]["mean"]
+            if on:
+                # the report shows it: the model map's picture (rough diffuse in ochre) and the shares
+                page = write_report(Path(fit)).read_text()
+                assert "model.png" in page and "rough diffuse (ochre)" in page
+                picture = st.read_image(Path(fit) / "model.png", encoding="linear")
+                assert np.allclose(picture[model_map_index(Path(fit)) == 1.0][:, :3], MODEL_COLOURS[1], atol=1e-3)
     assert shares[True]["rough_diffuse"] > 0.3 and shares[False]["rough_diffuse"] == 0.0, shares
     assert errors[True] < errors[False] - 1.0, errors
+
+
+def model_map_index(fit: Path) -> np.ndarray:
+    """The model map, with the pixels not fitted at -1."""
+    valid = read_map(fit, "valid.png")[..., 0] > 0.5
+    return np.where(valid, read_map(fit, "model.exr")[..., 0], -1.0)

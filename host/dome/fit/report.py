@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stack as st
+from .kernels.layout import MODEL_NAMES
 from .pipeline import read_map, read_visibility, visibility_levels
 
 
@@ -65,7 +66,8 @@ def truth_errors(fit_dir: Path, truth_stack: st.Stack | None = None, normals: Pa
 def write_previews(fit_dir: Path) -> list[str]:
     """normals.png (colour-coded (n+1)/2), albedo.png (sRGB, exposed to the 99.5th percentile), gloss.png
     (log of the quotient maximum), shadows.png (shadow_fraction, when the fit has a visibility map), ambient.png
-    (the ambient floor, sRGB, exposed to its own 99.5th percentile, when the fit has one), 16-bit PNG."""
+    (the ambient floor, sRGB, exposed to its own 99.5th percentile, when the fit has one), model.png (which
+    reflectance model gave each normal: MODEL_COLOURS), 16-bit PNG."""
     fit_dir = Path(fit_dir)
     n = read_map(fit_dir, "normals.exr")
     valid = read_map(fit_dir, "valid.png")[..., :1] > 0.5
@@ -87,7 +89,18 @@ def write_previews(fit_dir: Path) -> list[str]:
         top = np.percentile(amb[lit], 99.5) if lit.any() else 1.0
         st.write_image(fit_dir / "ambient.png", st.linear_to_srgb(np.clip(amb / max(top, 1e-6), 0, 1)), "uint16")
         files.append("ambient.png")
+    if "model.exr" in m.get("maps", []):
+        model = read_map(fit_dir, "model.exr")[..., 0].astype(np.int64).clip(0, len(MODEL_COLOURS) - 1)
+        st.write_image(fit_dir / "model.png", np.where(valid, MODEL_COLOURS[model], 0), "uint16")
+        files.append("model.png")
     return files
+
+
+# model.png: the colour of each reflectance model a pixel's normal can come from (the model map's values index
+# MODEL_NAMES).
+MODEL_COLOUR_NAMES = {"lambert": "grey", "rough_diffuse": "ochre", "lorentzian_lobe": "blue", "microfacet_lobe": "red"}
+_RGB = {"grey": (0.5, 0.5, 0.5), "ochre": (0.8, 0.6, 0.2), "blue": (0.2, 0.4, 0.9), "red": (0.9, 0.2, 0.2)}
+MODEL_COLOURS = np.array([_RGB[MODEL_COLOUR_NAMES[name]] for name in MODEL_NAMES], dtype=np.float32)
 
 
 def shadow_fraction(vis: np.ndarray, lamps: int) -> np.ndarray:
@@ -164,7 +177,11 @@ def write_report(fit_dir: Path) -> Path:
         m["truth_errors"] = truth
         (fit_dir / "fit.json").write_text(json.dumps(m, indent=1))
     rows = "".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>"
-                   for k, v in m["stats"].items())
+                   for k, v in m["stats"].items() if k != "models")
+    if "models" in m["stats"]:
+        rows += ("<tr><td>normals by model (model.png)</td><td>"
+                 + ", ".join(f"{html.escape(k.replace('_', ' '))} ({MODEL_COLOUR_NAMES.get(k, '?')}) {100 * v:.1f} %"
+                             for k, v in m["stats"]["models"].items()) + "</td></tr>")
     prm = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in m["params"].items())
     tr = ""
     if (Path(fit_dir) / "lampcheck.json").exists():
