@@ -365,7 +365,8 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, mf, S, jc, wk, warm):
             d = L[0, i] * mx + L[1, i] * my + L[2, i] * mz
             w = acos_deg(d)
             h = 1.0 / (1.0 + (w / ps) ** 2)
-            pred = (coef[0] * h * h * (1.0 if c > 0 else 0.0) if mf else c * coef[0] * h) + c * (coef[1] * w / 90.0 + coef[2])
+            lobe = (h * h if c > 0 else 0.0) if mf else c * h
+            pred = coef[0] * lobe + c * (coef[1] * w / 90.0 + coef[2])
             chosen = valid[i] & (c >= min_cos) & ~((pred > 0) & (m[i] < q_lo * pred))
             changed += 1 if chosen != S[i] else 0
             S[i] = chosen

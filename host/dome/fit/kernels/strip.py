@@ -10,14 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from .layout import (C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_MODEL, MODEL_LAMBERT, MODEL_LORENTZIAN, MODEL_ROUGH,
-                     MODEL_MICROFACET, C_FA, C_FS, C_LOBE_AXIS, C_LOBE_RMS, C_NORMAL, C_NORMAL_LS,
-                     C_PA, C_PS, C_QUOTIENT_MAX, C_RESIDUAL, C_SPECULAR_ANGLE, C_SPECULAR_COLOUR, C_SPECULAR_NORMAL,
-                     C_SPECULAR_VECTOR, C_USED, C_VALID, CH_LO, CH_N, DEG, FAST, HIST_HI, HIST_LO, HIST_STRIDE,
-                     I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_JOINT_LOBE, I_LOBE_PEAK_ELEV_DEG, I_ROUGH_DIFFUSE, I_ROUGH_MIN_TILT_DEG, I_HISTOGRAM_BINS, I_LOBE_AXIS, I_LOBE_MIN_Q,
-                     I_INIT_RANK_HI, I_INIT_RANK_LO, I_LOBE_REFINE, I_MATTE_RANK_HI, I_MATTE_RANK_LO, I_MIN_COS,
-                     I_MIN_SAMPLES, I_POOL, I_PS_MAX, I_PS_MIN, I_SELECTION, NCH,
-                     VIS_BITS, VIS_PER_BYTE, VIS_TOP)
+from .layout import (CH_LO, CH_N, C_ALBEDO, C_ALBEDO_LS, C_AMBIENT, C_FA, C_FS, C_LOBE_AXIS, C_LOBE_RMS, C_MODEL,
+                     C_NORMAL, C_NORMAL_LS, C_PA, C_PS, C_QUOTIENT_MAX, C_RESIDUAL, C_SPECULAR_ANGLE,
+                     C_SPECULAR_COLOUR, C_SPECULAR_NORMAL, C_SPECULAR_VECTOR, C_USED, C_VALID, DEG, FAST, HIST_HI,
+                     HIST_LO, HIST_STRIDE, I_BAND_HI, I_BAND_LO, I_CONE_DEG, I_GLOSS_GATE, I_HISTOGRAM_BINS,
+                     I_INIT_RANK_HI, I_INIT_RANK_LO, I_JOINT_LOBE, I_LOBE_AXIS, I_LOBE_MIN_Q, I_LOBE_PEAK_ELEV_DEG,
+                     I_LOBE_REFINE, I_MATTE_RANK_HI, I_MATTE_RANK_LO, I_MIN_COS, I_MIN_SAMPLES, I_POOL, I_PS_MAX,
+                     I_PS_MIN, I_ROUGH_DIFFUSE, I_ROUGH_MIN_TILT_DEG, I_SELECTION, MODEL_LAMBERT, MODEL_LORENTZIAN,
+                     MODEL_MICROFACET, MODEL_ROUGH, NCH, VIS_BITS, VIS_PER_BYTE, VIS_TOP)
 from .linalg import acos_deg, lambert_lsq
 from .lobe import MF_WIDTH, choose_lobe, fit_lobe, joint_fit
 from .pixel_light import pinhole_point, pixel_geometry
@@ -46,9 +46,10 @@ def albedo_lambert(Ls, Is, ms, sel, ns, nx, ny, nz, rho, cnt, o):
 
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def albedo_joint(Ls, Is, ms, sel, ns, nx, ny, nz, mx, my, mz, rho, jc, cnt, o):
-    """With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)), so the specular
-    part may have its own colour (gold): A_c -> the "albedo" channels, and the residual. (mx, my, mz): the mirror
-    direction of the normal (nx, ny, nz); jc: the joint fit's (c0, c1, c2, ps)."""
+    """With the joint model, per channel: I_c = (l.n) * (A_c * (1 + c1/c2 * w/90) + B_c * g(w)) (in the microfacet
+    form the lobe's term is B_c * g(w)^2, not weighted by l.n), so the specular part may have its own colour (gold):
+    A_c -> the "albedo" channels, and the residual. (mx, my, mz): the mirror direction of the normal (nx, ny, nz);
+    jc: the joint fit's (c0, c1, c2, ps, form, ...)."""
     saa = sab = sbb = se = 0.0
     s0 = s1 = s2 = t0 = t1 = t2 = 0.0
     fa, pk, ips = jc[1] / jc[2] / 90.0, jc[0] / jc[2], 1.0 / jc[3]
@@ -127,8 +128,8 @@ def fit_strip_kernel(pix, pscale, psat, row0, first, nout, G, pts, lamps, gain, 
     refine = int(prm[I_LOBE_REFINE])
     rough = prm[I_ROUGH_DIFFUSE] > 0.5
     cos_rough = math.cos(prm[I_ROUGH_MIN_TILT_DEG] / DEG)
-    shapes = int(prm[I_JOINT_LOBE])
-    sin_peak = math.sin(prm[I_LOBE_PEAK_ELEV_DEG] / DEG)         # 0: Lorentzian, 1: its square, 2: both, the better per pixel
+    shapes = int(prm[I_JOINT_LOBE])       # the joint fit's form: 0 Lorentzian, 1 microfacet, 2 best, 3 auto
+    sin_peak = math.sin(prm[I_LOBE_PEAK_ELEV_DEG] / DEG)
     matte = prm[I_MATTE_RANK_HI] > 0.0
     lamp_rows = np.ascontiguousarray(lamps.T)     # (3, K): pixel_geometry's layout
     for ro in prange(nout):
