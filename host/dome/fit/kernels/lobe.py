@@ -431,6 +431,16 @@ def joint_fit(L, m, valid, n, v, nvec, prm, passes, mf, S, jc, wk, warm):
     return True
 
 
+@njit(cache=True, inline="always", fastmath=FAST, error_model="numpy")
+def copy_joint(n_from, jc_from, S_from, n_to, jc_to, S_to, n):
+    """One joint fit's result (normal, jc, the samples' choice among the first n) copied over another's."""
+    n_to[0], n_to[1], n_to[2] = n_from[0], n_from[1], n_from[2]
+    for i in range(7):
+        jc_to[i] = jc_from[i]
+    for i in range(n):
+        S_to[i] = S_from[i]
+
+
 @njit(cache=True, fastmath=FAST, error_model="numpy")
 def choose_lobe(L, m, valid, n, v, b, rho, nvec, prm, passes, fitted, S, jc, wk, warm, n1, jc1, S1):
     """Per pixel, the better of the two forms. On entry nvec, jc and S hold the Lorentzian joint fit (fitted:
@@ -439,30 +449,10 @@ def choose_lobe(L, m, valid, n, v, b, rho, nvec, prm, passes, fitted, S, jc, wk,
     two have as many parameters, so a criterion that penalises them, BIC or AIC, reduces to this).
     n1, jc1, S1: scratch. Returns whether either succeeded; nvec, jc and S then hold it."""
     if fitted:
-        n1[0], n1[1], n1[2] = nvec[0], nvec[1], nvec[2]
-        for i in range(7):
-            jc1[i] = jc[i]
-        for i in range(n):
-            S1[i] = S[i]
+        copy_joint(nvec, jc, S, n1, jc1, S1, n)
         warm[0], warm[1], warm[2], warm[3], warm[4] = n1[0], n1[1], n1[2], jc1[3], 1.0
     nvec[0], nvec[1], nvec[2] = b[0] / rho, b[1] / rho, b[2] / rho
-    if not joint_fit(L, m, valid, n, v, nvec, prm, passes, True, S, jc, wk, warm):
-        if fitted:
-            nvec[0], nvec[1], nvec[2] = n1[0], n1[1], n1[2]
-            for i in range(7):
-                jc[i] = jc1[i]
-            for i in range(n):
-                S[i] = S1[i]
-        return fitted
-    if not fitted:
-        return True
-    s_lor = jc1[5] / max(jc1[6] - 5, 1)
-    s_mf = jc[5] / max(jc[6] - 5, 1)
-    if s_mf < s_lor:
-        return True
-    nvec[0], nvec[1], nvec[2] = n1[0], n1[1], n1[2]
-    for i in range(7):
-        jc[i] = jc1[i]
-    for i in range(n):
-        S[i] = S1[i]
-    return True
+    mf_fitted = joint_fit(L, m, valid, n, v, nvec, prm, passes, True, S, jc, wk, warm)
+    if fitted and (not mf_fitted or jc1[5] / max(jc1[6] - 5, 1) <= jc[5] / max(jc[6] - 5, 1)):
+        copy_joint(n1, jc1, S1, nvec, jc, S, n)
+    return fitted or mf_fitted
