@@ -76,8 +76,10 @@ def rough_fit(L, m, valid, n, v, nvec, prm, S, coef, wk):
     h = 1e-4                                # (radians: the finite differences' step)
     sse = np.inf
     cnt = 0
-    for _pass in range(3):
-        sse = rough_eval(L, m, S, n, cur, v, min_cos, coef, pred)
+    for p_i in range(3):
+        if p_i == 0:
+            rough_eval(L, m, S, n, cur, v, min_cos, coef, pred)
+        # (later passes: pred holds the predictions at cur, where the last pass's steps ended)
         nvd = cur[0] * v[0] + cur[1] * v[1] + cur[2] * v[2]
         mx, my, mz = 2 * nvd * cur[0] - v[0], 2 * nvd * cur[1] - v[1], 2 * nvd * cur[2] - v[2]
         cnt = 0
