@@ -12,7 +12,7 @@ noshadow_psnr_median=S noambient_psnr_median=A rbf_psnr_median=R model_inside=I 
 rbf_rim=RE (real captures; S: the model without the cast shadows of its visibility map; A: without its ambient
 floor; R: relight's RBF uncompressed; I/RI and E/RE: the model's and the RBF's medians over the lamps inside the
 hull and on its rim)
-Usage: python bench/relight.py [--every N]
+Usage: python bench/relight.py [--every N] [--param NAME=VALUE ...]
 """
 import argparse
 import statistics
@@ -22,6 +22,7 @@ from pathlib import Path
 
 from dome import stack as st
 from dome.fit import FitParams
+from dome.fit.cli import parse_param
 from dome.fit.loo import leave_one_out
 from dome.paths import realrti_stacks
 from dome.sim import synth
@@ -75,8 +76,13 @@ def summarise(name: str, rows: list[dict], seconds: float) -> None:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--every", type=int, default=4, help="leave out every N-th lamp (default 4)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a fit parameter other than its default (JSON value), e.g. joint_lobe=\"auto\"")
     a = ap.parse_args()
-    params = FitParams()
+    try:
+        params = FitParams.from_dict(dict(parse_param(p) for p in a.param))
+    except (TypeError, ValueError) as e:
+        sys.exit(f"bench/relight.py: {e}")
     real_rows = []
     stacks = []
     root = realrti_stacks()

@@ -22,10 +22,11 @@ def _progress(label: str, quiet: bool):
     return progress
 
 
-def _param(text: str):
+def parse_param(text: str):
+    """One --param NAME=VALUE: (NAME, the value as JSON, or as the text where it is not JSON)."""
     k, _, v = text.partition("=")
     if not v:
-        raise SystemExit(f"dome fit: --param {text!r}: expected NAME=VALUE")
+        raise SystemExit(f"--param {text!r}: expected NAME=VALUE")
     try:
         return k, json.loads(v)
     except json.JSONDecodeError:
@@ -33,7 +34,7 @@ def _param(text: str):
 
 
 def _params(args) -> dict:
-    d = dict(_param(p) for p in args.param)
+    d = dict(parse_param(p) for p in args.param)
     d.update({k: v for k, v in (("selection", args.selection), ("pool", args.pool)) if v is not None})
     if args.quotients:
         d["write_quotients"] = True
