@@ -82,7 +82,8 @@ def test_a_rough_matte_slope_takes_the_rough_diffuse_model(tmp_path):
         with tempfile.TemporaryDirectory() as fit:
             fit_stack(stack, fit, FitParams(rough_diffuse=on, write_visibility=False))
             shares[on] = json.loads((Path(fit) / "fit.json").read_text())["stats"]["models"]
-            model = read_map(Path(fit), "model.exr")[..., 0][read_map(Path(fit), "valid.png")[..., 0] > 0.5]
+            model = model_map_index(Path(fit))
+            model = model[model >= 0]
             assert set(np.unique(model)) <= {0.0, 1.0, 2.0, 3.0}
             assert abs((model == 1.0).mean() - shares[on]["rough_diffuse"]) < 0.02, shares
             errors[on] = truth_errors(Path(fit))["normals"]["mean"]

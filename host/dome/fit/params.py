@@ -128,7 +128,8 @@ class FitParams:
 
 
 # The selection rules the accuracy suite compares (bench/accuracy.py, its test), as FitParams overrides: the default,
-# the default with the joint fit's "auto" form (docs/fitting.md), the paper's cumulative band, the plain rank band 10-40 % (no iteration, no lobe, no matte start), least squares.
+# the default with the joint fit's "auto" form (docs/fitting.md), the paper's cumulative band, the plain rank band
+# 10-40 % (no iteration, no lobe, no matte start, no rough diffuse term), least squares.
 RULES = {"adaptive": {},
          "auto": {"joint_lobe": "auto"},
          "cumulative": {"selection": "cumulative"},

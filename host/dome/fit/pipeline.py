@@ -206,7 +206,8 @@ class _Summary:
         self.hist += hist.sum(axis=0)
         ok = maps["valid"][:, :, 0] > 0
         self.valid += int(ok.sum())
-        self.models += np.bincount(maps["model"][ok][:, 0].astype(np.int64), minlength=len(MODEL_NAMES))[:len(MODEL_NAMES)]
+        codes = maps["model"][ok][:, 0].astype(np.int64)
+        self.models += np.bincount(codes, minlength=len(MODEL_NAMES))[:len(MODEL_NAMES)]
         sub = {g: v[::self.stride, ::self.stride] for g, v in maps.items()}
         oks = sub["valid"][:, :, 0] > 0
         if oks.any():

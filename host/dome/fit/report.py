@@ -96,11 +96,11 @@ def write_previews(fit_dir: Path) -> list[str]:
     return files
 
 
-# model.png: the colour of each reflectance model a pixel's normal can come from (the model map's values index
+# model.png: each reflectance model a pixel's normal can come from, its colour's name and RGB (the model map's values index
 # MODEL_NAMES).
-MODEL_COLOUR_NAMES = {"lambert": "grey", "rough_diffuse": "ochre", "lorentzian_lobe": "blue", "microfacet_lobe": "red"}
-_RGB = {"grey": (0.5, 0.5, 0.5), "ochre": (0.8, 0.6, 0.2), "blue": (0.2, 0.4, 0.9), "red": (0.9, 0.2, 0.2)}
-MODEL_COLOURS = np.array([_RGB[MODEL_COLOUR_NAMES[name]] for name in MODEL_NAMES], dtype=np.float32)
+MODEL_PALETTE = {"lambert": ("grey", (0.5, 0.5, 0.5)), "rough_diffuse": ("ochre", (0.8, 0.6, 0.2)),
+                      "lorentzian_lobe": ("blue", (0.2, 0.4, 0.9)), "microfacet_lobe": ("red", (0.9, 0.2, 0.2))}
+MODEL_COLOURS = np.array([MODEL_PALETTE[name][1] for name in MODEL_NAMES], dtype=np.float32)
 
 
 def shadow_fraction(vis: np.ndarray, lamps: int) -> np.ndarray:
@@ -180,7 +180,7 @@ def write_report(fit_dir: Path) -> Path:
                    for k, v in m["stats"].items() if k != "models")
     if "models" in m["stats"]:
         rows += ("<tr><td>normals by model (model.png)</td><td>"
-                 + ", ".join(f"{html.escape(k.replace('_', ' '))} ({MODEL_COLOUR_NAMES.get(k, '?')}) {100 * v:.1f} %"
+                 + ", ".join(f"{html.escape(k.replace('_', ' '))} ({MODEL_PALETTE[k][0]}) {100 * v:.1f} %"
                              for k, v in m["stats"]["models"].items()) + "</td></tr>")
     prm = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in m["params"].items())
     tr = ""
