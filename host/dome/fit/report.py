@@ -99,7 +99,7 @@ def write_previews(fit_dir: Path) -> list[str]:
 # model.png: each reflectance model a pixel's normal can come from, its colour's name and RGB (the model map's values index
 # MODEL_NAMES).
 MODEL_PALETTE = {"lambert": ("grey", (0.5, 0.5, 0.5)), "rough_diffuse": ("ochre", (0.8, 0.6, 0.2)),
-                      "lorentzian_lobe": ("blue", (0.2, 0.4, 0.9)), "microfacet_lobe": ("red", (0.9, 0.2, 0.2))}
+                 "lorentzian_lobe": ("blue", (0.2, 0.4, 0.9)), "microfacet_lobe": ("red", (0.9, 0.2, 0.2))}
 MODEL_COLOURS = np.array([MODEL_PALETTE[name][1] for name in MODEL_NAMES], dtype=np.float32)
 
 
