@@ -94,6 +94,30 @@ def test_queue_of_objects_captured_unattended(domed):
         assert c.call("status")["state"] == "idle"
 
 
+def test_a_restarted_daemon_shows_the_last_session_of_its_folder(tmp_path, stack):
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    try:
+        with DomeClient(str(sock)) as c:
+            assert c.call("status")["last_session"] is None          # an empty folder: none
+        done = [e for e in capture_events(sock, [0, 20], "seal") if e["ev"] == "session_finished"][0]
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+    # a folder after it by name that is no session (its record unreadable) is passed over
+    broken = sessions / "99991231-235959-broken"
+    broken.mkdir()
+    (broken / "session.json").write_text("{not json")
+    sock, _, proc = start_domed(tmp_path, stack.root, "--no-fit", sessions=sessions)
+    try:
+        with DomeClient(str(sock)) as c:
+            st_ = c.call("status")
+            assert st_["state"] == "idle" and st_["session"] is None
+            assert st_["last_session"] == {"id": done["session"], "object": "seal"}
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+
+
 def test_abort_and_resume_through_the_api(domed):
     sock, sessions, _ = domed
     with DomeClient(str(sock)) as c:

@@ -205,6 +205,18 @@ class Session:
                     continue
 
     @classmethod
+    def newest(cls, sessions_dir: Path) -> "Session | None":
+        """The newest session of a folder that can be read (names begin with their creation time: the last in name
+        order), opened for reading; None when it holds none."""
+        for p in sorted(Path(sessions_dir).iterdir(), reverse=True):
+            if (p / "session.json").exists():
+                try:
+                    return cls.open(p, check_files=False)
+                except SessionError:
+                    continue
+        return None
+
+    @classmethod
     def open(cls, root: Path, check_files: bool = True) -> "Session":
         """Re-open a session folder: replay its journal and keep only frames whose files are intact.
 

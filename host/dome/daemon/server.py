@@ -43,7 +43,9 @@ class Daemon:
         except ValueError as exc:
             raise SystemExit(f"domed: {exc}") from None
         self.current: dict | None = None       # {"session": id, "object": ..., "engine": ...}
-        self.last_session: dict | None = None  # {"id", "object"}: the session this daemon shot last
+        # {"id", "object"}: the session this daemon shot last; after a restart, the folder's newest
+        newest = Session.newest(cfg.sessions_dir)
+        self.last_session: dict | None = {"id": newest.id, "object": newest.manifest["object"]} if newest else None
         self.interrupted: list[str] = []       # sessions a crash left, not resumed yet (held for the operator)
         self.subscribers: set[asyncio.Queue] = set()
         self.loop: asyncio.AbstractEventLoop | None = None
