@@ -49,6 +49,49 @@ def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
         assert proc.wait(timeout=60) == 0
 
 
+def test_a_lamp_knocked_since_its_calibration_is_warned_of_after_the_fit(tmp_path):
+    """The dome's lamp 22 is 5 mm from where its record says (the replayed stack is rendered with it moved, its
+    record keeps the old place): the fit after the capture names it in a lamp_moved warning, and dome verify
+    says to re-calibrate it."""
+    from dome.nominal import DomeGeometry
+
+    nominal = DomeGeometry().nominal_positions()
+    true = nominal.copy()
+    u = nominal[22] / np.linalg.norm(nominal[22])
+    across = np.cross(u, [0.0, 0.0, 1.0])
+    true[22] += 5.0 * across / np.linalg.norm(across)
+    knocked = synth.generate(tmp_path / "knocked", synth.Scene(
+        camera=synth.CameraModel(320, 240), lobe=synth.Lobe(kind="none"),
+        relief=synth.Relief(gold_albedo=(0.5, 0.4, 0.3), silver_albedo=(0.4, 0.4, 0.4)),
+        lamp_positions_mm=true.tolist()))
+    record = json.loads((knocked.root / "stack.json").read_text())
+    lamp = next(x for x in record["lamps"] if x["index"] == 22)
+    lamp["position_mm"] = nominal[22].tolist()
+    lamp["direction"] = (nominal[22] / np.linalg.norm(nominal[22])).tolist()
+    (knocked.root / "stack.json").write_text(json.dumps(record))
+    sock, sessions, proc = start_domed(tmp_path, knocked.root)
+    try:
+        with DomeClient(str(sock)) as c:
+            c.subscribe()
+            c.call("session.start", object="tile", lamps=list(range(64)))
+            warnings = []
+            for ev in c.events():
+                if ev["ev"] == "warning" and ev["what"] == "lamp_moved":
+                    warnings.append(ev)
+                if ev["ev"] in ("fit_finished", "fit_failed"):
+                    assert ev["ev"] == "fit_finished", ev
+                    session = ev["session"]
+                    break
+        assert len(warnings) == 1 and warnings[0]["lamps"] == [22] and warnings[0]["session"] == session
+        assert "lamp 22 looks" in warnings[0]["reason"] and "dome calibrate --lamps 22" in warnings[0]["reason"]
+        r = subprocess.run([sys.executable, "-m", "dome.cli", "verify", str(sessions / session)],
+                           capture_output=True, text=True, timeout=60)
+        assert "LAMP CHECK: lamp 22 looks" in r.stdout, r.stdout + r.stderr
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=60) == 0
+
+
 def raw(sock, data: bytes, read=True) -> list[dict]:
     s = socket.socket(socket.AF_UNIX)
     s.connect(str(sock))
