@@ -251,3 +251,25 @@ def test_unreadable_image_and_too_few_spheres_are_reported_per_lamp(capture, tmp
     cal = calibrate(capture, 25.4, spheres=1, lamps=[0, 22])       # one ball: one ray per lamp
     assert [r.ok for r in cal.lamps] == [False, False]
     assert all("at least two spheres" in r.message for r in cal.lamps)
+
+
+@pytest.mark.parametrize("offset_mm, side", [(-15.0, "inside"), (15.0, "outside")])
+def test_a_lamp_mounted_off_the_shell_is_placed_by_its_rays_in_a_rendered_capture(tmp_path, offset_mm, side):
+    """Through the images: lamp 22's flash unit mounted 15 mm nearer the dome's centre than its neighbours, or
+    farther (the renderer moves it; nothing else knows), is said to be off the shell and placed to 3 mm by its
+    rays; the lamps on the shell are not."""
+    from dome.nominal import DomeGeometry
+
+    u = DomeGeometry().nominal_positions()[22]
+    u = u / np.linalg.norm(u)
+    lamps = (0, 22, 40, 55)
+    capture = generate(tmp_path / "capture", CalibrationScene(lamps=lamps, lamp_offsets_mm={22: tuple(offset_mm * u)}))
+    cal = calibrate(capture, 25.4, lamps=list(lamps))
+    truth = np.array(capture.truth["lamp_positions_mm"])
+    by_lamp = {r.lamp: r for r in cal.lamps}
+    err22 = np.linalg.norm(np.array(by_lamp[22].position_mm) - truth[22])
+    assert by_lamp[22].ok and err22 < 3.0, err22
+    assert f"{side} the dome shell" in by_lamp[22].message, by_lamp[22].message
+    for k in (0, 40, 55):
+        assert "dome shell" not in by_lamp[k].message, by_lamp[k].message
+        assert np.linalg.norm(np.array(by_lamp[k].position_mm) - truth[k]) < 3.0
