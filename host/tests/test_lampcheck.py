@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 
-from dome.fit.lampcheck import check_lamps
+from dome.fit.lampcheck import LampCheck, check_lamps, held_to_spread
 from dome.fit.pipeline import fit_stack
 from dome.sim import synth
 
@@ -44,16 +44,35 @@ def test_a_far_light_fit_has_no_lamp_positions_to_check(tmp_path):
     assert check_lamps(tmp_path / "fit") == []
 
 
-def test_on_a_glossy_coin_the_check_raises_its_own_bar_and_names_no_unmoved_lamp(tmp_path):
-    """The synthetic coin (dark metal on a matte plate): unmoved lamps read several mm off; the check runs after
-    every `dome fit` and names none of them, saying how far a lamp would have to move to be named."""
+def test_on_a_glossy_coin_a_knocked_lamp_is_named_and_the_others_are_not(tmp_path):
+    """The synthetic coin (dark metal, Lorentzian lobe, on a matte plate): its pixels are read with the fit's lobe,
+    so the gloss is predicted rather than taken for a moved lamp; the check after `dome fit` names the lamp knocked
+    5 mm and neither the one moved 1 mm nor any other."""
     import json
-    stack = synth.generate(tmp_path / "s", synth.Scene(camera=synth.CameraModel(320, 240), seed=2))
+    nominal = synth.DomeGeometry().nominal_positions()
+    true = nominal.copy()
+    true[45] += _across(nominal[45], 5.0)
+    true[12] += _across(nominal[12], 1.0)
+    stack = synth.generate(tmp_path / "s", synth.Scene(camera=synth.CameraModel(320, 240), seed=2,
+                                                      lamp_positions_mm=true.tolist()))
     r = subprocess.run([sys.executable, "-m", "dome.cli", "fit", str(stack.root), "--out", str(tmp_path / "f"),
                         "--export", "none", "--quiet"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     lc = json.loads((tmp_path / "f" / "lampcheck.json").read_text())
-    assert lc["flagged"] == [] and "LAMP CHECK" not in r.stdout
-    assert max(c["offset_mm"] for c in lc["lamps"]) > lc["tolerance_mm"]      # (what a fixed 3 mm would have named)
-    assert lc["bar_mm"] > max(c["offset_mm"] for c in lc["lamps"]) and "matte object" in lc["note"]
-    assert "unmoved lamps read up to" in (tmp_path / "f" / "index.html").read_text()
+    offsets = {c["lamp"]: c["offset_mm"] for c in lc["lamps"]}
+    assert [c["lamp"] for c in lc["lamps"] if c["flagged"]] == [45] and "LAMP CHECK: lamp 45 looks" in r.stdout
+    assert 3.5 < offsets[45] < 6.5 and max(v for k, v in offsets.items() if k != 45) < 3.0
+    assert lc["bar_mm"] < 4.0 and lc["note"] == ""
+
+
+def test_an_object_read_less_well_raises_the_bar_over_its_own_spread():
+    """Where the unmoved lamps read several mm off (the check's own spread), only a lamp beyond that spread is
+    named, and the bar says how far that is."""
+    rng = np.random.default_rng(1)
+    offsets = np.r_[rng.uniform(2.0, 6.0, 60), 5.5, 30.0]
+    checks = [LampCheck(k, [0.0] * 3, [0.0] * 3, float(o), 0.3, 500, o > 3.0) for k, o in enumerate(offsets)]
+    held = held_to_spread(checks)
+    bar = held[0].bar_mm
+    assert 6.0 < bar < 30.0
+    assert [c.lamp for c in held if c.flagged] == [61]
+    assert held_to_spread(checks[:5]) == checks[:5]          # too few lamps to tell a spread: as they were

@@ -1,13 +1,16 @@
-"""A lamp check without spheres: from a fit's normals and albedo, each lamp's 3-D position re-estimated from its own
-frame over the object's diffuse, unshadowed pixels (near light: every pixel sees the lamp from its own point, so
-the pixels across the field together fix the position), compared with the position the fit used (the calibration
-in force). A lamp knocked since its calibration shows as a position off by more than the tolerance.
+"""A lamp check without spheres: from a fit's normals, albedo and lobe, each lamp's 3-D position re-estimated from its
+own frame over the object's lit pixels (near light: every pixel sees the lamp from its own point, so the pixels
+across the field together fix the position), compared with the position the fit used (the calibration in force). A
+lamp knocked since its calibration shows as a position off by more than the tolerance.
 
-Model, per pixel p of lamp k at X: I_p = s * rho_p * max(n_p . u, 0) * (d_ref / |X - p|)^2, u = (X - p) / |X - p|,
-with s the lamp's scale (its output: free), rho_p and n_p the fit's monochrome albedo and normal, I_p the frame's
-monochrome value with the lamp's gain and beam divided out. X moves across the line from the dome's centre (along
-it a frame tells little: further away is only dimmer) from the calibrated position; X and s by robust least
-squares (soft L1, so cast shadows and highlights weigh little); the uncertainty from the Jacobian."""
+Model, per pixel p of lamp k at X: I_p = s * rho_p * max(n_p . u, 0) * (d_ref / |X - p|)^2 * f_p(w), u = (X - p) /
+|X - p|, with s the lamp's scale (its output: free), rho_p, n_p the fit's monochrome albedo and normal, f_p on a
+glossy pixel the fit's lobe in quotient units (pa / (1 + (w/ps)^2) + fa w + fs, w the angle of u from the pixel's
+lobe axis: the model the fit's quotients follow, so its gloss is predicted rather than read as a moved lamp) and 1
+on a matte one, I_p the frame's monochrome value with the lamp's gain and beam divided out. Samples lit from near the mirror direction (the lobe's
+peak, where one lobe fits least well) or clipped are left out. X moves across the line from the dome's centre
+(along it a frame tells little: further away is only dimmer) from the calibrated position; X and s by robust least
+squares (soft L1, so cast shadows weigh little); the uncertainty from the Jacobian."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -22,11 +25,12 @@ from .pipeline import lamp_beams, lamp_gains, read_map, subset
 TOLERANCE_MM = 3.0       # a lamp further than this from its calibrated position is flagged ...
 SIGMAS = 3.0             # ... when that is also this many times its uncertainty
 SAMPLES = 3000           # pixels used per lamp (chosen once, spread over the object)
-SPECULAR_CONE_DEG = 40.0  # samples lit from within this of the mirror direction are left out (a gloss's lobe)
-MATTE_QUOTIENT = 1.5      # ... and pixels where any lamp lit them this many times over the diffuse model (gloss)
+SPECULAR_CONE_DEG = 40.0  # samples lit from within this of the mirror direction are left out (the lobe's peak)
+GLOSSY_QUOTIENT = 1.5     # a pixel some lamp lit this many times over the diffuse model is read with the fit's lobe;
+                          # the others by Lambert's law (their lobe is fitted to noise)
 SPREAD = 7.0             # a lamp is flagged only beyond the session's own spread too: the lamps' median offset plus
-                         # this many robust sigmas (MAD), so an object the check reads less well (a glossy coin, whose
-                         # unmoved lamps read up to 6 mm) raises its own bar instead of naming lamps that did not move
+                         # this many robust sigmas (MAD), so an object the check reads less well (whose unmoved lamps
+                         # read several mm off) raises its own bar instead of naming lamps that did not move
 
 
 @dataclass
@@ -53,20 +57,43 @@ class LampCheck:
                 "bar_mm": round(self.bar_mm, 3)}
 
 
-def _pixels(fit_dir: Path, samples: int, seed: int = 0):
-    """The fitted pixels to use: valid, matte (no lamp lit them MATTE_QUOTIENT times over the diffuse model), lit
-    enough to be read, taken evenly at random. Returns (rows, cols, normals (N, 3), albedo (N,))."""
+@dataclass
+class Pixels:
+    """The fitted pixels the check reads, N of them: where they are and what the fit found there."""
+
+    rows: np.ndarray       # (N,) image rows
+    cols: np.ndarray       # (N,) image columns
+    normals: np.ndarray    # (N, 3) unit normals
+    albedo: np.ndarray     # (N,) monochrome albedo
+    lobe: np.ndarray       # (N, 4) pa, ps, fa, fs of the fit's lobe (quotient units; a matte pixel: 0, 1, 0, 1)
+    axis: np.ndarray       # (N, 3) the lobe's axis (w is measured from it)
+
+
+def _pixels(fit_dir: Path, samples: int, seed: int = 0) -> Pixels:
+    """The fitted pixels to use: valid, lit enough to be read, facing the camera, taken evenly at random."""
     valid = read_map(fit_dir, "valid.png")[..., 0] > 0.5
     normals = read_map(fit_dir, "normals.exr")
     albedo = read_map(fit_dir, "albedo.exr") @ np.asarray(REC709_LUMA, dtype=np.float32)
-    matte = read_map(fit_dir, "quotient_max.exr")[..., 0] < MATTE_QUOTIENT          # no lamp's highlight there
-    ok = (valid & matte & (albedo > 0.02 * max(float(np.percentile(albedo[valid], 95)), 1e-6))
-          & (normals[..., 2] > 0.2))
+    ok = valid & (albedo > 0.02 * max(float(np.percentile(albedo[valid], 95)), 1e-6)) & (normals[..., 2] > 0.2)
     rows, cols = np.nonzero(ok)
     if len(rows) > samples:
         pick = np.random.default_rng(seed).choice(len(rows), samples, replace=False)
         rows, cols = rows[pick], cols[pick]
-    return rows, cols, normals[rows, cols].astype(np.float64), albedo[rows, cols].astype(np.float64)
+    lobe = np.stack([read_map(fit_dir, f)[rows, cols, 0] for f in ("pa.exr", "ps.exr", "fa.exr", "fs.exr")],
+                    axis=1).astype(np.float64)
+    glossy = read_map(fit_dir, "quotient_max.exr")[rows, cols, 0] >= GLOSSY_QUOTIENT
+    lobe[~(glossy & np.isfinite(lobe).all(axis=1) & (lobe[:, 1] > 0))] = (0.0, 1.0, 0.0, 1.0)
+    return Pixels(rows, cols, normals[rows, cols].astype(np.float64), albedo[rows, cols].astype(np.float64), lobe,
+                  read_map(fit_dir, "lobe_axis.exr")[rows, cols].astype(np.float64))
+
+
+def _lobe(px: Pixels, u: np.ndarray) -> np.ndarray:
+    """(N,) the fit's lobe f(w) at each pixel for light from the unit directions u (N, 3) (the relighting's floor
+    of 0.05: a lobe fitted far off at this angle counts as the diffuse level)."""
+    w = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", px.axis, u), -1.0, 1.0)))
+    pa, ps, fa, fs = px.lobe.T
+    f = pa / (1.0 + (w / ps) ** 2) + fa * w + fs
+    return np.where(f > 0.05, f, 1.0)
 
 
 def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: float = TOLERANCE_MM,
@@ -85,26 +112,26 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
         return []
     stack = _subset(stack or st.open_stack(meta["stack"]), meta["lamps"])
     geom = light_geometry(stack, meta["geometry"]["surface_height_mm"])
-    rows, cols, n, rho = _pixels(fit_dir, samples)
-    if len(rows) < 50:
+    px = _pixels(fit_dir, samples)
+    if len(px.rows) < 50:
         return []
     gains, beams = lamp_gains(stack), lamp_beams(stack)
     luma = np.asarray(REC709_LUMA)
     shape = stack.shape()
     frames = []                      # per lamp: (monochrome values with gain and beam divided out, clipped)
     for i in range(len(stack.images)):
-        img = stack.read(i)[rows, cols]
+        img = stack.read(i)[px.rows, px.cols]
         meas = (img / gains[i]) @ luma
         if beams.shape[0]:
-            meas = meas / _beam_at(beams[i], rows, cols, shape)
+            meas = meas / _beam_at(beams[i], px.rows, px.cols, shape)
         frames.append((meas, (img >= 0.98).any(axis=1)))
     dref = float(meta["geometry"]["reference_mm"])
     base = geom.surface_height_mm
     camera_o = np.asarray(geom.camera["position_mm"], dtype=np.float64)
 
     def at(z, every=1):
-        pts = light_geometry(stack, z).points_at(rows, cols)
-        return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, n, rho, *frames[i], dref, tolerance_mm,
+        pts = light_geometry(stack, z).points_at(px.rows, px.cols)
+        return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, px, *frames[i], dref, tolerance_mm,
                      camera_o) for i, im in enumerate(stack.images) if i % every == 0]
 
     def median_offset(z):           # (the height is searched with every fourth lamp: it shifts them all alike)
@@ -127,13 +154,13 @@ def held_to_spread(checks: list[LampCheck], tolerance_mm: float = TOLERANCE_MM) 
     return [dataclasses.replace(c, bar_mm=bar, flagged=c.flagged and c.offset_mm > bar) for c in checks]
 
 
-def _one(lamp, X0, pts, n, rho, meas, clipped, dref, tolerance_mm, camera_o) -> LampCheck:
+def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o) -> LampCheck:
     """One lamp: its tangential offset from X0 and its scale by robust least squares over the unclipped samples."""
     from scipy.optimize import least_squares
 
     t1, t2 = _tangents(X0)
-    # Samples outside the specular lobe only (the light over SPECULAR_CONE_DEG from the view's mirror direction):
-    # there a glossy surface reflects as the diffuse model says.
+    n = px.normals
+    # Samples outside the lobe's peak only (the light over SPECULAR_CONE_DEG from the view's mirror direction).
     to = X0 - pts
     lv = to / np.linalg.norm(to, axis=1, keepdims=True)
     view = camera_o - pts
@@ -142,17 +169,18 @@ def _one(lamp, X0, pts, n, rho, meas, clipped, dref, tolerance_mm, camera_o) -> 
     keep = ~clipped & (np.einsum("ij,ij->i", mirror, lv) < np.cos(np.radians(SPECULAR_CONE_DEG)))
     if keep.sum() < 30:
         return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False)
-    P, N, R, M = pts[keep], n[keep], rho[keep], meas[keep]
+    P, N, R, M = pts[keep], n[keep], px.albedo[keep], meas[keep]
+    kept = Pixels(px.rows[keep], px.cols[keep], N, R, px.lobe[keep], px.axis[keep])
+
+    def model(d):           # the light the fit's model predicts from offsets d (N, 3) to the lamp, at scale 1
+        r = np.linalg.norm(d, axis=1)
+        u = d / r[:, None]
+        return R * np.clip(np.einsum("ij,ij->i", N, u), 0, None) * (dref / r) ** 2 * _lobe(kept, u)
 
     def residual(x):
-        d = X0 + x[0] * t1 + x[1] * t2 - P
-        r = np.linalg.norm(d, axis=1)
-        cos = np.clip(np.einsum("ij,ij->i", N, d) / r, 0, None)
-        return x[2] * R * cos * (dref / r) ** 2 - M
+        return x[2] * model(X0 + x[0] * t1 + x[1] * t2 - P) - M
 
-    d0 = X0 - P
-    r0 = np.linalg.norm(d0, axis=1)
-    model0 = R * np.clip(np.einsum("ij,ij->i", N, d0) / r0, 0, None) * (dref / r0) ** 2
+    model0 = model(X0 - P)
     lit = model0 > 0
     s0 = float(np.median(M[lit] / model0[lit])) if lit.any() else 1.0
     scale = float(np.median(np.abs(M))) + 1e-9
