@@ -62,7 +62,21 @@ def test_on_a_glossy_coin_a_knocked_lamp_is_named_and_the_others_are_not(tmp_pat
     offsets = {c["lamp"]: c["offset_mm"] for c in lc["lamps"]}
     assert [c["lamp"] for c in lc["lamps"] if c["flagged"]] == [45] and "LAMP CHECK: lamp 45 looks" in r.stdout
     assert 3.5 < offsets[45] < 6.5 and max(v for k, v in offsets.items() if k != 45) < 3.0
-    assert lc["bar_mm"] < 4.0 and lc["note"] == ""
+    assert lc["bar_mm"] < 4.0 and lc["note"] == "" and {c["reading"] for c in lc["lamps"]} == {"lobe"}
+
+
+def test_on_a_metal_of_another_lobe_shape_the_lambertian_reading_is_kept(tmp_path):
+    """GGX gold (a lobe the fit's Lorentzian mispredicts): the reading with the lobes spreads wider than the matte
+    pixels' Lambertian one, which is kept; no unmoved lamp is named."""
+    from dome.sim.brdf import SUITE
+
+    gold = next(m for m in SUITE if m.name == "gold GGX a0.3")
+    stack = synth.generate(tmp_path / "s", synth.Scene(camera=synth.CameraModel(320, 240, field_mm=64.0), seed=1,
+                                                      lobe=synth.Lobe(kind="brdf", material=gold)))
+    fit_stack(stack, tmp_path / "fit")
+    checks = check_lamps(tmp_path / "fit")
+    assert len(checks) == 64 and {c.reading for c in checks} == {"lambert"}
+    assert not any(c.flagged for c in checks)
 
 
 def test_an_object_read_less_well_raises_the_bar_over_its_own_spread():

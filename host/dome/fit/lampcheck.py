@@ -7,10 +7,11 @@ Model, per pixel p of lamp k at X: I_p = s * rho_p * max(n_p . u, 0) * (d_ref / 
 |X - p|, with s the lamp's scale (its output: free), rho_p, n_p the fit's monochrome albedo and normal, f_p on a
 glossy pixel the fit's lobe in quotient units (pa / (1 + (w/ps)^2) + fa w + fs, w the angle of u from the pixel's
 lobe axis: the model the fit's quotients follow, so its gloss is predicted rather than read as a moved lamp) and 1
-on a matte one, I_p the frame's monochrome value with the lamp's gain and beam divided out. Samples lit from near the mirror direction (the lobe's
-peak, where one lobe fits least well) or clipped are left out. X moves across the line from the dome's centre
-(along it a frame tells little: further away is only dimmer) from the calibrated position; X and s by robust least
-squares (soft L1, so cast shadows weigh little); the uncertainty from the Jacobian."""
+on a matte one, I_p the frame's monochrome value with the lamp's gain and beam divided out. Samples lit from near
+the mirror direction (the lobe's peak, where one lobe fits least well) or clipped are left out. X moves across the
+line from the dome's centre (along it a frame tells little: further away is only dimmer) from the calibrated
+position; X and s by robust least squares (soft L1, so cast shadows weigh little); the uncertainty from the
+Jacobian."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -26,8 +27,9 @@ TOLERANCE_MM = 3.0       # a lamp further than this from its calibrated position
 SIGMAS = 3.0             # ... when that is also this many times its uncertainty
 SAMPLES = 3000           # pixels used per lamp (chosen once, spread over the object)
 SPECULAR_CONE_DEG = 40.0  # samples lit from within this of the mirror direction are left out (the lobe's peak)
-GLOSSY_QUOTIENT = 1.5     # a pixel some lamp lit this many times over the diffuse model is read with the fit's lobe;
-                          # the others by Lambert's law (their lobe is fitted to noise)
+GLOSSY_QUOTIENT = 1.5     # a pixel some lamp lit this many times over the diffuse model is glossy: left out of the
+                          # Lambertian reading, read with the fit's lobe in the other (a matte pixel's lobe is noise)
+NEUTRAL_LOBE = (0.0, 1.0, 0.0, 1.0)    # pa, ps, fa, fs of no lobe: f(w) = 1
 SPREAD = 7.0             # a lamp is flagged only beyond the session's own spread too: the lamps' median offset plus
                          # this many robust sigmas (MAD), so an object the check reads less well (whose unmoved lamps
                          # read several mm off) raises its own bar instead of naming lamps that did not move
@@ -45,6 +47,8 @@ class LampCheck:
     pixels: int
     flagged: bool
     bar_mm: float = TOLERANCE_MM    # the offset it had to pass to be flagged (the tolerance, or the session's spread)
+    reading: str = "lambert"        # how the frames were read: "lambert" (the matte pixels) or "lobe" (every pixel,
+                                    # the glossy ones with the fit's lobe)
 
     def message(self) -> str:
         return (f"lamp {self.lamp} looks {self.offset_mm:.1f} ± {self.sigma_mm:.1f} mm from its calibrated "
@@ -54,7 +58,7 @@ class LampCheck:
         return {"lamp": self.lamp, "calibrated_mm": [round(v, 3) for v in self.calibrated_mm],
                 "estimated_mm": [round(v, 3) for v in self.estimated_mm], "offset_mm": round(self.offset_mm, 3),
                 "sigma_mm": round(self.sigma_mm, 3), "pixels": self.pixels, "flagged": self.flagged,
-                "bar_mm": round(self.bar_mm, 3)}
+                "bar_mm": round(self.bar_mm, 3), "reading": self.reading}
 
 
 @dataclass
@@ -65,31 +69,56 @@ class Pixels:
     cols: np.ndarray       # (N,) image columns
     normals: np.ndarray    # (N, 3) unit normals
     albedo: np.ndarray     # (N,) monochrome albedo
-    lobe: np.ndarray       # (N, 4) pa, ps, fa, fs of the fit's lobe (quotient units; a matte pixel: 0, 1, 0, 1)
+    lobe: np.ndarray       # (N, 4) pa, ps, fa, fs of the fit's lobe (quotient units; a matte pixel: NEUTRAL_LOBE)
     axis: np.ndarray       # (N, 3) the lobe's axis (w is measured from it)
+    glossy: np.ndarray     # (N,) bool: some lamp lit it GLOSSY_QUOTIENT times over the diffuse model
+
+    def take(self, keep: np.ndarray, with_lobe: bool = True) -> "Pixels":
+        """The pixels `keep` (bool (N,) or indices), with their lobes or, with_lobe=False, none."""
+        lobe = self.lobe[keep] if with_lobe else np.tile(NEUTRAL_LOBE, (len(self.rows[keep]), 1))
+        return Pixels(self.rows[keep], self.cols[keep], self.normals[keep], self.albedo[keep], lobe, self.axis[keep],
+                      self.glossy[keep])
 
 
-def _pixels(fit_dir: Path, samples: int, seed: int = 0) -> Pixels:
-    """The fitted pixels to use: valid, lit enough to be read, facing the camera, taken evenly at random."""
+@dataclass
+class Samples:
+    """The pixels both readings use, and which of them each one takes."""
+
+    pixels: Pixels
+    matte: np.ndarray      # indices into pixels: up to SAMPLES of the matte ones (the Lambertian reading)
+    every: np.ndarray      # indices into pixels: up to SAMPLES of all (the reading with the lobes), or none when no
+                           # pixel is glossy
+
+
+def _pick(idx: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """Up to n of the indices idx, taken evenly at random (all of them when there are no more)."""
+    return idx if len(idx) <= n else idx[np.random.default_rng(seed).choice(len(idx), n, replace=False)]
+
+
+def _pixels(fit_dir: Path, samples: int) -> Samples:
+    """The fitted pixels to use: valid, lit enough to be read, facing the camera; for each reading up to `samples` of
+    them at random."""
     valid = read_map(fit_dir, "valid.png")[..., 0] > 0.5
     normals = read_map(fit_dir, "normals.exr")
     albedo = read_map(fit_dir, "albedo.exr") @ np.asarray(REC709_LUMA, dtype=np.float32)
     ok = valid & (albedo > 0.02 * max(float(np.percentile(albedo[valid], 95)), 1e-6)) & (normals[..., 2] > 0.2)
     rows, cols = np.nonzero(ok)
-    if len(rows) > samples:
-        pick = np.random.default_rng(seed).choice(len(rows), samples, replace=False)
-        rows, cols = rows[pick], cols[pick]
+    glossy = read_map(fit_dir, "quotient_max.exr")[rows, cols, 0] >= GLOSSY_QUOTIENT
+    matte = _pick(np.flatnonzero(~glossy), samples, 0)
+    every = _pick(np.arange(len(rows)), samples, 1) if glossy.any() else np.zeros(0, dtype=np.int64)
+    union = np.union1d(matte, every)
+    rows, cols, glossy = rows[union], cols[union], glossy[union]
     lobe = np.stack([read_map(fit_dir, f)[rows, cols, 0] for f in ("pa.exr", "ps.exr", "fa.exr", "fs.exr")],
                     axis=1).astype(np.float64)
-    glossy = read_map(fit_dir, "quotient_max.exr")[rows, cols, 0] >= GLOSSY_QUOTIENT
-    lobe[~(glossy & np.isfinite(lobe).all(axis=1) & (lobe[:, 1] > 0))] = (0.0, 1.0, 0.0, 1.0)
-    return Pixels(rows, cols, normals[rows, cols].astype(np.float64), albedo[rows, cols].astype(np.float64), lobe,
-                  read_map(fit_dir, "lobe_axis.exr")[rows, cols].astype(np.float64))
+    lobe[~(glossy & np.isfinite(lobe).all(axis=1) & (lobe[:, 1] > 0))] = NEUTRAL_LOBE
+    px = Pixels(rows, cols, normals[rows, cols].astype(np.float64), albedo[rows, cols].astype(np.float64), lobe,
+                read_map(fit_dir, "lobe_axis.exr")[rows, cols].astype(np.float64), glossy)
+    return Samples(px, np.searchsorted(union, matte), np.searchsorted(union, every))
 
 
 def _lobe(px: Pixels, u: np.ndarray) -> np.ndarray:
-    """(N,) the fit's lobe f(w) at each pixel for light from the unit directions u (N, 3) (the relighting's floor
-    of 0.05: a lobe fitted far off at this angle counts as the diffuse level)."""
+    """(N,) the fit's lobe f(w) at each pixel for light from the unit directions u (N, 3); below 0.05 (a lobe fitted
+    far off at this angle) the diffuse level, 1, as the visibility levels take it."""
     w = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", px.axis, u), -1.0, 1.0)))
     pa, ps, fa, fs = px.lobe.T
     f = pa / (1.0 + (w / ps) ** 2) + fa * w + fs
@@ -101,7 +130,9 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
     """Each lamp of a near-light fit in `fit_dir` (fit.json: its stack, geometry) checked against its frame; [] for
     a far-light fit (no positions to check). The object's height above the plane the fit assumed is unknown and
     shifts every lamp alike: it is taken as the height at which the lamps' median offset is least (most lamps have
-    not moved)."""
+    not moved). Two readings: the matte pixels by Lambert's law, and every pixel with the glossy ones' lobes; the
+    one whose unmoved lamps agree better (the smaller spread of the lamps' offsets) is kept — the lobe is the fit's
+    Lorentzian, which predicts a gloss of that shape and misleads on another (a GGX or brushed metal)."""
     import json
 
     from .geometry import light_geometry
@@ -112,8 +143,9 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
         return []
     stack = _subset(stack or st.open_stack(meta["stack"]), meta["lamps"])
     geom = light_geometry(stack, meta["geometry"]["surface_height_mm"])
-    px = _pixels(fit_dir, samples)
-    if len(px.rows) < 50:
+    picked = _pixels(fit_dir, samples)
+    px = picked.pixels
+    if max(len(picked.matte), len(picked.every)) < 50:
         return []
     gains, beams = lamp_gains(stack), lamp_beams(stack)
     luma = np.asarray(REC709_LUMA)
@@ -129,32 +161,49 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
     base = geom.surface_height_mm
     camera_o = np.asarray(geom.camera["position_mm"], dtype=np.float64)
 
-    def at(z, every=1):
-        pts = light_geometry(stack, z).points_at(px.rows, px.cols)
-        return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, px, *frames[i], dref, tolerance_mm,
-                     camera_o) for i, im in enumerate(stack.images) if i % every == 0]
+    def read_with(keep: np.ndarray, with_lobe: bool, name: str) -> list[LampCheck]:
+        use = px.take(keep, with_lobe)
 
-    def median_offset(z):           # (the height is searched with every fourth lamp: it shifts them all alike)
-        return float(np.median([c.offset_mm for c in at(z, every=4)]))
+        def at(z, every=1):
+            pts = light_geometry(stack, z).points_at(use.rows, use.cols)
+            return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, use, frames[i][0][keep],
+                         frames[i][1][keep], dref, tolerance_mm, camera_o, name)
+                    for i, im in enumerate(stack.images) if i % every == 0]
 
-    coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
-    best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
-    return held_to_spread(at(best), tolerance_mm)
+        def median_offset(z):       # (the height is searched with every fourth lamp: it shifts them all alike)
+            return float(np.median([c.offset_mm for c in at(z, every=4)]))
+
+        coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
+        best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
+        return held_to_spread(at(best), tolerance_mm)
+
+    readings = [read_with(keep, lobe, name) for keep, lobe, name in ((picked.matte, False, "lambert"),
+                                                                      (picked.every, True, "lobe")) if len(keep) >= 50]
+    spreads = [_spread(checks) for checks in readings]
+    return min(zip(readings, spreads), key=lambda r: np.inf if r[1] is None else r[1])[0] if readings else []
+
+
+def _spread(checks: list[LampCheck]) -> float | None:
+    """The lamps' median offset plus SPREAD robust sigmas (MAD), or None for fewer than 8 lamps with an estimate."""
+    offsets = np.array([c.offset_mm for c in checks if np.isfinite(c.sigma_mm)])
+    if len(offsets) < 8:
+        return None
+    med = float(np.median(offsets))
+    return med + SPREAD * 1.4826 * float(np.median(np.abs(offsets - med)))
 
 
 def held_to_spread(checks: list[LampCheck], tolerance_mm: float = TOLERANCE_MM) -> list[LampCheck]:
     """Flag a lamp only over the larger of the tolerance and the session's own spread (SPREAD)."""
     import dataclasses
 
-    offsets = np.array([c.offset_mm for c in checks if np.isfinite(c.sigma_mm)])
-    if len(offsets) < 8:
+    spread = _spread(checks)
+    if spread is None:
         return checks
-    med = float(np.median(offsets))
-    bar = max(tolerance_mm, med + SPREAD * 1.4826 * float(np.median(np.abs(offsets - med))))
+    bar = max(tolerance_mm, spread)
     return [dataclasses.replace(c, bar_mm=bar, flagged=c.flagged and c.offset_mm > bar) for c in checks]
 
 
-def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o) -> LampCheck:
+def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o, reading: str) -> LampCheck:
     """One lamp: its tangential offset from X0 and its scale by robust least squares over the unclipped samples."""
     from scipy.optimize import least_squares
 
@@ -168,9 +217,9 @@ def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o)
     mirror = 2 * np.einsum("ij,ij->i", n, view)[:, None] * n - view
     keep = ~clipped & (np.einsum("ij,ij->i", mirror, lv) < np.cos(np.radians(SPECULAR_CONE_DEG)))
     if keep.sum() < 30:
-        return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False)
+        return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False, reading=reading)
     P, N, R, M = pts[keep], n[keep], px.albedo[keep], meas[keep]
-    kept = Pixels(px.rows[keep], px.cols[keep], N, R, px.lobe[keep], px.axis[keep])
+    kept = px.take(keep)
 
     def model(d):           # the light the fit's model predicts from offsets d (N, 3) to the lamp, at scale 1
         r = np.linalg.norm(d, axis=1)
@@ -198,7 +247,7 @@ def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o)
     u = fit.x[:2] / dist if dist > 1e-9 else np.array([1.0, 0.0])
     sigma = float(np.sqrt(max(u @ cov @ u, 0.0)))
     return LampCheck(lamp, X0.tolist(), X.tolist(), dist, sigma, int(keep.sum()),
-                     dist > tolerance_mm and dist > SIGMAS * sigma)
+                     dist > tolerance_mm and dist > SIGMAS * sigma, reading=reading)
 
 
 def _tangents(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
