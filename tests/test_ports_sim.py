@@ -5,11 +5,10 @@ import os
 import time
 
 import pytest
-import serial
 from serial.tools.list_ports_common import ListPortInfo
 
-from dome.ports import BAUD, PortError, PortSpec, open_controller, reopen
-from dome.protocol import Link, PortLost
+from dome.ports import PortError, PortSpec, open_controller, reopen
+from dome.protocol import PortLost
 from dome.sim import DomeSim
 
 
@@ -92,47 +91,5 @@ def test_a_vanished_port_is_reported_and_opened_again_when_it_returns(tmp_path):
         finally:
             link2.close()
             link2.port.close()
-    finally:
-        sim.stop()
-
-
-class _SpuriousWakeUp:
-    """The controller's real pty, whose next read fails once as pyserial reports a wake-up with no data (what
-    an unplugged port does on every read)."""
-
-    def __init__(self, port):
-        self.port, self.fail_next = port, False
-
-    def read(self, size=1):
-        if self.fail_next:
-            self.fail_next = False
-            raise serial.SerialException("device reports readiness to read but returned no data")
-        return self.port.read(size)
-
-    def write(self, data):
-        return self.port.write(data)
-
-
-def test_one_failed_read_is_not_a_lost_port(tmp_path):
-    sim = DomeSim(workdir=tmp_path / "sim").start()
-    try:
-        port = _SpuriousWakeUp(serial.Serial(sim.port, BAUD, timeout=0.05))
-        link = Link(port, keepalive=0)
-        link.open()
-        try:
-            for _ in range(3):
-                port.fail_next = True
-                while port.fail_next:
-                    time.sleep(0.005)
-                assert link.call("STATUS")["state"] is not None
-            assert not link.closed and link.lost is None
-            sim.stop()                                   # and a port that has really gone is still noticed
-            deadline = time.monotonic() + 5
-            while not link.closed and time.monotonic() < deadline:
-                time.sleep(0.02)
-            assert link.closed and link.lost
-        finally:
-            link.close()
-            port.port.close()
     finally:
         sim.stop()

@@ -17,9 +17,6 @@ from . import codec, messages
 
 log = logging.getLogger(__name__)
 
-READ_FAILURES_LOST = 3      # consecutive failed reads that mean the port has gone
-READ_RETRY_S = 0.005        # pause before reading again after a failed read
-
 
 class LinkError(Exception):
     """The controller could not be reached or answered nonsense."""
@@ -217,19 +214,10 @@ class Link:
         self._last_tx = time.monotonic()
 
     def _reader(self):
-        failures = 0
         while not self._closed.is_set():
             try:
                 data = self.port.read(max(1, getattr(self.port, "in_waiting", 0) or 1))
-                failures = 0
             except Exception as exc:  # the port went away: wake the caller, who raises PortLost
-                # A port that has gone fails every read at once ("readiness to read but no data", EIO); one
-                # failure followed by a good read was a spurious wake-up, not a lost controller.
-                failures += 1
-                if failures < READ_FAILURES_LOST:
-                    log.warning("serial read failed (%s): reading again", exc)
-                    time.sleep(READ_RETRY_S)
-                    continue
                 log.error("serial read failed: %s", exc)
                 self._lost = str(exc) or type(exc).__name__
                 self._closed.set()
