@@ -218,8 +218,8 @@ def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o,
     keep = ~clipped & (np.einsum("ij,ij->i", mirror, lv) < np.cos(np.radians(SPECULAR_CONE_DEG)))
     if keep.sum() < 30:
         return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False, reading=reading)
-    P, N, R, M = pts[keep], n[keep], px.albedo[keep], meas[keep]
     kept = px.take(keep)
+    P, M, N, R = pts[keep], meas[keep], kept.normals, kept.albedo
 
     def model(d):           # the light the fit's model predicts from offsets d (N, 3) to the lamp, at scale 1
         r = np.linalg.norm(d, axis=1)
