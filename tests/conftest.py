@@ -46,9 +46,8 @@ def dome_factory():
 def domed(tmp_path, stack):
     """domed --sim replaying the test module's `stack` fixture, without fitting: (socket, sessions folder,
     process); at the end it must stop cleanly (it never crashed on the way)."""
-    from domed_proc import start_domed
+    from domed_proc import start_domed, stop_domed
 
     sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
     yield sock, sessions, proc
-    proc.terminate()
-    assert proc.wait(timeout=20) == 0
+    stop_domed(proc)

@@ -8,15 +8,20 @@ from pathlib import Path
 
 def start_domed(tmp_path: Path, stack_root, *extra, sessions: Path | None = None, sock: Path | None = None,
                 preexec_fn=None) -> tuple[Path, Path, subprocess.Popen]:
-    """Start domed --sim STACK; returns (socket, sessions folder, process) once the socket is there."""
+    """Start domed --sim STACK; returns (socket, sessions folder, process) once the socket is there. Its stderr
+    goes to a file (domed_log reads it): a pipe nobody reads fills, and a daemon blocked writing its log hangs, or
+    aborts at exit when a thread holds the stream's lock."""
     sock = sock or tmp_path / "domed.sock"
     sessions = sessions or tmp_path / "sessions"
-    proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack_root), "--socket", str(sock),
-                             "--sessions", str(sessions), "--calibrations", str(tmp_path / "cal"), *extra],
-                            stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn)
+    log_path = tmp_path / f"domed-{time.monotonic_ns()}.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "dome.daemon", "--sim", str(stack_root), "--socket",
+                                 str(sock), "--sessions", str(sessions), "--calibrations", str(tmp_path / "cal"),
+                                 *extra], stderr=log, text=True, preexec_fn=preexec_fn)
+    proc.log_path = log_path
     deadline = time.monotonic() + 30
     while True:                 # (answering: a stale socket file from a killed daemon may be there before)
-        assert proc.poll() is None and time.monotonic() < deadline, f"domed did not start: {proc.stderr.read()}"
+        assert proc.poll() is None and time.monotonic() < deadline, f"domed did not start: {domed_log(proc)}"
         try:
             with socket.socket(socket.AF_UNIX) as s:
                 s.settimeout(5)
@@ -27,6 +32,18 @@ def start_domed(tmp_path: Path, stack_root, *extra, sessions: Path | None = None
         except OSError:
             pass
         time.sleep(0.05)
+
+
+def domed_log(proc: subprocess.Popen) -> str:
+    """What a domed started by start_domed has written to its stderr so far."""
+    return proc.log_path.read_text(errors="replace")
+
+
+def stop_domed(proc: subprocess.Popen, code: int = 0) -> None:
+    """SIGTERM, and the daemon must exit with `code` (0: cleanly); its log is in the message when it does not."""
+    proc.terminate()
+    rc = proc.wait(timeout=30)
+    assert rc == code, f"domed exited with {rc}; its log ends:\n{domed_log(proc)[-4000:]}"
 
 
 def refused(tmp_path: Path, stack_root, *args, timeout=60) -> subprocess.CompletedProcess:

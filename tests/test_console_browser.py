@@ -18,7 +18,7 @@ import tornado.websocket
 from dome import stack as st
 from dome.session import ACTIVE_STATES, Session
 from dome.sim import synth
-from domed_proc import refused, start_domed
+from domed_proc import refused, start_domed, stop_domed
 
 CHROMIUM = shutil.which("chromium")
 SHOTS = Path(__file__).resolve().parents[1] / "build" / "console-screenshots"
@@ -40,8 +40,7 @@ def console(tmp_path, relief):
     port = _port()
     sock, sessions, proc = start_domed(tmp_path, relief.root, "--no-fit", "--console", f"127.0.0.1:{port}")
     yield f"http://127.0.0.1:{port}", sessions
-    proc.terminate()
-    assert proc.wait(timeout=30) == 0
+    stop_domed(proc)
 
 
 def test_capture_watched_in_the_browser(console, relief):
@@ -141,6 +140,8 @@ def test_capture_watched_in_the_browser(console, relief):
         s = Session.open(s.root)
         assert s.check_shots
         page.wait_for_function(f"document.querySelectorAll('#checks tbody tr').length === {len(s.check_shots)}")
+        # the page that watched it says so when the session ends (its session_finished event)
+        page.wait_for_function("document.querySelector('#session-line').textContent.endsWith('(done)')")
         page.reload()                                  # opened after the capture: the session shot last is shown
         page.wait_for_selector("#link.up")
         assert page.eval_on_selector_all("#lamp-map circle.verified", "cs => cs.length") == n
@@ -296,8 +297,7 @@ def test_a_page_opened_after_a_session_stopped_says_why_and_offers_resume(tmp_pa
             assert page.inner_text("#stop-reason") == f"stopped: {stopped['reason']}"
             browser.close()
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=30) == 0
+        stop_domed(proc)
 
 
 def test_local_console_refuses_other_sites_and_other_names(console):
@@ -351,5 +351,4 @@ def test_console_beyond_this_computer_needs_the_token(tmp_path, relief):
             asyncio.run(_ws(url, origin="http://evil.example", cookie=key))
         assert _get(url + "/static/console.js", Cookie=key)[0] == 200
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=30) == 0
+        stop_domed(proc)

@@ -18,7 +18,7 @@ from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.session import Session
 from dome.sim import synth
-from domed_proc import refused, start_domed
+from domed_proc import domed_log, refused, start_domed, stop_domed
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "stacks" / "realrti"
 
@@ -29,8 +29,7 @@ def stack(tmp_path_factory):
 
 
 def _stop(proc, code=0):
-    proc.terminate()
-    assert proc.wait(timeout=30) == code
+    stop_domed(proc, code)
 
 
 def _until_finished(c, n=1, timeout=120):
@@ -185,7 +184,7 @@ def _kill_when(proc, sessions: Path, ready, timeout=90) -> str:
                     proc.send_signal(signal.SIGKILL)
                     proc.wait()
                     return p.name
-        assert proc.poll() is None, proc.stderr.read()
+        assert proc.poll() is None, domed_log(proc)
         time.sleep(0.002)
     raise AssertionError("the moment to kill never came")
 
@@ -365,9 +364,8 @@ def test_too_many_connections_are_refused_without_a_log_flood(tmp_path, stack):
     finally:
         for s in conns:
             s.close()
-        proc.terminate()
-        err = proc.stderr.read()
-        assert proc.wait(timeout=30) == 0
+        stop_domed(proc)
+        err = domed_log(proc)
     assert "Traceback" not in err and "Too many open files" not in err and err.count("refused") < 10
 
 

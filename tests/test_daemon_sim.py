@@ -14,7 +14,7 @@ from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.session import Session
 from dome.sim import synth
-from domed_proc import capture_events, start_domed
+from domed_proc import capture_events, start_domed, stop_domed
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +45,7 @@ def test_a_captured_session_is_fitted_by_the_daemon(tmp_path, stack):
         assert Session.open(Path(ev["folder"])).state == "done"
         assert (fit / "lampcheck.json").exists()            # (the lamp check runs after every fit)
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=60) == 0
+        stop_domed(proc)
 
 
 def test_a_lamp_knocked_since_its_calibration_is_warned_of_after_the_fit(tmp_path):
@@ -88,8 +87,7 @@ def test_a_lamp_knocked_since_its_calibration_is_warned_of_after_the_fit(tmp_pat
                            capture_output=True, text=True, timeout=60)
         assert "LAMP CHECK: lamp 22 looks" in r.stdout, r.stdout + r.stderr
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=60) == 0
+        stop_domed(proc)
 
 
 def raw(sock, data: bytes, read=True) -> list[dict]:
@@ -144,8 +142,7 @@ def test_a_restarted_daemon_shows_the_last_session_of_its_folder(tmp_path, stack
             assert c.call("status")["last_session"] is None          # an empty folder: none
         done = [e for e in capture_events(sock, [0, 20], "seal") if e["ev"] == "session_finished"][0]
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=20) == 0
+        stop_domed(proc)
     # a folder after it by name that is no session (its record unreadable) is passed over
     broken = sessions / "99991231-235959-broken"
     broken.mkdir()
@@ -157,8 +154,7 @@ def test_a_restarted_daemon_shows_the_last_session_of_its_folder(tmp_path, stack
             assert st_["state"] == "idle" and st_["session"] is None
             assert st_["last_session"] == {"id": done["session"], "object": "seal"}
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=20) == 0
+        stop_domed(proc)
 
 
 def test_abort_and_resume_through_the_api(domed):
@@ -344,8 +340,7 @@ def test_tcp_on_localhost_needs_the_token(tmp_path, stack):
         assert r.returncode == 0 and "daemon: idle" in r.stdout, r.stderr
         assert "camera: model domesim simulated camera, " in r.stdout and " settings " in r.stdout, r.stdout
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=20) == 0
+        stop_domed(proc)
     bad = subprocess.run([sys.executable, "-m", "dome.daemon", "--sim", str(stack.root), "--socket",
                           str(tmp_path / "x.sock"), "--tcp", "0.0.0.0:7623", "--token-file", str(token)],
                          capture_output=True, text=True, timeout=60)
@@ -440,8 +435,7 @@ def test_modbus_register_map_start_and_abort_coils(tmp_path, stack):
         assert c.read_input_registers(100, count=1).isError()                # outside the map: an exception
     finally:
         c.close()
-        proc.terminate()
-        assert proc.wait(timeout=20) == 0
+        stop_domed(proc)
 
 
 @pytest.mark.parametrize("text, message", [

@@ -132,15 +132,14 @@ def test_an_unreachable_scheduler_is_told_plainly(tmp_path):
 
 
 def _capture_with_config(tmp_path: Path, stack_root: Path, config: str) -> list[dict]:
-    from domed_proc import capture_events, start_domed
+    from domed_proc import capture_events, start_domed, stop_domed
 
     (tmp_path / "domed.toml").write_text(config)
     sock, _, proc = start_domed(tmp_path, stack_root, "--config", str(tmp_path / "domed.toml"))
     try:
         return capture_events(sock, list(range(0, 64, 4)))
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=60) == 0
+        stop_domed(proc)
 
 
 def test_the_daemon_sends_its_fit_after_capture_to_the_cluster(cluster, tmp_path):

@@ -12,7 +12,7 @@ from aiosmtpd.controller import Controller
 
 from dome.client import DomeClient
 from dome.sim import synth
-from domed_proc import start_domed
+from domed_proc import start_domed, stop_domed
 
 HOOK = "import sys\nopen(sys.argv[1], 'a').write(sys.stdin.read() + '\\n')\n"
 
@@ -86,8 +86,7 @@ urls = ["mailto://127.0.0.1:{smtp.port}?from=dome@lab.example&to=operator@lab.ex
                           if line.startswith("Subject:"))
         assert subjects == ["Subject: dome: coin 17 captured", "Subject: dome: coin 18 needs attention (aborted)"]
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=30) == 0
+        stop_domed(proc)
         smtp.stop()
         http.shutdown()
 

@@ -10,7 +10,7 @@ import pytest
 from dome import stack as st
 from dome.client import DaemonError, DomeClient
 from dome.sim import synth
-from domed_proc import start_domed
+from domed_proc import start_domed, stop_domed
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +134,7 @@ def test_the_modelling_light_lights_the_live_view_and_a_session_stops_both(tmp_p
     try:
         _modelling_light_session(sock, tmp_path)
     finally:
-        proc.terminate()
-        assert proc.wait(timeout=20) == 0
+        stop_domed(proc)
     trace = [json.loads(line) for line in next((tmp_path / "sim").glob("*/trace.jsonl")).read_text().splitlines()]
     assert [e for e in trace if e["ev"] == "violation"] == []
     assert [e["level"] for e in trace if e["ev"] == "modlight"][:4] == [0, 100, 30, 0]

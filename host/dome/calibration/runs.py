@@ -44,7 +44,10 @@ def solve_run(roots: list, run: dict, *, in_force: dict | None, store, camera: d
             problems = [o.message for o in bad]
             failed = [o.lamp for o in bad]
     except Exception as exc:      # a target not found, unreadable images...: say so, keep the one in force
-        log.exception("calibration from %s failed", [str(r) for r in roots])
+        if isinstance(exc, ValueError):     # the target's own fault, said in plain words: no traceback
+            log.warning("calibration from %s failed: %s", [str(r) for r in roots], exc)
+        else:
+            log.exception("calibration from %s failed", [str(r) for r in roots])
         finish(f"captured; the calibration failed ({exc})")
         publish(dict(base, ev="calibration_failed", reason=f"{exc}; the calibration in force stays", lamps=[]))
         return

@@ -64,10 +64,8 @@ function applySnapshot(s) {
   if (s.session) part("the session being shot", () => {
     const m = s.session.manifest;
     beginSession(m.id, m.object);
-    if (!s.status.session) {
-      $("#session-line").textContent = `session ${m.id}: ${m.object} (${m.state})`;
-      if (m.state === "needs_attention") showStop(m.reason);
-    }
+    sessionState(m.state);
+    if (!s.status.session && m.state === "needs_attention") showStop(m.reason);
     for (const row of s.session.verification) {
       if (row.status === "ok") verified(row.lamp, true, row.shift_px, row.reason);
       else if (row.status === "failed") verified(row.lamp, false, row.shift_px, row.reason);
@@ -142,6 +140,7 @@ function lampClass(lamp, cls, on) {
 function beginSession(id, object) {
   if (state.session === id) return;
   state.session = id;
+  state.object = object;
   $("#session-line").textContent = `session ${id}: ${object}`;
   $("#session-line").dataset.session = id;
   $("#stop-reason").hidden = true;
@@ -151,6 +150,11 @@ function beginSession(id, object) {
   $("#checks tbody").replaceChildren();
   for (const l of state.lamps) lampState(l.lamp, "pending");
   document.querySelectorAll("#lamp-map circle").forEach((c) => c.classList.remove("bracketed"));
+}
+
+// The session line's state (capturing, done, needs_attention ...), from the snapshot or the session's end.
+function sessionState(st) {
+  $("#session-line").textContent = `session ${state.session}: ${state.object} (${st})`;
 }
 
 // A session that stopped for the operator: why, and the button that resumes it.
@@ -354,7 +358,9 @@ function onEvent(ev) {
     case "state":
       if (ev.state === "needs_attention") showStop(ev.reason);
       break;
-    case "session_finished": call("sessions.list").then(renderSessions).catch(() => {}); refreshCamera(); break;
+    case "session_finished":
+      if (ev.session === state.session) sessionState(ev.state);
+      call("sessions.list").then(renderSessions).catch(() => {}); refreshCamera(); break;
     case "warning": case "fault":       // (a fault: the controller or camera lost, a job that failed)
       state.warnings.push(ev.reason || ev.what);
       { const li = document.createElement("li"); li.textContent = `${ev.what}: ${ev.reason || ""}`; li.className = ev.ev; $("#warnings").append(li); }

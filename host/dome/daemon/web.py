@@ -63,7 +63,7 @@ class Console:
             (r"/fit/([^/]+)/meta\.json", FitMeta, args), (r"/fit/([^/]+)/visibility\.u8", FitVisibility, args),
             (r"/fit/([^/]+)/([a-z_]+)\.f16", FitMap, args),
             (r"/static/(.*)", Static, {"path": str(PAGES), **args}),
-        ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False)
+        ], websocket_max_message_size=self.limits.max_message, xsrf_cookies=False, log_function=_no_access_log)
 
     def start(self):
         self.server = self.application().listen(self.port, address=self.host, max_body_size=1 << 16)
@@ -222,6 +222,12 @@ class Console:
             raise RpcError(NOT_FOUND, f"level {level}: 0 (the fit) to 16")
         arr = pyr.window(name, level, *window) if window else pyr.level(level)[name]
         return np.ascontiguousarray(arr, dtype="<f2").tobytes(), arr.shape[1], arr.shape[0]
+
+
+def _no_access_log(handler: tornado.web.RequestHandler) -> None:
+    """No line per request in the daemon's log: a page watching a capture fetches a thumbnail per frame, and those
+    lines would bury the warnings an operator reads the log for. A refused or failed request is still logged, with
+    its reason, by tornado's own error logging."""
 
 
 class _Guarded(tornado.web.RequestHandler):
