@@ -4,6 +4,7 @@ their limbs (a black plate biases the limbs); a ball whose glints disagree with 
 named; a wrong ball diameter is refused with the diameter the limbs measure, one slightly wrong measured by the
 glints."""
 import importlib
+import re
 
 import numpy as np
 import pytest
@@ -129,17 +130,20 @@ def test_a_wrong_ball_diameter_is_refused_with_the_measured_one(tmp_path):
 
 
 def test_a_diameter_slightly_wrong_is_measured_by_the_glints(black_plate):
-    """2-inch balls given as 50.6 mm (0.4 % small: within the limbs' 1 % check): the glints of all the lamps agree
+    """2-inch balls given as 50.5 mm (0.6 % small: within the limbs' 1 % check): the glints of all the lamps agree
     best at the true size, the calibration says so and uses it, and the lamps come out as with the right diameter
     (held at the wrong one they would be over a millimetre further off on this coarse render, 3 on the bench's).
-    The right diameter is kept as given."""
+    The right diameter is kept as given. (On this coarse render the glints measure the radius to +-0.035 mm, so
+    an error under about 0.1 mm, 3 sigmas, is within their noise and the given diameter is kept.)"""
     right = calibrate(black_plate, 25.4)
     assert right.method["sphere_radius_used_mm"] == 25.4
     assert right.method["sphere_radius_from_glints_mm"] == pytest.approx(25.4, abs=0.03)
     assert not [n for n in right.method["sphere_notes"] if "across" in n]
-    wrong = calibrate(black_plate, 25.3)
+    wrong = calibrate(black_plate, 25.25)
     assert wrong.method["sphere_radius_used_mm"] == pytest.approx(25.4, abs=0.03)
-    assert any("glints say they are 50.8" in n and "not 50.6 mm as given" in n for n in wrong.method["sphere_notes"])
+    said = [re.search(r"glints say they are ([0-9.]+) ± [0-9.]+ mm across, not 50\.5 mm as given", n)
+            for n in wrong.method["sphere_notes"]]
+    assert [float(m[1]) for m in said if m] == [pytest.approx(50.8, abs=0.06)], wrong.method["sphere_notes"]
     assert _lamp_rms(wrong, black_plate) < 1.3 * _lamp_rms(right, black_plate)
     held = adjust_module.refine_centres
 
@@ -148,4 +152,4 @@ def test_a_diameter_slightly_wrong_is_measured_by_the_glints(black_plate):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(calibrate_module, "refine_centres", at_the_given_size)
-        assert _lamp_rms(calibrate(black_plate, 25.3), black_plate) > 1.3 * _lamp_rms(right, black_plate)
+        assert _lamp_rms(calibrate(black_plate, 25.25), black_plate) > 1.3 * _lamp_rms(right, black_plate)

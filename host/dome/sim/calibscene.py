@@ -45,6 +45,8 @@ class CalibrationScene:
     # A matte grey board of these half-sizes under the balls, the rest of the baseplate black; None: grey all over.
     board_half_mm: tuple | None = None
     supersample: int = 4                # per axis, on the spheres
+    edge_supersample: int = 16          # per axis, on the pixels a glint's edge crosses (0: none): a camera's pixel
+                                        # integrates the edge, which 4 x 4 point samples alias by hundredths of a pixel
     blur_px: float = 0.6                # lens blur (Gaussian sigma, pixels)
     noise: bool = True
     full_well_e: float = 15000.0
@@ -133,6 +135,20 @@ def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 
     return out + seen
 
 
+def _glint_mean(scene: CalibrationScene, o, centre, r, lamp_pos, rows, cols) -> np.ndarray:
+    """The direct glint's mean over each pixel (rows, cols) at edge_supersample x edge_supersample (pixels wholly
+    on the ball)."""
+    cam, f = scene.camera, scene.edge_supersample
+    off = (np.arange(f) + 0.5) / f - 0.5
+    rr = rows[:, None, None] + off[None, :, None] + 0 * off[None, None, :]
+    cc = cols[:, None, None] + off[None, None, :] + 0 * off[None, :, None]
+    d = np.stack([(cc - cam.cx) / cam.fx, -(rr - cam.cy) / cam.fx, -np.ones_like(rr)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    hit, sp, n = _sphere_hits(o, d, centre, r)
+    refl = d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
+    return np.where(hit, scene.lamp_radiance * _lamp_disc(scene, sp, refl, lamp_pos), 0.0).mean(axis=(1, 2))
+
+
 def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
     """(H, W, 3) linear image under one lamp at lamp_pos (mm)."""
     cam = scene.camera
@@ -174,6 +190,13 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
         val = np.where(hit, val, plate)
         h, w = (r1 - r0 + 1), (c1 - c0 + 1)
         block = val.reshape(h, s, w, s).mean(axis=(1, 3))
+        if scene.edge_supersample > s:
+            g = np.where(hit, glint, 0.0).reshape(h, s, w, s)
+            edge = np.nonzero((g.max(axis=(1, 3)) - g.min(axis=(1, 3)) > 1e-3 * scene.lamp_radiance)
+                              & hit.reshape(h, s, w, s).all(axis=(1, 3)))
+            if len(edge[0]):
+                block[edge] += _glint_mean(scene, o, c, r, lamp_pos, edge[0] + r0, edge[1] + c0) - g.mean(
+                    axis=(1, 3))[edge]
         img[r0:r1 + 1, c0:c1 + 1] = block[..., None]
     if scene.blur_px > 0:
         img = gaussian_filter(img, sigma=(scene.blur_px, scene.blur_px, 0))
