@@ -153,3 +153,29 @@ def test_a_diameter_slightly_wrong_is_measured_by_the_glints(black_plate):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(calibrate_module, "refine_centres", at_the_given_size)
         assert _lamp_rms(calibrate(black_plate, 25.25), black_plate) > 1.3 * _lamp_rms(right, black_plate)
+
+
+def test_a_glints_edge_pixels_are_rendered_as_a_dense_render_would():
+    """The renderer integrates the pixels a glint's edge crosses at edge_supersample x edge_supersample: its image
+    matches one rendered at that density everywhere on the ball, and the 4 x 4 point samples alone do not (a
+    camera's pixel integrates the light; point samples alias a one-pixel glint's position)."""
+    from dome.sim.calibscene import render
+
+    ball = [(60.0, -40.0, 25.4)]
+    lamp = np.array([300.0, 100.0, 400.0])
+    lamp *= 520.0 / np.linalg.norm(lamp)
+
+    def image(**kw):
+        sc = CalibrationScene(camera=CameraModel(width=800, height=600, field_mm=440.0), blur_px=0.0, noise=False,
+                              lamp_radiance=0.9,        # (unclipped: the integration is seen as it is)
+                              **kw)
+        return render(sc, lamp, ball, np.random.default_rng(0))[..., 0].astype(float)
+
+    dense = image(supersample=16, edge_supersample=0)
+    edges = image(supersample=4, edge_supersample=16)
+    points = image(supersample=4, edge_supersample=0)
+    assert 1 <= (dense > 0.3).sum() <= 30                  # (a glint of a pixel or a few, on this camera)
+    r, c = np.unravel_index(np.argmax(dense), dense.shape)
+    about = (slice(r - 4, r + 5), slice(c - 4, c + 5))     # (the limb differs too: its plate is sampled, not integrated)
+    assert np.abs(points - dense)[about].max() > 0.01      # point samples miss part of the edge
+    assert np.abs(edges - dense)[about].max() < 1e-4

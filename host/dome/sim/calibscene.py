@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import binary_dilation, gaussian_filter
 
 from .. import stack as st
 from .synth import CameraModel, DomeGeometry, store_lamp_image
@@ -136,8 +136,7 @@ def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 
 
 
 def _glint_mean(scene: CalibrationScene, o, centre, r, lamp_pos, rows, cols) -> np.ndarray:
-    """The direct glint's mean over each pixel (rows, cols) at edge_supersample x edge_supersample (pixels wholly
-    on the ball)."""
+    """The direct glint's mean over each pixel (rows, cols) at edge_supersample x edge_supersample."""
     cam, f = scene.camera, scene.edge_supersample
     off = (np.arange(f) + 0.5) / f - 0.5
     rr = rows[:, None, None] + off[None, :, None] + 0 * off[None, None, :]
@@ -191,9 +190,10 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
         h, w = (r1 - r0 + 1), (c1 - c0 + 1)
         block = val.reshape(h, s, w, s).mean(axis=(1, 3))
         if scene.edge_supersample > s:
+            # (every pixel a sample of the glint falls in, and their neighbours: an edge can pass between the
+            # coarse samples of a pixel next to the glint)
             g = np.where(hit, glint, 0.0).reshape(h, s, w, s)
-            edge = np.nonzero((g.max(axis=(1, 3)) - g.min(axis=(1, 3)) > 1e-3 * scene.lamp_radiance)
-                              & hit.reshape(h, s, w, s).all(axis=(1, 3)))
+            edge = np.nonzero(binary_dilation(g.max(axis=(1, 3)) > 1e-3 * scene.lamp_radiance, np.ones((3, 3))))
             if len(edge[0]):
                 block[edge] += _glint_mean(scene, o, c, r, lamp_pos, edge[0] + r0, edge[1] + c0) - g.mean(
                     axis=(1, 3))[edge]
