@@ -230,6 +230,42 @@ def test_daemon_killed_after_the_last_frame_then_restarted_holds_the_queue_and_r
         _stop(proc)
 
 
+def test_a_daemon_stopped_mid_capture_says_so_and_resume_finishes_the_session(tmp_path, stack):
+    """systemctl stop (SIGTERM) during a capture: domed exits cleanly, its log names the session and how to go on,
+    the frames shot are kept, and after the next start `session.resume` shoots only the lamps left."""
+    lamps = list(range(0, 64, 2))
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    _rpc(sock, "session.start", object="stopped", lamps=lamps)
+    deadline = time.monotonic() + 60
+    while True:
+        sid = _rpc(sock, "status")["session"]["id"] if _rpc(sock, "status").get("session") else None
+        if sid and len([e for e in Session.open(sessions / sid, check_files=False).read_journal()
+                        if e["ev"] == "frame"]) >= 5:
+            break
+        assert time.monotonic() < deadline, domed_log(proc)
+        time.sleep(0.02)
+    _stop(proc)
+    assert f"stopping while session {sid} is being shot" in domed_log(proc)
+    assert f"`dome resume {sid}`" in domed_log(proc)
+    before = Session.open(sessions / sid)
+    assert before.shown_state()[0] == "interrupted", "stopped too late to test: the session had finished"
+    hashes = {k: r.sha256 for k, r in before.frames.items()}
+    assert hashes
+    sock, sessions, proc = start_domed(tmp_path, stack.root, "--no-fit")
+    try:
+        assert _rpc(sock, "status")["interrupted"] == [sid]
+        with DomeClient(str(sock)) as c:
+            c.subscribe()
+            c.call("session.resume", session_id=sid)
+            done = _until_finished(c, 1)
+        assert [(e["session"], e["state"]) for e in done] == [(sid, "done")]
+        after = Session.open(sessions / sid)
+        assert sorted(after.frames) == lamps
+        assert all(after.frames[k].sha256 == h for k, h in hashes.items())        # nothing shot again
+    finally:
+        _stop(proc)
+
+
 def test_on_restart_resume_finishes_an_interrupted_session_by_itself(tmp_path, stack):
     config = tmp_path / "domed.toml"
     config.write_text('[daemon]\non_restart = "resume"\n')

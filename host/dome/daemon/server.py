@@ -244,6 +244,10 @@ class Daemon:
         try:
             asyncio.run(self.serve())
         finally:
+            cur = self.current
+            if cur and cur.get("session"):         # (the frames shot are on disk; the next start finds it)
+                log.warning("stopping while session %s is being shot: its frames so far are kept, and `dome resume "
+                            "%s` goes on with it after the next start", cur["session"], cur["session"])
             if self.footswitch is not None:
                 self.footswitch.stop()
             self.queue.close()
