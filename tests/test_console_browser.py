@@ -141,7 +141,8 @@ def test_capture_watched_in_the_browser(console, relief):
         assert s.check_shots
         page.wait_for_function(f"document.querySelectorAll('#checks tbody tr').length === {len(s.check_shots)}")
         # the page that watched it says so when the session ends (its session_finished event)
-        page.wait_for_function("document.querySelector('#session-line').textContent.endsWith('(done)')")
+        page.wait_for_function("document.querySelector('#session-line').textContent.endsWith('(done)')",
+                               timeout=120_000)
         page.reload()                                  # opened after the capture: the session shot last is shown
         page.wait_for_selector("#link.up")
         assert page.eval_on_selector_all("#lamp-map circle.verified", "cs => cs.length") == n

@@ -246,7 +246,7 @@ def test_a_daemon_stopped_mid_capture_says_so_and_resume_finishes_the_session(tm
         time.sleep(0.02)
     _stop(proc)
     assert f"stopping while session {sid} is being shot" in domed_log(proc)
-    assert f"`dome resume {sid}`" in domed_log(proc)
+    assert f"`dome resume {sid}`" in domed_log(proc) and "Traceback" not in domed_log(proc)
     before = Session.open(sessions / sid)
     assert before.shown_state()[0] == "interrupted", "stopped too late to test: the session had finished"
     hashes = {k: r.sha256 for k, r in before.frames.items()}

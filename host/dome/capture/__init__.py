@@ -6,8 +6,8 @@ do), plan.py (the sequence's shots, check-shot spacing, disk needed: pure functi
 still believe, and the one stop reason), items.py (the typed values passed between threads), pipeline.py (the
 store → verify → record threads), outbox.py (the journal and the events, in order), recorder.py (the record
 thread's verdicts), camera_watch.py (waiting for files, strays, a camera coming back), engine.py (the run loop)."""
-from .engine import CaptureEngine
+from .engine import STOPPED, CaptureEngine
 from .plan import space_needed
 from .policy import STATUS_ADVICE, CapturePolicy
 
-__all__ = ["CaptureEngine", "CapturePolicy", "STATUS_ADVICE", "space_needed"]
+__all__ = ["STOPPED", "CaptureEngine", "CapturePolicy", "STATUS_ADVICE", "space_needed"]

@@ -44,6 +44,8 @@ from .policy import STATUS_ADVICE, CapturePolicy
 from .recorder import Recorder
 from .trust import Trust
 
+STOPPED = "stopped"     # what run() returns when request_stop() ended it: no session state, the session is resumable
+
 
 class CaptureEngine:
     def __init__(self, link, camera: Camera, session: Session, policy: CapturePolicy | None = None,
@@ -63,6 +65,7 @@ class CaptureEngine:
         self.verifier = Verifier(config=dataclasses.replace(
             self.policy.verify, defer_to_check_shots=self.policy.check_shot_every > 0, defer_unconfirmed=True))
         self._abort_requested = False
+        self._stop_requested = False
         self.recorder = Recorder(session, self.verifier, self.policy, self.trust, self.out)
         self.watch = CameraWatch(camera, self.policy, self.out)
         self.brackets = Brackets(session, self.policy, self.out)
@@ -89,6 +92,11 @@ class CaptureEngine:
 
     def request_abort(self):
         self._abort_requested = True
+
+    def request_stop(self):
+        """Stop at the next frame, the session left to be resumed (the daemon is stopping): the frames in are
+        kept, the one in flight is shot again by the resume, and run() returns STOPPED."""
+        self._stop_requested = True
 
     # ------------------------------------------------------------------ events
     def run(self) -> str:
@@ -119,7 +127,7 @@ class CaptureEngine:
         # Once every frame is in (and its check shots), the clipped ones are bracketed ([capture] hdr); the last
         # shot is the ambient frame of the session's end.
         while ((s.remaining() or self.trust.owed or confirm_first or self.brackets.due() or self._ambient_end_due())
-               and self.trust.stop_reason is None and not self._abort_requested):
+               and self.trust.stop_reason is None and not self._abort_requested and not self._stop_requested):
             for stage in (self._store, self._verify, self._record):   # the last pass's check shot may still be
                 stage.join()                                            # compared: its verdict before shooting more
             if self.trust.stop_reason is not None:
@@ -175,6 +183,9 @@ class CaptureEngine:
         for stage in (self._store, self._verify, self._record):
             stage.stop()
         self.brackets.finish()
+        if self._stop_requested and not self._abort_requested:
+            self.watch.drain_stray_files()  # (the frame in flight may still deliver its file)
+            return STOPPED
         if not (self._abort_requested or self.trust.stop_reason):
             self.ambient.finish()
         exports = self._exports if self._exports is not None else self._write_exports_if_complete()
@@ -231,7 +242,7 @@ class CaptureEngine:
         costs after the last exposure, with the check shot's comparison. A check shot that then fails takes the
         exports away again (run())."""
         s = self.session
-        if (self._abort_requested or self.trust.stop_reason or s.remaining() or self.brackets.due()
+        if (self._abort_requested or self._stop_requested or self.trust.stop_reason or s.remaining() or self.brackets.due()
                 or self._ambient_end_due()):
             return None
         s.set_state("verifying")
@@ -356,7 +367,7 @@ class CaptureEngine:
             # 50 ms of the run's start would see it discarded, and shot again.)
             self.watch.drain_stray_files(quiet_s=0.05, since=self._quiet_since)
             self._quiet_since = None
-        if self._abort_requested or self.trust.stop_reason:
+        if self._abort_requested or self._stop_requested or self.trust.stop_reason:
             return "abort"
         if r.frame < len(self._kinds) and self._kinds[r.frame] == "check":
             return self._on_check_shot(r)

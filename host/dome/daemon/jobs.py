@@ -10,12 +10,16 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_json
-from ..capture import CaptureEngine
+from ..capture import STOPPED, CaptureEngine
 from ..session import Session, SessionBusy
 from .jobqueue import Job
 from .shotapi import session_starting
 
 log = logging.getLogger("domed")
+
+
+class Stopped(Exception):
+    """The capture stopped at a frame because the daemon is stopping."""
 
 
 def work(d):
@@ -31,6 +35,10 @@ def work(d):
             continue
         try:
             run_job(d, job)
+        except Stopped:
+            # The daemon is stopping: the job stays the queue's current one, and the next start finds its
+            # session interrupted, as after a kill.
+            return
         except Exception as exc:  # a device fault: report it, keep the daemon up
             if isinstance(exc, SessionBusy):
                 log.warning("job %d: %s", job.job, exc)
@@ -38,9 +46,8 @@ def work(d):
                 log.exception("job failed")
             d.publish({"ev": "fault", "what": "job_failed", "job": job.job, "session": job.session,
                        "reason": str(exc)})
-        finally:
-            d.current = None
-            d.queue.finish(job)
+        d.current = None
+        d.queue.finish(job)
 
 
 def run_job(d, job: Job):
@@ -150,6 +157,8 @@ def capture(d, job: Job, session: Session):
     d.current = {"session": session.id, "object": session.manifest["object"], "engine": engine}
     d.last_session = {"id": session.id, "object": session.manifest["object"]}
     state = engine.run()
+    if state == STOPPED:
+        raise Stopped(session.id)
     check_camera_settings(d, session, job)
     if exposure_check:
         check_exposure(d, session, job, policy, state)

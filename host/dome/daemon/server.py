@@ -31,6 +31,7 @@ log = logging.getLogger("domed")
 
 LOCAL_HOSTS = ("127.0.0.1", "::1", "localhost")
 FOLDER_LOCK = ".domed.lock"    # in the sessions folder: held by the one daemon that works there
+STOP_WAIT_S = 10.0             # on SIGTERM, how long the job in hand is given to end before the devices close
 
 
 class Daemon:
@@ -237,7 +238,8 @@ class Daemon:
         _raise_open_file_limit()
         self._recover()
         self.devices.open()
-        threading.Thread(target=work, args=(self,), name="domed-worker", daemon=True).start()
+        worker = threading.Thread(target=work, args=(self,), name="domed-worker", daemon=True)
+        worker.start()
         if self.cfg.footswitch:
             self.footswitch = FootswitchReader(self, FootswitchConfig.from_dict(self.cfg.footswitch),
                                                self.footswitch_opener).start()
@@ -248,6 +250,13 @@ class Daemon:
             if cur and cur.get("session"):         # (the frames shot are on disk; the next start finds it)
                 log.warning("stopping while session %s is being shot: its frames so far are kept, and `dome resume "
                             "%s` goes on with it after the next start", cur["session"], cur["session"])
+            if cur and cur.get("engine"):
+                cur["engine"].request_stop()        # at the next frame, its threads' writes finished
+            # The job in hand ends before the devices close under it: a capture at its next frame; a fit or a
+            # calibration is given STOP_WAIT_S, then left as a kill would leave it (`dome resume` finishes it).
+            worker.join(timeout=STOP_WAIT_S)
+            if worker.is_alive():
+                log.warning("the job in hand did not end within %g s: stopping without it", STOP_WAIT_S)
             if self.footswitch is not None:
                 self.footswitch.stop()
             self.queue.close()
