@@ -106,7 +106,9 @@ def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: 
     grown = ndimage.binary_dilation(blob, iterations=halo) & disc
     band = ndimage.binary_dilation(grown, iterations=3) & ~grown & disc
     local = float(np.median(sub[band])) if band.any() else base
-    floor = local + FLOOR * (peak - local)
+    plane = background_plane(sub, band, rr, cc)
+    under = local if plane is None else plane.at(cc, rr)
+    floor = under + FLOOR * (peak - local)
     weight = np.where(disc, np.clip(sub - floor, 0, None), 0.0)
     w = np.where(blob, weight, 0.0)
     if w.sum() <= 0:
@@ -129,6 +131,39 @@ def highlight(img: np.ndarray, sphere: Sphere, min_contrast: float = 5.0, halo: 
     if gap <= AGREE_PX:
         return Glint(x, y, float(np.hypot(CLEAN_SIGMA_PX, gap)), gap, False)
     return Glint(contour[0], contour[1], float(np.hypot(CLEAN_SIGMA_PX, gap)), gap, True)
+
+
+@dataclass
+class Plane:
+    """A background sloping across the image: level + slope_col (col - col0) + slope_row (row - row0)."""
+    level: float
+    slope_col: float
+    slope_row: float
+    col0: float
+    row0: float
+
+    def at(self, cols, rows):
+        return self.level + self.slope_col * (cols - self.col0) + self.slope_row * (rows - self.row0)
+
+
+def background_plane(sub: np.ndarray, band: np.ndarray, rr: np.ndarray, cc: np.ndarray) -> Plane | None:
+    """The background under a glint, a Plane fitted to the `band` of pixels about it (rr, cc: their rows and
+    columns), or None with too few band pixels. Band pixels far off the plane (a neighbour's glint, the edge of an
+    arc) are left out, twice. The mirrored plate and a bloom slope across a glint; a level background would leave
+    the slope in the centroid's weights and pull it uphill."""
+    if band.sum() < 12:
+        return None
+    col0, row0 = float(cc[band].mean()), float(rr[band].mean())
+    A = np.stack([np.ones(int(band.sum())), cc[band] - col0, rr[band] - row0], 1).astype(float)
+    v = sub[band]
+    keep = np.ones(len(v), bool)
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(A[keep], v[keep], rcond=None)
+        res = v - A @ coef
+        keep = np.abs(res) < 3 * (1.4826 * np.median(np.abs(res[keep])) + 1e-6)
+        if keep.sum() < 12:
+            return None
+    return Plane(float(coef[0]), float(coef[1]), float(coef[2]), col0, row0)
 
 
 def contour_centre(img: np.ndarray, col: float, row: float, background: float, peak: float, reach: float,
