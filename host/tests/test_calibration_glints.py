@@ -179,3 +179,20 @@ def test_a_glints_edge_pixels_are_rendered_as_a_dense_render_would():
     about = (slice(r - 4, r + 5), slice(c - 4, c + 5))     # (the limb differs too: its plate is sampled, not integrated)
     assert np.abs(points - dense)[about].max() > 0.01      # point samples miss part of the edge
     assert np.abs(edges - dense)[about].max() < 1e-4
+
+
+def test_a_glint_on_a_sloping_background_is_not_pulled_uphill():
+    """The mirrored plate slopes across a glint (here 0.1 per 10 px, under a glint rising 0.6 over it): the
+    centroid's floor follows the background's plane, so the glint is placed as on a level one; under a level
+    floor it would be pulled uphill."""
+    at = (120.4, 90.6)
+    img, ball = _ball_image(at, arc=False)
+    rr, cc = np.mgrid[0:img.shape[0], 0:img.shape[1]].astype(float)
+    dim = np.minimum(0.05 + 0.6 * (img - 0.05), 1.0)           # (unclipped: its tails carry the position)
+    sloped = dim + 0.01 * (cc - at[0]) + 0.15
+    g = highlight(sloped, ball)
+    assert np.hypot(g.col - at[0], g.row - at[1]) < 0.03
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(importlib.import_module("dome.calibration.highlights"), "background_plane", lambda *a: None)
+        level = highlight(sloped, ball)
+    assert level.col - at[0] > 0.05                             # uphill: toward larger columns
