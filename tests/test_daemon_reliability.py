@@ -238,7 +238,7 @@ def test_a_daemon_stopped_mid_capture_says_so_and_resume_finishes_the_session(tm
     _rpc(sock, "session.start", object="stopped", lamps=lamps)
     deadline = time.monotonic() + 60
     while True:
-        sid = _rpc(sock, "status")["session"]["id"] if _rpc(sock, "status").get("session") else None
+        sid = (_rpc(sock, "status").get("session") or {}).get("id")
         if sid and len([e for e in Session.open(sessions / sid, check_files=False).read_journal()
                         if e["ev"] == "frame"]) >= 5:
             break

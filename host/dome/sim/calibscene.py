@@ -135,16 +135,21 @@ def _seen_in_mirror(scene, p, d, lamp_pos, spheres_true, own: int, depth: int = 
     return out + seen
 
 
+def _ball_rays(cam, o, rr, cc, centre, r):
+    """The camera's rays through pixel positions (rr, cc) met with the ball: hit, point, normal, reflected ray."""
+    d = np.stack([(cc - cam.cx) / cam.fx, -(rr - cam.cy) / cam.fx, -np.ones_like(rr)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    hit, sp, n = _sphere_hits(o, d, centre, r)
+    return hit, sp, n, d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
+
+
 def _glint_mean(scene: CalibrationScene, o, centre, r, lamp_pos, rows, cols) -> np.ndarray:
     """The direct glint's mean over each pixel (rows, cols) at edge_supersample x edge_supersample."""
     cam, f = scene.camera, scene.edge_supersample
     off = (np.arange(f) + 0.5) / f - 0.5
     rr = rows[:, None, None] + off[None, :, None] + 0 * off[None, None, :]
     cc = cols[:, None, None] + off[None, None, :] + 0 * off[None, :, None]
-    d = np.stack([(cc - cam.cx) / cam.fx, -(rr - cam.cy) / cam.fx, -np.ones_like(rr)], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    hit, sp, n = _sphere_hits(o, d, centre, r)
-    refl = d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
+    hit, sp, _, refl = _ball_rays(cam, o, rr, cc, centre, r)
     return np.where(hit, scene.lamp_radiance * _lamp_disc(scene, sp, refl, lamp_pos), 0.0).mean(axis=(1, 2))
 
 
@@ -169,10 +174,7 @@ def render(scene: CalibrationScene, lamp_pos, spheres_true, rng) -> np.ndarray:
         c1, r1 = min(c1, cam.width - 1), min(r1, cam.height - 1)
         rr, cc = np.mgrid[r0:r1 + 1:1.0 / s, c0:c1 + 1:1.0 / s]
         rr, cc = rr + (0.5 / s - 0.5), cc + (0.5 / s - 0.5)
-        d = np.stack([(cc - cam.cx) / cam.fx, -(rr - cam.cy) / cam.fx, -np.ones_like(rr)], axis=-1)
-        d /= np.linalg.norm(d, axis=-1, keepdims=True)
-        hit, sp, n = _sphere_hits(o, d, c, r)
-        refl = d - 2 * np.einsum("...k,...k->...", d, n)[..., None] * n
+        hit, sp, n, refl = _ball_rays(cam, o, rr, cc, c, r)
         tl = lamp_pos - sp
         dl = np.linalg.norm(tl, axis=-1)
         diffuse = scene.sphere_diffuse * np.clip(np.einsum("...k,...k->...", n, tl) / dl, 0, None) * (
