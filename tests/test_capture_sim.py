@@ -203,6 +203,27 @@ def test_a_file_left_on_the_camera_before_the_run_is_discarded_not_taken_for_the
     assert int(np.argmin(err)) == 0         # the first lamp's own picture
 
 
+def test_a_first_frame_event_read_late_keeps_its_own_file(tmp_path, relief, monkeypatch):
+    """On a busy machine the first frame's file can be queued before its frame event is read: it is that frame's
+    file, not one from before the run, and the frame is not shot again."""
+    late = {"first": True}
+    on_frame = CaptureEngine._on_frame
+
+    def read_late(self, r):
+        if late["first"]:
+            late["first"] = False
+            deadline = time.monotonic() + 5                 # until the camera has announced the frame's file
+            while self.camera._events.empty() and time.monotonic() < deadline:
+                time.sleep(0.01)
+        return on_frame(self, r)
+
+    monkeypatch.setattr(CaptureEngine, "_on_frame", read_late)
+    session, state, events = capture(tmp_path, relief)
+    assert state == "done" and not late["first"]
+    assert [e for e in session.read_journal() if e["ev"] == "stray_file_discarded"] == []
+    assert [e["lamp"] for e in events if e["ev"] == "frame_captured"] == list(range(64))   # none shot twice
+
+
 def test_raw_session_keeps_the_raw_originals_and_verifies_their_linear_copies(tmp_path, relief):
     s, state, _ = capture(tmp_path, relief, file_format="dng")
     assert state == "done" and [r["status"] for r in s.verification_report()] == ["ok"] * 64

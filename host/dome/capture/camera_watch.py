@@ -22,21 +22,15 @@ class CameraWatch:
                 return ev
         return None
 
-    def drain_stray_files(self, quiet_s: float | None = None, since: float | None = None):
+    def drain_stray_files(self, quiet_s: float | None = None):
         """Take off the camera, unused, every file that arrives until none has for quiet_s (default stray_file_s):
-        a failed frame may still have exposed (without flash), a timed-out file may come late.
-
-        since: the monotonic time from which the camera's events have been left queued. Then the files announced
-        until since + quiet_s are taken off, and no later one: this is the wait at a run's first frame event,
-        whose own file may come soon after (with a quiet counted afresh after each file, a file from before the
-        run found there would have pushed the wait past the first frame's own)."""
+        a failed frame may still have exposed (without flash), a timed-out file may come late, a file from before
+        the run may be queued."""
         quiet = self.policy.stray_file_s if quiet_s is None else quiet_s
-        until = None if since is None else since + quiet
         stop_by = time.monotonic() + 10 * max(quiet, self.policy.stray_file_s)  # a camera chattering events
         try:
-            while (now := time.monotonic()) < stop_by:
-                # the quiet is counted afresh after each event; with `since`, after `until` only what is queued
-                ev = self.camera.wait_for_event(timeout=quiet if until is None else max(0.0, until - now))
+            while time.monotonic() < stop_by:
+                ev = self.camera.wait_for_event(timeout=quiet)   # the quiet is counted afresh after each event
                 if ev.kind == "timeout":
                     return
                 if ev.kind == "file_added":

@@ -86,7 +86,6 @@ class CaptureEngine:
         self.timings: list[dict] = []
         self._kinds: list[str] = []          # per frame of the running sequence: "frame" or "check"
         self._stray_possible = False         # a camera file timed out: it may still arrive, late
-        self._quiet_since: float | None = None  # run(): since when the camera's queued events wait to be drained
         self._refire_ms: int | None = None   # the controller's MIN_REFIRE_MS, read when check shots need it
         self._pending: Pending | None = None  # a file in, to download and store once the controller goes on
 
@@ -108,10 +107,11 @@ class CaptureEngine:
     def _run(self) -> str:
         s = self.session
         # A file from an exposure before this run may still be queued: taken for this run's first, it would put
-        # every file one lamp out. It is taken off when the first frame event comes (see _on_frame): the camera's
-        # quiet while the sequence loads and the first frame is released and exposed counts. (A run that stops
-        # early waits for its own late files: see below.)
-        self._quiet_since = time.monotonic()
+        # every file one lamp out. It is taken off before anything is shot, once the camera has been quiet for
+        # 50 ms. (Waiting for that quiet during the first exposure instead lost a run's first frame on a busy
+        # machine: its own file was queued before the frame event was read. A run that stops early waits for its
+        # own late files: see below.)
+        self.watch.drain_stray_files(quiet_s=0.05)
         self._seed_verifier()
         # The state's journal line and manifest (three fsyncs, 3-5 ms, more on a busy disk) are written while the
         # sequence loads over the link.
@@ -359,14 +359,6 @@ class CaptureEngine:
     def _on_frame(self, r: FrameResult) -> str:
         s, p = self.session, self.policy
         t_event, wall_s = time.monotonic(), time.time()
-        if self._quiet_since is not None:
-            # The run's first frame event: any file the camera announces until it has been quiet for 50 ms since
-            # the run began is from before the run (this frame's own file comes only after its exposure and the
-            # camera's writing it). Waiting for that quiet here, during the first exposure, rather than before
-            # SEQ_START, takes it off the session's time. (A camera that exposed and wrote the first frame within
-            # 50 ms of the run's start would see it discarded, and shot again.)
-            self.watch.drain_stray_files(quiet_s=0.05, since=self._quiet_since)
-            self._quiet_since = None
         if self._abort_requested or self._stop_requested or self.trust.stop_reason:
             return "abort"
         if r.frame < len(self._kinds) and self._kinds[r.frame] == "check":
