@@ -17,16 +17,19 @@ from dome.sim import synth
 from dome.sim.calibscene import CalibrationScene, WhiteTargetScene, generate, generate_white
 
 LAMPS = (0, 10, 20, 28, 36, 44, 50, 60)        # two or so per tier
+# The daemon's part is under test here, not the solver's accuracy (host/tests/test_calibration.py, at the default
+# 1600 x 1200): the sphere targets at half that and 2 x 2 samples per pixel render and solve in a quarter the time.
+SMALL = dict(camera=synth.CameraModel(width=800, height=600, field_mm=440.0), supersample=2)
 
 
 @pytest.fixture(scope="module")
 def targets(tmp_path_factory):
     root = tmp_path_factory.mktemp("targets")
-    spheres = generate(root / "spheres", CalibrationScene(lamps=LAMPS))
+    spheres = generate(root / "spheres", CalibrationScene(lamps=LAMPS, **SMALL))
     true_pos = spheres.truth["lamp_positions_mm"]
     white = generate_white(root / "white", WhiteTargetScene(lamps=LAMPS, lamp_positions_mm=true_pos,
                                                             camera=synth.CameraModel(320, 240, field_mm=440.0)))
-    serviced = generate(root / "serviced", CalibrationScene(lamps=LAMPS, lamp_offsets_mm={20: (0, 0, 5)}))
+    serviced = generate(root / "serviced", CalibrationScene(lamps=LAMPS, lamp_offsets_mm={20: (0, 0, 5)}, **SMALL))
     coin = synth.generate(root / "coin", synth.Scene(camera=synth.CameraModel(160, 120)))
     return {"spheres": spheres, "white": white, "serviced": serviced, "coin": coin}
 
@@ -158,8 +161,8 @@ def test_calibration_through_the_daemon(tmp_path, targets):
 def test_one_sphere_moved_between_captures_through_the_daemon(tmp_path):
     """Capture the single ball in one place, move it, capture again; then solve from both sessions."""
     lamps = (0, 22, 55)
-    a = generate(tmp_path / "a", CalibrationScene(lamps=lamps, spheres=[(-170.0, -120.0, 25.4)]))
-    b = generate(tmp_path / "b", CalibrationScene(lamps=lamps, spheres=[(170.0, 110.0, 25.4)]))
+    a = generate(tmp_path / "a", CalibrationScene(lamps=lamps, spheres=[(-170.0, -120.0, 25.4)], **SMALL))
+    b = generate(tmp_path / "b", CalibrationScene(lamps=lamps, spheres=[(170.0, 110.0, 25.4)], **SMALL))
     sock, proc = _start(tmp_path, a)
     try:
         r = _dome(sock, "calibrate", "--capture-only")

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from dome.camera.simulated import SOURCE_FULL
 import serial
@@ -83,15 +84,17 @@ def test_dome_synth_writes_a_stack(tmp_path):
     assert len(s.images) == 64 and s.shape() == (36, 48) and "normals" in s.truth
 
 
-def test_every_subcommand_has_help_and_the_controller_ones_answer_on_the_simulator(dome):
-    """`dome controller status` once ran the daemon's status (a second cmd_status shadowed the first)."""
-    from dome.cli import build_parser
+def test_every_subcommand_has_help_and_the_controller_ones_answer_on_the_simulator(dome, capsys):
+    """`dome controller status` once ran the daemon's status (a second cmd_status shadowed the first). The help is
+    asked of the CLI's own main in this process (the controller commands below run it as the program)."""
+    from dome.cli import build_parser, main
 
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     for name in sub.choices:
-        r = subprocess.run([sys.executable, "-m", "dome.cli", name, "--help"], capture_output=True, text=True,
-                           timeout=60)
-        assert r.returncode == 0 and "usage: dome " + name in r.stdout, (name, r.stderr)
+        with pytest.raises(SystemExit) as exit_:
+            main([name, "--help"])
+        out, err = capsys.readouterr()
+        assert exit_.value.code == 0 and "usage: dome " + name in out, (name, err)
     sim, link = dome
     link.close()             # (the CLI opens the controller itself)
     for action, expect in (("identify", "fw_major"), ("status", "state"), ("settings", "MIN_REFIRE_MS")):
