@@ -121,7 +121,7 @@ def lamp_check_rates(renders: int = 20) -> None:
                "glossy coin": {}}
     for name, scene_kw in objects.items():
         found = false = 0
-        reads, bars = [], []
+        reads, bars, check_s = [], [], []
         t0 = time.perf_counter()
         for i in range(renders):
             knocked, slight = rng.choice(len(nominal), 2, replace=False)
@@ -136,7 +136,9 @@ def lamp_check_rates(renders: int = 20) -> None:
                                                                     lamp_positions_mm=true.tolist(), **scene_kw))
                 # (the stack records the nominal positions, as a calibration made before the knock would)
                 fit_stack(stack, Path(tmp) / "fit")
+                t1 = time.perf_counter()
                 checks = check_lamps(Path(tmp) / "fit")
+                check_s.append(time.perf_counter() - t1)
             flagged = {c.lamp for c in checks if c.flagged}
             found += knocked in flagged
             false += len(flagged - {int(knocked)})
@@ -145,7 +147,7 @@ def lamp_check_rates(renders: int = 20) -> None:
         print(f"lamp check, {name} ({renders} renders, {time.perf_counter() - t0:.0f} s): the 5 mm lamp named in "
               f"{found} of {renders} (read {np.median(reads):.1f} mm median), false alarms {false} "
               f"({false / (renders * (len(nominal) - 1)):.2%} of the unmoved and 1 mm lamps); bar median "
-              f"{np.median(bars):.1f} mm")
+              f"{np.median(bars):.1f} mm; the check itself {np.median(check_s):.1f} s median")
 
 
 def setups_grid() -> dict:

@@ -116,10 +116,10 @@ def _pixels(fit_dir: Path, samples: int) -> Samples:
     return Samples(px, np.searchsorted(union, matte), np.searchsorted(union, every))
 
 
-def _lobe(px: Pixels, u: np.ndarray) -> np.ndarray:
-    """(N,) the fit's lobe f(w) at each pixel for light from the unit directions u (N, 3); below 0.05 (a lobe fitted
-    far off at this angle) the diffuse level, 1, as the visibility levels take it."""
-    w = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", px.axis, u), -1.0, 1.0)))
+def _lobe(px: Pixels, cos_w: np.ndarray) -> np.ndarray:
+    """(..., N) the fit's lobe f(w) at each pixel for light at cos_w (..., N) from the pixel's lobe axis; below 0.05
+    (a lobe fitted far off at this angle) the diffuse level, 1, as the visibility levels take it."""
+    w = np.degrees(np.arccos(np.clip(cos_w, -1.0, 1.0)))
     pa, ps, fa, fs = px.lobe.T
     f = pa / (1.0 + (w / ps) ** 2) + fa * w + fs
     return np.where(f > 0.05, f, 1.0)
@@ -166,9 +166,11 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
 
         def at(z, every=1):
             pts = light_geometry(stack, z).points_at(use.rows, use.cols)
-            return [_one(im.lamp, np.asarray(geom.lamps[i], dtype=np.float64), pts, use, frames[i][0][keep],
-                         frames[i][1][keep], dref, tolerance_mm, camera_o, name)
-                    for i, im in enumerate(stack.images) if i % every == 0]
+            idx = range(0, len(stack.images), every)
+            return _fit_lamps([stack.images[i].lamp for i in idx],
+                              np.array([geom.lamps[i] for i in idx], dtype=np.float64), pts, use,
+                              np.stack([frames[i][0][keep] for i in idx]), np.stack([frames[i][1][keep] for i in idx]),
+                              dref, tolerance_mm, camera_o, name)
 
         def median_offset(z):       # (the height is searched with every fourth lamp: it shifts them all alike)
             return float(np.median([c.offset_mm for c in at(z, every=4)]))
@@ -203,51 +205,104 @@ def held_to_spread(checks: list[LampCheck], tolerance_mm: float = TOLERANCE_MM) 
     return [dataclasses.replace(c, bar_mm=bar, flagged=c.flagged and c.offset_mm > bar) for c in checks]
 
 
-def _one(lamp, X0, pts, px: Pixels, meas, clipped, dref, tolerance_mm, camera_o, reading: str) -> LampCheck:
-    """One lamp: its tangential offset from X0 and its scale by robust least squares over the unclipped samples."""
-    from scipy.optimize import least_squares
+def _fit_lamps(lamps: list[int], X0: np.ndarray, pts: np.ndarray, px: Pixels, meas: np.ndarray,
+               clipped: np.ndarray, dref: float, tolerance_mm: float, camera_o: np.ndarray,
+               reading: str) -> list[LampCheck]:
+    """L lamps at once: each one's tangential offset from its X0 (L, 3) and its scale, by robust least squares over
+    its unclipped samples of the pixels px at points pts (N, 3), measured meas (L, N), clipped (L, N).
 
-    t1, t2 = _tangents(X0)
-    n = px.normals
+    The loss is soft L1 (scale 5 % of the lamp's median sample), minimised by damped Gauss-Newton (Levenberg-
+    Marquardt) with every lamp in the same array operations, the parameters scaled as 10 mm, 10 mm and the starting
+    scale; the offsets' derivatives by forward differences."""
+    L = len(lamps)
+    t1, t2 = (np.array(v) for v in zip(*(_tangents(x) for x in X0)))          # (L, 3) each
+    n, alb = px.normals, px.albedo
     # Samples outside the lobe's peak only (the light over SPECULAR_CONE_DEG from the view's mirror direction).
-    to = X0 - pts
-    lv = to / np.linalg.norm(to, axis=1, keepdims=True)
+    to_c = X0.T[:, :, None] - pts.T[:, None, :]                                # (3, L, N) to the lamp, components
     view = camera_o - pts
     view /= np.linalg.norm(view, axis=1, keepdims=True)
-    mirror = 2 * np.einsum("ij,ij->i", n, view)[:, None] * n - view
-    keep = ~clipped & (np.einsum("ij,ij->i", mirror, lv) < np.cos(np.radians(SPECULAR_CONE_DEG)))
-    if keep.sum() < 30:
-        return LampCheck(lamp, X0.tolist(), X0.tolist(), 0.0, float("inf"), int(keep.sum()), False, reading=reading)
-    kept = px.take(keep)
-    P, M, N, R = pts[keep], meas[keep], kept.normals, kept.albedo
+    mirror = (2 * np.einsum("ij,ij->i", n, view)[:, None] * n - view).T[:, None, :]
+    off_peak = (mirror[0] * to_c[0] + mirror[1] * to_c[1] + mirror[2] * to_c[2]
+                < np.cos(np.radians(SPECULAR_CONE_DEG)) * np.sqrt(to_c[0] ** 2 + to_c[1] ** 2 + to_c[2] ** 2))
+    keep = ~clipped & off_peak                                                   # (L, N)
+    counts = keep.sum(axis=1)
+    n_c, axis_c = n.T[:, None, :], px.axis.T[:, None, :]                         # (3, 1, N)
 
-    def model(d):           # the light the fit's model predicts from offsets d (N, 3) to the lamp, at scale 1
-        r = np.linalg.norm(d, axis=1)
-        u = d / r[:, None]
-        return R * np.clip(np.einsum("ij,ij->i", N, u), 0, None) * (dref / r) ** 2 * _lobe(kept, u)
+    def model(x, idx, da=0.0, db=0.0):   # (l, N) the light the fit's model predicts for the lamps idx at scale 1,
+        t = (x[:, 0] + da)[:, None] * t1[idx] + (x[:, 1] + db)[:, None] * t2[idx]      # offsets x[:, :2] (+da, db)
+        d = to_c[:, idx] + t.T[:, :, None]
+        r2 = d[0] ** 2 + d[1] ** 2 + d[2] ** 2
+        r = np.sqrt(r2)
+        cos_n = (n_c[0] * d[0] + n_c[1] * d[1] + n_c[2] * d[2]) / r
+        cos_w = (axis_c[0] * d[0] + axis_c[1] * d[1] + axis_c[2] * d[2]) / r
+        return alb * np.maximum(cos_n, 0.0) * (dref * dref / r2) * _lobe(px, cos_w)
 
-    def residual(x):
-        return x[2] * model(X0 + x[0] * t1 + x[1] * t2 - P) - M
+    every = np.arange(L)
+    m0 = model(np.zeros((L, 3)), every)
+    lit = keep & (m0 > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s0 = np.nanmedian(np.where(lit, meas / np.where(m0 > 0, m0, 1.0), np.nan), axis=1)
+        fscale = 0.05 * (np.nanmedian(np.where(keep, np.abs(meas), np.nan), axis=1) + 1e-9)
+    s0 = np.where(np.isfinite(s0), s0, 1.0)
+    fscale = np.where(np.isfinite(fscale), fscale, 1.0)[:, None]
+    D = np.stack([np.full(L, 10.0), np.full(L, 10.0), np.abs(s0) + 1e-9], axis=1)   # parameter scales
+    H = 1e-3                                                                    # mm, the offsets' difference step
 
-    model0 = model(X0 - P)
-    lit = model0 > 0
-    s0 = float(np.median(M[lit] / model0[lit])) if lit.any() else 1.0
-    scale = float(np.median(np.abs(M))) + 1e-9
-    fit = least_squares(residual, np.r_[0.0, 0.0, s0], loss="soft_l1", f_scale=0.05 * scale,
-                        x_scale=np.r_[10.0, 10.0, abs(s0) + 1e-9])
-    X = X0 + fit.x[0] * t1 + fit.x[1] * t2
-    dist = float(np.hypot(fit.x[0], fit.x[1]))
-    # Uncertainty: Gauss-Newton covariance, scaled by the robust residual level.
-    J = fit.jac[:, :2]
-    sig2 = float(np.median(fit.fun ** 2) / 0.455)               # (median of chi2(1) is 0.455)
-    try:
-        cov = np.linalg.inv(J.T @ J) * sig2
-    except np.linalg.LinAlgError:
-        cov = np.eye(2) * 1e6
-    u = fit.x[:2] / dist if dist > 1e-9 else np.array([1.0, 0.0])
-    sigma = float(np.sqrt(max(u @ cov @ u, 0.0)))
-    return LampCheck(lamp, X0.tolist(), X.tolist(), dist, sigma, int(keep.sum()),
-                     dist > tolerance_mm and dist > SIGMAS * sigma, reading=reading)
+    def evaluate(x, idx):            # for the lamps idx: residuals (l, N), Jacobian (l, N, 3), robust cost (l,)
+        m = model(x, idx)
+        J = np.stack([x[:, 2:3] * (model(x, idx, da=H) - m) / H, x[:, 2:3] * (model(x, idx, db=H) - m) / H, m],
+                     axis=2)
+        r = np.where(keep[idx], x[:, 2:3] * m - meas[idx], 0.0)
+        cost = np.sum(2 * fscale[idx] ** 2 * (np.sqrt(1 + (r / fscale[idx]) ** 2) - 1), axis=1)
+        return r, J, cost
+
+    x = np.stack([np.zeros(L), np.zeros(L), s0], axis=1)
+    r, J, cost = evaluate(x, every)
+    lam = np.full(L, 1e-3)
+    active = counts >= 30
+    for _ in range(60):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        # Gauss-Newton on the robust cost: the gradient weighs each residual by rho' = (1 + z)^-1/2, the Hessian by
+        # rho' + 2 z rho'' = (1 + z)^-3/2 (z the squared residual over the loss's scale), as scipy's trust region does.
+        z = 1 + (r[idx] / fscale[idx]) ** 2
+        Js = J[idx] * D[idx, None, :]
+        A = np.matmul(Js.transpose(0, 2, 1) * (keep[idx] * z ** -1.5)[:, None, :], Js)
+        g = np.matmul(Js.transpose(0, 2, 1), (keep[idx] * z ** -0.5 * r[idx])[..., None])[..., 0]
+        diag = np.diagonal(A, axis1=1, axis2=2)
+        A_damped = A + lam[idx, None, None] * (np.eye(3) * diag[:, None, :] + 1e-12)
+        step = -np.linalg.solve(A_damped, g[..., None])[..., 0] * D[idx]
+        r_new, J_new, cost_new = evaluate(x[idx] + step, idx)
+        better = cost_new < cost[idx]
+        converged = better & ((cost[idx] - cost_new <= 1e-8 * cost[idx]) |           # scipy's ftol and xtol
+                              (np.linalg.norm(step, axis=1) <= 1e-8 * (np.linalg.norm(x[idx], axis=1) + 1e-8)))
+        up = idx[better]
+        x[up], r[up], J[up], cost[up] = x[up] + step[better], r_new[better], J_new[better], cost_new[better]
+        lam[idx] = np.where(better, lam[idx] / 3, lam[idx] * 4)
+        active[idx] = ~(converged | (lam[idx] > 1e10))
+    out = []
+    for i, lamp in enumerate(lamps):
+        if not counts[i] >= 30:
+            out.append(LampCheck(lamp, X0[i].tolist(), X0[i].tolist(), 0.0, float("inf"), int(counts[i]), False,
+                                 reading=reading))
+            continue
+        k = keep[i]
+        a, b = x[i, :2]
+        X = X0[i] + a * t1[i] + b * t2[i]
+        dist = float(np.hypot(a, b))
+        # Uncertainty: Gauss-Newton covariance of the robust cost, scaled by the robust residual level.
+        Jr = J[i, k, :2] * ((1 + (r[i, k] / fscale[i]) ** 2) ** -0.75)[:, None]
+        sig2 = float(np.median(r[i, k] ** 2) / 0.455)               # (median of chi2(1) is 0.455)
+        try:
+            cov = np.linalg.inv(Jr.T @ Jr) * sig2
+        except np.linalg.LinAlgError:
+            cov = np.eye(2) * 1e6
+        u = x[i, :2] / dist if dist > 1e-9 else np.array([1.0, 0.0])
+        sigma = float(np.sqrt(max(u @ cov @ u, 0.0)))
+        out.append(LampCheck(lamp, X0[i].tolist(), X.tolist(), dist, sigma, int(counts[i]),
+                             dist > tolerance_mm and dist > SIGMAS * sigma, reading=reading))
+    return out
 
 
 def _tangents(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
