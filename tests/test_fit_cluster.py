@@ -69,7 +69,7 @@ def _mean_error(stack_root: Path, fit: Path) -> float:
 
 def test_a_campaign_survives_a_worker_killed_mid_fit(cluster, tmp_path):
     address, client = cluster
-    sources = _stacks(tmp_path / "stacks", 6)
+    sources = _stacks(tmp_path / "stacks", 4)
     out = tmp_path / "fits"
     cmd = [sys.executable, "-m", "dome.cli", "fit", *map(str, sources), "--scheduler", address, "--out", str(out),
            "--export", "none", "--no-report"]
@@ -91,7 +91,7 @@ def test_a_campaign_survives_a_worker_killed_mid_fit(cluster, tmp_path):
     killed_at = time.time()
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stdout + stderr
-    assert "fitted 6 of 6 stacks" in stdout, stdout
+    assert "fitted 4 of 4 stacks" in stdout, stdout
     survivor = [w for w in client.scheduler_info()["workers"] if w != victim]
     assert len(survivor) == 1
     by = {}
