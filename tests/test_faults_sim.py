@@ -1,4 +1,5 @@
 """Every fault the simulator can inject, and the reaction protocol/PROTOCOL.md promises for it."""
+import os
 import time
 
 import pytest
@@ -108,6 +109,17 @@ def test_unplugged_camera_raises_then_comes_back(dome_factory):
             assert ctl.run(seq, on_frame=on_frame, timeout_s=10).state == "DONE"
     assert seen == ["file_added", "unplugged", "file_added"]
     assert [r["file"] is None for r in cam.records] == [False, True, False]
+
+
+def test_a_stopped_simulator_leaves_no_port_behind(dome_factory):
+    """Stopped, the simulated board's port is gone (as an unplugged /dev/ttyACM0 is): the link to its pty left
+    behind once led a reconnect to another test's simulator, which the system had given the freed pty number."""
+    with dome_factory() as (sim, link):
+        assert sim.link_path.is_symlink() and link.call("STATUS")["state"] is not None
+        sim.stop()
+        assert not os.path.lexists(sim.link_path)
+        sim.replug(0.0)                  # (started again, behind the same link)
+        assert sim.link_path.is_symlink()
 
 
 def test_unknown_fault_is_refused():

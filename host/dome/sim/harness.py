@@ -147,6 +147,10 @@ class DomeSim:
                 self.proc.kill()
                 self.returncode = self.proc.wait()
             self.stderr = (self.workdir / "domesim.log").read_text()
+            # The port goes with the board, as /dev/ttyACM0 does: the link left behind would lead to whichever
+            # pty the system hands out next under the same number (another simulator's).
+            if self.link_path.is_symlink():
+                self.link_path.unlink()
         return self.returncode
 
     def trace(self) -> list[dict]:
