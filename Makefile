@@ -5,7 +5,8 @@ SHELL        := /bin/bash
 STAMPS       := build/stamps
 VENV         := .venv
 PY           := $(VENV)/bin/python
-# pytest's worker processes (pytest-xdist): one per core of the 2-core machine the suite is sized for
+# pytest's worker processes (pytest-xdist): one per core of the 2-core machine the suite is sized for; each test
+# file runs on one worker, so a module's fixtures (rendered targets, real captures read) are made once, not per worker
 TEST_WORKERS ?= 2
 # Debian packages, by what needs them: firmware (gcc-avr, avr-libc, binutils-avr), simulator (simavr,
 # libsimavr-dev, libelf-dev, pkg-config), native tests and fuzzer (gcc, libcmocka-dev, clang,
@@ -122,7 +123,7 @@ test-python: $(STAMPS)/kernels firmware sim
 	$(PY) protocol/gen.py --check
 	$(PY) -m dome.events --check docs/api.md
 	$(VENV)/bin/ruff check host tests bench protocol examples
-	$(PY) -m pytest -q -n $(TEST_WORKERS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test: firmware test-firmware test-python
 
