@@ -94,3 +94,26 @@ def test_an_object_read_less_well_raises_the_bar_over_its_own_spread():
     assert 6.0 < bar < 30.0
     assert [c.lamp for c in held if c.flagged] == [61]
     assert held_to_spread(checks[:5]) == checks[:5]          # too few lamps to tell a spread: as they were
+
+
+def test_lamps_fitted_together_each_find_their_own_offset_and_one_its_samples_miss_stays_put():
+    """The lamps' robust fits share array operations: each must still find its own offset (two lamps moved
+    differently, a third not), and a lamp behind every sample (its frame all shadow) must neither move nor stop the
+    others' fits."""
+    from dome.fit.lampcheck import NEUTRAL_LOBE, Pixels, _fit_lamps
+
+    rng = np.random.default_rng(3)
+    n = 400
+    pts = np.column_stack([rng.uniform(-60, 60, n), rng.uniform(-45, 45, n), np.zeros(n)])
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    px = Pixels(np.arange(n), np.arange(n), normals, rng.uniform(0.3, 0.6, n), np.tile(NEUTRAL_LOBE, (n, 1)),
+                normals.copy(), np.zeros(n, dtype=bool))
+    X0 = np.array([[350.0, 0.0, 250.0], [-250.0, 250.0, 250.0], [0.0, -350.0, 250.0], [0.0, 0.0, -400.0]])
+    moved = [X0[0] + _across(X0[0], 6.0), X0[1] + _across(X0[1], 2.5), X0[2], X0[3]]
+    meas = np.stack([1.7 * px.albedo * np.clip((x - pts)[:, 2] / np.linalg.norm(x - pts, axis=1), 0, None)
+                     * (500.0 / np.linalg.norm(x - pts, axis=1)) ** 2 for x in moved])
+    checks = _fit_lamps([0, 1, 2, 3], X0, pts, px, meas, np.zeros_like(meas, dtype=bool), 500.0, 3.0,
+                        np.array([0.0, 0.0, 900.0]), "lambert")
+    assert [round(c.offset_mm, 2) for c in checks[:3]] == [6.0, 2.5, 0.0]
+    assert checks[0].flagged and not checks[1].flagged and not checks[2].flagged
+    assert checks[3].offset_mm == 0.0 and not checks[3].flagged

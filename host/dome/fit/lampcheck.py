@@ -14,6 +14,7 @@ position; X and s by robust least squares (soft L1, so cast shadows weigh little
 Jacobian."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -240,7 +241,8 @@ def _fit_lamps(lamps: list[int], X0: np.ndarray, pts: np.ndarray, px: Pixels, me
     every = np.arange(L)
     m0 = model(np.zeros((L, 3)), every)
     lit = keep & (m0 > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with warnings.catch_warnings():                     # (a lamp none of its samples see: no median, NaN)
+        warnings.simplefilter("ignore", RuntimeWarning)
         s0 = np.nanmedian(np.where(lit, meas / np.where(m0 > 0, m0, 1.0), np.nan), axis=1)
         fscale = 0.05 * (np.nanmedian(np.where(keep, np.abs(meas), np.nan), axis=1) + 1e-9)
     s0 = np.where(np.isfinite(s0), s0, 1.0)
@@ -270,8 +272,8 @@ def _fit_lamps(lamps: list[int], X0: np.ndarray, pts: np.ndarray, px: Pixels, me
         Js = J[idx] * D[idx, None, :]
         A = np.matmul(Js.transpose(0, 2, 1) * (keep[idx] * z ** -1.5)[:, None, :], Js)
         g = np.matmul(Js.transpose(0, 2, 1), (keep[idx] * z ** -0.5 * r[idx])[..., None])[..., 0]
-        diag = np.diagonal(A, axis1=1, axis2=2)
-        A_damped = A + lam[idx, None, None] * (np.eye(3) * diag[:, None, :] + 1e-12)
+        diag = np.diagonal(A, axis1=1, axis2=2) + 1e-12          # (a lamp its samples do not constrain stays put)
+        A_damped = A + lam[idx, None, None] * np.eye(3) * diag[:, None, :]
         step = -np.linalg.solve(A_damped, g[..., None])[..., 0] * D[idx]
         r_new, J_new, cost_new = evaluate(x[idx] + step, idx)
         better = cost_new < cost[idx]
