@@ -108,9 +108,8 @@ class CaptureEngine:
         s = self.session
         # A file from an exposure before this run may still be queued: taken for this run's first, it would put
         # every file one lamp out. It is taken off before anything is shot, once the camera has been quiet for
-        # 50 ms. (Waiting for that quiet during the first exposure instead lost a run's first frame on a busy
-        # machine: its own file was queued before the frame event was read. A run that stops early waits for its
-        # own late files: see below.)
+        # 50 ms: later, the first frame's own file may already be queued. (A run that stops early waits for its own
+        # late files: see below.)
         self.watch.drain_stray_files(quiet_s=0.05)
         self._seed_verifier()
         # The state's journal line and manifest (three fsyncs, 3-5 ms, more on a busy disk) are written while the

@@ -151,30 +151,35 @@ def check_lamps(fit_dir: Path, stack: st.Stack | None = None, *, tolerance_mm: f
     gains, beams = lamp_gains(stack), lamp_beams(stack)
     luma = np.asarray(REC709_LUMA)
     shape = stack.shape()
-    frames = []                      # per lamp: (monochrome values with gain and beam divided out, clipped)
+    meas = np.empty((len(stack.images), len(px.rows)))   # per lamp: monochrome values, gain and beam divided out
+    clipped = np.empty(meas.shape, dtype=bool)
     for i in range(len(stack.images)):
         img = stack.read(i)[px.rows, px.cols]
-        meas = (img / gains[i]) @ luma
+        meas[i] = (img / gains[i]) @ luma
         if beams.shape[0]:
-            meas = meas / _beam_at(beams[i], px.rows, px.cols, shape)
-        frames.append((meas, (img >= 0.98).any(axis=1)))
+            meas[i] /= _beam_at(beams[i], px.rows, px.cols, shape)
+        clipped[i] = (img >= 0.98).any(axis=1)
+    lamps = np.array([im.lamp for im in stack.images])
+    X0 = np.asarray(geom.lamps, dtype=np.float64)
     dref = float(meta["geometry"]["reference_mm"])
     base = geom.surface_height_mm
     camera_o = np.asarray(geom.camera["position_mm"], dtype=np.float64)
 
     def read_with(keep: np.ndarray, with_lobe: bool, name: str) -> list[LampCheck]:
         use = px.take(keep, with_lobe)
+        meas_k, clipped_k = meas[:, keep], clipped[:, keep]
 
         def at(z, every=1):
             pts = light_geometry(stack, z).points_at(use.rows, use.cols)
-            idx = range(0, len(stack.images), every)
-            return _fit_lamps([stack.images[i].lamp for i in idx],
-                              np.array([geom.lamps[i] for i in idx], dtype=np.float64), pts, use,
-                              np.stack([frames[i][0][keep] for i in idx]), np.stack([frames[i][1][keep] for i in idx]),
+            return _fit_lamps(lamps[::every].tolist(), X0[::every], pts, use, meas_k[::every], clipped_k[::every],
                               dref, tolerance_mm, camera_o, name)
 
+        tried = {}
+
         def median_offset(z):       # (the height is searched with every fourth lamp: it shifts them all alike)
-            return float(np.median([c.offset_mm for c in at(z, every=4)]))
+            if z not in tried:      # (the fine search's middle is the coarse one's best)
+                tried[z] = float(np.median([c.offset_mm for c in at(z, every=4)]))
+            return tried[z]
 
         coarse = min(np.arange(base, base + 10.5, 1.0), key=median_offset)
         best = min(np.arange(coarse - 0.75, coarse + 0.8, 0.25), key=median_offset)
